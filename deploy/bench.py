@@ -1,0 +1,202 @@
+"""`miucb bench`: planner throughput and memory, each row with its own dense baseline.
+
+Speed is reported as figures and ratios measured in the same run, never asserted in tests: the
+machines are shared and noisy.
+"""
+
+from __future__ import annotations
+
+import gc
+import time
+import tracemalloc
+from importlib import resources
+
+import numpy as np
+
+from miucb_agent.core import AgentCore
+from miucb_agent.objectives import dense_team_objective
+from miucb_world.geometry import GridMap
+from miucb_world.scenario import Scenario, load_scenario
+from miucb_world.world import World
+
+from .simulate import split_budget
+
+
+def team_file(name: str) -> str:
+    return str(resources.files("deploy") / "teams" / f"{name}.yaml")
+
+
+def scaling_scenario(size: int, robots: int, horizon: int) -> Scenario:
+    """A synthetic square map with a few buildings; half the robots scout-and-task."""
+    base = load_scenario(team_file("paper-two-robots"))
+    rng = np.random.default_rng(size * 100 + robots)
+    obstacles = []
+    for _ in range(size * size // 400):
+        x, y = rng.integers(0, size - 6, 2)
+        w, h = rng.integers(2, 6, 2)
+        obstacles.append([int(x), int(y), int(x + w), int(y + h)])
+    spacing = size / (robots + 1)
+    team = []
+    for k in range(robots):
+        x = spacing * (k + 1)
+        team.append({"id": f"r{k}", "roles": ["scout", "task"] if k % 2 == 0 else ["task"],
+                     "start": [x, 1.5], "step": 2.5})
+    data = base.model_dump()
+    data.update(name=f"scale-{size}-{robots}-{horizon}",
+                map={"size": [size, size], "cell": 1.0, "obstacles": []},
+                robots=team, targets={"count": max(3, size // 10)})
+    data["planner"] = {**data["planner"], "horizon": horizon}
+    sc = Scenario.model_validate(data)
+    # keep obstacles off the start row so every start is free
+    obstacles = [o for o in obstacles if o[1] > 3]
+    data["map"]["obstacles"] = obstacles
+    return Scenario.model_validate(data) if obstacles else sc
+
+
+def _team(scenario: Scenario, seed: int = 1) -> tuple[list[AgentCore], World]:
+    world = World(scenario, seed)
+    grid = GridMap(scenario.map)
+    agents = [AgentCore(scenario, r.id, seed, grid) for r in scenario.robots]
+    readings = [a.observe(world.start(a.robot)) for a in agents]
+    for a in agents:
+        for r in readings:
+            if r.sender != a.robot:
+                a.on_reading(r)
+        a.refresh()
+    return agents, world
+
+
+def _warm(agents: list[AgentCore], iterations: int) -> None:
+    for n in split_budget(iterations, 2):
+        for a in agents:
+            a.think(n)
+        plans = [a.plan() for a in agents]
+        for a in agents:
+            for p in plans:
+                a.on_plan(p)
+
+
+def _objective_ratio(agent: AgentCore, seconds: float) -> tuple[float, float, float]:
+    """Fast vs dense evaluations/s of the difference reward on the same (own plan, teammates)
+    pairs, and the largest disagreement between the two."""
+    pl = agent.planner
+    rng = np.random.default_rng(0)
+    pairs = []
+    for _ in range(20):
+        cells, pose = [], pl.root_pose
+        for _ in range(pl.max_depth):
+            mv = pl.motion.moves(pose)
+            if not mv:
+                break
+            _, pose, c = mv[int(rng.integers(len(mv)))]
+            cells.append(c)
+        pairs.append((cells, pl._sample_combo()))
+
+    def dense(cells, combo):
+        others = []
+        for robot, _, i in combo:
+            tm = pl.teammates[robot]
+            seq = tm.plan.sequences[i] if tm.plan else ()
+            skip = max(0, tm.step - tm.plan.step) if tm.plan else 0
+            poses = tm.motion.rollout_poses(tm.pose, seq[skip:])
+            tcells = [pl.grid.cell_of(p) for p in poses] or [pl.grid.cell_of(tm.pose)]
+            others.append((tcells, tm.scout, tm.task))
+        v = pl.values
+        return (dense_team_objective(v, [(cells, pl.scout, pl.task)] + others)
+                - dense_team_objective(v, others))
+
+    def fast(cells, combo):
+        return pl._field(combo).difference(pl._own(cells))
+
+    err = max(abs(fast(c, k) - dense(c, k)) for c, k in pairs)
+    rates = []
+    for fn in (fast, dense):
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            for c, k in pairs:
+                fn(c, k)
+            n += len(pairs)
+        rates.append(n / (time.perf_counter() - t0))
+    return rates[0], rates[1], err
+
+
+def bench_row(label: str, scenario: Scenario, seconds: float) -> dict:
+    agents, _ = _team(scenario)
+    _warm(agents, 200)
+    a = agents[0]
+    pl = a.planner
+    a.think(scenario.planner.iterations)  # one step's budget fills the per-cell caches
+    it0, ev0, t0 = pl.iterations, pl.evaluations, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a.think(100)
+    dt = time.perf_counter() - t0
+    its = (pl.iterations - it0) / dt
+    evs = (pl.evaluations - ev0) / dt
+    fast, dense, err = _objective_ratio(a, min(0.5, seconds / 2))
+    # peak memory of one planner: build it and run one step's budget under tracemalloc
+    del agents
+    gc.collect()
+    tracemalloc.start()
+    agents, _ = _team(scenario)
+    base = tracemalloc.get_traced_memory()[0]
+    tracemalloc.reset_peak()
+    agents[0].think(scenario.planner.iterations)
+    peak = tracemalloc.get_traced_memory()[1] - base
+    tracemalloc.stop()
+    return {"row": label, "grid": "x".join(map(str, scenario.map.size)),
+            "robots": len(scenario.robots), "horizon": scenario.planner.horizon,
+            "iter_per_s": its, "eval_per_s": evs, "fast_eval_per_s": fast,
+            "dense_eval_per_s": dense, "ratio": fast / dense, "max_abs_err": err,
+            "peak_mib": peak / 2**20}
+
+
+HEADER = (f"{'row':<22}{'grid':>9}{'robots':>7}{'H':>4}{'iter/s':>9}{'eval/s':>9}"
+          f"{'fast/s':>9}{'dense/s':>9}{'ratio':>8}{'|err|':>9}{'peak MiB':>9}")
+
+
+def format_row(r: dict) -> str:
+    return (f"{r['row']:<22}{r['grid']:>9}{r['robots']:>7}{r['horizon']:>4}"
+            f"{r['iter_per_s']:>9.0f}{r['eval_per_s']:>9.0f}{r['fast_eval_per_s']:>9.0f}"
+            f"{r['dense_eval_per_s']:>9.0f}{r['ratio']:>7.1f}x{r['max_abs_err']:>9.1e}"
+            f"{r['peak_mib']:>9.2f}")
+
+
+def mission_rate(scenario: Scenario, seed: int = 1) -> tuple[float, int, float]:
+    """Rollouts per second per agent over a whole in-process mission, wall time including the
+    world, fusion and every cold cache: a lower bound on the planner's rate."""
+    from .simulate import simulate
+
+    res = simulate(scenario, seed)
+    # the agents share one core in turn, so all their rollouts count against the one wall clock
+    rollouts = res.steps * scenario.planner.iterations * len(scenario.robots)
+    return rollouts / res.wall_seconds, res.steps, res.wall_seconds
+
+
+def run_bench(quick: bool = False, seconds: float = 1.0) -> int:
+    rows: list[tuple[str, Scenario]] = []
+    two = load_scenario(team_file("paper-two-robots"))
+    rows.append(("paper-two-robots", two))
+    for obj in ("expectimax",):
+        rows.append((f"paper-two-robots/{obj[:6]}", two.with_overrides(mission={"objective": obj})))
+    rows.append(("paper-composition", load_scenario(team_file("paper-composition"))))
+    sizes, teams, horizons = ([40, 100], [2, 4], [4, 8]) if quick else (
+        [40, 100, 200], [2, 4, 8], [4, 8, 12])
+    for size in sizes:
+        for robots in teams:
+            for h in horizons:
+                rows.append((f"scale-{size}-{robots}-{h}", scaling_scenario(size, robots, h)))
+    print("Dec-MCTS on one core. iter/s: rollouts per second per agent (select, expand, sample "
+          "teammates,\nroll out, evaluate, back up; q updates included). eval/s: objective "
+          "evaluations per second\ninside planning. fast/s, dense/s: the same difference-reward "
+          "evaluations done the fast way\nand the plain dense way; ratio = fast/dense; |err|: "
+          "largest disagreement. peak MiB: one\nplanner over one step's budget.", flush=True)
+    print(HEADER, flush=True)
+    t0 = time.perf_counter()
+    for label, sc in rows:
+        print(format_row(bench_row(label, sc, 0.3 if quick else seconds)), flush=True)
+    rate, steps, wall = mission_rate(two.with_overrides(mission={"steps": 10 if quick else 40}))
+    print(f"\nwhole mission, paper-two-robots seed 1 ({steps} steps, {len(two.robots)} agents "
+          f"in one process, {wall:.1f} s wall):\n  {rate:.0f} rollouts/s per agent, counting "
+          f"all wall time (world, fusion, cold caches)")
+    print(f"bench took {time.perf_counter() - t0:.0f} s")
+    return 0

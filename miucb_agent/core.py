@@ -1,0 +1,84 @@
+"""One robot's deterministic core: belief fusion plus its Dec-MCTS planner.
+
+Both the in-process team runner and the Zenoh process shell drive this object through the same
+calls, in the same order, so a lockstep mission gives the same actions whichever runs it. It never
+touches the network or a clock.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from miucb_world.geometry import GridMap
+from miucb_world.scenario import Scenario
+from miucb_world.world import Observation, StepResult
+
+from .belief import Belief, Reading
+from .decmcts import DecMCTS, PlanDistribution
+from .objectives import CellValues
+
+
+def team_belief(scenario: Scenario, grid: GridMap) -> Belief:
+    """An empty belief with the scenario's prior and its (single) scout confusion matrix."""
+    scouts = [scenario.sensor_of(r, "scout") for r in scenario.robots if r.is_scout]
+    p_detect, p_false = (scouts[0].p_detect, scouts[0].p_false) if scouts else (0.9, 0.1)
+    return Belief(grid.n, scenario.prior, p_detect, p_false, grid.blocked_flat)
+
+
+class AgentCore:
+    def __init__(self, scenario: Scenario, robot: str, seed: int, grid: GridMap | None = None):
+        self.scenario = scenario
+        self.robot = robot
+        self.spec = scenario.robot(robot)
+        self.grid = grid or GridMap(scenario.map)
+        self.belief = team_belief(scenario, self.grid)
+        self.planner = DecMCTS(scenario, robot, seed, self.grid)
+        self.pose = (float(self.spec.start[0]), float(self.spec.start[1]))
+        self.step = 0
+        self.distance = 0.0
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Recompute the cell values the planner scores against, after the belief changed."""
+        m = self.scenario.mission
+        self.planner.set_values(CellValues.from_belief(self.belief, m.objective, m.delta))
+
+    def think(self, iterations: int) -> None:
+        self.planner.iterate(iterations)
+
+    def plan(self) -> PlanDistribution:
+        return self.planner.plan()
+
+    def on_plan(self, plan: PlanDistribution) -> None:
+        if plan.robot != self.robot:
+            self.planner.receive(plan)
+
+    def decide(self) -> int:
+        return self.planner.best_action()
+
+    def observe(self, result: StepResult, action: int | None = None) -> Reading:
+        """Take the world's reply to our step (or start look): move, fuse our own reading, and
+        return it for the team. Call `refresh` once teammates' readings are fused too."""
+        obs = result.observation
+        if action is not None and result.ok:
+            self.distance += self.spec.step
+        moved_to = (float(obs.pose[0]), float(obs.pose[1]))
+        if action is not None:
+            self.planner.advance(action if result.ok else -1, moved_to, obs.step)
+        self.pose, self.step = moved_to, obs.step
+        reading = reading_from(obs, self.scenario.mission.task_reports_empty)
+        self.belief.fuse(reading)
+        return reading
+
+    def on_reading(self, reading: Reading) -> bool:
+        """Fuse a teammate's reading (once); note where it stood."""
+        fresh = self.belief.fuse(reading)
+        if reading.pose is not None and reading.sender != self.robot:
+            self.planner.teammate_moved(reading.sender, reading.seq, reading.pose)
+        return fresh
+
+
+def reading_from(obs: Observation, share_empty: bool) -> Reading:
+    empty = np.setdiff1d(obs.task_cells, obs.task_hits) if share_empty else obs.task_cells[:0]
+    return Reading(obs.robot, obs.step, obs.scout_cells, obs.scout_y, empty, obs.task_hits,
+                   (float(obs.pose[0]), float(obs.pose[1])))

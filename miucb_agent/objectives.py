@@ -1,0 +1,181 @@
+"""Objectives over joint plans: information gain, team visibility, the CGF, MI-UCB, expectimax,
+and the difference reward each robot optimises (DESIGN.md sections 3 and 4).
+
+Two layers. The plain functions state the formulas over dense per-cell arrays and are what the
+brute-force tests check. The planner's hot path uses `PlanFootprint` and `TeamField`: a robot's
+difference reward only changes on the cells its own plan may see, so it is summed over those
+cells against teammates' miss probabilities cached per sampled teammate plan.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from miucb_world.geometry import Footprints
+
+E_MINUS_1 = math.e - 1.0
+Objective = Literal["mi_ucb", "expectimax"]
+
+
+def binary_entropy(p: np.ndarray) -> np.ndarray:
+    """H(p) in nats, 0 at p in {0, 1}."""
+    p = np.asarray(p, dtype=float)
+    q = 1.0 - p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        h = -(np.where(p > 0, p * np.log(p), 0.0) + np.where(q > 0, q * np.log(q), 0.0))
+    return h
+
+
+def cell_information_gain(p: np.ndarray, p_detect: float, p_false: float) -> np.ndarray:
+    """I(E_ij; y_ij) of one look: H(P(y)) - E_E H(P(y | E)), nats."""
+    p = np.asarray(p, dtype=float)
+    py = p * p_detect + (1.0 - p) * p_false
+    return binary_entropy(py) - (p * binary_entropy(p_detect) + (1 - p) * binary_entropy(p_false))
+
+
+def union_visibility(p_looks: Sequence[np.ndarray]) -> np.ndarray:
+    """P(seen at least once) per cell, over independent looks: 1 - prod (1 - p)."""
+    miss = np.ones_like(np.asarray(p_looks[0], dtype=float))
+    for p in p_looks:
+        miss = miss * (1.0 - np.asarray(p, dtype=float))
+    return 1.0 - miss
+
+
+def cgf(p_confirm: np.ndarray) -> float:
+    """log E exp R for R a sum of independent Bernoulli(p_confirm): sum log(1 + p (e - 1))."""
+    return float(np.sum(np.log1p(np.asarray(p_confirm) * E_MINUS_1)))
+
+
+def expected_reward(p_confirm: np.ndarray) -> float:
+    return float(np.sum(p_confirm))
+
+
+def mutual_information(p_seen_scout: np.ndarray, info: np.ndarray) -> float:
+    """I(E; y^S) = sum_ij P(v_S(ij)) I_ij."""
+    return float(np.dot(p_seen_scout, info))
+
+
+def team_objective(kind: Objective, delta: float, p_seen_scout: np.ndarray,
+                   p_seen_task: np.ndarray, info: np.ndarray, open_p: np.ndarray) -> float:
+    """g(u): MI-UCB `I + delta * CGF`, or expectimax `E R`, from team visibility arrays."""
+    p_confirm = p_seen_task * open_p
+    if kind == "expectimax":
+        return expected_reward(p_confirm)
+    return mutual_information(p_seen_scout, info) + delta * cgf(p_confirm)
+
+
+@dataclass(frozen=True)
+class CellValues:
+    """What the belief makes each cell worth, recomputed once per belief change."""
+
+    kind: Objective
+    delta: float
+    info: np.ndarray  # I_ij of one scout look
+    open_p: np.ndarray  # P(unconfirmed target)
+    a: np.ndarray  # open_p * (e - 1), the CGF's per-cell weight
+
+    @classmethod
+    def from_belief(cls, belief, kind: Objective, delta: float) -> CellValues:
+        info = cell_information_gain(belief.p, belief.p_detect, belief.p_false)
+        open_p = belief.open_reward
+        return cls(kind, delta, info, open_p, open_p * E_MINUS_1)
+
+    @property
+    def n(self) -> int:
+        return len(self.info)
+
+
+_EMPTY_I = np.zeros(0, dtype=np.int64)
+_EMPTY_F = np.zeros(0)
+
+
+@dataclass(frozen=True)
+class PlanFootprint:
+    """The cells one robot's plan may see, with summed log-miss: sparse, each cell once."""
+
+    scout_cells: np.ndarray
+    scout_logmiss: np.ndarray
+    task_cells: np.ndarray
+    task_logmiss: np.ndarray
+
+
+def _union(cells: Sequence[int], fp: Footprints | None, n: int) -> tuple[np.ndarray, np.ndarray]:
+    if fp is None or not cells:
+        return _EMPTY_I, _EMPTY_F
+    parts = [fp.get(c) for c in cells]
+    if len(parts) == 1:
+        return parts[0][0], parts[0][2]
+    idx = np.concatenate([p[0] for p in parts])
+    w = np.concatenate([p[2] for p in parts])
+    total = np.bincount(idx, w, minlength=n)
+    u = np.flatnonzero(total)
+    return u, total[u]
+
+
+def plan_footprint(cells: Sequence[int], scout: Footprints | None, task: Footprints | None,
+                   n: int) -> PlanFootprint:
+    """Footprint of a robot standing in `cells` in turn (its future poses)."""
+    su, sl = _union(cells, scout, n)
+    tu, tl = _union(cells, task, n)
+    return PlanFootprint(su, sl, tu, tl)
+
+
+class TeamField:
+    """Teammates' joint plan seen from one robot: dense miss probabilities, folded with the cell
+    values so that a difference reward needs only gathers on the robot's own cells."""
+
+    def __init__(self, values: CellValues, others: Sequence[PlanFootprint]):
+        n = values.n
+        ls = np.zeros(n)
+        lt = np.zeros(n)
+        for f in others:
+            ls[f.scout_cells] += f.scout_logmiss
+            lt[f.task_cells] += f.task_logmiss
+        miss_s = np.exp(ls)
+        miss_t = np.exp(lt)
+        self.values = values
+        self.w_scout = miss_s * values.info  # MI still to gain per cell, if this robot sees it
+        if values.kind == "expectimax":
+            self.z = miss_t * values.open_p
+            self.base = None
+        else:
+            self.z = miss_t * values.a
+            self.base = np.log1p(values.a - self.z)
+        self.miss_scout = miss_s
+        self.miss_task = miss_t
+
+    def difference(self, own: PlanFootprint) -> float:
+        """f_r = g(own, others) - g(nothing, others), summed over the cells own may see."""
+        if self.base is None:  # expectimax: sum_u Mo_T p (1 - m_T)
+            return float(-np.dot(self.z[own.task_cells], np.expm1(own.task_logmiss)))
+        f = 0.0
+        if len(own.scout_cells):
+            f = float(-np.dot(self.w_scout[own.scout_cells], np.expm1(own.scout_logmiss)))
+        if len(own.task_cells):
+            u = own.task_cells
+            a = self.values.a[u]
+            gain = np.log1p(a - self.z[u] * np.exp(own.task_logmiss)) - self.base[u]
+            f += self.values.delta * float(gain.sum())
+        return f
+
+
+def dense_team_objective(values: CellValues, plans: Sequence[tuple[Sequence[int],
+                         Footprints | None, Footprints | None]]) -> float:
+    """g over a joint plan, the plain way: a dense visibility map per pose. The reference the
+    fast path is tested against, and the baseline `miucb bench` times it against."""
+    n = values.n
+    looks_s = [np.zeros(n)]
+    looks_t = [np.zeros(n)]
+    for cells, scout, task in plans:
+        for c in cells:
+            if scout is not None:
+                looks_s.append(scout.dense(c))
+            if task is not None:
+                looks_t.append(task.dense(c))
+    return team_objective(values.kind, values.delta, union_visibility(looks_s),
+                          union_visibility(looks_t), values.info, values.open_p)

@@ -1,0 +1,197 @@
+"""Map geometry: the occupancy grid, motion primitives with collision checks, line of sight, and
+per-cell sensor footprints.
+
+Cells are indexed flat, `c = j * nx + i` for column i (x) and row j (y). Poses are (x, y) in metres,
+rounded to micrometres after each move so that a pose is a stable dictionary key. Sensing happens
+from the cell a robot stands in, so a footprint is a property of a cell and is computed once.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .scenario import MapSpec, ScoutSensor, TaskSensor
+
+Pose = tuple[float, float]
+
+
+class GridMap:
+    """Known obstacles on a regular grid."""
+
+    def __init__(self, spec: MapSpec, blocked: np.ndarray | None = None):
+        self.spec = spec
+        self.nx, self.ny = spec.size
+        self.cell = spec.cell
+        self.n = self.nx * self.ny
+        if blocked is None:
+            blocked = np.zeros((self.ny, self.nx), dtype=bool)
+            for x0, y0, x1, y1 in spec.obstacles:
+                blocked[y0:y1, x0:x1] = True
+            if spec.ascii is not None:
+                rows = [row for row in spec.ascii.splitlines() if row.strip()]
+                for r, row in enumerate(rows):
+                    j = self.ny - 1 - r
+                    for i, ch in enumerate(row):
+                        if ch == "#":
+                            blocked[j, i] = True
+        self.blocked = blocked
+        self.blocked_flat = blocked.ravel()
+        i, j = np.meshgrid(np.arange(self.nx), np.arange(self.ny))
+        self.centres = np.stack([(i.ravel() + 0.5) * self.cell, (j.ravel() + 0.5) * self.cell], 1)
+
+    def cell_of(self, pose: Pose) -> int:
+        """Flat index of the cell holding `pose`, or -1 outside the map."""
+        i = math.floor(pose[0] / self.cell)
+        j = math.floor(pose[1] / self.cell)
+        if 0 <= i < self.nx and 0 <= j < self.ny:
+            return j * self.nx + i
+        return -1
+
+    def ij(self, c: int) -> tuple[int, int]:
+        return c % self.nx, c // self.nx
+
+    def free_at(self, pose: Pose) -> bool:
+        c = self.cell_of(pose)
+        return c >= 0 and not self.blocked_flat[c]
+
+    def segment_free(self, a: Pose, b: Pose) -> bool:
+        """True if the straight segment a-b stays on the map and off obstacles. Sampled every
+        quarter cell, which cannot jump over a whole cell. Plain Python: a primitive spans a
+        few cells, where numpy's call overhead would dominate."""
+        length = math.hypot(b[0] - a[0], b[1] - a[1])
+        k = max(2, int(math.ceil(length / (self.cell * 0.25))) + 1)
+        dx, dy = (b[0] - a[0]) / (k - 1), (b[1] - a[1]) / (k - 1)
+        inv, nx, ny, blocked = 1.0 / self.cell, self.nx, self.ny, self.blocked_flat
+        for s in range(k):
+            i = math.floor((a[0] + dx * s) * inv)
+            j = math.floor((a[1] + dy * s) * inv)
+            if not (0 <= i < nx and 0 <= j < ny) or blocked[j * nx + i]:
+                return False
+        return True
+
+    def visible_from(self, c: int, targets: np.ndarray) -> np.ndarray:
+        """Line of sight from the centre of cell c to the centres of `targets`: no obstacle cell
+        strictly between them (sampled every quarter cell along each ray)."""
+        if len(targets) == 0:
+            return np.zeros(0, dtype=bool)
+        src = self.centres[c]
+        dst = self.centres[targets]
+        dist = np.hypot(*(dst - src).T)
+        k = max(2, int(math.ceil(dist.max() / (self.cell * 0.25))) + 1)
+        t = np.linspace(0.0, 1.0, k)[1:-1]
+        xs = src[0] + (dst[:, 0:1] - src[0]) * t
+        ys = src[1] + (dst[:, 1:2] - src[1]) * t
+        i = np.clip(np.floor(xs / self.cell).astype(np.int64), 0, self.nx - 1)
+        j = np.clip(np.floor(ys / self.cell).astype(np.int64), 0, self.ny - 1)
+        hit = self.blocked[j, i]
+        # a sample that lands in the source or the target cell itself does not block
+        own = (j * self.nx + i == c) | (j * self.nx + i == targets[:, None])
+        return ~(hit & ~own).any(axis=1)
+
+    def cells_within(self, c: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """Free cells whose centres lie within `radius` metres of cell c's centre, and distances."""
+        ci, cj = self.ij(c)
+        r = int(math.ceil(radius / self.cell))
+        i0, i1 = max(0, ci - r), min(self.nx, ci + r + 1)
+        j0, j1 = max(0, cj - r), min(self.ny, cj + r + 1)
+        ii, jj = np.meshgrid(np.arange(i0, i1), np.arange(j0, j1))
+        idx = (jj * self.nx + ii).ravel()
+        d = np.hypot(*(self.centres[idx] - self.centres[c]).T)
+        keep = (d <= radius + 1e-9) & ~self.blocked_flat[idx]
+        return idx[keep], d[keep]
+
+
+class MotionModel:
+    """K headings, each a straight primitive of fixed length; illegal ones (off the map, or
+    through an obstacle anywhere along the segment) are not offered."""
+
+    def __init__(self, grid: GridMap, step: float, headings: int):
+        self.grid = grid
+        self.step = step
+        self.headings = headings
+        self._d = [(step * math.cos(2 * math.pi * k / headings),
+                    step * math.sin(2 * math.pi * k / headings)) for k in range(headings)]
+        self._moves: dict[Pose, list[tuple[int, Pose, int]]] = {}
+
+    def apply(self, pose: Pose, heading: int) -> Pose:
+        dx, dy = self._d[heading]
+        return (round(pose[0] + dx, 6), round(pose[1] + dy, 6))
+
+    def moves(self, pose: Pose) -> list[tuple[int, Pose, int]]:
+        """Legal (heading, next pose, next cell) from `pose`, cached per pose."""
+        m = self._moves.get(pose)
+        if m is None:
+            m = []
+            for k in range(self.headings):
+                nxt = self.apply(pose, k)
+                if self.grid.segment_free(pose, nxt):
+                    m.append((k, nxt, self.grid.cell_of(nxt)))
+            self._moves[pose] = m
+        return m
+
+    def legal(self, pose: Pose, heading: int) -> bool:
+        return any(k == heading for k, _, _ in self.moves(pose))
+
+    def rollout_poses(self, pose: Pose, actions: list[int] | tuple[int, ...]) -> list[Pose]:
+        """Poses after each action; stops at the first illegal action (a stale plan)."""
+        out = []
+        for a in actions:
+            if not self.legal(pose, a):
+                break
+            pose = self.apply(pose, a)
+            out.append(pose)
+        return out
+
+
+def visibility_curve(sensor: ScoutSensor, d: np.ndarray) -> np.ndarray:
+    """The scout sensor's P(visible) at distances d: piecewise linear, zero beyond range."""
+    ds = np.array([p[0] for p in sensor.visibility])
+    ps = np.array([p[1] for p in sensor.visibility])
+    p = np.interp(d, ds, ps)
+    return np.where(d <= sensor.range, p, 0.0)
+
+
+class Footprints:
+    """Per-cell sensor footprint: the cells a sensor may see from a cell, with P(visible).
+
+    Stored as index and log-miss arrays, `log(1 - P(visible))`, because team visibility is a
+    product of misses and the planner adds logs. Computed lazily and cached for the mission.
+    """
+
+    P_MAX = 1.0 - 1e-12  # keeps log-miss finite for a certain look
+
+    def __init__(self, grid: GridMap, sensor: ScoutSensor | TaskSensor):
+        self.grid = grid
+        self.sensor = sensor
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def get(self, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(cells int64, P(visible) float64, log-miss float64) for a robot standing in cell c."""
+        fp = self._cache.get(c)
+        if fp is None:
+            fp = self._compute(c)
+            self._cache[c] = fp
+        return fp
+
+    def _compute(self, c: int):
+        s = self.sensor
+        if isinstance(s, ScoutSensor):
+            idx, d = self.grid.cells_within(c, s.range)
+            p = visibility_curve(s, d)
+        else:
+            idx, d = self.grid.cells_within(c, s.radius)
+            p = np.full(len(idx), s.p_visible)
+        if s.line_of_sight and len(idx):
+            p = np.where(self.grid.visible_from(c, idx), p, 0.0)
+        keep = p > 0
+        idx, p = idx[keep], np.minimum(p[keep], self.P_MAX)
+        return idx, p, np.log1p(-p)
+
+    def dense(self, c: int) -> np.ndarray:
+        """P(visible) over the whole grid (reference and baseline only)."""
+        out = np.zeros(self.grid.n)
+        idx, p, _ = self.get(c)
+        out[idx] = p
+        return out

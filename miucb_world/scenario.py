@@ -1,0 +1,270 @@
+"""The scenario schema: map, targets, prior, sensors, robots, mission and planner parameters.
+
+A team file is YAML validated by these pydantic models. Everything the paper leaves open (grid,
+sensor ranges, confusion matrix, delta, planner budget) is a field here, so a result can always be
+traced to the file that produced it.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+
+class ScenarioError(ValueError):
+    """A team file that cannot be used; the message names the file, the field and the reason."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class MapSpec(_Strict):
+    """A grid of `size[0] x size[1]` cells of `cell` metres. Obstacles are known (for now)."""
+
+    size: tuple[int, int] = Field(description="cells along x and y")
+    cell: float = Field(1.0, gt=0, description="cell edge in metres")
+    obstacles: list[tuple[int, int, int, int]] = Field(
+        default_factory=list, description="rectangles [x0, y0, x1, y1] in cells, half-open"
+    )
+    ascii: str | None = Field(
+        None, description="occupancy rows, top row = highest y; '#' obstacle, anything else free"
+    )
+
+    @field_validator("size")
+    @classmethod
+    def _size(cls, v: tuple[int, int]) -> tuple[int, int]:
+        if v[0] < 1 or v[1] < 1 or v[0] * v[1] > 4_000_000:
+            raise ValueError("each side must be >= 1 and the grid at most 4,000,000 cells")
+        return v
+
+    @model_validator(mode="after")
+    def _check(self) -> MapSpec:
+        nx, ny = self.size
+        for r in self.obstacles:
+            x0, y0, x1, y1 = r
+            if not (0 <= x0 < x1 <= nx and 0 <= y0 < y1 <= ny):
+                raise ValueError(f"obstacle {list(r)} must satisfy 0 <= x0 < x1 <= {nx}, "
+                                 f"0 <= y0 < y1 <= {ny}")
+        if self.ascii is not None:
+            rows = [row for row in self.ascii.splitlines() if row.strip()]
+            if len(rows) != ny or any(len(row) != nx for row in rows):
+                raise ValueError(f"ascii map must have {ny} rows of {nx} characters")
+        return self
+
+    @property
+    def extent(self) -> tuple[float, float]:
+        return self.size[0] * self.cell, self.size[1] * self.cell
+
+
+class ScoutSensor(_Strict):
+    """Long range, low resolution: sees a cell with a probability that falls with distance, then
+    reports a noisy occupancy bit through a confusion matrix."""
+
+    kind: Literal["scout"]
+    range: float = Field(gt=0, description="metres; nothing is seen beyond it")
+    visibility: list[tuple[float, float]] = Field(
+        description="(distance m, probability) points, interpolated linearly, 0 beyond range"
+    )
+    line_of_sight: bool = True
+    p_detect: float = Field(gt=0, lt=1, description="P(y=1 | target)")
+    p_false: float = Field(gt=0, lt=1, description="P(y=1 | no target)")
+
+    @model_validator(mode="after")
+    def _check(self) -> ScoutSensor:
+        ds = [d for d, _ in self.visibility]
+        if not self.visibility or ds != sorted(ds) or ds[0] < 0:
+            raise ValueError("visibility needs distances in increasing order from >= 0")
+        if any(not 0 <= p <= 1 for _, p in self.visibility):
+            raise ValueError("visibility probabilities must lie in [0, 1]")
+        if self.p_detect <= self.p_false:
+            raise ValueError("p_detect must exceed p_false, or a detection carries no evidence")
+        return self
+
+
+class TaskSensor(_Strict):
+    """Short range: confirms a target in any visible cell within `radius`."""
+
+    kind: Literal["task"]
+    radius: float = Field(gt=0, description="metres")
+    p_visible: float = Field(1.0, gt=0, le=1, description="P(a cell in radius is seen)")
+    line_of_sight: bool = True
+
+
+Sensor = ScoutSensor | TaskSensor
+
+
+class RobotSpec(_Strict):
+    id: str = Field(pattern=r"^[A-Za-z][A-Za-z0-9_-]{0,31}$")
+    roles: list[Literal["scout", "task"]] = Field(min_length=1)
+    start: tuple[float, float] = Field(description="metres")
+    step: float = Field(2.5, gt=0, description="length of one motion primitive, metres")
+    scout_sensor: str | None = None
+    task_sensor: str | None = None
+
+    @property
+    def is_scout(self) -> bool:
+        return "scout" in self.roles
+
+    @property
+    def is_task(self) -> bool:
+        return "task" in self.roles
+
+
+class TargetSpec(_Strict):
+    count: int | None = Field(None, ge=0, description="placed by seed on free cells")
+    cells: list[tuple[int, int]] | None = Field(None, description="explicit target cells")
+
+    @model_validator(mode="after")
+    def _one(self) -> TargetSpec:
+        if (self.count is None) == (self.cells is None):
+            raise ValueError("give exactly one of 'count' or 'cells'")
+        return self
+
+
+class PlannerParams(_Strict):
+    """Dec-MCTS parameters (Best et al. 2019, Algorithms 1-3)."""
+
+    horizon: int = Field(8, ge=1, le=64, description="primitives per planned sequence")
+    iterations: int = Field(1000, ge=1, description="rollouts per mission step, per robot")
+    rounds: int = Field(4, ge=1, description="plan exchanges per step (lockstep)")
+    rollouts_per_update: int = Field(10, ge=1, description="GrowTree samples per q update")
+    updates_per_resample: int = Field(10, ge=1, description="tau: q updates between X resamples")
+    top_n: int = Field(10, ge=1, le=64, description="|X_r|, sequences in the plan distribution")
+    gamma: float = Field(0.95, gt=0.5, lt=1, description="D-UCT discount")
+    c_p: float = Field(0.5, gt=1 / math.sqrt(8), description="D-UCT exploration constant")
+    alpha: float = Field(0.05, gt=0, le=1, description="q update step")
+    beta0: float = Field(1.0, gt=0, description="initial temperature of the q update")
+    beta_cooling: float = Field(0.97, gt=0, le=1, description="beta multiplier per q update")
+    beta_min: float = Field(0.01, gt=0)
+    pc_samples: int = Field(
+        16, ge=1, description="teammate joint plans per q-update expectation (exact if fewer)")
+
+
+class MissionSpec(_Strict):
+    steps: int = Field(ge=1, le=100_000)
+    objective: Literal["mi_ucb", "expectimax"] = "mi_ucb"
+    delta: float = Field(0.5, gt=0, le=1, description="MI-UCB weight on the CGF")
+    headings: int = Field(8, ge=3, le=64, description="motion primitives per step")
+    task_reports_empty: bool = Field(
+        True, description="a task sensor's look at an empty cell is shared as 'empty'"
+    )
+
+
+class Scenario(_Strict):
+    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+    description: str = ""
+    map: MapSpec
+    targets: TargetSpec
+    prior: float = Field(gt=0, lt=1, description="uniform prior P(target) per free cell")
+    sensors: dict[str, ScoutSensor | TaskSensor]
+    robots: list[RobotSpec] = Field(min_length=1)
+    mission: MissionSpec
+    planner: PlannerParams = PlannerParams()
+
+    @model_validator(mode="after")
+    def _check(self) -> Scenario:
+        ids = [r.id for r in self.robots]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"robot ids must be unique, got {ids}")
+        w, h = self.map.extent
+        scout_models = set()
+        for r in self.robots:
+            x, y = r.start
+            if not (0 <= x < w and 0 <= y < h):
+                raise ValueError(f"robot {r.id}: start {list(r.start)} is outside the map "
+                                 f"[0,{w}) x [0,{h})")
+            for role, name in (("scout", r.scout_sensor), ("task", r.task_sensor)):
+                if role in r.roles:
+                    s = self.sensor_of(r, role)
+                    if s is None:
+                        raise ValueError(f"robot {r.id}: role {role} needs a {role} sensor "
+                                         f"('{role}_sensor' or exactly one {role} sensor)")
+                    if role == "scout":
+                        scout_models.add((s.p_detect, s.p_false))
+                elif name is not None:
+                    raise ValueError(f"robot {r.id}: {role}_sensor given but no {role} role")
+        if len(scout_models) > 1:
+            raise ValueError("all scout sensors must share one confusion matrix (p_detect, "
+                             "p_false): the team's information term is one per cell")
+        if self.targets.cells is not None:
+            nx, ny = self.map.size
+            for c in self.targets.cells:
+                if not (0 <= c[0] < nx and 0 <= c[1] < ny):
+                    raise ValueError(f"target cell {list(c)} is outside the {nx}x{ny} grid")
+        return self
+
+    def sensor_of(self, robot: RobotSpec, role: str) -> ScoutSensor | TaskSensor | None:
+        """The robot's sensor for a role: named explicitly, or the only one of that kind."""
+        name = robot.scout_sensor if role == "scout" else robot.task_sensor
+        if name is not None:
+            s = self.sensors.get(name)
+            if s is None or s.kind != role:
+                return None
+            return s
+        of_kind = [s for s in self.sensors.values() if s.kind == role]
+        return of_kind[0] if len(of_kind) == 1 else None
+
+    def robot(self, robot_id: str) -> RobotSpec:
+        for r in self.robots:
+            if r.id == robot_id:
+                return r
+        raise KeyError(f"no robot '{robot_id}' in scenario {self.name}; "
+                       f"robots are {[r.id for r in self.robots]}")
+
+    def with_overrides(self, **sections: dict) -> Scenario:
+        """A copy with some sections' fields replaced, validated again (used by experiments)."""
+        data = self.model_dump()
+        for key, value in sections.items():
+            if isinstance(value, dict) and isinstance(data.get(key), dict):
+                data[key] = {**data[key], **value}
+            else:
+                data[key] = value
+        return Scenario.model_validate(data)
+
+
+def _format_errors(path: str, err: ValidationError) -> str:
+    lines = [f"{path}: invalid team file"]
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        lines.append(f"  {loc}: {e['msg']}")
+    return "\n".join(lines)
+
+
+def parse_scenario(data: object, source: str = "<data>") -> Scenario:
+    """Validate already-parsed YAML; errors name `source`, the field and the reason."""
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{source}: the team file must be a mapping at the top level")
+    body = {k: v for k, v in data.items() if k not in _DEPLOY_SECTIONS}
+    try:
+        return Scenario.model_validate(body)
+    except ValidationError as err:
+        raise ScenarioError(_format_errors(source, err)) from None
+
+
+# Sections of a team file that describe how to run it, not the problem; `deploy` reads them.
+_DEPLOY_SECTIONS = ("services", "zenoh", "faults", "runtime")
+
+
+def load_team_file(path: str | Path) -> tuple[Scenario, dict]:
+    """Read a team file: the scenario, and the raw deployment sections for the launcher."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise ScenarioError(f"{p}: cannot read: {e.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ScenarioError(f"{p}: not valid YAML: {e}") from None
+    scenario = parse_scenario(data, str(p))
+    deploy = {k: data[k] for k in _DEPLOY_SECTIONS if k in data}
+    return scenario, deploy
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    return load_team_file(path)[0]
