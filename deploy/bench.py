@@ -53,7 +53,8 @@ def scaling_scenario(size: int, robots: int, horizon: int) -> Scenario:
     return Scenario.model_validate(data) if obstacles else sc
 
 
-def _team(scenario: Scenario, seed: int = 1) -> tuple[list[AgentCore], World]:
+def _team(scenario: Scenario, seed: int = 1) -> tuple[list[AgentCore], list]:
+    """A team that has fused everyone's start readings (returned too)."""
     world = World(scenario, seed)
     grid = GridMap(scenario.map)
     agents = [AgentCore(scenario, r.id, seed, grid) for r in scenario.robots]
@@ -63,7 +64,7 @@ def _team(scenario: Scenario, seed: int = 1) -> tuple[list[AgentCore], World]:
             if r.sender != a.robot:
                 a.on_reading(r)
         a.refresh()
-    return agents, world
+    return agents, readings
 
 
 def _warm(agents: list[AgentCore], iterations: int) -> None:
@@ -121,7 +122,7 @@ def _objective_ratio(agent: AgentCore, seconds: float) -> tuple[float, float, fl
 
 
 def bench_row(label: str, scenario: Scenario, seconds: float) -> dict:
-    agents, _ = _team(scenario)
+    agents, readings = _team(scenario)
     _warm(agents, 200)
     a = agents[0]
     pl = a.planner
@@ -132,16 +133,21 @@ def bench_row(label: str, scenario: Scenario, seconds: float) -> dict:
     dt = time.perf_counter() - t0
     its = (pl.iterations - it0) / dt
     evs = (pl.evaluations - ev0) / dt
-    fast, dense, err = _objective_ratio(a, min(0.5, seconds / 2))
-    # peak memory of one planner: build it and run one step's budget under tracemalloc
+    fast, dense, err = _objective_ratio(a, seconds / 4)
+    # peak memory of one planner: a fresh agent for robot 0, given what its teammates said,
+    # built and run for one step's budget under tracemalloc
+    plans = [b.plan() for b in agents[1:]]
     del agents
     gc.collect()
     tracemalloc.start()
-    agents, _ = _team(scenario)
-    base = tracemalloc.get_traced_memory()[0]
-    tracemalloc.reset_peak()
-    agents[0].think(scenario.planner.iterations)
-    peak = tracemalloc.get_traced_memory()[1] - base
+    fresh = AgentCore(scenario, scenario.robots[0].id, 1, GridMap(scenario.map))
+    for r in readings:
+        fresh.on_reading(r)
+    fresh.refresh()
+    for p in plans:
+        fresh.on_plan(p)
+    fresh.think(scenario.planner.iterations)
+    peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     return {"row": label, "grid": "x".join(map(str, scenario.map.size)),
             "robots": len(scenario.robots), "horizon": scenario.planner.horizon,
@@ -172,7 +178,7 @@ def mission_rate(scenario: Scenario, seed: int = 1) -> tuple[float, int, float]:
     return rollouts / res.wall_seconds, res.steps, res.wall_seconds
 
 
-def run_bench(quick: bool = False, seconds: float = 1.0) -> int:
+def run_bench(quick: bool = False, seconds: float = 0.8) -> int:
     rows: list[tuple[str, Scenario]] = []
     two = load_scenario(team_file("paper-two-robots"))
     rows.append(("paper-two-robots", two))

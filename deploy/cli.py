@@ -19,7 +19,7 @@ def _team(path: str):
 def cmd_simulate(args: argparse.Namespace) -> int:
     from miucb_world.geometry import GridMap
 
-    from .simulate import dump_json, format_metrics, simulate
+    from .simulate import format_metrics, simulate
 
     scenario, _ = _team(args.teamfile)
     overrides = {}
@@ -42,9 +42,96 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     res = simulate(scenario, args.seed, progress)
     print(format_metrics(res, grid))
     if args.json:
-        dump_json(res, args.json)
+        res.dump(args.json)
         print(f"wrote {args.json}")
     return 0
+
+
+DEFAULT_WORLD_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def _logging(name: str) -> None:
+    import logging
+
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format=f"%(asctime)s.%(msecs)03d {name} %(levelname)s %(message)s",
+                        datefmt="%H:%M:%S")
+
+
+def _runtime(deploy: dict, path: str, clock: str | None):
+    from miucb_world.scenario import runtime_spec
+
+    try:
+        rt = runtime_spec(deploy, path)
+    except ScenarioError as e:
+        print(f"miucb: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return rt.model_copy(update={"clock": clock}) if clock else rt
+
+
+def world_endpoint(deploy: dict) -> str:
+    return (deploy.get("zenoh") or {}).get("world_endpoint", DEFAULT_WORLD_ENDPOINT)
+
+
+def cmd_world(args: argparse.Namespace) -> int:
+    from miucb_world.geometry import GridMap
+    from miucb_world.ledger import Ledger
+    from miucb_world.results import format_metrics
+    from miucb_world.server import WorldServer
+    from miucb_world.transport import ZenohBus, exit_on_sigterm, zenoh_config
+
+    scenario, deploy = _team(args.teamfile)
+    runtime = _runtime(deploy, args.teamfile, args.clock)
+    _logging("world")
+    exit_on_sigterm()
+    listen = args.listen or world_endpoint(deploy)
+    ledger = Ledger(args.ledger) if args.ledger else None
+    bus = ZenohBus(zenoh_config(listen=[listen], connect=[], lease_ms=runtime.lease_ms))
+    try:
+        server = WorldServer(scenario, args.seed, bus, args.mission or scenario.name, runtime,
+                             ledger)
+        res = server.run()
+    except TimeoutError as e:
+        print(f"miucb world: {e}", file=sys.stderr)
+        return 1
+    finally:
+        bus.close()
+        if ledger is not None:
+            ledger.close()
+    if args.results:
+        res.dump(args.results)
+    print(format_metrics(res, GridMap(scenario.map)), flush=True)
+    return 0
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from miucb_agent.shell import AgentShell
+    from miucb_world.transport import ZenohBus, exit_on_sigterm, zenoh_config
+
+    scenario, deploy = _team(args.teamfile)
+    try:
+        scenario.robot(args.robot)
+    except KeyError as e:
+        print(f"miucb: {e.args[0]}", file=sys.stderr)
+        return 2
+    runtime = _runtime(deploy, args.teamfile, args.clock)
+    _logging(args.robot)
+    exit_on_sigterm()
+    connect = args.connect or world_endpoint(deploy)
+    bus = ZenohBus(zenoh_config(listen=[args.listen], connect=[connect],
+                                lease_ms=runtime.lease_ms))
+    try:
+        AgentShell(scenario, args.robot, args.seed, bus, args.mission or scenario.name,
+                   runtime, rejoin=args.rejoin).run()
+    finally:
+        bus.close()
+    return 0
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from .launch import run_up
+
+    return run_up(args.teamfile, args.seed, args.port, args.out, args.timeout)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -71,15 +158,69 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no per-step lines")
     s.set_defaults(func=cmd_simulate)
 
+    w = sub.add_parser("world", help="run the world server (one process)",
+                       description="The world-server process: places the targets, keeps every "
+                       "robot's pose, answers each robot's step query with what its sensors "
+                       "report, runs the mission clock, writes the ledger and results.")
+    w.add_argument("teamfile")
+    w.add_argument("--seed", type=int, default=1)
+    w.add_argument("--listen", metavar="ENDPOINT",
+                   help=f"Zenoh endpoint to listen on (default: the team file's "
+                   f"zenoh.world_endpoint, else {DEFAULT_WORLD_ENDPOINT})")
+    w.add_argument("--ledger", metavar="FILE", help="SQLite mission ledger to write")
+    w.add_argument("--results", metavar="FILE", help="results JSON to write at the end")
+    w.add_argument("--mission", help="mission name in the key space (default: scenario name)")
+    w.add_argument("--clock", choices=["lockstep", "realtime"],
+                   help="override the team file's runtime.clock")
+    w.set_defaults(func=cmd_world)
+
+    a = sub.add_parser("agent", help="run one robot's agent (one process)",
+                       description="One robot: fuses every teammate's readings, plans with "
+                       "Dec-MCTS, and asks the world server to execute its steps.")
+    a.add_argument("teamfile")
+    a.add_argument("--robot", required=True, help="robot id from the team file")
+    a.add_argument("--seed", type=int, default=1, help="must match the world's seed")
+    a.add_argument("--connect", metavar="ENDPOINT",
+                   help="the world server's Zenoh endpoint (default as for 'world --listen')")
+    a.add_argument("--listen", metavar="ENDPOINT", default="tcp/127.0.0.1:0",
+                   help="own Zenoh endpoint (default tcp/127.0.0.1:0, a free loopback port)")
+    a.add_argument("--mission", help="mission name in the key space (default: scenario name)")
+    a.add_argument("--clock", choices=["lockstep", "realtime"],
+                   help="override the team file's runtime.clock")
+    a.add_argument("--rejoin", action="store_true",
+                   help="restarted mid-mission: start from the world's open step and pose")
+    a.set_defaults(func=cmd_agent)
+
     b = sub.add_parser("bench", help="planner speed and memory, against a dense baseline",
                        description="Dec-MCTS iterations/s per agent, objective evaluations/s and "
                        "peak memory of one planner, on the paper scenarios and a scaling table; "
                        "each row also times a plain dense evaluation of the same objective in "
                        "the same run and prints the speed ratio.")
     b.add_argument("--quick", action="store_true", help="a small table (for smoke tests)")
-    b.add_argument("--seconds", type=float, default=1.0,
-                   help="timed planning per row (default 1.0)")
+    b.add_argument("--seconds", type=float, default=0.8,
+                   help="timed planning per row (default 0.8)")
     b.set_defaults(func=cmd_bench)
+
+    u = sub.add_parser("up", help="run the team as processes: the world server and one agent "
+                       "per robot, supervised",
+                       description="Compose-style launcher: starts the world server and one "
+                       "agent process per robot (the team file's 'services' section: "
+                       "depends_on, restart, command, environment), prefixes their output, "
+                       "restarts robots with 'restart: on-failure' (at most 3 times, with "
+                       "--rejoin), waits for the world to end the mission and prints the "
+                       "results. Ctrl-C or SIGTERM stops every process it started within 5 s. "
+                       "Exit status 0 only if the world exited 0 and the mission completed.")
+    u.add_argument("teamfile", help="team file (YAML), e.g. deploy/teams/paper-two-robots.yaml")
+    u.add_argument("--seed", type=int, default=1, metavar="S", help="mission seed (default 1)")
+    u.add_argument("--port", type=int, metavar="P",
+                   help="world server port on the endpoint's host instead of the team file's "
+                   "zenoh.world_endpoint; 0 picks a free port")
+    u.add_argument("--out", metavar="DIR",
+                   help="where results.json and ledger.sqlite go "
+                   "(default runs/<scenario>-seed<S>/)")
+    u.add_argument("--timeout", type=float, metavar="SECONDS",
+                   help="stop everything after this long (exit 124; default: no limit)")
+    u.set_defaults(func=cmd_up)
     return p
 
 
@@ -90,6 +231,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("miucb: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into e.g. `head`, which has gone
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

@@ -40,9 +40,10 @@ class Belief:
         self.confirmed = np.zeros(n, dtype=bool)
         self.empty = np.zeros(n, dtype=bool)
         self.seen: set[tuple[str, int]] = set()
-        self._llr_pos = math.log(p_detect / p_false)
-        self._llr_neg = math.log((1 - p_detect) / (1 - p_false))
-        self._logit0 = math.log(prior / (1 - prior))
+        # differences of logs, not logs of ratios: a tiny p_false must not overflow to inf
+        self._llr_pos = math.log(p_detect) - math.log(p_false)
+        self._llr_neg = math.log1p(-p_detect) - math.log1p(-p_false)
+        self._logit0 = math.log(prior) - math.log1p(-prior)
         self._p: np.ndarray | None = None
 
     def fuse(self, r: Reading) -> bool:
@@ -65,7 +66,8 @@ class Belief:
         """P(target) per cell. Confirmed cells are 1, known-empty and obstacle cells 0."""
         if self._p is None:
             logit = self._logit0 + self.n_pos * self._llr_pos + self.n_neg * self._llr_neg
-            p = 1.0 / (1.0 + np.exp(-logit))
+            with np.errstate(over="ignore"):  # exp overflow is p = 0 exactly, as wanted
+                p = 1.0 / (1.0 + np.exp(-logit))
             p[self.empty | self.blocked] = 0.0
             p[self.confirmed] = 1.0
             self._p = p
@@ -101,6 +103,13 @@ class Belief:
         return b
 
     def same_as(self, other: Belief) -> bool:
-        return (np.array_equal(self.n_pos, other.n_pos) and np.array_equal(self.n_neg, other.n_neg)
+        """Same model and same evidence, hence the same posterior (bookkeeping of which
+        readings were seen is not compared)."""
+        model = (self.n, self.prior, self.p_detect, self.p_false)
+        if model != (other.n, other.prior, other.p_detect, other.p_false):
+            return False
+        return (np.array_equal(self.blocked, other.blocked)
+                and np.array_equal(self.n_pos, other.n_pos)
+                and np.array_equal(self.n_neg, other.n_neg)
                 and np.array_equal(self.confirmed, other.confirmed)
                 and np.array_equal(self.empty, other.empty))

@@ -78,6 +78,12 @@ class AgentCore:
         return fresh
 
 
+def split_budget(total: int, rounds: int) -> list[int]:
+    """Rollouts per communication round; the remainder goes to the first rounds."""
+    base, extra = divmod(total, rounds)
+    return [base + (1 if k < extra else 0) for k in range(rounds)]
+
+
 def reading_from(obs: Observation, share_empty: bool) -> Reading:
     empty = np.setdiff1d(obs.task_cells, obs.task_hits) if share_empty else obs.task_cells[:0]
     return Reading(obs.robot, obs.step, obs.scout_cells, obs.scout_y, empty, obs.task_hits,

@@ -35,7 +35,8 @@ def cell_information_gain(p: np.ndarray, p_detect: float, p_false: float) -> np.
     """I(E_ij; y_ij) of one look: H(P(y)) - E_E H(P(y | E)), nats."""
     p = np.asarray(p, dtype=float)
     py = p * p_detect + (1.0 - p) * p_false
-    return binary_entropy(py) - (p * binary_entropy(p_detect) + (1 - p) * binary_entropy(p_false))
+    i = binary_entropy(py) - (p * binary_entropy(p_detect) + (1 - p) * binary_entropy(p_false))
+    return np.maximum(i, 0.0)  # >= 0 exactly; rounding alone can dip below
 
 
 def union_visibility(p_looks: Sequence[np.ndarray]) -> np.ndarray:
@@ -105,7 +106,7 @@ class PlanFootprint:
 
 
 def _union(cells: Sequence[int], fp: Footprints | None, n: int) -> tuple[np.ndarray, np.ndarray]:
-    if fp is None or not cells:
+    if fp is None or len(cells) == 0:
         return _EMPTY_I, _EMPTY_F
     parts = [fp.get(c) for c in cells]
     if len(parts) == 1:

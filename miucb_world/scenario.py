@@ -227,6 +227,29 @@ class Scenario(_Strict):
         return Scenario.model_validate(data)
 
 
+class RuntimeSpec(_Strict):
+    """How a multi-process mission runs (the team file's `runtime` section)."""
+
+    clock: Literal["lockstep", "realtime"] = Field(
+        "lockstep", description="lockstep: reproducible, budget in iterations; realtime: a step "
+        "every `period` seconds, budget in wall time")
+    period: float = Field(1.0, gt=0, description="realtime: seconds per step")
+    plan_rate: float = Field(4.0, gt=0, le=100, description="realtime: plan broadcasts per s")
+    wait_timeout: float = Field(
+        20.0, gt=0, description="lockstep: seconds to wait for a teammate's message before "
+        "planning on without it")
+    startup_timeout: float = Field(60.0, gt=0, description="world: seconds to wait for robots")
+    lease_ms: int = Field(2000, ge=100, description="Zenoh lease: how soon a hung peer is gone")
+
+
+def runtime_spec(deploy: dict, source: str = "<team file>") -> RuntimeSpec:
+    try:
+        return RuntimeSpec.model_validate(deploy.get("runtime") or {})
+    except ValidationError as err:
+        raise ScenarioError(_format_errors(source, err).replace(
+            "invalid team file", "invalid team file (runtime section)")) from None
+
+
 def _format_errors(path: str, err: ValidationError) -> str:
     lines = [f"{path}: invalid team file"]
     for e in err.errors():

@@ -146,7 +146,10 @@ class World:
         obs = self.sense(robot, step)
         new = []
         for c in obs.task_hits.tolist():
-            if c not in self.confirmed:
+            prev = self.confirmed.get(c)
+            # credit goes to the earliest step, then to the robot listed first: the same
+            # whichever robot's request happens to arrive first
+            if prev is None or (step, st.index) < (prev.step, self.robots[prev.robot].index):
                 self.confirmed[c] = Confirmation(c, robot, step)
                 new.append(c)
         return StepResult(ok, reason, obs, tuple(new))

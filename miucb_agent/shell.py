@@ -1,0 +1,326 @@
+"""The robot-agent process shell: moves bytes and time around the deterministic AgentCore.
+
+Zenoh callbacks only put raw samples on a queue; the main thread decodes and validates them,
+plans, acts and publishes. In lockstep the calls into the core happen in exactly the order
+`deploy.simulate` makes them, so a fault-free multi-process mission reproduces an in-process one.
+
+Nothing here blocks on the network for long: waits are bounded, and while waiting the inbox keeps
+being drained. A teammate's message that has not arrived after a second is pulled from that
+teammate's outbox (a queryable with its recent messages); one still missing after
+`wait_timeout` is given up on.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections import OrderedDict
+
+import msgpack
+
+from miucb_world.scenario import RuntimeSpec, Scenario
+from miucb_world.server import reply_to_result
+from miucb_world.transport import Bus
+from miucb_world.wire import Clock, Keys, ProtocolError, StepReply, StepRequest, decode, encode
+from miucb_world.world import HOLD
+
+from .core import AgentCore, split_budget
+from .protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
+
+log = logging.getLogger("miucb.agent")
+
+PULL_AFTER = 1.0  # seconds before asking a teammate's outbox for a missing message
+OUTBOX = 256  # messages kept for teammates that missed them
+
+
+class MissionOver(Exception):
+    pass
+
+
+class AgentShell:
+    def __init__(self, scenario: Scenario, robot: str, seed: int, bus: Bus, mission: str,
+                 runtime: RuntimeSpec, rejoin: bool = False):
+        self.scenario = scenario
+        self.robot = robot
+        self.core = AgentCore(scenario, robot, seed)
+        self.bus = bus
+        self.keys = Keys(mission)
+        self.runtime = runtime
+        self.rejoin = rejoin
+        self.team = {r.id for r in scenario.robots}
+        self.teammates = sorted(self.team - {robot}, key=[r.id for r in scenario.robots].index)
+        self.present = set(self.teammates)  # expected to speak; removed when its token vanishes
+        self.inbox: queue.Queue[tuple[str, str, bytes | None]] = queue.Queue()
+        self.plans: dict[tuple[int, int], dict[str, PlanMsg]] = {}
+        self.readings: dict[int, dict[str, ReadingMsg]] = {}
+        self.outbox: OrderedDict[tuple, bytes] = OrderedDict()
+        self.clock: Clock | None = None
+        self.rejected: dict[str, int] = {}
+        self.msgs_in = self.msgs_out = 0
+        self.rate = 0.0
+        self.last_plan = time.monotonic()
+
+    # ---- Zenoh threads: enqueue only ------------------------------------------------------------
+    def _on_sample(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        self.inbox.put(("sample", key, payload))
+
+    def _on_join(self, key: str) -> None:
+        self.inbox.put(("join", key, None))
+
+    def _on_leave(self, key: str) -> None:
+        self.inbox.put(("leave", key, None))
+
+    def _on_outbox(self, key: str, payload: bytes | None) -> bytes | None:
+        try:
+            want = msgpack.unpackb(payload or b"", raw=False)
+            return self.outbox.get(tuple(want)) if isinstance(want, list) else None
+        except Exception:
+            return None
+
+    # ---- inbox ----------------------------------------------------------------------------------
+    def _reject(self, e: ProtocolError) -> None:
+        n = self.rejected.get(e.kind, 0)
+        self.rejected[e.kind] = n + 1
+        if n == 0:
+            log.warning("rejected %s (further ones are only counted)", e)
+
+    def pump(self, timeout: float = 0.0) -> None:
+        """Handle everything queued; wait up to `timeout` for the first item."""
+        try:
+            item = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            self._handle(*item)
+            try:
+                item = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+
+    def _handle(self, kind: str, key: str, payload: bytes | None) -> None:
+        if kind in ("join", "leave"):
+            who = self.keys.who(key)
+            if who in self.teammates:
+                if kind == "leave" and who in self.present:
+                    log.warning("teammate %s is gone: planning without it", who)
+                    self.present.discard(who)
+                    self.core.planner.forget(who)
+                elif kind == "join" and who not in self.present:
+                    log.info("teammate %s is back", who)
+                    self.present.add(who)
+            return
+        if key.startswith(self.keys.robot(self.robot, "")):
+            return  # our own publication, looped back by the subscription to robot/*/...
+        self.msgs_in += 1
+        try:
+            if key == self.keys.clock:
+                self.clock = decode(Clock, payload)
+            elif key.endswith("/plan"):
+                self._accept_plan(decode(PlanMsg, payload), key)
+            elif key.endswith("/detections"):
+                self._accept_reading(decode(ReadingMsg, payload), key)
+        except ProtocolError as e:
+            self._reject(e)
+
+    def _accept_plan(self, m: PlanMsg, key: str) -> None:
+        p = self.scenario.planner
+        m.check(self.team, self.scenario.mission.headings, p.horizon)
+        if self.keys.who(key) != m.robot:
+            raise ProtocolError("PlanMsg", f"robot {m.robot!r} on key {key}")
+        if self.runtime.clock == "realtime":
+            self.core.on_plan(m.to_core())
+        else:
+            self.plans.setdefault((m.step, m.round), {})[m.robot] = m
+
+    def _accept_reading(self, m: ReadingMsg, key: str) -> None:
+        m.check(self.team, self.core.grid.n)
+        if self.keys.who(key) != m.robot:
+            raise ProtocolError("ReadingMsg", f"robot {m.robot!r} on key {key}")
+        if self.runtime.clock == "realtime":
+            if self.core.on_reading(m.to_core()):
+                self.core.refresh()
+        else:
+            self.readings.setdefault(m.seq, {})[m.robot] = m
+
+    def _pull(self, robot: str, topic: str, want: list) -> None:
+        """Ask a teammate's outbox for a message we should have had by now."""
+        raw = self.bus.query(self.keys.robot(robot, "outbox"), msgpack.packb(want), timeout=0.5)
+        if raw is not None:
+            self._handle("sample", self.keys.robot(robot, topic), raw)
+
+    def _gather(self, have: dict, topic: str, want: list, what: str) -> dict:
+        """Wait until every present teammate's message is in `have` (filled by the inbox)."""
+        start = time.monotonic()
+        pulled = False
+        while True:
+            missing = [r for r in self.teammates if r in self.present and r not in have]
+            if not missing:
+                return have
+            self._check_over()
+            waited = time.monotonic() - start
+            if waited > self.runtime.wait_timeout:
+                log.warning("no %s from %s after %.0f s: going on without", what,
+                            ", ".join(missing), waited)
+                return have
+            if waited > PULL_AFTER and not pulled:
+                for r in missing:
+                    self._pull(r, topic, want)
+                pulled = True
+                continue
+            self.pump(timeout=0.05)
+
+    def _check_over(self) -> None:
+        if self.clock is not None and self.clock.state == "done":
+            raise MissionOver
+
+    # ---- publishing -----------------------------------------------------------------------------
+    def _publish(self, topic: str, payload: bytes, reliable: bool, outbox_key: tuple) -> None:
+        self.outbox[outbox_key] = payload
+        while len(self.outbox) > OUTBOX:
+            self.outbox.popitem(last=False)
+        self.bus.publish(self.keys.robot(self.robot, topic), payload, reliable=reliable)
+        self.msgs_out += 1
+
+    def publish_plan(self, round_: int) -> None:
+        m = PlanMsg.from_core(self.core.plan(), round_)
+        self._publish("plan", encode(m), self.runtime.clock == "lockstep",
+                      ("plan", m.step, m.round))
+        self.last_plan = time.monotonic()
+
+    def publish_reading(self, reading, new_confirmations: tuple[int, ...]) -> None:
+        m = ReadingMsg.from_core(reading)
+        self._publish("detections", encode(m), True, ("reading", m.seq))
+        if new_confirmations:
+            c = ConfirmationMsg(robot=self.robot, step=m.seq, cells=list(new_confirmations))
+            self._publish("confirmations", encode(c), True, ("confirmation", m.seq))
+
+    def publish_state(self) -> None:
+        c = self.core
+        s = StateMsg(robot=self.robot, roles=list(c.spec.roles), step=c.step, pose=c.pose,
+                     distance=c.distance, iterations_per_s=self.rate,
+                     plan_age_s=time.monotonic() - self.last_plan, msgs_in=self.msgs_in,
+                     msgs_out=self.msgs_out, rejected=dict(self.rejected),
+                     confirmed=int(c.belief.confirmed.sum()))
+        self.bus.publish(self.keys.robot(self.robot, "state"), encode(s), reliable=False)
+
+    # ---- acting ---------------------------------------------------------------------------------
+    def act(self, step: int, action: int) -> StepReply:
+        """Ask the world to execute our step; retry with backoff, planning meanwhile."""
+        req = encode(StepRequest(robot=self.robot, step=step, action=action))
+        backoff = 0.05
+        while True:
+            raw = self.bus.query(self.keys.step(self.robot), req, timeout=2.0)
+            reply = None
+            if raw is not None:
+                try:
+                    reply = decode(StepReply, raw)
+                except ProtocolError as e:
+                    self._reject(e)
+            if reply is not None and reply.executed:
+                return reply
+            if reply is not None and reply.mission_over:
+                raise MissionOver
+            if raw is None:
+                log.warning("world did not answer step %d; retrying in %.2f s", step, backoff)
+            end = time.monotonic() + backoff
+            while time.monotonic() < end:
+                self.pump(timeout=0.02)
+                self._check_over()
+            backoff = min(2.0, backoff * 2)
+
+    def _step(self, step: int, action: int):
+        reply = self.act(step, action)
+        result = reply_to_result(reply)
+        reading = self.core.observe(result, action if step > 0 else None)
+        # stale buffers from steps we will never wait for again
+        for old in [k for k in self.plans if k[0] < self.core.step - 1]:
+            del self.plans[old]
+        self.publish_reading(reading, result.new_confirmations)
+        return reading
+
+    # ---- the mission ----------------------------------------------------------------------------
+    def run(self) -> None:
+        k = self.keys
+        self.bus.subscribe(k.robots("plan"), self._on_sample)
+        self.bus.subscribe(k.robots("detections"), self._on_sample)
+        self.bus.subscribe(k.clock, self._on_sample)
+        self.bus.serve(k.robot(self.robot, "outbox"), self._on_outbox)
+        self.bus.watch(k.alive_all, self._on_join, self._on_leave)
+        self.bus.declare_token(k.alive(self.robot))
+        log.info("agent %s up (%s), waiting for the world", self.robot,
+                 "+".join(self.core.spec.roles))
+        try:
+            while self.clock is None or self.clock.state == "waiting":
+                self.pump(timeout=0.1)
+            self._check_over()
+            if self.runtime.clock == "lockstep":
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+        except MissionOver:
+            pass
+        self.publish_state()
+        log.info("mission over at step %d: %.1f m travelled", self.core.step,
+                 self.core.distance)
+
+    def _fuse_step(self, step: int) -> None:
+        have = self._gather(self.readings.setdefault(step, {}), "detections", ["reading", step],
+                            f"step-{step} readings")
+        for r in self.teammates:
+            if r in have:
+                self.core.on_reading(have[r].to_core())
+        self.readings.pop(step, None)
+        self.core.refresh()
+
+    def _wait_open(self, step: int) -> None:
+        while self.clock.step < step or self.clock.state != "running":
+            self._check_over()
+            self.pump(timeout=0.05)
+
+    def _think(self, n: int) -> None:
+        t0, n0 = time.perf_counter(), self.core.planner.iterations
+        self.core.think(n)
+        dt = time.perf_counter() - t0
+        if dt > 0:
+            self.rate = 0.8 * self.rate + 0.2 * (self.core.planner.iterations - n0) / dt
+
+    def _run_lockstep(self) -> None:
+        """The same calls as `deploy.simulate`, in the same order, with waits between them."""
+        p = self.scenario.planner
+        budget = split_budget(p.iterations, p.rounds)
+        step = self.clock.step if self.rejoin else 0
+        self._step(step, HOLD)  # the start look; or, rejoining, a HOLD in the open step
+        self._fuse_step(step)
+        while True:
+            step += 1
+            self._wait_open(step)
+            for rnd, n in enumerate(budget):
+                self._think(n)
+                self.publish_plan(rnd)
+                at = self.core.planner.root_step
+                have = self._gather(self.plans.setdefault((at, rnd), {}), "plan",
+                                    ["plan", at, rnd], f"round-{rnd} plans")
+                for r in self.teammates:
+                    if r in have:
+                        self.core.on_plan(have[r].to_core())
+                self.plans.pop((at, rnd), None)
+            self._step(step, self.core.decide())
+            self._fuse_step(step)
+            self.publish_state()
+
+    def _run_realtime(self) -> None:
+        rt = self.runtime
+        first = self.clock.step if self.rejoin else 0
+        self._step(first, HOLD)
+        done_step = first
+        while True:
+            self.pump()
+            self._check_over()
+            if self.clock.step > done_step:
+                done_step = self.clock.step
+                self._step(done_step, self.core.decide())
+                self.publish_state()
+            self._think(50)
+            if time.monotonic() - self.last_plan >= 1.0 / rt.plan_rate:
+                self.publish_plan(0)

@@ -1,0 +1,101 @@
+"""What a mission produced: per-step history and final metrics, the same whether the mission ran
+in one process (`miucb simulate`) or as a team of processes (`miucb up`)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+from .geometry import GridMap
+from .world import World
+
+
+@dataclass
+class StepRecord:
+    step: int
+    actions: dict[str, int]
+    poses: dict[str, tuple[float, float]]
+    confirmed: list[tuple[int, str]]  # (cell, robot) credited with a confirmation this step
+
+
+def step_record(world: World, step: int, actions: dict[str, int]) -> StepRecord:
+    order = {r: st.index for r, st in world.robots.items()}
+    new = sorted(((c.cell, c.robot) for c in world.confirmed.values() if c.step == step),
+                 key=lambda cr: (order[cr[1]], cr[0]))
+    return StepRecord(step, dict(sorted(actions.items(), key=lambda kv: order[kv[0]])),
+                      {r: world.robots[r].pose for r in sorted(actions, key=order.get)}, new)
+
+
+@dataclass
+class MissionResult:
+    scenario: str
+    seed: int
+    objective: str
+    steps: int
+    targets: list[int]
+    confirmations: list[dict]  # cell, robot, step
+    distance: dict[str, float]
+    history: list[StepRecord] = field(default_factory=list)
+    wall_seconds: float = 0.0
+    completed: bool = True
+
+    @classmethod
+    def from_world(cls, world: World, steps: int, history: list[StepRecord],
+                   wall_seconds: float, completed: bool = True) -> MissionResult:
+        confirmations = sorted(
+            ({"cell": c.cell, "robot": c.robot, "step": c.step} for c in world.confirmed.values()),
+            key=lambda d: (d["step"], d["cell"]))
+        return cls(scenario=world.scenario.name, seed=world.seed,
+                   objective=world.scenario.mission.objective, steps=steps,
+                   targets=world.targets.tolist(), confirmations=confirmations,
+                   distance={r: st.distance for r, st in world.robots.items()},
+                   history=history, wall_seconds=wall_seconds, completed=completed)
+
+    @property
+    def confirmed(self) -> int:
+        return len(self.confirmations)
+
+    @property
+    def fraction(self) -> float:
+        return self.confirmed / len(self.targets) if self.targets else 1.0
+
+    @property
+    def reward_per_distance(self) -> float:
+        d = sum(self.distance.values())
+        return self.confirmed / d if d > 0 else 0.0
+
+    def metrics(self) -> dict:
+        return {
+            "scenario": self.scenario, "seed": self.seed, "objective": self.objective,
+            "steps": self.steps, "targets": len(self.targets), "confirmed": self.confirmed,
+            "fraction": self.fraction, "distance": self.distance,
+            "total_distance": sum(self.distance.values()),
+            "reward_per_distance": self.reward_per_distance,
+            "confirmations": self.confirmations, "completed": self.completed,
+        }
+
+    def to_json(self) -> dict:
+        d = self.metrics()
+        d["target_cells"] = self.targets
+        d["history"] = [asdict(h) for h in self.history]
+        return d
+
+    def dump(self, path: str) -> None:
+        with open(path, "w") as f:
+            json.dump(self.to_json(), f, indent=1)
+
+
+def format_metrics(res: MissionResult | dict, grid: GridMap) -> str:
+    """The results table both runners print."""
+    m = res.metrics() if isinstance(res, MissionResult) else res
+    lines = [f"mission {m['scenario']} seed {m['seed']} objective {m['objective']}: "
+             f"{m['steps']} steps",
+             f"  targets confirmed  {m['confirmed']}/{m['targets']} "
+             f"(fraction {m['fraction']:.3f})"]
+    for c in m["confirmations"]:
+        i, j = grid.ij(c["cell"])
+        lines.append(f"    cell ({i},{j}) by {c['robot']} at step {c['step']}")
+    for r, d in m["distance"].items():
+        lines.append(f"  distance {r:<10} {d:8.1f} m")
+    lines.append(f"  reward per distance {m['reward_per_distance']:.5f} targets/m")
+    return "\n".join(lines)

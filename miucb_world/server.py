@@ -1,0 +1,207 @@
+"""The world-server process: owns the ground truth, answers each robot's step query, runs the
+mission clock, and writes the ledger and the results.
+
+Lockstep: step t is open until every live robot has acted in it; then the world opens t + 1, or
+ends the mission (all steps done, or every target confirmed). Real time: a step every `period`
+seconds; a robot that did not act in a step simply held still.
+
+The query handler runs on a Zenoh thread and does the (short) world update under a lock; the
+main thread only keeps time, watches liveliness and publishes the clock.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+
+import numpy as np
+
+from .ledger import Ledger
+from .results import MissionResult, StepRecord, step_record
+from .scenario import RuntimeSpec, Scenario
+from .transport import Bus
+from .wire import Clock, Keys, ProtocolError, Status, StepReply, StepRequest, decode, encode
+from .world import HOLD, Observation, StepResult, World
+
+log = logging.getLogger("miucb.world")
+
+HEARTBEAT = 0.2  # seconds between clock re-publications (late joiners and lost samples)
+START_GRACE = 0.5  # seconds after the last robot joined, for its subscriptions to propagate
+
+
+class WorldServer:
+    def __init__(self, scenario: Scenario, seed: int, bus: Bus, mission: str,
+                 runtime: RuntimeSpec, ledger: Ledger | None = None):
+        self.scenario = scenario
+        self.world = World(scenario, seed)
+        self.bus = bus
+        self.keys = Keys(mission)
+        self.runtime = runtime
+        self.ledger = ledger
+        self.lock = threading.Lock()
+        self.events: queue.Queue[tuple[str, str]] = queue.Queue()
+        self.robots = [r.id for r in scenario.robots]
+        self.alive: set[str] = set()
+        self.step = 0
+        self.state = "waiting"
+        self.actions: dict[int, dict[str, int]] = {}
+        self.replies: dict[tuple[str, int], bytes] = {}
+        self.history: list[StepRecord] = []
+        self.rejected: dict[str, int] = {}
+        self.t0 = time.monotonic()
+        if ledger is not None:
+            ledger.set_meta(scenario=scenario.name, seed=seed, robots=self.robots,
+                            targets=len(self.world.targets), clock=runtime.clock)
+
+    # ---- Zenoh threads: only quick work, under the lock ----------------------------------------
+    def on_step(self, key: str, payload: bytes | None) -> bytes | None:
+        try:
+            req = decode(StepRequest, payload)
+            if req.robot not in self.robots or key != self.keys.step(req.robot):
+                raise ProtocolError("StepRequest", f"robot {req.robot!r} on key {key}")
+        except ProtocolError as e:
+            self._reject(e)
+            return None
+        with self.lock:
+            return self._execute(req)
+
+    def _execute(self, req: StepRequest) -> bytes:
+        cached = self.replies.get((req.robot, req.step))
+        if cached is not None:  # a retry after a lost reply: same answer, nothing re-run
+            return cached
+        st = self.world.robots[req.robot]
+        if self.state != "running" or req.step != self.step:
+            why = "mission over" if self.state == "done" else (
+                f"step {req.step} is not open (open: {self.step}, {self.state})")
+            return encode(StepReply(robot=req.robot, step=req.step, ok=False, reason=why,
+                                    pose=st.pose, distance=st.distance, executed=False,
+                                    mission_over=self.state == "done"))
+        res = (self.world.start(req.robot) if req.step == 0
+               else self.world.step(req.robot, req.step, req.action))
+        self.actions.setdefault(req.step, {})[req.robot] = req.action if req.step else HOLD
+        reply = encode(_reply(req.robot, res, st.distance))
+        self.replies[(req.robot, req.step)] = reply
+        if self.ledger is not None:
+            o = res.observation
+            self.ledger.record_step(req.step, req.robot, req.action, res.ok, res.reason, o.pose,
+                                    st.distance, len(o.scout_cells), int(o.scout_y.sum()),
+                                    len(o.task_cells), list(res.new_confirmations))
+            for c in res.new_confirmations:
+                self.ledger.record_confirmation(c, req.robot, req.step)
+        self.events.put(("acted", req.robot))
+        return reply
+
+    def _reject(self, e: ProtocolError) -> None:
+        with self.lock:
+            n = self.rejected.get(e.kind, 0)
+            self.rejected[e.kind] = n + 1
+        if n == 0:
+            log.warning("rejected %s (further ones are only counted)", e)
+
+    def on_join(self, key: str) -> None:
+        self.events.put(("join", self.keys.who(key)))
+
+    def on_leave(self, key: str) -> None:
+        self.events.put(("leave", self.keys.who(key)))
+
+    # ---- main thread ---------------------------------------------------------------------------
+    def publish_clock(self) -> None:
+        rt = self.runtime
+        self.bus.publish(self.keys.clock, encode(Clock(
+            step=self.step, state=self.state, clock=rt.clock, period=rt.period)), reliable=True)
+        acted = sorted(self.actions.get(self.step, {}))
+        self.bus.publish(self.keys.status, encode(Status(
+            step=self.step, steps=self.scenario.mission.steps, confirmed=len(self.world.confirmed),
+            targets=len(self.world.targets), alive=sorted(self.alive), acted=acted)),
+            reliable=False)
+
+    def _close_step(self) -> None:
+        """Every live robot acted in the open step (lockstep) or its period ran out (real time):
+        record it, then open the next step or end the mission."""
+        t = self.step
+        if t > 0:
+            self.history.append(step_record(self.world, t, self.actions.get(t, {})))
+            c = len(self.world.confirmed)
+            log.info("step %d/%d done: %d/%d targets confirmed", t, self.scenario.mission.steps,
+                     c, len(self.world.targets))
+        if self.world.all_confirmed or t >= self.scenario.mission.steps:
+            self.state = "done"
+        else:
+            self.step = t + 1
+
+    def run(self) -> MissionResult:
+        keys, rt = self.keys, self.runtime
+        self.bus.serve(keys.root + "/world/step/*", self.on_step)
+        self.bus.watch(keys.alive_all, self.on_join, self.on_leave)
+        self.bus.declare_token(keys.alive("world"))
+        log.info("world up: mission %s, %d robots, %d targets, %s clock", keys.root,
+                 len(self.robots), len(self.world.targets), rt.clock)
+        deadline = time.monotonic() + rt.startup_timeout
+        last_beat, step_started = 0.0, time.monotonic()
+        all_present_at = None
+        while True:
+            now = time.monotonic()
+            if now - last_beat >= HEARTBEAT:
+                self.publish_clock()
+                last_beat = now
+            try:
+                kind, who = self.events.get(timeout=0.02)
+            except queue.Empty:
+                kind, who = "", ""
+            with self.lock:
+                if kind == "join" and who in self.robots:
+                    self.alive.add(who)
+                    log.info("robot %s joined", who)
+                elif kind == "leave" and who in self.alive:
+                    self.alive.discard(who)
+                    log.warning("robot %s left", who)
+                if self.state == "waiting":
+                    if self.alive >= set(self.robots):
+                        all_present_at = all_present_at or time.monotonic()
+                    if all_present_at and time.monotonic() - all_present_at >= START_GRACE:
+                        self.state, step_started = "running", time.monotonic()
+                        log.info("all robots present: mission starts")
+                        last_beat = 0.0
+                    elif now > deadline:
+                        missing = sorted(set(self.robots) - self.alive)
+                        raise TimeoutError(f"robots never joined: {', '.join(missing)}")
+                    continue
+                if self.state == "running":
+                    acted = set(self.actions.get(self.step, {}))
+                    period_over = time.monotonic() - step_started >= rt.period
+                    if rt.clock == "lockstep":
+                        ready = bool(self.alive) and acted >= self.alive
+                    else:
+                        ready = period_over or (self.step == 0 and acted >= self.alive)
+                    if ready:
+                        self._close_step()
+                        step_started, last_beat = time.monotonic(), 0.0
+                    elif not self.alive and rt.clock == "lockstep":
+                        continue  # everyone is gone; wait for a restart
+                if self.state == "done":
+                    break
+        for _ in range(5):  # make sure everyone hears it
+            self.publish_clock()
+            time.sleep(HEARTBEAT / 2)
+        return MissionResult.from_world(self.world, self.step, self.history,
+                                        time.monotonic() - self.t0)
+
+
+def _reply(robot: str, res: StepResult, distance: float) -> StepReply:
+    o = res.observation
+    return StepReply(robot=robot, step=o.step, ok=res.ok, reason=res.reason,
+                     pose=(float(o.pose[0]), float(o.pose[1])), distance=distance,
+                     scout_cells=o.scout_cells.tolist(), scout_y=o.scout_y.tolist(),
+                     task_cells=o.task_cells.tolist(), task_hits=o.task_hits.tolist(),
+                     new_confirmations=list(res.new_confirmations))
+
+
+def reply_to_result(reply: StepReply) -> StepResult:
+    """The agent side: a StepReply back into the core's StepResult."""
+    i64 = np.int64
+    obs = Observation(reply.robot, reply.step, tuple(reply.pose),
+                      np.array(reply.scout_cells, dtype=i64), np.array(reply.scout_y, dtype=bool),
+                      np.array(reply.task_cells, dtype=i64), np.array(reply.task_hits, dtype=i64))
+    return StepResult(reply.ok, reply.reason, obs, tuple(reply.new_confirmations))

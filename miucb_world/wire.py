@@ -1,0 +1,154 @@
+"""Wire format shared by every process: msgpack maps validated by pydantic, with a schema
+version, a size limit, and the mission's key space.
+
+Decoding never raises anything but `ProtocolError`, whose message says why the bytes were
+refused; the receiving process counts and logs it and keeps going.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, TypeVar
+
+import msgpack
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD = 1 << 20  # 1 MiB: a 200x200 scout reading is ~100 KB; anything far larger is junk
+ENCODING = "application/msgpack"
+
+M = TypeVar("M", bound="Message")
+
+
+class ProtocolError(ValueError):
+    """Bytes that are not a valid message of the expected kind."""
+
+    def __init__(self, kind: str, reason: str):
+        super().__init__(f"{kind}: {reason}")
+        self.kind = kind
+        self.reason = reason
+
+
+class Message(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    v: Literal[1] = SCHEMA_VERSION
+
+
+def encode(msg: Message) -> bytes:
+    return msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True)
+
+
+def decode(cls: type[M], payload: bytes | None, max_bytes: int = MAX_PAYLOAD) -> M:
+    kind = cls.__name__
+    if payload is None:
+        raise ProtocolError(kind, "empty payload")
+    if len(payload) > max_bytes:
+        raise ProtocolError(kind, f"payload of {len(payload)} bytes exceeds {max_bytes}")
+    try:
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=max_bytes,
+                               max_str_len=max_bytes, max_array_len=max_bytes,
+                               max_map_len=4096)
+    except Exception as e:  # msgpack raises several unrelated types on junk
+        raise ProtocolError(kind, f"not msgpack ({type(e).__name__})") from None
+    if not isinstance(data, dict):
+        raise ProtocolError(kind, "not a map")
+    if data.get("v") != SCHEMA_VERSION:
+        raise ProtocolError(kind, f"schema version {data.get('v')!r}, this build speaks "
+                                  f"{SCHEMA_VERSION}")
+    try:
+        return cls.model_validate(data)
+    except ValidationError as e:
+        first = e.errors()[0]
+        loc = ".".join(str(p) for p in first["loc"]) or "(message)"
+        raise ProtocolError(kind, f"{loc}: {first['msg']}") from None
+
+
+Cell = int
+Pose2 = tuple[float, float]
+
+
+class StepRequest(Message):
+    """Robot -> world (`world/step/<robot>`): execute one primitive at `step`, or HOLD (-1).
+    Step 0 is the look from the start pose."""
+
+    robot: str = Field(max_length=32)
+    step: int = Field(ge=0, le=1_000_000)
+    action: int = Field(ge=-1, le=63)
+
+
+class StepReply(Message):
+    """World -> robot: whether the primitive was applied, where the robot is, and what its
+    sensors reported there."""
+
+    robot: str
+    step: int
+    ok: bool
+    reason: str = ""
+    pose: Pose2
+    distance: float
+    scout_cells: list[Cell] = []
+    scout_y: list[bool] = []
+    task_cells: list[Cell] = []
+    task_hits: list[Cell] = []
+    new_confirmations: list[Cell] = []
+    executed: bool = True  # False: nothing was done (step not open, or mission over)
+    mission_over: bool = False
+
+
+class Clock(Message):
+    """World -> all (`world/clock`, repeated as a heartbeat): the step now open for actions."""
+
+    step: int
+    state: Literal["waiting", "running", "done"]
+    clock: Literal["lockstep", "realtime"]
+    period: float = 0.0
+
+
+class Status(Message):
+    """World -> all (`world/status`): progress without revealing any target position."""
+
+    step: int
+    steps: int
+    confirmed: int
+    targets: int
+    alive: list[str]
+    acted: list[str]
+
+
+class Keys:
+    """The mission's key space, `miucb/<mission>/...` (DESIGN.md section 7)."""
+
+    def __init__(self, mission: str):
+        self.root = f"miucb/{mission}"
+
+    def step(self, robot: str) -> str:
+        return f"{self.root}/world/step/{robot}"
+
+    @property
+    def clock(self) -> str:
+        return f"{self.root}/world/clock"
+
+    @property
+    def status(self) -> str:
+        return f"{self.root}/world/status"
+
+    def robot(self, robot: str, topic: str) -> str:
+        return f"{self.root}/robot/{robot}/{topic}"
+
+    def robots(self, topic: str) -> str:
+        return f"{self.root}/robot/*/{topic}"
+
+    def alive(self, who: str) -> str:
+        return f"{self.root}/alive/{who}"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.root}/alive/*"
+
+    @property
+    def faults(self) -> str:
+        return f"{self.root}/control/faults"
+
+    def who(self, key: str) -> str:
+        """The robot id in `.../robot/<id>/...` or `.../alive/<id>`."""
+        rest = key[len(self.root) + 1:].split("/")
+        return rest[1] if len(rest) > 1 else ""

@@ -1,0 +1,49 @@
+"""Shared fixtures: small scenarios built in code, and the shipped team files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from miucb_world.scenario import Scenario, load_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+TEAMS = ROOT / "deploy" / "teams"
+
+
+def small_scenario(**over) -> Scenario:
+    """A 20x20 map, a scout-and-task robot and a task-only robot, a short mission."""
+    data = {
+        "name": "small",
+        "map": {"size": [20, 20], "cell": 1.0, "obstacles": [[8, 8, 12, 12]]},
+        "targets": {"count": 3},
+        "prior": 0.05,
+        "sensors": {
+            "lr": {"kind": "scout", "range": 6.0, "visibility": [[0, 0.9], [6, 0.4]],
+                   "p_detect": 0.9, "p_false": 0.05},
+            "cam": {"kind": "task", "radius": 1.5},
+        },
+        "robots": [
+            {"id": "red", "roles": ["scout", "task"], "start": [2.5, 2.5]},
+            {"id": "green", "roles": ["task"], "start": [5.5, 2.5]},
+        ],
+        "mission": {"steps": 6},
+        "planner": {"horizon": 4, "iterations": 200, "rounds": 2},
+    }
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(data.get(k), dict):
+            data[k] = {**data[k], **v}
+        else:
+            data[k] = v
+    return Scenario.model_validate(data)
+
+
+@pytest.fixture
+def small() -> Scenario:
+    return small_scenario()
+
+
+@pytest.fixture
+def paper_two() -> Scenario:
+    return load_scenario(TEAMS / "paper-two-robots.yaml")

@@ -1,0 +1,66 @@
+"""Motion primitives, collision along the whole segment, line of sight and footprints."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from miucb_world.geometry import Footprints, GridMap, MotionModel
+from miucb_world.scenario import MapSpec, ScoutSensor, TaskSensor
+
+
+def grid(obstacles=()):
+    return GridMap(MapSpec(size=(10, 10), cell=1.0, obstacles=list(obstacles)))
+
+
+def test_primitives_have_fixed_length_and_k_headings():
+    m = MotionModel(grid(), 2.5, 8)
+    moves = m.moves((5.0, 5.0))
+    assert [k for k, _, _ in moves] == list(range(8))
+    for _, p, _ in moves:
+        assert math.isclose(math.hypot(p[0] - 5.0, p[1] - 5.0), 2.5, abs_tol=1e-5)
+
+
+def test_leaving_the_map_is_not_allowed():
+    m = MotionModel(grid(), 2.5, 8)
+    assert {k for k, _, _ in m.moves((1.0, 1.0))} == {0, 1, 2}
+
+
+def test_collision_anywhere_along_the_segment():
+    # a one-cell wall at x=6 between start (5.2, 5.5) and end (7.7, 5.5): the end is free, the
+    # middle of the segment is not
+    g = grid([(6, 5, 7, 6)])
+    m = MotionModel(g, 2.5, 8)
+    assert g.free_at((7.7, 5.5))
+    assert not m.legal((5.2, 5.5), 0)
+    assert m.legal((5.2, 5.5), 4)
+
+
+def test_line_of_sight_blocked_by_obstacle():
+    g = grid([(4, 0, 5, 10)])  # a wall at x=4
+    c = g.cell_of((1.5, 5.5))
+    targets = np.array([g.cell_of((3.5, 5.5)), g.cell_of((7.5, 5.5))])
+    assert g.visible_from(c, targets).tolist() == [True, False]
+
+
+def test_scout_footprint_probabilities_and_cache():
+    g = grid([(4, 0, 5, 10)])
+    s = ScoutSensor(kind="scout", range=3.0, visibility=[(0.0, 0.9), (3.0, 0.3)],
+                    p_detect=0.9, p_false=0.1)
+    fp = Footprints(g, s)
+    c = g.cell_of((2.5, 5.5))
+    idx, p, lm = fp.get(c)
+    assert fp.get(c)[0] is idx  # cached
+    d = np.hypot(*(g.centres[idx] - g.centres[c]).T)
+    assert (d <= 3.0 + 1e-9).all()
+    np.testing.assert_allclose(p, 0.9 - 0.2 * d, atol=1e-12)
+    np.testing.assert_allclose(lm, np.log1p(-p))
+    assert not (g.centres[idx][:, 0] > 4).any()  # nothing seen through or in the wall
+
+
+def test_task_footprint_certain_look_stays_finite():
+    g = grid()
+    fp = Footprints(g, TaskSensor(kind="task", radius=1.5))
+    idx, p, lm = fp.get(g.cell_of((5.5, 5.5)))
+    assert len(idx) == 9 and np.isfinite(lm).all() and (p > 0.999).all()

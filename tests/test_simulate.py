@@ -1,0 +1,59 @@
+"""The in-process team runner and the `miucb simulate` command."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from deploy.simulate import simulate, split_budget
+from miucb_world.world import World
+
+from .conftest import TEAMS, small_scenario
+
+
+def test_split_budget():
+    assert split_budget(10, 3) == [4, 3, 3] and sum(split_budget(1000, 4)) == 1000
+
+
+def test_mission_metrics_are_consistent(small):
+    res = simulate(small, 4)
+    assert 1 <= res.steps <= small.mission.steps
+    assert len(res.history) == res.steps
+    w = World(small, 4)
+    assert res.targets == w.targets.tolist()
+    assert {c["cell"] for c in res.confirmations} <= set(res.targets)
+    assert res.fraction == res.confirmed / 3
+    for r, d in res.distance.items():
+        moved = sum(1 for h in res.history if h.actions[r] >= 0)
+        assert d <= moved * 2.5 + 1e-9
+    if sum(res.distance.values()):
+        assert res.reward_per_distance == res.confirmed / sum(res.distance.values())
+
+
+def test_mission_ends_when_every_target_is_confirmed():
+    sc = small_scenario(targets={"count": None, "cells": [[4, 2]]}, mission={"steps": 30})
+    res = simulate(sc, 1)
+    assert res.confirmed == 1 and res.steps < 30
+
+
+def test_same_seed_same_mission(small):
+    a, b = simulate(small, 9), simulate(small, 9)
+    assert a.to_json() | {"history": None} == b.to_json() | {"history": None}
+    assert [h.actions for h in a.history] == [h.actions for h in b.history]
+
+
+def test_cli_simulate_twice_identical_output(tmp_path):
+    team = TEAMS / "paper-two-robots.yaml"
+    outs = []
+    for k in range(2):
+        js = tmp_path / f"run{k}.json"
+        p = subprocess.run([sys.executable, "-m", "deploy.cli", "simulate", str(team),
+                            "--seed", "1", "--json", str(js)],
+                           capture_output=True, text=True, timeout=300, check=True)
+        outs.append((p.stdout.replace(str(js), "X"), json.loads(js.read_text())))
+    assert outs[0] == outs[1]
+    assert "targets confirmed" in outs[0][0] and "reward per distance" in outs[0][0]
+    assert "step   1/40" in outs[0][0]
+    data = outs[0][1]
+    assert data["seed"] == 1 and data["targets"] == 3 and len(data["history"]) == data["steps"]
