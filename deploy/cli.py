@@ -40,7 +40,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
               f"{len(world.targets)}  {poses}{new}", flush=True)
 
     res = simulate(scenario, args.seed, progress)
-    print(format_metrics(res, grid))
+    print(format_metrics(res, grid.nx))
     if args.json:
         res.dump(args.json)
         print(f"wrote {args.json}")
@@ -74,9 +74,7 @@ def world_endpoint(deploy: dict) -> str:
 
 
 def cmd_world(args: argparse.Namespace) -> int:
-    from miucb_world.geometry import GridMap
     from miucb_world.ledger import Ledger
-    from miucb_world.results import format_metrics
     from miucb_world.server import WorldServer
     from miucb_world.transport import ZenohBus, exit_on_sigterm, zenoh_config
 
@@ -86,7 +84,8 @@ def cmd_world(args: argparse.Namespace) -> int:
     exit_on_sigterm()
     listen = args.listen or world_endpoint(deploy)
     ledger = Ledger(args.ledger) if args.ledger else None
-    bus = ZenohBus(zenoh_config(listen=[listen], connect=[], lease_ms=runtime.lease_ms))
+    bus = ZenohBus(zenoh_config(mode=args.mode, listen=[listen], connect=args.connect or [],
+                                lease_ms=runtime.lease_ms))
     try:
         server = WorldServer(scenario, args.seed, bus, args.mission or scenario.name, runtime,
                              ledger)
@@ -100,7 +99,8 @@ def cmd_world(args: argparse.Namespace) -> int:
             ledger.close()
     if args.results:
         res.dump(args.results)
-    print(format_metrics(res, GridMap(scenario.map)), flush=True)
+    print(f"mission over after {res.steps} steps: {res.confirmed}/{len(res.targets)} targets "
+          f"confirmed" + (f"; results in {args.results}" if args.results else ""), flush=True)
     return 0
 
 
@@ -117,8 +117,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
     runtime = _runtime(deploy, args.teamfile, args.clock)
     _logging(args.robot)
     exit_on_sigterm()
-    connect = args.connect or world_endpoint(deploy)
-    bus = ZenohBus(zenoh_config(listen=[args.listen], connect=[connect],
+    connect = args.connect or [world_endpoint(deploy)]
+    bus = ZenohBus(zenoh_config(mode=args.mode, listen=[args.listen], connect=connect,
                                 lease_ms=runtime.lease_ms))
     try:
         AgentShell(scenario, args.robot, args.seed, bus, args.mission or scenario.name,
@@ -167,6 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--listen", metavar="ENDPOINT",
                    help=f"Zenoh endpoint to listen on (default: the team file's "
                    f"zenoh.world_endpoint, else {DEFAULT_WORLD_ENDPOINT})")
+    w.add_argument("--connect", metavar="ENDPOINT", action="append",
+                   help="also connect to this Zenoh endpoint (a router, say); repeatable")
+    w.add_argument("--mode", choices=["peer", "router", "client"], default="peer",
+                   help="Zenoh mode (default peer; router forwards between other machines)")
     w.add_argument("--ledger", metavar="FILE", help="SQLite mission ledger to write")
     w.add_argument("--results", metavar="FILE", help="results JSON to write at the end")
     w.add_argument("--mission", help="mission name in the key space (default: scenario name)")
@@ -180,8 +184,11 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("teamfile")
     a.add_argument("--robot", required=True, help="robot id from the team file")
     a.add_argument("--seed", type=int, default=1, help="must match the world's seed")
-    a.add_argument("--connect", metavar="ENDPOINT",
-                   help="the world server's Zenoh endpoint (default as for 'world --listen')")
+    a.add_argument("--connect", metavar="ENDPOINT", action="append",
+                   help="Zenoh endpoint to connect to, repeatable (default: the world's, as "
+                   "for 'world --listen')")
+    a.add_argument("--mode", choices=["peer", "client"], default="peer",
+                   help="Zenoh mode (default peer)")
     a.add_argument("--listen", metavar="ENDPOINT", default="tcp/127.0.0.1:0",
                    help="own Zenoh endpoint (default tcp/127.0.0.1:0, a free loopback port)")
     a.add_argument("--mission", help="mission name in the key space (default: scenario name)")

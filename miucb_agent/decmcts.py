@@ -27,7 +27,16 @@ from miucb_world.geometry import Footprints, GridMap, MotionModel, Pose
 from miucb_world.scenario import PlannerParams, Scenario
 from miucb_world.world import HOLD
 
-from .objectives import CellValues, PlanFootprint, TeamField, plan_footprint
+from .objectives import (
+    CellValues,
+    PlanFootprint,
+    TeamField,
+    WindowFootprints,
+    localize,
+    plan_footprint,
+)
+
+FIELD_CACHE_BYTES = 32 << 20  # teammate fields kept per planner epoch
 
 
 @dataclass(frozen=True)
@@ -148,7 +157,24 @@ class DecMCTS:
         self._new_epoch()
 
     def _new_epoch(self) -> None:
-        """State that is only valid for one root and one belief."""
+        """State that is only valid for one root and one belief. The window is every cell the
+        robot's own plan could see from this root within the horizon; the difference reward
+        cannot change anywhere else, so teammates' plans are folded in only there."""
+        g = self.grid
+        reach = self.max_depth * self.motion.step + max(
+            (f.sensor.range if f.sensor.kind == "scout" else f.sensor.radius)
+            for f in (self.scout, self.task) if f is not None)
+        r = int(math.ceil(reach / g.cell)) + 1
+        ci, cj = g.ij(g.cell_of(self.root_pose))
+        ii, jj = np.meshgrid(np.arange(max(0, ci - r), min(g.nx, ci + r + 1)),
+                             np.arange(max(0, cj - r), min(g.ny, cj + r + 1)))
+        self.window = (jj * g.nx + ii).ravel()
+        self.g2l = np.full(g.n, -1, dtype=np.int64)
+        self.g2l[self.window] = np.arange(len(self.window))
+        self._scout_w = WindowFootprints(self.scout, self.g2l) if self.scout else None
+        self._task_w = WindowFootprints(self.task, self.g2l) if self.task else None
+        self._local_values = None if self.values is None else self.values.restrict(self.window)
+        self._field_bytes = 0
         self.fmin, self.fmax = math.inf, -math.inf
         self.X: list[tuple[int, ...]] = []
         self.q: list[float] = []
@@ -168,7 +194,9 @@ class DecMCTS:
     def set_values(self, values: CellValues) -> None:
         """New belief: new cell values. Tree statistics stay and fade by discounting."""
         self.values = values
+        self._local_values = values.restrict(self.window)
         self._field_cache.clear()
+        self._field_bytes = 0
         self._eval_cache.clear()
         self.fmin, self.fmax = math.inf, -math.inf
 
@@ -225,16 +253,19 @@ class DecMCTS:
     def _field(self, combo: tuple) -> TeamField:
         f = self._field_cache.get(combo)
         if f is None:
-            if len(self._field_cache) > 512:
+            if self._field_bytes > FIELD_CACHE_BYTES:
                 self._field_cache.clear()
-            fps = [self.teammates[r].footprints[i] for r, _, i in combo]
-            f = TeamField(self.values, fps)
+                self._field_bytes = 0
+            fps = [localize(self.teammates[r].footprints[i], self.g2l) for r, _, i in combo]
+            f = TeamField(self._local_values, fps)
             self._field_cache[combo] = f
+            self._field_bytes += f.nbytes
         return f
 
     # ---- search -------------------------------------------------------------------------------
     def _own(self, cells: list[int]) -> PlanFootprint:
-        return plan_footprint(cells, self.scout, self.task, self.grid.n)
+        """The own plan's footprint, in window indices."""
+        return plan_footprint(cells, self._scout_w, self._task_w, len(self.window))
 
     def _expand(self, node: int) -> int:
         """Create one untried child of `node` (an unvisited child's D-UCT score is infinite, so

@@ -90,6 +90,11 @@ class CellValues:
     def n(self) -> int:
         return len(self.info)
 
+    def restrict(self, window: np.ndarray) -> CellValues:
+        """The same values on a subset of cells (a planner's window), indexed 0..len-1."""
+        return CellValues(self.kind, self.delta, self.info[window], self.open_p[window],
+                          self.a[window])
+
 
 _EMPTY_I = np.zeros(0, dtype=np.int64)
 _EMPTY_F = np.zeros(0)
@@ -105,7 +110,37 @@ class PlanFootprint:
     task_logmiss: np.ndarray
 
 
-def _union(cells: Sequence[int], fp: Footprints | None, n: int) -> tuple[np.ndarray, np.ndarray]:
+def localize(fp: PlanFootprint, g2l: np.ndarray) -> PlanFootprint:
+    """Re-index a footprint into a window (`g2l[c]` = local index, -1 outside); cells outside
+    the window are dropped."""
+    out = []
+    for cells, lm in ((fp.scout_cells, fp.scout_logmiss), (fp.task_cells, fp.task_logmiss)):
+        loc = g2l[cells]
+        keep = loc >= 0
+        out += [loc[keep], lm[keep]]
+    return PlanFootprint(*out)
+
+
+class WindowFootprints:
+    """A sensor's per-cell footprints re-indexed into a window, cached per cell."""
+
+    def __init__(self, fp: Footprints, g2l: np.ndarray):
+        self.fp, self.g2l = fp, g2l
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def get(self, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        v = self._cache.get(c)
+        if v is None:
+            idx, p, lm = self.fp.get(c)
+            loc = self.g2l[idx]
+            keep = loc >= 0
+            v = (loc[keep], p[keep], lm[keep])
+            self._cache[c] = v
+        return v
+
+
+def _union(cells: Sequence[int], fp: Footprints | WindowFootprints | None,
+           n: int) -> tuple[np.ndarray, np.ndarray]:
     if fp is None or len(cells) == 0:
         return _EMPTY_I, _EMPTY_F
     parts = [fp.get(c) for c in cells]
@@ -118,8 +153,8 @@ def _union(cells: Sequence[int], fp: Footprints | None, n: int) -> tuple[np.ndar
     return u, total[u]
 
 
-def plan_footprint(cells: Sequence[int], scout: Footprints | None, task: Footprints | None,
-                   n: int) -> PlanFootprint:
+def plan_footprint(cells: Sequence[int], scout: Footprints | WindowFootprints | None,
+                   task: Footprints | WindowFootprints | None, n: int) -> PlanFootprint:
     """Footprint of a robot standing in `cells` in turn (its future poses)."""
     su, sl = _union(cells, scout, n)
     tu, tl = _union(cells, task, n)
@@ -149,6 +184,8 @@ class TeamField:
             self.base = np.log1p(values.a - self.z)
         self.miss_scout = miss_s
         self.miss_task = miss_t
+        self.nbytes = sum(x.nbytes for x in (self.w_scout, self.z, miss_s, miss_t)) + (
+            0 if self.base is None else self.base.nbytes)
 
     def difference(self, own: PlanFootprint) -> float:
         """f_r = g(own, others) - g(nothing, others), summed over the cells own may see."""

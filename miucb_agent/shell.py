@@ -103,7 +103,11 @@ class AgentShell:
             who = self.keys.who(key)
             if who in self.teammates:
                 if kind == "leave" and who in self.present:
-                    log.warning("teammate %s is gone: planning without it", who)
+                    ending = self.clock is not None and (
+                        self.clock.state == "done"
+                        or self.clock.step >= self.scenario.mission.steps)
+                    (log.info if ending else log.warning)(
+                        "teammate %s is gone: planning without it", who)
                     self.present.discard(who)
                     self.core.planner.forget(who)
                 elif kind == "join" and who not in self.present:
@@ -261,8 +265,9 @@ class AgentShell:
         except MissionOver:
             pass
         self.publish_state()
-        log.info("mission over at step %d: %.1f m travelled", self.core.step,
-                 self.core.distance)
+        log.info("mission over at step %d: %.1f m travelled, %d messages in, %d out, "
+                 "%d rejected", self.core.step, self.core.distance, self.msgs_in, self.msgs_out,
+                 sum(self.rejected.values()))
 
     def _fuse_step(self, step: int) -> None:
         have = self._gather(self.readings.setdefault(step, {}), "detections", ["reading", step],

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 
-from .geometry import GridMap
 from .world import World
 
 
@@ -85,16 +84,17 @@ class MissionResult:
             json.dump(self.to_json(), f, indent=1)
 
 
-def format_metrics(res: MissionResult | dict, grid: GridMap) -> str:
-    """The results table both runners print."""
+def format_metrics(res: MissionResult | dict, nx: int) -> str:
+    """The results table every runner prints (`nx`: grid width, to show cells as (i,j))."""
     m = res.metrics() if isinstance(res, MissionResult) else res
-    lines = [f"mission {m['scenario']} seed {m['seed']} objective {m['objective']}: "
-             f"{m['steps']} steps",
+    done = "" if m.get("completed", True) else ", NOT completed"
+    lines = [f"mission {m['scenario']} seed {m['seed']} objective {m.get('objective', '?')}: "
+             f"{m['steps']} steps{done}",
              f"  targets confirmed  {m['confirmed']}/{m['targets']} "
              f"(fraction {m['fraction']:.3f})"]
     for c in m["confirmations"]:
-        i, j = grid.ij(c["cell"])
-        lines.append(f"    cell ({i},{j}) by {c['robot']} at step {c['step']}")
+        lines.append(f"    cell ({c['cell'] % nx},{c['cell'] // nx}) by {c['robot']} "
+                     f"at step {c['step']}")
     for r, d in m["distance"].items():
         lines.append(f"  distance {r:<10} {d:8.1f} m")
     lines.append(f"  reward per distance {m['reward_per_distance']:.5f} targets/m")

@@ -1,0 +1,597 @@
+"""`miucb up`: run a team compose-style, one OS process per service, and supervise it.
+
+Functional core: the `services` / `zenoh` schema of a team file, the start order and the command
+lines are pure functions of the team file and the options. Imperative shell: `Launcher` starts
+every service with `subprocess.Popen` in its own session (so a terminal's Ctrl-C reaches only the
+launcher, which decides what the children get), prefixes their output, restarts failed robots, and
+on the end of the mission, a signal or a timeout stops every process group it started: SIGTERM,
+then SIGKILL for stragglers, then reaps them. The launcher never opens a Zenoh session, so it can
+never fork one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from miucb_world.results import format_metrics
+from miucb_world.scenario import ScenarioError, load_team_file, runtime_spec
+
+WORLD = "world"
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+RESTART_LIMIT = 3
+EXIT_TIMEOUT = 124
+_ENDPOINT = re.compile(r"^tcp/(?P<host>[^\s/]+):(?P<port>\d{1,5})$")
+
+
+class DeployError(ScenarioError):
+    """A `services` or `zenoh` section that cannot be used; names the file and the field."""
+
+
+# --------------------------------------------------------------------------------------------
+# The schema (pure)
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _text(v: object) -> object:
+    """YAML scalars as the strings a command line or an environment needs; others unchanged."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return str(v)
+    return v
+
+
+class ServiceSpec(_Strict):
+    """One service of a team, shaped like a compose service."""
+
+    command: list[str] = Field(
+        default_factory=list,
+        description="arguments appended to the service's command line (a later flag overrides)")
+    environment: dict[str, str] = Field(default_factory=dict, description="extra env variables")
+    restart: Literal["no", "on-failure"] = Field(
+        "no", description="on-failure: restart a crashed service (at most 3 times)")
+    depends_on: list[str] | None = Field(
+        None, description="services started before this one (default: [world] for a robot)")
+
+    @field_validator("restart", mode="before")
+    @classmethod
+    def _yaml_no(cls, v: object) -> object:
+        return "no" if v is False else v  # YAML 1.1 reads an unquoted `no` as false
+
+    @field_validator("command", mode="before")
+    @classmethod
+    def _command(cls, v: object) -> object:
+        if isinstance(v, str):
+            return shlex.split(v)
+        return [_text(x) for x in v] if isinstance(v, list) else v
+
+    @field_validator("environment", mode="before")
+    @classmethod
+    def _environment(cls, v: object) -> object:
+        if isinstance(v, list):  # compose's list form: ["KEY=value", ...]
+            if not all(isinstance(x, str) and "=" in x for x in v):
+                raise ValueError("a list environment must hold 'KEY=value' strings")
+            return dict(x.split("=", 1) for x in v)
+        if isinstance(v, dict):
+            return {k: "" if x is None else _text(x) for k, x in v.items()}
+        return v
+
+
+class ZenohSpec(_Strict):
+    """Where the world server listens; agents connect there."""
+
+    world_endpoint: str = Field(DEFAULT_ENDPOINT, description="tcp/HOST:PORT")
+
+    @field_validator("world_endpoint")
+    @classmethod
+    def _endpoint(cls, v: str) -> str:
+        m = _ENDPOINT.match(v)
+        if not m or int(m["port"]) > 65535:
+            raise ValueError(f"expected tcp/HOST:PORT with PORT 0..65535, got {v!r}")
+        return v
+
+
+class _Sections(_Strict):
+    services: dict[str, ServiceSpec] = Field(default_factory=dict)
+    zenoh: ZenohSpec = ZenohSpec()
+
+    @field_validator("services", "zenoh", mode="before")
+    @classmethod
+    def _empty(cls, v: object) -> object:
+        if v is None:  # a section written with no body
+            return {}
+        return v
+
+
+@dataclass(frozen=True)
+class Deployment:
+    """The resolved deployment: every service (in start order) and the world's endpoint."""
+
+    services: dict[str, ServiceSpec]
+    world_endpoint: str
+
+
+def resolve_services(given: Mapping[str, ServiceSpec],
+                     robots: Sequence[str]) -> dict[str, ServiceSpec]:
+    """One service per robot plus the world, defaults filled in; ValueError lines name the field.
+
+    A robot's default `depends_on` is [world], so the world starts first unless told otherwise.
+    """
+    problems = [f"services.{name}: not a service of this team: the services are '{WORLD}' "
+                f"and the robots {list(robots)}"
+                for name in given if name != WORLD and name not in robots]
+    services: dict[str, ServiceSpec] = {}
+    for name in (WORLD, *robots):
+        spec = given.get(name, ServiceSpec())
+        deps = spec.depends_on
+        if deps is None:
+            deps = [] if name == WORLD else [WORLD]
+        services[name] = spec.model_copy(update={"depends_on": list(deps)})
+    for name, spec in services.items():
+        for d in spec.depends_on or []:
+            if d == name:
+                problems.append(f"services.{name}.depends_on: a service cannot depend on itself")
+            elif d not in services:
+                problems.append(f"services.{name}.depends_on: unknown service '{d}'")
+    if problems:
+        raise ValueError("\n".join(problems))
+    order = start_order({n: s.depends_on or [] for n, s in services.items()})
+    return {n: services[n] for n in order}
+
+
+def start_order(deps: Mapping[str, Sequence[str]]) -> list[str]:
+    """Services ordered so each comes after what it depends on; ties keep the mapping's order.
+
+    Raises ValueError naming the cycle, if any.
+    """
+    order: list[str] = []
+    done: set[str] = set()
+
+    def visit(name: str, path: list[str]) -> None:
+        if name in done:
+            return
+        if name in path:
+            cycle = " -> ".join([*path[path.index(name):], name])
+            raise ValueError(f"services: depends_on cycle: {cycle}")
+        for d in deps.get(name, ()):
+            visit(d, [*path, name])
+        done.add(name)
+        order.append(name)
+
+    for name in deps:
+        visit(name, [])
+    return order
+
+
+def parse_deploy(sections: Mapping[str, object], robots: Sequence[str],
+                 source: str = "<team file>") -> Deployment:
+    """Validate a team file's `services` and `zenoh` sections (other sections are not ours)."""
+    body = {k: sections[k] for k in ("services", "zenoh") if k in sections}
+    try:
+        parsed = _Sections.model_validate(body)
+        services = resolve_services(parsed.services, robots)
+    except ValidationError as err:
+        lines = [f"  {'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in err.errors()]
+        raise DeployError("\n".join([f"{source}: invalid team file", *lines])) from None
+    except ValueError as err:
+        lines = [f"  {line}" for line in str(err).splitlines()]
+        raise DeployError("\n".join([f"{source}: invalid team file", *lines])) from None
+    return Deployment(services, parsed.zenoh.world_endpoint)
+
+
+def with_port(endpoint: str, port: int) -> str:
+    """The endpoint on another port; port 0 picks a free one on that host now."""
+    m = _ENDPOINT.match(endpoint)
+    if not m:
+        raise ValueError(f"not a tcp/HOST:PORT endpoint: {endpoint!r}")
+    host = m["host"]
+    if port == 0:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind((host, 0))
+            port = s.getsockname()[1]
+    return f"tcp/{host}:{port}"
+
+
+def _last_flag(args: Sequence[str], flag: str) -> str | None:
+    """The value of the last `flag VALUE` or `flag=VALUE` in args (argparse: the last wins)."""
+    value = None
+    for i, a in enumerate(args):
+        if a == flag and i + 1 < len(args):
+            value = args[i + 1]
+        elif a.startswith(flag + "="):
+            value = a.split("=", 1)[1]
+    return value
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Everything needed to start a team: the services in start order, the endpoint, the paths."""
+
+    teamfile: str
+    scenario: str
+    robots: tuple[str, ...]
+    grid_nx: int
+    seed: int
+    endpoint: str
+    out_dir: Path
+    services: dict[str, ServiceSpec]
+
+    @property
+    def results_path(self) -> Path:
+        """Where the world writes results: DIR/results.json unless its `command` overrides it."""
+        given = _last_flag(self.services[WORLD].command, "--results")
+        return Path(given) if given else self.out_dir / "results.json"
+
+    @property
+    def ledger_path(self) -> Path:
+        return self.out_dir / "ledger.sqlite"
+
+
+def make_plan(teamfile: str | Path, seed: int = 1, port: int | None = None,
+              out_dir: str | Path | None = None) -> Plan:
+    """Load and check a team file and resolve the options; raises ScenarioError/DeployError."""
+    scenario, sections = load_team_file(teamfile)
+    robots = tuple(r.id for r in scenario.robots)
+    dep = parse_deploy(sections, robots, str(teamfile))
+    runtime_spec(sections, str(teamfile))  # fail here once, not in every child (and restart)
+    endpoint = dep.world_endpoint if port is None else with_port(dep.world_endpoint, port)
+    out = Path(out_dir) if out_dir is not None else Path("runs") / f"{scenario.name}-seed{seed}"
+    return Plan(str(teamfile), scenario.name, robots, scenario.map.size[0], seed, endpoint, out,
+                dep.services)
+
+
+CommandFor = Callable[[Plan, str, bool], list[str]]
+
+
+def default_command(plan: Plan, name: str, rejoin: bool) -> list[str]:
+    """`miucb world` / `miucb agent` via this interpreter (no PATH lookup), plus `command`."""
+    base = [sys.executable, "-m", "deploy.cli"]
+    extra = plan.services[name].command
+    if name == WORLD:
+        return [*base, "world", plan.teamfile, "--seed", str(plan.seed), "--listen", plan.endpoint,
+                "--results", str(plan.out_dir / "results.json"),
+                "--ledger", str(plan.ledger_path), *extra]
+    return [*base, "agent", plan.teamfile, "--robot", name, "--seed", str(plan.seed),
+            "--connect", plan.endpoint, *extra, *(["--rejoin"] if rejoin else [])]
+
+
+def describe_status(code: int) -> str:
+    """A Popen return code in words: 'status 1' or 'signal SIGKILL'."""
+    if code < 0:
+        try:
+            return f"signal {signal.Signals(-code).name}"
+        except ValueError:
+            return f"signal {-code}"
+    return f"status {code}"
+
+
+def verdict(world_status: int | None, results: dict | None, results_path: Path,
+            notes: Sequence[str] = ()) -> tuple[int, str]:
+    """Exit code and one-line reason: 0 only if the world exited 0 and says it completed."""
+    if world_status is None:
+        why = "the world never finished"
+    elif world_status != 0:
+        why = f"world exited with {describe_status(world_status)}"
+    elif results is None:
+        why = f"the world wrote no readable results to {results_path}"
+    elif results.get("completed") is not True:
+        why = "mission not completed"
+    else:
+        return 0, ""
+    return 1, "; ".join([why, *notes])
+
+
+def read_results(path: Path) -> dict | None:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+# --------------------------------------------------------------------------------------------
+# The supervisor (imperative shell)
+
+
+@dataclass
+class _Child:
+    name: str
+    popen: subprocess.Popen
+    threads: list[threading.Thread] = field(default_factory=list)
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+
+@dataclass
+class Outcome:
+    """How a run ended: the exit code, a one-line reason ('' on success), the results if any."""
+
+    code: int
+    reason: str
+    results: dict | None = None
+
+
+class Launcher:
+    """Starts a plan's services, supervises them, and always stops every process it started.
+
+    `command_for(plan, service, rejoin)` builds each command line; tests inject dummy children.
+    """
+
+    def __init__(self, plan: Plan, *, command_for: CommandFor = default_command,
+                 out: IO[str] | None = None, restart_limit: int = RESTART_LIMIT,
+                 backoff: float = 0.5, linger: float = 3.0, grace: float = 3.0,
+                 timeout: float | None = None, start_gap: float = 0.3,
+                 orphan_wait: float = 10.0, poll: float = 0.05):
+        self.plan = plan
+        self.command_for = command_for
+        self.out = out if out is not None else sys.stdout
+        self.restart_limit, self.backoff, self.linger, self.grace = (
+            restart_limit, backoff, linger, grace)
+        self.timeout, self.start_gap, self.poll = timeout, start_gap, poll
+        self.orphan_wait = orphan_wait
+        self.started: list[tuple[str, int, list[str]]] = []  # (service, pid, argv), every start
+        self._live: dict[str, _Child] = {}
+        self._threads: list[threading.Thread] = []
+        self._lock = threading.Lock()
+        self._width = max(len(n) for n in plan.services)
+        self._stop_signal: int | None = None
+        self._signals = 0
+
+    # -- control
+
+    def request_stop(self, signum: int) -> None:
+        """Ask `run` to stop everything. Only sets fields, so a signal handler may call it; a
+        second request skips the SIGTERM grace period."""
+        self._signals += 1
+        if self._stop_signal is None:
+            self._stop_signal = signum
+
+    # -- output
+
+    def _emit(self, text: str) -> None:
+        with self._lock:
+            try:
+                self.out.write(text)
+                self.out.flush()
+            except (OSError, ValueError):
+                pass  # our stdout is gone; keep draining the children so they never block
+
+    def say(self, msg: str) -> None:
+        self._emit(f"miucb: {msg}\n")
+
+    def _pump(self, name: str, stream: IO[bytes]) -> None:
+        prefix = f"{name.ljust(self._width)}  | "
+        with contextlib.suppress(OSError, ValueError):
+            for raw in iter(stream.readline, b""):
+                self._emit(prefix + raw.decode(errors="replace").rstrip("\r\n") + "\n")
+        with contextlib.suppress(OSError):
+            stream.close()
+
+    # -- processes
+
+    def _start(self, name: str, rejoin: bool) -> None:
+        argv = self.command_for(self.plan, name, rejoin)
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", **self.plan.services[name].environment}
+        popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, env=env, start_new_session=True)
+        child = _Child(name, popen)
+        for stream in (popen.stdout, popen.stderr):
+            t = threading.Thread(target=self._pump, args=(name, stream), daemon=True,
+                                 name=f"log-{name}")
+            t.start()
+            child.threads.append(t)
+        self._threads += child.threads
+        self._live[name] = child
+        self.started.append((name, popen.pid, argv))
+        self.say(f"started {name} (pid {popen.pid}){' rejoining' if rejoin else ''}")
+
+    @staticmethod
+    def _exited(child: _Child) -> bool:
+        """Has it exited? Leaves it unreaped (a zombie), so its pid and group id stay ours."""
+        if child.popen.returncode is not None:
+            return True
+        try:
+            return os.waitid(os.P_PID, child.pid,
+                             os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None
+        except ChildProcessError:
+            return True
+
+    @staticmethod
+    def _signal_group(child: _Child, sig: int) -> None:
+        """Signal the child's process group, only while its leader is unreaped (never reused)."""
+        if child.popen.returncode is None:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(child.pid, sig)
+
+    def _reap(self, child: _Child) -> int:
+        """Kill whatever the child left in its group, then reap it; its exit code."""
+        self._signal_group(child, signal.SIGKILL)
+        try:
+            return child.popen.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:  # unkillable (D state): do not hang on it
+            self.say(f"{child.name} (pid {child.pid}) does not die; leaving it")
+            return -signal.SIGKILL
+
+    def _stop_all(self) -> None:
+        """SIGTERM every group still running, wait up to `grace`, SIGKILL the rest, reap all."""
+        children = list(self._live.values())
+        self._live.clear()
+        if children:
+            self.say("stopping " + ", ".join(c.name for c in children))
+        for c in children:
+            self._signal_group(c, signal.SIGTERM)
+        deadline = time.monotonic() + self.grace
+        while time.monotonic() < deadline and self._signals < 2:
+            if all(self._exited(c) for c in children):
+                break
+            time.sleep(self.poll)
+        for c in children:
+            if not self._exited(c):
+                self.say(f"{c.name} (pid {c.pid}) ignored SIGTERM; killing it")
+            self._reap(c)
+        end = time.monotonic() + 1.0
+        for t in self._threads:
+            t.join(timeout=max(0.0, end - time.monotonic()))
+
+    def _nap(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while self._stop_signal is None and (left := end - time.monotonic()) > 0:
+            time.sleep(min(self.poll, left))
+
+    # -- the run
+
+    def run(self) -> Outcome:
+        """Start everything, supervise until the mission ends, then stop whatever is left."""
+        t0 = time.monotonic()
+        plan = self.plan
+        plan.out_dir.mkdir(parents=True, exist_ok=True)
+        plan.results_path.unlink(missing_ok=True)  # a stale file must not pass for this run's
+        dependents = {d for s in plan.services.values() for d in s.depends_on or []}
+        failures: dict[str, int] = {}
+        notes: list[str] = []  # robots given up on
+        pending: dict[str, float] = {}  # service -> when to restart it
+        world_status: int | None = None
+        ended_at: float | None = None  # when the world exited for good
+        idle_since: float | None = None  # when the last robot was lost, before the end
+        code, reason = 1, ""
+        try:
+            for name in plan.services:
+                if self._stop_signal is not None:
+                    break
+                self._start(name, rejoin=False)
+                if name in dependents:
+                    self._nap(self.start_gap)
+            while True:
+                now = time.monotonic()
+                if self._stop_signal is not None:
+                    sig = signal.Signals(self._stop_signal)
+                    code, reason = 128 + sig.value, f"stopped by {sig.name}"
+                    break
+                if self.timeout is not None and now - t0 >= self.timeout:
+                    code, reason = EXIT_TIMEOUT, f"timed out after {self.timeout:g} s"
+                    break
+                for name, child in list(self._live.items()):
+                    if not self._exited(child):
+                        continue
+                    del self._live[name]
+                    status = self._reap(child)
+                    self.say(f"{name} (pid {child.pid}) exited with {describe_status(status)}")
+                    if ended_at is not None or status == 0:
+                        if name == WORLD and ended_at is None:
+                            world_status, ended_at = status, now
+                        continue
+                    failures[name] = n = failures.get(name, 0) + 1
+                    if plan.services[name].restart == "on-failure" and n <= self.restart_limit:
+                        pending[name] = now + self.backoff * 2 ** (n - 1)
+                        self.say(f"restarting {name} in {self.backoff * 2 ** (n - 1):.2g} s "
+                                 f"(restart {n} of {self.restart_limit})")
+                        continue
+                    label = WORLD if name == WORLD else f"robot {name}"
+                    if plan.services[name].restart == "on-failure":
+                        note = f"{label} failed {n} times"
+                    else:
+                        note = f"{label} exited with {describe_status(status)} (restart: no)"
+                    self.say(f"giving up on {note}")
+                    if name == WORLD:
+                        world_status, ended_at = status, now
+                    else:
+                        notes.append(note)
+                if ended_at is not None:
+                    if pending:
+                        pending.clear()
+                    if not self._live:
+                        break
+                    if now - ended_at >= self.linger:
+                        self.say(f"mission over; {', '.join(self._live)} still running after "
+                                 f"{self.linger:g} s")
+                        break
+                for name, due in list(pending.items()):
+                    if now >= due:
+                        del pending[name]
+                        self._start(name, rejoin=name != WORLD)
+                if ended_at is None and notes:  # robots lost for good: will the world end?
+                    if any(r in self._live or r in pending for r in plan.robots):
+                        idle_since = None
+                    elif idle_since is None:
+                        idle_since = now
+                        self.say(f"no robot is running; waiting {self.orphan_wait:g} s for "
+                                 "the world to end")
+                    elif now - idle_since >= self.orphan_wait:
+                        code, reason = 1, "; ".join(
+                            ["every robot stopped before the mission ended", *notes])
+                        break
+                self._nap(self.poll)
+        except OSError as e:  # a command that cannot start at all
+            code, reason = 1, f"cannot start a service: {e}"
+        finally:
+            self._stop_all()
+        results = read_results(plan.results_path) if ended_at is not None else None
+        if ended_at is not None and not reason:
+            code, reason = verdict(world_status, results, plan.results_path, notes)
+        return Outcome(code, reason, results)
+
+
+def supervise(launcher: Launcher) -> Outcome:
+    """Run with SIGINT/SIGTERM/SIGHUP forwarded as a stop request (main thread only)."""
+    sigs = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    if threading.current_thread() is not threading.main_thread():
+        return launcher.run()
+    old = {s: signal.signal(s, lambda signum, _frame: launcher.request_stop(signum))
+           for s in sigs}
+    try:
+        return launcher.run()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str | None = None,
+           timeout: float | None = None, *, out: IO[str] | None = None,
+           err: IO[str] | None = None, **launcher_options) -> int:
+    """`miucb up`: the whole command; returns the exit status. Options go to `Launcher`."""
+    out = out if out is not None else sys.stdout
+    err = err if err is not None else sys.stderr
+    try:
+        plan = make_plan(teamfile, seed, port, out_dir)
+    except (ScenarioError, ValueError, OSError) as e:
+        print(f"miucb: {e}", file=err)
+        return 2
+    launcher = Launcher(plan, out=out, timeout=timeout, **launcher_options)
+    launcher.say(f"team {plan.scenario} seed {plan.seed}: world on {plan.endpoint}, "
+                 f"output in {plan.out_dir}/, services {', '.join(plan.services)}")
+    outcome = supervise(launcher)
+    if outcome.results is not None:
+        print(format_metrics(outcome.results, plan.grid_nx), file=out, flush=True)
+        print(f"results {plan.results_path}, ledger {plan.ledger_path}", file=out, flush=True)
+    if outcome.code != 0:
+        print(f"miucb: {outcome.reason}", file=err, flush=True)
+    return outcome.code
+
+
+__all__ = [
+    "WORLD", "DEFAULT_ENDPOINT", "RESTART_LIMIT", "DeployError", "ServiceSpec", "ZenohSpec",
+    "Deployment", "resolve_services", "start_order", "parse_deploy", "with_port", "Plan",
+    "make_plan", "CommandFor", "default_command", "describe_status", "verdict",
+    "read_results", "Outcome", "Launcher", "supervise", "run_up",
+]

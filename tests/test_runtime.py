@@ -1,0 +1,97 @@
+"""The multi-process runtime: a world server and agents as separate processes over Zenoh."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sqlite3
+import time
+
+from deploy.simulate import simulate
+from miucb_world.scenario import load_scenario
+
+from .conftest import TEAMS
+from .procs import Team, alive, write_team
+
+SHORT = dict(mission={"steps": 8}, planner={"iterations": 300, "rounds": 2})
+
+
+def run_team(tmp_path, team, seed=3):
+    sc = load_scenario(team)
+    with Team(team, tmp_path, seed, [r.id for r in sc.robots]) as t:
+        t.start_world()
+        for r in t.robots:
+            t.start_agent(r)
+        codes = t.wait_all(timeout=90)
+        logs = {n: t.log(n) for n in t.procs}
+    assert all(c == 0 for c in codes.values()), (codes, logs)
+    return json.loads(t.results.read_text()), t.ledger, logs
+
+
+def test_processes_reproduce_simulate_and_ledger_agrees(tmp_path):
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **SHORT)
+    results, ledger, logs = run_team(tmp_path, team)
+    # same team file and seed, in one process: the same actions, confirmations and metrics
+    sim = json.loads(json.dumps(simulate(load_scenario(team), 3).to_json()))
+    assert results["history"] == sim["history"]
+    assert results["confirmations"] == sim["confirmations"]
+    for k in ("steps", "confirmed", "fraction", "distance", "reward_per_distance", "targets"):
+        assert results[k] == sim[k], k
+    assert results["completed"] is True
+    # the ledger holds every step of every robot and the same confirmations
+    db = sqlite3.connect(ledger)
+    rows = db.execute("SELECT step, robot, action FROM steps ORDER BY step, robot").fetchall()
+    assert len(rows) == 2 * (results["steps"] + 1)
+    for h in results["history"]:
+        for robot, action in h["actions"].items():
+            assert (h["step"], robot, action) in rows
+    conf = db.execute("SELECT cell, robot, step FROM confirmations ORDER BY step, cell").fetchall()
+    assert [tuple(c.values()) for c in results["confirmations"]] == conf
+    assert "Traceback" not in "".join(logs.values())
+
+
+def test_realtime_mission_completes(tmp_path):
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 6},
+                      runtime={"clock": "realtime", "period": 0.4})
+    t0 = time.monotonic()
+    results, _, logs = run_team(tmp_path, team, seed=2)
+    assert results["steps"] == 6 or results["confirmed"] == results["targets"]
+    assert time.monotonic() - t0 >= 6 * 0.4
+    # real time: robots act in most steps (a late robot holds still in a step)
+    acted = sum(len(h["actions"]) for h in results["history"])
+    assert acted >= len(results["history"])
+
+
+def test_agent_outlives_a_dead_world_and_stops_on_sigterm(tmp_path):
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 40},
+                      planner={"iterations": 3000})
+    with Team(team, tmp_path, 1, ["red", "green"]) as t:
+        world = t.start_world()
+        agents = [t.start_agent(r) for r in t.robots]
+        deadline = time.monotonic() + 30
+        while "step 2/40 done" not in t.log("world"):
+            assert time.monotonic() < deadline, t.log("world")
+            time.sleep(0.1)
+        world.send_signal(signal.SIGKILL)
+        world.wait(timeout=5)
+        time.sleep(3)  # the agents keep retrying and planning; none crashes for it
+        assert all(a.poll() is None for a in agents), [t.log(r) for r in t.robots]
+        assert "did not answer" in t.log("red") + t.log("green")
+        for a in agents:
+            a.send_signal(signal.SIGTERM)
+        t0 = time.monotonic()
+        for a in agents:
+            a.wait(timeout=5)
+        assert time.monotonic() - t0 < 5
+        pids = [p.pid for p in t.procs.values()]
+    assert not any(alive(p) for p in pids)
+
+
+def test_world_waits_for_robots_then_gives_up(tmp_path):
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml",
+                      runtime={"startup_timeout": 1.5})
+    with Team(team, tmp_path, 1, ["red", "green"]) as t:
+        t.start_world()
+        code = t.wait_world(timeout=20)
+        log = t.log("world")
+    assert code == 1 and "robots never joined: green, red" in log
