@@ -3,17 +3,122 @@
 from __future__ import annotations
 
 import argparse
+import math
+import os
+import re
 import sys
+import tempfile
+from pathlib import Path
 
 from miucb_world.scenario import ScenarioError, load_team_file
 
+TEAMFILE_HELP = ("team file (YAML), e.g. deploy/teams/paper-two-robots.yaml, or the name of a "
+                 "shipped team, e.g. paper-two-robots")
 
-def _team(path: str):
+
+def _team(path: str, clock: str | None = None):
+    """Load and check a team file, every section, as every command must; exit 2 if it is bad.
+
+    Returns (scenario, deploy sections, runtime); `path` may be a shipped team's name.
+    """
+    from miucb_world.scenario import runtime_spec
+
+    from .launch import find_team_file, parse_deploy
+
     try:
-        return load_team_file(path)
+        path = find_team_file(path)
+        scenario, deploy = load_team_file(path)
+        parse_deploy(deploy, [r.id for r in scenario.robots], path)  # services, zenoh
+        runtime = runtime_spec(deploy, path)
+        # `faults` is reserved for the fault injector being added: not validated here yet.
     except ScenarioError as e:
         print(f"miucb: {e}", file=sys.stderr)
         raise SystemExit(2) from None
+    if clock:
+        runtime = runtime.model_copy(update={"clock": clock})
+    return scenario, deploy, runtime
+
+
+# -- argument types: a bad value is an argparse error (one line, exit 2), not a traceback
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be 0..65535, got {value}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a number of seconds > 0, got {text}")
+    return value
+
+
+_ENDPOINT = re.compile(r"^(tcp|udp)/[^\s/?#]+:(?P<port>\d{1,5})([?#]\S*)?$")
+
+
+def _endpoint(text: str) -> str:
+    m = _ENDPOINT.match(text)
+    if not m or int(m["port"]) > 65535:
+        raise argparse.ArgumentTypeError(
+            f"expected a Zenoh endpoint tcp/HOST:PORT or udp/HOST:PORT, got {text!r}")
+    return text
+
+
+def unwritable_dir(directory: str | Path) -> str | None:
+    """Why files cannot be created in `directory`, or None if they can (tried, not guessed)."""
+    d = Path(directory)
+    if not d.is_dir():
+        return f"{d}: no such directory" if not d.exists() else f"{d}: not a directory"
+    try:
+        with tempfile.TemporaryFile(dir=d):
+            pass
+    except OSError as e:
+        return f"{d}: cannot create files there ({e.strerror or e})"
+    return None
+
+
+def _output_file(text: str) -> str:
+    """A file to write at the end: checked now, so a long run's output is never lost."""
+    p = Path(text)
+    if p.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: is a directory")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise argparse.ArgumentTypeError(f"{text}: not writable")
+    why = unwritable_dir(p.parent)
+    if why:
+        raise argparse.ArgumentTypeError(why)
+    return text
+
+
+def _zenoh_failed(who: str, endpoint: str, err: Exception) -> int:
+    """Print why a Zenoh session did not open (no Rust source locations); exit status 1."""
+    reason = re.sub(r" at \S+\.rs:\d+\.?", "", str(err)).replace("\n", " ").strip()
+    hint = ""
+    if "address already in use" in reason.lower():
+        hint = (" (is another mission running? use --port 0 with 'up', or --listen with "
+                "another port)")
+    print(f"miucb {who}: cannot open Zenoh session on {endpoint}: {reason}{hint}",
+          file=sys.stderr)
+    return 1
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -21,7 +126,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     from .simulate import format_metrics, simulate
 
-    scenario, _ = _team(args.teamfile)
+    scenario, _, _ = _team(args.teamfile)
     overrides = {}
     if args.objective:
         overrides["mission"] = {"objective": args.objective}
@@ -58,35 +163,29 @@ def _logging(name: str) -> None:
                         datefmt="%H:%M:%S")
 
 
-def _runtime(deploy: dict, path: str, clock: str | None):
-    from miucb_world.scenario import runtime_spec
-
-    try:
-        rt = runtime_spec(deploy, path)
-    except ScenarioError as e:
-        print(f"miucb: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
-    return rt.model_copy(update={"clock": clock}) if clock else rt
-
-
 def world_endpoint(deploy: dict) -> str:
     return (deploy.get("zenoh") or {}).get("world_endpoint", DEFAULT_WORLD_ENDPOINT)
 
 
 def cmd_world(args: argparse.Namespace) -> int:
+    import zenoh
+
     from miucb_world.ledger import Ledger
     from miucb_world.server import WorldServer
     from miucb_world.transport import ZenohBus, exit_on_sigterm, zenoh_config
 
-    scenario, deploy = _team(args.teamfile)
-    runtime = _runtime(deploy, args.teamfile, args.clock)
+    scenario, deploy, runtime = _team(args.teamfile, args.clock)
     _logging("world")
     exit_on_sigterm()
     listen = args.listen or world_endpoint(deploy)
-    ledger = Ledger(args.ledger) if args.ledger else None
-    bus = ZenohBus(zenoh_config(mode=args.mode, listen=[listen], connect=args.connect or [],
-                                lease_ms=runtime.lease_ms))
     try:
+        bus = ZenohBus(zenoh_config(mode=args.mode, listen=[listen],
+                                    connect=args.connect or [], lease_ms=runtime.lease_ms))
+    except zenoh.ZError as e:
+        return _zenoh_failed("world", listen, e)
+    ledger = None
+    try:
+        ledger = Ledger(args.ledger) if args.ledger else None
         server = WorldServer(scenario, args.seed, bus, args.mission or scenario.name, runtime,
                              ledger)
         res = server.run()
@@ -105,21 +204,26 @@ def cmd_world(args: argparse.Namespace) -> int:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
+    import zenoh
+
     from miucb_agent.shell import AgentShell
     from miucb_world.transport import ZenohBus, exit_on_sigterm, zenoh_config
 
-    scenario, deploy = _team(args.teamfile)
+    scenario, deploy, runtime = _team(args.teamfile, args.clock)
     try:
         scenario.robot(args.robot)
     except KeyError as e:
         print(f"miucb: {e.args[0]}", file=sys.stderr)
         return 2
-    runtime = _runtime(deploy, args.teamfile, args.clock)
     _logging(args.robot)
     exit_on_sigterm()
     connect = args.connect or [world_endpoint(deploy)]
-    bus = ZenohBus(zenoh_config(mode=args.mode, listen=[args.listen], connect=connect,
-                                lease_ms=runtime.lease_ms))
+    try:
+        bus = ZenohBus(zenoh_config(mode=args.mode, listen=[args.listen], connect=connect,
+                                    lease_ms=runtime.lease_ms))
+    except zenoh.ZError as e:
+        where = args.listen if args.mode == "peer" else ", ".join(connect)
+        return _zenoh_failed("agent", where, e)
     try:
         AgentShell(scenario, args.robot, args.seed, bus, args.mission or scenario.name,
                    runtime, rejoin=args.rejoin).run()
@@ -140,8 +244,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return run_bench(quick=args.quick, seconds=args.seconds)
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments as one line on stderr, `miucb: ...`, exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        command = self.prog.removeprefix("miucb").strip()
+        where = f"{command}: " if command else ""
+        self.exit(2, f"miucb: {where}{message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="miucb",
         description="MI-UCB + Dec-MCTS planning for heterogeneous scout/task robot teams.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -150,11 +263,13 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run one lockstep mission in-process: world truth plus one "
                        "planner per robot, plans exchanged through an in-memory bus. Prints "
                        "per-step progress and the final metrics.")
-    s.add_argument("teamfile", help="team file (YAML), e.g. deploy/teams/paper-two-robots.yaml")
-    s.add_argument("--seed", type=int, default=1, help="mission seed (targets, sensing, planners)")
+    s.add_argument("teamfile", help=TEAMFILE_HELP)
+    s.add_argument("--seed", type=_seed, default=1, metavar="S",
+                   help="mission seed: targets, sensing, planners (default 1)")
     s.add_argument("--objective", choices=["mi_ucb", "expectimax"],
                    help="override the team file's objective")
-    s.add_argument("--json", metavar="FILE", help="also write the metrics and history as JSON")
+    s.add_argument("--json", metavar="FILE", type=_output_file,
+                   help="also write the metrics and history as JSON")
     s.add_argument("--quiet", action="store_true", help="no per-step lines")
     s.set_defaults(func=cmd_simulate)
 
@@ -162,17 +277,19 @@ def build_parser() -> argparse.ArgumentParser:
                        description="The world-server process: places the targets, keeps every "
                        "robot's pose, answers each robot's step query with what its sensors "
                        "report, runs the mission clock, writes the ledger and results.")
-    w.add_argument("teamfile")
-    w.add_argument("--seed", type=int, default=1)
-    w.add_argument("--listen", metavar="ENDPOINT",
+    w.add_argument("teamfile", help=TEAMFILE_HELP)
+    w.add_argument("--seed", type=_seed, default=1, metavar="S", help="mission seed (default 1)")
+    w.add_argument("--listen", metavar="ENDPOINT", type=_endpoint,
                    help=f"Zenoh endpoint to listen on (default: the team file's "
                    f"zenoh.world_endpoint, else {DEFAULT_WORLD_ENDPOINT})")
-    w.add_argument("--connect", metavar="ENDPOINT", action="append",
+    w.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
                    help="also connect to this Zenoh endpoint (a router, say); repeatable")
     w.add_argument("--mode", choices=["peer", "router", "client"], default="peer",
                    help="Zenoh mode (default peer; router forwards between other machines)")
-    w.add_argument("--ledger", metavar="FILE", help="SQLite mission ledger to write")
-    w.add_argument("--results", metavar="FILE", help="results JSON to write at the end")
+    w.add_argument("--ledger", metavar="FILE", type=_output_file,
+                   help="SQLite mission ledger to write")
+    w.add_argument("--results", metavar="FILE", type=_output_file,
+                   help="results JSON to write at the end")
     w.add_argument("--mission", help="mission name in the key space (default: scenario name)")
     w.add_argument("--clock", choices=["lockstep", "realtime"],
                    help="override the team file's runtime.clock")
@@ -181,15 +298,16 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser("agent", help="run one robot's agent (one process)",
                        description="One robot: fuses every teammate's readings, plans with "
                        "Dec-MCTS, and asks the world server to execute its steps.")
-    a.add_argument("teamfile")
+    a.add_argument("teamfile", help=TEAMFILE_HELP)
     a.add_argument("--robot", required=True, help="robot id from the team file")
-    a.add_argument("--seed", type=int, default=1, help="must match the world's seed")
-    a.add_argument("--connect", metavar="ENDPOINT", action="append",
+    a.add_argument("--seed", type=_seed, default=1, metavar="S",
+                   help="mission seed, must match the world's (default 1)")
+    a.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
                    help="Zenoh endpoint to connect to, repeatable (default: the world's, as "
                    "for 'world --listen')")
     a.add_argument("--mode", choices=["peer", "client"], default="peer",
                    help="Zenoh mode (default peer)")
-    a.add_argument("--listen", metavar="ENDPOINT", default="tcp/127.0.0.1:0",
+    a.add_argument("--listen", metavar="ENDPOINT", default="tcp/127.0.0.1:0", type=_endpoint,
                    help="own Zenoh endpoint (default tcp/127.0.0.1:0, a free loopback port)")
     a.add_argument("--mission", help="mission name in the key space (default: scenario name)")
     a.add_argument("--clock", choices=["lockstep", "realtime"],
@@ -204,8 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "each row also times a plain dense evaluation of the same objective in "
                        "the same run and prints the speed ratio.")
     b.add_argument("--quick", action="store_true", help="a small table (for smoke tests)")
-    b.add_argument("--seconds", type=float, default=0.8,
-                   help="timed planning per row (default 0.8)")
+    b.add_argument("--seconds", type=_seconds, default=0.8, metavar="T",
+                   help="timed planning per row, > 0 (default 0.8)")
     b.set_defaults(func=cmd_bench)
 
     u = sub.add_parser("up", help="run the team as processes: the world server and one agent "
@@ -217,15 +335,15 @@ def build_parser() -> argparse.ArgumentParser:
                        "--rejoin), waits for the world to end the mission and prints the "
                        "results. Ctrl-C or SIGTERM stops every process it started within 5 s. "
                        "Exit status 0 only if the world exited 0 and the mission completed.")
-    u.add_argument("teamfile", help="team file (YAML), e.g. deploy/teams/paper-two-robots.yaml")
-    u.add_argument("--seed", type=int, default=1, metavar="S", help="mission seed (default 1)")
-    u.add_argument("--port", type=int, metavar="P",
+    u.add_argument("teamfile", help=TEAMFILE_HELP)
+    u.add_argument("--seed", type=_seed, default=1, metavar="S", help="mission seed (default 1)")
+    u.add_argument("--port", type=_port, metavar="P",
                    help="world server port on the endpoint's host instead of the team file's "
                    "zenoh.world_endpoint; 0 picks a free port")
     u.add_argument("--out", metavar="DIR",
                    help="where results.json and ledger.sqlite go "
                    "(default runs/<scenario>-seed<S>/)")
-    u.add_argument("--timeout", type=float, metavar="SECONDS",
+    u.add_argument("--timeout", type=_seconds, metavar="SECONDS",
                    help="stop everything after this long (exit 124; default: no limit)")
     u.set_defaults(func=cmd_up)
     return p

@@ -20,10 +20,12 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import IO, Literal
 
@@ -222,6 +224,22 @@ def _last_flag(args: Sequence[str], flag: str) -> str | None:
     return value
 
 
+def find_team_file(teamfile: str | Path) -> str:
+    """The team file to load: `teamfile` itself if it exists, else a team shipped in the
+    `deploy` package by that name (`paper-two-robots` or `paper-two-robots.yaml`), so a bare
+    name works from any directory. Raises ScenarioError if it is neither."""
+    given = str(teamfile)
+    if Path(given).exists() or "/" in given:
+        return given  # a path: load_team_file reports what is wrong with it
+    teams = resources.files("deploy") / "teams"
+    shipped = teams / (given if given.endswith(".yaml") else f"{given}.yaml")
+    if shipped.is_file():
+        return str(shipped)
+    names = sorted(t.name.removesuffix(".yaml") for t in teams.iterdir()
+                   if t.name.endswith(".yaml"))
+    raise ScenarioError(f"{given}: no such file, nor a shipped team ({', '.join(names)})")
+
+
 @dataclass(frozen=True)
 class Plan:
     """Everything needed to start a team: the services in start order, the endpoint, the paths."""
@@ -249,13 +267,14 @@ class Plan:
 def make_plan(teamfile: str | Path, seed: int = 1, port: int | None = None,
               out_dir: str | Path | None = None) -> Plan:
     """Load and check a team file and resolve the options; raises ScenarioError/DeployError."""
+    teamfile = find_team_file(teamfile)
     scenario, sections = load_team_file(teamfile)
     robots = tuple(r.id for r in scenario.robots)
-    dep = parse_deploy(sections, robots, str(teamfile))
-    runtime_spec(sections, str(teamfile))  # fail here once, not in every child (and restart)
+    dep = parse_deploy(sections, robots, teamfile)
+    runtime_spec(sections, teamfile)  # fail here once, not in every child (and restart)
     endpoint = dep.world_endpoint if port is None else with_port(dep.world_endpoint, port)
     out = Path(out_dir) if out_dir is not None else Path("runs") / f"{scenario.name}-seed{seed}"
-    return Plan(str(teamfile), scenario.name, robots, scenario.map.size[0], seed, endpoint, out,
+    return Plan(teamfile, scenario.name, robots, scenario.map.size[0], seed, endpoint, out,
                 dep.services)
 
 
@@ -512,15 +531,19 @@ class Launcher:
                         note = f"{label} failed {n} times"
                     else:
                         note = f"{label} exited with {describe_status(status)} (restart: no)"
-                    self.say(f"giving up on {note}")
-                    if name == WORLD:
+                    if name == WORLD:  # no world, no mission: the robots have nothing to do
                         world_status, ended_at = status, now
+                        failed = (note if n > 1 else
+                                  f"world exited with {describe_status(status)}")
+                        self.say(f"{failed} before the mission ended"
+                                 + ("; stopping the robots" if self._live else ""))
                     else:
+                        self.say(f"giving up on {note}")
                         notes.append(note)
                 if ended_at is not None:
                     if pending:
                         pending.clear()
-                    if not self._live:
+                    if not self._live or world_status != 0:
                         break
                     if now - ended_at >= self.linger:
                         self.say(f"mission over; {', '.join(self._live)} still running after "
@@ -577,6 +600,14 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
     except (ScenarioError, ValueError, OSError) as e:
         print(f"miucb: {e}", file=err)
         return 2
+    try:  # now, not once the children run: a bad --out is bad input
+        plan.out_dir.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=plan.out_dir):
+            pass
+    except OSError as e:
+        print(f"miucb: output directory {plan.out_dir}: cannot create it or files in it "
+              f"({e.strerror or e})", file=err)
+        return 2
     launcher = Launcher(plan, out=out, timeout=timeout, **launcher_options)
     launcher.say(f"team {plan.scenario} seed {plan.seed}: world on {plan.endpoint}, "
                  f"output in {plan.out_dir}/, services {', '.join(plan.services)}")
@@ -592,6 +623,6 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
 __all__ = [
     "WORLD", "DEFAULT_ENDPOINT", "RESTART_LIMIT", "DeployError", "ServiceSpec", "ZenohSpec",
     "Deployment", "resolve_services", "start_order", "parse_deploy", "with_port", "Plan",
-    "make_plan", "CommandFor", "default_command", "describe_status", "verdict",
+    "find_team_file", "make_plan", "CommandFor", "default_command", "describe_status", "verdict",
     "read_results", "Outcome", "Launcher", "supervise", "run_up",
 ]

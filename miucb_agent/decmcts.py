@@ -37,6 +37,7 @@ from .objectives import (
 )
 
 FIELD_CACHE_BYTES = 32 << 20  # teammate fields kept per planner epoch
+KEEP_WEIGHT = 0.5  # weight of a kept subtree's statistics after the robot moves
 
 
 @dataclass(frozen=True)
@@ -65,20 +66,21 @@ class _Teammate:
     probs: list[float] = field(default_factory=list)
 
 
-def duct_select(children: list[int], n: list[float], s: list[float], tl: list[int], clock: int,
+def duct_select(children: list[int], n: list[float], s: list[float], tl: list[int], plays: int,
                 gamma: float, c_p: float, fmin: float, inv_range: float) -> int:
     """The child maximising the D-UCT score
     `U_j = Fbar_j(gamma) + 2 C_p sqrt(log t(gamma) / t_j(gamma))`, with counts discounted by
     the parent's plays since each child's last update, and means normalised to [0, 1] by the
     observed reward range. A child never played has U = inf."""
-    dec = [n[j] * gamma ** (clock - tl[j]) for j in children]
+    dec = [n[j] * gamma ** (plays - tl[j]) for j in children]
     total = sum(dec)
     log_t = math.log(total) if total > 1.0 else 0.0
     best, best_u = children[0], -math.inf
     for j, nj in zip(children, dec, strict=True):
         if nj <= 0.0:
             return j
-        u = (s[j] / n[j] - fmin) * inv_range + 2.0 * c_p * math.sqrt(log_t / nj)
+        mean = min(1.0, max(0.0, (s[j] / n[j] - fmin) * inv_range))  # stale means stay in range
+        u = mean + 2.0 * c_p * math.sqrt(log_t / nj)
         if u > best_u:
             best, best_u = j, u
     return best
@@ -109,6 +111,7 @@ class DecMCTS:
         spec = scenario.robot(robot)
         self.rng = random.Random(f"decmcts:{seed}:{robot}")
         self._motions: dict[float, MotionModel] = {}
+        self._sensor_fps: dict[int, Footprints] = {}
         self.motion = self._motion(spec.step)
         self.scout, self.task = self._footprints(spec)
         self.teammates: dict[str, _Teammate] = {}
@@ -119,6 +122,7 @@ class DecMCTS:
                 self.teammates[r.id] = _Teammate(r.id, sc, tk, self._motion(r.step), start, 0)
         for tm in self.teammates.values():
             self._refresh_teammate(tm)
+        self._absent = dict(self.teammates)  # every teammate, for one that rejoins
         self.values: CellValues | None = None
         self.iterations = 0  # rollouts since construction
         self.evaluations = 0  # objective evaluations since construction
@@ -134,7 +138,10 @@ class DecMCTS:
         def fp(role: str) -> Footprints | None:
             if role not in spec.roles:
                 return None
-            return Footprints(self.grid, self.scenario.sensor_of(spec, role))
+            sensor = self.scenario.sensor_of(spec, role)
+            if id(sensor) not in self._sensor_fps:  # one cache per sensor, shared by robots
+                self._sensor_fps[id(sensor)] = Footprints(self.grid, sensor)
+            return self._sensor_fps[id(sensor)]
 
         return fp("scout"), fp("task")
 
@@ -151,7 +158,7 @@ class DecMCTS:
         self.n: list[float] = [0.0]
         self.s: list[float] = [0.0]
         self.tl: list[int] = [0]
-        self.clock: list[int] = [0]
+        self.plays: list[int] = [0]
         self.seq: list[tuple[int, ...]] = [()]
         self.seq_step: list[int] = [step]
         self._new_epoch()
@@ -225,6 +232,16 @@ class DecMCTS:
             self._field_cache.clear()
             self._eval_cache.clear()
 
+    def rejoin(self, robot: str) -> None:
+        """A teammate that came back: assumed to stay put until its next plan arrives."""
+        if robot in self.teammates or robot == self.robot:
+            return
+        self.teammates[robot] = self._absent[robot]
+        self.teammates[robot].plan = None
+        self._refresh_teammate(self.teammates[robot])
+        order = [r.id for r in self.scenario.robots]  # sampling order is the scenario's
+        self.teammates = dict(sorted(self.teammates.items(), key=lambda kv: order.index(kv[0])))
+
     def _refresh_teammate(self, tm: _Teammate) -> None:
         tm.version += 1
         n = self.grid.n
@@ -233,6 +250,10 @@ class DecMCTS:
         if tm.plan is not None:
             skip = max(0, tm.step - tm.plan.step)
             for seq, qx in zip(tm.plan.sequences, tm.plan.q, strict=True):
+                if skip:  # a plan from before its last moves: keep it only if it made them
+                    done = tm.motion.rollout_poses(tm.plan.pose, seq[:skip])
+                    if len(done) < skip or done[-1] != tm.pose:
+                        continue
                 poses = tm.motion.rollout_poses(tm.pose, seq[skip:])
                 cells = [self.grid.cell_of(p) for p in poses] or [here]
                 fps.append(plan_footprint(cells, tm.scout, tm.task, n))
@@ -283,8 +304,8 @@ class DecMCTS:
         self.untried.append(None)
         self.n.append(0.0)
         self.s.append(0.0)
-        self.tl.append(self.clock[node])
-        self.clock.append(0)
+        self.tl.append(self.plays[node])
+        self.plays.append(0)
         self.seq.append(())
         self.seq_step.append(self.root_step)
         self.children[node].append(k)
@@ -310,7 +331,7 @@ class DecMCTS:
             ch = self.children[node]
             if not ch:
                 break
-            node = duct_select(ch, self.n, self.s, self.tl, self.clock[node], p.gamma, p.c_p,
+            node = duct_select(ch, self.n, self.s, self.tl, self.plays[node], p.gamma, p.c_p,
                                fmin, inv)
             path.append(node)
         cells = [self.cell[k] for k in path[1:]]
@@ -332,13 +353,13 @@ class DecMCTS:
         if f > self.fmax:
             self.fmax = f
         g = p.gamma
-        n, s, tl, clock = self.n, self.s, self.tl, self.clock
+        n, s, tl, plays = self.n, self.s, self.tl, self.plays
         n[0] += 1.0
         s[0] += f
         for i in range(1, len(path)):
             par, k = path[i - 1], path[i]
-            c = clock[par] + 1
-            clock[par] = c
+            c = plays[par] + 1
+            plays[par] = c
             d = g ** (c - tl[k])
             n[k] = n[k] * d + 1.0
             s[k] = s[k] * d + f
@@ -346,7 +367,6 @@ class DecMCTS:
         leaf = path[-1]
         if not self.seq[leaf]:
             self.seq[leaf] = tuple(acts)
-            self.seq_step[leaf] = self.root_step
 
     # ---- the plan distribution ----------------------------------------------------------------
     def _resample(self) -> None:
@@ -356,7 +376,10 @@ class DecMCTS:
             return
         nn = np.asarray(self.n[1:])
         means = np.asarray(self.s[1:]) / np.maximum(nn, 1e-300)
+        # a node seen once is one lucky rollout, not a plan: rank the well-visited ones
+        means[nn < self.params.min_visits] = -np.inf
         order = np.argsort(-means, kind="stable") + 1
+        order = order[np.isfinite(means[order - 1])]
         off = self.root_step
         out: list[tuple[int, ...]] = []
         seen = set()
@@ -483,7 +506,11 @@ class DecMCTS:
         self.children = [[new_id[c] for c in self.children[k]] for k in keep]
         self.untried = [None if self.untried[k] is None else list(self.untried[k]) for k in keep]
         self.n, self.s, self.tl = take(self.n), take(self.s), take(self.tl)
-        self.clock, self.seq, self.seq_step = take(self.clock), take(self.seq), take(self.seq_step)
+        self.plays, self.seq, self.seq_step = take(self.plays), take(self.seq), take(self.seq_step)
+        # what the kept subtree learnt was scored from the old root and belief: keep it as a
+        # prior worth half its weight, so fresh rollouts soon outweigh it
+        self.n = [x * KEEP_WEIGHT for x in self.n]
+        self.s = [x * KEEP_WEIGHT for x in self.s]
         self.root_pose, self.root_step = pose, step
         self._new_epoch()
 

@@ -135,6 +135,8 @@ class PlannerParams(_Strict):
     rollouts_per_update: int = Field(10, ge=1, description="GrowTree samples per q update")
     updates_per_resample: int = Field(10, ge=1, description="tau: q updates between X resamples")
     top_n: int = Field(10, ge=1, le=64, description="|X_r|, sequences in the plan distribution")
+    min_visits: float = Field(
+        3.0, ge=0, description="discounted visits a node needs before its sequence may join X")
     gamma: float = Field(0.95, gt=0.5, lt=1, description="D-UCT discount")
     c_p: float = Field(0.5, gt=1 / math.sqrt(8), description="D-UCT exploration constant")
     alpha: float = Field(0.05, gt=0, le=1, description="q update step")

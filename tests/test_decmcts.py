@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 from miucb_agent.core import AgentCore
-from miucb_agent.decmcts import DecMCTS, PlanDistribution, duct_select, pc_update
+from miucb_agent.decmcts import KEEP_WEIGHT, DecMCTS, PlanDistribution, duct_select, pc_update
 from miucb_agent.objectives import CellValues, plan_footprint
 from miucb_world.world import World
 
@@ -22,7 +22,7 @@ def planner(scenario, robot="red", seed=3) -> DecMCTS:
 def test_unvisited_child_scores_infinity():
     # child 2 has never been played: it wins even against a child with a far better mean
     n, s, tl = [0, 5.0, 0.0], [0, 5.0, 0.0], [0, 0, 0]
-    assert duct_select([1, 2], n, s, tl, clock=5, gamma=0.9, c_p=0.5, fmin=0.0,
+    assert duct_select([1, 2], n, s, tl, plays=5, gamma=0.9, c_p=0.5, fmin=0.0,
                        inv_range=1.0) == 2
 
 
@@ -39,10 +39,10 @@ def test_discounting_decays_untouched_statistics():
     # smaller, its exploration bonus larger, and D-UCT picks it
     n, s = [0, 10.0, 10.0], [0, 5.0, 5.0]
     tl = [0, 0, 95]
-    assert duct_select([1, 2], n, s, tl, clock=100, gamma=0.95, c_p=0.5, fmin=0.0,
+    assert duct_select([1, 2], n, s, tl, plays=100, gamma=0.95, c_p=0.5, fmin=0.0,
                        inv_range=1.0) == 1
     # without discounting (gamma = 1) the two are tied and the first listed is kept
-    assert duct_select([2, 1], n, s, tl, clock=100, gamma=1.0, c_p=0.5, fmin=0.0,
+    assert duct_select([2, 1], n, s, tl, plays=100, gamma=1.0, c_p=0.5, fmin=0.0,
                        inv_range=1.0) == 2
 
 
@@ -50,8 +50,8 @@ def test_backed_up_counts_are_discounted(small):
     pl = planner(small)
     pl.iterate(400)
     root_children = pl.children[0]
-    assert pl.clock[0] == 400  # plays through the root
-    total = sum(pl.n[c] * pl.params.gamma ** (pl.clock[0] - pl.tl[c]) for c in root_children)
+    assert pl.plays[0] == 400  # plays through the root
+    total = sum(pl.n[c] * pl.params.gamma ** (pl.plays[0] - pl.tl[c]) for c in root_children)
     assert total < 400 - 1  # discounted, so less than the raw number of plays
     assert total > 1 / (1 - pl.params.gamma) * 0.5  # but not vanished
 
@@ -94,11 +94,38 @@ def test_robot_that_heard_nothing_assumes_teammate_stays_put(small):
     assert tm.probs == [0.5, 0.5]
 
 
-def test_forgotten_teammate_is_no_longer_sampled(small):
+def test_forgotten_teammate_is_no_longer_sampled_until_it_rejoins(small):
     pl = planner(small)
     pl.forget("green")
     assert pl._sample_combo() == ()
     pl.iterate(50)
+    pl.rejoin("green")
+    assert [r for r, _, _ in pl._sample_combo()] == ["green"]
+    assert pl.teammates["green"].probs == [1.0]  # stays put until it speaks again
+    pl.iterate(50)
+
+
+def test_stale_teammate_plan_keeps_only_sequences_it_followed(small):
+    pl = planner(small)
+    start = (5.5, 2.5)
+    seqs = ((0, 0, 0), (2, 2, 2), (0, 2, 2))
+    pl.receive(PlanDistribution("green", 0, start, seqs, (0.5, 0.3, 0.2)))
+    moved = pl.motion.apply(start, 0)  # it went east
+    pl.teammate_moved("green", 1, moved)
+    tm = pl.teammates["green"]
+    assert len(tm.footprints) == 2 and tm.probs == [0.5 / 0.7, 0.2 / 0.7]
+    pl.teammate_moved("green", 2, pl.motion.apply(moved, 6))  # then south: no plan said so
+    assert tm.probs == [1.0]  # back to "stays where it was last seen"
+
+
+def test_x_holds_only_well_visited_sequences(small):
+    pl = planner(small)
+    pl.iterate(1000)
+    visits = {}
+    for k in range(1, pl.tree_size):
+        seq = pl.seq[k][pl.root_step - pl.seq_step[k]:]
+        visits[seq] = max(visits.get(seq, 0.0), pl.n[k])
+    assert pl.X and all(visits[x] >= pl.params.min_visits for x in pl.X)
 
 
 def test_rerooting_keeps_the_chosen_subtree(small):
@@ -112,8 +139,10 @@ def test_rerooting_keeps_the_chosen_subtree(small):
     pose = pl.pose[child]
     pl.advance(a, pose, pl.root_step + 1)
     assert pl.root_pose == pose and pl.root_step == 1
-    assert (pl.n[0], pl.s[0]) == (n_child, s_child)
-    assert sorted((pl.action[g], pl.n[g], pl.s[g]) for g in pl.children[0]) == grand
+    w = KEEP_WEIGHT  # kept statistics count for less, but keep their means
+    assert (pl.n[0], pl.s[0]) == (n_child * w, s_child * w)
+    assert sorted((pl.action[g], pl.n[g], pl.s[g]) for g in pl.children[0]) == [
+        (a_, n_ * w, s_ * w) for a_, n_, s_ in grand]
     assert pl.tree_size == size
     pl.iterate(100)  # and it keeps planning from there
 
