@@ -10,7 +10,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from miucb_world.scenario import ScenarioError, load_team_file
+from miucb_world.scenario import MissionSpec, ScenarioError, load_team_file
 
 TEAMFILE_HELP = ("team file (YAML), e.g. deploy/teams/paper-two-robots.yaml, or the name of a "
                  "shipped team, e.g. paper-two-robots")
@@ -185,11 +185,14 @@ def cmd_world(args: argparse.Namespace) -> int:
         return _zenoh_failed("world", listen, e)
     ledger = None
     try:
-        ledger = Ledger(args.ledger) if args.ledger else None
+        if args.resume and not args.ledger:
+            print("miucb world: --resume needs --ledger (the mission to resume)", file=sys.stderr)
+            return 2
+        ledger = Ledger(args.ledger, fresh=not args.resume) if args.ledger else None
         server = WorldServer(scenario, args.seed, bus, args.mission or scenario.name, runtime,
-                             ledger)
+                             ledger, resume=args.resume)
         res = server.run()
-    except TimeoutError as e:
+    except (TimeoutError, ValueError) as e:
         print(f"miucb world: {e}", file=sys.stderr)
         return 1
     finally:
@@ -206,7 +209,7 @@ def cmd_world(args: argparse.Namespace) -> int:
 def cmd_agent(args: argparse.Namespace) -> int:
     import zenoh
 
-    from miucb_agent.shell import AgentShell
+    from miucb_agent.shell import AgentShell, WorldGone
     from miucb_world.transport import ZenohBus, exit_on_sigterm, zenoh_config
 
     scenario, deploy, runtime = _team(args.teamfile, args.clock)
@@ -227,6 +230,9 @@ def cmd_agent(args: argparse.Namespace) -> int:
     try:
         AgentShell(scenario, args.robot, args.seed, bus, args.mission or scenario.name,
                    runtime, rejoin=args.rejoin).run()
+    except WorldGone as e:
+        print(f"miucb agent {args.robot}: {e}", file=sys.stderr)
+        return 1
     finally:
         bus.close()
     return 0
@@ -242,6 +248,52 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_bench
 
     return run_bench(quick=args.quick, seconds=args.seconds)
+
+
+def cmd_monitor(args: argparse.Namespace) -> int:
+    from .monitor import attach_target, mission_keyexpr, run_monitor
+
+    target = attach_target(args.team, args.connect, args.mission)
+    mode = "json" if args.json else "table" if args.table else "lines"
+    return run_monitor(args.keyexpr or mission_keyexpr(target.mission), target.endpoints,
+                       mode=mode, full=args.full, duration=args.duration, robots=target.robots)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from .monitor import attach_target, mission_keyexpr
+    from .record import run_record
+
+    target = attach_target(args.team, args.connect, args.mission)
+    return run_record(args.output, target.endpoints, mission_keyexpr(target.mission),
+                      mission=target.mission, duration=args.duration)
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from .plot import PlotError, plot
+
+    png = args.output
+    if png is None and args.gif is None:
+        png = str(Path(args.run).with_suffix(".png"))
+    if args.team:
+        _team(args.team)  # a bad team file: one clear error, exit 2, as everywhere
+    try:
+        out = plot(args.run, team=args.team, png=png, gif=args.gif, step=args.step)
+    except PlotError as e:
+        print(f"miucb plot: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the default output next to the input may not be writable
+        print(f"miucb plot: cannot write {e.filename or png}: {e.strerror or e}", file=sys.stderr)
+        return 1
+    last = out["frames"][-1].step
+    for what, path in ((f"step {out['step']} of {last}", png), ("all steps", args.gif)):
+        if path:
+            print(f"wrote {path} ({what})")
+    return 0
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from .experiment import run_experiment
+
+    return run_experiment(args)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -266,7 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("teamfile", help=TEAMFILE_HELP)
     s.add_argument("--seed", type=_seed, default=1, metavar="S",
                    help="mission seed: targets, sensing, planners (default 1)")
-    s.add_argument("--objective", choices=["mi_ucb", "expectimax"],
+    s.add_argument("--objective",
+                   choices=list(MissionSpec.model_fields["objective"].annotation.__args__),
                    help="override the team file's objective")
     s.add_argument("--json", metavar="FILE", type=_output_file,
                    help="also write the metrics and history as JSON")
@@ -288,6 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Zenoh mode (default peer; router forwards between other machines)")
     w.add_argument("--ledger", metavar="FILE", type=_output_file,
                    help="SQLite mission ledger to write")
+    w.add_argument("--resume", action="store_true",
+                   help="restarted mid-mission: continue the mission recorded in --ledger")
     w.add_argument("--results", metavar="FILE", type=_output_file,
                    help="results JSON to write at the end")
     w.add_argument("--mission", help="mission name in the key space (default: scenario name)")
@@ -346,6 +401,80 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--timeout", type=_seconds, metavar="SECONDS",
                    help="stop everything after this long (exit 124; default: no limit)")
     u.set_defaults(func=cmd_up)
+
+    attach = ("Attaches as a Zenoh client (listening nowhere) to --connect, else the team "
+              "file's zenoh.world_endpoint, else " + DEFAULT_WORLD_ENDPOINT + "; keeps trying "
+              "until the endpoint is up. May start after the mission began and stop before it "
+              "ends (--duration, Ctrl-C or SIGTERM).")
+    from .monitor import keyexpr_arg
+
+    mo = sub.add_parser("monitor", help="watch a running mission: one line per message, JSON, "
+                        "or a live table",
+                        description="Subscribe to a mission's key space and decode every message "
+                        "with the protocol's schemas (docs/protocol.md). " + attach)
+    mo.add_argument("keyexpr", nargs="?", type=keyexpr_arg, metavar="KEYEXPR",
+                    help="Zenoh key expression (default miucb/<mission>/** with --mission or "
+                    "--team, else miucb/**)")
+    mo.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
+                    help="Zenoh endpoint to connect to, repeatable")
+    mo.add_argument("--team", metavar="FILE",
+                    help="team file: its zenoh.world_endpoint, scenario name and robots")
+    mo.add_argument("--mission", help="mission name (default: the team's scenario, else all)")
+    how = mo.add_mutually_exclusive_group()
+    how.add_argument("--json", action="store_true",
+                     help="one JSON object per line: t, key, kind, mission, robot, msg (or error)")
+    how.add_argument("--table", action="store_true",
+                     help="a live table of the robots (redrawn at most 4 times/s on a terminal, "
+                     "printed once per second otherwise)")
+    mo.add_argument("--full", action="store_true",
+                    help="with --json: keep the long cell lists (default: counts)")
+    mo.add_argument("--duration", type=_seconds, metavar="S", help="stop after S seconds")
+    mo.set_defaults(func=cmd_monitor)
+
+    rc = sub.add_parser("record", help="record a running mission's messages to an MCAP file",
+                        description="Write every message of the mission to MCAP: one channel "
+                        "per key, JSON messages (the decoded model) with a JSON schema per "
+                        "channel from the protocol's models, log time = receive time. "
+                        "Undecodable samples are logged, without content, on _miucb/rejected. "
+                        + attach)
+    rc.add_argument("-o", "--output", required=True, metavar="FILE.mcap", type=_output_file,
+                    help="MCAP file to write")
+    rc.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
+                    help="Zenoh endpoint to connect to, repeatable")
+    rc.add_argument("--team", metavar="FILE",
+                    help="team file: its zenoh.world_endpoint and scenario name")
+    rc.add_argument("--mission", help="mission name (default: the team's scenario, else all)")
+    rc.add_argument("--duration", type=_seconds, metavar="S", help="stop after S seconds")
+    rc.set_defaults(func=cmd_record)
+
+    pl = sub.add_parser("plot", help="draw a mission as in the paper's fig. 3 (PNG, GIF)",
+                        description="From a world ledger (SQLite) or a results JSON: the map, "
+                        "the team's belief (rebuilt by replaying every reading against the "
+                        "world model), the targets, each robot's trajectory and task-sensor "
+                        "radius. A PNG of one step and/or an animated GIF of every step.")
+    pl.add_argument("run", metavar="LEDGER_OR_RESULTS",
+                    help="ledger.sqlite or results.json of a mission")
+    pl.add_argument("--team", metavar="FILE",
+                    help="the run's team file (default: the shipped team of its scenario name)")
+    pl.add_argument("-o", "--output", metavar="OUT.png", type=_output_file,
+                    help="PNG to write (default: the input's name with .png, unless --gif)")
+    pl.add_argument("--gif", metavar="OUT.gif", type=_output_file,
+                    help="also write an animated GIF of every step")
+    pl.add_argument("--step", type=_seed, metavar="N",
+                    help="the step to draw in the PNG (default: the last)")
+    pl.set_defaults(func=cmd_plot)
+
+    from .experiment import add_arguments as experiment_arguments
+
+    ex = sub.add_parser("experiment", help="run a paper experiment or a sweep: many seeds, "
+                        "in-process, resumable; summary, statistics and figures",
+                        description="Run every (configuration, method, seed) of a registered "
+                        "experiment with the in-process engine in worker processes, append each "
+                        "run to DIR/runs.jsonl (runs already there are not redone), then write "
+                        "runs.csv, summary.json (medians, means, IQRs; paired bootstrap CIs, "
+                        "sign-flip and Wilcoxon tests) and figures, and print the table.")
+    experiment_arguments(ex)
+    ex.set_defaults(func=cmd_experiment)
     return p
 
 

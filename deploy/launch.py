@@ -282,13 +282,14 @@ CommandFor = Callable[[Plan, str, bool], list[str]]
 
 
 def default_command(plan: Plan, name: str, rejoin: bool) -> list[str]:
-    """`miucb world` / `miucb agent` via this interpreter (no PATH lookup), plus `command`."""
+    """`miucb world` / `miucb agent` via this interpreter (no PATH lookup), plus `command`.
+    A restarted world resumes from its ledger; a restarted robot rejoins."""
     base = [sys.executable, "-m", "deploy.cli"]
     extra = plan.services[name].command
     if name == WORLD:
         return [*base, "world", plan.teamfile, "--seed", str(plan.seed), "--listen", plan.endpoint,
                 "--results", str(plan.out_dir / "results.json"),
-                "--ledger", str(plan.ledger_path), *extra]
+                "--ledger", str(plan.ledger_path), *extra, *(["--resume"] if rejoin else [])]
     return [*base, "agent", plan.teamfile, "--robot", name, "--seed", str(plan.seed),
             "--connect", plan.endpoint, *extra, *(["--rejoin"] if rejoin else [])]
 
@@ -552,7 +553,7 @@ class Launcher:
                 for name, due in list(pending.items()):
                     if now >= due:
                         del pending[name]
-                        self._start(name, rejoin=name != WORLD)
+                        self._start(name, rejoin=True)
                 if ended_at is None and notes:  # robots lost for good: will the world end?
                     if any(r in self._live or r in pending for r in plan.robots):
                         idle_since = None

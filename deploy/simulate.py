@@ -5,6 +5,7 @@ multi-process runtime drives the same AgentCore in the same order.
 
 from __future__ import annotations
 
+import random
 import time
 from collections.abc import Callable
 
@@ -16,8 +17,13 @@ from miucb_world.world import World
 
 
 def simulate(scenario: Scenario, seed: int,
-             progress: Callable[[StepRecord, World], None] | None = None) -> MissionResult:
-    """Run one lockstep mission to the end (all steps, or every target confirmed)."""
+             progress: Callable[[StepRecord, World], None] | None = None,
+             drop: float = 0.0) -> MissionResult:
+    """Run one lockstep mission to the end (all steps, or every target confirmed).
+
+    `drop`: probability that a plan message is lost on its way to each teammate (seeded), to
+    measure the planner's robustness to communication loss as Best et al. did. Readings are
+    never dropped: the runtime retransmits them (outbox pulls)."""
     t0 = time.perf_counter()
     world = World(scenario, seed)
     grid = GridMap(scenario.map)
@@ -34,6 +40,7 @@ def simulate(scenario: Scenario, seed: int,
     exchange_readings([agents[r].observe(world.start(r)) for r in ids])
     history: list[StepRecord] = []
     budget = split_budget(scenario.planner.iterations, scenario.planner.rounds)
+    lossy = random.Random(f"drop:{seed}")
     step = 0
     for step in range(1, scenario.mission.steps + 1):
         if world.all_confirmed:
@@ -45,7 +52,8 @@ def simulate(scenario: Scenario, seed: int,
             plans = [agents[r].plan() for r in ids]
             for a in agents.values():
                 for p in plans:
-                    a.on_plan(p)
+                    if p.robot != a.robot and (drop <= 0 or lossy.random() >= drop):
+                        a.on_plan(p)
         actions = {r: agents[r].decide() for r in ids}
         readings = [agents[r].observe(world.step(r, step, actions[r]), actions[r]) for r in ids]
         exchange_readings(readings)

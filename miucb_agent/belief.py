@@ -102,6 +102,26 @@ class Belief:
         b.seen = {(str(s), int(q)) for s, q in snap["seen"]}
         return b
 
+    def digest(self) -> str:
+        """A short fingerprint of the evidence: equal digests, equal beliefs."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for a in (self.n_pos, self.n_neg, self.confirmed, self.empty):
+            h.update(a.tobytes())
+        return h.hexdigest()[:12]
+
+    def adopt(self, n_pos, n_neg, confirmed, empty, seen) -> None:
+        """Take over a teammate's evidence wholesale (a robot that restarted)."""
+        self.n_pos[:] = n_pos
+        self.n_neg[:] = n_neg
+        self.confirmed[:] = False
+        self.confirmed[np.asarray(confirmed, dtype=np.int64)] = True
+        self.empty[:] = False
+        self.empty[np.asarray(empty, dtype=np.int64)] = True
+        self.seen = {(str(s), int(q)) for s, q in seen}
+        self._p = None
+
     def same_as(self, other: Belief) -> bool:
         """Same model and same evidence, hence the same posterior (bookkeeping of which
         readings were seen is not compared)."""

@@ -11,11 +11,12 @@ import numpy as np
 
 from miucb_world.geometry import GridMap
 from miucb_world.scenario import Scenario
-from miucb_world.world import Observation, StepResult
+from miucb_world.world import HOLD, Observation, StepResult
 
 from .belief import Belief, Reading
 from .decmcts import DecMCTS, PlanDistribution
 from .objectives import CellValues
+from .policies import POLICIES
 
 
 def team_belief(scenario: Scenario, grid: GridMap) -> Belief:
@@ -33,6 +34,10 @@ class AgentCore:
         self.grid = grid or GridMap(scenario.map)
         self.belief = team_belief(scenario, self.grid)
         self.planner = DecMCTS(scenario, robot, seed, self.grid)
+        kind = scenario.mission.objective
+        self.policy = (POLICIES[kind](scenario, robot, seed, self.planner.motion)
+                       if kind in POLICIES else None)
+        self._chosen: tuple[int, int] | None = None  # (step, action) of a policy
         self.pose = (float(self.spec.start[0]), float(self.spec.start[1]))
         self.step = 0
         self.distance = 0.0
@@ -41,26 +46,36 @@ class AgentCore:
     def refresh(self) -> None:
         """Recompute the cell values the planner scores against, after the belief changed."""
         m = self.scenario.mission
-        self.planner.set_values(CellValues.from_belief(self.belief, m.objective, m.delta))
+        if self.policy is None:
+            self.planner.set_values(CellValues.from_belief(self.belief, m.objective, m.delta))
 
     def think(self, iterations: int) -> None:
-        self.planner.iterate(iterations)
+        if self.policy is None:
+            self.planner.iterate(iterations)
 
     def plan(self) -> PlanDistribution:
-        return self.planner.plan()
+        if self.policy is None:
+            return self.planner.plan()
+        a = self.decide()
+        seqs = ((a,),) if a >= 0 else ()
+        return PlanDistribution(self.robot, self.step, self.pose, seqs, (1.0,) if seqs else ())
 
     def on_plan(self, plan: PlanDistribution) -> None:
         if plan.robot != self.robot:
             self.planner.receive(plan)
 
     def decide(self) -> int:
-        return self.planner.best_action()
+        if self.policy is None:
+            return self.planner.best_action()
+        if self._chosen is None or self._chosen[0] != self.step:
+            self._chosen = (self.step, self.policy.action(self.pose, self.step))
+        return self._chosen[1]
 
     def observe(self, result: StepResult, action: int | None = None) -> Reading:
         """Take the world's reply to our step (or start look): move, fuse our own reading, and
         return it for the team. Call `refresh` once teammates' readings are fused too."""
         obs = result.observation
-        if action is not None and result.ok:
+        if action is not None and action != HOLD and result.ok:
             self.distance += self.spec.step
         moved_to = (float(obs.pose[0]), float(obs.pose[1]))
         if action is not None:

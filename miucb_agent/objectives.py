@@ -19,7 +19,7 @@ import numpy as np
 from miucb_world.geometry import Footprints
 
 E_MINUS_1 = math.e - 1.0
-Objective = Literal["mi_ucb", "expectimax"]
+Objective = Literal["mi_ucb", "expectimax", "info"]
 
 
 def binary_entropy(p: np.ndarray) -> np.ndarray:
@@ -67,6 +67,9 @@ def team_objective(kind: Objective, delta: float, p_seen_scout: np.ndarray,
     p_confirm = p_seen_task * open_p
     if kind == "expectimax":
         return expected_reward(p_confirm)
+    if kind == "info":
+        raise ValueError("'info' is per robot (a scout values MI, a task-only robot E R), "
+                         "not one team objective")
     return mutual_information(p_seen_scout, info) + delta * cgf(p_confirm)
 
 
@@ -176,7 +179,7 @@ class TeamField:
         miss_t = np.exp(lt)
         self.values = values
         self.w_scout = miss_s * values.info  # MI still to gain per cell, if this robot sees it
-        if values.kind == "expectimax":
+        if values.kind in ("expectimax", "info"):
             self.z = miss_t * values.open_p
             self.base = None
         else:
@@ -189,6 +192,9 @@ class TeamField:
 
     def difference(self, own: PlanFootprint) -> float:
         """f_r = g(own, others) - g(nothing, others), summed over the cells own may see."""
+        kind = self.values.kind
+        if kind == "info" and len(own.scout_cells):  # a scout: information only
+            return float(-np.dot(self.w_scout[own.scout_cells], np.expm1(own.scout_logmiss)))
         if self.base is None:  # expectimax: sum_u Mo_T p (1 - m_T)
             return float(-np.dot(self.z[own.task_cells], np.expm1(own.task_logmiss)))
         f = 0.0

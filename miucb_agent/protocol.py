@@ -106,3 +106,27 @@ class StateMsg(Message):
     rejected: dict[str, int] = {}
     faults: dict[str, int] = {}
     confirmed: int = 0
+    wait_timeouts: int = 0
+    belief_digest: str = ""
+
+
+class BeliefMsg(Message):
+    """Reply of `robot/<id>/belief`: the sender's whole fused belief, for a robot that restarts."""
+
+    robot: str = Field(max_length=32)
+    step: int = Field(ge=0)
+    n: int = Field(ge=1)
+    n_pos: list[int]
+    n_neg: list[int]
+    confirmed: list[int]
+    empty: list[int]
+    seen: list[tuple[str, int]]
+
+    def check(self, n_cells: int) -> None:
+        if self.n != n_cells or len(self.n_pos) != n_cells or len(self.n_neg) != n_cells:
+            raise ProtocolError("BeliefMsg", "belief of another map size")
+        if min(self.n_pos + self.n_neg, default=0) < 0:
+            raise ProtocolError("BeliefMsg", "negative reading counts")
+        for cells in (self.confirmed, self.empty):
+            if cells and (min(cells) < 0 or max(cells) >= n_cells):
+                raise ProtocolError("BeliefMsg", "a cell outside the map")

@@ -6,8 +6,9 @@ plans, acts and publishes. In lockstep the calls into the core happen in exactly
 
 Nothing here blocks on the network for long: waits are bounded, and while waiting the inbox keeps
 being drained. A teammate's message that has not arrived after a second is pulled from that
-teammate's outbox (a queryable with its recent messages); one still missing after
-`wait_timeout` is given up on.
+teammate's outbox (a queryable with its recent messages), again every second; one still missing
+after `wait_timeout` is given up on and counted. Without the world the robot keeps trying for
+`world_timeout` seconds (the world may be restarting), then exits.
 """
 
 from __future__ import annotations
@@ -22,20 +23,43 @@ import msgpack
 from miucb_world.scenario import RuntimeSpec, Scenario
 from miucb_world.server import reply_to_result
 from miucb_world.transport import Bus
-from miucb_world.wire import Clock, Keys, ProtocolError, StepReply, StepRequest, decode, encode
+from miucb_world.wire import (
+    Clock,
+    Keys,
+    ProtocolError,
+    StepReply,
+    StepRequest,
+    decode,
+    encode,
+    fingerprint,
+)
 from miucb_world.world import HOLD
 
 from .core import AgentCore, split_budget
-from .protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
+from .protocol import BeliefMsg, ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
 
 log = logging.getLogger("miucb.agent")
 
-PULL_AFTER = 1.0  # seconds before asking a teammate's outbox for a missing message
+PULL_AFTER = 1.0  # seconds between pulls from a teammate's outbox for a missing message
 OUTBOX = 256  # messages kept for teammates that missed them
+END_GRACE = 2.0  # seconds to still gather the last readings once the mission is over
 
 
 class MissionOver(Exception):
     pass
+
+
+class WorldGone(Exception):
+    """The world has not been heard from for `world_timeout` seconds, or speaks of another
+    mission."""
+
+
+class Behind(Exception):
+    """The world has moved past the step this robot tried to act in."""
+
+    def __init__(self, open_step: int):
+        super().__init__(open_step)
+        self.open_step = open_step
 
 
 class AgentShell:
@@ -48,16 +72,21 @@ class AgentShell:
         self.keys = Keys(mission)
         self.runtime = runtime
         self.rejoin = rejoin
+        self.config = fingerprint(scenario, seed, runtime.clock)
         self.team = {r.id for r in scenario.robots}
         self.teammates = sorted(self.team - {robot}, key=[r.id for r in scenario.robots].index)
-        self.present = set(self.teammates)  # expected to speak; removed when its token vanishes
+        self.present = set(self.teammates)  # alive: we wait for their readings
+        self.planning = set(self.teammates)  # alive and past their (re)join: we wait for plans
         self.inbox: queue.Queue[tuple[str, str, bytes | None]] = queue.Queue()
         self.plans: dict[tuple[int, int], dict[str, PlanMsg]] = {}
         self.readings: dict[int, dict[str, ReadingMsg]] = {}
+        self.fused_upto = -1  # last step whose readings were fused (lockstep)
         self.outbox: OrderedDict[tuple, bytes] = OrderedDict()
         self.clock: Clock | None = None
+        self.world_seen = time.monotonic()
         self.rejected: dict[str, int] = {}
         self.msgs_in = self.msgs_out = 0
+        self.wait_timeouts = 0
         self.rate = 0.0
         self.last_plan = time.monotonic()
 
@@ -78,6 +107,18 @@ class AgentShell:
         except Exception:
             return None
 
+    def _on_belief(self, key: str, payload: bytes | None) -> bytes | None:
+        # read on a Zenoh thread while the main thread may fuse: copy first, then encode
+        b = self.core.belief
+        n_pos, n_neg = b.n_pos.copy(), b.n_neg.copy()
+        conf, empty, seen = b.confirmed.copy(), b.empty.copy(), list(b.seen)
+        import numpy as np
+
+        return encode(BeliefMsg(robot=self.robot, step=self.core.step, n=b.n,
+                                n_pos=n_pos.tolist(), n_neg=n_neg.tolist(),
+                                confirmed=np.flatnonzero(conf).tolist(),
+                                empty=np.flatnonzero(empty).tolist(), seen=sorted(seen)))
+
     # ---- inbox ----------------------------------------------------------------------------------
     def _reject(self, e: ProtocolError) -> None:
         n = self.rejected.get(e.kind, 0)
@@ -90,42 +131,59 @@ class AgentShell:
         try:
             item = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
         except queue.Empty:
-            return
-        while True:
+            item = None
+        while item is not None:
             self._handle(*item)
             try:
                 item = self.inbox.get_nowait()
             except queue.Empty:
-                return
+                item = None
+        if time.monotonic() - self.world_seen > self.runtime.world_timeout:
+            raise WorldGone(f"no word from the world for {self.runtime.world_timeout:g} s")
 
     def _handle(self, kind: str, key: str, payload: bytes | None) -> None:
         if kind in ("join", "leave"):
-            who = self.keys.who(key)
-            if who in self.teammates:
-                if kind == "leave" and who in self.present:
-                    ending = self.clock is not None and (
-                        self.clock.state == "done"
-                        or self.clock.step >= self.scenario.mission.steps)
-                    (log.info if ending else log.warning)(
-                        "teammate %s is gone: planning without it", who)
-                    self.present.discard(who)
-                    self.core.planner.forget(who)
-                elif kind == "join" and who not in self.present:
-                    log.info("teammate %s is back", who)
-                    self.present.add(who)
+            self._liveliness(kind, self.keys.who(key))
             return
         if key.startswith(self.keys.robot(self.robot, "")):
             return  # our own publication, looped back by the subscription to robot/*/...
         self.msgs_in += 1
         try:
             if key == self.keys.clock:
-                self.clock = decode(Clock, payload)
+                clock = decode(Clock, payload)
+                if clock.config != self.config:
+                    raise WorldGone("the world runs another mission (its scenario, seed or "
+                                    "clock differ from ours)")
+                self.clock, self.world_seen = clock, time.monotonic()
             elif key.endswith("/plan"):
                 self._accept_plan(decode(PlanMsg, payload), key)
             elif key.endswith("/detections"):
                 self._accept_reading(decode(ReadingMsg, payload), key)
         except ProtocolError as e:
             self._reject(e)
+
+    def _liveliness(self, kind: str, who: str) -> None:
+        if who == "world":
+            if kind == "join":
+                self.world_seen = time.monotonic()
+            else:
+                log.warning("the world is gone; waiting up to %g s for it to come back",
+                            self.runtime.world_timeout)
+            return
+        if who not in self.teammates:
+            return
+        if kind == "leave" and who in self.present:
+            ending = self.clock is not None and (
+                self.clock.state == "done" or self.clock.step >= self.scenario.mission.steps)
+            (log.info if ending else log.warning)("teammate %s is gone: planning without it",
+                                                  who)
+            self.present.discard(who)
+            self.planning.discard(who)
+            self.core.planner.forget(who)
+        elif kind == "join" and who not in self.present:
+            log.info("teammate %s is back", who)
+            self.present.add(who)  # its plans are awaited once it has spoken again
+            self.core.planner.rejoin(who)
 
     def _accept_plan(self, m: PlanMsg, key: str) -> None:
         p = self.scenario.planner
@@ -141,8 +199,10 @@ class AgentShell:
         m.check(self.team, self.core.grid.n)
         if self.keys.who(key) != m.robot:
             raise ProtocolError("ReadingMsg", f"robot {m.robot!r} on key {key}")
-        if self.runtime.clock == "realtime":
-            if self.core.on_reading(m.to_core()):
+        if m.robot in self.present and m.robot not in self.planning:
+            self.planning.add(m.robot)  # a rejoined teammate that acts again will plan again
+        if self.runtime.clock == "realtime" or m.seq <= self.fused_upto:
+            if self.core.on_reading(m.to_core()):  # late, or real time: fuse it now
                 self.core.refresh()
         else:
             self.readings.setdefault(m.seq, {})[m.robot] = m
@@ -153,24 +213,30 @@ class AgentShell:
         if raw is not None:
             self._handle("sample", self.keys.robot(robot, topic), raw)
 
-    def _gather(self, have: dict, topic: str, want: list, what: str) -> dict:
-        """Wait until every present teammate's message is in `have` (filled by the inbox)."""
-        start = time.monotonic()
-        pulled = False
+    def _gather(self, have: dict, who: set[str], topic: str, want: list, what: str,
+                finish: bool = False) -> dict:
+        """Wait until every robot of `who` still there has its message in `have` (filled by
+        the inbox). With `finish`, the end of the mission does not stop the wait (for at most
+        END_GRACE more seconds): the last readings are still fused."""
+        start = last_pull = time.monotonic()
         while True:
-            missing = [r for r in self.teammates if r in self.present and r not in have]
+            missing = [r for r in self.teammates if r in who and r not in have]
             if not missing:
                 return have
-            self._check_over()
-            waited = time.monotonic() - start
-            if waited > self.runtime.wait_timeout:
-                log.warning("no %s from %s after %.0f s: going on without", what,
-                            ", ".join(missing), waited)
+            now = time.monotonic()
+            if not finish:
+                self._check_over()
+            elif self.clock.state == "done" and now - start > END_GRACE:
                 return have
-            if waited > PULL_AFTER and not pulled:
+            if now - start > self.runtime.wait_timeout:
+                self.wait_timeouts += 1
+                log.warning("no %s from %s after %.0f s: going on without", what,
+                            ", ".join(missing), now - start)
+                return have
+            if now - last_pull > PULL_AFTER:
                 for r in missing:
                     self._pull(r, topic, want)
-                pulled = True
+                last_pull = time.monotonic()
                 continue
             self.pump(timeout=0.05)
 
@@ -205,12 +271,14 @@ class AgentShell:
                      distance=c.distance, iterations_per_s=self.rate,
                      plan_age_s=time.monotonic() - self.last_plan, msgs_in=self.msgs_in,
                      msgs_out=self.msgs_out, rejected=dict(self.rejected),
-                     confirmed=int(c.belief.confirmed.sum()))
+                     confirmed=int(c.belief.confirmed.sum()), wait_timeouts=self.wait_timeouts,
+                     belief_digest=c.belief.digest())
         self.bus.publish(self.keys.robot(self.robot, "state"), encode(s), reliable=False)
 
     # ---- acting ---------------------------------------------------------------------------------
     def act(self, step: int, action: int) -> StepReply:
-        """Ask the world to execute our step; retry with backoff, planning meanwhile."""
+        """Ask the world to execute our step; retry with backoff while draining the inbox (and,
+        in real time, planning). Raises Behind if the world has moved past `step`."""
         req = encode(StepRequest(robot=self.robot, step=step, action=action))
         backoff = 0.05
         while True:
@@ -221,14 +289,20 @@ class AgentShell:
                     reply = decode(StepReply, raw)
                 except ProtocolError as e:
                     self._reject(e)
-            if reply is not None and reply.executed:
-                return reply
-            if reply is not None and reply.mission_over:
-                raise MissionOver
-            if raw is None:
+            if reply is not None:
+                self.world_seen = time.monotonic()
+                if reply.executed:
+                    return reply
+                if reply.mission_over:
+                    raise MissionOver
+                if reply.open_step > step:
+                    raise Behind(reply.open_step)
+            else:
                 log.warning("world did not answer step %d; retrying in %.2f s", step, backoff)
             end = time.monotonic() + backoff
             while time.monotonic() < end:
+                if self.runtime.clock == "realtime":
+                    self._think(20)
                 self.pump(timeout=0.02)
                 self._check_over()
             backoff = min(2.0, backoff * 2)
@@ -243,6 +317,26 @@ class AgentShell:
         self.publish_reading(reading, result.new_confirmations)
         return reading
 
+    def _recover_belief(self) -> None:
+        """A restarted robot takes a present teammate's fused belief (it includes every reading
+        the team made while this robot was down)."""
+        for r in self.teammates:
+            raw = self.bus.query(self.keys.robot(r, "belief"), b"", timeout=2.0)
+            if raw is None:
+                continue
+            try:
+                m = decode(BeliefMsg, raw, max_bytes=64 << 20)
+                m.check(self.core.grid.n)
+            except ProtocolError as e:
+                self._reject(e)
+                continue
+            self.core.belief.adopt(m.n_pos, m.n_neg, m.confirmed, m.empty, m.seen)
+            self.core.refresh()
+            log.info("recovered the team's belief from %s (step %d, digest %s)", r, m.step,
+                     self.core.belief.digest())
+            return
+        log.warning("no teammate could share its belief: starting from the prior")
+
     # ---- the mission ----------------------------------------------------------------------------
     def run(self) -> None:
         k = self.keys
@@ -250,14 +344,20 @@ class AgentShell:
         self.bus.subscribe(k.robots("detections"), self._on_sample)
         self.bus.subscribe(k.clock, self._on_sample)
         self.bus.serve(k.robot(self.robot, "outbox"), self._on_outbox)
+        self.bus.serve(k.robot(self.robot, "belief"), self._on_belief)
         self.bus.watch(k.alive_all, self._on_join, self._on_leave)
         self.bus.declare_token(k.alive(self.robot))
         log.info("agent %s up (%s), waiting for the world", self.robot,
                  "+".join(self.core.spec.roles))
         try:
+            deadline = time.monotonic() + self.runtime.startup_timeout
             while self.clock is None or self.clock.state == "waiting":
                 self.pump(timeout=0.1)
+                if self.clock is None and time.monotonic() > deadline:
+                    raise WorldGone(f"no world after {self.runtime.startup_timeout:g} s")
             self._check_over()
+            if self.rejoin:
+                self._recover_belief()
             if self.runtime.clock == "lockstep":
                 self._run_lockstep()
             else:
@@ -266,16 +366,17 @@ class AgentShell:
             pass
         self.publish_state()
         log.info("mission over at step %d: %.1f m travelled, %d messages in, %d out, "
-                 "%d rejected", self.core.step, self.core.distance, self.msgs_in, self.msgs_out,
-                 sum(self.rejected.values()))
+                 "%d rejected, %d waits timed out", self.core.step, self.core.distance,
+                 self.msgs_in, self.msgs_out, sum(self.rejected.values()), self.wait_timeouts)
 
     def _fuse_step(self, step: int) -> None:
-        have = self._gather(self.readings.setdefault(step, {}), "detections", ["reading", step],
-                            f"step-{step} readings")
+        have = self._gather(self.readings.setdefault(step, {}), self.present, "detections",
+                            ["reading", step], f"step-{step} readings", finish=True)
         for r in self.teammates:
             if r in have:
                 self.core.on_reading(have[r].to_core())
         self.readings.pop(step, None)
+        self.fused_upto = step
         self.core.refresh()
 
     def _wait_open(self, step: int) -> None:
@@ -295,36 +396,50 @@ class AgentShell:
         p = self.scenario.planner
         budget = split_budget(p.iterations, p.rounds)
         step = self.clock.step if self.rejoin else 0
-        self._step(step, HOLD)  # the start look; or, rejoining, a HOLD in the open step
-        self._fuse_step(step)
+        while True:
+            try:
+                self._step(step, HOLD)  # the start look; or, (re)joining, a HOLD in the open step
+                self._fuse_step(step)
+                break
+            except Behind as e:
+                step = e.open_step
         while True:
             step += 1
             self._wait_open(step)
-            for rnd, n in enumerate(budget):
-                self._think(n)
-                self.publish_plan(rnd)
-                at = self.core.planner.root_step
-                have = self._gather(self.plans.setdefault((at, rnd), {}), "plan",
-                                    ["plan", at, rnd], f"round-{rnd} plans")
-                for r in self.teammates:
-                    if r in have:
-                        self.core.on_plan(have[r].to_core())
-                self.plans.pop((at, rnd), None)
-            self._step(step, self.core.decide())
+            try:
+                for rnd, n in enumerate(budget):
+                    self._think(n)
+                    self.publish_plan(rnd)
+                    at = self.core.planner.root_step
+                    have = self._gather(self.plans.setdefault((at, rnd), {}), self.planning,
+                                        "plan", ["plan", at, rnd], f"round-{rnd} plans")
+                    for r in self.teammates:
+                        if r in have:
+                            self.core.on_plan(have[r].to_core())
+                    self.plans.pop((at, rnd), None)
+                self._step(step, self.core.decide())
+            except Behind as e:  # the team went on without us: hold in the open step
+                log.warning("behind: step %d is closed, the world is at %d", step, e.open_step)
+                step = e.open_step
+                self._step(step, HOLD)
             self._fuse_step(step)
             self.publish_state()
 
     def _run_realtime(self) -> None:
         rt = self.runtime
-        first = self.clock.step if self.rejoin else 0
-        self._step(first, HOLD)
-        done_step = first
+        done_step = self.clock.step if self.rejoin else 0
+        self._step(done_step, HOLD)
+        self.core.refresh()
         while True:
             self.pump()
             self._check_over()
             if self.clock.step > done_step:
                 done_step = self.clock.step
-                self._step(done_step, self.core.decide())
+                try:
+                    self._step(done_step, self.core.decide())
+                    self.core.refresh()
+                except Behind as e:  # too late for that step: the next one is open
+                    done_step = e.open_step - 1
                 self.publish_state()
             self._think(50)
             if time.monotonic() - self.last_plan >= 1.0 / rt.plan_rate:

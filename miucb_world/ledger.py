@@ -21,12 +21,16 @@ CREATE TABLE IF NOT EXISTS confirmations (
 
 
 class Ledger:
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, fresh: bool = True):
+        """Open (and with `fresh`, empty) the ledger at `path`."""
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         # written from the world's query handler thread, under the world's lock
         self.db = sqlite3.connect(str(path), check_same_thread=False, isolation_level=None)
-        self.db.executescript(SCHEMA)
         self.db.execute("PRAGMA journal_mode=WAL")
+        if fresh:
+            self.db.executescript("DROP TABLE IF EXISTS meta; DROP TABLE IF EXISTS steps; "
+                                  "DROP TABLE IF EXISTS confirmations;")
+        self.db.executescript(SCHEMA)
 
     def set_meta(self, **kv: object) -> None:
         self.db.executemany("INSERT OR REPLACE INTO meta VALUES (?, ?)",
@@ -52,10 +56,10 @@ class Ledger:
         return [{"cell": c, "robot": r, "step": s} for c, r, s in rows]
 
     def steps(self) -> list[dict]:
-        cur = self.db.execute("SELECT step, robot, action, ok, x, y, distance FROM steps "
+        cur = self.db.execute("SELECT step, robot, action, ok, reason, x, y, distance FROM steps "
                               "ORDER BY step, robot")
-        return [dict(zip(("step", "robot", "action", "ok", "x", "y", "distance"), r,
-                         strict=True)) for r in cur]
+        keys = ("step", "robot", "action", "ok", "reason", "x", "y", "distance")
+        return [dict(zip(keys, r, strict=True)) for r in cur]
 
     def close(self) -> None:
         self.db.close()

@@ -149,7 +149,9 @@ class PlannerParams(_Strict):
 
 class MissionSpec(_Strict):
     steps: int = Field(ge=1, le=100_000)
-    objective: Literal["mi_ucb", "expectimax"] = "mi_ucb"
+    objective: Literal["mi_ucb", "expectimax", "info", "lawnmower", "random"] = Field(
+        "mi_ucb", description="mi_ucb or expectimax (the paper); baselines: info (scouts "
+        "maximise information only, task-only robots expected reward), lawnmower, random")
     delta: float = Field(0.5, gt=0, le=1, description="MI-UCB weight on the CGF")
     headings: int = Field(8, ge=3, le=64, description="motion primitives per step")
     task_reports_empty: bool = Field(
@@ -240,7 +242,11 @@ class RuntimeSpec(_Strict):
     wait_timeout: float = Field(
         20.0, gt=0, description="lockstep: seconds to wait for a teammate's message before "
         "planning on without it")
-    startup_timeout: float = Field(60.0, gt=0, description="world: seconds to wait for robots")
+    startup_timeout: float = Field(
+        60.0, gt=0, description="seconds the world waits for robots, and robots for the world")
+    world_timeout: float = Field(
+        120.0, gt=0, description="seconds a robot keeps going without the world (it may be "
+        "restarting) before it gives up")
     lease_ms: int = Field(2000, ge=100, description="Zenoh lease: how soon a hung peer is gone")
 
 

@@ -7,6 +7,10 @@ seconds; a robot that did not act in a step simply held still.
 
 The query handler runs on a Zenoh thread and does the (short) world update under a lock; the
 main thread only keeps time, watches liveliness and publishes the clock.
+
+A world that crashed is restarted with `resume`: the open step, poses, distances, confirmations
+and history come back from the ledger, and the replies of the open step are regenerated (sensing
+is seeded per robot and step), so a robot retrying its step gets the very reply it missed.
 """
 
 from __future__ import annotations
@@ -22,8 +26,18 @@ from .ledger import Ledger
 from .results import MissionResult, StepRecord, step_record
 from .scenario import RuntimeSpec, Scenario
 from .transport import Bus
-from .wire import Clock, Keys, ProtocolError, Status, StepReply, StepRequest, decode, encode
-from .world import HOLD, Observation, StepResult, World
+from .wire import (
+    Clock,
+    Keys,
+    ProtocolError,
+    Status,
+    StepReply,
+    StepRequest,
+    decode,
+    encode,
+    fingerprint,
+)
+from .world import HOLD, Confirmation, Observation, StepResult, World
 
 log = logging.getLogger("miucb.world")
 
@@ -33,13 +47,15 @@ START_GRACE = 0.5  # seconds after the last robot joined, for its subscriptions 
 
 class WorldServer:
     def __init__(self, scenario: Scenario, seed: int, bus: Bus, mission: str,
-                 runtime: RuntimeSpec, ledger: Ledger | None = None):
+                 runtime: RuntimeSpec, ledger: Ledger | None = None, resume: bool = False):
         self.scenario = scenario
+        self.seed = seed
         self.world = World(scenario, seed)
         self.bus = bus
         self.keys = Keys(mission)
         self.runtime = runtime
         self.ledger = ledger
+        self.config = fingerprint(scenario, seed, runtime.clock)
         self.lock = threading.Lock()
         self.events: queue.Queue[tuple[str, str]] = queue.Queue()
         self.robots = [r.id for r in scenario.robots]
@@ -47,13 +63,50 @@ class WorldServer:
         self.step = 0
         self.state = "waiting"
         self.actions: dict[int, dict[str, int]] = {}
-        self.replies: dict[tuple[str, int], bytes] = {}
+        self.replies: dict[str, tuple[int, bytes]] = {}  # robot -> its latest (step, reply)
         self.history: list[StepRecord] = []
         self.rejected: dict[str, int] = {}
         self.t0 = time.monotonic()
-        if ledger is not None:
+        if resume:
+            if ledger is None:
+                raise ValueError("resuming needs the mission's ledger")
+            self._resume(ledger)
+        elif ledger is not None:
             ledger.set_meta(scenario=scenario.name, seed=seed, robots=self.robots,
-                            targets=len(self.world.targets), clock=runtime.clock)
+                            targets=len(self.world.targets), clock=runtime.clock,
+                            config=self.config, open_step=0, state="running")
+
+    # ---- restart --------------------------------------------------------------------------------
+    def _resume(self, ledger: Ledger) -> None:
+        meta = ledger.meta()
+        if meta.get("config") != self.config:
+            raise ValueError("the ledger belongs to another mission (scenario, seed or clock "
+                             "differ)")
+        if meta.get("state") == "done":
+            raise ValueError("the ledger's mission is already over")
+        w = self.world
+        self.step = int(meta.get("open_step", 0))
+        for row in ledger.steps():  # in step order, so each robot ends at its latest pose
+            st = w.robots[row["robot"]]
+            st.pose, st.distance, st.step = (row["x"], row["y"]), row["distance"], row["step"]
+            self.actions.setdefault(row["step"], {})[row["robot"]] = row["action"]
+            if row["step"] == self.step:  # the reply it may not have received: regenerate it
+                obs = w.sense(row["robot"], row["step"])
+                res = StepResult(bool(row["ok"]), row["reason"], obs, ())
+                self.replies[row["robot"]] = (row["step"], encode(_reply(
+                    row["robot"], res, st.distance, self.step)))
+        for c in ledger.confirmations():
+            w.confirmed[c["cell"]] = Confirmation(c["cell"], c["robot"], c["step"])
+        poses: dict[str, tuple[float, float]] = {}
+        rows = ledger.steps()
+        for t in range(1, self.step):
+            for row in (r for r in rows if r["step"] == t):
+                poses[row["robot"]] = (row["x"], row["y"])
+            rec = step_record(w, t, self.actions.get(t, {}))
+            rec.poses = {r: poses[r] for r in rec.actions if r in poses}
+            self.history.append(rec)
+        log.info("resuming mission at step %d: %d/%d targets confirmed", self.step,
+                 len(w.confirmed), len(w.targets))
 
     # ---- Zenoh threads: only quick work, under the lock ----------------------------------------
     def on_step(self, key: str, payload: bytes | None) -> bytes | None:
@@ -68,24 +121,25 @@ class WorldServer:
             return self._execute(req)
 
     def _execute(self, req: StepRequest) -> bytes:
-        cached = self.replies.get((req.robot, req.step))
-        if cached is not None:  # a retry after a lost reply: same answer, nothing re-run
-            return cached
+        last = self.replies.get(req.robot)
+        if last is not None and last[0] == req.step:  # a retry: same answer, nothing re-run
+            return last[1]
         st = self.world.robots[req.robot]
         if self.state != "running" or req.step != self.step:
             why = "mission over" if self.state == "done" else (
                 f"step {req.step} is not open (open: {self.step}, {self.state})")
             return encode(StepReply(robot=req.robot, step=req.step, ok=False, reason=why,
                                     pose=st.pose, distance=st.distance, executed=False,
-                                    mission_over=self.state == "done"))
+                                    open_step=self.step, mission_over=self.state == "done"))
         res = (self.world.start(req.robot) if req.step == 0
                else self.world.step(req.robot, req.step, req.action))
-        self.actions.setdefault(req.step, {})[req.robot] = req.action if req.step else HOLD
-        reply = encode(_reply(req.robot, res, st.distance))
-        self.replies[(req.robot, req.step)] = reply
+        action = req.action if req.step else HOLD
+        self.actions.setdefault(req.step, {})[req.robot] = action
+        reply = encode(_reply(req.robot, res, st.distance, self.step))
+        self.replies[req.robot] = (req.step, reply)
         if self.ledger is not None:
             o = res.observation
-            self.ledger.record_step(req.step, req.robot, req.action, res.ok, res.reason, o.pose,
+            self.ledger.record_step(req.step, req.robot, action, res.ok, res.reason, o.pose,
                                     st.distance, len(o.scout_cells), int(o.scout_y.sum()),
                                     len(o.task_cells), list(res.new_confirmations))
             for c in res.new_confirmations:
@@ -109,27 +163,29 @@ class WorldServer:
     # ---- main thread ---------------------------------------------------------------------------
     def publish_clock(self) -> None:
         rt = self.runtime
-        self.bus.publish(self.keys.clock, encode(Clock(
-            step=self.step, state=self.state, clock=rt.clock, period=rt.period)), reliable=True)
-        acted = sorted(self.actions.get(self.step, {}))
-        self.bus.publish(self.keys.status, encode(Status(
-            step=self.step, steps=self.scenario.mission.steps, confirmed=len(self.world.confirmed),
-            targets=len(self.world.targets), alive=sorted(self.alive), acted=acted)),
-            reliable=False)
+        with self.lock:
+            clock = Clock(step=self.step, state=self.state, clock=rt.clock, period=rt.period,
+                          config=self.config)
+            status = Status(step=self.step, steps=self.scenario.mission.steps,
+                            confirmed=len(self.world.confirmed), targets=len(self.world.targets),
+                            alive=sorted(self.alive), acted=sorted(self.actions.get(self.step, {})))
+        self.bus.publish(self.keys.clock, encode(clock), reliable=True)
+        self.bus.publish(self.keys.status, encode(status), reliable=False)
 
     def _close_step(self) -> None:
         """Every live robot acted in the open step (lockstep) or its period ran out (real time):
-        record it, then open the next step or end the mission."""
+        record it, then open the next step or end the mission. Called under the lock."""
         t = self.step
         if t > 0:
             self.history.append(step_record(self.world, t, self.actions.get(t, {})))
-            c = len(self.world.confirmed)
             log.info("step %d/%d done: %d/%d targets confirmed", t, self.scenario.mission.steps,
-                     c, len(self.world.targets))
+                     len(self.world.confirmed), len(self.world.targets))
         if self.world.all_confirmed or t >= self.scenario.mission.steps:
             self.state = "done"
         else:
             self.step = t + 1
+        if self.ledger is not None:
+            self.ledger.set_meta(open_step=self.step, state=self.state)
 
     def run(self) -> MissionResult:
         keys, rt = self.keys, self.runtime
@@ -140,7 +196,7 @@ class WorldServer:
                  len(self.robots), len(self.world.targets), rt.clock)
         deadline = time.monotonic() + rt.startup_timeout
         last_beat, step_started = 0.0, time.monotonic()
-        all_present_at = None
+        all_present_at: float | None = None
         while True:
             now = time.monotonic()
             if now - last_beat >= HEARTBEAT:
@@ -160,9 +216,12 @@ class WorldServer:
                 if self.state == "waiting":
                     if self.alive >= set(self.robots):
                         all_present_at = all_present_at or time.monotonic()
+                    else:
+                        all_present_at = None  # someone left during the grace
                     if all_present_at and time.monotonic() - all_present_at >= START_GRACE:
                         self.state, step_started = "running", time.monotonic()
-                        log.info("all robots present: mission starts")
+                        log.info("all robots present: mission %s", "resumes" if self.step
+                                 else "starts")
                         last_beat = 0.0
                     elif now > deadline:
                         missing = sorted(set(self.robots) - self.alive)
@@ -178,8 +237,6 @@ class WorldServer:
                     if ready:
                         self._close_step()
                         step_started, last_beat = time.monotonic(), 0.0
-                    elif not self.alive and rt.clock == "lockstep":
-                        continue  # everyone is gone; wait for a restart
                 if self.state == "done":
                     break
         for _ in range(5):  # make sure everyone hears it
@@ -189,13 +246,13 @@ class WorldServer:
                                         time.monotonic() - self.t0)
 
 
-def _reply(robot: str, res: StepResult, distance: float) -> StepReply:
+def _reply(robot: str, res: StepResult, distance: float, open_step: int) -> StepReply:
     o = res.observation
     return StepReply(robot=robot, step=o.step, ok=res.ok, reason=res.reason,
                      pose=(float(o.pose[0]), float(o.pose[1])), distance=distance,
                      scout_cells=o.scout_cells.tolist(), scout_y=o.scout_y.tolist(),
                      task_cells=o.task_cells.tolist(), task_hits=o.task_hits.tolist(),
-                     new_confirmations=list(res.new_confirmations))
+                     new_confirmations=list(res.new_confirmations), open_step=open_step)
 
 
 def reply_to_result(reply: StepReply) -> StepResult:

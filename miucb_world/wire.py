@@ -91,6 +91,7 @@ class StepReply(Message):
     task_hits: list[Cell] = []
     new_confirmations: list[Cell] = []
     executed: bool = True  # False: nothing was done (step not open, or mission over)
+    open_step: int = 0  # the step the world has open now
     mission_over: bool = False
 
 
@@ -101,6 +102,7 @@ class Clock(Message):
     state: Literal["waiting", "running", "done"]
     clock: Literal["lockstep", "realtime"]
     period: float = 0.0
+    config: str = ""  # fingerprint of (scenario, seed, clock): every process must agree
 
 
 class Status(Message):
@@ -112,6 +114,15 @@ class Status(Message):
     targets: int
     alive: list[str]
     acted: list[str]
+
+
+def fingerprint(scenario, seed: int, clock: str) -> str:
+    """What every process of one mission must share: the same scenario, seed and clock."""
+    import hashlib
+    import json
+
+    blob = json.dumps([scenario.model_dump(mode="json"), seed, clock], sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 class Keys:

@@ -13,7 +13,7 @@ from .conftest import ROOT
 
 DOC = (ROOT / "docs" / "protocol.md").read_text()
 MODELS = [wire.StepRequest, wire.StepReply, wire.Clock, wire.Status, protocol.PlanMsg,
-          protocol.ReadingMsg, protocol.ConfirmationMsg, protocol.StateMsg]
+          protocol.ReadingMsg, protocol.ConfirmationMsg, protocol.StateMsg, protocol.BeliefMsg]
 
 
 @pytest.mark.parametrize("model", MODELS, ids=lambda m: m.__name__)

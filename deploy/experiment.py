@@ -1,0 +1,1118 @@
+"""`miucb experiment NAME`: the paper's experiments and parameter sweeps, run in-process.
+
+An *experiment* (the registry `EXPERIMENTS` below) is a base team file, a list of
+*configurations* (scenario overrides such as the number of scouts), a list of *methods* (scenario
+overrides such as the objective), a metric and a default number of runs. Every (configuration,
+method, seed) is one run of `deploy.simulate.simulate` in a worker process (spawned, never
+forked). Runs are appended to DIR/runs.jsonl as they finish; a run already there (same
+configuration, method, seed and scenario hash) is not redone, so an interrupted experiment resumes
+and a larger `--runs` extends one. At the end come DIR/runs.csv, DIR/summary.json, a table and
+figures.
+
+Seeds. Evaluation uses seeds `seed_base + 0 .. runs-1` with `seed_base` 10,000 by default. Seeds
+1000-9999 are reserved for tuning (choosing delta, budgets, ...): results on them must not be
+reported. The same seed gives every method the same targets, so comparisons are paired by seed.
+
+Adding a method: one line in `ALL_METHODS`, name + scenario overrides. A method whose
+`mission.objective` the core does not accept yet (not in `MissionSpec`'s `objective` Literal) is
+left out silently and appears once the core accepts it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import contextlib
+import csv
+import hashlib
+import inspect
+import json
+import math
+import multiprocessing
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import IO, Any, get_args
+
+from miucb_world.scenario import MissionSpec, Scenario, ScenarioError, load_team_file
+
+EVAL_SEED_BASE = 10_000
+TUNING_SEEDS = range(1000, 10_000)  # reserved for tuning: never report results on these
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+COMPARE_SEED = 0  # seed of the bootstrap and of the random sign flips in the summary
+
+
+# --------------------------------------------------------------------------------------------
+# The registry
+
+
+def objective_available(objective: str) -> bool:
+    """Whether the core accepts this `mission.objective` (the MissionSpec Literal)."""
+    return objective in get_args(MissionSpec.model_fields["objective"].annotation)
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    overrides: dict
+    description: str = ""
+
+    @property
+    def available(self) -> bool:
+        objective = (self.overrides.get("mission") or {}).get("objective")
+        return objective is None or objective_available(objective)
+
+
+def _objective(name: str, description: str) -> Method:
+    return Method(name, {"mission": {"objective": name}}, description)
+
+
+# One line per method. Those the core does not accept yet are skipped (see `methods()`).
+ALL_METHODS: tuple[Method, ...] = (
+    _objective("mi_ucb", "MI-UCB: information gain + delta * CGF of confirmations"),
+    _objective("expectimax", "expected number of confirmations"),
+    _objective("info", "greedy information gain"),
+    _objective("lawnmower", "boustrophedon sweep, no planning"),
+    _objective("random", "random walk, no planning"),
+)
+
+
+def methods() -> dict[str, Method]:
+    """The methods the core accepts now, by name."""
+    return {m.name: m for m in ALL_METHODS if m.available}
+
+
+Overrides = dict | Callable[[Scenario], dict]
+
+
+@dataclass(frozen=True)
+class Configuration:
+    name: str
+    overrides: Overrides = field(default_factory=dict)  # or a function of the base scenario
+    value: float | None = None  # the swept value / number of scouts, for the figures
+    methods: tuple[str, ...] | None = None  # None: every method of the experiment
+    simulate: dict = field(default_factory=dict)  # keyword arguments of simulate(), e.g. drop
+
+    def overrides_for(self, base: Scenario) -> dict:
+        return self.overrides(base) if callable(self.overrides) else self.overrides
+
+
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    team: str  # a team file shipped in deploy/teams/, or a path
+    description: str
+    configurations: tuple[Configuration, ...]
+    methods: tuple[str, ...] | None = None  # None: every available method
+    metric: str = "fraction"  # a key of a run's metrics
+    runs: int = 10
+    figures: tuple[str, ...] = ("box",)  # box, over_time, vs_value, improvement
+    x_label: str | None = None
+    x_log: bool = False
+    reference_config: str | None = None  # where a method not run in a configuration is taken
+    requires: tuple[str, ...] = ()  # keywords simulate() must accept
+    compare: str = "mi_ucb"  # compared, paired by seed, with every other method
+    baseline: str = "expectimax"  # the comparison the figures and the table lead with
+
+    def method_names(self) -> list[str]:
+        avail = methods()
+        names = list(avail) if self.methods is None else list(self.methods)
+        seen = dict.fromkeys(n for n in names if n in avail)
+        for c in self.configurations:  # methods named only by a configuration
+            for n in c.methods or ():
+                if n in avail:
+                    seen.setdefault(n, None)
+        return list(seen)
+
+
+def scouts(k: int) -> Callable[[Scenario], dict]:
+    """The first k robots are [scout, task], the rest [task] (paper fig. 4)."""
+    def overrides(base: Scenario) -> dict:
+        robots = [r.model_dump(mode="json") for r in base.robots]
+        for i, r in enumerate(robots):
+            r["roles"] = ["scout", "task"] if i < k else ["task"]
+        return {"robots": robots}
+    return overrides
+
+
+TWO = "paper-two-robots.yaml"
+EXPERIMENTS: dict[str, Experiment] = {}
+
+
+def register(exp: Experiment) -> Experiment:
+    EXPERIMENTS[exp.name] = exp
+    return exp
+
+
+register(Experiment(
+    "paper-two-robots", TWO,
+    "paper fig. 3: one scout-and-task and one task-only robot, three targets; fraction of "
+    "targets confirmed at the end and over time",
+    (Configuration("two-robots"),), metric="fraction", runs=20,
+    figures=("box", "over_time")))
+register(Experiment(
+    "paper-composition", "paper-composition.yaml",
+    "paper fig. 4: four task robots, the first k of them also scouts (k = 1..4), five targets; "
+    "reward per unit distance travelled and MI-UCB's improvement over expectimax per k",
+    tuple(Configuration(f"{k}-scout" + ("s" if k > 1 else ""), scouts(k), value=k)
+          for k in range(1, 5)),
+    metric="reward_per_distance", runs=10, figures=("box", "vs_value", "improvement"),
+    x_label="number of scouts"))
+register(Experiment(
+    "sweep-delta", TWO,
+    "MI-UCB's delta (weight of the CGF) on the two-robot team; expectimax (which ignores "
+    "delta) once, as the reference",
+    (*(Configuration(f"delta-{d}", {"mission": {"delta": d}}, value=d, methods=("mi_ucb",))
+       for d in (0.1, 0.25, 0.5, 1.0)),
+     Configuration("reference", methods=("expectimax",))),
+    methods=("mi_ucb", "expectimax"), metric="fraction", runs=10,
+    figures=("box", "vs_value"), x_label="delta", reference_config="reference"))
+register(Experiment(
+    "sweep-budget", TWO,
+    "planning budget (Dec-MCTS rollouts per robot per step) on the two-robot team",
+    tuple(Configuration(f"iter-{n}", {"planner": {"iterations": n}}, value=n)
+          for n in (50, 100, 300, 1000)),
+    methods=("mi_ucb", "expectimax"), metric="fraction", runs=10,
+    figures=("box", "vs_value"), x_label="rollouts per robot per step", x_log=True))
+register(Experiment(
+    "sweep-drops", TWO,
+    "plan-message drop rate (each plan lost on its way to each teammate with this probability) "
+    "on the two-robot team",
+    tuple(Configuration(f"drop-{p}", value=p, simulate={"drop": p})
+          for p in (0.0, 0.3, 0.6, 0.9)),
+    methods=("mi_ucb", "expectimax"), metric="fraction", runs=10,
+    figures=("box", "vs_value"), x_label="plan message drop rate", requires=("drop",)))
+
+
+def missing_simulate_keywords(exp: Experiment) -> list[str]:
+    from .simulate import simulate
+
+    params = inspect.signature(simulate).parameters
+    return [k for k in exp.requires if k not in params]
+
+
+def team_path(team: str) -> Path:
+    p = Path(team)
+    if p.is_absolute() or p.exists():
+        return p
+    shipped = resources.files("deploy") / "teams" / team
+    return Path(str(shipped))
+
+
+# --------------------------------------------------------------------------------------------
+# Planning the runs (pure)
+
+
+def scenario_hash(scenario: Scenario, simulate_kwargs: dict | None = None) -> str:
+    """sha256 of the scenario's model_dump JSON (and of the simulate keywords, if any)."""
+    data: Any = scenario.model_dump(mode="json")
+    if simulate_kwargs:
+        data = {"scenario": data, "simulate": simulate_kwargs}
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One (configuration, method): the scenario its runs use."""
+
+    config: Configuration
+    method: Method
+    scenario: Scenario
+    hash: str
+
+    @property
+    def key(self) -> tuple[str, str]:
+        return self.config.name, self.method.name
+
+
+def plan_cells(exp: Experiment, base: Scenario, method_names: Sequence[str]) -> list[Cell]:
+    avail = methods()
+    cells = []
+    for c in exp.configurations:
+        scenario_c = base.with_overrides(**c.overrides_for(base))
+        for name in method_names:
+            if c.methods is not None and name not in c.methods:
+                continue
+            m = avail[name]
+            sc = scenario_c.with_overrides(**m.overrides)
+            cells.append(Cell(c, m, sc, scenario_hash(sc, c.simulate)))
+    return cells
+
+
+def confirmed_over_time(result: dict, steps: int) -> list[int]:
+    """Targets confirmed by the end of step t, t = 0..steps (flat after an early end)."""
+    per_step = [0] * (steps + 1)
+    for c in result["confirmations"]:
+        per_step[min(int(c["step"]), steps)] += 1
+    out, total = [], 0
+    for n in per_step:
+        total += n
+        out.append(total)
+    return out
+
+
+COMPARED_KEYS = ("confirmations", "distance", "fraction", "reward_per_distance", "steps",
+                 "history")
+METRIC_KEYS = ("fraction", "confirmed", "targets", "reward_per_distance", "total_distance",
+               "steps", "completed")
+
+
+def run_record(experiment: str, cell_key: tuple[str, str], value: float | None, seed: int,
+               digest: str, result: dict, mission_steps: int, wall: float) -> dict:
+    return {
+        "experiment": experiment, "config": cell_key[0], "method": cell_key[1], "seed": seed,
+        "scenario_hash": digest, "value": value,
+        "metrics": {k: result[k] for k in METRIC_KEYS},
+        "confirmed_over_time": confirmed_over_time(result, mission_steps),
+        "wall_seconds": round(wall, 3),
+        "result": {k: result[k] for k in COMPARED_KEYS},
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# The worker (a spawned process)
+
+
+def _worker_init() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what Ctrl-C stops
+
+
+def run_task(task: dict) -> dict:
+    """One run, in a worker: simulate, and the record that goes into runs.jsonl."""
+    from .simulate import simulate
+
+    scenario = Scenario.model_validate(task["scenario"])
+    t0 = time.perf_counter()
+    res = simulate(scenario, task["seed"], **task["simulate"])
+    wall = time.perf_counter() - t0
+    result = json.loads(json.dumps(res.to_json()))  # exactly what a results.json reads back as
+    return run_record(task["experiment"], (task["config"], task["method"]), task["value"],
+                      task["seed"], task["hash"], result, scenario.mission.steps, wall)
+
+
+# --------------------------------------------------------------------------------------------
+# runs.jsonl
+
+
+class Refused(Exception):
+    """DIR holds runs that do not belong to this experiment as defined now."""
+
+
+def read_jsonl(path: Path, err: IO[str]) -> list[dict]:
+    """Records of a JSONL file; a torn last line (killed mid-write) is cut off with a note."""
+    if not path.exists():
+        return []
+    raw = path.read_bytes()
+    if raw and not raw.endswith(b"\n"):
+        cut = raw.rfind(b"\n") + 1
+        print(f"miucb experiment: {path}: dropping an incomplete last line", file=err)
+        with open(path, "r+b") as f:
+            f.truncate(cut)
+        raw = raw[:cut]
+    records = []
+    for i, line in enumerate(raw.decode().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError as e:
+            raise Refused(f"{path}:{i}: not a JSON line ({e.msg})") from None
+    return records
+
+
+def check_existing(records: Iterable[dict], exp: Experiment, cells: Sequence[Cell],
+                   path: Path) -> dict[tuple[str, str, int], dict]:
+    """Done runs by (config, method, seed); Refused if DIR holds another experiment's runs or
+    runs of a (config, method) whose scenario has changed since."""
+    hashes = {c.key: c.hash for c in cells}
+    done: dict[tuple[str, str, int], dict] = {}
+    for r in records:
+        if r.get("experiment") != exp.name:
+            raise Refused(f"{path} holds runs of experiment '{r.get('experiment')}', not "
+                          f"'{exp.name}': use another --out")
+        key = (r["config"], r["method"])
+        if key in hashes and r["scenario_hash"] != hashes[key]:
+            raise Refused(
+                f"{path} holds runs of configuration '{key[0]}', method '{key[1]}' made with a "
+                f"different scenario (hash {r['scenario_hash']}, now {hashes[key]}): the team "
+                f"file, the experiment's overrides or the scenario schema changed. Use another "
+                f"--out, or remove {path} to start again")
+        done.setdefault((r["config"], r["method"], int(r["seed"])), r)
+    return done
+
+
+@contextlib.contextmanager
+def sigterm_interrupts():
+    """SIGTERM stops an experiment as Ctrl-C does (keeping what is done)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+@contextlib.contextmanager
+def locked(directory: Path):
+    import fcntl
+
+    with open(directory / ".lock", "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise Refused(f"{directory}: another 'miucb experiment' is using it") from None
+        yield
+
+
+# --------------------------------------------------------------------------------------------
+# Progress
+
+
+def _duration(seconds: float) -> str:
+    s = int(round(seconds))
+    if s >= 3600:
+        return f"{s // 3600}h{s % 3600 // 60:02d}m"
+    if s >= 60:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s}s"
+
+
+def progress_line(done: int, total: int, fresh: int, elapsed: float, width: int = 30) -> str:
+    filled = width * done // total if total else width
+    bar = "#" * filled + "." * (width - filled)
+    text = f"[{bar}] {done}/{total} runs"
+    if fresh:
+        per = elapsed / fresh
+        text += f", {per:.1f} s/run, ~{_duration(per * (total - done))} left"
+    return text
+
+
+class Progress:
+    def __init__(self, total: int, done: int, stream: IO[str]):
+        self.total, self.done, self.fresh = total, done, 0
+        self.stream = stream
+        self.tty = hasattr(stream, "isatty") and stream.isatty()
+        self.t0 = time.monotonic()
+        self.width = 0
+
+    def show(self) -> None:
+        line = progress_line(self.done, self.total, self.fresh, time.monotonic() - self.t0)
+        if self.tty:  # redraw in place, blanking what a longer line left
+            self.width = max(self.width, len(line))
+            self.stream.write("\r" + line.ljust(self.width))
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def tick(self) -> None:
+        self.done += 1
+        self.fresh += 1
+        self.show()
+
+    def close(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+# --------------------------------------------------------------------------------------------
+# Running
+
+
+def _stop_workers(pool: cf.ProcessPoolExecutor) -> None:
+    """Ctrl-C: drop the queued runs and end the running ones (our own children, by pid)."""
+    workers = list((getattr(pool, "_processes", None) or {}).values())  # before shutdown
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in workers:
+        with contextlib.suppress(Exception):
+            if p.is_alive():
+                p.terminate()
+    for p in workers:
+        with contextlib.suppress(Exception):
+            p.join(5)
+
+
+def execute(tasks: list[dict], jobs: int, runs_path: Path, progress: Progress,
+            err: IO[str]) -> tuple[list[dict], int]:
+    """Run the tasks in `jobs` spawned workers, appending each record as it comes; returns the
+    new records and the number of failed runs. KeyboardInterrupt propagates after cleanup."""
+    new: list[dict] = []
+    failed = 0
+    ctx = multiprocessing.get_context("spawn")
+    pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init)
+    try:
+        futures = {pool.submit(run_task, t): t for t in tasks}
+        with open(runs_path, "a") as out:
+            for fut in cf.as_completed(futures):
+                t = futures[fut]
+                try:
+                    rec = fut.result()
+                except Exception as e:  # a run that crashed: reported, not recorded
+                    failed += 1
+                    progress.close()
+                    print(f"miucb experiment: run {t['config']}/{t['method']}/seed {t['seed']} "
+                          f"failed: {type(e).__name__}: {e}", file=err, flush=True)
+                    continue
+                out.write(json.dumps(rec, separators=(",", ":")) + "\n")
+                out.flush()
+                new.append(rec)
+                progress.tick()
+    except BaseException:
+        _stop_workers(pool)
+        raise
+    pool.shutdown(wait=True)
+    return new, failed
+
+
+# --------------------------------------------------------------------------------------------
+# Summary (pure given the records)
+
+
+def _metric(rec: dict, metric: str) -> float:
+    return float(rec["metrics"][metric])
+
+
+def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, str, int], dict],
+              seeds: Sequence[int]) -> dict:
+    from . import stats
+
+    seedset = set(seeds)
+    by_cell: dict[tuple[str, str], dict[int, dict]] = {c.key: {} for c in cells}
+    for (cfg, m, s), r in records.items():
+        if (cfg, m) in by_cell and s in seedset:
+            by_cell[(cfg, m)][s] = r
+    method_names = list(dict.fromkeys(c.method.name for c in cells))
+    configs: dict[str, dict] = {}
+    for conf in exp.configurations:
+        entry: dict = {"value": conf.value, "methods": {}, "scenario_hash": {},
+                       "comparisons": {}}
+        for cell in cells:
+            if cell.config.name != conf.name:
+                continue
+            runs = by_cell[cell.key]
+            vals = [_metric(runs[s], exp.metric) for s in sorted(runs)]
+            entry["methods"][cell.method.name] = {
+                **stats.describe(vals),
+                "mean_ci": list(stats.bootstrap_ci(vals, seed=COMPARE_SEED)) if vals else None,
+                "wall_seconds_mean": stats.mean([runs[s]["wall_seconds"] for s in runs])
+                if runs else None}
+            entry["scenario_hash"][cell.method.name] = cell.hash
+        a_key = (conf.name, exp.compare)
+        if a_key in by_cell:
+            for other in method_names:
+                if other == exp.compare:
+                    continue
+                b_key = (conf.name, other)
+                if b_key not in by_cell and exp.reference_config:
+                    b_key = (exp.reference_config, other)
+                if b_key not in by_cell:
+                    continue
+                a_runs, b_runs = by_cell[a_key], by_cell[b_key]
+                paired = sorted(set(a_runs) & set(b_runs))
+                cmp = stats.paired_comparison([_metric(a_runs[s], exp.metric) for s in paired],
+                                              [_metric(b_runs[s], exp.metric) for s in paired],
+                                              seed=COMPARE_SEED)
+                cmp["baseline_config"] = b_key[0]
+                entry["comparisons"][f"{exp.compare}_vs_{other}"] = cmp
+        configs[conf.name] = entry
+    summary: dict = {
+        "experiment": exp.name, "description": exp.description, "team": exp.team,
+        "metric": exp.metric, "seeds": [min(seeds), max(seeds)] if seeds else None,
+        "runs_requested": len(seeds),
+        "tuning_seeds_used": any(s in TUNING_SEEDS for s in seeds),
+        "methods": method_names, "configs": configs,
+        "notes": {
+            "comparison": f"{exp.compare} minus the other method, paired by seed; CIs are "
+                          f"percentile bootstrap over seeds ({stats.BOOTSTRAP_SAMPLES} resamples, "
+                          f"seed {COMPARE_SEED}); median_diff is a difference of medians",
+            "sign_flip": "two-sided, statistic |sum of differences|; exact when n <= "
+                         f"{stats.EXACT_SIGN_FLIP_MAX_N}, else {stats.SIGN_FLIP_SAMPLES} "
+                         "random flips",
+            "wilcoxon": "normal approximation with tie correction, zeros dropped (Wilcoxon's "
+                        "zero method), no continuity correction",
+            "relative_improvement": "(a - b) / |b|; null when b is 0",
+        },
+    }
+    if "improvement" in exp.figures or exp.x_label:
+        rows = []
+        for conf in exp.configurations:
+            cmp = configs[conf.name]["comparisons"].get(f"{exp.compare}_vs_{exp.baseline}")
+            if cmp is None or conf.value is None:
+                continue
+            rows.append({"config": conf.name, "value": conf.value, "n": cmp["n"],
+                         "rel_improvement_median": cmp.get("rel_improvement_median"),
+                         "rel_improvement_mean": cmp.get("rel_improvement_mean"),
+                         "mean_diff": cmp.get("mean_diff"),
+                         "mean_diff_ci": cmp.get("mean_diff_ci")})
+        summary["improvement_vs_value"] = rows
+    if "over_time" in exp.figures:
+        import numpy as np
+
+        over: dict = {}
+        for cell in cells:
+            runs = by_cell[cell.key]
+            if not runs:
+                continue
+            frac = np.array([np.array(runs[s]["confirmed_over_time"], dtype=float)
+                             / max(1, runs[s]["metrics"]["targets"]) for s in sorted(runs)])
+            q25, med, q75 = np.quantile(frac, [0.25, 0.5, 0.75], axis=0)
+            over.setdefault(cell.config.name, {})[cell.method.name] = {
+                "median": med.tolist(), "q25": q25.tolist(), "q75": q75.tolist()}
+        summary["fraction_over_time"] = over
+    return summary
+
+
+def _f(x: float | None, digits: int = 4) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    return f"{x:.{digits}g}"
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:+.1f}%"
+
+
+def _p(x: float | None) -> str:
+    return "-" if x is None else (f"{x:.4f}" if x >= 1e-3 else f"{x:.0e}")
+
+
+def format_table(summary: dict) -> str:
+    lines = [f"{summary['experiment']}: {summary['metric']}, seeds "
+             f"{summary['seeds'][0]}..{summary['seeds'][1]}" if summary["seeds"] else
+             summary["experiment"]]
+    if summary.get("tuning_seeds_used"):
+        lines.append("  WARNING: seeds 1000-9999 are reserved for tuning; do not report these")
+    lines.append(f"{'config':<14} {'method':<12} {'n':>4} {'median':>9} {'mean':>9} "
+                 f"{'IQR':>9} {'wall s':>7}")
+    for cfg, entry in summary["configs"].items():
+        for m, d in entry["methods"].items():
+            lines.append(f"{cfg:<14} {m:<12} {d['n']:>4} {_f(d['median']):>9} "
+                         f"{_f(d['mean']):>9} {_f(d['iqr']):>9} "
+                         f"{_f(d['wall_seconds_mean'], 3):>7}")
+    compare = next((n.split("_vs_")[0] for e in summary["configs"].values()
+                    for n in e["comparisons"]), None)
+    head = (f"{'config':<14} {'vs':<11} {'n':>3} {'mean diff':>9} {'95% CI':>19} "
+            f"{'median diff':>11} {'95% CI':>19} {'p flip':>7} {'p Wilc.':>7} "
+            f"{'rel.med':>8} {'rel.mean':>8} {'W/L/T':>8}")
+    rows = []
+    for cfg, entry in summary["configs"].items():
+        for name, c in entry["comparisons"].items():
+            other = name.split("_vs_", 1)[1]
+            if not c["n"]:
+                rows.append(f"{cfg:<14} {other:<11} {0:>3}  (no paired runs)")
+                continue
+            mci, dci = c["mean_diff_ci"], c["median_diff_ci"]
+            rows.append(
+                f"{cfg:<14} {other:<11} {c['n']:>3} {_f(c['mean_diff'], 3):>9} "
+                f"{'[' + _f(mci[0], 3) + ', ' + _f(mci[1], 3) + ']':>19} "
+                f"{_f(c['median_diff'], 3):>11} "
+                f"{'[' + _f(dci[0], 3) + ', ' + _f(dci[1], 3) + ']':>19} "
+                f"{_p(c['sign_flip_p']):>7} {_p(c['wilcoxon_p']):>7} "
+                f"{_pct(c['rel_improvement_median']):>8} {_pct(c['rel_improvement_mean']):>8} "
+                f"{str(c['wins']) + '/' + str(c['losses']) + '/' + str(c['ties']):>8}")
+    if rows:
+        lines += ["", f"{compare} minus each other method, paired by seed (p: two-sided "
+                  "sign-flip and Wilcoxon; rel.: improvement of the median / mean; W/L/T: "
+                  f"seeds where {compare} is above / below / equal):", head, *rows]
+    if summary.get("processes"):
+        ok = summary["processes_agree"]
+        lines.append("")
+        lines.append(f"multi-process runs ({len(summary['processes'])}): "
+                     + ("all agree exactly with the in-process runs" if ok else "DISAGREE"))
+        for p in summary["processes"]:
+            if not p["agree"]:
+                lines.append(f"  {p['config']}/{p['method']}/seed {p['seed']}: "
+                             f"{p.get('error') or 'differ in ' + ', '.join(p['differences'])}")
+    return "\n".join(lines)
+
+
+CSV_FIELDS = ("experiment", "config", "value", "method", "seed", "scenario_hash", *METRIC_KEYS,
+              "wall_seconds", "confirmed_over_time")
+
+
+def _finite(obj: Any) -> Any:
+    """NaN and infinities as null: summary.json stays strict JSON."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_summary(path: Path, summary: dict) -> None:
+    write_atomic(path, json.dumps(_finite(summary), indent=1, allow_nan=False) + "\n")
+
+
+def write_csv(path: Path, records: Iterable[dict]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(CSV_FIELDS)
+        for r in records:
+            w.writerow([r["experiment"], r["config"], r["value"], r["method"], r["seed"],
+                        r["scenario_hash"], *(r["metrics"][k] for k in METRIC_KEYS),
+                        r["wall_seconds"], ";".join(map(str, r["confirmed_over_time"]))])
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------------------------
+# Figures
+
+
+_COLOURS = {"mi_ucb": "#d62728", "expectimax": "#1f77b4", "info": "#2ca02c",
+            "lawnmower": "#9467bd", "random": "#7f7f7f"}
+_METRIC_LABEL = {"fraction": "fraction of targets confirmed",
+                 "reward_per_distance": "reward per unit distance (targets / m)"}
+
+
+def _colour(method: str, i: int) -> str:
+    return _COLOURS.get(method, f"C{i % 10}")
+
+
+def write_figures(out: Path, exp: Experiment, cells: Sequence[Cell], summary: dict,
+                  records: dict[tuple[str, str, int], dict], seeds: Sequence[int]) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
+    written: list[Path] = []
+    seedset = set(seeds)
+    ylabel = _METRIC_LABEL.get(exp.metric, exp.metric)
+    method_names = summary["methods"]
+
+    def values(cfg: str, m: str) -> list[float]:
+        return [_metric(r, exp.metric) for (c, mm, s), r in sorted(records.items())
+                if c == cfg and mm == m and s in seedset]
+
+    def save(fig, name: str) -> None:
+        p = out / name
+        fig.tight_layout()
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        written.append(p)
+
+    # box plot per configuration, methods side by side (paper fig. 3b)
+    groups = [(cfg, [m for m in method_names if m in e["methods"]])
+              for cfg, e in summary["configs"].items()]
+    boxes = sum(len(g) for _, g in groups)
+    fig, ax = plt.subplots(figsize=(min(14.0, max(4.5, 0.6 * boxes + 1.5)), 4))
+    pos, ticks, labels = 0.0, [], []
+    handles = {}
+    for cfg, ms in groups:
+        start = pos
+        for m in ms:
+            data = values(cfg, m)
+            if data:
+                bp = ax.boxplot([data], positions=[pos], widths=0.6, patch_artist=True,
+                                medianprops={"color": "k"})
+                for patch in bp["boxes"]:
+                    patch.set_facecolor(_colour(m, method_names.index(m)))
+                    patch.set_alpha(0.6)
+                handles[m] = bp["boxes"][0]
+            pos += 1
+        if ms:
+            ticks.append((start + pos - 1) / 2)
+            labels.append(cfg)
+        pos += 0.6
+    ax.set_xticks(ticks, labels)
+    ax.set_ylabel(ylabel)
+    ax.set_title(f"{exp.name}: {exp.metric} per method")
+    if handles:
+        ax.legend(list(handles.values()), list(handles), loc="best", fontsize=8)
+    save(fig, "fig_box.png")
+
+    if "over_time" in exp.figures and summary.get("fraction_over_time"):
+        over = summary["fraction_over_time"]
+        fig, axes = plt.subplots(1, len(over), figsize=(5.5 * len(over), 4), squeeze=False)
+        for ax, (cfg, per) in zip(axes[0], over.items(), strict=True):
+            for i, m in enumerate(method_names):
+                if m not in per:
+                    continue
+                med = per[m]["median"]
+                t = range(len(med))
+                ax.plot(t, med, color=_colour(m, i), label=f"{m} (median)")
+                ax.fill_between(t, per[m]["q25"], per[m]["q75"], color=_colour(m, i),
+                                alpha=0.2, linewidth=0)
+            ax.set_xlabel("step")
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+            ax.set_ylabel("fraction of targets confirmed")
+            ax.set_ylim(-0.02, 1.02)
+            ax.set_title(f"{cfg}: median and IQR over seeds")
+            ax.legend(loc="upper left", fontsize=8)
+        save(fig, "fig_over_time.png")
+
+    if "vs_value" in exp.figures:
+        fig, ax = plt.subplots(figsize=(5.5, 4))
+        valued = sorted({c.value for c in exp.configurations if c.value is not None})
+        gap = min((b - a for a, b in zip(valued, valued[1:], strict=False)), default=1.0)
+
+        def dodge(x: float, i: int) -> float:  # methods side by side, bars not on each other
+            k = (i - (len(method_names) - 1) / 2) * 0.04
+            return x * 10 ** (k * 0.5) if exp.x_log else x + k * gap
+
+        for i, m in enumerate(method_names):
+            xs, ys, lo, hi = [], [], [], []
+            for conf in exp.configurations:
+                d = summary["configs"][conf.name]["methods"].get(m)
+                if d is None or not d["n"]:
+                    continue
+                if conf.value is None:  # a reference run once for every value
+                    ax.axhline(d["mean"], color=_colour(m, i), linestyle="--",
+                               label=f"{m} ({conf.name})")
+                    if d["mean_ci"]:
+                        ax.axhspan(*d["mean_ci"], color=_colour(m, i), alpha=0.15, linewidth=0)
+                    continue
+                xs.append(dodge(conf.value, i))
+                ys.append(d["mean"])
+                lo.append(d["mean"] - d["mean_ci"][0])
+                hi.append(d["mean_ci"][1] - d["mean"])
+            if xs:
+                ax.errorbar(xs, ys, yerr=[lo, hi], color=_colour(m, i), marker="o", capsize=4,
+                            label=m)
+        if exp.x_log:
+            ax.set_xscale("log")
+        if valued:
+            ax.set_xticks(valued, [f"{v:g}" for v in valued])
+            ax.minorticks_off()
+        ax.set_xlabel(exp.x_label or "value")
+        ax.set_ylabel(f"mean {ylabel}")
+        ax.set_title(f"{exp.name}: mean and bootstrap 95% CI")
+        ax.legend(loc="best", fontsize=8)
+        save(fig, "fig_vs_value.png")
+
+    if "improvement" in exp.figures and summary.get("improvement_vs_value"):
+        rows = summary["improvement_vs_value"]
+        xs = [r["value"] for r in rows]
+        fig, ax = plt.subplots(figsize=(5.5, 4))
+        for key, label, marker in (("rel_improvement_median", "median", "o"),
+                                   ("rel_improvement_mean", "mean", "s")):
+            pts = [(x, 100 * r[key]) for x, r in zip(xs, rows, strict=True)
+                   if r[key] is not None]
+            if pts:
+                ax.plot(*zip(*pts, strict=True), marker=marker, label=f"of the {label}")
+        ax.axhline(0, color="k", linewidth=0.8)
+        ax.set_xlabel(exp.x_label or "value")
+        ax.set_ylabel(f"improvement of {exp.compare} over {exp.baseline} (%)")
+        ax.set_xticks(xs)
+        ax.set_title(f"{exp.name}: relative improvement")
+        ax.legend(loc="best", fontsize=8)
+        save(fig, "fig_improvement.png")
+    return written
+
+
+# --------------------------------------------------------------------------------------------
+# Multi-process runs (`--processes K`)
+
+
+def compare_results(process: dict, inproc: dict) -> list[str]:
+    """The keys of COMPARED_KEYS on which a results.json and an in-process run differ."""
+    a = json.loads(json.dumps({k: process.get(k) for k in COMPARED_KEYS}))
+    return [k for k in COMPARED_KEYS if a[k] != inproc.get(k)]
+
+
+def write_team_yaml(path: Path, scenario: Scenario, deploy_sections: dict) -> None:
+    import yaml
+
+    data = {**scenario.model_dump(mode="json"), **deploy_sections}
+    path.write_text("# written by 'miucb experiment' (the overridden scenario)\n"
+                    + yaml.safe_dump(data, sort_keys=False))
+
+
+def run_process(team: Path, seed: int, out_dir: Path, timeout: float | None = None) -> int:
+    """`miucb up TEAM --seed S --port 0 --out DIR`, output to DIR/up.log; its exit status."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "deploy.cli", "up", str(team), "--seed", str(seed),
+           "--port", "0", "--out", str(out_dir)]
+    with open(out_dir / "up.log", "wb") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            return proc.wait(timeout=timeout)
+        except BaseException:  # Ctrl-C or timeout: `up` stops its own children on SIGINT
+            with contextlib.suppress(ProcessLookupError):
+                proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            raise
+
+
+def process_runs(exp: Experiment, cells: Sequence[Cell], done: dict, seeds: Sequence[int],
+                 k: int, out: Path, deploy_sections: dict, err: IO[str]) -> list[dict]:
+    """The first k seeds of the first configuration, each method, through `miucb up`."""
+    first = exp.configurations[0].name
+    pdir = out / "processes"
+    pdir.mkdir(exist_ok=True)
+    path = out / "processes.jsonl"
+    previous = {(r["config"], r["method"], r["seed"], r["scenario_hash"]): r
+                for r in read_jsonl(path, err)}
+    results = []
+    for cell in cells:
+        if cell.config.name != first:
+            continue
+        team = pdir / f"{cell.config.name}-{cell.method.name}.yaml"
+        write_team_yaml(team, cell.scenario, deploy_sections)
+        for seed in seeds[:k]:
+            key = (cell.config.name, cell.method.name, seed, cell.hash)
+            if key in previous and previous[key]["exit_code"] == 0:
+                results.append(previous[key])
+                continue
+            inproc = done.get((cell.config.name, cell.method.name, seed))
+            if inproc is None:  # its in-process run failed: nothing to compare with
+                continue
+            run_dir = pdir / f"{cell.config.name}-{cell.method.name}-{seed}"
+            print(f"miucb experiment: multi-process run {cell.config.name}/{cell.method.name}"
+                  f"/seed {seed} (miucb up, log in {run_dir}/up.log)", file=err, flush=True)
+            t0 = time.monotonic()
+            code = run_process(team, seed, run_dir)
+            rec = {"config": cell.config.name, "method": cell.method.name, "seed": seed,
+                   "scenario_hash": cell.hash, "exit_code": code,
+                   "wall_seconds": round(time.monotonic() - t0, 2)}
+            try:
+                got = json.loads((run_dir / "results.json").read_text())
+            except (OSError, json.JSONDecodeError) as e:
+                rec.update(agree=False, differences=[], error=f"no results.json ({e}); "
+                           f"miucb up exited {code}")
+            else:
+                diff = compare_results(got, inproc["result"])
+                rec.update(agree=code == 0 and not diff, differences=diff)
+                if code != 0:
+                    rec["error"] = f"miucb up exited {code}"
+            with open(path, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+            results.append(rec)
+    return results
+
+
+# --------------------------------------------------------------------------------------------
+# The command
+
+
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def nonnegative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
+
+
+def registry_text() -> str:
+    avail = methods()
+    lines = ["experiments:"]
+    for e in EXPERIMENTS.values():
+        ms = "every method" if e.methods is None else ", ".join(e.method_names())
+        lines += [f"  {e.name}: {e.team}, metric {e.metric}, default --runs {e.runs}",
+                  f"      configurations: {', '.join(c.name for c in e.configurations)}",
+                  f"      methods: {ms}"]
+    lines.append("methods: " + ", ".join(avail) + (
+        "" if len(avail) == len(ALL_METHODS) else "  (not accepted by the core yet: "
+        + ", ".join(m.name for m in ALL_METHODS if m.name not in avail) + ")"))
+    return "\n".join(lines)
+
+
+class _LinesFormatter(argparse.HelpFormatter):
+    """Wraps each line of the description and epilog on its own, keeping its indentation."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        import textwrap
+
+        out = []
+        for line in text.splitlines():
+            lead = indent + line[:len(line) - len(line.lstrip())]
+            hang = "    " if line[:1].isspace() or re.match(r"^[\w .-]{1,30}:", line) else ""
+            out.append(textwrap.fill(line.strip(), width, initial_indent=lead,
+                                     subsequent_indent=lead + hang) if line.strip() else "")
+        return "\n".join(out)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = _LinesFormatter
+    p.epilog = (registry_text() + f"\n\nseeds: evaluation uses seed-base + 0..runs-1 (default "
+                f"seed-base {EVAL_SEED_BASE}); seeds 1000-9999 are reserved for tuning and must "
+                "not be used for reported results.\noutputs in DIR: runs.jsonl (one line per "
+                "run, appended as runs finish; resumable), runs.csv, summary.json, fig_*.png"
+                "\nexit status: 0 done, 1 a run failed or a multi-process run disagreed, 2 bad "
+                "input or a refused DIR, 130 interrupted (what is done is kept)")
+    p.add_argument("name", metavar="NAME", help="experiment name (listed below)")
+    p.add_argument("--runs", type=positive_int, metavar="N",
+                   help="seeds per configuration and method (default: the experiment's)")
+    p.add_argument("--jobs", type=positive_int, metavar="J",
+                   default=max(1, (os.cpu_count() or 2) - 1),
+                   help="worker processes (default: CPUs - 1, at least 1)")
+    p.add_argument("--out", metavar="DIR",
+                   help="output directory (default runs/experiment-NAME)")
+    p.add_argument("--seed-base", type=nonnegative_int, default=EVAL_SEED_BASE, metavar="B",
+                   help=f"first seed (default {EVAL_SEED_BASE}; 1000-9999 are for tuning only)")
+    p.add_argument("--processes", type=nonnegative_int, default=0, metavar="K",
+                   help="also run the first K seeds of the first configuration, each method, "
+                   "as a team of processes (miucb up) and check they agree exactly with the "
+                   "in-process runs")
+    p.add_argument("--methods", metavar="M1,M2",
+                   help="only these methods (comma-separated; default: the experiment's)")
+
+
+def run_experiment(args: argparse.Namespace, out_stream: IO[str] | None = None,
+                   err: IO[str] | None = None) -> int:
+    out_stream = out_stream or sys.stdout
+    err = err or sys.stderr
+
+    def fail(msg: str, code: int = EXIT_USAGE) -> int:
+        print(f"miucb experiment: {msg}", file=err, flush=True)
+        return code
+
+    exp = EXPERIMENTS.get(args.name)
+    if exp is None:
+        return fail(f"no experiment '{args.name}'; experiments are {', '.join(EXPERIMENTS)}")
+    missing = missing_simulate_keywords(exp)
+    if missing:
+        return fail(f"'{exp.name}' is not available yet: deploy.simulate.simulate() takes no "
+                    f"{', '.join(repr(k) for k in missing)} keyword (the in-process runner has "
+                    "no fault injection yet)")
+    names = exp.method_names()
+    if args.methods:
+        wanted = [m.strip() for m in args.methods.split(",") if m.strip()]
+        known = {m.name for m in ALL_METHODS}
+        for m in wanted:
+            if m not in known:
+                return fail(f"--methods: no method '{m}'; methods are {', '.join(methods())}")
+            if m not in methods():
+                return fail(f"--methods: '{m}' is not available yet (the core does not accept "
+                            f"its objective)")
+            if m not in names:
+                return fail(f"--methods: '{m}' is not a method of '{exp.name}' "
+                            f"({', '.join(names)})")
+        names = [n for n in names if n in wanted]
+    runs = args.runs or exp.runs
+    if args.processes > runs:
+        return fail(f"--processes {args.processes} is more than --runs {runs}")
+    seeds = list(range(args.seed_base, args.seed_base + runs))
+    if any(s in TUNING_SEEDS for s in seeds):
+        print("miucb experiment: WARNING: seeds 1000-9999 are reserved for tuning; results on "
+              "them must not be reported", file=err, flush=True)
+    try:
+        base, deploy_sections = load_team_file(team_path(exp.team))
+        cells = plan_cells(exp, base, names)
+    except ScenarioError as e:
+        return fail(str(e))
+    if not cells:
+        return fail("nothing to run: no configuration runs any of the chosen methods")
+    first_cfg = exp.configurations[0]
+    if args.processes and any(first_cfg.simulate.values()):
+        return fail(f"--processes: the first configuration ({first_cfg.name}) uses simulate() "
+                    f"options {first_cfg.simulate} that the multi-process runtime does not have")
+    out = Path(args.out) if args.out else Path("runs") / f"experiment-{exp.name}"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        return fail(f"--out {out}: cannot create it ({e.strerror or e})")
+    runs_path = out / "runs.jsonl"
+    try:
+        with sigterm_interrupts(), locked(out):
+            all_records = read_jsonl(runs_path, err)
+            done = check_existing(all_records, exp, cells, runs_path)
+            tasks = [{"experiment": exp.name, "config": c.config.name, "method": c.method.name,
+                      "seed": s, "value": c.config.value, "hash": c.hash,
+                      "scenario": c.scenario.model_dump(mode="json"),
+                      "simulate": dict(c.config.simulate)}
+                     for s in seeds for c in cells if (*c.key, s) not in done]
+            total = len(seeds) * len(cells)
+            print(f"miucb experiment {exp.name}: {len(cells)} (configuration, method) x "
+                  f"{len(seeds)} seeds ({seeds[0]}..{seeds[-1]}) = {total} runs; "
+                  f"{total - len(tasks)} already in {runs_path}, {len(tasks)} to do"
+                  + (f" on {min(args.jobs, len(tasks))} worker(s)" if tasks else ""),
+                  file=err, flush=True)
+            failed = 0
+            if tasks:
+                progress = Progress(total, total - len(tasks), err)
+                progress.show()
+                try:
+                    new, failed = execute(tasks, min(args.jobs, len(tasks)), runs_path,
+                                          progress, err)
+                except KeyboardInterrupt:
+                    progress.close()
+                    return fail(f"interrupted; the runs done are kept in {runs_path} (run the "
+                                "same command again to resume)", EXIT_INTERRUPTED)
+                progress.close()
+                all_records += new
+                for r in new:
+                    done.setdefault((r["config"], r["method"], int(r["seed"])), r)
+            summary = summarize(exp, cells, done, seeds)
+            summary["failed_runs"] = failed
+            proc_bad = False
+            if args.processes:
+                try:
+                    procs = process_runs(exp, cells, done, seeds, args.processes, out,
+                                         deploy_sections, err)
+                except KeyboardInterrupt:
+                    return fail("interrupted during the multi-process runs", EXIT_INTERRUPTED)
+            else:  # earlier --processes runs of these scenarios still count
+                hashes = {c.key: c.hash for c in cells}
+                latest = {(r["config"], r["method"], r["seed"]): r
+                          for r in read_jsonl(out / "processes.jsonl", err)
+                          if hashes.get((r["config"], r["method"])) == r["scenario_hash"]
+                          and r["seed"] in seeds}
+                procs = list(latest.values())
+            if procs:
+                summary["processes"] = procs
+                summary["processes_agree"] = all(p["agree"] for p in procs)
+                proc_bad = args.processes > 0 and not summary["processes_agree"]
+            write_csv(out / "runs.csv", all_records)
+            write_summary(out / "summary.json", summary)
+            figs = write_figures(out, exp, cells, summary, done, seeds)
+    except Refused as e:
+        return fail(str(e))
+    print(format_table(summary), file=out_stream)
+    print(f"\nwrote {runs_path}, {out / 'runs.csv'}, {out / 'summary.json'}, "
+          + ", ".join(p.name for p in figs), file=out_stream, flush=True)
+    if failed:
+        return fail(f"{failed} run(s) failed (see above); run again to retry them", EXIT_FAILED)
+    if proc_bad:
+        return fail("a multi-process run does not agree with its in-process run", EXIT_FAILED)
+    return EXIT_OK
+
+
+__all__ = [
+    "EVAL_SEED_BASE", "TUNING_SEEDS", "Method", "ALL_METHODS", "methods", "objective_available",
+    "Configuration", "Experiment", "EXPERIMENTS", "register", "scouts", "scenario_hash",
+    "plan_cells", "run_task", "summarize", "format_table", "compare_results", "add_arguments",
+    "run_experiment",
+]

@@ -1,0 +1,335 @@
+"""`miucb plot`: a mission drawn as in the paper's figure 3, from its world ledger (SQLite) or
+its results JSON.
+
+What is drawn, at one step: the map (obstacles black); the team's belief over target occupancy
+(P(target) per cell, colormap); the targets (yellow circles; confirmed ones as yellow stars,
+with the step and robot of their confirmation); each robot's trajectory so far and, at its
+current pose, a marker and its task sensor's radius (scout-and-task robots in reds, task-only
+in greens, scout-only in white, as in the paper).
+
+The belief is not stored anywhere: it is rebuilt exactly by replaying the mission against the
+world's model. `World(scenario, seed)` places the same targets, and `World.sense(robot, step)`
+is seeded per (seed, robot, step), so setting each robot's pose to the one the run recorded and
+sensing again regenerates the very readings the robots shared; fused into a fresh
+`team_belief`, they give the belief every robot held after that step (in lockstep, where every
+robot fuses every teammate's reading; the counts belief makes the order irrelevant). The replay
+is checked against the run: the targets (results JSON) or their number (ledger), and the cells
+confirmed, must match, else the team file or seed is not the run's and nothing is drawn.
+
+The team file rebuilds the scenario: `--team FILE`, else the shipped team of the run's
+scenario name (`deploy/teams/<name>.yaml`).
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from miucb_agent.belief import Belief
+from miucb_agent.core import reading_from, team_belief
+from miucb_world.scenario import Scenario, TaskSensor
+from miucb_world.world import World
+
+FIGSIZE = (7.0, 6.0)  # inches
+DPI = 100  # so the PNG and every GIF frame are 700 x 600 pixels
+GIF_FPS = 4
+
+REDS = ["#e8372c", "#ff8c1a", "#ff5fa2", "#b8412c", "#ff3b6b", "#d9771e"]
+GREENS = ["#3cdc4a", "#00b37a", "#a8e05f", "#1f9e3a", "#66f0b0", "#7fbf3f"]
+WHITES = ["#ffffff", "#d9d9d9", "#f0f0c0", "#c8e0ff"]
+
+
+class PlotError(Exception):
+    """The input cannot be plotted (bad file, or a team file/seed that is not the run's)."""
+
+
+@dataclass
+class Run:
+    """What a ledger or a results JSON says about a mission."""
+
+    source: str  # "ledger" or "results"
+    scenario: str
+    seed: int
+    steps: list[tuple[int, dict[str, tuple[float, float]]]]  # (step, poses), step 0 first
+    confirmations: list[dict]  # cell, robot, step
+    targets: list[int] | None  # the results JSON has them; the ledger only their number
+    n_targets: int | None = None
+    robots: list[str] | None = None
+
+
+@dataclass
+class Frame:
+    step: int
+    poses: dict[str, tuple[float, float]]
+    p: np.ndarray  # P(target) per cell after the step's readings were fused
+    confirmed: dict[int, tuple[str, int]]  # cell -> (robot, step), credited so far
+
+
+# ---- reading the run ---------------------------------------------------------------------------
+
+def load_run(path: str | Path) -> Run:
+    p = Path(path)
+    if not p.is_file():
+        raise PlotError(f"{p}: no such file")
+    with open(p, "rb") as f:
+        head = f.read(16)
+    if head.startswith(b"SQLite format 3"):
+        return _load_ledger(p)
+    try:
+        data = json.loads(p.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise PlotError(f"{p}: neither an SQLite ledger nor a results JSON ({e})") from None
+    return _load_results(p, data)
+
+
+def _load_results(p: Path, d: object) -> Run:
+    if not isinstance(d, dict) or not all(k in d for k in ("scenario", "seed", "history")):
+        raise PlotError(f"{p}: not a results JSON (needs scenario, seed and history)")
+    try:
+        steps = [(0, {})]  # the start look: poses are the scenario's starts
+        for h in d["history"]:
+            steps.append((int(h["step"]), {r: (float(x), float(y))
+                                           for r, (x, y) in h["poses"].items()}))
+        return Run("results", str(d["scenario"]), int(d["seed"]), steps,
+                   list(d.get("confirmations", [])),
+                   [int(c) for c in d["target_cells"]] if "target_cells" in d else None,
+                   len(d["target_cells"]) if "target_cells" in d else None)
+    except (KeyError, TypeError, ValueError) as e:
+        raise PlotError(f"{p}: malformed history ({type(e).__name__}: {e})") from None
+
+
+def _load_ledger(p: Path) -> Run:
+    try:
+        db = sqlite3.connect(f"file:{p}?mode=ro", uri=True)
+        try:
+            meta = {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM meta")}
+            rows = db.execute("SELECT step, robot, x, y FROM steps ORDER BY step").fetchall()
+            conf = db.execute("SELECT cell, robot, step FROM confirmations "
+                              "ORDER BY step, cell").fetchall()
+        finally:
+            db.close()
+    except sqlite3.Error as e:
+        raise PlotError(f"{p}: not a mission ledger ({e})") from None
+    if "scenario" not in meta or "seed" not in meta:
+        raise PlotError(f"{p}: the ledger's meta table has no scenario name or seed")
+    by_step: dict[int, dict[str, tuple[float, float]]] = {}
+    for step, robot, x, y in rows:
+        by_step.setdefault(int(step), {})[str(robot)] = (float(x), float(y))
+    if not by_step:
+        raise PlotError(f"{p}: the ledger holds no step yet")
+    return Run("ledger", str(meta["scenario"]), int(meta["seed"]), sorted(by_step.items()),
+               [{"cell": c, "robot": r, "step": s} for c, r, s in conf], None,
+               meta.get("targets"), meta.get("robots"))
+
+
+def find_scenario(run: Run, team: str | None) -> Scenario:
+    """The scenario from `team`, else from the shipped team of the run's scenario name."""
+    from miucb_world.scenario import ScenarioError, load_team_file
+
+    from .launch import find_team_file
+
+    try:
+        path = find_team_file(team or run.scenario)
+        scenario, _ = load_team_file(path)
+    except ScenarioError as e:
+        if team:
+            raise PlotError(str(e)) from None
+        raise PlotError(f"no shipped team file for scenario {run.scenario!r}: pass --team FILE "
+                        f"({e})") from None
+    return scenario
+
+
+# ---- replaying the belief ----------------------------------------------------------------------
+
+def replay(scenario: Scenario, run: Run) -> tuple[list[Frame], Belief, World]:
+    """Regenerate every reading of the run and fuse them; one frame per step, and the final
+    belief. Raises PlotError if the replay does not reproduce the run."""
+    world = World(scenario, run.seed)
+    ids = [r.id for r in scenario.robots]
+    if run.robots is not None and list(run.robots) != ids:
+        raise PlotError(f"the run's robots {run.robots} are not the team file's {ids}")
+    if run.targets is not None and sorted(run.targets) != world.targets.tolist():
+        raise PlotError("the team file and seed place other targets than the run's: wrong team "
+                        "file?")
+    if run.n_targets is not None and run.n_targets != len(world.targets):
+        raise PlotError(f"the run had {run.n_targets} targets, the team file places "
+                        f"{len(world.targets)}")
+    unknown = {r for _, poses in run.steps for r in poses} - set(ids)
+    if unknown:
+        raise PlotError(f"the run has robots the team file does not: {sorted(unknown)}")
+    belief = team_belief(scenario, world.grid)
+    share_empty = scenario.mission.task_reports_empty
+    credited = sorted(run.confirmations, key=lambda c: (c["step"], c["cell"]))
+    frames: list[Frame] = []
+    poses_now = {r.id: (float(r.start[0]), float(r.start[1])) for r in scenario.robots}
+    for step, poses in run.steps:
+        if step == 0 and not poses:
+            poses = dict(poses_now)
+        for r in ids:  # the team's order; the belief does not depend on it anyway
+            if r not in poses:
+                continue  # did not act in this step (late, or gone)
+            world.robots[r].pose = poses[r]
+            belief.fuse(reading_from(world.sense(r, step), share_empty))
+            poses_now[r] = poses[r]
+        confirmed = {int(c["cell"]): (str(c["robot"]), int(c["step"]))
+                     for c in credited if c["step"] <= step}
+        frames.append(Frame(step, dict(poses_now), belief.p.copy(), confirmed))
+    replayed = set(np.flatnonzero(belief.confirmed).tolist())
+    recorded = {int(c["cell"]) for c in run.confirmations}
+    if replayed != recorded:
+        raise PlotError(f"the replay confirms cells {sorted(replayed)}, the run {sorted(recorded)}:"
+                        f" the team file or seed is not the run's")
+    return frames, belief, world
+
+
+# ---- drawing -----------------------------------------------------------------------------------
+
+def robot_colors(scenario: Scenario) -> dict[str, str]:
+    """Scout-and-task reds, task-only greens, scout-only whites (shades cycle per robot)."""
+    out, k = {}, {"both": 0, "task": 0, "scout": 0}
+    for r in scenario.robots:
+        cls = "both" if r.is_scout and r.is_task else ("task" if r.is_task else "scout")
+        palette = {"both": REDS, "task": GREENS, "scout": WHITES}[cls]
+        out[r.id] = palette[k[cls] % len(palette)]
+        k[cls] += 1
+    return out
+
+
+class Figure:
+    """One matplotlib figure whose artists are updated per frame (for the GIF)."""
+
+    def __init__(self, scenario: Scenario, world: World, run: Run, frames: list[Frame]):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from matplotlib.colors import LinearSegmentedColormap, ListedColormap, PowerNorm
+        from matplotlib.patches import Circle
+
+        self.scenario, self.world, self.run, self.frames = scenario, world, run, frames
+        grid = world.grid
+        self.grid = grid
+        self.fig = fig = plt.figure(figsize=FIGSIZE, dpi=DPI)
+        self.ax = ax = fig.add_axes((0.09, 0.08, 0.71, 0.84))
+        cax = fig.add_axes((0.86, 0.08, 0.03, 0.84))
+        ext = (0, grid.nx * grid.cell, 0, grid.ny * grid.cell)
+        cmap = LinearSegmentedColormap.from_list("belief", ["#0b1a3a", "#2a5a9e", "#7fb3e6",
+                                                            "#e6f2ff"])
+        self.norm = PowerNorm(gamma=0.4, vmin=0.0, vmax=1.0)
+        self.image = ax.imshow(self._grid_of(frames[0].p), origin="lower", extent=ext,
+                               cmap=cmap, norm=self.norm, interpolation="nearest")
+        blocked = np.ma.masked_where(~grid.blocked, np.ones(grid.blocked.shape))
+        ax.imshow(blocked, origin="lower", extent=ext, cmap=ListedColormap(["black"]),
+                  interpolation="nearest", vmin=0, vmax=1)
+        cb = fig.colorbar(self.image, cax=cax)
+        cb.set_label("P(target)")
+        cb.set_ticks([0, 0.01, 0.05, 0.2, 0.5, 1])
+        cb.set_ticklabels(["0", ".01", ".05", ".2", ".5", "1"])
+        ax.set_xlim(ext[0], ext[1])
+        ax.set_ylim(ext[2], ext[3])
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        # targets
+        cells = world.targets.tolist()
+        xy = grid.centres[cells] if cells else np.zeros((0, 2))
+        self.targets = ax.scatter(xy[:, 0], xy[:, 1], s=60, c="yellow", edgecolors="black",
+                                  linewidths=0.8, zorder=9, label="target")
+        self.stars = ax.scatter([], [], s=220, marker="*", c="yellow", edgecolors="black",
+                                linewidths=0.9, zorder=10, label="confirmed")
+        self.target_cells = cells
+        self.labels = []
+        # robots
+        self.colors = robot_colors(scenario)
+        self.tracks, self.heads, self.circles = {}, {}, {}
+        for r in scenario.robots:
+            col = self.colors[r.id]
+            roles = "+".join(r.roles)
+            (self.tracks[r.id],) = ax.plot([], [], "-", color=col, lw=1.8, zorder=7,
+                                           label=f"{r.id} ({roles})")
+            (self.heads[r.id],) = ax.plot([], [], "o", color=col, ms=7, mec="black", mew=0.8,
+                                          zorder=8)
+            s = scenario.sensor_of(r, "task")
+            if r.is_task and isinstance(s, TaskSensor):
+                circ = Circle((0, 0), s.radius, fill=False, ec=col, lw=1.5, ls="--", zorder=7)
+                ax.add_patch(circ)
+                self.circles[r.id] = circ
+        ax.legend(loc="upper left", fontsize=7, framealpha=0.75, facecolor="#dddddd")
+        self.title = ax.set_title("")
+
+    def _grid_of(self, p: np.ndarray) -> np.ndarray:
+        return np.asarray(p).reshape(self.grid.ny, self.grid.nx)
+
+    def show(self, k: int) -> None:
+        f = self.frames[k]
+        self.image.set_data(self._grid_of(f.p))
+        for rid, track in self.tracks.items():
+            pts = [fr.poses[rid] for fr in self.frames[:k + 1] if rid in fr.poses]
+            if pts:
+                xs, ys = zip(*pts, strict=True)
+                track.set_data(xs, ys)
+                self.heads[rid].set_data([xs[-1]], [ys[-1]])
+                if rid in self.circles:
+                    self.circles[rid].set_center((xs[-1], ys[-1]))
+        conf = [c for c in self.target_cells if c in f.confirmed]
+        xy = self.grid.centres[conf] if conf else np.zeros((0, 2))
+        self.stars.set_offsets(xy)
+        for t in self.labels:
+            t.remove()
+        self.labels = [self.ax.annotate(f"{f.confirmed[c][0]}@{f.confirmed[c][1]}",
+                                        self.grid.centres[c], xytext=(6, 6),
+                                        textcoords="offset points", fontsize=7, color="yellow",
+                                        zorder=11) for c in conf]
+        last = self.frames[-1].step
+        self.title.set_text(f"{self.scenario.name}, seed {self.run.seed}: step {f.step}/{last}, "
+                            f"{len(f.confirmed)}/{len(self.target_cells)} targets confirmed")
+
+    def save_png(self, path: str, k: int) -> None:
+        self.show(k)
+        self.fig.savefig(path, dpi=DPI)
+
+    def save_gif(self, path: str) -> None:
+        from matplotlib.animation import PillowWriter
+
+        writer = PillowWriter(fps=GIF_FPS)
+        with writer.saving(self.fig, path, dpi=DPI):
+            for k in range(len(self.frames)):
+                self.show(k)
+                writer.grab_frame()
+
+    def close(self) -> None:
+        import matplotlib.pyplot as plt
+
+        plt.close(self.fig)
+
+
+def frame_index(frames: list[Frame], step: int | None) -> int:
+    if step is None:
+        return len(frames) - 1
+    for k, f in enumerate(frames):
+        if f.step == step:
+            return k
+    raise PlotError(f"step {step} is not in the run (steps {frames[0].step}..{frames[-1].step})")
+
+
+def plot(path: str, team: str | None = None, png: str | None = None, gif: str | None = None,
+         step: int | None = None) -> dict:
+    """Read, replay, draw. Returns what was written and the final belief (for callers/tests)."""
+    run = load_run(path)
+    scenario = find_scenario(run, team)
+    frames, belief, world = replay(scenario, run)
+    k = frame_index(frames, step)
+    fig = Figure(scenario, world, run, frames)
+    try:
+        if png:
+            fig.save_png(png, k)
+        if gif:
+            fig.save_gif(gif)
+    finally:
+        fig.close()
+    return {"run": run, "frames": frames, "belief": belief, "step": frames[k].step,
+            "png": png, "gif": gif}

@@ -1,0 +1,217 @@
+"""`miucb experiment`: runs.jsonl, CSV, summary and figures; resuming and extending; refusing a
+changed scenario; a multi-process run agreeing with the in-process one. A tiny experiment is put
+in the registry for the test (12 x 12 map, 2 robots, 4 steps, 30 rollouts per step)."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import yaml
+
+from deploy import cli
+from deploy import experiment as ex
+from miucb_world.scenario import load_scenario
+
+from .conftest import small_scenario
+
+TINY = dict(name="tiny", map={"size": [12, 12], "obstacles": [[5, 5, 7, 7]]},
+            mission={"steps": 4}, planner={"iterations": 30, "rounds": 2, "horizon": 3})
+
+
+def tiny_team(path, **over):
+    sc = small_scenario(**{**TINY, **over})
+    path.write_text(yaml.safe_dump(sc.model_dump(mode="json")))
+    return path
+
+
+@pytest.fixture
+def tiny(tmp_path, monkeypatch):
+    team = tiny_team(tmp_path / "tiny.yaml")
+    e = ex.Experiment(
+        "tiny", str(team), "a tiny two-configuration experiment",
+        (ex.Configuration("d-0.5"), ex.Configuration("d-0.25", {"mission": {"delta": 0.25}},
+                                                     value=0.25)),
+        methods=("mi_ucb", "expectimax"), metric="fraction", runs=2,
+        figures=("box", "over_time", "vs_value", "improvement"), x_label="delta")
+    monkeypatch.setitem(ex.EXPERIMENTS, "tiny", e)
+    return team
+
+
+def run(capsys, *args):
+    code = cli.main(["experiment", "tiny", "--jobs", "1", *args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def lines(path):
+    return [json.loads(x) for x in path.read_text().splitlines()]
+
+
+def test_outputs_resume_extend_refuse_and_processes(tiny, tmp_path, capsys):
+    out = tmp_path / "out"
+    code, stdout, err = run(capsys, "--out", str(out))
+    assert code == 0, err
+    recs = lines(out / "runs.jsonl")
+    assert len(recs) == 2 * 2 * 2  # configurations x methods x seeds
+    assert {(r["config"], r["method"], r["seed"]) for r in recs} == {
+        (c, m, s) for c in ("d-0.5", "d-0.25") for m in ("mi_ucb", "expectimax")
+        for s in (10_000, 10_001)}
+    r = recs[0]
+    assert len(r["confirmed_over_time"]) == 4 + 1
+    assert r["confirmed_over_time"][-1] == r["metrics"]["confirmed"]
+    assert r["wall_seconds"] > 0 and set(ex.COMPARED_KEYS) <= set(r["result"])
+    rows = list(csv.DictReader((out / "runs.csv").open()))
+    assert len(rows) == 8 and set(ex.CSV_FIELDS) == set(rows[0])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["seeds"] == [10_000, 10_001]
+    cmp = summary["configs"]["d-0.5"]["comparisons"]["mi_ucb_vs_expectimax"]
+    assert cmp["n"] == 2 and {"mean_diff_ci", "median_diff_ci", "sign_flip_p", "wilcoxon_p",
+                              "rel_improvement_median", "rel_improvement_mean", "wins"} <= set(cmp)
+    assert summary["configs"]["d-0.25"]["methods"]["mi_ucb"]["n"] == 2
+    assert len(summary["fraction_over_time"]["d-0.5"]["mi_ucb"]["median"]) == 5
+    for fig in ("fig_box.png", "fig_over_time.png", "fig_vs_value.png", "fig_improvement.png"):
+        assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", fig
+    assert "mi_ucb minus each other method" in stdout and "8/8 runs" in err
+
+    # again: nothing redone, the same outputs
+    before = (out / "runs.jsonl").read_bytes()
+    code, stdout, err = run(capsys, "--out", str(out))
+    assert code == 0, err
+    assert "8 already in" in err and "0 to do" in err
+    assert (out / "runs.jsonl").read_bytes() == before
+    assert json.loads((out / "summary.json").read_text())["configs"] == summary["configs"]
+
+    # a torn last line (killed mid-write) is cut off; --runs 3 adds only the third seed
+    with open(out / "runs.jsonl", "a") as f:
+        f.write('{"experiment": "tiny", "conf')
+    code, stdout, err = run(capsys, "--out", str(out), "--runs", "3")
+    assert code == 0, err
+    assert "incomplete last line" in err and "8 already in" in err and "4 to do" in err
+    recs3 = lines(out / "runs.jsonl")
+    assert recs3[:8] == recs and {r["seed"] for r in recs3[8:]} == {10_002}
+    assert json.loads((out / "summary.json").read_text())["configs"]["d-0.5"]["comparisons"][
+        "mi_ucb_vs_expectimax"]["n"] == 3
+
+    # one real multi-process run (miucb up) of the first configuration agrees exactly
+    code, stdout, err = run(capsys, "--out", str(out), "--runs", "3", "--methods", "mi_ucb",
+                            "--processes", "1")
+    assert code == 0, (stdout, err)
+    procs = lines(out / "processes.jsonl")
+    assert [(p["config"], p["method"], p["seed"], p["agree"]) for p in procs] == [
+        ("d-0.5", "mi_ucb", 10_000, True)]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["processes_agree"] is True
+    assert "all agree exactly" in stdout
+    # the team file it wrote loads back as the very scenario of the in-process runs
+    team = out / "processes" / "d-0.5-mi_ucb.yaml"
+    assert ex.scenario_hash(load_scenario(team)) == recs[0]["scenario_hash"]
+    results = json.loads((out / "processes" / "d-0.5-mi_ucb-10000" / "results.json").read_text())
+    assert ex.compare_results(results, recs[0]["result"]) == []
+
+    # the team file changed under the same DIR: refused, nothing written
+    tiny_team(tiny, prior=0.04)
+    before = (out / "runs.jsonl").read_bytes()
+    code, stdout, err = run(capsys, "--out", str(out))
+    assert code == 2
+    assert "different scenario" in err and "another" in err
+    assert (out / "runs.jsonl").read_bytes() == before
+
+
+def test_compare_results_names_the_differing_keys():
+    base = {"confirmations": [{"cell": 3, "robot": "r", "step": 2}], "distance": {"r": 2.5},
+            "fraction": 0.5, "reward_per_distance": 0.4, "steps": 4,
+            "history": [{"step": 1, "poses": {"r": [1.0, 2.0]}}]}
+    proc = json.loads(json.dumps(base))
+    assert ex.compare_results({**proc, "completed": True}, base) == []
+    proc["history"][0]["poses"]["r"] = [1.0, 2.5]
+    proc["steps"] = 5
+    assert ex.compare_results(proc, base) == ["steps", "history"]
+
+
+def test_confirmed_over_time_is_cumulative_and_padded():
+    res = {"confirmations": [{"step": 2}, {"step": 2}, {"step": 3}]}
+    assert ex.confirmed_over_time(res, 5) == [0, 0, 2, 3, 3, 3]
+
+
+def test_registry(monkeypatch, capsys):
+    names = set(ex.EXPERIMENTS)
+    assert {"paper-two-robots", "paper-composition", "sweep-delta", "sweep-budget",
+            "sweep-drops"} <= names
+    # a method the core does not accept yet is left out, and appears once it does
+    ghost = ex.Method("ghost", {"mission": {"objective": "ghost"}})
+    assert not ghost.available and "ghost" not in ex.methods()
+    monkeypatch.setattr(ex, "ALL_METHODS", (*ex.ALL_METHODS, ghost))
+    assert "ghost" not in ex.methods() and "not accepted by the core yet: ghost" in (
+        ex.registry_text())
+    assert {"mi_ucb", "expectimax"} <= set(ex.methods())
+    # composition: the first k robots scout
+    e = ex.EXPERIMENTS["paper-composition"]
+    base = load_scenario(ex.team_path(e.team))
+    cells = ex.plan_cells(e, base, ["mi_ucb"])
+    assert [sum(r.is_scout for r in c.scenario.robots) for c in cells] == [1, 2, 3, 4]
+    assert all(all(r.is_task for r in c.scenario.robots) for c in cells)
+    assert cells[1].scenario.mission.objective == "mi_ucb"
+    # sweep-delta runs expectimax once, as the reference
+    e = ex.EXPERIMENTS["sweep-delta"]
+    cells = ex.plan_cells(e, load_scenario(ex.team_path(e.team)), e.method_names())
+    assert [c.key for c in cells if c.method.name == "expectimax"] == [
+        ("reference", "expectimax")]
+    assert sorted(c.scenario.mission.delta for c in cells if c.method.name == "mi_ucb") == [
+        0.1, 0.25, 0.5, 1.0]
+
+
+def test_an_experiment_needing_a_missing_simulate_keyword_is_not_available(monkeypatch,
+                                                                           capsys, tmp_path):
+    e = ex.Experiment("needs", "paper-two-robots.yaml", "", (ex.Configuration("c"),),
+                      requires=("no_such_keyword",))
+    monkeypatch.setitem(ex.EXPERIMENTS, "needs", e)
+    assert cli.main(["experiment", "needs", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "not available yet" in err and "no_such_keyword" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_arguments(tiny, tmp_path, capsys):
+    out = str(tmp_path / "o")
+    assert cli.main(["experiment", "nope", "--out", out]) == 2
+    assert "no experiment 'nope'" in capsys.readouterr().err
+    assert cli.main(["experiment", "tiny", "--out", out, "--methods", "mi_ucb,bogus"]) == 2
+    assert "no method 'bogus'" in capsys.readouterr().err
+    assert cli.main(["experiment", "tiny", "--out", out, "--runs", "1", "--processes", "2"]) == 2
+    assert "more than --runs" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cli.main(["experiment", "tiny", "--runs", "0"])
+    assert e.value.code == 2
+
+
+def test_another_experiment_in_the_same_dir_is_refused(tiny, tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "runs.jsonl").write_text(json.dumps({"experiment": "other", "config": "c",
+                                                "method": "mi_ucb", "seed": 1,
+                                                "scenario_hash": "x"}) + "\n")
+    assert cli.main(["experiment", "tiny", "--out", str(out)]) == 2
+    assert "experiment 'other'" in capsys.readouterr().err
+
+
+def test_progress_line():
+    assert ex.progress_line(0, 200, 0, 0.0, width=10) == "[..........] 0/200 runs"
+    assert ex.progress_line(106, 200, 50, 105.0, width=10) == (
+        "[#####.....] 106/200 runs, 2.1 s/run, ~3m17s left")
+
+
+def test_a_disagreeing_process_run_exits_1(tiny, tmp_path, capsys, monkeypatch):
+    def fake_up(team, seed, run_dir, timeout=None):  # a "multi-process run" that went wrong
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "results.json").write_text(json.dumps({"steps": 999}))
+        return 0
+
+    monkeypatch.setattr(ex, "run_process", fake_up)
+    out = tmp_path / "o"
+    code, stdout, err = run(capsys, "--out", str(out), "--runs", "1", "--methods", "mi_ucb",
+                            "--processes", "1")
+    assert code == 1
+    assert "DISAGREE" in stdout and "does not agree" in err
+    assert json.loads((out / "summary.json").read_text())["processes_agree"] is False

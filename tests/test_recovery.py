@@ -1,0 +1,120 @@
+"""Process faults over real processes: an agent killed and restarted, the world killed and
+resumed from its ledger."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import re
+import signal
+import sqlite3
+import threading
+import time
+
+from miucb_agent.protocol import StateMsg
+from miucb_world.transport import ZenohBus, zenoh_config
+from miucb_world.wire import decode
+
+from .conftest import TEAMS
+from .procs import Team, write_team
+
+LONG = dict(mission={"steps": 25}, planner={"iterations": 1500, "rounds": 2},
+            runtime={"lease_ms": 1000})
+
+
+def wait_for(pred, timeout, what):
+    end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+class States:
+    """Collects every robot's StateMsg (belief digest per step) from the mission."""
+
+    def __init__(self, endpoint: str):
+        self.digests: dict[tuple[str, int], str] = {}
+        self.lock = threading.Lock()
+        self.bus = ZenohBus(zenoh_config(mode="client", listen=[], connect=[endpoint]))
+        self.bus.subscribe("miucb/**/robot/*/state", self._on)
+
+    def _on(self, key, payload, attachment):
+        m = decode(StateMsg, payload)
+        with self.lock:
+            self.digests[(m.robot, m.step)] = m.belief_digest
+
+    def close(self):
+        self.bus.close()
+
+
+def log_time(line: str) -> float:
+    hms = re.match(r"(\d\d):(\d\d):(\d\d)\.(\d\d\d)", line).groups()
+    h, m, s, ms = map(int, hms)
+    return h * 3600 + m * 60 + s + ms / 1000
+
+
+def test_killed_agent_is_noticed_and_rejoins_with_the_team_belief(tmp_path):
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **LONG)
+    with Team(team, tmp_path, 2, ["red", "green"]) as t:
+        t.start_world()
+        red = t.start_agent("red")
+        t.start_agent("green")
+        wait_for(lambda: "world up" in t.log("world"), 20, "the world")
+        states = States(t.endpoint)
+        try:
+            wait_for(lambda: "step 5/25 done" in t.log("world"), 60, "step 5")
+            red.send_signal(signal.SIGKILL)
+            now = datetime.datetime.now()
+            killed = now.hour * 3600 + now.minute * 60 + now.second + now.microsecond / 1e6
+            red.wait(timeout=5)
+            wait_for(lambda: "teammate red is gone" in t.log("green"), 5, "green to notice")
+            gone = [ln for ln in t.log("green").splitlines() if "teammate red is gone" in ln]
+            assert log_time(gone[0]) - killed < 1.0
+            t.start_agent("red", "--rejoin")  # the mission went on without red meanwhile
+            codes = t.wait_all(timeout=120)
+        finally:
+            states.close()
+        logs = {n: t.log(n) for n in t.procs}
+    assert codes["world"] == 0 and codes["green"] == 0, logs
+    assert "recovered the team's belief from green" in logs["red"]
+    results = json.loads(t.results.read_text())
+    assert results["completed"] and results["steps"] >= 6
+    # after red is back, both robots hold the same belief after every step
+    back = min(s for (r, s) in states.digests if r == "red" and s > 5)
+    common = [s for (r, s) in states.digests if r == "red" and s > back
+              and ("green", s) in states.digests]
+    assert common, states.digests
+    for s in common:
+        assert states.digests[("red", s)] == states.digests[("green", s)], s
+
+
+def test_world_killed_and_resumed_loses_and_doubles_nothing(tmp_path):
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **LONG)
+    with Team(team, tmp_path, 4, ["red", "green"]) as t:
+        world = t.start_world()
+        for r in t.robots:
+            t.start_agent(r)
+        wait_for(lambda: "step 8/25 done" in t.log("world"), 60, "step 8")
+        world.send_signal(signal.SIGKILL)
+        world.wait(timeout=5)
+        db = sqlite3.connect(t.ledger)
+        before = db.execute("SELECT cell, robot, step FROM confirmations").fetchall()
+        steps_before = db.execute("SELECT count(*) FROM steps").fetchone()[0]
+        db.close()
+        time.sleep(1.0)  # the agents retry meanwhile
+        t.extra.append("--resume")
+        t.start_world()
+        codes = t.wait_all(timeout=120)
+        logs = {n: t.log(n) for n in t.procs}
+    assert all(c == 0 for c in codes.values()), (codes, logs)
+    assert "resuming mission at step" in logs["world"]
+    results = json.loads(t.results.read_text())
+    final = [(c["cell"], c["robot"], c["step"]) for c in results["confirmations"]]
+    assert len({c for c, _, _ in final}) == len(final)  # nothing doubled
+    assert set(before) <= set(final)  # nothing lost
+    db = sqlite3.connect(t.ledger)
+    after = db.execute("SELECT cell, robot, step FROM confirmations ORDER BY step, cell").fetchall()
+    rows = db.execute("SELECT step, robot FROM steps").fetchall()
+    assert sorted(final, key=lambda c: (c[2], c[0])) == after
+    assert len(rows) == len(set(rows)) >= steps_before  # each (step, robot) once
+    assert results["completed"] and len(results["history"]) == results["steps"]
