@@ -21,6 +21,7 @@ def _team(path: str, clock: str | None = None):
 
     Returns (scenario, deploy sections, runtime); `path` may be a shipped team's name.
     """
+    from miucb_agent.faults import FaultSpec
     from miucb_world.scenario import runtime_spec
 
     from .launch import find_team_file, parse_deploy
@@ -30,7 +31,7 @@ def _team(path: str, clock: str | None = None):
         scenario, deploy = load_team_file(path)
         parse_deploy(deploy, [r.id for r in scenario.robots], path)  # services, zenoh
         runtime = runtime_spec(deploy, path)
-        # `faults` is reserved for the fault injector being added: not validated here yet.
+        FaultSpec.from_section(deploy.get("faults"), path, [r.id for r in scenario.robots])
     except ScenarioError as e:
         print(f"miucb: {e}", file=sys.stderr)
         raise SystemExit(2) from None
@@ -167,6 +168,70 @@ def world_endpoint(deploy: dict) -> str:
     return (deploy.get("zenoh") or {}).get("world_endpoint", DEFAULT_WORLD_ENDPOINT)
 
 
+def _keyring(args: argparse.Namespace, runtime, scenario, who: str):
+    """(the mission's Keyring from --key-file, $MIUCB_KEY_FILE or $MIUCB_KEY, or None to run
+    unsigned; why unsigned). A bad key: exit 2."""
+    from miucb_world.security import KeyFileError, Keyring, load_master_key
+
+    if getattr(args, "insecure", False) or runtime.insecure:
+        return None, "insecure: team traffic is neither signed nor verified"
+    try:
+        master = load_master_key(getattr(args, "key_file", None))
+    except KeyFileError as e:
+        print(f"miucb {who}: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    if master is None:
+        if runtime.zenoh_auth:
+            print(f"miucb {who}: runtime.zenoh_auth needs the mission key (--key-file, "
+                  "$MIUCB_KEY_FILE or $MIUCB_KEY)", file=sys.stderr)
+            raise SystemExit(2)
+        return None, ("no mission key (--key-file, $MIUCB_KEY_FILE or $MIUCB_KEY): team "
+                      "traffic is neither signed nor verified")
+    ring = Keyring(master, args.mission or scenario.name, [r.id for r in scenario.robots])
+    return ring, ""
+
+
+def _secure_config(cfg, scenario, keyring, runtime, identity: str):
+    """Zenoh drops messages larger than the mission needs (before reassembling them), and
+    authenticates links by user/password when the team file asks for it; returns a cleanup."""
+    import json
+
+    from miucb_world.security import apply_zenoh_auth, zenoh_rx_limit
+
+    cfg.insert_json5("transport/link/rx/max_message_size", json.dumps(zenoh_rx_limit(scenario)))
+    if keyring is None or not runtime.zenoh_auth:
+        return lambda: None
+    return apply_zenoh_auth(cfg, keyring, identity)
+
+
+def _signed(bus, keyring, identity: str, unsigned: str):
+    """The bus, signing and verifying as `identity` with a keyring; else said (a warning) once
+    the session is open, so a failure to open stays the first line on stderr."""
+    import logging
+
+    log = logging.getLogger("miucb.security")
+    if keyring is None:
+        log.warning(unsigned)
+        return bus
+    from miucb_world.security import SignedBus
+
+    log.info("team traffic signed and verified as %s", identity)
+    return SignedBus(bus, identity, keyring)
+
+
+def cmd_keys(args: argparse.Namespace) -> int:
+    from miucb_world.security import KeyFileError, write_key_file
+
+    try:
+        path = write_key_file(args.output, overwrite=args.force)
+    except (KeyFileError, OSError) as e:
+        print(f"miucb keys: {e}", file=sys.stderr)
+        return 1
+    print(f"wrote a new mission key to {path} (mode 0600); give it to every process of the "
+          f"mission: --key-file {path} or MIUCB_KEY_FILE={path}")
+    return 0
+
+
 def cmd_world(args: argparse.Namespace) -> int:
     import zenoh
 
@@ -176,12 +241,16 @@ def cmd_world(args: argparse.Namespace) -> int:
 
     scenario, deploy, runtime = _team(args.teamfile, args.clock)
     _logging("world")
+    keyring, unsigned = _keyring(args, runtime, scenario, "world")
     exit_on_sigterm()
     listen = args.listen or world_endpoint(deploy)
+    cfg = zenoh_config(mode=args.mode, listen=[listen], connect=args.connect or [],
+                       lease_ms=runtime.lease_ms)
+    forget_auth = _secure_config(cfg, scenario, keyring, runtime, "world")
     try:
-        bus = ZenohBus(zenoh_config(mode=args.mode, listen=[listen],
-                                    connect=args.connect or [], lease_ms=runtime.lease_ms))
+        bus = _signed(ZenohBus(cfg), keyring, "world", unsigned)
     except zenoh.ZError as e:
+        forget_auth()
         return _zenoh_failed("world", listen, e)
     ledger = None
     try:
@@ -197,6 +266,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         return 1
     finally:
         bus.close()
+        forget_auth()
         if ledger is not None:
             ledger.close()
     if args.results:
@@ -209,8 +279,10 @@ def cmd_world(args: argparse.Namespace) -> int:
 def cmd_agent(args: argparse.Namespace) -> int:
     import zenoh
 
+    from miucb_agent.faults import FaultSpec, FaultyBus
     from miucb_agent.shell import AgentShell, WorldGone
     from miucb_world.transport import ZenohBus, exit_on_sigterm, zenoh_config
+    from miucb_world.wire import Keys
 
     scenario, deploy, runtime = _team(args.teamfile, args.clock)
     try:
@@ -219,15 +291,23 @@ def cmd_agent(args: argparse.Namespace) -> int:
         print(f"miucb: {e.args[0]}", file=sys.stderr)
         return 2
     _logging(args.robot)
+    keyring, unsigned = _keyring(args, runtime, scenario, "agent")
+    identity = f"robot:{args.robot}"
     exit_on_sigterm()
     connect = args.connect or [world_endpoint(deploy)]
+    cfg = zenoh_config(mode=args.mode, listen=[args.listen], connect=connect,
+                       lease_ms=runtime.lease_ms)
+    forget_auth = _secure_config(cfg, scenario, keyring, runtime, identity)
     try:
-        bus = ZenohBus(zenoh_config(mode=args.mode, listen=[args.listen], connect=connect,
-                                    lease_ms=runtime.lease_ms))
+        bus = _signed(ZenohBus(cfg), keyring, identity, unsigned)  # innermost, next to Zenoh
     except zenoh.ZError as e:
+        forget_auth()
         where = args.listen if args.mode == "peer" else ", ".join(connect)
         return _zenoh_failed("agent", where, e)
     try:
+        team = [r.id for r in scenario.robots]  # faults on what this robot hears (outermost)
+        bus = FaultyBus(bus, args.robot, FaultSpec.from_section(deploy.get("faults")), args.seed,
+                        Keys(args.mission or scenario.name), team=team)
         AgentShell(scenario, args.robot, args.seed, bus, args.mission or scenario.name,
                    runtime, rejoin=args.rejoin).run()
     except WorldGone as e:
@@ -235,13 +315,15 @@ def cmd_agent(args: argparse.Namespace) -> int:
         return 1
     finally:
         bus.close()
+        forget_auth()
     return 0
 
 
 def cmd_up(args: argparse.Namespace) -> int:
     from .launch import run_up
 
-    return run_up(args.teamfile, args.seed, args.port, args.out, args.timeout)
+    return run_up(args.teamfile, args.seed, args.port, args.out, args.timeout,
+                  key_file=args.key_file, insecure=args.insecure)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -255,8 +337,19 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
     target = attach_target(args.team, args.connect, args.mission)
     mode = "json" if args.json else "table" if args.table else "lines"
+    verify = None
+    if args.key_file:  # only the option: a key in the environment does not turn checks on
+        from miucb_world.security import KeyFileError, monitor_verifier, read_key_file
+
+        try:
+            verify = monitor_verifier(read_key_file(args.key_file), target.mission,
+                                      target.robots)
+        except KeyFileError as e:
+            print(f"miucb monitor: {e}", file=sys.stderr)
+            return 2
     return run_monitor(args.keyexpr or mission_keyexpr(target.mission), target.endpoints,
-                       mode=mode, full=args.full, duration=args.duration, robots=target.robots)
+                       mode=mode, full=args.full, duration=args.duration, robots=target.robots,
+                       verify=verify)
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -294,6 +387,46 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from .experiment import run_experiment
 
     return run_experiment(args)
+
+
+def cmd_fault(args: argparse.Namespace) -> int:
+    from miucb_agent.faults import check_command, command_from_args, send_command
+
+    from .monitor import attach_target
+
+    target = attach_target(args.teamfile, args.connect, args.mission)
+    if not target.mission:
+        print("miucb fault: give the mission's team file or --mission", file=sys.stderr)
+        return 2
+    try:
+        cmd = command_from_args(args)
+        check_command(cmd, target.robots)
+    except ValueError as e:
+        print(f"miucb fault: {e}", file=sys.stderr)
+        return 2
+    wrap = None
+    if not args.insecure:  # signed as the mission's "control" identity when a key is given
+        from miucb_world.security import KeyFileError, Keyring, load_master_key
+
+        try:
+            master = load_master_key(args.key_file)
+        except KeyFileError as e:
+            print(f"miucb fault: {e}", file=sys.stderr)
+            return 2
+        if master is not None:
+            keyring = Keyring(master, target.mission, target.robots)
+            wrap = lambda bus: _signed(bus, keyring, "control")  # noqa: E731
+    return send_command(cmd, target.endpoints, target.mission, wait=args.wait, wrap=wrap,
+                        out=lambda line: print(line, flush=True))
+
+
+def _security_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--key-file", metavar="FILE",
+                   help="the mission key (from 'miucb keys new'; default $MIUCB_KEY_FILE, else "
+                   "the hex in $MIUCB_KEY): sign and verify every message. Without one, "
+                   "traffic is unsigned (a warning)")
+    p.add_argument("--insecure", action="store_true",
+                   help="debugging only: neither sign nor verify, even with a key")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -348,6 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--mission", help="mission name in the key space (default: scenario name)")
     w.add_argument("--clock", choices=["lockstep", "realtime"],
                    help="override the team file's runtime.clock")
+    _security_arguments(w)
     w.set_defaults(func=cmd_world)
 
     a = sub.add_parser("agent", help="run one robot's agent (one process)",
@@ -369,6 +503,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override the team file's runtime.clock")
     a.add_argument("--rejoin", action="store_true",
                    help="restarted mid-mission: start from the world's open step and pose")
+    _security_arguments(a)
     a.set_defaults(func=cmd_agent)
 
     b = sub.add_parser("bench", help="planner speed and memory, against a dense baseline",
@@ -400,6 +535,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default runs/<scenario>-seed<S>/)")
     u.add_argument("--timeout", type=_seconds, metavar="SECONDS",
                    help="stop everything after this long (exit 124; default: no limit)")
+    u.add_argument("--key-file", metavar="FILE",
+                   help="the mission key to use (default: a new one, written 0600 to "
+                   "DIR/mission.key and passed to every process in $MIUCB_KEY_FILE)")
+    u.add_argument("--insecure", action="store_true",
+                   help="debugging only: no mission key, traffic neither signed nor verified "
+                   "(also team file runtime: {insecure: true})")
     u.set_defaults(func=cmd_up)
 
     attach = ("Attaches as a Zenoh client (listening nowhere) to --connect, else the team "
@@ -429,7 +570,21 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--full", action="store_true",
                     help="with --json: keep the long cell lists (default: counts)")
     mo.add_argument("--duration", type=_seconds, metavar="S", help="stop after S seconds")
+    mo.add_argument("--key-file", metavar="FILE",
+                    help="the mission key: also verify each message's signature and flag the "
+                    "ones that do not verify UNVERIFIED (they are still decoded and shown)")
     mo.set_defaults(func=cmd_monitor)
+
+    ke = sub.add_parser("keys", help="mission keys: 'keys new -o FILE' makes one",
+                        description="Mission keys (README, Security). 'new' writes 32 random "
+                        "bytes as hex to FILE, mode 0600; every process of the mission then "
+                        "takes it with --key-file FILE or MIUCB_KEY_FILE=FILE. A key is never "
+                        "printed.")
+    ksub = ke.add_subparsers(dest="keys_command", required=True, metavar="ACTION")
+    kn = ksub.add_parser("new", help="write a new random mission key (mode 0600)")
+    kn.add_argument("-o", "--output", required=True, metavar="FILE", help="key file to write")
+    kn.add_argument("--force", action="store_true", help="replace FILE if it exists")
+    kn.set_defaults(func=cmd_keys)
 
     rc = sub.add_parser("record", help="record a running mission's messages to an MCAP file",
                         description="Write every message of the mission to MCAP: one channel "
@@ -475,6 +630,19 @@ def build_parser() -> argparse.ArgumentParser:
                         "sign-flip and Wilcoxon tests) and figures, and print the table.")
     experiment_arguments(ex)
     ex.set_defaults(func=cmd_experiment)
+
+    from miucb_agent.faults import add_arguments as fault_arguments
+
+    fa = sub.add_parser("fault", help="inject communication faults into a running mission",
+                        description="Send a FaultCommand to a running mission's agents "
+                        "(control/faults): 'set' replaces the addressed robots' faults with one "
+                        "rule (drop, delay, duplicate, reorder, partition), 'clear' removes "
+                        "them. Sent once as a Zenoh client (listening nowhere) to --connect, "
+                        "else the team file's zenoh.world_endpoint, else " + DEFAULT_WORLD_ENDPOINT
+                        + "; keeps trying for --wait seconds until the endpoint is up.")
+    fault_arguments(fa, endpoint=_endpoint, seconds=_seconds)
+    _security_arguments(fa)
+    fa.set_defaults(func=cmd_fault)
     return p
 
 

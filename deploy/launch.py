@@ -252,6 +252,9 @@ class Plan:
     endpoint: str
     out_dir: Path
     services: dict[str, ServiceSpec]
+    key_file: Path | None = None  # the mission key, passed to every child in $MIUCB_KEY_FILE
+    insecure: bool = False  # --insecure: children run with --insecure (runtime.insecure: the
+    #                         children read it from the team file themselves)
 
     @property
     def results_path(self) -> Path:
@@ -286,12 +289,14 @@ def default_command(plan: Plan, name: str, rejoin: bool) -> list[str]:
     A restarted world resumes from its ledger; a restarted robot rejoins."""
     base = [sys.executable, "-m", "deploy.cli"]
     extra = plan.services[name].command
+    insecure = ["--insecure"] if plan.insecure else []  # the key itself never goes in argv
     if name == WORLD:
         return [*base, "world", plan.teamfile, "--seed", str(plan.seed), "--listen", plan.endpoint,
                 "--results", str(plan.out_dir / "results.json"),
-                "--ledger", str(plan.ledger_path), *extra, *(["--resume"] if rejoin else [])]
+                "--ledger", str(plan.ledger_path), *extra, *insecure,
+                *(["--resume"] if rejoin else [])]
     return [*base, "agent", plan.teamfile, "--robot", name, "--seed", str(plan.seed),
-            "--connect", plan.endpoint, *extra, *(["--rejoin"] if rejoin else [])]
+            "--connect", plan.endpoint, *extra, *insecure, *(["--rejoin"] if rejoin else [])]
 
 
 def describe_status(code: int) -> str:
@@ -412,7 +417,11 @@ class Launcher:
 
     def _start(self, name: str, rejoin: bool) -> None:
         argv = self.command_for(self.plan, name, rejoin)
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", **self.plan.services[name].environment}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        if self.plan.key_file is not None:  # the key's path, in the environment, never argv
+            env.pop("MIUCB_KEY", None)
+            env["MIUCB_KEY_FILE"] = str(self.plan.key_file)
+        env.update(self.plan.services[name].environment)
         popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                  stderr=subprocess.PIPE, env=env, start_new_session=True)
         child = _Child(name, popen)
@@ -590,10 +599,32 @@ def supervise(launcher: Launcher) -> Outcome:
             signal.signal(s, h)
 
 
+def mission_key(plan: Plan, key_file: str | Path | None, insecure: bool) -> Plan:
+    """Secure by default: the plan with its mission key file, `key_file` if given (checked),
+    else a new random key written 0600 to DIR/mission.key (replacing an older run's). None
+    with `insecure` or the team file's `runtime.insecure`. Raises KeyFileError."""
+    from dataclasses import replace
+
+    from miucb_world.security import read_key_file, write_key_file
+
+    _, sections = load_team_file(plan.teamfile)
+    if insecure or runtime_spec(sections, plan.teamfile).insecure:
+        return replace(plan, key_file=None, insecure=insecure)
+    if key_file is not None:
+        read_key_file(key_file)  # a bad key is bad input: say so now, not in every child
+        return replace(plan, key_file=Path(key_file).resolve())
+    path = write_key_file(plan.out_dir / "mission.key", overwrite=True)
+    return replace(plan, key_file=path.resolve())
+
+
 def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str | None = None,
-           timeout: float | None = None, *, out: IO[str] | None = None,
-           err: IO[str] | None = None, **launcher_options) -> int:
-    """`miucb up`: the whole command; returns the exit status. Options go to `Launcher`."""
+           timeout: float | None = None, *, key_file: str | None = None, insecure: bool = False,
+           out: IO[str] | None = None, err: IO[str] | None = None,
+           **launcher_options) -> int:
+    """`miucb up`: the whole command; returns the exit status. Options go to `Launcher`.
+
+    Secure by default (see `mission_key`): every child gets the mission key's path in
+    $MIUCB_KEY_FILE and signs and verifies all team traffic."""
     out = out if out is not None else sys.stdout
     err = err if err is not None else sys.stderr
     try:
@@ -609,9 +640,18 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
         print(f"miucb: output directory {plan.out_dir}: cannot create it or files in it "
               f"({e.strerror or e})", file=err)
         return 2
+    from miucb_world.security import KeyFileError
+
+    try:
+        plan = mission_key(plan, key_file, insecure)
+    except (KeyFileError, OSError) as e:
+        print(f"miucb: {e}", file=err)
+        return 2
     launcher = Launcher(plan, out=out, timeout=timeout, **launcher_options)
     launcher.say(f"team {plan.scenario} seed {plan.seed}: world on {plan.endpoint}, "
                  f"output in {plan.out_dir}/, services {', '.join(plan.services)}")
+    launcher.say(f"team traffic signed with the mission key {plan.key_file}" if plan.key_file
+                 else "INSECURE: team traffic is neither signed nor verified")
     outcome = supervise(launcher)
     if outcome.results is not None:
         print(format_metrics(outcome.results, plan.grid_nx), file=out, flush=True)
@@ -625,5 +665,5 @@ __all__ = [
     "WORLD", "DEFAULT_ENDPOINT", "RESTART_LIMIT", "DeployError", "ServiceSpec", "ZenohSpec",
     "Deployment", "resolve_services", "start_order", "parse_deploy", "with_port", "Plan",
     "find_team_file", "make_plan", "CommandFor", "default_command", "describe_status", "verdict",
-    "read_results", "Outcome", "Launcher", "supervise", "run_up",
+    "read_results", "Outcome", "Launcher", "supervise", "run_up", "mission_key",
 ]

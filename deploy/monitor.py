@@ -125,6 +125,7 @@ class Sample:
     info: KeyInfo
     msg: Message | None = None
     error: str | None = None
+    unverified: str | None = None  # with a mission key: why the signature did not verify
 
     @property
     def kind(self) -> str | None:
@@ -203,10 +204,12 @@ def clock_time(t: float) -> str:
 
 
 def format_line(s: Sample) -> str:
+    flag = f" UNVERIFIED ({s.unverified})" if s.unverified else ""
     if s.msg is None:
         kind = f" as {s.kind}" if s.kind else ""
-        return (f"{clock_time(s.t)} {s.key} UNDECODABLE{kind} ({s.size} bytes): {s.error}")
-    return f"{clock_time(s.t)} {s.key} {summary(s.msg)}"
+        return (f"{clock_time(s.t)} {s.key} UNDECODABLE{kind} ({s.size} bytes): "
+                f"{s.error}{flag}")
+    return f"{clock_time(s.t)} {s.key} {summary(s.msg)}{flag}"
 
 
 def json_fields(msg: Message, full: bool = False) -> dict:
@@ -231,6 +234,8 @@ def format_json(s: Sample, full: bool = False) -> str:
         out["bytes"] = s.size
     else:
         out["msg"] = json_fields(s.msg, full)
+    if s.unverified:
+        out["unverified"] = s.unverified
     return json.dumps(out, separators=(",", ":"))
 
 
@@ -410,10 +415,13 @@ def open_client(endpoints: list[str], stop: Stop, deadline: float | None,
 
 def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full: bool = False,
                 duration: float | None = None, robots: list[str] | None = None,
-                out: TextIO | None = None, err: TextIO | None = None) -> int:
+                out: TextIO | None = None, err: TextIO | None = None,
+                verify: Callable[[str, bytes, bytes | None], str | None] | None = None) -> int:
     """Subscribe to `keyexpr` and print what arrives until `duration` passes or a signal.
 
     `mode`: "lines" (one line per message), "json" (one JSON object per line) or "table".
+    `verify(key, payload, attachment)`: with a mission key, None for a genuine signed message,
+    else why not; such samples are still decoded and shown, flagged UNVERIFIED.
     Returns the exit status (0; 1 if the session never opened).
     """
     out = out or sys.stdout
@@ -424,12 +432,12 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
 
     t_start = time.monotonic()
     deadline = None if duration is None else t_start + duration
-    inbox: queue.Queue[tuple[float, str, bytes]] = queue.Queue()
+    inbox: queue.Queue[tuple[float, str, bytes, bytes | None]] = queue.Queue()
     table = Table(robots)
     tty = out.isatty() if hasattr(out, "isatty") else False
     interval = 0.25 if tty else 1.0
     next_draw = 0.0
-    n = bad = 0
+    n = bad = unverified = 0
     with Stop() as stop:
         bus = open_client(endpoints, stop, deadline, log)
         if bus is None:
@@ -438,8 +446,9 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
             log(f"could not connect to {', '.join(endpoints)} within {duration:g} s")
             return 1
         try:
-            # the callback only enqueues (Zenoh thread); the attachment is never looked at
-            bus.subscribe(keyexpr, lambda k, p, _att: inbox.put_nowait((time.time(), k, p)))
+            # the callback only enqueues (Zenoh thread); the attachment only goes to `verify`
+            bus.subscribe(keyexpr, lambda k, p, att: inbox.put_nowait(
+                (time.time(), k, p, att if verify is not None else None)))
             log(f"subscribed to {keyexpr} as a client of {', '.join(endpoints)}")
             while not stop:
                 now = time.monotonic()
@@ -447,11 +456,14 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
                     break
                 wait = 0.1 if deadline is None else max(0.0, min(0.1, deadline - now))
                 try:
-                    t, key, payload = inbox.get(timeout=wait)
+                    t, key, payload, att = inbox.get(timeout=wait)
                 except queue.Empty:
                     t = None
                 if t is not None:
                     s = decode_sample(t, key, payload)
+                    if verify is not None:
+                        s.unverified = verify(key, payload, att)
+                        unverified += s.unverified is not None
                     n += 1
                     bad += s.msg is None
                     if mode == "table":
@@ -470,5 +482,6 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
     if mode == "table":
         with contextlib.suppress(Exception):
             print(table.render(), file=out, flush=True)
-    log(f"{n} messages ({bad} undecodable) in {time.monotonic() - t_start:.1f} s")
+    checked = f", {unverified} unverified" if verify is not None else ""
+    log(f"{n} messages ({bad} undecodable{checked}) in {time.monotonic() - t_start:.1f} s")
     return 0

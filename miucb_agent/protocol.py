@@ -7,13 +7,66 @@ schema alone cannot know: the team's robot ids and the map's size.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 from pydantic import Field
 
-from miucb_world.wire import Message, Pose2, ProtocolError
+from miucb_world.geometry import GridMap
+from miucb_world.scenario import Scenario
+from miucb_world.security import check_cells, check_pose, check_step
+from miucb_world.wire import Clock, Message, Pose2, ProtocolError, StepReply
 
 from .belief import Reading
 from .decmcts import PlanDistribution
+
+
+@dataclass(frozen=True)
+class TeamContext:
+    """What a receiver knows that the schema does not: the team, the map and the mission; the
+    `validate` methods check a message against it (every inbound message goes through one
+    before it touches state)."""
+
+    scenario: Scenario
+    grid: GridMap
+    robots: frozenset[str] = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "robots", frozenset(r.id for r in self.scenario.robots))
+
+    @property
+    def steps(self) -> int:
+        return self.scenario.mission.steps
+
+    def start(self, robot: str) -> tuple[float, float]:
+        return tuple(self.scenario.robot(robot).start)  # type: ignore[return-value]
+
+    def reach(self, robot: str, role: str) -> float | None:
+        """How far from its cell's centre the robot's sensor of `role` sees (None: no such
+        sensor)."""
+        spec = self.scenario.robot(robot)
+        if role not in spec.roles:
+            return None
+        s = self.scenario.sensor_of(spec, role)
+        return float(s.range if role == "scout" else s.radius)  # type: ignore[union-attr]
+
+    def check_seen(self, kind: str, robot: str, pose, role: str, name: str,
+                   cells: list[int]) -> None:
+        """Cells reported by the `role` sensor of `robot` standing at `pose`: on the map, free,
+        and within the sensor's reach of the cell it stood in."""
+        if not cells:
+            return
+        reach = self.reach(robot, role)
+        if reach is None:
+            raise ProtocolError(kind, f"{name}: robot {robot!r} has no {role} sensor")
+        g = self.grid
+        check_cells(kind, name, cells, g.n)
+        idx = np.asarray(cells, dtype=np.int64)
+        if g.blocked_flat[idx].any():
+            raise ProtocolError(kind, f"{name} has a cell inside an obstacle")
+        d = np.hypot(*(g.centres[idx] - g.centres[g.cell_of(tuple(pose))]).T)
+        if float(d.max()) > reach + 1e-6:
+            raise ProtocolError(kind, f"{name} has a cell beyond the {role} sensor's reach")
 
 
 class PlanMsg(Message):
@@ -37,6 +90,14 @@ class PlanMsg(Message):
         for s in self.sequences:
             if not 1 <= len(s) <= horizon or any(not 0 <= a < headings for a in s):
                 raise ProtocolError("PlanMsg", "a sequence has a bad length or heading")
+
+    def validate(self, ctx: TeamContext) -> None:
+        p = ctx.scenario.planner
+        self.check(set(ctx.robots), ctx.scenario.mission.headings, p.horizon)
+        check_step("PlanMsg", self.step, ctx.steps)
+        if self.round >= p.rounds:
+            raise ProtocolError("PlanMsg", f"round {self.round} is not in 0..{p.rounds - 1}")
+        check_pose("PlanMsg", self.pose, ctx.grid, start=ctx.start(self.robot))
 
     def to_core(self) -> PlanDistribution:
         return PlanDistribution(self.robot, self.step, tuple(self.pose),
@@ -70,6 +131,19 @@ class ReadingMsg(Message):
             if cells and (min(cells) < 0 or max(cells) >= n_cells):
                 raise ProtocolError("ReadingMsg", f"{name} has a cell outside the map")
 
+    def validate(self, ctx: TeamContext) -> None:
+        k = "ReadingMsg"
+        self.check(set(ctx.robots), ctx.grid.n)
+        check_step(k, self.seq, ctx.steps, "seq")
+        check_pose(k, self.pose, ctx.grid, start=ctx.start(self.robot))
+        ctx.check_seen(k, self.robot, self.pose, "scout", "scout_cells", self.scout_cells)
+        if self.task_empty and not ctx.scenario.mission.task_reports_empty:
+            raise ProtocolError(k, "task_empty given, but this mission does not share them")
+        ctx.check_seen(k, self.robot, self.pose, "task", "task_empty", self.task_empty)
+        ctx.check_seen(k, self.robot, self.pose, "task", "task_hits", self.task_hits)
+        if set(self.task_empty) & set(self.task_hits):
+            raise ProtocolError(k, "a cell is both empty and a confirmed target")
+
     def to_core(self) -> Reading:
         i64 = np.int64
         return Reading(self.robot, self.seq, np.array(self.scout_cells, dtype=i64),
@@ -89,6 +163,19 @@ class ConfirmationMsg(Message):
     robot: str = Field(max_length=32)
     step: int = Field(ge=0)
     cells: list[int]
+
+    def validate(self, ctx: TeamContext) -> None:
+        k = "ConfirmationMsg"
+        if self.robot not in ctx.robots:
+            raise ProtocolError(k, f"unknown robot {self.robot!r}")
+        check_step(k, self.step, ctx.steps)
+        if ctx.reach(self.robot, "task") is None:
+            raise ProtocolError(k, f"robot {self.robot!r} has no task sensor")
+        check_cells(k, "cells", self.cells, ctx.grid.n)
+        if not self.cells:
+            raise ProtocolError(k, "no cells")
+        if ctx.grid.blocked_flat[np.asarray(self.cells, dtype=np.int64)].any():
+            raise ProtocolError(k, "a cell inside an obstacle")
 
 
 class StateMsg(Message):
@@ -130,3 +217,46 @@ class BeliefMsg(Message):
         for cells in (self.confirmed, self.empty):
             if cells and (min(cells) < 0 or max(cells) >= n_cells):
                 raise ProtocolError("BeliefMsg", "a cell outside the map")
+
+    def validate(self, ctx: TeamContext) -> None:
+        self.check(ctx.grid.n)
+        k = "BeliefMsg"
+        if self.robot not in ctx.robots:
+            raise ProtocolError(k, f"unknown robot {self.robot!r}")
+        check_step(k, self.step, ctx.steps)
+        check_cells(k, "confirmed", self.confirmed, ctx.grid.n)
+        check_cells(k, "empty", self.empty, ctx.grid.n)
+        for who, seq in self.seen:
+            if who not in ctx.robots or not 0 <= seq <= ctx.steps:
+                raise ProtocolError(k, "seen holds an unknown robot or a step outside the "
+                                       "mission")
+
+
+def check_clock(clock: Clock, ctx: TeamContext, config: str) -> None:
+    """The world's clock: our mission (its config fingerprint), a step within the mission."""
+    if clock.config != config:
+        raise ProtocolError("Clock", "another mission's clock (its scenario, seed or clock "
+                                     "differ from ours)")
+    check_step("Clock", clock.step, ctx.steps)
+    if clock.period < 0:
+        raise ProtocolError("Clock", "negative period")
+
+
+def check_step_reply(reply: StepReply, ctx: TeamContext, robot: str, step: int) -> None:
+    """The world's answer to our step request: for us, for that step, and physically sound."""
+    k = "StepReply"
+    if reply.robot != robot or reply.step != step:
+        raise ProtocolError(k, f"a reply for {reply.robot!r} step {reply.step}, we asked for "
+                               f"{robot!r} step {step}")
+    check_pose(k, reply.pose, ctx.grid, start=ctx.start(robot))
+    if not reply.distance >= 0:
+        raise ProtocolError(k, "negative distance")
+    check_step(k, reply.open_step, ctx.steps, "open_step")
+    if len(reply.scout_cells) != len(reply.scout_y):
+        raise ProtocolError(k, "scout_cells and scout_y differ in length")
+    ctx.check_seen(k, robot, reply.pose, "scout", "scout_cells", reply.scout_cells)
+    ctx.check_seen(k, robot, reply.pose, "task", "task_cells", reply.task_cells)
+    if not set(reply.task_hits) <= set(reply.task_cells):
+        raise ProtocolError(k, "task_hits not among task_cells")
+    if not set(reply.new_confirmations) <= set(reply.task_hits):
+        raise ProtocolError(k, "new_confirmations not among task_hits")

@@ -15,34 +15,47 @@ from __future__ import annotations
 
 import logging
 import queue
+import threading
 import time
 from collections import OrderedDict
 
 import msgpack
 
 from miucb_world.scenario import RuntimeSpec, Scenario
+from miucb_world.security import decode_strict
 from miucb_world.server import reply_to_result
 from miucb_world.transport import Bus
 from miucb_world.wire import (
+    MAX_PAYLOAD,
     Clock,
     Keys,
     ProtocolError,
     StepReply,
     StepRequest,
-    decode,
     encode,
     fingerprint,
 )
 from miucb_world.world import HOLD
 
 from .core import AgentCore, split_budget
-from .protocol import BeliefMsg, ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
+from .protocol import (
+    BeliefMsg,
+    ConfirmationMsg,
+    PlanMsg,
+    ReadingMsg,
+    StateMsg,
+    TeamContext,
+    check_clock,
+    check_step_reply,
+)
 
 log = logging.getLogger("miucb.agent")
 
 PULL_AFTER = 1.0  # seconds between pulls from a teammate's outbox for a missing message
 OUTBOX = 256  # messages kept for teammates that missed them
 END_GRACE = 2.0  # seconds to still gather the last readings once the mission is over
+FOREIGN_GRACE = 1.0  # seconds of only another mission's clock before a robot gives up
+MAX_QUERY = 64  # bytes: an outbox request is a short msgpack list; a belief request is empty
 
 
 class MissionOver(Exception):
@@ -85,6 +98,9 @@ class AgentShell:
         self.clock: Clock | None = None
         self.world_seen = time.monotonic()
         self.rejected: dict[str, int] = {}
+        self._reject_lock = threading.Lock()  # queryables reject on Zenoh threads
+        self.ctx = TeamContext(scenario, self.core.grid)
+        self.foreign_since: float | None = None  # first clock of another mission, before ours
         self.msgs_in = self.msgs_out = 0
         self.wait_timeouts = 0
         self.rate = 0.0
@@ -92,6 +108,9 @@ class AgentShell:
 
     # ---- Zenoh threads: enqueue only ------------------------------------------------------------
     def _on_sample(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        if payload is not None and len(payload) > MAX_PAYLOAD:  # never queue junk that big
+            self.inbox.put(("oversize", key, None))
+            return
         self.inbox.put(("sample", key, payload))
 
     def _on_join(self, key: str) -> None:
@@ -102,12 +121,42 @@ class AgentShell:
 
     def _on_outbox(self, key: str, payload: bytes | None) -> bytes | None:
         try:
-            want = msgpack.unpackb(payload or b"", raw=False)
-            return self.outbox.get(tuple(want)) if isinstance(want, list) else None
-        except Exception:
+            want = self._outbox_request(payload)
+        except ProtocolError as e:
+            self._reject(e)
             return None
+        return self.outbox.get(want)
+
+    def _outbox_request(self, payload: bytes | None) -> tuple:
+        """["plan", step, round], ["reading", seq] or ["confirmation", seq], in the mission."""
+        k = "OutboxQuery"
+        if payload is None or len(payload) > MAX_QUERY:
+            raise ProtocolError(k, "empty payload" if payload is None else
+                                f"payload of {len(payload)} bytes exceeds {MAX_QUERY}")
+        try:
+            want = msgpack.unpackb(payload, raw=False)
+        except Exception as e:  # msgpack raises several unrelated types on junk
+            raise ProtocolError(k, f"not msgpack ({type(e).__name__})") from None
+        arity = {"plan": 3, "reading": 2, "confirmation": 2}
+        if not (isinstance(want, list) and want and isinstance(want[0], str)
+                and arity.get(want[0]) == len(want)):
+            raise ProtocolError(k, "not [\"plan\", step, round], [\"reading\", seq] or "
+                                   "[\"confirmation\", seq]")
+        nums = want[1:]
+        if not all(type(x) is int for x in nums):
+            raise ProtocolError(k, "step, round and seq must be integers")
+        if not 0 <= nums[0] <= self.scenario.mission.steps:
+            raise ProtocolError(k, f"step {nums[0]} is not in the mission")
+        rounds = self.scenario.planner.rounds
+        if len(nums) == 2 and not 0 <= nums[1] < rounds:
+            raise ProtocolError(k, f"round {nums[1]} is not in 0..{rounds - 1}")
+        return tuple(want)
 
     def _on_belief(self, key: str, payload: bytes | None) -> bytes | None:
+        if payload:  # a belief request carries nothing
+            self._reject(ProtocolError("BeliefQuery", f"a payload of {len(payload)} bytes "
+                                       "(a belief request is empty)"))
+            return None
         # read on a Zenoh thread while the main thread may fuse: copy first, then encode
         b = self.core.belief
         n_pos, n_neg = b.n_pos.copy(), b.n_neg.copy()
@@ -121,10 +170,19 @@ class AgentShell:
 
     # ---- inbox ----------------------------------------------------------------------------------
     def _reject(self, e: ProtocolError) -> None:
-        n = self.rejected.get(e.kind, 0)
-        self.rejected[e.kind] = n + 1
+        with self._reject_lock:
+            n = self.rejected.get(e.kind, 0)
+            self.rejected[e.kind] = n + 1
         if n == 0:
             log.warning("rejected %s (further ones are only counted)", e)
+
+    def rejections(self) -> dict[str, int]:
+        """Messages rejected here, and by a signing bus underneath (auth:...), per kind."""
+        with self._reject_lock:
+            out = dict(self.rejected)
+        for kind, n in getattr(self.bus, "rejections", dict)().items():
+            out[kind] = out.get(kind, 0) + n
+        return out
 
     def pump(self, timeout: float = 0.0) -> None:
         """Handle everything queued; wait up to `timeout` for the first item."""
@@ -140,6 +198,10 @@ class AgentShell:
                 item = None
         if time.monotonic() - self.world_seen > self.runtime.world_timeout:
             raise WorldGone(f"no word from the world for {self.runtime.world_timeout:g} s")
+        if (self.clock is None and self.foreign_since is not None
+                and time.monotonic() - self.foreign_since > FOREIGN_GRACE):
+            raise WorldGone("the world runs another mission (its scenario, seed or clock "
+                            "differ from ours)")
 
     def _handle(self, kind: str, key: str, payload: bytes | None) -> None:
         if kind in ("join", "leave"):
@@ -149,16 +211,21 @@ class AgentShell:
             return  # our own publication, looped back by the subscription to robot/*/...
         self.msgs_in += 1
         try:
+            if kind == "oversize":
+                raise ProtocolError(_kind_of(key), f"payload on {key} exceeds {MAX_PAYLOAD} "
+                                    "bytes")
             if key == self.keys.clock:
-                clock = decode(Clock, payload)
-                if clock.config != self.config:
-                    raise WorldGone("the world runs another mission (its scenario, seed or "
-                                    "clock differ from ours)")
+                clock = decode_strict(Clock, payload)
+                if clock.config != self.config and self.foreign_since is None:
+                    self.foreign_since = time.monotonic()
+                check_clock(clock, self.ctx, self.config)
                 self.clock, self.world_seen = clock, time.monotonic()
             elif key.endswith("/plan"):
-                self._accept_plan(decode(PlanMsg, payload), key)
+                self._accept_plan(decode_strict(PlanMsg, payload), key)
             elif key.endswith("/detections"):
-                self._accept_reading(decode(ReadingMsg, payload), key)
+                self._accept_reading(decode_strict(ReadingMsg, payload), key)
+            elif key.endswith("/confirmations"):
+                self._check_confirmation(decode_strict(ConfirmationMsg, payload), key)
         except ProtocolError as e:
             self._reject(e)
 
@@ -186,8 +253,7 @@ class AgentShell:
             self.core.planner.rejoin(who)
 
     def _accept_plan(self, m: PlanMsg, key: str) -> None:
-        p = self.scenario.planner
-        m.check(self.team, self.scenario.mission.headings, p.horizon)
+        m.validate(self.ctx)
         if self.keys.who(key) != m.robot:
             raise ProtocolError("PlanMsg", f"robot {m.robot!r} on key {key}")
         if self.runtime.clock == "realtime":
@@ -196,7 +262,7 @@ class AgentShell:
             self.plans.setdefault((m.step, m.round), {})[m.robot] = m
 
     def _accept_reading(self, m: ReadingMsg, key: str) -> None:
-        m.check(self.team, self.core.grid.n)
+        m.validate(self.ctx)
         if self.keys.who(key) != m.robot:
             raise ProtocolError("ReadingMsg", f"robot {m.robot!r} on key {key}")
         if m.robot in self.present and m.robot not in self.planning:
@@ -206,6 +272,13 @@ class AgentShell:
                 self.core.refresh()
         else:
             self.readings.setdefault(m.seq, {})[m.robot] = m
+
+    def _check_confirmation(self, m: ConfirmationMsg, key: str) -> None:
+        """Checked and counted only: the same cells come in the sender's reading (task_hits),
+        which is what gets fused, at the lockstep point, so runs stay reproducible."""
+        m.validate(self.ctx)
+        if self.keys.who(key) != m.robot:
+            raise ProtocolError("ConfirmationMsg", f"robot {m.robot!r} on key {key}")
 
     def _pull(self, robot: str, topic: str, want: list) -> None:
         """Ask a teammate's outbox for a message we should have had by now."""
@@ -270,7 +343,8 @@ class AgentShell:
         s = StateMsg(robot=self.robot, roles=list(c.spec.roles), step=c.step, pose=c.pose,
                      distance=c.distance, iterations_per_s=self.rate,
                      plan_age_s=time.monotonic() - self.last_plan, msgs_in=self.msgs_in,
-                     msgs_out=self.msgs_out, rejected=dict(self.rejected),
+                     msgs_out=self.msgs_out, rejected=self.rejections(),
+                     faults=getattr(self.bus, "fault_counters", dict)(),
                      confirmed=int(c.belief.confirmed.sum()), wait_timeouts=self.wait_timeouts,
                      belief_digest=c.belief.digest())
         self.bus.publish(self.keys.robot(self.robot, "state"), encode(s), reliable=False)
@@ -283,12 +357,7 @@ class AgentShell:
         backoff = 0.05
         while True:
             raw = self.bus.query(self.keys.step(self.robot), req, timeout=2.0)
-            reply = None
-            if raw is not None:
-                try:
-                    reply = decode(StepReply, raw)
-                except ProtocolError as e:
-                    self._reject(e)
+            reply = None if raw is None else self._step_reply(raw, step)
             if reply is not None:
                 self.world_seen = time.monotonic()
                 if reply.executed:
@@ -307,6 +376,26 @@ class AgentShell:
                 self._check_over()
             backoff = min(2.0, backoff * 2)
 
+    def _step_reply(self, raw: bytes, step: int) -> StepReply | None:
+        """The world's reply to our request for `step`, decoded and checked; None if bad."""
+        try:
+            reply = decode_strict(StepReply, raw)
+            check_step_reply(reply, self.ctx, self.robot, step)
+        except ProtocolError as e:
+            self._reject(e)
+            return None
+        return reply
+
+    def _belief_reply(self, raw: bytes) -> BeliefMsg | None:
+        """A teammate's belief snapshot, decoded and checked; None if bad."""
+        try:
+            m = decode_strict(BeliefMsg, raw, max_bytes=64 << 20)
+            m.validate(self.ctx)
+        except ProtocolError as e:
+            self._reject(e)
+            return None
+        return m
+
     def _step(self, step: int, action: int):
         reply = self.act(step, action)
         result = reply_to_result(reply)
@@ -324,11 +413,8 @@ class AgentShell:
             raw = self.bus.query(self.keys.robot(r, "belief"), b"", timeout=2.0)
             if raw is None:
                 continue
-            try:
-                m = decode(BeliefMsg, raw, max_bytes=64 << 20)
-                m.check(self.core.grid.n)
-            except ProtocolError as e:
-                self._reject(e)
+            m = self._belief_reply(raw)
+            if m is None:
                 continue
             self.core.belief.adopt(m.n_pos, m.n_neg, m.confirmed, m.empty, m.seen)
             self.core.refresh()
@@ -342,6 +428,7 @@ class AgentShell:
         k = self.keys
         self.bus.subscribe(k.robots("plan"), self._on_sample)
         self.bus.subscribe(k.robots("detections"), self._on_sample)
+        self.bus.subscribe(k.robots("confirmations"), self._on_sample)  # checked, counted
         self.bus.subscribe(k.clock, self._on_sample)
         self.bus.serve(k.robot(self.robot, "outbox"), self._on_outbox)
         self.bus.serve(k.robot(self.robot, "belief"), self._on_belief)
@@ -365,9 +452,12 @@ class AgentShell:
         except MissionOver:
             pass
         self.publish_state()
+        rejected = self.rejections()
+        kinds = ", ".join(f"{k} {n}" for k, n in sorted(rejected.items()))
         log.info("mission over at step %d: %.1f m travelled, %d messages in, %d out, "
-                 "%d rejected, %d waits timed out", self.core.step, self.core.distance,
-                 self.msgs_in, self.msgs_out, sum(self.rejected.values()), self.wait_timeouts)
+                 "%d rejected%s, %d waits timed out", self.core.step, self.core.distance,
+                 self.msgs_in, self.msgs_out, sum(rejected.values()),
+                 f" ({kinds})" if kinds else "", self.wait_timeouts)
 
     def _fuse_step(self, step: int) -> None:
         have = self._gather(self.readings.setdefault(step, {}), self.present, "detections",
@@ -444,3 +534,10 @@ class AgentShell:
             self._think(50)
             if time.monotonic() - self.last_plan >= 1.0 / rt.plan_rate:
                 self.publish_plan(0)
+
+
+def _kind_of(key: str) -> str:
+    """The message kind a key carries (for rejections that happen before decoding)."""
+    topic = key.rsplit("/", 1)[-1]
+    return {"clock": "Clock", "plan": "PlanMsg", "detections": "ReadingMsg",
+            "confirmations": "ConfirmationMsg"}.get(topic, topic)

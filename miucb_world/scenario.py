@@ -248,6 +248,13 @@ class RuntimeSpec(_Strict):
         120.0, gt=0, description="seconds a robot keeps going without the world (it may be "
         "restarting) before it gives up")
     lease_ms: int = Field(2000, ge=100, description="Zenoh lease: how soon a hung peer is gone")
+    insecure: bool = Field(
+        False, description="debugging only: do not sign nor verify team traffic (no mission "
+        "key); by default every message is signed with the mission key (README, Security)")
+    zenoh_auth: bool = Field(
+        False, description="also require Zenoh user/password authentication on every link, "
+        "with credentials derived from the mission key: a process without the key cannot even "
+        "connect (monitors then need --key-file)")
 
 
 def runtime_spec(deploy: dict, source: str = "<team file>") -> RuntimeSpec:

@@ -25,6 +25,7 @@ import numpy as np
 from .ledger import Ledger
 from .results import MissionResult, StepRecord, step_record
 from .scenario import RuntimeSpec, Scenario
+from .security import decode_strict
 from .transport import Bus
 from .wire import (
     Clock,
@@ -33,7 +34,6 @@ from .wire import (
     Status,
     StepReply,
     StepRequest,
-    decode,
     encode,
     fingerprint,
 )
@@ -111,14 +111,36 @@ class WorldServer:
     # ---- Zenoh threads: only quick work, under the lock ----------------------------------------
     def on_step(self, key: str, payload: bytes | None) -> bytes | None:
         try:
-            req = decode(StepRequest, payload)
+            req = decode_strict(StepRequest, payload)
             if req.robot not in self.robots or key != self.keys.step(req.robot):
                 raise ProtocolError("StepRequest", f"robot {req.robot!r} on key {key}")
+            self._check_request(req)
         except ProtocolError as e:
             self._reject(e)
             return None
         with self.lock:
             return self._execute(req)
+
+    def _check_request(self, req: StepRequest) -> None:
+        """What the schema cannot know: the mission's length and the robots' primitives."""
+        steps, headings = self.scenario.mission.steps, self.scenario.mission.headings
+        if req.step > steps:
+            raise ProtocolError("StepRequest", f"step {req.step} is not in the mission "
+                                               f"(0..{steps})")
+        if req.action >= headings:
+            raise ProtocolError("StepRequest", f"action {req.action} is not -1 or a heading "
+                                               f"0..{headings - 1}")
+        if req.step == 0 and req.action != HOLD:
+            raise ProtocolError("StepRequest", "step 0 is the look from the start: action "
+                                               "must be -1")
+
+    def rejections(self) -> dict[str, int]:
+        """Requests rejected here, and by a signing bus underneath (auth:...), per kind."""
+        with self.lock:
+            out = dict(self.rejected)
+        for kind, n in getattr(self.bus, "rejections", dict)().items():
+            out[kind] = out.get(kind, 0) + n
+        return out
 
     def _execute(self, req: StepRequest) -> bytes:
         last = self.replies.get(req.robot)
@@ -242,6 +264,12 @@ class WorldServer:
         for _ in range(5):  # make sure everyone hears it
             self.publish_clock()
             time.sleep(HEARTBEAT / 2)
+        rejected = self.rejections()
+        if rejected:
+            log.warning("rejected messages: %d (%s)", sum(rejected.values()),
+                        ", ".join(f"{k} {n}" for k, n in sorted(rejected.items())))
+        else:
+            log.info("rejected messages: none")
         return MissionResult.from_world(self.world, self.step, self.history,
                                         time.monotonic() - self.t0)
 

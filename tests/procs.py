@@ -31,13 +31,15 @@ def cli(*args: str) -> list[str]:
 
 
 class Team:
-    def __init__(self, team: Path, out: Path, seed: int, robots: list[str], extra=()):
+    def __init__(self, team: Path, out: Path, seed: int, robots: list[str], extra=(),
+                 env: dict[str, str] | None = None):
         self.team, self.out, self.seed, self.robots = team, out, seed, robots
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.results = out / "results.json"
         self.ledger = out / "ledger.sqlite"
         self.extra = list(extra)
+        self.env = env  # extra environment for every process (e.g. MIUCB_KEY_FILE)
         self.procs: dict[str, subprocess.Popen] = {}
 
     def start_world(self) -> subprocess.Popen:
@@ -50,9 +52,12 @@ class Team:
                                       str(self.seed), "--connect", self.endpoint,
                                       *self.extra, *more))
 
-    def _spawn(self, name: str, cmd: list[str]) -> subprocess.Popen:
+    def _spawn(self, name: str, cmd: list[str],
+               env: dict[str, str] | None = None) -> subprocess.Popen:
         log = open(self.out / f"{name}.log", "ab")  # noqa: SIM115 (closed with the process)
-        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        more = {**(self.env or {}), **(env or {})}
+        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                             env={**os.environ, **more} if more else None)
         log.close()
         self.procs[name] = p
         return p

@@ -165,11 +165,13 @@ def test_every_command_checks_the_deploy_sections(tmp_path, capsys, command, sec
     assert field in err
 
 
-def test_faults_section_is_left_to_the_fault_injector(tmp_path):
+def test_faults_section_is_validated(tmp_path, capsys):
     team = tmp_path / "team.yaml"
-    team.write_text(Path(TEAM).read_text() + "\nfaults: {whatever: [1, 2]}\n")
-    scenario, deploy, runtime = cli._team(str(team), "realtime")
-    assert deploy["faults"] == {"whatever": [1, 2]} and runtime.clock == "realtime"
+    team.write_text(Path(TEAM).read_text() + "\nfaults: [{dorp: 0.1}]\n")
+    with pytest.raises(SystemExit) as e:
+        cli._team(str(team))
+    assert e.value.code == 2
+    assert "faults.0.dorp: Extra inputs are not permitted" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------- 4. the launcher, world fails

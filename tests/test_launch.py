@@ -283,7 +283,7 @@ def test_success_prefixes_every_line_and_prints_results(env):
     for line in ["world  | hello from world", "world  | world warns", "red    | hello from red",
                  "red    | red warns", "green  | hello from green", "green  | green warns"]:
         assert line + "\n" in text
-    assert "targets confirmed  1/3" in text and "cell (5,2) by red at step 4" in text
+    assert "targets confirmed  1/3" in text and "by red at step 4" in text
     assert "distance red" in text and "reward per distance" in text
     assert err.getvalue() == ""
     assert not survivors(env.pids())

@@ -23,9 +23,10 @@ from .procs import Team, cli, write_team
 
 MISSION = "paper-two-robots"
 ROBOTS = ["red", "green"]
-# long enough (about 0.25 s per step on this 2-core machine, 10 s in all) that the mission is
-# still running while the monitor, started after step 1, attaches, watches for 2.5 s and stops
-MEDIUM = dict(mission={"steps": 40}, planner={"iterations": 600, "rounds": 2})
+# long enough (about 15 s on this 2-core machine; 40 steps of 600 iterations on the 20x20 map
+# ended before the monitor did under load) that the mission is still running while the
+# monitor, started after step 1, attaches, watches for 2.5 s and stops
+MEDIUM = dict(mission={"steps": 60}, planner={"iterations": 1500, "rounds": 2})
 
 
 def spawn(args: list[str], out: Path) -> subprocess.Popen:

@@ -6,14 +6,15 @@ import re
 
 import pytest
 
-from miucb_agent import protocol
+from miucb_agent import faults, protocol
 from miucb_world import wire
 
 from .conftest import ROOT
 
 DOC = (ROOT / "docs" / "protocol.md").read_text()
 MODELS = [wire.StepRequest, wire.StepReply, wire.Clock, wire.Status, protocol.PlanMsg,
-          protocol.ReadingMsg, protocol.ConfirmationMsg, protocol.StateMsg, protocol.BeliefMsg]
+          protocol.ReadingMsg, protocol.ConfirmationMsg, protocol.StateMsg, protocol.BeliefMsg,
+          faults.FaultCommand]
 
 
 @pytest.mark.parametrize("model", MODELS, ids=lambda m: m.__name__)
