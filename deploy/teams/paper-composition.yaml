@@ -7,13 +7,13 @@ name: paper-composition
 description: four task robots, two of them also scouts, five targets
 
 map:
-  size: [50, 50]
-  cell: 1.0
+  size: [25, 25]          # 50 m x 50 m at 2 m per cell, as chosen for the two-robot file
+  cell: 2.0
   obstacles:
-    - [14, 10, 18, 24]
-    - [28, 28, 40, 32]
-    - [6, 34, 12, 42]
-    - [34, 8, 38, 16]
+    - [7, 5, 9, 12]
+    - [14, 14, 20, 16]
+    - [3, 17, 6, 21]
+    - [17, 4, 19, 8]
 
 targets:
   count: 5
@@ -43,13 +43,13 @@ robots:
 mission:
   steps: 30
   objective: mi_ucb
-  delta: 0.5
+  delta: 1.0
   headings: 8
-  task_reports_empty: true
+  task_reports_empty: false
 
 planner:
   horizon: 8
-  iterations: 1000
+  iterations: 150         # compute-limited: 4 configurations x 2 methods x 100 runs
   rounds: 4
   rollouts_per_update: 10
   updates_per_resample: 10

@@ -7,18 +7,21 @@
 name: paper-two-robots
 description: one scout-and-task robot (red) and one task-only robot (green), three targets
 
+# Chosen on tuning seeds 1000-1031 (never reported; README "Results" lists what was tried):
+# 2 m cells, delta 1, task sensors that report confirmations only (as in the paper's belief
+# model, where only scouts' measurements are fused), 40 steps.
 map:
-  size: [40, 40]          # cells; 40 m x 40 m at 1 m per cell
-  cell: 1.0
+  size: [20, 20]          # cells; 40 m x 40 m at 2 m per cell
+  cell: 2.0
   obstacles:              # known buildings, [x0, y0, x1, y1] in cells (half-open)
-    - [12, 8, 16, 20]
-    - [24, 22, 34, 26]
-    - [6, 28, 12, 34]
+    - [6, 4, 8, 10]
+    - [12, 11, 17, 13]
+    - [3, 14, 6, 17]
 
 targets:
   count: 3                # placed by the seed on free cells away from the starts
 
-prior: 0.01               # uniform P(target) per free cell
+prior: 0.01               # uniform P(target) per free cell: ~3.6 targets expected, 3 placed
 
 sensors:
   longrange:              # red's low-resolution, long-range sensor
@@ -47,13 +50,13 @@ robots:
 mission:
   steps: 40               # 100 m of travel per robot
   objective: mi_ucb       # or expectimax
-  delta: 0.5              # weight of the CGF against the information term
+  delta: 1.0              # weight of the CGF against the information term
   headings: 8
-  task_reports_empty: true
+  task_reports_empty: false   # the paper fuses scouts' measurements only
 
 planner:
   horizon: 8              # primitives per planned sequence (20 m ahead)
-  iterations: 1000        # rollouts per robot per step
+  iterations: 300         # rollouts per robot per step (sweep-budget goes to 1000)
   rounds: 4               # plan exchanges per step
   rollouts_per_update: 10 # Best et al.: 10 rollouts per distribution update
   updates_per_resample: 10   # tau
