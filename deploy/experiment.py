@@ -823,6 +823,20 @@ def write_figures(out: Path, exp: Experiment, cells: Sequence[Cell], summary: di
         ax.set_title(f"{exp.name}: relative improvement")
         ax.legend(loc="best", fontsize=8)
         save(fig, "fig_improvement.png")
+
+    # one mission per method, side by side (paper figs. 3c, 3d): the first configuration at
+    # the first evaluation seed, whatever its outcome (not a chosen example)
+    from .plot import run_of_record, side_by_side
+
+    first = cells[0].config.name
+    shown = [c for c in cells if c.config.name == first
+             and c.method.name in (exp.compare, exp.baseline)]
+    seed = seeds[0] if seeds else None
+    if len(shown) == 2 and all((first, c.method.name, seed) in records for c in shown):
+        panels = [(f"{c.method.name} ({first})", c.scenario,
+                   run_of_record(c.scenario, seed, records[(first, c.method.name, seed)]["result"]))
+                  for c in shown]
+        written.append(side_by_side(out / "fig_example.png", panels))
     return written
 
 

@@ -333,3 +333,45 @@ def plot(path: str, team: str | None = None, png: str | None = None, gif: str | 
         fig.close()
     return {"run": run, "frames": frames, "belief": belief, "step": frames[k].step,
             "png": png, "gif": gif}
+
+
+def run_of_record(scenario: Scenario, seed: int, result: dict) -> Run:
+    """A Run from an experiment record's in-process result (history and confirmations)."""
+    steps = [(0, {})] + [(int(h["step"]), {r: (float(x), float(y))
+                                           for r, (x, y) in h["poses"].items()})
+                         for h in result["history"]]
+    return Run("results", scenario.name, seed, steps, list(result["confirmations"]), None)
+
+
+def side_by_side(path: str | Path, panels: list[tuple[str, Scenario, Run]]) -> Path:
+    """Missions drawn next to each other at their last step (the paper's figures 3c and 3d:
+    the same seed under each method), each panel titled with its label."""
+    import tempfile
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    images = []
+    with tempfile.TemporaryDirectory(prefix="miucb-plot-") as tmp:
+        for k, (label, scenario, run) in enumerate(panels):
+            frames, _, world = replay(scenario, run)
+            fig = Figure(scenario, world, run, frames)
+            try:
+                fig.show(len(frames) - 1)
+                fig.title.set_text(f"{label}: {fig.title.get_text()}")
+                fig.title.set_fontsize(8)
+                png = Path(tmp) / f"{k}.png"
+                fig.fig.savefig(png, dpi=DPI)
+            finally:
+                fig.close()
+            images.append(plt.imread(png))
+    fig, axes = plt.subplots(1, len(images), figsize=(FIGSIZE[0] * len(images), FIGSIZE[1]))
+    for ax, img in zip(np.atleast_1d(axes), images, strict=True):
+        ax.imshow(img)
+        ax.axis("off")
+    fig.subplots_adjust(left=0, right=1, bottom=0, top=1, wspace=0)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return Path(path)
