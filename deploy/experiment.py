@@ -41,7 +41,13 @@ from importlib import resources
 from pathlib import Path
 from typing import IO, Any, get_args
 
-from miucb_world.scenario import MissionSpec, Scenario, ScenarioError, load_team_file
+from miucb_world.scenario import (
+    MissionSpec,
+    PerceptionSpec,
+    Scenario,
+    ScenarioError,
+    load_team_file,
+)
 
 EVAL_SEED_BASE = 10_000
 TUNING_SEEDS = range(1000, 10_000)  # reserved for tuning: never report results on these
@@ -213,6 +219,11 @@ def team_path(team: str) -> Path:
 def scenario_hash(scenario: Scenario, simulate_kwargs: dict | None = None) -> str:
     """sha256 of the scenario's model_dump JSON (and of the simulate keywords, if any)."""
     data: Any = scenario.model_dump(mode="json")
+    # fields added after docs/results/ was recorded: left out at their defaults, so old hashes hold
+    if data.get("perception") == PerceptionSpec().model_dump(mode="json"):
+        del data["perception"]
+    if data["map"].get("obstacles_known") is True:
+        del data["map"]["obstacles_known"]
     if simulate_kwargs:
         data = {"scenario": data, "simulate": simulate_kwargs}
     text = json.dumps(data, sort_keys=True, separators=(",", ":"))

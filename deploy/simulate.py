@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable
 
 from miucb_agent.core import AgentCore, split_budget
-from miucb_world.geometry import GridMap
+from miucb_world.geometry import planning_map
 from miucb_world.results import MissionResult, StepRecord, format_metrics, step_record
 from miucb_world.scenario import Scenario
 from miucb_world.world import World
@@ -26,7 +26,7 @@ def simulate(scenario: Scenario, seed: int,
     never dropped: the runtime retransmits them (outbox pulls)."""
     t0 = time.perf_counter()
     world = World(scenario, seed)
-    grid = GridMap(scenario.map)
+    grid = planning_map(scenario.map)  # what the robots know of the map; shared, never written
     agents = {r.id: AgentCore(scenario, r.id, seed, grid) for r in scenario.robots}
     ids = list(agents)
 

@@ -4,12 +4,16 @@ Scout looks are kept as integer counts of positive and negative readings per cel
 posterior is computed from the counts. Bayes' rule with a fixed confusion matrix depends only on
 those counts, so fusion is exactly (not merely approximately) independent of arrival order, and a
 reading keyed by (sender, sequence) is fused once however often it arrives.
+
+Obstacle cells a robot sensed (when the team starts without the map's obstacles) are fused the
+same way: a set union, so order-free too. They are excluded cells (P(target) = 0), and
+`obstacles_learnt` counts them so that the agent rebuilds its planning map only when it grew.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -25,6 +29,8 @@ class Reading:
     task_empty: np.ndarray  # int cells the task sensor saw without a target
     task_hits: np.ndarray  # int cells the task sensor confirmed a target in
     pose: tuple[float, float] | None = None  # where the sender stood
+    obstacle_cells: np.ndarray = field(  # int obstacle cells sensed (unknown-obstacle maps)
+        default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 class Belief:
@@ -40,6 +46,7 @@ class Belief:
         self.confirmed = np.zeros(n, dtype=bool)
         self.empty = np.zeros(n, dtype=bool)
         self.seen: set[tuple[str, int]] = set()
+        self.obstacles_learnt = 0  # cells blocked by readings since construction
         # differences of logs, not logs of ratios: a tiny p_false must not overflow to inf
         self._llr_pos = math.log(p_detect) - math.log(p_false)
         self._llr_neg = math.log1p(-p_detect) - math.log1p(-p_false)
@@ -58,8 +65,20 @@ class Belief:
         np.add.at(self.n_neg, cells[~y], 1)
         self.empty[np.asarray(r.task_empty, dtype=np.int64)] = True
         self.confirmed[np.asarray(r.task_hits, dtype=np.int64)] = True
+        if len(r.obstacle_cells):
+            self.learn_obstacles(r.obstacle_cells)
         self._p = None
         return True
+
+    def learn_obstacles(self, cells) -> int:
+        """Block these cells (obstacles sensed); returns how many were new."""
+        cells = np.asarray(cells, dtype=np.int64)
+        new = np.unique(cells[~self.blocked[cells]])
+        if len(new):
+            self.blocked[new] = True
+            self.obstacles_learnt += len(new)
+            self._p = None
+        return len(new)
 
     @property
     def p(self) -> np.ndarray:
@@ -111,8 +130,9 @@ class Belief:
             h.update(a.tobytes())
         return h.hexdigest()[:12]
 
-    def adopt(self, n_pos, n_neg, confirmed, empty, seen) -> None:
-        """Take over a teammate's evidence wholesale (a robot that restarted)."""
+    def adopt(self, n_pos, n_neg, confirmed, empty, seen, obstacles=()) -> None:
+        """Take over a teammate's evidence wholesale (a robot that restarted), with the
+        obstacle cells it learnt."""
         self.n_pos[:] = n_pos
         self.n_neg[:] = n_neg
         self.confirmed[:] = False
@@ -120,6 +140,8 @@ class Belief:
         self.empty[:] = False
         self.empty[np.asarray(empty, dtype=np.int64)] = True
         self.seen = {(str(s), int(q)) for s, q in seen}
+        if len(obstacles):
+            self.learn_obstacles(obstacles)
         self._p = None
 
     def same_as(self, other: Belief) -> bool:

@@ -3,13 +3,17 @@
 Both the in-process team runner and the Zenoh process shell drive this object through the same
 calls, in the same order, so a lockstep mission gives the same actions whichever runs it. It never
 touches the network or a clock.
+
+On a map whose obstacles the robots do not know (`map.obstacles_known: false`) the core plans on
+what it has learnt: obstacle cells in its own and its teammates' readings go into the belief (an
+order-free union) and, at the next `refresh`, into a new planning map for the planner.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from miucb_world.geometry import GridMap
+from miucb_world.geometry import GridMap, planning_map
 from miucb_world.scenario import Scenario
 from miucb_world.world import HOLD, Observation, StepResult
 
@@ -31,8 +35,9 @@ class AgentCore:
         self.scenario = scenario
         self.robot = robot
         self.spec = scenario.robot(robot)
-        self.grid = grid or GridMap(scenario.map)
+        self.grid = grid or planning_map(scenario.map)
         self.belief = team_belief(scenario, self.grid)
+        self._learnt = self.belief.obstacles_learnt  # obstacles the planning map holds
         self.planner = DecMCTS(scenario, robot, seed, self.grid)
         kind = scenario.mission.objective
         self.policy = (POLICIES[kind](scenario, robot, seed, self.planner.motion)
@@ -44,10 +49,29 @@ class AgentCore:
         self.refresh()
 
     def refresh(self) -> None:
-        """Recompute the cell values the planner scores against, after the belief changed."""
+        """Recompute the cell values the planner scores against, after the belief changed
+        (and the planning map, if the team learnt obstacles)."""
+        if self.belief.obstacles_learnt != self._learnt:
+            self._learn_map()
         m = self.scenario.mission
         if self.policy is None:
             self.planner.set_values(CellValues.from_belief(self.belief, m.objective, m.delta))
+
+    def _learn_map(self) -> None:
+        """Rebuild the planning geometry with the obstacles the belief now holds."""
+        new = np.flatnonzero(self.belief.blocked & ~self.grid.blocked_flat)
+        self._learnt = self.belief.obstacles_learnt
+        if not len(new):
+            return
+        self.grid = self.grid.with_obstacles(new)
+        self.planner.set_grid(self.grid, new)
+        if self.policy is not None:
+            self.policy.motion = self.planner.motion
+
+    @property
+    def known_obstacles(self) -> np.ndarray:
+        """Obstacle cells on this robot's planning map."""
+        return np.flatnonzero(self.grid.blocked_flat)
 
     def think(self, iterations: int) -> None:
         if self.policy is None:
@@ -102,4 +126,4 @@ def split_budget(total: int, rounds: int) -> list[int]:
 def reading_from(obs: Observation, share_empty: bool) -> Reading:
     empty = np.setdiff1d(obs.task_cells, obs.task_hits) if share_empty else obs.task_cells[:0]
     return Reading(obs.robot, obs.step, obs.scout_cells, obs.scout_y, empty, obs.task_hits,
-                   (float(obs.pose[0]), float(obs.pose[1])))
+                   (float(obs.pose[0]), float(obs.pose[1])), obs.obstacle_cells)

@@ -145,6 +145,27 @@ class DecMCTS:
 
         return fp("scout"), fp("task")
 
+    def set_grid(self, grid: GridMap, new_obstacles: np.ndarray) -> None:
+        """The robot learnt obstacles: plan on `grid` (the old map plus `new_obstacles`) from
+        now on. Motion and footprint caches are carried over where no new obstacle can change
+        them; every teammate's plan is re-rolled on the new map; the tree is forgotten (its
+        edges may cross the new obstacles), from the same root. Draws no random number."""
+        self.grid = grid
+        self._motions = {k: m.rebased(grid, new_obstacles) for k, m in self._motions.items()}
+        old = self._sensor_fps
+        self._sensor_fps = {k: f.rebased(grid, new_obstacles) for k, f in old.items()}
+        swap = {id(f): self._sensor_fps[k] for k, f in old.items()}
+        self.motion = self._motions[self.motion.step]
+        self.scout = None if self.scout is None else swap[id(self.scout)]
+        self.task = None if self.task is None else swap[id(self.task)]
+        for tm in self._absent.values():  # every teammate, present or not
+            tm.motion = self._motions[tm.motion.step]
+            tm.scout = None if tm.scout is None else swap[id(tm.scout)]
+            tm.task = None if tm.task is None else swap[id(tm.task)]
+        for tm in self.teammates.values():
+            self._refresh_teammate(tm)
+        self.reset(self.root_pose, self.root_step)
+
     def reset(self, pose: Pose, step: int) -> None:
         """Forget the tree; start from `pose` at mission step `step`."""
         self.root_pose, self.root_step = pose, step

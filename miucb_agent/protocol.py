@@ -23,7 +23,8 @@ from .decmcts import PlanDistribution
 
 @dataclass(frozen=True)
 class TeamContext:
-    """What a receiver knows that the schema does not: the team, the map and the mission; the
+    """What a receiver knows that the schema does not: the team, the map (as known at the
+    start: without obstacles if the robots must discover them) and the mission; the
     `validate` methods check a message against it (every inbound message goes through one
     before it touches state)."""
 
@@ -67,6 +68,29 @@ class TeamContext:
         d = np.hypot(*(g.centres[idx] - g.centres[g.cell_of(tuple(pose))]).T)
         if float(d.max()) > reach + 1e-6:
             raise ProtocolError(kind, f"{name} has a cell beyond the {role} sensor's reach")
+
+    def check_obstacles(self, kind: str, robot: str, pose, cells: list[int],
+                        free: list[int]) -> None:
+        """Obstacle cells reported by `robot` standing at `pose`: only on a map whose obstacles
+        are discovered; on the map, each once, none among the `free` cells the same message
+        says were sensed, and within what the robot can sense or bump into from there."""
+        if not cells:
+            return
+        if self.scenario.map.obstacles_known:
+            raise ProtocolError(kind, "obstacle_cells given, but this mission's obstacles are "
+                                      "known")
+        g = self.grid
+        check_cells(kind, "obstacle_cells", cells, g.n)
+        if not set(cells).isdisjoint(free):
+            raise ProtocolError(kind, "a cell is both an obstacle and sensed free")
+        spec = self.scenario.robot(robot)
+        reach = max([spec.step + 1.5 * g.cell]  # a refused move: within a primitive
+                    + [r for role in ("scout", "task")
+                       if (r := self.reach(robot, role)) is not None])
+        idx = np.asarray(cells, dtype=np.int64)
+        d = np.hypot(*(g.centres[idx] - g.centres[g.cell_of(tuple(pose))]).T)
+        if float(d.max()) > reach + 1e-6:
+            raise ProtocolError(kind, "obstacle_cells has a cell beyond the robot's reach")
 
 
 class PlanMsg(Message):
@@ -120,13 +144,14 @@ class ReadingMsg(Message):
     scout_y: list[bool] = []
     task_empty: list[int] = []
     task_hits: list[int] = []
+    obstacle_cells: list[int] = []  # a default, so readings from before it still decode
 
     def check(self, robots: set[str], n_cells: int) -> None:
         if self.robot not in robots:
             raise ProtocolError("ReadingMsg", f"unknown robot {self.robot!r}")
         if len(self.scout_cells) != len(self.scout_y):
             raise ProtocolError("ReadingMsg", "scout_cells and scout_y differ in length")
-        for name in ("scout_cells", "task_empty", "task_hits"):
+        for name in ("scout_cells", "task_empty", "task_hits", "obstacle_cells"):
             cells = getattr(self, name)
             if cells and (min(cells) < 0 or max(cells) >= n_cells):
                 raise ProtocolError("ReadingMsg", f"{name} has a cell outside the map")
@@ -143,18 +168,21 @@ class ReadingMsg(Message):
         ctx.check_seen(k, self.robot, self.pose, "task", "task_hits", self.task_hits)
         if set(self.task_empty) & set(self.task_hits):
             raise ProtocolError(k, "a cell is both empty and a confirmed target")
+        ctx.check_obstacles(k, self.robot, self.pose, self.obstacle_cells,
+                            self.scout_cells + self.task_empty + self.task_hits)
 
     def to_core(self) -> Reading:
         i64 = np.int64
         return Reading(self.robot, self.seq, np.array(self.scout_cells, dtype=i64),
                        np.array(self.scout_y, dtype=bool), np.array(self.task_empty, dtype=i64),
-                       np.array(self.task_hits, dtype=i64), tuple(self.pose))
+                       np.array(self.task_hits, dtype=i64), tuple(self.pose),
+                       np.array(self.obstacle_cells, dtype=i64))
 
     @classmethod
     def from_core(cls, r: Reading) -> ReadingMsg:
         return cls(robot=r.sender, seq=r.seq, pose=r.pose, scout_cells=r.scout_cells.tolist(),
                    scout_y=r.scout_y.tolist(), task_empty=r.task_empty.tolist(),
-                   task_hits=r.task_hits.tolist())
+                   task_hits=r.task_hits.tolist(), obstacle_cells=r.obstacle_cells.tolist())
 
 
 class ConfirmationMsg(Message):
@@ -208,13 +236,14 @@ class BeliefMsg(Message):
     confirmed: list[int]
     empty: list[int]
     seen: list[tuple[str, int]]
+    obstacles: list[int] = []  # obstacle cells learnt (not known at the start)
 
     def check(self, n_cells: int) -> None:
         if self.n != n_cells or len(self.n_pos) != n_cells or len(self.n_neg) != n_cells:
             raise ProtocolError("BeliefMsg", "belief of another map size")
         if min(self.n_pos + self.n_neg, default=0) < 0:
             raise ProtocolError("BeliefMsg", "negative reading counts")
-        for cells in (self.confirmed, self.empty):
+        for cells in (self.confirmed, self.empty, self.obstacles):
             if cells and (min(cells) < 0 or max(cells) >= n_cells):
                 raise ProtocolError("BeliefMsg", "a cell outside the map")
 
@@ -226,6 +255,11 @@ class BeliefMsg(Message):
         check_step(k, self.step, ctx.steps)
         check_cells(k, "confirmed", self.confirmed, ctx.grid.n)
         check_cells(k, "empty", self.empty, ctx.grid.n)
+        check_cells(k, "obstacles", self.obstacles, ctx.grid.n)
+        if self.obstacles and ctx.scenario.map.obstacles_known:
+            raise ProtocolError(k, "obstacles given, but this mission's obstacles are known")
+        if set(self.obstacles) & (set(self.confirmed) | set(self.empty)):
+            raise ProtocolError(k, "a cell is both an obstacle and a sensed cell")
         for who, seq in self.seen:
             if who not in ctx.robots or not 0 <= seq <= ctx.steps:
                 raise ProtocolError(k, "seen holds an unknown robot or a step outside the "
@@ -260,3 +294,5 @@ def check_step_reply(reply: StepReply, ctx: TeamContext, robot: str, step: int) 
         raise ProtocolError(k, "task_hits not among task_cells")
     if not set(reply.new_confirmations) <= set(reply.task_hits):
         raise ProtocolError(k, "new_confirmations not among task_hits")
+    ctx.check_obstacles(k, robot, reply.pose, list(getattr(reply, "obstacle_cells", [])),
+                        reply.scout_cells + reply.task_cells)

@@ -23,14 +23,13 @@ import msgpack
 
 from miucb_world.scenario import RuntimeSpec, Scenario
 from miucb_world.security import decode_strict
-from miucb_world.server import reply_to_result
+from miucb_world.server import StepReply, reply_to_result
 from miucb_world.transport import Bus
 from miucb_world.wire import (
     MAX_PAYLOAD,
     Clock,
     Keys,
     ProtocolError,
-    StepReply,
     StepRequest,
     encode,
     fingerprint,
@@ -161,12 +160,14 @@ class AgentShell:
         b = self.core.belief
         n_pos, n_neg = b.n_pos.copy(), b.n_neg.copy()
         conf, empty, seen = b.confirmed.copy(), b.empty.copy(), list(b.seen)
+        learnt = b.blocked & ~self.ctx.grid.blocked_flat  # obstacles found, not known at start
         import numpy as np
 
         return encode(BeliefMsg(robot=self.robot, step=self.core.step, n=b.n,
                                 n_pos=n_pos.tolist(), n_neg=n_neg.tolist(),
                                 confirmed=np.flatnonzero(conf).tolist(),
-                                empty=np.flatnonzero(empty).tolist(), seen=sorted(seen)))
+                                empty=np.flatnonzero(empty).tolist(), seen=sorted(seen),
+                                obstacles=np.flatnonzero(learnt).tolist()))
 
     # ---- inbox ----------------------------------------------------------------------------------
     def _reject(self, e: ProtocolError) -> None:
@@ -416,7 +417,7 @@ class AgentShell:
             m = self._belief_reply(raw)
             if m is None:
                 continue
-            self.core.belief.adopt(m.n_pos, m.n_neg, m.confirmed, m.empty, m.seen)
+            self.core.belief.adopt(m.n_pos, m.n_neg, m.confirmed, m.empty, m.seen, m.obstacles)
             self.core.refresh()
             log.info("recovered the team's belief from %s (step %d, digest %s)", r, m.step,
                      self.core.belief.digest())

@@ -18,7 +18,7 @@ Pose = tuple[float, float]
 
 
 class GridMap:
-    """Known obstacles on a regular grid."""
+    """Obstacles on a regular grid: the true ones (the world's), or those a robot knows."""
 
     def __init__(self, spec: MapSpec, blocked: np.ndarray | None = None):
         self.spec = spec
@@ -40,6 +40,16 @@ class GridMap:
         self.blocked_flat = blocked.ravel()
         i, j = np.meshgrid(np.arange(self.nx), np.arange(self.ny))
         self.centres = np.stack([(i.ravel() + 0.5) * self.cell, (j.ravel() + 0.5) * self.cell], 1)
+
+    def with_obstacles(self, cells: np.ndarray) -> GridMap:
+        """A new map with `cells` blocked as well (a robot learnt them); this one is unchanged,
+        so whoever still holds it (a cache, a teammate's planner) is unaffected."""
+        blocked = self.blocked.copy()
+        blocked.ravel()[np.asarray(cells, dtype=np.int64)] = True
+        g = GridMap.__new__(GridMap)
+        g.__dict__.update(self.__dict__)  # spec, sizes, centres: shared, never written
+        g.blocked, g.blocked_flat = blocked, blocked.ravel()
+        return g
 
     def cell_of(self, pose: Pose) -> int:
         """Flat index of the cell holding `pose`, or -1 outside the map."""
@@ -71,6 +81,21 @@ class GridMap:
                 return False
         return True
 
+    def first_blocked(self, a: Pose, b: Pose) -> int:
+        """The first obstacle cell the segment a-b enters (sampled as in `segment_free`), or -1
+        if it enters none before leaving the map or ending: what a refused move ran into."""
+        length = math.hypot(b[0] - a[0], b[1] - a[1])
+        k = max(2, int(math.ceil(length / (self.cell * 0.25))) + 1)
+        dx, dy = (b[0] - a[0]) / (k - 1), (b[1] - a[1]) / (k - 1)
+        for s in range(k):
+            i = math.floor((a[0] + dx * s) / self.cell)
+            j = math.floor((a[1] + dy * s) / self.cell)
+            if not (0 <= i < self.nx and 0 <= j < self.ny):
+                return -1
+            if self.blocked_flat[j * self.nx + i]:
+                return j * self.nx + i
+        return -1
+
     def visible_from(self, c: int, targets: np.ndarray) -> np.ndarray:
         """Line of sight from the centre of cell c to the centres of `targets`: no obstacle cell
         strictly between them (sampled every quarter cell along each ray)."""
@@ -92,15 +117,38 @@ class GridMap:
 
     def cells_within(self, c: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
         """Free cells whose centres lie within `radius` metres of cell c's centre, and distances."""
+        idx, d = self._within(c, radius)
+        keep = (d <= radius + 1e-9) & ~self.blocked_flat[idx]
+        return idx[keep], d[keep]
+
+    def blocked_within(self, c: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """Obstacle cells whose centres lie within `radius` metres of cell c's centre."""
+        idx, d = self._within(c, radius)
+        keep = (d <= radius + 1e-9) & self.blocked_flat[idx]
+        return idx[keep], d[keep]
+
+    def _within(self, c: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """Every cell of the bounding square of the disc, with its centre's distance."""
         ci, cj = self.ij(c)
         r = int(math.ceil(radius / self.cell))
         i0, i1 = max(0, ci - r), min(self.nx, ci + r + 1)
         j0, j1 = max(0, cj - r), min(self.ny, cj + r + 1)
         ii, jj = np.meshgrid(np.arange(i0, i1), np.arange(j0, j1))
         idx = (jj * self.nx + ii).ravel()
-        d = np.hypot(*(self.centres[idx] - self.centres[c]).T)
-        keep = (d <= radius + 1e-9) & ~self.blocked_flat[idx]
-        return idx[keep], d[keep]
+        return idx, np.hypot(*(self.centres[idx] - self.centres[c]).T)
+
+    def near(self, points: np.ndarray, cells: np.ndarray, reach: float) -> np.ndarray:
+        """For each point (x, y), whether some cell of `cells` has its centre within `reach`
+        metres: which cached geometry a newly learnt obstacle can change."""
+        if len(points) == 0 or len(cells) == 0:
+            return np.zeros(len(points), dtype=bool)
+        out = np.zeros(len(points), dtype=bool)
+        cc = self.centres[np.asarray(cells, dtype=np.int64)]
+        for k in range(0, len(points), 4096):  # bounded memory for many points x many cells
+            p = points[k:k + 4096]
+            d2 = ((p[:, None, :] - cc[None, :, :]) ** 2).sum(axis=2)
+            out[k:k + 4096] = (d2 <= reach * reach).any(axis=1)
+        return out
 
 
 class MotionModel:
@@ -131,6 +179,19 @@ class MotionModel:
             self._moves[pose] = m
         return m
 
+    def rebased(self, grid: GridMap, new_obstacles: np.ndarray) -> MotionModel:
+        """The same primitives on `grid` (this map plus `new_obstacles`), keeping the cached
+        moves of every pose no new obstacle can reach within one primitive."""
+        m = MotionModel(grid, self.step, self.headings)
+        poses = list(self._moves)
+        if poses:
+            # a sample of the segment lies within `step` of the pose; its cell's centre within
+            # half a cell diagonal more
+            hit = grid.near(np.asarray(poses), new_obstacles, self.step + 1.5 * grid.cell)
+            m._moves = {p: self._moves[p] for p, h in zip(poses, hit.tolist(), strict=True)
+                        if not h}
+        return m
+
     def legal(self, pose: Pose, heading: int) -> bool:
         return any(k == heading for k, _, _ in self.moves(pose))
 
@@ -143,6 +204,14 @@ class MotionModel:
             pose = self.apply(pose, a)
             out.append(pose)
         return out
+
+
+def planning_map(spec: MapSpec) -> GridMap:
+    """The map a robot plans on at the start: every obstacle if they are known, else none
+    (it learns them by sensing)."""
+    if spec.obstacles_known:
+        return GridMap(spec)
+    return GridMap(spec, np.zeros((spec.size[1], spec.size[0]), dtype=bool))
 
 
 def visibility_curve(sensor: ScoutSensor, d: np.ndarray) -> np.ndarray:
@@ -166,6 +235,40 @@ class Footprints:
         self.grid = grid
         self.sensor = sensor
         self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._obstacles: dict[int, np.ndarray] = {}
+
+    @property
+    def reach(self) -> float:
+        s = self.sensor
+        return s.range if isinstance(s, ScoutSensor) else s.radius
+
+    def rebased(self, grid: GridMap, new_obstacles: np.ndarray) -> Footprints:
+        """The same sensor on `grid` (this map plus `new_obstacles`), keeping the cached
+        footprints no new obstacle can change: those of cells farther than the reach (plus a
+        cell, for line-of-sight rays) from every new obstacle."""
+        f = Footprints(grid, self.sensor)
+        cells = list(self._cache)
+        if cells:
+            hit = grid.near(grid.centres[cells], new_obstacles, self.reach + 1.5 * grid.cell)
+            f._cache = {c: self._cache[c] for c, h in zip(cells, hit.tolist(), strict=True)
+                        if not h}
+        return f
+
+    def obstacles(self, c: int) -> np.ndarray:
+        """Obstacle cells this sensor sees from cell c: within its reach (where the scout's
+        visibility curve is above 0) and, with line of sight, not hidden behind another
+        obstacle. Seeing an obstacle is certain, so no random number is drawn for it."""
+        v = self._obstacles.get(c)
+        if v is None:
+            s = self.sensor
+            idx, d = self.grid.blocked_within(c, self.reach)
+            if isinstance(s, ScoutSensor):
+                idx = idx[visibility_curve(s, d) > 0]
+            if s.line_of_sight and len(idx):
+                idx = idx[self.grid.visible_from(c, idx)]
+            v = idx.astype(np.int64)
+            self._obstacles[c] = v
+        return v
 
     def get(self, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(cells int64, P(visible) float64, log-miss float64) for a robot standing in cell c."""

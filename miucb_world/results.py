@@ -37,6 +37,12 @@ class MissionResult:
     history: list[StepRecord] = field(default_factory=list)
     wall_seconds: float = 0.0
     completed: bool = True
+    # perception failures; None when the scenario has none, so that older results (and their
+    # JSON) stay exactly as they were
+    unreported: list[dict] | None = None  # cell, robot, step: confirmations lost on the way
+    # cells (true obstacle cells), discovered [cell, robot, step] (first sighting), refused
+    # [robot, step, cell] (moves the world refused, and the obstacle each ran into)
+    obstacles: dict | None = None
 
     @classmethod
     def from_world(cls, world: World, steps: int, history: list[StepRecord],
@@ -44,11 +50,26 @@ class MissionResult:
         confirmations = sorted(
             ({"cell": c.cell, "robot": c.robot, "step": c.step} for c in world.confirmed.values()),
             key=lambda d: (d["step"], d["cell"]))
+        order = {r: st.index for r, st in world.robots.items()}
+        unreported = None
+        if world.perception.active:
+            unreported = [{"cell": u.cell, "robot": u.robot, "step": u.step} for u in sorted(
+                world.unreported.values(), key=lambda u: (u.step, order[u.robot], u.cell))]
+        obstacles = None
+        if not world.obstacles_known:
+            found = sorted(world.discovered.values(), key=lambda d: (d.step, d.cell))
+            bumps = sorted(world.bumps.items(), key=lambda kv: (kv[0][1], order[kv[0][0]]))
+            obstacles = {"cells": int(world.grid.blocked_flat.sum()),
+                         "discovered": [{"cell": d.cell, "robot": d.robot, "step": d.step}
+                                        for d in found],
+                         "refused": [{"robot": r, "step": t, "cell": c}
+                                     for (r, t), c in bumps]}
         return cls(scenario=world.scenario.name, seed=world.seed,
                    objective=world.scenario.mission.objective, steps=steps,
                    targets=world.targets.tolist(), confirmations=confirmations,
                    distance={r: st.distance for r, st in world.robots.items()},
-                   history=history, wall_seconds=wall_seconds, completed=completed)
+                   history=history, wall_seconds=wall_seconds, completed=completed,
+                   unreported=unreported, obstacles=obstacles)
 
     @property
     def confirmed(self) -> int:
@@ -64,7 +85,7 @@ class MissionResult:
         return self.confirmed / d if d > 0 else 0.0
 
     def metrics(self) -> dict:
-        return {
+        m = {
             "scenario": self.scenario, "seed": self.seed, "objective": self.objective,
             "steps": self.steps, "targets": len(self.targets), "confirmed": self.confirmed,
             "fraction": self.fraction, "distance": self.distance,
@@ -72,6 +93,11 @@ class MissionResult:
             "reward_per_distance": self.reward_per_distance,
             "confirmations": self.confirmations, "completed": self.completed,
         }
+        if self.unreported is not None:
+            m["unreported"] = self.unreported
+        if self.obstacles is not None:
+            m["obstacles"] = self.obstacles
+        return m
 
     def to_json(self) -> dict:
         d = self.metrics()
@@ -95,6 +121,21 @@ def format_metrics(res: MissionResult | dict, nx: int) -> str:
     for c in m["confirmations"]:
         lines.append(f"    cell ({c['cell'] % nx},{c['cell'] // nx}) by {c['robot']} "
                      f"at step {c['step']}")
+    if m.get("unreported") is not None:
+        lost = m["unreported"]
+        lines.append(f"  unreported confirmations {len(lost)} (seen by a task sensor, not "
+                     "reported to the team)")
+        credit = {c["cell"]: c for c in m["confirmations"]}
+        for u in lost:
+            c = credit.get(u["cell"])
+            later = (f"; confirmed by {c['robot']} at step {c['step']}" if c is not None
+                     else "; never confirmed")
+            lines.append(f"    cell ({u['cell'] % nx},{u['cell'] // nx}) by {u['robot']} at "
+                         f"step {u['step']}{later}")
+    if m.get("obstacles") is not None:
+        o = m["obstacles"]
+        lines.append(f"  obstacles discovered {len(o['discovered'])}/{o['cells']} cells "
+                     f"(unknown at the start); moves refused by one: {len(o['refused'])}")
     for r, d in m["distance"].items():
         lines.append(f"  distance {r:<10} {d:8.1f} m")
     lines.append(f"  reward per distance {m['reward_per_distance']:.5f} targets/m")

@@ -12,7 +12,15 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 
 class ScenarioError(ValueError):
@@ -24,7 +32,8 @@ class _Strict(BaseModel):
 
 
 class MapSpec(_Strict):
-    """A grid of `size[0] x size[1]` cells of `cell` metres. Obstacles are known (for now)."""
+    """A grid of `size[0] x size[1]` cells of `cell` metres. The world always enforces the
+    obstacles; `obstacles_known` says whether the robots also know them from the start."""
 
     size: tuple[int, int] = Field(description="cells along x and y")
     cell: float = Field(1.0, gt=0, description="cell edge in metres")
@@ -34,6 +43,10 @@ class MapSpec(_Strict):
     ascii: str | None = Field(
         None, description="occupancy rows, top row = highest y; '#' obstacle, anything else free"
     )
+    obstacles_known: bool = Field(
+        True, description="robots know the obstacles from the start; false: their planning map "
+        "starts free and obstacles are discovered by sensing (cells a sensor sees within its "
+        "reach, the cell a refused move ran into) and shared in the readings")
 
     @field_validator("size")
     @classmethod
@@ -159,6 +172,64 @@ class MissionSpec(_Strict):
     )
 
 
+class UnreportedEvent(_Strict):
+    """A scripted lost confirmation: a task-sensor hit matching every given field is not
+    reported (the robot itself does not know it saw the target)."""
+
+    robot: str | None = Field(None, description="whose hit; default: any robot's")
+    cell: tuple[int, int] | None = Field(None, description="which target cell; default: any")
+    from_step: int = Field(0, ge=0, description="first mission step it applies to")
+    to_step: int | None = Field(None, ge=0, description="last step it applies to (inclusive); "
+                                "default: the end of the mission")
+
+    @model_validator(mode="after")
+    def _order(self) -> UnreportedEvent:
+        if self.to_step is not None and self.to_step < self.from_step:
+            raise ValueError("to_step must be >= from_step")
+        return self
+
+
+class UnreportedSpec(_Strict):
+    """Confirmations not reported to the team: by probability, and scripted."""
+
+    probability: float = Field(
+        0.0, ge=0, le=1, description="each task-sensor hit of a target not yet confirmed is "
+        "lost with this probability (drawn per seed, robot, step and cell)")
+    robots: list[str] | None = Field(
+        None, description="robots the probability applies to; default: every task robot")
+    events: list[UnreportedEvent] = Field(
+        default_factory=list, description="scripted lost confirmations")
+
+
+class BlindSpell(_Strict):
+    """A scout sensor that returns nothing for a while (steps `from_step..to_step`)."""
+
+    robot: str = Field(description="a robot with the scout role")
+    from_step: int = Field(ge=0, description="first blind step")
+    to_step: int = Field(ge=0, description="last blind step (inclusive)")
+
+    @model_validator(mode="after")
+    def _order(self) -> BlindSpell:
+        if self.to_step < self.from_step:
+            raise ValueError("to_step must be >= from_step")
+        return self
+
+
+class PerceptionSpec(_Strict):
+    """Perception and sensor failures (the paper's demonstrations). Off by default; when off,
+    no random number is drawn for them, so every other result is unchanged."""
+
+    unreported: UnreportedSpec = Field(
+        default_factory=UnreportedSpec, description="confirmations not reported to the team")
+    blind: list[BlindSpell] = Field(
+        default_factory=list, description="periods in which a scout sensor sees nothing")
+
+    @property
+    def active(self) -> bool:
+        u = self.unreported
+        return bool(u.probability > 0 or u.events or self.blind)
+
+
 class Scenario(_Strict):
     name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
     description: str = ""
@@ -169,6 +240,39 @@ class Scenario(_Strict):
     robots: list[RobotSpec] = Field(min_length=1)
     mission: MissionSpec
     planner: PlannerParams = PlannerParams()
+    perception: PerceptionSpec = Field(
+        default_factory=PerceptionSpec, description="perception and sensor failures")
+
+    @field_validator("perception")
+    @classmethod
+    def _perception(cls, v: PerceptionSpec, info: ValidationInfo) -> PerceptionSpec:
+        """Every robot named exists and has the sensor the failure is about; cells on the map.
+        (Fields are validated in order: `map` and `robots` are known here, if they were valid.)"""
+        robots, spec = info.data.get("robots"), info.data.get("map")
+        if robots is None or spec is None:
+            return v
+        by_id = {r.id: r for r in robots}
+        nx, ny = spec.size
+
+        def robot(where: str, rid: str, role: str) -> None:
+            r = by_id.get(rid)
+            if r is None:
+                raise ValueError(f"{where}: no robot {rid!r} (robots are {list(by_id)})")
+            if role not in r.roles:
+                raise ValueError(f"{where}: robot {rid!r} has no {role} role")
+
+        u = v.unreported
+        for rid in u.robots or ():
+            robot("unreported.robots", rid, "task")
+        for k, ev in enumerate(u.events):
+            if ev.robot is not None:
+                robot(f"unreported.events.{k}.robot", ev.robot, "task")
+            if ev.cell is not None and not (0 <= ev.cell[0] < nx and 0 <= ev.cell[1] < ny):
+                raise ValueError(f"unreported.events.{k}.cell {list(ev.cell)} is outside the "
+                                 f"{nx}x{ny} grid")
+        for k, b in enumerate(v.blind):
+            robot(f"blind.{k}.robot", b.robot, "scout")
+        return v
 
     @model_validator(mode="after")
     def _check(self) -> Scenario:

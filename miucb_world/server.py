@@ -10,7 +10,9 @@ main thread only keeps time, watches liveliness and publishes the clock.
 
 A world that crashed is restarted with `resume`: the open step, poses, distances, confirmations
 and history come back from the ledger, and the replies of the open step are regenerated (sensing
-is seeded per robot and step), so a robot retrying its step gets the very reply it missed.
+is seeded per robot and step), so a robot retrying its step gets the very reply it missed. The
+perception failures' records (lost confirmations, obstacles discovered) are re-derived the same
+way, by replaying every recorded look.
 """
 
 from __future__ import annotations
@@ -22,17 +24,18 @@ import time
 
 import numpy as np
 
+from . import wire
 from .ledger import Ledger
 from .results import MissionResult, StepRecord, step_record
 from .scenario import RuntimeSpec, Scenario
 from .security import decode_strict
 from .transport import Bus
 from .wire import (
+    Cell,
     Clock,
     Keys,
     ProtocolError,
     Status,
-    StepReply,
     StepRequest,
     encode,
     fingerprint,
@@ -40,6 +43,14 @@ from .wire import (
 from .world import HOLD, Confirmation, Observation, StepResult, World
 
 log = logging.getLogger("miucb.world")
+
+
+class StepReply(wire.StepReply):
+    """The world's reply to a step (`wire.StepReply`), with the obstacle cells the robot's
+    sensors found on a map whose obstacles the robots do not know. Defined where replies are
+    made; the field defaults to empty, so a reply without it still decodes."""
+
+    obstacle_cells: list[Cell] = []
 
 HEARTBEAT = 0.2  # seconds between clock re-publications (late joiners and lost samples)
 START_GRACE = 0.5  # seconds after the last robot joined, for its subscriptions to propagate
@@ -86,17 +97,21 @@ class WorldServer:
             raise ValueError("the ledger's mission is already over")
         w = self.world
         self.step = int(meta.get("open_step", 0))
+        for c in ledger.confirmations():  # first: what a replayed look lost depends on them
+            w.confirmed[c["cell"]] = Confirmation(c["cell"], c["robot"], c["step"])
+        perception = w.perception.active or not w.obstacles_known
         for row in ledger.steps():  # in step order, so each robot ends at its latest pose
             st = w.robots[row["robot"]]
-            st.pose, st.distance, st.step = (row["x"], row["y"]), row["distance"], row["step"]
+            pose = (row["x"], row["y"])
             self.actions.setdefault(row["step"], {})[row["robot"]] = row["action"]
+            if perception or row["step"] == self.step:
+                obs = w.replay_look(row["robot"], row["step"], pose, row["action"],
+                                    bool(row["ok"]))
+            st.pose, st.distance, st.step = pose, row["distance"], row["step"]
             if row["step"] == self.step:  # the reply it may not have received: regenerate it
-                obs = w.sense(row["robot"], row["step"])
                 res = StepResult(bool(row["ok"]), row["reason"], obs, ())
                 self.replies[row["robot"]] = (row["step"], encode(_reply(
                     row["robot"], res, st.distance, self.step)))
-        for c in ledger.confirmations():
-            w.confirmed[c["cell"]] = Confirmation(c["cell"], c["robot"], c["step"])
         poses: dict[str, tuple[float, float]] = {}
         rows = ledger.steps()
         for t in range(1, self.step):
@@ -280,7 +295,8 @@ def _reply(robot: str, res: StepResult, distance: float, open_step: int) -> Step
                      pose=(float(o.pose[0]), float(o.pose[1])), distance=distance,
                      scout_cells=o.scout_cells.tolist(), scout_y=o.scout_y.tolist(),
                      task_cells=o.task_cells.tolist(), task_hits=o.task_hits.tolist(),
-                     new_confirmations=list(res.new_confirmations), open_step=open_step)
+                     new_confirmations=list(res.new_confirmations), open_step=open_step,
+                     obstacle_cells=o.obstacle_cells.tolist())
 
 
 def reply_to_result(reply: StepReply) -> StepResult:
@@ -288,5 +304,6 @@ def reply_to_result(reply: StepReply) -> StepResult:
     i64 = np.int64
     obs = Observation(reply.robot, reply.step, tuple(reply.pose),
                       np.array(reply.scout_cells, dtype=i64), np.array(reply.scout_y, dtype=bool),
-                      np.array(reply.task_cells, dtype=i64), np.array(reply.task_hits, dtype=i64))
+                      np.array(reply.task_cells, dtype=i64), np.array(reply.task_hits, dtype=i64),
+                      np.array(reply.obstacle_cells, dtype=i64))
     return StepResult(reply.ok, reply.reason, obs, tuple(reply.new_confirmations))

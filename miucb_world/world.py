@@ -1,11 +1,16 @@
 """Ground truth and the physics of one mission: target placement, robot poses, motion, sensing
 and the confirmation ledger. Pure given (scenario, seed): the random stream of each look is keyed
 by (seed, robot, step), so replies do not depend on the order robots ask in.
+
+Perception failures (the scenario's `perception` section and `map.obstacles_known`) are applied
+here too, after the usual draws and with random streams of their own, so that a scenario without
+them gives bit-identical looks: a blind scout's look is sampled and then emptied; a lost
+confirmation is drawn per (seed, robot, step, cell); obstacles seen are deterministic.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -13,6 +18,10 @@ from .geometry import Footprints, GridMap, MotionModel, Pose
 from .scenario import RobotSpec, Scenario, ScoutSensor, TaskSensor
 
 HOLD = -1  # the "stay where you are" action, used when no primitive is legal
+
+
+NO_CELLS = np.zeros(0, dtype=np.int64)
+UNREPORTED_SALT = 0x0B5C0DE  # the lost-confirmation draws' own stream
 
 
 @dataclass(frozen=True)
@@ -26,6 +35,9 @@ class Observation:
     scout_y: np.ndarray  # bool measurement per seen cell
     task_cells: np.ndarray  # int64 cells the task sensor saw
     task_hits: np.ndarray  # int64 subset of task_cells holding a target (confirmed)
+    # obstacle cells sensed (only when the robots do not know the map's obstacles): those the
+    # sensors see from here, and the one a refused move ran into
+    obstacle_cells: np.ndarray = field(default_factory=lambda: NO_CELLS)
 
 
 @dataclass(frozen=True)
@@ -38,6 +50,25 @@ class StepResult:
 
 @dataclass
 class Confirmation:
+    cell: int
+    robot: str
+    step: int
+
+
+@dataclass(frozen=True)
+class Unreported:
+    """A target a robot's task sensor saw, deliberately not reported (not even to itself)."""
+
+    cell: int
+    robot: str
+    step: int
+
+
+@dataclass(frozen=True)
+class Discovery:
+    """The first look (earliest step, then the robot listed first) that sensed an obstacle
+    cell, in a mission whose robots start without the obstacles."""
+
     cell: int
     robot: str
     step: int
@@ -93,6 +124,11 @@ class World:
         self.truth = np.zeros(self.grid.n, dtype=bool)
         self.truth[self.targets] = True
         self.confirmed: dict[int, Confirmation] = {}
+        self.perception = scenario.perception
+        self.obstacles_known = scenario.map.obstacles_known
+        self.unreported: dict[tuple[int, str, int], Unreported] = {}
+        self.discovered: dict[int, Discovery] = {}
+        self.bumps: dict[tuple[str, int], int] = {}  # (robot, step) -> obstacle it ran into
         self.robots: dict[str, RobotState] = {}
         self._motion: dict[float, MotionModel] = {}
         for k, spec in enumerate(scenario.robots):
@@ -108,8 +144,13 @@ class World:
             self._motion[step] = MotionModel(self.grid, step, self.scenario.mission.headings)
         return self._motion[step]
 
-    def sense(self, robot: str, step: int) -> Observation:
-        """Sample robot's sensors at its current pose. Deterministic in (seed, robot, step)."""
+    def sense(self, robot: str, step: int, bumped: int = -1) -> Observation:
+        """Sample robot's sensors at its current pose. Deterministic in (seed, robot, step).
+        `bumped`: the obstacle cell a refused move of this step ran into (-1: none)."""
+        return self._look(robot, step, bumped)[0]
+
+    def _look(self, robot: str, step: int, bumped: int = -1) -> tuple[Observation, np.ndarray]:
+        """The observation, and the target cells its task sensor saw but does not report."""
         st = self.robots[robot]
         rng = np.random.default_rng([self.seed, st.index, step, 0x5E75E])
         c = self.grid.cell_of(st.pose)
@@ -127,23 +168,78 @@ class World:
             seen = rng.random(len(idx)) < p
             task_cells = idx[seen]
         hits = task_cells[self.truth[task_cells]]
-        return Observation(robot, step, st.pose, scout_cells, scout_y, task_cells, hits)
+        blind = st.scout is not None and self.blind(robot, step)
+        if blind:  # sampled above all the same, so the task sensor's draws do not move
+            scout_cells, scout_y = empty, np.zeros(0, dtype=bool)
+        lost = empty
+        if len(hits) and self._unreporting:
+            lost = self.unreported_cells(robot, step, hits)
+            if len(lost):  # the robot itself does not know: neither a hit nor an empty look
+                hits = np.setdiff1d(hits, lost)
+                task_cells = np.setdiff1d(task_cells, lost)
+        obstacles = empty
+        if not self.obstacles_known:
+            parts = [fp.obstacles(c) for fp in (None if blind else st.scout, st.task)
+                     if fp is not None]
+            if bumped >= 0:
+                parts.append(np.array([bumped], dtype=np.int64))
+            obstacles = np.unique(np.concatenate(parts)) if parts else empty
+        return (Observation(robot, step, st.pose, scout_cells, scout_y, task_cells, hits,
+                            obstacles), lost)
+
+    @property
+    def _unreporting(self) -> bool:
+        u = self.perception.unreported
+        return u.probability > 0 or bool(u.events)
+
+    def blind(self, robot: str, step: int) -> bool:
+        """Whether robot's scout sensor is blind at this step (a scripted failure)."""
+        return any(b.robot == robot and b.from_step <= step <= b.to_step
+                   for b in self.perception.blind)
+
+    def unreported_cells(self, robot: str, step: int, hits: np.ndarray) -> np.ndarray:
+        """Which of these task-sensor hits go unreported: a scripted event matches, or the
+        probability's draw, keyed by (seed, robot, step, cell) so that it does not depend on
+        which cells or robots were drawn for before."""
+        u = self.perception.unreported
+        st = self.robots[robot]
+        nx = self.grid.nx
+        drawn = u.probability > 0 and (u.robots is None or robot in u.robots)
+        out = []
+        for c in hits.tolist():
+            cell = (c % nx, c // nx)
+            lost = any((e.robot is None or e.robot == robot)
+                       and (e.cell is None or tuple(e.cell) == cell)
+                       and e.from_step <= step and (e.to_step is None or step <= e.to_step)
+                       for e in u.events)
+            if drawn:  # drawn whether or not an event already matched: streams stay put
+                r = np.random.default_rng([self.seed, st.index, step, c, UNREPORTED_SALT])
+                lost = (r.random() < u.probability) or lost
+            if lost:
+                out.append(c)
+        return np.array(out, dtype=np.int64)
 
     def step(self, robot: str, step: int, heading: int) -> StepResult:
         """Apply one motion primitive (or HOLD) for `robot`, then sense and record confirmations."""
         st = self.robots[robot]
-        ok, reason = True, ""
+        ok, reason, bumped = True, "", -1
         if heading != HOLD:
             motion = self.motion(robot)
             if not 0 <= heading < motion.headings:
                 ok, reason = False, f"heading {heading} is not in 0..{motion.headings - 1}"
             elif not motion.legal(st.pose, heading):
                 ok, reason = False, "primitive leaves the map or crosses an obstacle"
+                if not self.obstacles_known:  # say what it ran into: the robot learns it
+                    bumped = self.grid.first_blocked(st.pose, motion.apply(st.pose, heading))
+                    if bumped >= 0:
+                        i, j = self.grid.ij(bumped)
+                        reason = f"primitive runs into an obstacle at cell ({i}, {j})"
             else:
                 st.pose = motion.apply(st.pose, heading)
                 st.distance += motion.step
         st.step = step
-        obs = self.sense(robot, step)
+        obs, lost = self._look(robot, step, bumped)
+        self._record_perception(obs, lost, bumped)
         new = []
         for c in obs.task_hits.tolist():
             prev = self.confirmed.get(c)
@@ -153,6 +249,43 @@ class World:
                 self.confirmed[c] = Confirmation(c, robot, step)
                 new.append(c)
         return StepResult(ok, reason, obs, tuple(new))
+
+    def _record_perception(self, obs: Observation, lost: np.ndarray, bumped: int = -1) -> None:
+        """Note lost confirmations (of targets not confirmed in an earlier step: re-seeing a
+        known target loses nothing) and first sightings of obstacles; both are sets keyed
+        so that the order in which robots ask does not matter."""
+        robot, step = obs.robot, obs.step
+        if bumped >= 0:
+            self.bumps[(robot, step)] = bumped
+        for c in lost.tolist():
+            prev = self.confirmed.get(c)
+            if prev is None or prev.step >= step:
+                self.unreported[(c, robot, step)] = Unreported(c, robot, step)
+        idx = self.robots[robot].index
+        for c in obs.obstacle_cells.tolist():
+            prev = self.discovered.get(c)
+            if prev is None or (step, idx) < (prev.step, self.robots[prev.robot].index):
+                self.discovered[c] = Discovery(c, robot, step)
+
+    def replay_look(self, robot: str, step: int, pose: Pose, heading: int,
+                    ok: bool) -> Observation:
+        """Re-derive one recorded step's look (a world resuming from its ledger): note what it
+        lost and discovered, as `step` did, without touching poses or confirmations, and
+        return the observation (the reply the robot may have missed)."""
+        st = self.robots[robot]
+        keep = st.pose
+        bumped = -1
+        if not ok and heading != HOLD and not self.obstacles_known:
+            motion = self.motion(robot)
+            if 0 <= heading < motion.headings:
+                bumped = self.grid.first_blocked(pose, motion.apply(pose, heading))
+        st.pose = pose
+        try:
+            obs, lost = self._look(robot, step, bumped)
+        finally:
+            st.pose = keep
+        self._record_perception(obs, lost, bumped)
+        return obs
 
     def start(self, robot: str) -> StepResult:
         """The look from the start pose, before any move (step 0)."""

@@ -135,7 +135,7 @@ def agent_state(shell: AgentShell):
     b, p = shell.core.belief, shell.core.planner
     return (
         b.n_pos.tobytes(), b.n_neg.tobytes(), b.confirmed.tobytes(), b.empty.tobytes(),
-        frozenset(b.seen),
+        frozenset(b.seen), b.blocked.tobytes(), shell.core.grid.blocked_flat.tobytes(),
         tuple((r, tm.pose, tm.step, tm.version, tm.plan) for r, tm in p.teammates.items()),
         p.root_step, p.root_pose, p.iterations,
         {k: dict(v) for k, v in shell.plans.items()},
@@ -187,6 +187,8 @@ def bad_reading(rng: random.Random) -> dict:
         "scout_y": [[True], [True] * 4, ["x"], [None], "y", None, [1.5]],
         "task_empty": BAD_CELLS + ([[cell(9, 2)]] if green else [[cell(14, 3)]]),
         "task_hits": BAD_CELLS + ([[cell(5, 2)], [cell(9, 2)]] if green else [[cell(14, 3)]]),
+        # this mission's obstacles are known: any obstacle cell at all is refused
+        "obstacle_cells": BAD_CELLS + [[cell(8, 8)], [cell(3, 3)], [cell(3, 3), cell(3, 3)]],
     }
     return mutate(rng, base, bad, ["robot", "seq", "pose"])
 
@@ -382,7 +384,8 @@ def bad_reply(rng: random.Random) -> dict:
            "scout_y": [[True], [True] * 3, ["x"]], "task_cells": [*BAD_CELLS, [cell(9, 2)]],
            "task_hits": [[cell(3, 3)], [-1], [N_CELLS]],
            "new_confirmations": [[cell(3, 3)], [cell(2, 3)]],
-           "open_step": [*BAD_INTS, STEPS + 1], "executed": ["no", None]}
+           "open_step": [*BAD_INTS, STEPS + 1], "executed": ["no", None],
+           "obstacle_cells": [[OBSTACLE_CELL], [cell(3, 4)], [-1], [N_CELLS], "x", None]}
     return mutate(rng, GOOD_REPLY, bad, ["robot", "step", "ok", "pose", "distance"])
 
 
@@ -414,7 +417,8 @@ def bad_belief(rng: random.Random) -> dict:
            "n_neg": [[0] * (N_CELLS - 1), [-3] * N_CELLS, "x"],
            "confirmed": BAD_CELLS[:8] + [[1, 1]], "empty": BAD_CELLS[:8],
            "seen": [[["blue2", 0]], [["green", STEPS + 1]], [["green", -1]], [["green"]],
-                    [[1, 2]], "seen", [["green", 0, 1]]]}
+                    [[1, 2]], "seen", [["green", 0, 1]]],
+           "obstacles": BAD_CELLS[:8] + [[OBSTACLE_CELL], [cell(3, 3)]]}
     return mutate(rng, GOOD_BELIEF, bad, ["robot", "step", "n", "n_pos", "n_neg"])
 
 
