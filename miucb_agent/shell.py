@@ -23,13 +23,14 @@ import msgpack
 
 from miucb_world.scenario import RuntimeSpec, Scenario
 from miucb_world.security import decode_strict
-from miucb_world.server import StepReply, reply_to_result
+from miucb_world.server import reply_to_result
 from miucb_world.transport import Bus
 from miucb_world.wire import (
     MAX_PAYLOAD,
     Clock,
     Keys,
     ProtocolError,
+    StepReply,
     StepRequest,
     encode,
     fingerprint,

@@ -24,18 +24,17 @@ import time
 
 import numpy as np
 
-from . import wire
 from .ledger import Ledger
 from .results import MissionResult, StepRecord, step_record
 from .scenario import RuntimeSpec, Scenario
 from .security import decode_strict
 from .transport import Bus
 from .wire import (
-    Cell,
     Clock,
     Keys,
     ProtocolError,
     Status,
+    StepReply,
     StepRequest,
     encode,
     fingerprint,
@@ -44,13 +43,6 @@ from .world import HOLD, Confirmation, Observation, StepResult, World
 
 log = logging.getLogger("miucb.world")
 
-
-class StepReply(wire.StepReply):
-    """The world's reply to a step (`wire.StepReply`), with the obstacle cells the robot's
-    sensors found on a map whose obstacles the robots do not know. Defined where replies are
-    made; the field defaults to empty, so a reply without it still decodes."""
-
-    obstacle_cells: list[Cell] = []
 
 HEARTBEAT = 0.2  # seconds between clock re-publications (late joiners and lost samples)
 START_GRACE = 0.5  # seconds after the last robot joined, for its subscriptions to propagate

@@ -93,6 +93,7 @@ class StepReply(Message):
     executed: bool = True  # False: nothing was done (step not open, or mission over)
     open_step: int = 0  # the step the world has open now
     mission_over: bool = False
+    obstacle_cells: list[Cell] = []  # obstacles sensed, on a map the robots do not know
 
 
 class Clock(Message):

@@ -23,9 +23,9 @@ from miucb_world.geometry import Footprints, GridMap, MotionModel, planning_map
 from miucb_world.ledger import Ledger
 from miucb_world.scenario import RuntimeSpec, ScenarioError, load_scenario
 from miucb_world.security import decode_strict
-from miucb_world.server import StepReply, WorldServer
+from miucb_world.server import WorldServer
 from miucb_world.transport import MemoryBus
-from miucb_world.wire import Keys, ProtocolError, StepRequest, encode
+from miucb_world.wire import Keys, ProtocolError, StepReply, StepRequest, encode
 from miucb_world.world import HOLD, World
 
 from .conftest import TEAMS, small_scenario

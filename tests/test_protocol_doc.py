@@ -7,12 +7,12 @@ import re
 import pytest
 
 from miucb_agent import faults, protocol
-from miucb_world import server, wire
+from miucb_world import wire
 
 from .conftest import ROOT
 
 DOC = (ROOT / "docs" / "protocol.md").read_text()
-MODELS = [wire.StepRequest, server.StepReply, wire.Clock, wire.Status, protocol.PlanMsg,
+MODELS = [wire.StepRequest, wire.StepReply, wire.Clock, wire.Status, protocol.PlanMsg,
           protocol.ReadingMsg, protocol.ConfirmationMsg, protocol.StateMsg, protocol.BeliefMsg,
           faults.FaultCommand]
 
