@@ -26,16 +26,7 @@ class GridMap:
         self.cell = spec.cell
         self.n = self.nx * self.ny
         if blocked is None:
-            blocked = np.zeros((self.ny, self.nx), dtype=bool)
-            for x0, y0, x1, y1 in spec.obstacles:
-                blocked[y0:y1, x0:x1] = True
-            if spec.ascii is not None:
-                rows = [row for row in spec.ascii.splitlines() if row.strip()]
-                for r, row in enumerate(rows):
-                    j = self.ny - 1 - r
-                    for i, ch in enumerate(row):
-                        if ch == "#":
-                            blocked[j, i] = True
+            blocked = spec.blocked_mask()
         self.blocked = blocked
         self.blocked_flat = blocked.ravel()
         i, j = np.meshgrid(np.arange(self.nx), np.arange(self.ny))

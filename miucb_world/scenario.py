@@ -11,6 +11,7 @@ import math
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import yaml
 from pydantic import (
     BaseModel,
@@ -72,6 +73,20 @@ class MapSpec(_Strict):
     @property
     def extent(self) -> tuple[float, float]:
         return self.size[0] * self.cell, self.size[1] * self.cell
+
+    def blocked_mask(self) -> np.ndarray:
+        """(ny, nx) bool: the rectangles and the ASCII map's '#' cells (top row = highest y)."""
+        nx, ny = self.size
+        blocked = np.zeros((ny, nx), dtype=bool)
+        for x0, y0, x1, y1 in self.obstacles:
+            blocked[y0:y1, x0:x1] = True
+        if self.ascii is not None:
+            rows = [row for row in self.ascii.splitlines() if row.strip()]
+            for r, row in enumerate(rows):
+                for i, ch in enumerate(row):
+                    if ch == "#":
+                        blocked[ny - 1 - r, i] = True
+        return blocked
 
 
 class ScoutSensor(_Strict):
@@ -301,9 +316,12 @@ class Scenario(_Strict):
                              "p_false): the team's information term is one per cell")
         if self.targets.cells is not None:
             nx, ny = self.map.size
+            blocked = self.map.blocked_mask()
             for c in self.targets.cells:
                 if not (0 <= c[0] < nx and 0 <= c[1] < ny):
                     raise ValueError(f"target cell {list(c)} is outside the {nx}x{ny} grid")
+                if blocked[c[1], c[0]]:
+                    raise ValueError(f"target cell {list(c)} is inside an obstacle")
         return self
 
     def sensor_of(self, robot: RobotSpec, role: str) -> ScoutSensor | TaskSensor | None:

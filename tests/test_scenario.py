@@ -47,6 +47,8 @@ def base(paper_path=TEAMS / "paper-two-robots.yaml") -> dict:
     (lambda d: d.update(colour="red"), "colour", "Extra inputs"),
     (lambda d: d["targets"].update(cells=[[1, 1]]), "targets", "exactly one"),
     (lambda d: d["robots"].append(dict(d["robots"][0])), "(top level)", "unique"),
+    (lambda d: d["targets"].update(count=None, cells=[[6, 5]]), "(top level)",
+     "target cell [6, 5] is inside an obstacle"),  # the first building is [6, 4, 8, 10]
 ])
 def test_bad_team_file_names_file_field_and_reason(tmp_path, mutate, field, reason):
     data = base()
