@@ -522,7 +522,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "agent process per robot (the team file's 'services' section: "
                        "depends_on, restart, command, environment), prefixes their output, "
                        "restarts robots with 'restart: on-failure' (at most 3 times, with "
-                       "--rejoin), waits for the world to end the mission and prints the "
+                       "--rejoin), plays each service's scripted chaos ('chaos': kill, start "
+                       "again, pause for some seconds, at a mission step; a chaos kill is no "
+                       "failure), waits for the world to end the mission and prints the "
                        "results. Ctrl-C or SIGTERM stops every process it started within 5 s. "
                        "Exit status 0 only if the world exited 0 and the mission completed.")
     u.add_argument("teamfile", help=TEAMFILE_HELP)

@@ -3,10 +3,12 @@
 Functional core: the `services` / `zenoh` schema of a team file, the start order and the command
 lines are pure functions of the team file and the options. Imperative shell: `Launcher` starts
 every service with `subprocess.Popen` in its own session (so a terminal's Ctrl-C reaches only the
-launcher, which decides what the children get), prefixes their output, restarts failed robots, and
-on the end of the mission, a signal or a timeout stops every process group it started: SIGTERM,
-then SIGKILL for stragglers, then reaps them. The launcher never opens a Zenoh session, so it can
-never fork one.
+launcher, which decides what the children get), prefixes their output, restarts failed robots,
+plays each service's scripted chaos (kill, start again, pause) at the steps the world reports,
+and on the end of the mission, a signal or a timeout stops every process group it started: SIGTERM
+(and SIGCONT for a paused one), then SIGKILL for stragglers, then reaps them. The launcher never
+opens a Zenoh session, so it can never fork one: it learns the mission's step from the world's
+`step N/M done` lines it already relays.
 """
 
 from __future__ import annotations
@@ -29,7 +31,16 @@ from importlib import resources
 from pathlib import Path
 from typing import IO, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictFloat,
+    StrictInt,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from miucb_world.results import format_metrics
 from miucb_world.scenario import ScenarioError, load_team_file, runtime_spec
@@ -39,6 +50,9 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 RESTART_LIMIT = 3
 EXIT_TIMEOUT = 124
 _ENDPOINT = re.compile(r"^tcp/(?P<host>[^\s/]+):(?P<port>\d{1,5})$")
+# What the world server logs (miucb_world/server.py), the only way the launcher learns the step.
+_STEP_DONE = re.compile(r"\bstep (\d+)/\d+ done\b")
+_RESUMED = re.compile(r"\bresuming mission at step (\d+)\b")
 
 
 class DeployError(ScenarioError):
@@ -62,6 +76,24 @@ def _text(v: object) -> object:
     return v
 
 
+class ChaosEvent(_Strict):
+    """One scripted process fault of a service, played by `miucb up` once the world reports
+    step `at_step` done: `kill` (SIGKILL to its process group), `start` (start a killed robot
+    again, with --rejoin), `pause` (SIGSTOP, then SIGCONT `seconds` later)."""
+
+    at_step: StrictInt = Field(ge=1, description="fires once the world has logged this step done")
+    action: Literal["kill", "start", "pause"]
+    seconds: StrictFloat | None = Field(None, gt=0, description="pause only: how long (s)")
+
+    @model_validator(mode="after")
+    def _seconds(self) -> ChaosEvent:
+        if self.action == "pause" and self.seconds is None:
+            raise ValueError("a pause needs 'seconds': how long the process stays stopped")
+        if self.action != "pause" and self.seconds is not None:
+            raise ValueError(f"'seconds' is only for a pause, not for a {self.action}")
+        return self
+
+
 class ServiceSpec(_Strict):
     """One service of a team, shaped like a compose service."""
 
@@ -73,11 +105,18 @@ class ServiceSpec(_Strict):
         "no", description="on-failure: restart a crashed service (at most 3 times)")
     depends_on: list[str] | None = Field(
         None, description="services started before this one (default: [world] for a robot)")
+    chaos: list[ChaosEvent] = Field(
+        default_factory=list, description="scripted faults, in step order (see ChaosEvent)")
 
     @field_validator("restart", mode="before")
     @classmethod
     def _yaml_no(cls, v: object) -> object:
         return "no" if v is False else v  # YAML 1.1 reads an unquoted `no` as false
+
+    @field_validator("chaos", mode="before")
+    @classmethod
+    def _no_chaos(cls, v: object) -> object:
+        return [] if v is None else v
 
     @field_validator("command", mode="before")
     @classmethod
@@ -132,9 +171,11 @@ class Deployment:
     world_endpoint: str
 
 
-def resolve_services(given: Mapping[str, ServiceSpec],
-                     robots: Sequence[str]) -> dict[str, ServiceSpec]:
-    """One service per robot plus the world, defaults filled in; ValueError lines name the field.
+def resolve_services(given: Mapping[str, ServiceSpec], robots: Sequence[str],
+                     steps: int | None = None,
+                     clock: str = "lockstep") -> dict[str, ServiceSpec]:
+    """One service per robot plus the world, defaults filled in, chaos scripts checked (see
+    `chaos_problems`; `steps` and `clock` are the mission's); ValueError lines name the field.
 
     A robot's default `depends_on` is [world], so the world starts first unless told otherwise.
     """
@@ -154,10 +195,68 @@ def resolve_services(given: Mapping[str, ServiceSpec],
                 problems.append(f"services.{name}.depends_on: a service cannot depend on itself")
             elif d not in services:
                 problems.append(f"services.{name}.depends_on: unknown service '{d}'")
+    if not problems:
+        problems += chaos_problems(services, robots, steps, clock)
     if problems:
         raise ValueError("\n".join(problems))
     order = start_order({n: s.depends_on or [] for n, s in services.items()})
     return {n: services[n] for n in order}
+
+
+def chaos_problems(services: Mapping[str, ServiceSpec], robots: Sequence[str],
+                   steps: int | None = None, clock: str = "lockstep") -> list[str]:
+    """What is wrong with the services' chaos scripts, one line each naming the field ([] if
+    nothing). Per service the events go in step order; a `start` follows a `kill` of the same
+    robot at a later step (M > N); the world is never `start`ed (no step ends without it: it
+    comes back through `restart: on-failure`, with --resume); no event at or after the last
+    step (`steps`, if given); and, in lockstep, never every robot killed at once (no step
+    could end, so no later event would fire)."""
+    problems: list[str] = []
+    spans: dict[str, list[tuple[int, float]]] = {}  # robot -> [(killed at, started at)]
+    for name, spec in services.items():
+        down: int | None = None  # the step of the kill it is down from
+        last = 0
+        for i, ev in enumerate(spec.chaos):
+            where, n = f"services.{name}.chaos.{i}", ev.at_step
+            if steps is not None and n >= steps:
+                problems.append(f"{where}.at_step: {n} is not before the mission's last step "
+                                f"(mission.steps is {steps}), so it would never fire")
+            if ev.action == "start" and name == WORLD:
+                problems.append(f"{where}: the world cannot be started at a step (no step ends "
+                                "while it is down); give services.world 'restart: on-failure' "
+                                "to have a killed world restarted with --resume")
+                continue
+            if ev.action == "start" and down is not None:
+                if n <= down:
+                    problems.append(f"{where}.at_step: the start at step {n} must come after "
+                                    f"the kill at step {down}")
+                else:
+                    spans[name][-1] = (down, n)
+                down, last = None, max(last, n)
+                continue
+            if n < last:
+                problems.append(f"{where}.at_step: a service's events go in step order "
+                                f"(step {n} is listed after step {last})")
+            last = max(last, n)
+            if ev.action == "start":
+                problems.append(f"{where}: start at step {n}, but {name} is not killed before "
+                                "it (a start follows a kill of the same robot)")
+            elif down is not None:
+                problems.append(f"{where}: {ev.action} at step {n}, but {name} is killed at "
+                                f"step {down} and not started again before it")
+            elif ev.action == "kill" and name == WORLD:
+                if spec.restart != "on-failure" and i + 1 < len(spec.chaos):
+                    problems.append(f"{where}: the world is killed at step {n} with "
+                                    "'restart: no', so its later events would never fire")
+            elif ev.action == "kill":
+                down = n
+                spans.setdefault(name, []).append((n, float("inf")))
+    for n in sorted({k for s in spans.values() for k, _ in s} if clock == "lockstep" else ()):
+        if set(robots) and all(any(k <= n < m for k, m in spans.get(r, ())) for r in robots):
+            problems.append(f"services: chaos has every robot killed after step {n}: no "
+                            "lockstep step ends with no robot, so the mission would stop there")
+            break
+    return problems
 
 
 def start_order(deps: Mapping[str, Sequence[str]]) -> list[str]:
@@ -185,14 +284,18 @@ def start_order(deps: Mapping[str, Sequence[str]]) -> list[str]:
 
 
 def parse_deploy(sections: Mapping[str, object], robots: Sequence[str],
-                 source: str = "<team file>") -> Deployment:
-    """Validate a team file's `services` and `zenoh` sections (other sections are not ours)."""
+                 source: str = "<team file>", steps: int | None = None,
+                 clock: str = "lockstep") -> Deployment:
+    """Validate a team file's `services` and `zenoh` sections (other sections are not ours).
+    With `steps` (the mission's), chaos events at or after the last step are refused too;
+    `clock` is the mission's (runtime.clock)."""
     body = {k: sections[k] for k in ("services", "zenoh") if k in sections}
     try:
         parsed = _Sections.model_validate(body)
-        services = resolve_services(parsed.services, robots)
+        services = resolve_services(parsed.services, robots, steps, clock)
     except ValidationError as err:
-        lines = [f"  {'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in err.errors()]
+        lines = [f"  {'.'.join(str(p) for p in e['loc'])}: "
+                 f"{e['msg'].removeprefix('Value error, ')}" for e in err.errors()]
         raise DeployError("\n".join([f"{source}: invalid team file", *lines])) from None
     except ValueError as err:
         lines = [f"  {line}" for line in str(err).splitlines()]
@@ -271,10 +374,16 @@ def make_plan(teamfile: str | Path, seed: int = 1, port: int | None = None,
               out_dir: str | Path | None = None) -> Plan:
     """Load and check a team file and resolve the options; raises ScenarioError/DeployError."""
     teamfile = find_team_file(teamfile)
-    scenario, sections = load_team_file(teamfile)
+    try:
+        scenario, sections = load_team_file(teamfile)
+    except ScenarioError as e:  # every process reads the file: chaos lives inside `services`
+        if "\n  chaos: " in str(e):
+            raise ScenarioError(f"{e}\n  (scripted chaos goes in each service's entry: "
+                                "services.<name>.chaos)") from None
+        raise
     robots = tuple(r.id for r in scenario.robots)
-    dep = parse_deploy(sections, robots, teamfile)
-    runtime_spec(sections, teamfile)  # fail here once, not in every child (and restart)
+    runtime = runtime_spec(sections, teamfile)  # fail here once, not in every child
+    dep = parse_deploy(sections, robots, teamfile, scenario.mission.steps, runtime.clock)
     endpoint = dep.world_endpoint if port is None else with_port(dep.world_endpoint, port)
     out = Path(out_dir) if out_dir is not None else Path("runs") / f"{scenario.name}-seed{seed}"
     return Plan(teamfile, scenario.name, robots, scenario.map.size[0], seed, endpoint, out,
@@ -357,10 +466,35 @@ class Outcome:
     results: dict | None = None
 
 
+@dataclass(frozen=True)
+class _Cue:
+    """A chaos event in the run's schedule: fires once the world has logged `step` done."""
+
+    step: int
+    service: str
+    event: ChaosEvent
+
+
+def chaos_schedule(services: Mapping[str, ServiceSpec]) -> list[_Cue]:
+    """Every service's chaos in firing order: by step, then the services' start order, then
+    as listed."""
+    cues = [(ev.at_step, k, i, _Cue(ev.at_step, name, ev))
+            for k, (name, spec) in enumerate(services.items())
+            for i, ev in enumerate(spec.chaos)]
+    return [c for *_, c in sorted(cues, key=lambda x: x[:3])]
+
+
 class Launcher:
     """Starts a plan's services, supervises them, and always stops every process it started.
 
     `command_for(plan, service, rejoin)` builds each command line; tests inject dummy children.
+
+    Chaos (each service's `chaos` list) is played at the steps the world's output reports. A
+    service killed by chaos is not a failure: it does not count towards the exit status nor
+    `restart_limit`, and `restart: on-failure` does not restart it; a robot comes back only by
+    its scripted `start` (with --rejoin), the world (which has no `start`: no step ends without
+    it) by `restart: on-failure` after `backoff`, with --resume. A paused service is resumed
+    when its time is up, when the world ends, and when the launcher stops.
     """
 
     def __init__(self, plan: Plan, *, command_for: CommandFor = default_command,
@@ -382,6 +516,10 @@ class Launcher:
         self._width = max(len(n) for n in plan.services)
         self._stop_signal: int | None = None
         self._signals = 0
+        self._cues = chaos_schedule(plan.services)  # still to fire, in order
+        self.world_step = 0  # the last step the world logged done (its output is read by _pump)
+        self._down: dict[str, int] = {}  # robot -> the step chaos killed it at, until started
+        self._paused: dict[str, float] = {}  # service -> when to resume it (monotonic)
 
     # -- control
 
@@ -409,13 +547,28 @@ class Launcher:
         prefix = f"{name.ljust(self._width)}  | "
         with contextlib.suppress(OSError, ValueError):
             for raw in iter(stream.readline, b""):
-                self._emit(prefix + raw.decode(errors="replace").rstrip("\r\n") + "\n")
+                line = raw.decode(errors="replace").rstrip("\r\n")
+                if name == WORLD:
+                    self._note_step(line)
+                self._emit(prefix + line + "\n")
         with contextlib.suppress(OSError):
             stream.close()
 
+    def _note_step(self, line: str) -> None:
+        """The mission's progress from a world line: `step N/M done`, or `resuming mission at
+        step K` (steps before K are done). Only ever grows."""
+        if m := _STEP_DONE.search(line):
+            done = int(m[1])
+        elif m := _RESUMED.search(line):
+            done = int(m[1]) - 1
+        else:
+            return
+        with self._lock:
+            self.world_step = max(self.world_step, done)
+
     # -- processes
 
-    def _start(self, name: str, rejoin: bool) -> None:
+    def _start(self, name: str, rejoin: bool, why: str = "") -> None:
         argv = self.command_for(self.plan, name, rejoin)
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         if self.plan.key_file is not None:  # the key's path, in the environment, never argv
@@ -433,7 +586,10 @@ class Launcher:
         self._threads += child.threads
         self._live[name] = child
         self.started.append((name, popen.pid, argv))
-        self.say(f"started {name} (pid {popen.pid}){' rejoining' if rejoin else ''}")
+        if why:
+            self.say(f"chaos: started {name} (pid {popen.pid}) {why}, rejoining")
+        else:
+            self.say(f"started {name} (pid {popen.pid}){' rejoining' if rejoin else ''}")
 
     @staticmethod
     def _exited(child: _Child) -> bool:
@@ -470,6 +626,11 @@ class Launcher:
             self.say("stopping " + ", ".join(c.name for c in children))
         for c in children:
             self._signal_group(c, signal.SIGTERM)
+        for c in children:  # a stopped process sees its SIGTERM only once continued
+            if self._paused.pop(c.name, None) is not None:
+                self._signal_group(c, signal.SIGCONT)
+                self.say(f"chaos: resumed {c.name} (pid {c.pid}) so that it can stop")
+        self._paused.clear()
         deadline = time.monotonic() + self.grace
         while time.monotonic() < deadline and self._signals < 2:
             if all(self._exited(c) for c in children):
@@ -482,6 +643,70 @@ class Launcher:
         end = time.monotonic() + 1.0
         for t in self._threads:
             t.join(timeout=max(0.0, end - time.monotonic()))
+
+    # -- chaos
+
+    def _resume(self, name: str, why: str) -> None:
+        self._paused.pop(name, None)
+        child = self._live.get(name)
+        if child is not None:
+            self._signal_group(child, signal.SIGCONT)
+            self.say(f"chaos: resumed {name} (pid {child.pid}) {why}")
+
+    def _play_chaos(self, now: float, pending: dict[str, float], notes: list[str]) -> bool:
+        """Fire every cue the world's step has reached, resume pauses that are over. Returns
+        True if the world was killed for good (no `restart: on-failure`)."""
+        for name, until in list(self._paused.items()):
+            if now >= until:
+                self._resume(name, "(pause over)")
+        with self._lock:
+            step = self.world_step
+        while self._cues and self._cues[0].step <= step:
+            cue = self._cues.pop(0)
+            name, ev = cue.service, cue.event
+            at = f"at step {cue.step}" + (f" (the world is past step {step})"
+                                          if step > cue.step else "")
+            child = self._live.get(name)
+            if ev.action == "kill":
+                self._paused.pop(name, None)
+                if child is None:
+                    gone = pending.pop(name, None) is not None
+                    self.say(f"chaos: kill {name} {at}: it is not running"
+                             + ("; its restart is cancelled" if gone else ""))
+                else:
+                    del self._live[name]
+                    status = self._reap(child)  # SIGKILL: a stopped process dies too
+                    self.say(f"chaos: killed {name} (pid {child.pid}) {at}"
+                             + ("" if status == -signal.SIGKILL else
+                                f" (it had exited with {describe_status(status)})"))
+                if name != WORLD:
+                    self._down[name] = cue.step
+                elif self.plan.services[WORLD].restart == "on-failure":
+                    pending[WORLD] = now + self.backoff
+                    self.say(f"chaos: restarting the world in {self.backoff:.2g} s with "
+                             "--resume (restart: on-failure)")
+                else:
+                    notes.append(f"world killed by chaos at step {cue.step} (restart: no)")
+                    self.say("chaos: the world stays down (restart: no); stopping the robots")
+                    return True
+            elif ev.action == "start":
+                self._down.pop(name, None)
+                if child is not None or name in pending:
+                    self.say(f"chaos: start {name} {at}: it is already "
+                             + ("running" if child is not None else "being restarted"))
+                else:
+                    self._start(name, rejoin=True, why=at)
+            else:  # pause
+                if child is None:
+                    self.say(f"chaos: pause {name} {at}: it is not running")
+                    continue
+                seconds = float(ev.seconds or 0.0)
+                again = name in self._paused
+                self._paused[name] = max(self._paused.get(name, 0.0), now + seconds)
+                self._signal_group(child, signal.SIGSTOP)
+                self.say(f"chaos: paused {name} (pid {child.pid}) for {seconds:g} s {at}"
+                         + (" (it was paused already)" if again else ""))
+        return False
 
     def _nap(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -524,6 +749,7 @@ class Launcher:
                     if not self._exited(child):
                         continue
                     del self._live[name]
+                    self._paused.pop(name, None)
                     status = self._reap(child)
                     self.say(f"{name} (pid {child.pid}) exited with {describe_status(status)}")
                     if ended_at is not None or status == 0:
@@ -550,9 +776,13 @@ class Launcher:
                     else:
                         self.say(f"giving up on {note}")
                         notes.append(note)
+                if ended_at is None and self._play_chaos(now, pending, notes):
+                    world_status, ended_at = -signal.SIGKILL, now
                 if ended_at is not None:
                     if pending:
                         pending.clear()
+                    for name in list(self._paused):  # nothing left to wait for
+                        self._resume(name, "early: the mission is over")
                     if not self._live or world_status != 0:
                         break
                     if now - ended_at >= self.linger:
@@ -579,6 +809,11 @@ class Launcher:
             code, reason = 1, f"cannot start a service: {e}"
         finally:
             self._stop_all()
+        for name, step in self._down.items():
+            self.say(f"chaos: {name} stayed down from step {step} on (no start)")
+        if self._cues:
+            self.say(f"chaos: {len(self._cues)} scripted event(s) never fired (the world got to "
+                     f"step {self.world_step})")
         results = read_results(plan.results_path) if ended_at is not None else None
         if ended_at is not None and not reason:
             code, reason = verdict(world_status, results, plan.results_path, notes)
@@ -662,7 +897,8 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
 
 
 __all__ = [
-    "WORLD", "DEFAULT_ENDPOINT", "RESTART_LIMIT", "DeployError", "ServiceSpec", "ZenohSpec",
+    "WORLD", "DEFAULT_ENDPOINT", "RESTART_LIMIT", "DeployError", "ChaosEvent", "ServiceSpec",
+    "ZenohSpec", "chaos_problems", "chaos_schedule",
     "Deployment", "resolve_services", "start_order", "parse_deploy", "with_port", "Plan",
     "find_team_file", "make_plan", "CommandFor", "default_command", "describe_status", "verdict",
     "read_results", "Outcome", "Launcher", "supervise", "run_up", "mission_key",

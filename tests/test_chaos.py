@@ -1,0 +1,479 @@
+"""Scripted chaos in `miucb up`: each service's `chaos` list (kill, start again, pause at a
+mission step). The schema (pure), the supervisor's semantics against dummy children, and real
+missions over Zenoh: a robot killed and started again, a robot paused for longer than the lease,
+the world killed and resumed, and SIGTERM to the launcher while children are stopped."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from deploy import cli
+from deploy.launch import (
+    DeployError,
+    Launcher,
+    chaos_schedule,
+    make_plan,
+    parse_deploy,
+)
+from miucb_agent.protocol import StateMsg
+from miucb_world.transport import ZenohBus, free_port, zenoh_config
+from miucb_world.wire import decode
+
+from .conftest import TEAMS
+from .procs import alive, write_team
+
+ROBOTS = ["red", "green"]
+# Slow enough steps (about 0.1 s each here) that a restarted robot has steps left to rejoin.
+LONG = dict(planner={"iterations": 1500, "rounds": 2}, runtime={"lease_ms": 1000})
+
+
+def chaos(**per_service: list[dict]) -> dict:
+    """A `services` section with these chaos lists (and any other service fields given)."""
+    return {name: ({"chaos": spec} if isinstance(spec, list) else spec)
+            for name, spec in per_service.items()}
+
+
+# ---------------------------------------------------------------- the schema (pure)
+
+
+@pytest.mark.parametrize("services, expected", [
+    ({"red": {"chaos": [{"at_step": 3, "action": "explode"}]}},
+     "services.red.chaos.0.action: Input should be 'kill', 'start' or 'pause'"),
+    ({"red": {"chaos": [{"action": "kill"}]}}, "services.red.chaos.0.at_step: Field required"),
+    ({"red": {"chaos": [{"at_step": 0, "action": "kill"}]}},
+     "services.red.chaos.0.at_step: Input should be greater than or equal to 1"),
+    ({"red": {"chaos": [{"at_step": "3", "action": "kill"}]}},
+     "services.red.chaos.0.at_step: Input should be a valid integer"),
+    ({"red": {"chaos": [{"at_step": 3, "action": "kill", "robot": "green"}]}},
+     "services.red.chaos.0.robot: Extra inputs are not permitted"),
+    ({"red": {"chaos": [{"at_step": 3, "action": "pause"}]}},
+     "services.red.chaos.0: a pause needs 'seconds'"),
+    ({"red": {"chaos": [{"at_step": 3, "action": "pause", "seconds": 0}]}},
+     "services.red.chaos.0.seconds: Input should be greater than 0"),
+    ({"red": {"chaos": [{"at_step": 3, "action": "kill", "seconds": 2}]}},
+     "services.red.chaos.0: 'seconds' is only for a pause, not for a kill"),
+    ({"red": {"chaos": {"at_step": 3, "action": "kill"}}},
+     "services.red.chaos: Input should be a valid list"),
+    ({"blue": {"chaos": [{"at_step": 3, "action": "kill"}]}},
+     "services.blue: not a service of this team: the services are 'world' and the robots"),
+    ({"red": {"chaos": [{"at_step": 10, "action": "kill"}, {"at_step": 10, "action": "start"}]}},
+     "services.red.chaos.1.at_step: the start at step 10 must come after the kill at step 10"),
+    ({"red": {"chaos": [{"at_step": 10, "action": "kill"}, {"at_step": 4, "action": "start"}]}},
+     "services.red.chaos.1.at_step: the start at step 4 must come after the kill at step 10"),
+    ({"red": {"chaos": [{"at_step": 5, "action": "start"}]}},
+     "services.red.chaos.0: start at step 5, but red is not killed before it"),
+    ({"red": {"chaos": [{"at_step": 5, "action": "kill"}, {"at_step": 7, "action": "kill"}]}},
+     "services.red.chaos.1: kill at step 7, but red is killed at step 5 and not started again"),
+    ({"red": {"chaos": [{"at_step": 5, "action": "kill"},
+                        {"at_step": 7, "action": "pause", "seconds": 1}]}},
+     "services.red.chaos.1: pause at step 7, but red is killed at step 5"),
+    ({"red": {"chaos": [{"at_step": 8, "action": "pause", "seconds": 1},
+                        {"at_step": 3, "action": "kill"}]}},
+     "services.red.chaos.1.at_step: a service's events go in step order (step 3 is listed "
+     "after step 8)"),
+    ({"world": {"restart": "on-failure", "chaos": [{"at_step": 4, "action": "kill"},
+                                                   {"at_step": 6, "action": "start"}]}},
+     "services.world.chaos.1: the world cannot be started at a step"),
+    ({"world": {"chaos": [{"at_step": 4, "action": "kill"},
+                          {"at_step": 6, "action": "pause", "seconds": 1}]}},
+     "services.world.chaos.0: the world is killed at step 4 with 'restart: no', so its later "
+     "events would never fire"),
+    ({"red": {"chaos": [{"at_step": 40, "action": "kill"}]}},
+     "services.red.chaos.0.at_step: 40 is not before the mission's last step (mission.steps is "
+     "40), so it would never fire"),
+    ({"red": {"chaos": [{"at_step": 3, "action": "kill"}, {"at_step": 9, "action": "start"}]},
+      "green": {"chaos": [{"at_step": 5, "action": "kill"}]}},
+     "services: chaos has every robot killed after step 5"),
+])
+def test_chaos_schema_errors_name_the_field(services, expected):
+    with pytest.raises(DeployError) as e:
+        parse_deploy({"services": services}, ROBOTS, "team.yaml", steps=40)
+    assert str(e.value).startswith("team.yaml: invalid team file\n")
+    assert expected in str(e.value), str(e.value)
+
+
+def test_valid_chaos_and_the_firing_order():
+    dep = parse_deploy(yaml.safe_load("""
+services:
+  green:
+    restart: on-failure
+    chaos:
+      - {at_step: 10, action: kill}
+      - {at_step: 20, action: start}
+      - {at_step: 20, action: kill}      # killed again when it is back
+      - {at_step: 30, action: start}
+  red:
+    chaos:
+      - {at_step: 10, action: pause, seconds: 2}
+      - {at_step: 12, action: pause, seconds: 0.5}
+  world:
+    restart: on-failure
+    chaos:
+      - {at_step: 10, action: kill}
+      - {at_step: 25, action: pause, seconds: 1}
+"""), ROBOTS, "team.yaml", steps=40)
+    red = dep.services["red"].chaos
+    assert [(e.at_step, e.action, e.seconds) for e in red] == [(10, "pause", 2.0),
+                                                              (12, "pause", 0.5)]
+    cues = [(c.step, c.service, c.event.action) for c in chaos_schedule(dep.services)]
+    assert cues == [(10, "world", "kill"), (10, "red", "pause"), (10, "green", "kill"),
+                    (12, "red", "pause"), (20, "green", "start"), (20, "green", "kill"),
+                    (25, "world", "pause"), (30, "green", "start")]
+    assert parse_deploy({"services": {"red": {"chaos": None}}}, ROBOTS).services["red"].chaos == []
+    # in real time the world's clock goes on without robots, so every robot may be down at once
+    both = {"services": {r: {"chaos": [{"at_step": 3, "action": "kill"}]} for r in ROBOTS}}
+    with pytest.raises(DeployError, match="every robot killed after step 3"):
+        parse_deploy(both, ROBOTS, steps=40)
+    assert parse_deploy(both, ROBOTS, steps=40, clock="realtime").services["red"].chaos
+
+
+def test_up_rejects_bad_chaos_with_the_file_and_field(tmp_path, capsys):
+    base = (TEAMS / "paper-two-robots.yaml").read_text()
+    team = tmp_path / "team.yaml"
+    team.write_text(base + "services:\n  green:\n    chaos:\n"
+                    "      - {at_step: 12, action: kill}\n      - {at_step: 8, action: start}\n")
+    assert cli.main(["up", str(team), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert f"miucb: {team}: invalid team file\n" in err
+    assert "services.green.chaos.1.at_step: the start at step 8 must come after the kill at " \
+           "step 12" in err
+    # every process reads the team file, so chaos is not a top-level section: say where it goes
+    team.write_text(base + "chaos:\n  - {at_step: 3, kill: green}\n")
+    assert cli.main(["up", str(team), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "chaos: Extra inputs are not permitted" in err
+    assert "scripted chaos goes in each service's entry: services.<name>.chaos" in err
+
+
+# ---------------------------------------------------------------- the supervisor, dummy children
+
+# A world that logs its steps as the real one does (and resumes where it stopped), and robots
+# that wait for the results; every pid goes to a file so the test can check and clean up.
+DUMMY = r'''
+import json, os, sys, time
+cfg = json.loads(sys.argv[1])
+with open(cfg["pids"], "a") as f:
+    f.write(f"{os.getpid()}\n")
+if cfg["name"] == "world":
+    done = int(open(cfg["progress"]).read()) if os.path.exists(cfg["progress"]) else 0
+    if cfg["rejoin"]:
+        print(f"resuming mission at step {done + 1}", file=sys.stderr, flush=True)
+    for t in range(done + 1, cfg["last"] + 1):
+        time.sleep(0.1)
+        open(cfg["progress"], "w").write(str(t))
+        print(f"12:00:00.000 world INFO step {t}/{cfg['steps']} done: 0/3 targets confirmed",
+              file=sys.stderr, flush=True)
+    json.dump({"completed": True, "steps": cfg["last"], "targets": 3, "confirmed": 0,
+               "confirmations": [], "distance": {}, "reward_per_distance": 0.0,
+               "scenario": "paper-two-robots", "seed": 1, "fraction": 0.0},
+              open(cfg["results"], "w"))
+else:
+    end = time.monotonic() + 30
+    while not os.path.exists(cfg["results"]) and time.monotonic() < end:
+        time.sleep(0.02)
+'''
+
+FAST = {"backoff": 0.05, "linger": 1.0, "grace": 1.0, "start_gap": 0.05, "poll": 0.02,
+        "timeout": 20.0}
+
+
+class Dummies:
+    def __init__(self, tmp: Path):
+        self.tmp, self.out = tmp, tmp / "out"
+        self.script = tmp / "dummy.py"
+        self.script.write_text(DUMMY)
+        self.pids_file = tmp / "pids"
+
+    def launcher(self, services: dict, last: int = 12) -> tuple[Launcher, io.StringIO]:
+        team = write_team(self.tmp, TEAMS / "paper-two-robots.yaml", services=services)
+        plan = make_plan(team, 1, None, self.out)
+        cfg = {"pids": str(self.pids_file), "progress": str(self.tmp / "progress"),
+               "results": str(plan.results_path), "steps": 40, "last": last}
+
+        def command_for(plan, name, rejoin):
+            return [sys.executable, str(self.script),
+                    json.dumps({**cfg, "name": name, "rejoin": rejoin})]
+        out = io.StringIO()
+        return Launcher(plan, command_for=command_for, out=out, **FAST), out
+
+    def pids(self) -> list[int]:
+        return [int(x) for x in self.pids_file.read_text().split()] if \
+            self.pids_file.exists() else []
+
+    def kill_leftovers(self) -> None:
+        for pid in self.pids():
+            with contextlib.suppress(OSError):
+                if str(self.tmp).encode() in Path(f"/proc/{pid}/cmdline").read_bytes():
+                    os.kill(pid, signal.SIGCONT)
+                    os.kill(pid, signal.SIGKILL)
+
+
+@pytest.fixture
+def dummies(tmp_path: Path):
+    d = Dummies(tmp_path)
+    try:
+        yield d
+    finally:
+        d.kill_leftovers()
+
+
+def test_chaos_kill_is_no_failure_and_on_failure_does_not_restart_it(dummies):
+    launcher, out = dummies.launcher(chaos(red={"restart": "on-failure",
+                                                "chaos": [{"at_step": 3, "action": "kill"}]}))
+    outcome = launcher.run()
+    text = out.getvalue()
+    assert outcome.code == 0, (outcome.reason, text)
+    assert re.search(r"miucb: chaos: killed red \(pid \d+\) at step 3", text), text
+    assert [n for n, _, _ in launcher.started] == ["world", "red", "green"]  # never restarted
+    assert "restarting red" not in text and "giving up" not in text
+    assert "miucb: chaos: red stayed down from step 3 on (no start)" in text
+    assert not [p for p in dummies.pids() if alive(p)]
+
+
+def test_world_killed_with_restart_no_fails_the_mission(dummies):
+    launcher, out = dummies.launcher(chaos(world=[{"at_step": 4, "action": "kill"}]))
+    outcome = launcher.run()
+    assert outcome.code == 1, out.getvalue()
+    assert outcome.reason == ("world exited with signal SIGKILL; world killed by chaos at step 4 "
+                              "(restart: no)")
+    assert "chaos: the world stays down (restart: no); stopping the robots" in out.getvalue()
+    assert not [p for p in dummies.pids() if alive(p)]
+
+
+def test_world_killed_with_on_failure_resumes_and_the_script_goes_on(dummies):
+    launcher, out = dummies.launcher(chaos(
+        world={"restart": "on-failure", "chaos": [{"at_step": 4, "action": "kill"}]},
+        green=[{"at_step": 7, "action": "kill"}, {"at_step": 9, "action": "start"}]))
+    outcome = launcher.run()
+    text = out.getvalue()
+    assert outcome.code == 0, (outcome.reason, text)
+    worlds = [argv for n, _, argv in launcher.started if n == "world"]
+    assert [json.loads(a[-1])["rejoin"] for a in worlds] == [False, True]  # --resume
+    assert "chaos: restarting the world in 0.05 s with --resume (restart: on-failure)" in text
+    assert "world  | resuming mission at step" in text
+    # the steps the resumed world logs drive the rest of the script
+    assert re.search(r"chaos: killed green \(pid \d+\) at step 7", text), text
+    assert re.search(r"chaos: started green \(pid \d+\) at step 9, rejoining", text), text
+    assert [json.loads(a[-1])["rejoin"] for n, _, a in launcher.started if n == "green"] == [
+        False, True]
+
+
+def test_pauses_end_on_time_and_a_paused_robot_can_be_killed(dummies):
+    launcher, out = dummies.launcher(chaos(
+        red=[{"at_step": 2, "action": "pause", "seconds": 0.3}],
+        green=[{"at_step": 2, "action": "pause", "seconds": 30},
+               {"at_step": 5, "action": "kill"}]))
+    outcome = launcher.run()
+    text = out.getvalue()
+    assert outcome.code == 0, (outcome.reason, text)
+    assert re.search(r"chaos: paused red \(pid \d+\) for 0.3 s at step 2\n", text), text
+    assert re.search(r"chaos: resumed red \(pid \d+\) \(pause over\)\n", text), text
+    assert re.search(r"chaos: killed green \(pid \d+\) at step 5\n", text), text  # stopped
+    assert "resumed green" not in text
+    assert not [p for p in dummies.pids() if alive(p)]
+
+
+def test_events_the_mission_never_reaches_are_reported(dummies):
+    launcher, out = dummies.launcher(chaos(red=[{"at_step": 30, "action": "kill"}]), last=5)
+    assert launcher.run().code == 0, out.getvalue()
+    assert "chaos: 1 scripted event(s) never fired (the world got to step 5)" in out.getvalue()
+
+
+# ---------------------------------------------------------------- real missions over Zenoh
+
+
+class Up:
+    """`miucb up` as its own process (a new session), output in files; on exit, pass or fail,
+    the launcher is stopped, and any child it reported that is still there is killed by pid."""
+
+    def __init__(self, tmp: Path, team: Path):
+        self.tmp, self.team = tmp, team
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.out_dir = tmp / "out"
+        self.stdout, self.stderr = tmp / "up.out", tmp / "up.err"
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> Up:
+        with open(self.stdout, "wb") as o, open(self.stderr, "wb") as e:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "deploy.cli", "up", str(self.team), "--port",
+                 str(self.port), "--out", str(self.out_dir)],
+                stdout=o, stderr=e, stdin=subprocess.DEVNULL, start_new_session=True)
+        return self
+
+    def text(self) -> str:
+        return self.stdout.read_text(errors="replace")
+
+    def wait_for(self, pattern: str, timeout: float) -> re.Match:
+        end = time.monotonic() + timeout
+        while True:
+            if m := re.search(pattern, self.text()):
+                return m
+            assert self.proc.poll() is None or re.search(pattern, self.text()), (
+                f"`miucb up` ended before {pattern!r}:\n{self.text()}{self.stderr.read_text()}")
+            assert time.monotonic() < end, f"no {pattern!r} after {timeout} s:\n{self.text()}"
+            time.sleep(0.05)
+
+    def wait(self, timeout: float) -> int:
+        return self.proc.wait(timeout=timeout)
+
+    def child_pids(self) -> list[int]:
+        return [int(p) for p in re.findall(r"^miucb: (?:chaos: )?started \S+ \(pid (\d+)\)",
+                                           self.text(), re.M)]
+
+    def __enter__(self) -> Up:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        for pid in self.child_pids():  # only what is still ours (checked by its command line)
+            with contextlib.suppress(OSError):
+                if str(self.team).encode() in Path(f"/proc/{pid}/cmdline").read_bytes():
+                    os.killpg(pid, signal.SIGCONT)
+                    os.killpg(pid, signal.SIGKILL)
+
+
+class States:
+    """Every robot's belief digest per step, from its StateMsg (a Zenoh client in the test)."""
+
+    def __init__(self, endpoint: str):
+        self.digests: dict[tuple[str, int], str] = {}
+        self.lock = threading.Lock()
+        self.bus = ZenohBus(zenoh_config(mode="client", listen=[], connect=[endpoint]))
+        self.bus.subscribe("miucb/**/robot/*/state", self._on)
+
+    def _on(self, key, payload, attachment):
+        m = decode(StateMsg, payload)
+        with self.lock:
+            self.digests[(m.robot, m.step)] = m.belief_digest
+
+    def close(self):
+        self.bus.close()
+
+
+def service_lines(text: str, name: str) -> list[str]:
+    return [ln for ln in text.splitlines() if ln.startswith(f"{name.ljust(5)}  | ")]
+
+
+def test_robot_killed_at_step_n_and_started_at_m_rejoins_with_the_team_belief(tmp_path):
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 30}, **LONG,
+                      services=chaos(green={"restart": "on-failure", "chaos": [
+                          {"at_step": 4, "action": "kill"}, {"at_step": 8, "action": "start"}]}))
+    with Up(tmp_path, team) as up:
+        up.wait_for(r"world INFO world up", 60)
+        states = States(up.endpoint)
+        try:
+            code = up.wait(timeout=120)
+        finally:
+            states.close()
+        text, err = up.text(), up.stderr.read_text()
+    assert code == 0, text + err
+    first = re.search(r"^miucb: started green \(pid (\d+)\)$", text, re.M)
+    killed = re.search(r"^miucb: chaos: killed green \(pid (\d+)\) at step 4", text, re.M)
+    started = re.search(r"^miucb: chaos: started green \(pid (\d+)\) at step 8(?: \(the world "
+                        r"is past step \d+\))?, rejoining$", text, re.M)
+    assert first and killed and started, text
+    assert killed[1] == first[1] and started[1] != first[1]
+    assert text.index(killed[0]) < text.index(started[0])
+    # the kill is not a failure: restart: on-failure did not restart green before its start
+    assert "restarting green" not in text
+    assert len(re.findall(r"^miucb: (?:chaos: )?started green ", text, re.M)) == 2
+    assert any("teammate green is gone" in ln for ln in service_lines(text, "red"))
+    assert any("recovered the team's belief from red" in ln for ln in service_lines(text, "green"))
+    results = json.loads((up.out_dir / "results.json").read_text())
+    assert results["completed"] and results["steps"] == 30
+    # from its first step back on, green holds exactly red's belief, to the last step
+    back = min(s for (r, s) in states.digests if r == "green" and s > 8)
+    common = sorted(s for (r, s) in states.digests if r == "green" and s > back
+                    and ("red", s) in states.digests)
+    assert common and common[-1] == 30, states.digests
+    for s in common:
+        assert states.digests[("green", s)] == states.digests[("red", s)], s
+
+
+def test_robot_paused_longer_than_the_lease_leaves_and_comes_back(tmp_path):
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 50}, **LONG,
+                      services=chaos(red=[{"at_step": 4, "action": "pause", "seconds": 3}]))
+    assert yaml.safe_load(team.read_text())["runtime"]["lease_ms"] == 1000  # < 3 s
+    with Up(tmp_path, team) as up:
+        code = up.wait(timeout=120)
+        text, err = up.text(), up.stderr.read_text()
+    assert code == 0, text + err
+    paused = re.search(r"^miucb: chaos: paused red \(pid (\d+)\) for 3 s at step 4", text, re.M)
+    resumed = re.search(r"^miucb: chaos: resumed red \(pid (\d+)\) \(pause over\)$", text, re.M)
+    assert paused and resumed and paused[1] == resumed[1], text
+    lines = text.splitlines()
+    at = {what: next(i for i, ln in enumerate(lines) if what in ln) for what in
+          [paused[0], "world WARNING robot red left", "teammate red is gone", resumed[0],
+           "teammate red is back"]}
+    order = sorted(at, key=at.get)
+    assert order[0] == paused[0] and order[-1] == "teammate red is back", order
+    assert at[resumed[0]] > max(at["world WARNING robot red left"], at["teammate red is gone"])
+    results = json.loads((up.out_dir / "results.json").read_text())
+    assert results["completed"] and results["steps"] == 50
+
+
+def test_world_killed_by_chaos_resumes_from_its_ledger(tmp_path):
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 25}, **LONG,
+                      services=chaos(world={"restart": "on-failure", "chaos": [
+                          {"at_step": 6, "action": "kill"}]},
+                          green=[{"at_step": 14, "action": "pause", "seconds": 0.3}]))
+    with Up(tmp_path, team) as up:
+        code = up.wait(timeout=120)
+        text, err = up.text(), up.stderr.read_text()
+    assert code == 0, text + err
+    assert re.search(r"^miucb: chaos: killed world \(pid \d+\) at step 6", text, re.M), text
+    assert "miucb: chaos: restarting the world in 0.5 s with --resume (restart: on-failure)" in text
+    assert re.search(r"^miucb: started world \(pid \d+\) rejoining$", text, re.M), text
+    assert any("resuming mission at step" in ln for ln in service_lines(text, "world"))
+    # the resumed world's steps drive the rest of the script
+    assert re.search(r"^miucb: chaos: paused green \(pid \d+\) for 0.3 s at step 14", text, re.M)
+    results = json.loads((up.out_dir / "results.json").read_text())
+    assert results["completed"] and len(results["history"]) == results["steps"]
+    cells = [c["cell"] for c in results["confirmations"]]
+    assert len(cells) == len(set(cells))
+
+
+def test_sigterm_while_children_are_paused_leaves_no_process(tmp_path):
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **LONG, services=chaos(
+        world=[{"at_step": 2, "action": "pause", "seconds": 60}],
+        red=[{"at_step": 2, "action": "pause", "seconds": 60}]))
+    with Up(tmp_path, team) as up:
+        world = int(up.wait_for(r"chaos: paused world \(pid (\d+)\)", 60)[1])
+        red = int(up.wait_for(r"chaos: paused red \(pid (\d+)\)", 10)[1])
+        for pid in (world, red):  # stopped (T), by us
+            assert Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "T"
+        pids = up.child_pids()
+        assert len(pids) == 3
+        t0 = time.monotonic()
+        up.proc.send_signal(signal.SIGTERM)
+        code = up.wait(timeout=5)
+        took = time.monotonic() - t0
+        end = time.monotonic() + max(0.0, 5.0 - took)
+        while (left := [p for p in pids if alive(p)]) and time.monotonic() < end:
+            time.sleep(0.02)
+        text, err = up.text(), up.stderr.read_text()
+    assert code == 143 and "stopped by SIGTERM" in err, text + err
+    assert took < 5.0 and not left, (took, left, text)
+    for name, pid in (("world", world), ("red", red)):
+        assert f"miucb: chaos: resumed {name} (pid {pid}) so that it can stop" in text
