@@ -357,7 +357,10 @@ def unwrap_reply(data: bytes) -> tuple[bytes | None, bytes]:
 class ReplayWindow:
     """Per-sender replay protection: a (sender, seq) is accepted once, and only if it is within
     `window_us` of both the newest sequence number seen from that sender and this host's clock
-    (sequence numbers are microseconds of the sender's clock)."""
+    (sequence numbers are microseconds of the sender's clock), and, given the key expression,
+    newer than the last one accepted from that sender on that key: each process sends on a key
+    from one thread, and Zenoh keeps one publisher's order, so an older one on the same key is
+    a replay of a message this receiver missed (say, from before it subscribed)."""
 
     def __init__(self, window_s: float = REPLAY_WINDOW_S, max_tracked: int = 200_000):
         self.window = int(window_s * 1e6)
@@ -367,13 +370,17 @@ class ReplayWindow:
         self._floor: dict[str, int] = {}
         self._seen: dict[str, set[int]] = {}
         self._order: dict[str, deque[int]] = {}
+        self._last_on: dict[tuple[str, str], int] = {}
 
-    def accept(self, sender: str, seq: int, now_us: int | None = None) -> str | None:
+    def accept(self, sender: str, seq: int, now_us: int | None = None,
+               key: str | None = None) -> str | None:
         """None if fresh (and now recorded as seen), else why it is refused."""
         now = time.time_ns() // 1000 if now_us is None else now_us
         with self._lock:
             if seq > now + self.window:
                 return f"sequence number {seq} is from the future (clock skew beyond the window)"
+            if key is not None and seq <= self._last_on.get((sender, key), 0):
+                return f"sequence number {seq} of {sender} is not newer than its last on {key}"
             hi = self._hi.get(sender, 0)
             floor = max(hi - self.window, now - self.window, self._floor.get(sender, 0))
             if seq <= floor:
@@ -386,6 +393,8 @@ class ReplayWindow:
             order.append(seq)
             if seq > hi:
                 self._hi[sender] = seq
+            if key is not None:
+                self._last_on[(sender, key)] = seq
             lo = max(self._hi[sender] - self.window, now - self.window)
             while order and (order[0] <= lo or len(order) > self.max_tracked):
                 old = order.popleft()
@@ -431,7 +440,7 @@ class Verifier:
         if not hmac.compare_digest(mac, _mac(secret, kind, key, sender, seq, payload, bound)):
             raise ProtocolError("auth:forged", f"bad signature of {sender} on {key}")
         if window is not None:
-            why = window.accept(sender, seq)
+            why = window.accept(sender, seq, key=key)
             if why is not None:
                 raise ProtocolError("auth:replayed", f"{why} (on {key})")
         return sender, seq

@@ -195,6 +195,13 @@ def test_replay_window_orders_and_limits():
     for i in range(10):
         assert small.accept("robot:red", now + i, now) is None
     assert small.accept("robot:red", now + 2, now) is not None  # evicted: refused, not re-fused
+    # per key: an older message never seen here (sent before this receiver subscribed, say) is
+    # a replay on the key it came on, and still fine on another key (other topics interleave)
+    k = ReplayWindow(window_s=60)
+    assert k.accept("world", now, now, key="w/clock") is None
+    assert "not newer" in k.accept("world", now - 1_000_000, now, key="w/clock")
+    assert k.accept("world", now - 2_000_000, now, key="w/status") is None
+    assert k.accept("world", now + 1, now, key="w/clock") is None
 
 
 def test_signed_queries_and_replies():
