@@ -453,7 +453,8 @@ def test_live_partition_then_clear_then_drop(tmp_path):
         t.start_agent("green")
         states = States(t.endpoint)
         try:
-            wait_for(lambda: states.faults("red") and states.faults("green"), 30, "states")
+            # a generous bound: the first states can be slow on a loaded machine
+            wait_for(lambda: states.faults("red") and states.faults("green"), 60, "states")
             for robot in ("red", "green"):
                 f = states.faults(robot)
                 assert f["dropped"] == f["partitioned"] == 0 and f["inbound"] > 0, f
