@@ -589,7 +589,8 @@ class Launcher:
         if why:
             self.say(f"chaos: started {name} (pid {popen.pid}) {why}, rejoining")
         else:
-            self.say(f"started {name} (pid {popen.pid}){' rejoining' if rejoin else ''}")
+            again = " resuming from its ledger" if name == WORLD else " rejoining"
+            self.say(f"started {name} (pid {popen.pid}){again if rejoin else ''}")
 
     @staticmethod
     def _exited(child: _Child) -> bool:

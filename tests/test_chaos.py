@@ -444,7 +444,8 @@ def test_world_killed_by_chaos_resumes_from_its_ledger(tmp_path):
     assert code == 0, text + err
     assert re.search(r"^miucb: chaos: killed world \(pid \d+\) at step 6", text, re.M), text
     assert "miucb: chaos: restarting the world in 0.5 s with --resume (restart: on-failure)" in text
-    assert re.search(r"^miucb: started world \(pid \d+\) rejoining$", text, re.M), text
+    assert re.search(r"^miucb: started world \(pid \d+\) resuming from its ledger$", text,
+                     re.M), text
     assert any("resuming mission at step" in ln for ln in service_lines(text, "world"))
     # the resumed world's steps drive the rest of the script
     assert re.search(r"^miucb: chaos: paused green \(pid \d+\) for 0.3 s at step 14", text, re.M)
