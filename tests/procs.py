@@ -8,12 +8,15 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import yaml
 
-from miucb_world.transport import free_port
+from miucb_agent.protocol import StateMsg
+from miucb_world.transport import ZenohBus, free_port, zenoh_config
+from miucb_world.wire import decode
 
 
 def write_team(tmp_path: Path, base: Path, **sections) -> Path:
@@ -103,3 +106,29 @@ def alive(pid: int) -> bool:
         if Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z":
             return False
     return True
+
+
+def wait_for(pred, timeout: float, what: str) -> None:
+    """Poll `pred` until it holds; fail the test naming `what` after `timeout` seconds."""
+    end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+class BeliefDigests:
+    """Every robot's belief digest per step, from its StateMsg (a Zenoh client in the test)."""
+
+    def __init__(self, endpoint: str):
+        self.digests: dict[tuple[str, int], str] = {}
+        self.lock = threading.Lock()
+        self.bus = ZenohBus(zenoh_config(mode="client", listen=[], connect=[endpoint]))
+        self.bus.subscribe("miucb/**/robot/*/state", self._on)
+
+    def _on(self, key, payload, attachment):
+        m = decode(StateMsg, payload)
+        with self.lock:
+            self.digests[(m.robot, m.step)] = m.belief_digest
+
+    def close(self):
+        self.bus.close()

@@ -13,7 +13,6 @@ import re
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -28,12 +27,10 @@ from deploy.launch import (
     make_plan,
     parse_deploy,
 )
-from miucb_agent.protocol import StateMsg
-from miucb_world.transport import ZenohBus, free_port, zenoh_config
-from miucb_world.wire import decode
+from miucb_world.transport import free_port
 
 from .conftest import TEAMS
-from .procs import alive, write_team
+from .procs import BeliefDigests, alive, write_team
 
 ROBOTS = ["red", "green"]
 # Slow enough steps (about 0.1 s each here) that a restarted robot has steps left to rejoin.
@@ -353,24 +350,6 @@ class Up:
                     os.killpg(pid, signal.SIGKILL)
 
 
-class States:
-    """Every robot's belief digest per step, from its StateMsg (a Zenoh client in the test)."""
-
-    def __init__(self, endpoint: str):
-        self.digests: dict[tuple[str, int], str] = {}
-        self.lock = threading.Lock()
-        self.bus = ZenohBus(zenoh_config(mode="client", listen=[], connect=[endpoint]))
-        self.bus.subscribe("miucb/**/robot/*/state", self._on)
-
-    def _on(self, key, payload, attachment):
-        m = decode(StateMsg, payload)
-        with self.lock:
-            self.digests[(m.robot, m.step)] = m.belief_digest
-
-    def close(self):
-        self.bus.close()
-
-
 def service_lines(text: str, name: str) -> list[str]:
     return [ln for ln in text.splitlines() if ln.startswith(f"{name.ljust(5)}  | ")]
 
@@ -381,7 +360,7 @@ def test_robot_killed_at_step_n_and_started_at_m_rejoins_with_the_team_belief(tm
                           {"at_step": 4, "action": "kill"}, {"at_step": 8, "action": "start"}]}))
     with Up(tmp_path, team) as up:
         up.wait_for(r"world INFO world up", 60)
-        states = States(up.endpoint)
+        states = BeliefDigests(up.endpoint)
         try:
             code = up.wait(timeout=120)
         finally:

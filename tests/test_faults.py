@@ -29,7 +29,7 @@ from miucb_world.scenario import ScenarioError
 from miucb_world.transport import MemoryBus, MemoryHub, ZenohBus, zenoh_config
 from miucb_world.wire import Keys, decode, encode
 
-from .procs import Team, cli, write_team
+from .procs import Team, cli, wait_for, write_team
 
 KEYS = Keys("m")
 TEAM = ["red", "green", "blue"]
@@ -370,15 +370,6 @@ class States:
         self.bus.close()
 
 
-def wait_for(pred, timeout, what):
-    end = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < end, f"timed out waiting for {what}"
-        time.sleep(0.05)
-
-
-# A team file of its own (the shipped ones are tuned elsewhere): red scout-and-task at (4, 4) m,
-# green task-only at (6.5, 4) m, two targets a step or two away, one out of reach.
 BASE = {
     "name": "faults-two",
     # the far target, cell (20, 20), is walled in: never confirmed, the mission runs its steps

@@ -19,7 +19,7 @@ from miucb_agent.protocol import StateMsg
 from miucb_world.transport import ZenohBus, free_port, zenoh_config
 
 from .conftest import TEAMS
-from .procs import Team, cli, write_team
+from .procs import Team, cli, wait_for, write_team
 
 MISSION = "paper-two-robots"
 ROBOTS = ["red", "green"]
@@ -44,13 +44,6 @@ def end(p: subprocess.Popen) -> None:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(p.pid, signal.SIGKILL)
             p.wait(timeout=5)
-
-
-def wait_for(pred, timeout: float, what: str) -> None:
-    end_t = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < end_t, f"timed out waiting for {what}"
-        time.sleep(0.05)
 
 
 def text(path: Path) -> str:

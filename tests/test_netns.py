@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from .procs import write_team
+from .procs import wait_for, write_team
 from .test_faults import BASE
 
 PREFIX = f"miucbt{os.getpid()}"
@@ -62,13 +62,6 @@ def our_namespaces() -> list[str]:
     out = ip("netns", "list", check=False).stdout
     return [line.split()[0] for line in out.splitlines()
             if line.split() and line.split()[0].startswith(PREFIX)]
-
-
-def wait_for(pred, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < end, f"timed out waiting for {what}"
-        time.sleep(0.05)
 
 
 def test_mission_survives_a_real_link_partition(tmp_path: Path):

@@ -8,43 +8,13 @@ import json
 import re
 import signal
 import sqlite3
-import threading
 import time
 
-from miucb_agent.protocol import StateMsg
-from miucb_world.transport import ZenohBus, zenoh_config
-from miucb_world.wire import decode
-
 from .conftest import TEAMS
-from .procs import Team, write_team
+from .procs import BeliefDigests, Team, wait_for, write_team
 
 LONG = dict(mission={"steps": 25}, planner={"iterations": 1500, "rounds": 2},
             runtime={"lease_ms": 1000})
-
-
-def wait_for(pred, timeout, what):
-    end = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < end, f"timed out waiting for {what}"
-        time.sleep(0.05)
-
-
-class States:
-    """Collects every robot's StateMsg (belief digest per step) from the mission."""
-
-    def __init__(self, endpoint: str):
-        self.digests: dict[tuple[str, int], str] = {}
-        self.lock = threading.Lock()
-        self.bus = ZenohBus(zenoh_config(mode="client", listen=[], connect=[endpoint]))
-        self.bus.subscribe("miucb/**/robot/*/state", self._on)
-
-    def _on(self, key, payload, attachment):
-        m = decode(StateMsg, payload)
-        with self.lock:
-            self.digests[(m.robot, m.step)] = m.belief_digest
-
-    def close(self):
-        self.bus.close()
 
 
 def log_time(line: str) -> float:
@@ -60,7 +30,7 @@ def test_killed_agent_is_noticed_and_rejoins_with_the_team_belief(tmp_path):
         red = t.start_agent("red")
         t.start_agent("green")
         wait_for(lambda: "world up" in t.log("world"), 20, "the world")
-        states = States(t.endpoint)
+        states = BeliefDigests(t.endpoint)
         try:
             wait_for(lambda: "step 5/25 done" in t.log("world"), 60, "step 5")
             red.send_signal(signal.SIGKILL)
