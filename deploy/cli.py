@@ -415,18 +415,24 @@ def cmd_fault(args: argparse.Namespace) -> int:
             return 2
         if master is not None:
             keyring = Keyring(master, target.mission, target.robots)
-            wrap = lambda bus: _signed(bus, keyring, "control")  # noqa: E731
+            wrap = lambda bus: _signed(bus, keyring, "control", "")  # noqa: E731
+        else:
+            print("miucb fault: no mission key (--key-file, $MIUCB_KEY_FILE or $MIUCB_KEY): the "
+                  "command goes out unsigned, and a signed mission (the default of 'miucb up', "
+                  "key in DIR/mission.key) rejects it", file=sys.stderr)
     return send_command(cmd, target.endpoints, target.mission, wait=args.wait, wrap=wrap,
                         out=lambda line: print(line, flush=True))
 
 
-def _security_arguments(p: argparse.ArgumentParser) -> None:
+def _security_arguments(p: argparse.ArgumentParser, suppress: bool = False) -> None:
+    """--key-file and --insecure; `suppress`: on a sub-command, where the parent has them."""
+    d = {"default": argparse.SUPPRESS} if suppress else {}
     p.add_argument("--key-file", metavar="FILE",
                    help="the mission key (from 'miucb keys new'; default $MIUCB_KEY_FILE, else "
                    "the hex in $MIUCB_KEY): sign and verify every message. Without one, "
-                   "traffic is unsigned (a warning)")
+                   "traffic is unsigned (a warning)", **d)
     p.add_argument("--insecure", action="store_true",
-                   help="debugging only: neither sign nor verify, even with a key")
+                   help="debugging only: neither sign nor verify, even with a key", **d)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -642,8 +648,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "them. Sent once as a Zenoh client (listening nowhere) to --connect, "
                         "else the team file's zenoh.world_endpoint, else " + DEFAULT_WORLD_ENDPOINT
                         + "; keeps trying for --wait seconds until the endpoint is up.")
-    fault_arguments(fa, endpoint=_endpoint, seconds=_seconds)
-    _security_arguments(fa)
+    fault_arguments(fa, endpoint=_endpoint, seconds=_seconds, more=_security_arguments)
     fa.set_defaults(func=cmd_fault)
     return p
 

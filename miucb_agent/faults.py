@@ -613,7 +613,7 @@ class FaultyBus:
         return self.inner.serve(keyexpr, handler, with_attachment=with_attachment)
 
     def query(self, key: str, payload: bytes | None = None, timeout: float = 1.0,
-              attachment: bytes | None = None) -> bytes | None:
+              attachment: bytes | None = None, accept=None) -> bytes | None:
         """Queries are never dropped nor delayed; across a partition there is no reply (at once,
         as Zenoh answers a get that no queryable is routed to)."""
         who = self._sender(key)
@@ -622,7 +622,8 @@ class FaultyBus:
                 if self._cut(who[0], self.clock()):
                     self._count("partitioned")
                     return None
-        return self.inner.query(key, payload, timeout=timeout, attachment=attachment)
+        return self.inner.query(key, payload, timeout=timeout, attachment=attachment,
+                                accept=accept)
 
     # ---- liveliness ----------------------------------------------------------------------------
     def declare_token(self, key: str) -> Declaration:
@@ -822,11 +823,15 @@ def _links(text: str) -> list[tuple[str, str]]:
     return out
 
 
-def add_arguments(p, endpoint: Callable[[str], str], seconds: Callable[[str], float]) -> None:
-    """The `miucb fault` arguments (the argparse types of the CLI are passed in)."""
+def add_arguments(p, endpoint: Callable[[str], str], seconds: Callable[[str], float],
+                  more: Callable[..., None] | None = None) -> None:
+    """The `miucb fault` arguments (the argparse types of the CLI are passed in; `more(parser,
+    suppress)` adds the CLI's own options, so that they too go before or after set/clear)."""
     import argparse
 
     def common(q, suppress: bool) -> None:
+        if more is not None:
+            more(q, suppress)
         d = {"default": argparse.SUPPRESS} if suppress else {}
         q.add_argument("--mission", help="mission name (default: the team file's scenario)", **d)
         q.add_argument("--connect", metavar="ENDPOINT", action="append", type=endpoint,

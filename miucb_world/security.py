@@ -575,25 +575,28 @@ class SignedBus:
         return self.inner.serve(keyexpr, verified, with_attachment=True)
 
     def query(self, key: str, payload: bytes | None = None, timeout: float = 1.0,
-              attachment: bytes | None = None) -> bytes | None:
+              attachment: bytes | None = None, accept=None) -> bytes | None:
+        """The first reply that verifies (and that `accept` takes, if given): every reply is
+        looked at, so a forged one, early or late, cannot hide the genuine one."""
         if attachment is not None:
             raise ValueError("SignedBus owns the attachment (it carries the signature)")
         seq, att = self._sign(_QUERY, key, payload)
-        raw = self.inner.query(key, payload, timeout=timeout, attachment=att)
-        if raw is None:
-            return None
-        if len(raw) > self.max_reply + 512:
-            self._reject(ProtocolError("auth:oversize", f"a reply of {len(raw)} bytes on "
-                                       f"{key} exceeds {self.max_reply}"))
-            return None
-        ratt, body = unwrap_reply(raw)
-        try:
-            self.verifier.check(_REPLY, key, body, ratt, None, bound=(self.identity, seq),
-                                max_bytes=self.max_reply)
-        except ProtocolError as e:
-            self._reject(e)
-            return None
-        return body
+
+        def verified(raw: bytes) -> bytes | None:
+            if len(raw) > self.max_reply + 512:
+                self._reject(ProtocolError("auth:oversize", f"a reply of {len(raw)} bytes on "
+                                           f"{key} exceeds {self.max_reply}"))
+                return None
+            ratt, body = unwrap_reply(raw)
+            try:
+                self.verifier.check(_REPLY, key, body, ratt, None, bound=(self.identity, seq),
+                                    max_bytes=self.max_reply)
+            except ProtocolError as e:
+                self._reject(e)
+                return None
+            return body if accept is None else accept(body)
+
+        return self.inner.query(key, payload, timeout=timeout, attachment=att, accept=verified)
 
     def declare_token(self, key: str) -> Declaration:
         return self.inner.declare_token(key)

@@ -59,6 +59,8 @@ SubscribeHandler = Callable[[str, bytes, "bytes | None"], None]
 ServeHandler = Callable[..., "bytes | None"]
 """handler(key, payload) -> reply or None (and attachment as a third argument if asked for)."""
 LivelinessHandler = Callable[[str], None]
+# a query's reply filter: the payload to return for a reply it accepts, None to wait for another
+ReplyFilter = Callable[[bytes], "bytes | None"]
 """on_join(key) / on_leave(key): runs on a Zenoh thread; must only enqueue."""
 
 _COUNTER_NAMES = (
@@ -237,6 +239,7 @@ class Bus(Protocol):
         payload: bytes | None = None,
         timeout: float = 1.0,
         attachment: bytes | None = None,
+        accept: ReplyFilter | None = None,
     ) -> bytes | None: ...
 
     def declare_token(self, key: str) -> Declaration: ...
@@ -455,8 +458,11 @@ class ZenohBus:
         payload: bytes | None = None,
         timeout: float = 1.0,
         attachment: bytes | None = None,
+        accept: ReplyFilter | None = None,
     ) -> bytes | None:
-        """Send a query and return the first successful reply's payload.
+        """Send a query and return the first successful reply's payload (with `accept`, the
+        first reply it accepts, transformed: every reply is delivered, unconsolidated, so a
+        forgery answering first or last cannot hide the genuine one).
 
         Returns ``None`` if no queryable matches (at once), on timeout, or on an error reply.
         Blocks the calling thread for at most about ``timeout`` seconds.
@@ -471,6 +477,8 @@ class ZenohBus:
                 kwargs["encoding"] = self._encoding
         if attachment is not None:
             kwargs["attachment"] = _as_bytes(attachment)
+        if accept is not None:
+            kwargs["consolidation"] = zenoh.ConsolidationMode.NONE
         self._counters.add("queries_out")
         try:
             replies = self._session.get(key, **kwargs)
@@ -478,7 +486,12 @@ class ZenohBus:
                 sample = reply.ok
                 if sample is not None:
                     self._counters.add("replies_in")
-                    return sample.payload.to_bytes()
+                    data = sample.payload.to_bytes()
+                    if accept is None:
+                        return data
+                    taken = accept(data)
+                    if taken is not None:
+                        return taken
                 err = reply.err
                 if err is not None:
                     log.debug("query %s: error reply %r", key, err.payload.to_bytes()[:200])
@@ -710,9 +723,11 @@ class MemoryBus:
         payload: bytes | None = None,
         timeout: float = 1.0,
         attachment: bytes | None = None,
+        accept: ReplyFilter | None = None,
     ) -> bytes | None:
-        """First non-``None`` reply of the matching queryables, in declaration order; ``None`` if
-        none matches or answers. A handler that raises counts as an error reply."""
+        """First non-``None`` reply of the matching queryables (that `accept` takes, if given),
+        in declaration order; ``None`` if none matches or answers. A handler that raises counts
+        as an error reply."""
         self._check_open()
         if timeout <= 0:
             raise ValueError("timeout must be positive")
@@ -731,7 +746,11 @@ class MemoryBus:
             if result is not None:
                 bus._counters.add("replies_out")
                 self._counters.add("replies_in")
-                return _as_bytes(result)
+                if accept is None:
+                    return _as_bytes(result)
+                taken = accept(_as_bytes(result))
+                if taken is not None:
+                    return taken
         self._counters.add("query_failures")
         return None
 

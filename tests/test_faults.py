@@ -9,6 +9,7 @@ import math
 import subprocess
 import threading
 import time
+from pathlib import Path
 
 import msgpack
 import pytest
@@ -26,6 +27,7 @@ from miucb_agent.faults import (
 )
 from miucb_agent.protocol import StateMsg
 from miucb_world.scenario import ScenarioError
+from miucb_world.security import write_key_file
 from miucb_world.transport import MemoryBus, MemoryHub, ZenohBus, zenoh_config
 from miucb_world.wire import Keys, decode, encode
 
@@ -366,6 +368,11 @@ class States:
             m = self.last.get(robot)
             return dict(m.faults) if m else {}
 
+    def rejected(self, robot: str) -> dict[str, int]:
+        with self.lock:
+            m = self.last.get(robot)
+            return dict(m.rejected) if m else {}
+
     def close(self):
         self.bus.close()
 
@@ -428,17 +435,19 @@ def test_mission_with_drops_and_delays_completes_and_confirms(tmp_path):
           f"measured drop {dropped / n:.3f} of {n} messages, {delayed} delayed")
 
 
-def fault(t: Team, *argv: str) -> str:
-    r = subprocess.run(cli("fault", "--mission", "faults-two", *argv,
+def fault(t: Team, *argv: str, key: Path | None = None) -> subprocess.CompletedProcess:
+    signed = ["--key-file", str(key)] if key else []
+    r = subprocess.run(cli("fault", "--mission", "faults-two", *argv, *signed,
                            "--connect", t.endpoint), capture_output=True, text=True, timeout=20)
     assert r.returncode == 0, r.stderr
-    return r.stdout
+    return r
 
 
 def test_live_partition_then_clear_then_drop(tmp_path):
     # long enough to outlast the checks (the team is stopped after them)
     team = team_file(tmp_path, mission={"steps": 400}, planner={"iterations": 1000})
-    with Team(team, tmp_path, 1, ["red", "green"]) as t:
+    key = write_key_file(tmp_path / "mission.key")  # a signed mission, as `miucb up` makes
+    with Team(team, tmp_path, 1, ["red", "green"], env={"MIUCB_KEY_FILE": str(key)}) as t:
         t.start_world()
         t.start_agent("red")
         t.start_agent("green")
@@ -449,13 +458,13 @@ def test_live_partition_then_clear_then_drop(tmp_path):
             for robot in ("red", "green"):
                 f = states.faults(robot)
                 assert f["dropped"] == f["partitioned"] == 0 and f["inbound"] > 0, f
-            out = fault(t, "set", "--partition", "red/green")
+            out = fault(t, "set", "--partition", "red/green", key=key).stdout
             assert '"partition": [["red"], ["green"]]' in out
             wait_for(lambda: "teammate green is gone" in t.log("red")
                      and "teammate red is gone" in t.log("green"), 10, "the partition")
             wait_for(lambda: states.faults("red").get("partitioned", 0) > 0
                      and states.faults("green").get("partitioned", 0) > 0, 10, "cut messages")
-            fault(t, "clear")
+            fault(t, "clear", key=key)
             wait_for(lambda: "teammate green is back" in t.log("red")
                      and "teammate red is back" in t.log("green"), 10, "the heal")
             time.sleep(0.5)
@@ -464,9 +473,13 @@ def test_live_partition_then_clear_then_drop(tmp_path):
             wait_for(lambda: all(states.faults(r)["inbound"] > heard[r] + 3
                                  for r in ("red", "green")), 15, "traffic after the heal")
             assert {r: states.faults(r)["partitioned"] for r in ("red", "green")} == cut
-            fault(t, "set", "--drop", "0.5", "--robots", "red")
+            unsigned = fault(t, "set", "--drop", "0.9", "--robots", "green")  # no key
+            assert "goes out unsigned" in unsigned.stderr
+            fault(t, "set", "--drop", "0.5", "--robots", "red", key=key)
             wait_for(lambda: states.faults("red").get("dropped", 0) > 0, 15, "drops at red")
-            assert states.faults("green")["dropped"] == 0
+            assert states.faults("green")["dropped"] == 0  # the unsigned command changed nothing
+            wait_for(lambda: states.rejected("green").get("auth:unsigned", 0) >= 1, 15,
+                     "green to count the unsigned command")
             alive = {n: p.poll() is None for n, p in t.procs.items()}
         finally:
             states.close()

@@ -38,7 +38,7 @@ from miucb_world.security import (
     wrap_reply,
     write_key_file,
 )
-from miucb_world.transport import MemoryBus, MemoryHub
+from miucb_world.transport import MemoryBus, MemoryHub, ZenohBus, free_port, zenoh_config
 from miucb_world.wire import Keys
 
 from .conftest import TEAMS
@@ -254,6 +254,44 @@ def test_forged_and_replayed_replies_are_refused():
     assert green.query(KEYS.step("green"), b"genuine q4"[8:]) is None
     assert red.rejections() == {"auth:unsigned": 1}
     assert green.rejections() == {"auth:forged": 2}
+
+
+def test_a_forged_reply_early_or_late_does_not_hide_the_genuine_one():
+    """Every reply is looked at, so an outsider's queryable on the same key cannot make the
+    query fail by answering first (memory bus: declared first) or last (Zenoh: by default a
+    get keeps only the last reply; the querier asks for every reply, unconsolidated)."""
+    net = Net()
+    MemoryBus(net.hub).serve(KEYS.step("red"), lambda k, p: b"forged, and first")
+    net.bus["world"].serve(KEYS.step("red"), lambda k, p: b"genuine " + p)
+    assert net.bus["robot:red"].query(KEYS.step("red"), b"q") == b"genuine q"
+    assert net.bus["robot:red"].rejections() == {"auth:unsigned": 1}
+
+    port = free_port()
+    world = SignedBus(ZenohBus(zenoh_config(listen=[f"tcp/127.0.0.1:{port}"])), "world",
+                      net.ring)
+    forger = ZenohBus(zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
+    red = SignedBus(ZenohBus(zenoh_config(connect=[f"tcp/127.0.0.1:{port}"])), "robot:red",
+                    net.ring)
+    try:
+        delay = {"forger": 0.0, "world": 0.0}
+
+        def late(who, answer):
+            def handler(k, p):
+                time.sleep(delay[who])
+                return answer(p)
+            return handler
+
+        world.serve(KEYS.step("red"), late("world", lambda p: b"genuine " + p))
+        forger.serve(KEYS.step("red"), late("forger", lambda p: b"junk"))
+        time.sleep(0.5)  # declarations propagate
+        for order in ({"forger": 0.1, "world": 0.0}, {"forger": 0.0, "world": 0.1}):
+            delay.update(order)
+            for i in range(5):
+                assert red.query(KEYS.step("red"), b"%d" % i, timeout=2.0) == b"genuine %d" % i
+        assert red.rejections().get("auth:unsigned", 0) >= 5  # at least the early forgeries
+    finally:
+        for b in (red, forger, world):
+            b.close()
 
 
 def test_reply_envelope_round_trip():
