@@ -70,6 +70,7 @@ class WorldServer:
         self.history: list[StepRecord] = []
         self.rejected: dict[str, int] = {}
         self.t0 = time.monotonic()
+        self.expected = set(self.robots)  # who must be present before the mission (re)starts
         if resume:
             if ledger is None:
                 raise ValueError("resuming needs the mission's ledger")
@@ -112,6 +113,10 @@ class WorldServer:
             rec = step_record(w, t, self.actions.get(t, {}))
             rec.poses = {r: poses[r] for r in rec.actions if r in poses}
             self.history.append(rec)
+        # wait only for the robots still in the mission when the world went down (those that
+        # acted in the last closed step or the open one): one that was dead then may never come
+        last = set(self.actions.get(self.step - 1, {})) | set(self.actions.get(self.step, {}))
+        self.expected = last or set(self.robots)
         log.info("resuming mission at step %d: %d/%d targets confirmed", self.step,
                  len(w.confirmed), len(w.targets))
 
@@ -243,7 +248,7 @@ class WorldServer:
                     self.alive.discard(who)
                     log.warning("robot %s left", who)
                 if self.state == "waiting":
-                    if self.alive >= set(self.robots):
+                    if self.alive >= self.expected:
                         all_present_at = all_present_at or time.monotonic()
                     else:
                         all_present_at = None  # someone left during the grace
@@ -251,9 +256,13 @@ class WorldServer:
                         self.state, step_started = "running", time.monotonic()
                         log.info("all robots present: mission %s", "resumes" if self.step
                                  else "starts")
+                        if self.step and self.expected != set(self.robots):
+                            log.info("resumed without %s (not in the mission when the world "
+                                     "went down)", ", ".join(sorted(set(self.robots)
+                                                                  - self.expected)))
                         last_beat = 0.0
                     elif now > deadline:
-                        missing = sorted(set(self.robots) - self.alive)
+                        missing = sorted(self.expected - self.alive)
                         raise TimeoutError(f"robots never joined: {', '.join(missing)}")
                     continue
                 if self.state == "running":

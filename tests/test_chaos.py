@@ -434,6 +434,22 @@ def test_world_killed_by_chaos_resumes_from_its_ledger(tmp_path):
     assert len(cells) == len(set(cells))
 
 
+def test_world_resumed_after_a_robot_was_killed_for_good_goes_on_without_it(tmp_path):
+    """A resumed world waits only for the robots still in the mission when it went down."""
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 20}, **LONG,
+                      services=chaos(world={"restart": "on-failure", "chaos": [
+                          {"at_step": 6, "action": "kill"}]},
+                          green=[{"at_step": 3, "action": "kill"}]))
+    with Up(tmp_path, team) as up:
+        code = up.wait(timeout=120)
+        text, err = up.text(), up.stderr.read_text()
+    assert code == 0, text + err
+    assert "resumed without green" in text and "robots never joined" not in text, text
+    results = json.loads((up.out_dir / "results.json").read_text())
+    assert results["completed"] and results["steps"] == 20
+    assert results["distance"]["green"] <= 3 * 2.5  # it never came back
+
+
 def test_sigterm_while_children_are_paused_leaves_no_process(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **LONG, services=chaos(
         world=[{"at_step": 2, "action": "pause", "seconds": 60}],
