@@ -99,6 +99,9 @@ class AgentShell:
         self.world_seen = time.monotonic()
         self.rejected: dict[str, int] = {}
         self._reject_lock = threading.Lock()  # queryables reject on Zenoh threads
+        # the belief queryable copies on a Zenoh thread: the main thread changes the belief
+        # only under this lock, so a snapshot never has a reading's counts without its key
+        self._belief_lock = threading.Lock()
         self.ctx = TeamContext(scenario, self.core.grid)
         self.foreign_since: float | None = None  # first clock of another mission, before ours
         self.msgs_in = self.msgs_out = 0
@@ -157,14 +160,16 @@ class AgentShell:
             self._reject(ProtocolError("BeliefQuery", f"a payload of {len(payload)} bytes "
                                        "(a belief request is empty)"))
             return None
-        # read on a Zenoh thread while the main thread may fuse: copy first, then encode
-        b = self.core.belief
-        n_pos, n_neg = b.n_pos.copy(), b.n_neg.copy()
-        conf, empty, seen = b.confirmed.copy(), b.empty.copy(), list(b.seen)
-        learnt = b.blocked & ~self.ctx.grid.blocked_flat  # obstacles found, not known at start
+        # read on a Zenoh thread while the main thread may fuse: copy under the lock, then encode
         import numpy as np
 
-        return encode(BeliefMsg(robot=self.robot, step=self.core.step, n=b.n,
+        b = self.core.belief
+        with self._belief_lock:
+            n_pos, n_neg = b.n_pos.copy(), b.n_neg.copy()
+            conf, empty, seen = b.confirmed.copy(), b.empty.copy(), list(b.seen)
+            learnt = b.blocked & ~self.ctx.grid.blocked_flat  # obstacles found, not at start
+            step = self.core.step
+        return encode(BeliefMsg(robot=self.robot, step=step, n=b.n,
                                 n_pos=n_pos.tolist(), n_neg=n_neg.tolist(),
                                 confirmed=np.flatnonzero(conf).tolist(),
                                 empty=np.flatnonzero(empty).tolist(), seen=sorted(seen),
@@ -270,7 +275,9 @@ class AgentShell:
         if m.robot in self.present and m.robot not in self.planning:
             self.planning.add(m.robot)  # a rejoined teammate that acts again will plan again
         if self.runtime.clock == "realtime" or m.seq <= self.fused_upto:
-            if self.core.on_reading(m.to_core()):  # late, or real time: fuse it now
+            with self._belief_lock:
+                fresh = self.core.on_reading(m.to_core())  # late, or real time: fuse it now
+            if fresh:
                 self.core.refresh()
         else:
             self.readings.setdefault(m.seq, {})[m.robot] = m
@@ -401,7 +408,8 @@ class AgentShell:
     def _step(self, step: int, action: int):
         reply = self.act(step, action)
         result = reply_to_result(reply)
-        reading = self.core.observe(result, action if step > 0 else None)
+        with self._belief_lock:
+            reading = self.core.observe(result, action if step > 0 else None)
         # stale buffers from steps we will never wait for again
         for old in [k for k in self.plans if k[0] < self.core.step - 1]:
             del self.plans[old]
@@ -418,7 +426,9 @@ class AgentShell:
             m = self._belief_reply(raw)
             if m is None:
                 continue
-            self.core.belief.adopt(m.n_pos, m.n_neg, m.confirmed, m.empty, m.seen, m.obstacles)
+            with self._belief_lock:
+                self.core.belief.adopt(m.n_pos, m.n_neg, m.confirmed, m.empty, m.seen,
+                                       m.obstacles)
             self.core.refresh()
             log.info("recovered the team's belief from %s (step %d, digest %s)", r, m.step,
                      self.core.belief.digest())
@@ -464,9 +474,10 @@ class AgentShell:
     def _fuse_step(self, step: int) -> None:
         have = self._gather(self.readings.setdefault(step, {}), self.present, "detections",
                             ["reading", step], f"step-{step} readings", finish=True)
-        for r in self.teammates:
-            if r in have:
-                self.core.on_reading(have[r].to_core())
+        with self._belief_lock:
+            for r in self.teammates:
+                if r in have:
+                    self.core.on_reading(have[r].to_core())
         self.readings.pop(step, None)
         self.fused_upto = step
         self.core.refresh()
