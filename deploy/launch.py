@@ -571,8 +571,8 @@ class Launcher:
     def _start(self, name: str, rejoin: bool, why: str = "") -> None:
         argv = self.command_for(self.plan, name, rejoin)
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        env.pop("MIUCB_KEY", None)  # never the key itself in a child's environment
         if self.plan.key_file is not None:  # the key's path, in the environment, never argv
-            env.pop("MIUCB_KEY", None)
             env["MIUCB_KEY_FILE"] = str(self.plan.key_file)
         env.update(self.plan.services[name].environment)
         popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,

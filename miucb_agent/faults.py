@@ -66,8 +66,9 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from miucb_world.scenario import ScenarioError
+from miucb_world.security import decode_strict
 from miucb_world.transport import Bus, BusClosedError, Declaration
-from miucb_world.wire import Keys, Message, ProtocolError, decode, encode
+from miucb_world.wire import Keys, Message, ProtocolError, encode
 
 __all__ = [
     "COUNTERS",
@@ -694,7 +695,7 @@ class FaultyBus:
         """Apply a msgpack FaultCommand (as received on the control key); False if it was
         invalid (counted), a repeat, or not addressed to this robot."""
         try:
-            cmd = decode(FaultCommand, payload)
+            cmd = decode_strict(FaultCommand, payload)  # no coercion, like every inbound message
             bad = _unknown([n for r in cmd.rules for n in r.names()] + list(cmd.robots or ()),
                            self.team)
             if bad:

@@ -381,7 +381,8 @@ def test_robot_killed_at_step_n_and_started_at_m_rejoins_with_the_team_belief(tm
     assert any("recovered the team's belief from red" in ln for ln in service_lines(text, "green"))
     results = json.loads((up.out_dir / "results.json").read_text())
     assert results["completed"] and results["steps"] == 30
-    # from its first step back on, green holds exactly red's belief, to the last step
+    # after its first step back (when it may still be catching up), green holds exactly red's
+    # belief at every step, to the last
     back = min(s for (r, s) in states.digests if r == "green" and s > 8)
     common = sorted(s for (r, s) in states.digests if r == "green" and s > back
                     and ("red", s) in states.digests)
