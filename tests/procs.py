@@ -77,24 +77,30 @@ class Team:
                 for n, p in self.procs.items()}
 
     def stop(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGTERM)
-        end = time.monotonic() + 5
-        for p in self.procs.values():
-            try:
-                p.wait(timeout=max(0.1, end - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait(timeout=5)
+        stop_all(self.procs.values())
 
     def __enter__(self) -> Team:
         return self
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def stop_all(procs) -> None:
+    """SIGTERM every process group still running, then SIGKILL what is left after 5 s."""
+    procs = list(procs)
+    for p in procs:
+        if p.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGTERM)
+    end = time.monotonic() + 5
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=5)
 
 
 def alive(pid: int) -> bool:

@@ -3,7 +3,6 @@ answer to junk on a mission key. Every process started here is ended by its PID.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import re
@@ -19,7 +18,7 @@ from miucb_agent.protocol import StateMsg
 from miucb_world.transport import ZenohBus, free_port, zenoh_config
 
 from .conftest import TEAMS
-from .procs import Team, cli, wait_for, write_team
+from .procs import Team, cli, stop_all, wait_for, write_team
 
 MISSION = "paper-two-robots"
 ROBOTS = ["red", "green"]
@@ -33,17 +32,6 @@ def spawn(args: list[str], out: Path) -> subprocess.Popen:
     with open(out.with_suffix(".out"), "wb") as o, open(out.with_suffix(".err"), "wb") as e:
         return subprocess.Popen(args, stdout=o, stderr=e, start_new_session=True)
 
-
-def end(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(p.pid, signal.SIGTERM)
-        try:
-            p.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGKILL)
-            p.wait(timeout=5)
 
 
 def text(path: Path) -> str:
@@ -80,8 +68,7 @@ def test_monitor_and_record_a_running_mission(tmp_path):
             assert all(c == 0 for c in codes.values()), (codes, t.log("world"))
             results = json.loads(t.results.read_text())
     finally:
-        for p in procs:
-            end(p)
+        stop_all(procs)
     assert results["completed"] is True  # watching changed nothing
     assert mission_still_running, "the monitor should have stopped before the mission ended"
 
@@ -158,8 +145,7 @@ def test_monitor_reports_garbage_and_stops_on_sigint_and_sigterm(tmp_path):
         assert procs[1].wait(timeout=10) == 0
     finally:
         bus.close()
-        for p in procs:
-            end(p)
+        stop_all(procs)
     out = text(lines_b.with_suffix(".out"))
     err = text(lines_b.with_suffix(".err")) + text(json_b.with_suffix(".err"))
     assert "Traceback" not in err, err

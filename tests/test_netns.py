@@ -10,11 +10,9 @@ pass or fail.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -23,7 +21,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from .procs import wait_for, write_team
+from .procs import stop_all, wait_for, write_team
 from .test_faults import BASE
 
 PREFIX = f"miucbt{os.getpid()}"
@@ -122,17 +120,7 @@ def test_mission_survives_a_real_link_partition(tmp_path: Path):
         codes = {n: p.wait(timeout=60) for n, p in procs.items()}
         logs = {n: log(n) for n in procs}
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGTERM)
-        for p in procs.values():
-            try:
-                p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait(timeout=5)
+        stop_all(procs.values())
         for who in veth:
             if ns["bridge"] in made:
                 ip("-n", ns["bridge"], "link", "del", veth[who], check=False)
