@@ -7,7 +7,9 @@ plans, acts and publishes. In lockstep the calls into the core happen in exactly
 Nothing here blocks on the network for long: waits are bounded, and while waiting the inbox keeps
 being drained. A teammate's message that has not arrived after a second is pulled from that
 teammate's outbox (a queryable with its recent messages), again every second; one still missing
-after `wait_timeout` is given up on and counted. Without the world the robot keeps trying for
+after `wait_timeout` is given up on and counted. A teammate known to have acted past the step a
+message belongs to, whose outbox does not have it, did not take part in that step (it was down or
+behind) and is not waited for. Without the world the robot keeps trying for
 `world_timeout` seconds (the world may be restarting), then exits.
 """
 
@@ -93,6 +95,9 @@ class AgentShell:
         self.inbox: queue.Queue[tuple[str, str, bytes | None]] = queue.Queue()
         self.plans: dict[tuple[int, int], dict[str, PlanMsg]] = {}
         self.readings: dict[int, dict[str, ReadingMsg]] = {}
+        # the latest step each teammate is known to have acted in (from its readings and plans):
+        # a teammate past step s without a message for s in its outbox did not act (or plan) in s
+        self.acted_upto: dict[str, int] = {}
         self.fused_upto = -1  # last step whose readings were fused (lockstep)
         self.outbox: OrderedDict[tuple, bytes] = OrderedDict()
         self.clock: Clock | None = None
@@ -263,6 +268,7 @@ class AgentShell:
         m.validate(self.ctx)
         if self.keys.who(key) != m.robot:
             raise ProtocolError("PlanMsg", f"robot {m.robot!r} on key {key}")
+        self._moved_to(m.robot, m.step)  # a plan from step s is made after acting in s
         if self.runtime.clock == "realtime":
             self.core.on_plan(m.to_core())
         else:
@@ -272,6 +278,7 @@ class AgentShell:
         m.validate(self.ctx)
         if self.keys.who(key) != m.robot:
             raise ProtocolError("ReadingMsg", f"robot {m.robot!r} on key {key}")
+        self._moved_to(m.robot, m.seq)
         if m.robot in self.present and m.robot not in self.planning:
             self.planning.add(m.robot)  # a rejoined teammate that acts again will plan again
         if self.runtime.clock == "realtime" or m.seq <= self.fused_upto:
@@ -281,6 +288,10 @@ class AgentShell:
                 self.core.refresh()
         else:
             self.readings.setdefault(m.seq, {})[m.robot] = m
+
+    def _moved_to(self, robot: str, step: int) -> None:
+        if step > self.acted_upto.get(robot, -1):
+            self.acted_upto[robot] = step
 
     def _check_confirmation(self, m: ConfirmationMsg, key: str) -> None:
         """Checked and counted only: the same cells come in the sender's reading (task_hits),
@@ -296,15 +307,30 @@ class AgentShell:
             self._handle("sample", self.keys.robot(robot, topic), raw)
 
     def _gather(self, have: dict, who: set[str], topic: str, want: list, what: str,
-                finish: bool = False) -> dict:
+                sent_by: int, finish: bool = False) -> dict:
         """Wait until every robot of `who` still there has its message in `have` (filled by
-        the inbox). With `finish`, the end of the mission does not stop the wait (for at most
-        END_GRACE more seconds): the last readings are still fused."""
+        the inbox). A teammate sends the message before it acts in step `sent_by` (a reading of
+        step s before acting in s + 1, a plan for step t before acting in t), and keeps it in
+        its outbox: one known to have acted in `sent_by` or later whose outbox has nothing for
+        us did not send it (it was down or behind, and the world went on without it), so it is
+        not waited for. With `finish`, the end of the mission does not stop the wait (for at
+        most END_GRACE more seconds): the last readings are still fused."""
         start = last_pull = time.monotonic()
+        skipped: set[str] = set()
         while True:
-            missing = [r for r in self.teammates if r in who and r not in have]
+            missing = [r for r in self.teammates if r in who and r not in have
+                       and r not in skipped]
             if not missing:
                 return have
+            past = [r for r in missing if self.acted_upto.get(r, -1) >= sent_by]
+            if past:
+                for r in past:
+                    self._pull(r, topic, want)
+                    if r not in have:
+                        skipped.add(r)
+                        log.info("no %s from %s: it acted in step %d without one; going on",
+                                 what, r, self.acted_upto[r])
+                continue
             now = time.monotonic()
             if not finish:
                 self._check_over()
@@ -473,7 +499,7 @@ class AgentShell:
 
     def _fuse_step(self, step: int) -> None:
         have = self._gather(self.readings.setdefault(step, {}), self.present, "detections",
-                            ["reading", step], f"step-{step} readings", finish=True)
+                            ["reading", step], f"step-{step} readings", step + 1, finish=True)
         with self._belief_lock:
             for r in self.teammates:
                 if r in have:
@@ -515,7 +541,7 @@ class AgentShell:
                     self.publish_plan(rnd)
                     at = self.core.planner.root_step
                     have = self._gather(self.plans.setdefault((at, rnd), {}), self.planning,
-                                        "plan", ["plan", at, rnd], f"round-{rnd} plans")
+                                        "plan", ["plan", at, rnd], f"round-{rnd} plans", at + 1)
                     for r in self.teammates:
                         if r in have:
                             self.core.on_plan(have[r].to_core())

@@ -413,6 +413,36 @@ def test_robot_paused_longer_than_the_lease_leaves_and_comes_back(tmp_path):
     assert results["completed"] and results["steps"] == 50
 
 
+def test_robot_rejoining_while_a_teammate_is_paused_does_not_wait_for_skipped_steps(tmp_path):
+    """Green starts again while red is stopped, so it never sees red's token come or go and
+    counts red as present; the world closes a step without red, which comes back behind and
+    holds in a later step without planning. Green must not wait for red's reading of the step
+    red missed, nor for the plans red never made (before the fix it waited `wait_timeout` for
+    each of them)."""
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 16},
+                      planner=LONG["planner"], runtime={"lease_ms": 1000, "wait_timeout": 10},
+                      services=chaos(
+                          green={"restart": "on-failure", "chaos": [
+                              {"at_step": 3, "action": "kill"}, {"at_step": 8, "action": "start"}]},
+                          # fires before green's start at the same step: red is stopped first
+                          red=[{"at_step": 8, "action": "pause", "seconds": 2.5}]))
+    with Up(tmp_path, team) as up:
+        code = up.wait(timeout=150)
+        text, err = up.text(), up.stderr.read_text()
+    assert code == 0, text + err
+    assert text.index("miucb: chaos: paused red") < text.index("miucb: chaos: started green")
+    # the scenario happened: red was left behind by the world, and came back
+    assert any("WARNING behind: step" in ln for ln in service_lines(text, "red")), text
+    waits = {}
+    for name in ROBOTS:
+        over = [ln for ln in service_lines(text, name) if "mission over at step" in ln]
+        assert len(over) == 1, text
+        waits[name] = int(re.search(r"(\d+) waits timed out", over[0])[1])
+    assert waits == {"red": 0, "green": 0}, text
+    results = json.loads((up.out_dir / "results.json").read_text())
+    assert results["completed"] and results["steps"] == 16
+
+
 def test_world_killed_by_chaos_resumes_from_its_ledger(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 25}, **LONG,
                       services=chaos(world={"restart": "on-failure", "chaos": [
