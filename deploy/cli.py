@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import re
 import sys
 import tempfile
 from pathlib import Path
 
+from miucb_world.argtypes import nonnegative_int as _seed
+from miucb_world.argtypes import port as _port
+from miucb_world.argtypes import seconds as _seconds
 from miucb_world.scenario import MissionSpec, ScenarioError, load_team_file
 
 TEAMFILE_HELP = ("team file (YAML), e.g. deploy/teams/paper-two-robots.yaml, or the name of a "
@@ -41,37 +43,6 @@ def _team(path: str, clock: str | None = None):
 
 
 # -- argument types: a bad value is an argparse error (one line, exit 2), not a traceback
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"must be 0..65535, got {value}")
-    return value
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a number of seconds > 0, got {text}")
-    return value
-
 
 _ENDPOINT = re.compile(r"^(tcp|udp)/[^\s/?#]+:(?P<port>\d{1,5})([?#]\S*)?$")
 

@@ -41,6 +41,7 @@ from importlib import resources
 from pathlib import Path
 from typing import IO, Any, get_args
 
+from miucb_world.argtypes import nonnegative_int, positive_int
 from miucb_world.scenario import (
     MissionSpec,
     PerceptionSpec,
@@ -938,26 +939,6 @@ def process_runs(exp: Experiment, cells: Sequence[Cell], done: dict, seeds: Sequ
 
 # --------------------------------------------------------------------------------------------
 # The command
-
-
-def positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
-def nonnegative_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
-    return v
 
 
 def registry_text() -> str:

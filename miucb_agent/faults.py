@@ -52,7 +52,6 @@ import heapq
 import itertools
 import json
 import logging
-import math
 import random
 import sys
 import threading
@@ -65,6 +64,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from miucb_world.argtypes import millis, probability
 from miucb_world.scenario import ScenarioError
 from miucb_world.security import decode_strict
 from miucb_world.transport import Bus, BusClosedError, Declaration
@@ -768,30 +768,6 @@ class FaultyBus:
 # --------------------------------------------------------------------------------------------------
 
 
-def _probability(text: str) -> float:
-    import argparse
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and 0 <= v <= 1):
-        raise argparse.ArgumentTypeError(f"must be a probability 0..1, got {text}")
-    return v
-
-
-def _millis(text: str) -> float:
-    import argparse
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and 0 <= v <= 60_000):
-        raise argparse.ArgumentTypeError(f"must be 0..60000 ms, got {text}")
-    return v
-
-
 def _names(text: str) -> list[str]:
     import argparse
 
@@ -849,14 +825,14 @@ def add_arguments(p, endpoint: Callable[[str], str], seconds: Callable[[str], fl
     s = ops.add_parser("set", help="replace the faults of the addressed robots",
                        description="Replace the faults of the addressed robots (all, unless "
                        "--robots; with --link, the receivers) with one rule.")
-    s.add_argument("--drop", type=_probability, default=0.0, metavar="P",
+    s.add_argument("--drop", type=probability, default=0.0, metavar="P",
                    help="probability a robot-to-robot message is lost")
-    s.add_argument("--delay-ms", type=_millis, default=0.0, metavar="MS", help="fixed delay")
-    s.add_argument("--jitter-ms", type=_millis, default=0.0, metavar="MS",
+    s.add_argument("--delay-ms", type=millis, default=0.0, metavar="MS", help="fixed delay")
+    s.add_argument("--jitter-ms", type=millis, default=0.0, metavar="MS",
                    help="plus a uniform random delay up to this")
-    s.add_argument("--duplicate", type=_probability, default=0.0, metavar="P",
+    s.add_argument("--duplicate", type=probability, default=0.0, metavar="P",
                    help="probability a message is delivered twice")
-    s.add_argument("--reorder", type=_probability, default=0.0, metavar="P",
+    s.add_argument("--reorder", type=probability, default=0.0, metavar="P",
                    help="probability a message is held until after the next one")
     s.add_argument("--partition", type=_partition, metavar="GROUPS",
                    help="robot groups that cannot hear each other, e.g. red,green/blue")

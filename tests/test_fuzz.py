@@ -389,19 +389,25 @@ def bad_reply(rng: random.Random) -> dict:
     return mutate(rng, GOOD_REPLY, bad, ["robot", "step", "ok", "pose", "distance"])
 
 
-def test_agent_step_replies_are_checked():
+def check_replies_rejected(what: str, seed: str, bad, read, good: dict) -> None:
+    """`read(shell, payload)` (a reply decoder of the agent) returns None for every junk and
+    semantically wrong payload, counts it, changes nothing; and takes the good one."""
     shell = new_agent()
-    rng = random.Random("fuzz:reply")
+    rng = random.Random(seed)
     total = lambda: sum(shell.rejections().values())  # noqa: E731
     junk = random_bytes(rng, N_RANDOM)
-    wrong = packs(rng, N_SEMANTIC, bad_reply)
+    wrong = packs(rng, N_SEMANTIC, bad)
     for name, payloads in (("random bytes", junk), ("semantic", wrong)):
         out = []
-        check_all_rejected(f"agent step reply {name}",
-                           lambda p, out=out: out.append(shell._step_reply(p, 1)), payloads,
-                           lambda: agent_state(shell), total)
+        check_all_rejected(f"{what} {name}", lambda p, out=out: out.append(read(shell, p)),
+                           payloads, lambda: agent_state(shell), total)
         assert out == [None] * len(payloads)
-    assert shell._step_reply(msgpack.packb(GOOD_REPLY), 1) is not None
+    assert read(shell, msgpack.packb(good)) is not None
+
+
+def test_agent_step_replies_are_checked():
+    check_replies_rejected("agent step reply", "fuzz:reply", bad_reply,
+                           lambda shell, p: shell._step_reply(p, 1), GOOD_REPLY)
 
 
 GOOD_BELIEF = {"v": 1, "robot": "green", "step": 1, "n": N_CELLS, "n_pos": [0] * N_CELLS,
@@ -423,18 +429,8 @@ def bad_belief(rng: random.Random) -> dict:
 
 
 def test_agent_belief_replies_are_checked():
-    shell = new_agent()
-    rng = random.Random("fuzz:beliefreply")
-    total = lambda: sum(shell.rejections().values())  # noqa: E731
-    junk = random_bytes(rng, N_RANDOM)
-    wrong = packs(rng, N_SEMANTIC, bad_belief)
-    for name, payloads in (("random bytes", junk), ("semantic", wrong)):
-        out = []
-        check_all_rejected(f"agent belief reply {name}",
-                           lambda p, out=out: out.append(shell._belief_reply(p)), payloads,
-                           lambda: agent_state(shell), total)
-        assert out == [None] * len(payloads)
-    assert shell._belief_reply(msgpack.packb(GOOD_BELIEF)) is not None
+    check_replies_rejected("agent belief reply", "fuzz:beliefreply", bad_belief,
+                           lambda shell, p: shell._belief_reply(p), GOOD_BELIEF)
 
 
 # ---- the world ---------------------------------------------------------------------------------
