@@ -9,11 +9,14 @@ from __future__ import annotations
 import gc
 import time
 import tracemalloc
+from contextlib import contextmanager
 from importlib import resources
 
 import numpy as np
 
+from miucb_agent import core
 from miucb_agent.core import AgentCore
+from miucb_agent.decmcts_legacy import DecMCTS as LegacyDecMCTS
 from miucb_agent.objectives import dense_team_objective
 from miucb_world.geometry import GridMap
 from miucb_world.scenario import Scenario, load_scenario
@@ -121,9 +124,26 @@ def _objective_ratio(agent: AgentCore, seconds: float) -> tuple[float, float, fl
     return rates[0], rates[1], err
 
 
-def bench_row(label: str, scenario: Scenario, seconds: float) -> dict:
-    agents, readings = _team(scenario)
-    _warm(agents, 200)
+@contextmanager
+def planner_class(cls: type | None):
+    """Agents built inside use `cls` as their planner (the legacy one, for a comparison)."""
+    if cls is None:
+        yield
+        return
+    saved = core.DecMCTS
+    core.DecMCTS = cls
+    try:
+        yield
+    finally:
+        core.DecMCTS = saved
+
+
+def rollout_rate(scenario: Scenario, seconds: float, cls: type | None = None
+                 ) -> tuple[float, float, list[AgentCore], list]:
+    """Steady-state rollouts/s and evaluations/s of robot 0's planner on a warmed team."""
+    with planner_class(cls):
+        agents, readings = _team(scenario)
+        _warm(agents, 200)
     a = agents[0]
     pl = a.planner
     a.think(scenario.planner.iterations)  # one step's budget fills the per-cell caches
@@ -131,8 +151,13 @@ def bench_row(label: str, scenario: Scenario, seconds: float) -> dict:
     while time.perf_counter() - t0 < seconds:
         a.think(100)
     dt = time.perf_counter() - t0
-    its = (pl.iterations - it0) / dt
-    evs = (pl.evaluations - ev0) / dt
+    return (pl.iterations - it0) / dt, (pl.evaluations - ev0) / dt, agents, readings
+
+
+def bench_row(label: str, scenario: Scenario, seconds: float, legacy: bool = False) -> dict:
+    its, evs, agents, readings = rollout_rate(scenario, seconds)
+    a = agents[0]
+    old = rollout_rate(scenario, seconds, LegacyDecMCTS)[0] if legacy else None
     fast, dense, err = _objective_ratio(a, seconds / 4)
     # peak memory of one planner: a fresh agent for robot 0, given what its teammates said,
     # built and run for one step's budget under tracemalloc
@@ -153,7 +178,7 @@ def bench_row(label: str, scenario: Scenario, seconds: float) -> dict:
             "robots": len(scenario.robots), "horizon": scenario.planner.horizon,
             "iter_per_s": its, "eval_per_s": evs, "fast_eval_per_s": fast,
             "dense_eval_per_s": dense, "ratio": fast / dense, "max_abs_err": err,
-            "peak_mib": peak / 2**20}
+            "peak_mib": peak / 2**20, "legacy_iter_per_s": old}
 
 
 HEADER = (f"{'row':<22}{'grid':>9}{'robots':>7}{'H':>4}{'iter/s':>9}{'eval/s':>9}"
@@ -161,10 +186,13 @@ HEADER = (f"{'row':<22}{'grid':>9}{'robots':>7}{'H':>4}{'iter/s':>9}{'eval/s':>9
 
 
 def format_row(r: dict) -> str:
-    return (f"{r['row']:<22}{r['grid']:>9}{r['robots']:>7}{r['horizon']:>4}"
+    line = (f"{r['row']:<22}{r['grid']:>9}{r['robots']:>7}{r['horizon']:>4}"
             f"{r['iter_per_s']:>9.0f}{r['eval_per_s']:>9.0f}{r['fast_eval_per_s']:>9.0f}"
             f"{r['dense_eval_per_s']:>9.0f}{r['ratio']:>7.1f}x{r['max_abs_err']:>9.1e}"
             f"{r['peak_mib']:>9.2f}")
+    if r.get("legacy_iter_per_s"):
+        line += f"{r['legacy_iter_per_s']:>9.0f}{r['iter_per_s'] / r['legacy_iter_per_s']:>8.2f}x"
+    return line
 
 
 def mission_rate(scenario: Scenario, seed: int = 1) -> tuple[float, int, float]:
@@ -178,7 +206,8 @@ def mission_rate(scenario: Scenario, seed: int = 1) -> tuple[float, int, float]:
     return rollouts / res.wall_seconds, res.steps, res.wall_seconds
 
 
-def run_bench(quick: bool = False, seconds: float = 0.8) -> int:
+def run_bench(quick: bool = False, seconds: float = 0.8, legacy: bool = False,
+              quality: bool = True) -> int:
     rows: list[tuple[str, Scenario]] = []
     two = load_scenario(team_file("paper-two-robots"))
     rows.append(("paper-two-robots", two))
@@ -196,13 +225,24 @@ def run_bench(quick: bool = False, seconds: float = 0.8) -> int:
           "evaluations per second\ninside planning. fast/s, dense/s: the same difference-reward "
           "evaluations done the fast way\nand the plain dense way; ratio = fast/dense; |err|: "
           "largest disagreement. peak MiB: one\nplanner over one step's budget.", flush=True)
-    print(HEADER, flush=True)
+    if legacy:
+        print("legacy/s: the planner as it was before the plan-quality work (miucb_agent/"
+              "decmcts_legacy.py),\ntimed on the same row in the same run; new/old: the ratio.",
+              flush=True)
+    print(HEADER + (f"{'legacy/s':>9}{'new/old':>9}" if legacy else ""), flush=True)
     t0 = time.perf_counter()
     for label, sc in rows:
-        print(format_row(bench_row(label, sc, 0.3 if quick else seconds)), flush=True)
+        print(format_row(bench_row(label, sc, 0.3 if quick else seconds, legacy)), flush=True)
     rate, steps, wall = mission_rate(two.with_overrides(mission={"steps": 10 if quick else 40}))
     print(f"\nwhole mission, paper-two-robots seed 1 ({steps} steps, {len(two.robots)} agents "
           f"in one process, {wall:.1f} s wall):\n  {rate:.0f} rollouts/s per agent, counting "
           f"all wall time (world, fusion, cold caches)")
+    if quality:
+        from .quality import run_quality
+
+        print("\nPlan quality (the section `miucb bench --quality` prints in full, to 10k "
+              "rollouts):", flush=True)
+        run_quality(seeds=4 if quick else 8, budgets=(100, 300) if quick else (100, 300, 1000),
+                    rows=None)
     print(f"bench took {time.perf_counter() - t0:.0f} s")
     return 0

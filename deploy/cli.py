@@ -11,6 +11,7 @@ from pathlib import Path
 
 from miucb_world.argtypes import nonnegative_int as _seed
 from miucb_world.argtypes import port as _port
+from miucb_world.argtypes import positive_int as _positive_int
 from miucb_world.argtypes import seconds as _seconds
 from miucb_world.scenario import MissionSpec, ScenarioError, load_team_file
 
@@ -45,6 +46,32 @@ def _team(path: str, clock: str | None = None):
 # -- argument types: a bad value is an argparse error (one line, exit 2), not a traceback
 
 _ENDPOINT = re.compile(r"^(tcp|udp)/[^\s/?#]+:(?P<port>\d{1,5})([?#]\S*)?$")
+
+
+def _budgets(text: str) -> tuple[int, ...]:
+    try:
+        out = tuple(sorted({int(x) for x in text.split(",")}))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"want rollout counts like 300,1000: {text!r}") from None
+    if out[0] < 1:
+        raise argparse.ArgumentTypeError(f"rollout counts must be >= 1: {text!r}")
+    return out
+
+
+def _planner_setting(text: str) -> tuple[str, float]:
+    """KEY=VALUE for a planner setting, checked as the team file's `planner` section is."""
+    import pydantic
+
+    from miucb_world.scenario import PlannerParams
+
+    key, sep, value = text.partition("=")
+    if not sep or key not in PlannerParams.model_fields:
+        raise argparse.ArgumentTypeError(
+            f"want KEY=VALUE with KEY one of {', '.join(PlannerParams.model_fields)}: {text!r}")
+    try:
+        return key, getattr(PlannerParams.model_validate({key: value}), key)
+    except pydantic.ValidationError as e:
+        raise argparse.ArgumentTypeError(f"{key}: {e.errors()[0]['msg']}: {value!r}") from None
 
 
 def _endpoint(text: str) -> str:
@@ -298,9 +325,23 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.quality:
+        from .quality import run_quality
+
+        if args.planner:
+            print(f"planner settings changed on every row (not for the team that makes the "
+                  f"probe states): {dict(args.planner)}")
+        cls = None
+        if args.legacy:
+            from miucb_agent.decmcts_legacy import DecMCTS as cls
+
+            print("the planner as it was before the plan-quality work (decmcts_legacy.py)")
+        run_quality(seeds=args.seeds, cls=cls, budgets=args.budgets,
+                    planner=dict(args.planner))
+        return 0
     from .bench import run_bench
 
-    return run_bench(quick=args.quick, seconds=args.seconds)
+    return run_bench(quick=args.quick, seconds=args.seconds, legacy=args.legacy)
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
@@ -483,14 +524,32 @@ def build_parser() -> argparse.ArgumentParser:
     _security_arguments(a)
     a.set_defaults(func=cmd_agent)
 
-    b = sub.add_parser("bench", help="planner speed and memory, against a dense baseline",
+    b = sub.add_parser("bench", help="planner speed, memory and plan quality",
                        description="Dec-MCTS iterations/s per agent, objective evaluations/s and "
                        "peak memory of one planner, on the paper scenarios and a scaling table; "
                        "each row also times a plain dense evaluation of the same objective in "
-                       "the same run and prints the speed ratio.")
+                       "the same run and prints the speed ratio. Then plan quality: at fixed "
+                       "states of the paper teams and the 40x40 four-robot row, the exact value "
+                       "of the sequence the planner would act on after 100 to 1,000 rollouts "
+                       "(8 seeds), against a much stronger reference search.")
     b.add_argument("--quick", action="store_true", help="a small table (for smoke tests)")
     b.add_argument("--seconds", type=_seconds, default=0.8, metavar="T",
                    help="timed planning per row, > 0 (default 0.8)")
+    b.add_argument("--quality", action="store_true",
+                   help="only the plan-quality section, in full: anytime curves to 10,000 "
+                   "rollouts (several minutes)")
+    b.add_argument("--seeds", type=_positive_int, default=8, metavar="N",
+                   help="planner seeds per probe state for --quality (default 8)")
+    b.add_argument("--budgets", type=_budgets, default=(100, 300, 1000, 3000, 10000),
+                   metavar="N,N,...", help="with --quality: rollout counts at which plans are "
+                   "scored (default 100,300,1000,3000,10000; the team file's budget is added)")
+    b.add_argument("--legacy", action="store_true",
+                   help="also time the planner as it was before the plan-quality work, on "
+                   "every row of the speed table, and print the ratio; with --quality, "
+                   "measure that planner's plan quality instead")
+    b.add_argument("--planner", type=_planner_setting, action="append", default=[],
+                   metavar="KEY=VALUE", help="with --quality: change a planner setting of "
+                   "every row (repeatable), e.g. rollout_random=1 for uniform random rollouts")
     b.set_defaults(func=cmd_bench)
 
     u = sub.add_parser("up", help="run the team as processes: the world server and one agent "

@@ -41,6 +41,7 @@ from importlib import resources
 from pathlib import Path
 from typing import IO, Any, get_args
 
+from miucb_agent.decmcts import PLANNER_VERSION
 from miucb_world.argtypes import nonnegative_int, positive_int
 from miucb_world.scenario import (
     MissionSpec,
@@ -218,7 +219,8 @@ def team_path(team: str) -> Path:
 
 
 def scenario_hash(scenario: Scenario, simulate_kwargs: dict | None = None) -> str:
-    """sha256 of the scenario's model_dump JSON (and of the simulate keywords, if any)."""
+    """sha256 of the scenario's model_dump JSON (and of the simulate keywords, if any), and of
+    the planner's version."""
     data: Any = scenario.model_dump(mode="json")
     # fields added after docs/results/ was recorded: left out at their defaults, so old hashes hold
     if data.get("perception") == PerceptionSpec().model_dump(mode="json"):
@@ -227,6 +229,8 @@ def scenario_hash(scenario: Scenario, simulate_kwargs: dict | None = None) -> st
         del data["map"]["obstacles_known"]
     if simulate_kwargs:
         data = {"scenario": data, "simulate": simulate_kwargs}
+    # a run is only reused on the planner code that made it (version 1 was never stated)
+    data = {"planner_version": PLANNER_VERSION, "scenario": data}
     text = json.dumps(data, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 

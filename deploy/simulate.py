@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import random
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 from miucb_agent.core import AgentCore, split_budget
 from miucb_world.geometry import planning_map
@@ -16,15 +16,12 @@ from miucb_world.scenario import Scenario
 from miucb_world.world import World
 
 
-def simulate(scenario: Scenario, seed: int,
-             progress: Callable[[StepRecord, World], None] | None = None,
-             drop: float = 0.0) -> MissionResult:
-    """Run one lockstep mission to the end (all steps, or every target confirmed).
-
-    `drop`: probability that a plan message is lost on its way to each teammate (seeded), to
-    measure the planner's robustness to communication loss as Best et al. did. Readings are
-    never dropped: the runtime retransmits them (outbox pulls)."""
-    t0 = time.perf_counter()
+def lockstep(scenario: Scenario, seed: int, drop: float = 0.0
+             ) -> Iterator[tuple[StepRecord | None, World, dict[str, AgentCore]]]:
+    """The lockstep mission as a generator: yields once the start readings are fused (record
+    None) and after every step, so a caller can stop anywhere and look at the world and every
+    robot's core (the plan-quality bench builds its probe states this way). `simulate` runs it
+    to the end."""
     world = World(scenario, seed)
     grid = planning_map(scenario.map)  # what the robots know of the map; shared, never written
     agents = {r.id: AgentCore(scenario, r.id, seed, grid) for r in scenario.robots}
@@ -38,14 +35,12 @@ def simulate(scenario: Scenario, seed: int,
             a.refresh()
 
     exchange_readings([agents[r].observe(world.start(r)) for r in ids])
-    history: list[StepRecord] = []
+    yield None, world, agents
     budget = split_budget(scenario.planner.iterations, scenario.planner.rounds)
     lossy = random.Random(f"drop:{seed}")
-    step = 0
     for step in range(1, scenario.mission.steps + 1):
         if world.all_confirmed:
-            step -= 1
-            break
+            return
         for n in budget:
             for a in agents.values():
                 a.think(n)
@@ -57,11 +52,25 @@ def simulate(scenario: Scenario, seed: int,
         actions = {r: agents[r].decide() for r in ids}
         readings = [agents[r].observe(world.step(r, step, actions[r]), actions[r]) for r in ids]
         exchange_readings(readings)
-        rec = step_record(world, step, actions)
-        history.append(rec)
-        if progress is not None:
-            progress(rec, world)
-    return MissionResult.from_world(world, step, history, time.perf_counter() - t0)
+        yield step_record(world, step, actions), world, agents
+
+
+def simulate(scenario: Scenario, seed: int,
+             progress: Callable[[StepRecord, World], None] | None = None,
+             drop: float = 0.0) -> MissionResult:
+    """Run one lockstep mission to the end (all steps, or every target confirmed).
+
+    `drop`: probability that a plan message is lost on its way to each teammate (seeded), to
+    measure the planner's robustness to communication loss as Best et al. did. Readings are
+    never dropped: the runtime retransmits them (outbox pulls)."""
+    t0 = time.perf_counter()
+    history: list[StepRecord] = []
+    for rec, world, _ in lockstep(scenario, seed, drop):
+        if rec is not None:
+            history.append(rec)
+            if progress is not None:
+                progress(rec, world)
+    return MissionResult.from_world(world, len(history), history, time.perf_counter() - t0)
 
 
 __all__ = ["simulate", "split_budget", "MissionResult", "StepRecord", "format_metrics"]

@@ -4,13 +4,15 @@ The robot grows a tree over its own primitive sequences only. Teammates enter th
 broadcast plan distributions (X, q): each rollout samples one sequence per teammate and scores the
 robot's difference reward against it. Every `rollouts_per_update` rollouts the robot's own
 distribution q over its top-N sequences X moves by the probability-collectives update; every
-`updates_per_resample` updates X is re-chosen from the tree.
+`updates_per_resample` updates X is re-chosen from the tree: the best completions found through
+its nodes, judged against the teammates' mean field. Rollouts are greedy on a potential map of
+what the belief still offers (docs/planner.md says what each of these choices bought).
 
 Pure and deterministic given the seed: no clocks, threads or I/O here; `run_for` only reads a
 clock to stop.
 
 The tree is stored as parallel lists indexed by node id (root is 0): cheap to walk in Python, and
-the top-N selection becomes one numpy argsort over the means.
+the top-N selection becomes one numpy argsort over the nodes' best values.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from miucb_world.geometry import Footprints, GridMap, MotionModel, Pose
+from miucb_world.geometry import Footprints, GridMap, MotionModel, Pose, visibility_curve
 from miucb_world.scenario import PlannerParams, Scenario
 from miucb_world.world import HOLD
 
@@ -36,8 +38,10 @@ from .objectives import (
     plan_footprint,
 )
 
+PLANNER_VERSION = 2  # raise on any change that changes plans: experiment results key on it
 FIELD_CACHE_BYTES = 32 << 20  # teammate fields kept per planner epoch
 KEEP_WEIGHT = 0.5  # weight of a kept subtree's statistics after the robot moves
+MOMENTUM = 0.03  # a rollout keeps its heading if that cell's potential is within 3% of the best
 
 
 @dataclass(frozen=True)
@@ -72,15 +76,25 @@ def duct_select(children: list[int], n: list[float], s: list[float], tl: list[in
     `U_j = Fbar_j(gamma) + 2 C_p sqrt(log t(gamma) / t_j(gamma))`, with counts discounted by
     the parent's plays since each child's last update, and means normalised to [0, 1] by the
     observed reward range. A child never played has U = inf."""
-    dec = [n[j] * gamma ** (plays - tl[j]) for j in children]
-    total = sum(dec)
+    dec = []
+    total = 0.0
+    for j in children:
+        d = n[j] * gamma ** (plays - tl[j])
+        if d <= 0.0:
+            return j
+        dec.append(d)
+        total += d
     log_t = math.log(total) if total > 1.0 else 0.0
+    c2 = 2.0 * c_p
+    sqrt = math.sqrt
     best, best_u = children[0], -math.inf
     for j, nj in zip(children, dec, strict=True):
-        if nj <= 0.0:
-            return j
-        mean = min(1.0, max(0.0, (s[j] / n[j] - fmin) * inv_range))  # stale means stay in range
-        u = mean + 2.0 * c_p * math.sqrt(log_t / nj)
+        mean = (s[j] / n[j] - fmin) * inv_range
+        if mean > 1.0:  # stale means stay in range
+            mean = 1.0
+        elif mean < 0.0:
+            mean = 0.0
+        u = mean + c2 * sqrt(log_t / nj)
         if u > best_u:
             best, best_u = j, u
     return best
@@ -100,6 +114,21 @@ def pc_update(q: list[float], cond: list[float], alpha: float, beta: float) -> l
     return [v / z for v in new]
 
 
+def _kernel(cell: float, radius: float, weight) -> np.ndarray:
+    """A square kernel of `weight(distance m)` over offsets up to `radius` metres."""
+    r = int(math.ceil(radius / cell))
+    d = np.hypot(*np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))) * cell
+    return np.where(d <= radius, weight(d), 0.0)
+
+
+def _convolve(a: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """2-D convolution, same size as `a`, zero outside (by FFT)."""
+    ry, rx = k.shape[0] // 2, k.shape[1] // 2
+    shape = (a.shape[0] + k.shape[0] - 1, a.shape[1] + k.shape[1] - 1)
+    out = np.fft.irfft2(np.fft.rfft2(a, shape) * np.fft.rfft2(k, shape), shape)
+    return out[ry:ry + a.shape[0], rx:rx + a.shape[1]]
+
+
 class DecMCTS:
     def __init__(self, scenario: Scenario, robot: str, seed: int, grid: GridMap | None = None,
                  params: PlannerParams | None = None):
@@ -111,6 +140,7 @@ class DecMCTS:
         spec = scenario.robot(robot)
         self.rng = random.Random(f"decmcts:{seed}:{robot}")
         self._motions: dict[float, MotionModel] = {}
+        self._rings: dict[int, tuple[int, ...]] = {}
         self._sensor_fps: dict[int, Footprints] = {}
         self.motion = self._motion(spec.step)
         self.scout, self.task = self._footprints(spec)
@@ -126,6 +156,8 @@ class DecMCTS:
         self.values: CellValues | None = None
         self.iterations = 0  # rollouts since construction
         self.evaluations = 0  # objective evaluations since construction
+        self.resamples = 0  # X re-chosen from the tree, since construction
+        self.x_changes = 0  # ... and how often that changed X
         self.reset((float(spec.start[0]), float(spec.start[1])), 0)
 
     # ---- set-up -------------------------------------------------------------------------------
@@ -151,6 +183,7 @@ class DecMCTS:
         them; every teammate's plan is re-rolled on the new map; the tree is forgotten (its
         edges may cross the new obstacles), from the same root. Draws no random number."""
         self.grid = grid
+        self._rings = {}
         self._motions = {k: m.rebased(grid, new_obstacles) for k, m in self._motions.items()}
         old = self._sensor_fps
         self._sensor_fps = {k: f.rebased(grid, new_obstacles) for k, f in old.items()}
@@ -180,8 +213,7 @@ class DecMCTS:
         self.s: list[float] = [0.0]
         self.tl: list[int] = [0]
         self.plays: list[int] = [0]
-        self.seq: list[tuple[int, ...]] = [()]
-        self.seq_step: list[int] = [step]
+        self.seq: list[tuple[int, ...]] = [()]  # best completion through each node
         self._new_epoch()
 
     def _new_epoch(self) -> None:
@@ -197,6 +229,7 @@ class DecMCTS:
         ii, jj = np.meshgrid(np.arange(max(0, ci - r), min(g.nx, ci + r + 1)),
                              np.arange(max(0, cj - r), min(g.ny, cj + r + 1)))
         self.window = (jj * g.nx + ii).ravel()
+        self._window_shape = ii.shape
         self.g2l = np.full(g.n, -1, dtype=np.int64)
         self.g2l[self.window] = np.arange(len(self.window))
         self._scout_w = WindowFootprints(self.scout, self.g2l) if self.scout else None
@@ -214,6 +247,8 @@ class DecMCTS:
         self._eval_cache: dict[tuple, float] = {}
         self._pc_key: tuple = ()
         self._pc_combos: list[tuple[tuple, float]] = []
+        self.best = [-math.inf] * len(self.n)  # best rollout value through each node
+        self._ranked: dict[Pose, list[tuple[int, Pose, int, float]]] | None = None
 
     @property
     def max_depth(self) -> int:
@@ -227,6 +262,8 @@ class DecMCTS:
         self._field_bytes = 0
         self._eval_cache.clear()
         self.fmin, self.fmax = math.inf, -math.inf
+        self.best = [-math.inf] * len(self.n)  # scored on the old belief
+        self._ranked = None
 
     # ---- teammates ----------------------------------------------------------------------------
     def receive(self, plan: PlanDistribution) -> None:
@@ -250,6 +287,7 @@ class DecMCTS:
     def forget(self, robot: str) -> None:
         """A teammate that is gone (its liveliness token vanished) no longer shares the work."""
         if self.teammates.pop(robot, None) is not None:
+            self._ranked = None
             self._field_cache.clear()
             self._eval_cache.clear()
 
@@ -265,6 +303,7 @@ class DecMCTS:
 
     def _refresh_teammate(self, tm: _Teammate) -> None:
         tm.version += 1
+        self._ranked = None
         n = self.grid.n
         here = self.grid.cell_of(tm.pose)
         fps, probs = [], []
@@ -304,6 +343,77 @@ class DecMCTS:
             self._field_bytes += f.nbytes
         return f
 
+    # ---- rollout policy -------------------------------------------------------------------------
+    def _potential(self, miss_s: np.ndarray, miss_t: np.ndarray) -> np.ndarray:
+        """The rollout heuristic over the window: what a look from near each cell is worth to
+        this robot. The cell values, scaled by the teammates' mean miss probabilities, spread
+        by each own sensor's visibility kernel, then blurred over a few primitives so that
+        value some steps away still pulls. It ignores the overlap of the robot's own looks (a
+        rollout keeps away from where it has been instead) and only orders moves: every plan
+        is still scored exactly. Cost: two or three FFTs of the window per belief or teammate
+        change."""
+        v, g = self._local_values, self.grid
+        scout_worth = v.info * miss_s
+        task_worth = (v.delta * np.log1p(v.a) if v.kind == "mi_ucb" else v.open_p) * miss_t
+        terms = []
+        if self.scout is not None and v.kind != "expectimax":
+            s = self.scout.sensor
+            terms.append((scout_worth, _kernel(g.cell, s.range, lambda d: visibility_curve(s, d))))
+        if self.task is not None and not (v.kind == "info" and self.scout is not None):
+            t = self.task.sensor
+            flat = _kernel(g.cell, t.radius, lambda d: np.full_like(d, t.p_visible))
+            terms.append((task_worth, flat))
+        step = self.motion.step
+        blur = _kernel(g.cell, 3 * step, lambda d: np.exp(-d / step))
+        shape = self._window_shape
+        h = np.zeros(shape)
+        for worth, k in terms:
+            h += _convolve(worth.reshape(shape), k)
+        h = _convolve(h, blur).ravel()
+        jitter = np.random.default_rng(int(self.rng.random() * 2**32)).random(len(h))
+        return h + 1e-9 * (1.0 + np.abs(h).max()) * jitter  # ties broken, the same per seed
+
+    def _mean_miss(self) -> tuple[np.ndarray, np.ndarray]:
+        """The teammates' joint (scout, task) miss probability per window cell, averaged over
+        their plan distributions: exact, since their choices are independent."""
+        ms, mt = np.ones(len(self.window)), np.ones(len(self.window))
+        for tm in self.teammates.values():
+            es, et = np.zeros(len(self.window)), np.zeros(len(self.window))
+            for f, p in zip(tm.footprints, tm.probs, strict=True):
+                lf = localize(f, self.g2l)
+                es[lf.scout_cells] += p * -np.expm1(lf.scout_logmiss)
+                et[lf.task_cells] += p * -np.expm1(lf.task_logmiss)
+            ms *= 1.0 - es
+            mt *= 1.0 - et
+        return ms, mt
+
+    def _teammate_epoch(self) -> None:
+        """What depends on the teammates' distributions as a whole, rebuilt on first use
+        after any of them changed: the potential and the mean-field team."""
+        miss = self._mean_miss()
+        self._ranked = {}
+        self._h = self._potential(*miss)
+        self._mean_field = TeamField(self._local_values, (), miss)
+
+    def _ring(self, c: int) -> tuple[int, ...]:
+        """Cells within one primitive's length (less a little) of cell c's centre."""
+        r = self._rings.get(c)
+        if r is None:
+            r = tuple(self.grid.cells_within(c, 0.9 * self.motion.step)[0].tolist())
+            self._rings[c] = r
+        return r
+
+    def _ranked_moves(self, pose: Pose) -> list[tuple[int, Pose, int, float]]:
+        """Legal moves from `pose` with their cell's potential, best first (cached until the
+        potential changes)."""
+        mv = self._ranked.get(pose)
+        if mv is None:
+            h, g2l = self._h, self.g2l
+            mv = sorted(((a, p, c, float(h[g2l[c]])) for a, p, c in self.motion.moves(pose)),
+                        key=lambda m: -m[3])
+            self._ranked[pose] = mv
+        return mv
+
     # ---- search -------------------------------------------------------------------------------
     def _own(self, cells: list[int]) -> PlanFootprint:
         """The own plan's footprint, in window indices."""
@@ -328,13 +438,15 @@ class DecMCTS:
         self.tl.append(self.plays[node])
         self.plays.append(0)
         self.seq.append(())
-        self.seq_step.append(self.root_step)
+        self.best.append(-math.inf)
         self.children[node].append(k)
         return k
 
     def _grow(self) -> None:
         """One GrowTree sample: select, expand, sample teammates, roll out, evaluate, back up."""
         p = self.params
+        if self._ranked is None:
+            self._teammate_epoch()
         dmax = self.max_depth
         node, path = 0, [0]
         fmin = self.fmin if self.fmin < self.fmax else 0.0
@@ -359,24 +471,56 @@ class DecMCTS:
         acts = [self.action[k] for k in path[1:]]
         pose = self.pose[node]
         rnd = self.rng.random
-        moves = self.motion.moves
+        ranked = self._ranked_moves
+        eps = p.rollout_random
+        # a rollout keeps away from where it has been: no cell within one primitive of a
+        # pose before the current one (backtracking re-covers what the robot just saw)
+        ring = self._ring
+        here = self.cell[0]
+        near: set[int] = set()
+        for c in cells:
+            near.update(ring(here))
+            here = c
+        prev = acts[-1] if acts else -1
         for _ in range(dmax - self.depth[node]):
-            mv = moves(pose)
+            mv = ranked(pose)
             if not mv:
                 break
-            a, pose, c = mv[int(rnd() * len(mv))]
+            if rnd() < eps:
+                a, pose, c, _ = mv[int(rnd() * len(mv))]
+            else:  # greedy on the potential; straight on when that is nearly as good
+                m = next((m for m in mv if m[2] not in near), mv[0])
+                if m[0] != prev:
+                    for m2 in mv:
+                        if m2[0] == prev:
+                            if m2[3] >= m[3] - MOMENTUM * abs(m[3]) and m2[2] not in near:
+                                m = m2
+                            break
+                a, pose, c, _ = m
+            prev = a
+            near.update(ring(here))
+            here = c
             acts.append(a)
             cells.append(c)
-        f = self._field(self._sample_combo()).difference(self._own(cells)) if cells else 0.0
+        if cells:
+            own = self._own(cells)
+            f = self._field(self._sample_combo()).difference(own)
+            # the best completion is judged on the teammates' mean field: one sampled plan
+            # each is too noisy a judge (a rare plan of theirs that leaves a target open makes
+            # a lucky score that no other draw repeats)
+            fm = self._mean_field.difference(own)
+        else:
+            f = fm = 0.0
         self.evaluations += 1
         if f < self.fmin:
             self.fmin = f
         if f > self.fmax:
             self.fmax = f
         g = p.gamma
-        n, s, tl, plays = self.n, self.s, self.tl, self.plays
+        n, s, tl, plays, best = self.n, self.s, self.tl, self.plays, self.best
         n[0] += 1.0
         s[0] += f
+        seq = None
         for i in range(1, len(path)):
             par, k = path[i - 1], path[i]
             c = plays[par] + 1
@@ -385,37 +529,45 @@ class DecMCTS:
             n[k] = n[k] * d + 1.0
             s[k] = s[k] * d + f
             tl[k] = c
-        leaf = path[-1]
-        if not self.seq[leaf]:
-            self.seq[leaf] = tuple(acts)
+            if fm > best[k]:  # each node lends X the best completion found through it
+                best[k] = fm
+                if seq is None:
+                    seq = tuple(acts)
+                self.seq[k] = seq
 
     # ---- the plan distribution ----------------------------------------------------------------
     def _resample(self) -> None:
-        """X = the full sequences of the top-N nodes by discounted mean; reset q if X changed."""
-        m = len(self.n)
-        if m <= 1:
+        """X = the top-N distinct best completions found through the tree's nodes, ranked by
+        their value against the teammates' mean field. Compared with the old X as a set: a
+        sequence that stays keeps its q, so q can concentrate."""
+        if len(self.best) <= 1:
             return
-        nn = np.asarray(self.n[1:])
-        means = np.asarray(self.s[1:]) / np.maximum(nn, 1e-300)
-        # a node seen once is one lucky rollout, not a plan: rank the well-visited ones
-        means[nn < self.params.min_visits] = -np.inf
-        order = np.argsort(-means, kind="stable") + 1
-        order = order[np.isfinite(means[order - 1])]
-        off = self.root_step
+        best = np.asarray(self.best)
+        order = np.argsort(-best, kind="stable")
         out: list[tuple[int, ...]] = []
         seen = set()
         for k in order.tolist():
-            seq = self.seq[k][off - self.seq_step[k]:]
+            if not math.isfinite(best[k]):
+                break
+            seq = self.seq[k]
             if seq and seq not in seen:
                 seen.add(seq)
                 out.append(seq)
                 if len(out) == self.params.top_n:
                     break
         self._pc_combos = []  # fresh teammate samples for each new X
-        if out != self.X:
-            self.X = out
-            self.q = [1.0 / len(out)] * len(out)
-            self.beta = self.params.beta0
+        self.resamples += 1
+        if set(out) != set(self.X):
+            self.x_changes += 1
+        # sequences that stay keep their q, new ones enter with a fair share; renormalised
+        if not out:
+            self.X, self.q = [], []
+            return
+        old = dict(zip(self.X, self.q, strict=True))
+        fair = 1.0 / len(out)
+        q = [old.get(x, fair) for x in out]
+        z = sum(q)
+        self.X, self.q = out, [v / z for v in q]
 
     def _combos(self) -> list[tuple[tuple, float]]:
         """Teammate plans to average over in the q update: all joint choices when there are at
@@ -496,13 +648,21 @@ class DecMCTS:
         return PlanDistribution(self.robot, self.root_step, self.root_pose, tuple(self.X),
                                 tuple(self.q))
 
-    def best_action(self) -> int:
-        """First primitive of argmax q; HOLD if no primitive is legal or nothing was planned."""
+    def chosen(self) -> tuple[int, ...]:
+        """The sequence the robot acts on: argmax q over X (the earliest of ties); () if X is
+        empty."""
         if not self.X:
             self._resample()
-        if self.X:
-            best = max(range(len(self.X)), key=lambda i: (self.q[i], -i))
-            return self.X[best][0]
+        if not self.X:
+            return ()
+        return self.X[max(range(len(self.X)), key=lambda i: (self.q[i], -i))]
+
+    def best_action(self) -> int:
+        """First primitive of the chosen sequence; HOLD if no primitive is legal or nothing
+        was planned."""
+        seq = self.chosen()
+        if seq:
+            return seq[0]
         if self.children[0]:
             return self.action[max(self.children[0], key=lambda k: self.n[k])]
         moves = self.motion.moves(self.root_pose)
@@ -527,7 +687,7 @@ class DecMCTS:
         self.children = [[new_id[c] for c in self.children[k]] for k in keep]
         self.untried = [None if self.untried[k] is None else list(self.untried[k]) for k in keep]
         self.n, self.s, self.tl = take(self.n), take(self.s), take(self.tl)
-        self.plays, self.seq, self.seq_step = take(self.plays), take(self.seq), take(self.seq_step)
+        self.plays, self.seq = take(self.plays), take(self.seq)
         # what the kept subtree learnt was scored from the old root and belief: keep it as a
         # prior worth half its weight, so fresh rollouts soon outweigh it
         self.n = [x * KEEP_WEIGHT for x in self.n]

@@ -168,15 +168,19 @@ class TeamField:
     """Teammates' joint plan seen from one robot: dense miss probabilities, folded with the cell
     values so that a difference reward needs only gathers on the robot's own cells."""
 
-    def __init__(self, values: CellValues, others: Sequence[PlanFootprint]):
-        n = values.n
-        ls = np.zeros(n)
-        lt = np.zeros(n)
-        for f in others:
-            ls[f.scout_cells] += f.scout_logmiss
-            lt[f.task_cells] += f.task_logmiss
-        miss_s = np.exp(ls)
-        miss_t = np.exp(lt)
+    def __init__(self, values: CellValues, others: Sequence[PlanFootprint],
+                 miss: tuple[np.ndarray, np.ndarray] | None = None):
+        """`others`: one plan per teammate; or give the teammates' joint (scout, task) miss
+        probabilities per cell as `miss` instead (e.g. their means over plan distributions)."""
+        if miss is None:
+            n = values.n
+            ls = np.zeros(n)
+            lt = np.zeros(n)
+            for f in others:
+                ls[f.scout_cells] += f.scout_logmiss
+                lt[f.task_cells] += f.task_logmiss
+            miss = (np.exp(ls), np.exp(lt))
+        miss_s, miss_t = miss
         self.values = values
         self.w_scout = miss_s * values.info  # MI still to gain per cell, if this robot sees it
         if values.kind in ("expectimax", "info"):
@@ -223,3 +227,53 @@ def dense_team_objective(values: CellValues, plans: Sequence[tuple[Sequence[int]
                 looks_t.append(task.dense(c))
     return team_objective(values.kind, values.delta, union_visibility(looks_s),
                           union_visibility(looks_t), values.info, values.open_p)
+
+
+class ExpectedDifference:
+    """E_q[f_r]: the difference reward averaged exactly over every teammate's plan distribution
+    (teammates' choices are independent). What a plan is worth to the team given what the
+    others intend: the plan-quality bench scores the planner's chosen sequence with it.
+
+    The information and expected-reward terms are linear in the teammates' joint miss
+    probability, so its mean (a product of per-teammate means) is exact for them. The CGF term
+    is not: it is summed over the joint support of the teammates' choices, on the own plan's
+    task cells only (prod of distribution sizes rows: meant for a handful of teammates)."""
+
+    def __init__(self, values: CellValues,
+                 teammates: Sequence[tuple[Sequence[PlanFootprint], Sequence[float]]]):
+        n = values.n
+        self.values = values
+        mean_s, mean_t = np.ones(n), np.ones(n)
+        self._task: list[tuple[np.ndarray, np.ndarray]] = []  # (miss per plan x cell, probs)
+        for fps, probs in teammates:
+            w = np.asarray(probs, dtype=float) / float(np.sum(probs))
+            ms, mt = np.ones((len(fps), n)), np.ones((len(fps), n))
+            for k, f in enumerate(fps):
+                ms[k, f.scout_cells] = np.exp(f.scout_logmiss)
+                mt[k, f.task_cells] = np.exp(f.task_logmiss)
+            mean_s *= w @ ms
+            mean_t *= w @ mt
+            self._task.append((mt, w))
+        self.w_scout = mean_s * values.info
+        self.z = mean_t * values.open_p
+
+    def value(self, own: PlanFootprint) -> float:
+        kind = self.values.kind
+        scout = float(-np.dot(self.w_scout[own.scout_cells], np.expm1(own.scout_logmiss)))
+        if kind == "info" and len(own.scout_cells):
+            return scout
+        if kind in ("expectimax", "info"):
+            return float(-np.dot(self.z[own.task_cells], np.expm1(own.task_logmiss)))
+        u = own.task_cells
+        if not len(u):
+            return scout
+        miss, weight = np.ones((1, len(u))), np.ones(1)
+        for mt, w in self._task:
+            part = mt[:, u]
+            if np.all(part == 1.0):  # this teammate never sees these cells
+                continue
+            miss = (miss[:, None, :] * part[None, :, :]).reshape(-1, len(u))
+            weight = (weight[:, None] * w[None, :]).ravel()
+        a = self.values.a[u]
+        gain = np.log1p(a - a * miss * np.exp(own.task_logmiss)) - np.log1p(a - a * miss)
+        return scout + self.values.delta * float(weight @ gain.sum(axis=1))

@@ -163,14 +163,15 @@ class PlannerParams(_Strict):
     rollouts_per_update: int = Field(10, ge=1, description="GrowTree samples per q update")
     updates_per_resample: int = Field(10, ge=1, description="tau: q updates between X resamples")
     top_n: int = Field(10, ge=1, le=64, description="|X_r|, sequences in the plan distribution")
-    min_visits: float = Field(
-        3.0, ge=0, description="discounted visits a node needs before its sequence may join X")
     gamma: float = Field(0.95, gt=0.5, lt=1, description="D-UCT discount")
-    c_p: float = Field(0.5, gt=1 / math.sqrt(8), description="D-UCT exploration constant")
-    alpha: float = Field(0.05, gt=0, le=1, description="q update step")
-    beta0: float = Field(1.0, gt=0, description="initial temperature of the q update")
-    beta_cooling: float = Field(0.97, gt=0, le=1, description="beta multiplier per q update")
-    beta_min: float = Field(0.01, gt=0)
+    c_p: float = Field(0.36, gt=1 / math.sqrt(8), description="D-UCT exploration constant")
+    alpha: float = Field(0.3, gt=0, le=1, description="q update step")
+    beta0: float = Field(0.1, gt=0, description="initial temperature of the q update")
+    beta_cooling: float = Field(0.9, gt=0, le=1, description="beta multiplier per q update")
+    beta_min: float = Field(0.005, gt=0, description="beta stops cooling here")
+    rollout_random: float = Field(
+        0.1, ge=0, le=1, description="share of rollout moves drawn at random; the rest are "
+        "greedy on the planner's potential map")
     pc_samples: int = Field(
         16, ge=1, description="teammate joint plans per q-update expectation (exact if fewer)")
 

@@ -525,3 +525,42 @@ def test_fast_difference_with_no_teammates_is_own_objective():
         assert fast > 0
         empty = ob.plan_footprint([], sfp, tfp, g.n)
         assert ob.TeamField(values, []).difference(empty) == 0.0
+
+
+@pytest.mark.parametrize("kind", ["mi_ucb", "expectimax", "info"])
+def test_expected_difference_enumerates_teammates_distributions(kind):
+    """E_q[f_r] over independent teammates' plan distributions equals the weighted sum of the
+    dense difference reward over every joint choice (the plan-quality bench's judge)."""
+    rng = np.random.default_rng(21)
+    g = random_obstacle_grid(rng, size=10)
+    ss = ScoutSensor(kind="scout", range=3.0, visibility=[(0, 0.9), (3, 0.3)],
+                     line_of_sight=True, p_detect=0.8, p_false=0.1)
+    ts = TaskSensor(kind="task", radius=1.5, p_visible=0.9, line_of_sight=True)
+    sfp, tfp = Footprints(g, ss), Footprints(g, ts)
+    free = np.flatnonzero(~g.blocked_flat)
+    n = g.n
+    for trial in range(8):
+        values = ob.CellValues.from_belief(random_belief(g, rng), kind, 0.6)
+        teammates = []  # (plans as (cells, scout, task), probabilities)
+        for _ in range(int(rng.integers(1, 4))):
+            s, t = [(sfp, tfp), (None, tfp), (sfp, None)][int(rng.integers(3))]
+            plans = [(rng.choice(free, int(rng.integers(1, 5))).tolist(), s, t)
+                     for _ in range(int(rng.integers(1, 4)))]
+            teammates.append((plans, rng.dirichlet(np.ones(len(plans)))))
+        exact = ob.ExpectedDifference(values, [
+            ([ob.plan_footprint(*p, n) for p in plans], w) for plans, w in teammates])
+        for s, t in [(sfp, tfp), (None, tfp), (sfp, None)]:
+            cells = rng.choice(free, int(rng.integers(1, 6))).tolist()
+            own = (cells, s, t)
+            want = 0.0
+            for combo in itertools.product(*[range(len(p)) for p, _ in teammates]):
+                others = [teammates[i][0][c] for i, c in enumerate(combo)]
+                w = math.prod(teammates[i][1][c] for i, c in enumerate(combo))
+                if kind == "info":  # per robot: a scout values MI, a task-only robot E R
+                    field = ob.TeamField(values, [ob.plan_footprint(*o, n) for o in others])
+                    want += w * field.difference(ob.plan_footprint(*own, n))
+                    continue
+                want += w * (ob.dense_team_objective(values, [own] + others)
+                             - ob.dense_team_objective(values, others))
+            got = exact.value(ob.plan_footprint(*own, n))
+            assert math.isclose(got, want, rel_tol=1e-9, abs_tol=1e-12), (trial, kind)

@@ -91,6 +91,11 @@ def test_pytest_config_keeps_the_summary_line(tmp_path):
     (["world", TEAM, "--results", "/nonexistent/dir/r.json"], "/nonexistent/dir: no such"),
     (["bench", "--seconds", "0"], "--seconds: must be a number of seconds > 0"),
     (["bench", "--seconds", "-2"], "--seconds: must be a number of seconds > 0"),
+    (["bench", "--quality", "--planner", "alpha=3"], "--planner: alpha: Input should be less"),
+    (["bench", "--quality", "--planner", "speed=3"], "--planner: want KEY=VALUE with KEY one of"),
+    (["bench", "--quality", "--seeds", "0"], "--seeds: must be >= 1"),
+    (["bench", "--quality", "--budgets", "300,x"], "--budgets: want rollout counts like"),
+    (["bench", "--quality", "--budgets", "0,300"], "--budgets: rollout counts must be >= 1"),
     (["up", TEAM, "--timeout", "-1"], "--timeout: must be a number of seconds > 0"),
     (["up", TEAM, "--timeout", "0"], "--timeout: must be a number of seconds > 0"),
 ])

@@ -4,8 +4,18 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+import pytest
+
 from miucb_agent.core import AgentCore
-from miucb_agent.decmcts import KEEP_WEIGHT, DecMCTS, PlanDistribution, duct_select, pc_update
+from miucb_agent.decmcts import (
+    KEEP_WEIGHT,
+    DecMCTS,
+    PlanDistribution,
+    _convolve,
+    duct_select,
+    pc_update,
+)
 from miucb_agent.objectives import CellValues, plan_footprint
 from miucb_world.world import World
 
@@ -118,14 +128,84 @@ def test_stale_teammate_plan_keeps_only_sequences_it_followed(small):
     assert tm.probs == [1.0]  # back to "stays where it was last seen"
 
 
-def test_x_holds_only_well_visited_sequences(small):
+def test_each_node_keeps_the_best_completion_found_through_it(small):
     pl = planner(small)
     pl.iterate(1000)
-    visits = {}
+    scored = 0
     for k in range(1, pl.tree_size):
-        seq = pl.seq[k][pl.root_step - pl.seq_step[k]:]
-        visits[seq] = max(visits.get(seq, 0.0), pl.n[k])
-    assert pl.X and all(visits[x] >= pl.params.min_visits for x in pl.X)
+        if not math.isfinite(pl.best[k]):
+            continue
+        scored += 1
+        path, j = [], k
+        while j > 0:
+            path.append(pl.action[j])
+            j = pl.parent[j]
+        seq = pl.seq[k]
+        assert seq[:len(path)] == tuple(reversed(path))  # a completion of this node
+        cells = [pl.grid.cell_of(x) for x in pl.motion.rollout_poses(pl.root_pose, seq)]
+        assert math.isclose(pl._mean_field.difference(pl._own(cells)), pl.best[k],
+                            rel_tol=1e-12, abs_tol=1e-15)
+        kids = [c for c in pl.children[k] if math.isfinite(pl.best[c])]
+        if kids:  # what a child found was found through k too (k's own first rollout aside)
+            assert pl.best[k] >= max(pl.best[c] for c in kids)
+    assert scored > 100
+    # X: the top-N distinct best completions
+    ranked = sorted({pl.seq[k]: pl.best[k] for k in range(1, pl.tree_size)
+                     if math.isfinite(pl.best[k])}.items(), key=lambda kv: -kv[1])
+    pl._resample()
+    assert [s for s, _ in ranked[:pl.params.top_n]] == pl.X
+
+
+def test_a_reranked_x_keeps_q(small):
+    pl = planner(small)
+    pl.iterate(500)
+    pl._resample()
+    old = dict(zip(pl.X, pl.q, strict=True))
+    assert len(old) >= 3 and max(pl.q) > min(pl.q)
+    # reverse the ranking of X's sequences without changing the set
+    nodes = {x: [k for k in range(pl.tree_size) if pl.seq[k] == x] for x in pl.X}
+    for rank, x in enumerate(pl.X):
+        for k in nodes[x]:
+            pl.best[k] = 1e6 + rank
+    changes = pl.x_changes
+    pl._resample()
+    assert list(reversed(list(old))) == pl.X
+    assert dict(zip(pl.X, pl.q, strict=True)) == pytest.approx(old, rel=1e-12)
+    assert pl.x_changes == changes  # a re-ranking is no change of X
+
+
+def test_new_sequences_enter_x_with_a_fair_share(small):
+    pl = planner(small)
+    pl.iterate(500)
+    pl._resample()
+    kept = pl.X[:-1]
+    old = dict(zip(pl.X, pl.q, strict=True))
+    drop = pl.X[-1]
+    for k in range(pl.tree_size):
+        if pl.seq[k] == drop:
+            pl.best[k] = -math.inf
+    pl._resample()
+    new = [x for x in pl.X if x not in old]
+    assert set(kept) <= set(pl.X) and len(new) == 1
+    q = dict(zip(pl.X, pl.q, strict=True))
+    z = sum(old[x] for x in kept) + 1.0 / len(pl.X)
+    for x in kept:
+        assert q[x] == pytest.approx(old[x] / z)
+    assert q[new[0]] == pytest.approx((1.0 / len(pl.X)) / z)
+
+
+def test_convolve_matches_direct_sum():
+    rng = np.random.default_rng(0)
+    a, k = rng.random((7, 11)), rng.random((5, 3))
+    want = np.zeros_like(a)
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            for di in range(k.shape[0]):
+                for dj in range(k.shape[1]):
+                    y, x = i + 2 - di, j + 1 - dj
+                    if 0 <= y < a.shape[0] and 0 <= x < a.shape[1]:
+                        want[i, j] += a[y, x] * k[di, dj]
+    assert np.allclose(_convolve(a, k), want, atol=1e-12)
 
 
 def test_rerooting_keeps_the_chosen_subtree(small):

@@ -64,7 +64,7 @@ def test_monitor_and_record_a_running_mission(tmp_path):
             mission_still_running = world.poll() is None
             os.kill(rec.pid, signal.SIGTERM)  # the recorder stops on SIGTERM, file finished
             assert rec.wait(timeout=10) == 0, text(rec_base.with_suffix(".err"))
-            codes = t.wait_all(timeout=25)
+            codes = t.wait_all(timeout=180)  # a bound against a hang, not a speed test
             assert all(c == 0 for c in codes.values()), (codes, t.log("world"))
             results = json.loads(t.results.read_text())
     finally:

@@ -42,7 +42,7 @@ from miucb_world.transport import MemoryBus, MemoryHub, ZenohBus, free_port, zen
 from miucb_world.wire import Keys
 
 from .conftest import TEAMS
-from .procs import Team, cli, write_team
+from .procs import Team, cli, wait_for, write_team
 
 MISSION = "sec"
 KEYS = Keys(MISSION)
@@ -542,15 +542,17 @@ def test_zenoh_auth_keeps_outsiders_off_the_links(tmp_path):
     from miucb_world.security import apply_zenoh_auth
     from miucb_world.transport import ZenohBus, zenoh_config
 
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **SHORT,
-                      runtime={"zenoh_auth": True})
+    # long enough that the mission still runs when the two clients try to connect
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 30},
+                      planner={"iterations": 300, "rounds": 2}, runtime={"zenoh_auth": True})
     sc = load_scenario(team)
     key_file = write_key_file(tmp_path / "mission.key")
     with Team(team, tmp_path, 3, ROBOTS, env={"MIUCB_KEY_FILE": str(key_file)}) as t:
         t.start_world()
         for r in t.robots:
             t.start_agent(r)
-        time.sleep(1.0)
+        # the world is up and the team meshed (a fixed sleep was too short on a loaded machine)
+        wait_for(lambda: "step 1/30 done" in t.log("world"), 60, "the mission's first step")
         with pytest.raises(zenoh.ZError):
             ZenohBus(zenoh_config(mode="client", listen=[], connect=[t.endpoint])).close()
         cfg = zenoh_config(mode="client", listen=[], connect=[t.endpoint])

@@ -64,10 +64,7 @@ planner:                  # more rollouts per step than the paper's file: slower
   updates_per_resample: 10
   top_n: 10
   gamma: 0.99
-  c_p: 0.5
-  alpha: 0.05
-  beta0: 1.0
-  beta_cooling: 0.97
+  c_p: 0.36
 
 runtime:
   lease_ms: 1000          # a paused process is given up on after about 1 s (the pause is 3 s)

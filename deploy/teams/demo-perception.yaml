@@ -82,8 +82,7 @@ planner:
   iterations: 300
   rounds: 4
   gamma: 0.99
-  c_p: 0.5
-  alpha: 0.05
+  c_p: 0.36
 
 perception:
   unreported:

@@ -49,13 +49,10 @@ mission:
 
 planner:
   horizon: 8
-  iterations: 150         # compute-limited: 4 configurations x 2 methods x 100 runs
+  iterations: 1000        # rollouts per robot per step, as for the two-robot file
   rounds: 4
   rollouts_per_update: 10
   updates_per_resample: 10
   top_n: 10
   gamma: 0.99
-  c_p: 0.5
-  alpha: 0.05
-  beta0: 1.0
-  beta_cooling: 0.97
+  c_p: 0.36

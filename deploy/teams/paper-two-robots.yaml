@@ -56,13 +56,10 @@ mission:
 
 planner:
   horizon: 8              # primitives per planned sequence (20 m ahead)
-  iterations: 300         # rollouts per robot per step (sweep-budget goes to 1000)
+  iterations: 1000        # rollouts per robot per step (chosen on `miucb bench --quality`)
   rounds: 4               # plan exchanges per step
   rollouts_per_update: 10 # Best et al.: 10 rollouts per distribution update
   updates_per_resample: 10   # tau
   top_n: 10               # |X|
   gamma: 0.99
-  c_p: 0.5
-  alpha: 0.05
-  beta0: 1.0
-  beta_cooling: 0.97
+  c_p: 0.36

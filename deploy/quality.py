@@ -1,0 +1,327 @@
+"""`miucb bench --quality`: what the planner's rollouts buy.
+
+Plan quality per unit of compute is the figure that matters (docs/planner.md). At fixed probe
+states of a mission (the start; mid-mission with a likely unconfirmed target within the
+robot's reach; late) a fresh planner per seed searches with the teammates' plan distributions
+frozen, and after each budget the sequence it would act on (and broadcasts as its best) is scored
+exactly: its difference reward averaged over every teammate's distribution
+(`objectives.ExpectedDifference`). The reference per state is a much stronger search: beam
+search with exact evaluation from every first move (exhaustive where the sequences are few
+enough), and the best sequence any planner run found.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+from miucb_agent.core import AgentCore
+from miucb_agent.decmcts import DecMCTS, PlanDistribution
+from miucb_agent.objectives import CellValues, ExpectedDifference, localize
+from miucb_world.geometry import GridMap, Pose
+from miucb_world.scenario import Scenario
+
+from .simulate import lockstep, split_budget
+
+PROBE_SEED = 1000  # a tuning seed: probe states never come from evaluation seeds
+BUDGETS = (100, 300, 1000, 3000, 10000)
+EXHAUSTIVE_MAX = 40_000  # sequences; above this the reference is beam search
+BEAM_WIDTH = 64
+CUE = 0.2  # P(unconfirmed target) that makes a cell a likely target
+DRIVE_BUDGET = 300  # rollouts per robot per step on the way to a probe state (a cheap bench)
+
+
+@dataclass(frozen=True)
+class ProbeState:
+    """What one robot knows at a moment of a mission: enough to rebuild its planner."""
+
+    label: str
+    robot: str
+    step: int
+    pose: Pose
+    values: CellValues
+    grid: GridMap
+    plans: tuple[PlanDistribution, ...]  # the teammates' latest broadcasts
+    moved: tuple[tuple[str, int, Pose], ...]  # teammates' latest known (step, pose)
+
+
+def _snapshot(label: str, agent: AgentCore) -> ProbeState:
+    pl = agent.planner
+    plans = tuple(tm.plan for tm in pl.teammates.values() if tm.plan is not None)
+    moved = tuple((tm.robot, tm.step, tm.pose) for tm in pl.teammates.values())
+    return ProbeState(label, agent.robot, pl.root_step, pl.root_pose, pl.values, pl.grid,
+                      plans, moved)
+
+
+def _reach(scenario: Scenario, robot: str) -> float:
+    spec = scenario.robot(robot)
+    task = scenario.sensor_of(spec, "task") if spec.is_task else None
+    return scenario.planner.horizon * spec.step + (task.radius if task is not None else 0.0)
+
+
+def _cue_near(agent: AgentCore, reach: float) -> bool:
+    cells = np.flatnonzero(agent.belief.open_reward > CUE)
+    d = np.hypot(*(agent.grid.centres[cells] - np.asarray(agent.pose)).T)
+    return bool(np.any(d <= reach))
+
+
+def probe_states(scenario: Scenario, seed: int = PROBE_SEED) -> list[ProbeState]:
+    """Three states of one mission on `seed`: start, mid (the first step from 3 on where a
+    task robot has a likely unconfirmed target within its planning reach; that robot is
+    probed, a task-only one first), late (horizon + 2 steps before the end, or the last step
+    the mission reached). The mission gets there planning DRIVE_BUDGET rollouts per step; at
+    the state, one round of the team file's own budget has been exchanged, so every robot holds
+    its teammates' plans for this very step."""
+    ids = [r.id for r in scenario.robots]
+    order = sorted((r for r in scenario.robots if r.is_task), key=lambda r: r.is_scout)
+    late_step = max(1, scenario.mission.steps - scenario.planner.horizon - 2)
+    budget = split_budget(scenario.planner.iterations, scenario.planner.rounds)[0]
+    drive = scenario.with_overrides(
+        planner={"iterations": min(DRIVE_BUDGET, scenario.planner.iterations)})
+
+    def at(pick: Callable[[int, dict[str, AgentCore]], str | None]) -> ProbeState:
+        last = None
+        for rec, _, agents in lockstep(drive, seed):
+            step = 0 if rec is None else rec.step
+            robot = pick(step, agents)
+            last = (step, agents)
+            if robot is not None:
+                break
+        else:
+            robot = ids[0]
+        step, agents = last
+        for a in agents.values():  # one round of this step: plans about this very step
+            a.think(budget)
+        plans = [agents[r].plan() for r in ids]
+        for a in agents.values():
+            for p in plans:
+                a.on_plan(p)
+        return _snapshot(label, agents[robot])
+
+    label = "start"
+    states = [at(lambda step, agents: ids[0])]
+    label = "mid"
+
+    def mid(step: int, agents: dict[str, AgentCore]) -> str | None:
+        if step < 3:
+            return None
+        return next((r.id for r in order if _cue_near(agents[r.id], _reach(scenario, r.id))),
+                    None)
+
+    states.append(at(mid))
+    label = "late"
+    states.append(at(lambda step, agents: ids[0] if step >= late_step else None))
+    return states
+
+
+def fresh_planner(scenario: Scenario, state: ProbeState, seed: int,
+                  cls: type = DecMCTS) -> DecMCTS:
+    """The probed robot's planner rebuilt from scratch on `state`."""
+    pl = cls(scenario, state.robot, seed, state.grid)
+    pl.reset(state.pose, state.step)
+    pl.set_values(state.values)
+    for robot, step, pose in state.moved:
+        pl.teammate_moved(robot, step, pose)
+    for p in state.plans:
+        pl.receive(p)
+    return pl
+
+
+class Scorer:
+    """Exact expected difference reward of a sequence from the state's root."""
+
+    def __init__(self, pl: DecMCTS):
+        self.pl = pl
+        tms = [([localize(f, pl.g2l) for f in tm.footprints], tm.probs)
+               for tm in pl.teammates.values()]
+        self.exact = ExpectedDifference(pl._local_values, tms)
+        self._cache: dict[tuple[int, ...], float] = {}
+
+    def __call__(self, seq: tuple[int, ...]) -> float:
+        v = self._cache.get(seq)
+        if v is None:
+            pl = self.pl
+            poses = pl.motion.rollout_poses(pl.root_pose, seq)
+            v = self.exact.value(pl._own([pl.grid.cell_of(p) for p in poses]))
+            self._cache[seq] = v
+        return v
+
+
+def _extend(pl: DecMCTS, seqs: Iterable[tuple[tuple[int, ...], Pose]]):
+    for seq, pose in seqs:
+        for a, nxt, _ in pl.motion.moves(pose):
+            yield seq + (a,), nxt
+
+
+def reference(pl: DecMCTS, score: Scorer) -> tuple[dict[int, tuple[float, tuple]], str]:
+    """Best value and sequence per first move: exhaustive when there are at most
+    EXHAUSTIVE_MAX sequences, else beam search (width BEAM_WIDTH per first move) scored
+    exactly. Returns ({first move: (value, sequence)}, how it was found)."""
+    depth = pl.max_depth
+    k = pl.scenario.mission.headings
+    exhaustive = k ** depth <= EXHAUSTIVE_MAX
+    best: dict[int, tuple[float, tuple]] = {}
+    for first, pose, _ in pl.motion.moves(pl.root_pose):
+        level = [((first,), pose)]
+        top = (score((first,)), (first,))
+        for _ in range(depth - 1):
+            nxt = list(_extend(pl, level))
+            if not nxt:
+                break
+            if not exhaustive and len(nxt) > BEAM_WIDTH:
+                vals = [score(s) for s, _ in nxt]
+                keep = np.argsort(vals, kind="stable")[::-1][:BEAM_WIDTH]
+                nxt = [nxt[i] for i in keep]
+            level = nxt
+            for s, _ in level:
+                v = score(s)
+                if v > top[0]:
+                    top = (v, s)
+        best[first] = top
+    how = "exhaustive" if exhaustive else f"beam {BEAM_WIDTH}/first move"
+    return best, how
+
+
+@dataclass
+class Trace:
+    """One planner seed's figures at each budget."""
+
+    values: list[float]
+    first: list[int]
+    max_q: list[float]
+    seqs: list[tuple[int, ...]]
+    x_changed: int
+    resamples: int
+
+
+def trace(pl: DecMCTS, score: Scorer, budgets: Iterable[int]) -> Trace:
+    t = Trace([], [], [], [], 0, 0)
+    done = 0
+    for b in budgets:
+        pl.iterate(b - done)
+        done = b
+        seq = pl.chosen()
+        t.seqs.append(seq)
+        t.values.append(score(seq) if seq else 0.0)
+        t.first.append(seq[0] if seq else -1)
+        t.max_q.append(max(pl.q) if pl.q else 0.0)
+    t.x_changed, t.resamples = pl.x_changes, pl.resamples
+    return t
+
+
+def agreement(moves: list[int]) -> float:
+    """Share of seeds whose first move is the most common one."""
+    return max(moves.count(m) for m in set(moves)) / len(moves)
+
+
+def probe(scenario: Scenario, state: ProbeState, seeds: int, budgets: tuple[int, ...],
+          cls: type = DecMCTS) -> dict:
+    traces, score = [], None
+    t0 = time.perf_counter()
+    for s in range(seeds):
+        pl = fresh_planner(scenario, state, s, cls)
+        if score is None:
+            score = Scorer(pl)
+        traces.append(trace(pl, score, budgets))
+    plan_s = time.perf_counter() - t0
+    ref_by_move, how = reference(fresh_planner(scenario, state, 0), score)
+    for t in traces:  # the best of every run counts towards the reference too
+        for seq, v in zip(t.seqs, t.values, strict=True):
+            if seq and v > ref_by_move.get(seq[0], (-math.inf,))[0]:
+                ref_by_move[seq[0]] = (v, seq)
+    ranked = sorted(ref_by_move.items(), key=lambda kv: -kv[1][0])
+    ref, ref_move = ranked[0][1][0], ranked[0][0]
+    runner_up = ranked[1][1][0] if len(ranked) > 1 else -math.inf
+    decisive = ref > 0 and runner_up < 0.95 * ref  # best first move >= 5% better
+    rows = []
+    for i, b in enumerate(budgets):
+        vals = [t.values[i] for t in traces]
+        firsts = [t.first[i] for t in traces]
+        rows.append({
+            "budget": b, "mean": statistics.fmean(vals), "worst": min(vals),
+            "sem": statistics.stdev(vals) / math.sqrt(len(vals)) if len(vals) > 1 else 0.0,
+            "mean_ratio": statistics.fmean(vals) / ref if ref > 0 else 1.0,
+            "worst_ratio": min(vals) / ref if ref > 0 else 1.0,
+            "agree": agreement(firsts), "ref_move_share": firsts.count(ref_move) / len(firsts),
+            "max_q": statistics.fmean(t.max_q[i] for t in traces),
+        })
+    return {"state": state.label, "robot": state.robot, "step": state.step, "reference": ref,
+            "reference_how": how, "reference_move": ref_move, "runner_up": runner_up,
+            "decisive": decisive, "rows": rows, "plan_seconds": plan_s,
+            "x_changed": sum(t.x_changed for t in traces),
+            "resamples": sum(t.resamples for t in traces)}
+
+
+def quality_rows() -> list[tuple[str, Scenario]]:
+    from miucb_world.scenario import load_scenario
+
+    from .bench import scaling_scenario, team_file
+
+    return [("paper-two-robots", load_scenario(team_file("paper-two-robots"))),
+            ("paper-composition", load_scenario(team_file("paper-composition"))),
+            ("scale-40-4-8", scaling_scenario(40, 4, 8))]
+
+
+def format_probe(row: str, r: dict, team_budget: int) -> list[str]:
+    out = [f"{row} {r['state']} (robot {r['robot']}, step {r['step']}): reference "
+           f"{r['reference']:.3f} ({r['reference_how']}), best first move {r['reference_move']}"
+           f"{' (decisive: others <95%)' if r['decisive'] else ''}; X changed at "
+           f"{r['x_changed']} of {r['resamples']} resamples; {r['plan_seconds']:.1f} s planning"]
+    for x in r["rows"]:
+        mark = " <- team budget" if x["budget"] == team_budget else ""
+        out.append(f"  {x['budget']:>6}  mean {x['mean']:7.3f} ({x['mean_ratio']:6.1%})  worst "
+                   f"{x['worst']:7.3f} ({x['worst_ratio']:6.1%})  sem {x['sem']:.3f}  agree "
+                   f"{x['agree']:4.0%}  ref move {x['ref_move_share']:4.0%}  max q "
+                   f"{x['max_q']:.2f}{mark}")
+    return out
+
+
+def summary(results: list[dict]) -> list[str]:
+    """One line per probe state at the team file's own budget: value against the reference
+    (mean, worst seed), first-move agreement (and whether the state is decisive), max q, and
+    whether the anytime curve rises from 300 to 1k to 10k rollouts (within one standard error)."""
+    out = [f"{'row / state':<28}{'budget':>7}{'mean':>8}{'worst':>8}{'agree':>7}{'max q':>7}"
+           f"  rises 300->1k->10k"]
+    for r in results:
+        rows = {x["budget"]: x for x in r["rows"]}
+        t = rows[r["team_budget"]]
+        rises = "-"
+        if {300, 1000, 10000} <= rows.keys():
+            a, b, c = rows[300], rows[1000], rows[10000]
+            rises = "yes" if (b["mean"] + b["sem"] >= a["mean"] - a["sem"]
+                              and c["mean"] + c["sem"] >= b["mean"] - b["sem"]) else "no"
+        agree = f"{t['agree']:.0%}" + ("*" if r["decisive"] else "")
+        out.append(f"{r['row'] + ' / ' + r['state']:<28}{t['budget']:>7}{t['mean_ratio']:>8.1%}"
+                   f"{t['worst_ratio']:>8.1%}{agree:>7}{t['max_q']:>7.2f}  {rises}")
+    out.append("(* a decisive state: the reference's best first move beats every other by >= 5%)")
+    return out
+
+
+def run_quality(seeds: int = 8, budgets: tuple[int, ...] = BUDGETS, cls: type | None = None,
+                rows: list[tuple[str, Scenario]] | None = None,
+                planner: dict | None = None) -> list[dict]:
+    """The plan-quality section. `cls` and `planner` (setting overrides) change the planner
+    that is probed, never the team that makes the probe states, so variants compare on the
+    same states."""
+    cls = cls or DecMCTS
+    print(f"Probe states from seed {PROBE_SEED} (a tuning seed); {seeds} planner seeds each; "
+          f"values are exact expected\ndifference rewards of the sequence each planner would "
+          f"act on, as % of the reference.", flush=True)
+    results = []
+    t0 = time.perf_counter()
+    for row, sc in rows or quality_rows():
+        bs = tuple(sorted(set(budgets) | {sc.planner.iterations}))
+        probed = sc.with_overrides(planner=planner) if planner else sc
+        for state in probe_states(sc):
+            r = probe(probed, state, seeds, bs, cls)
+            r["row"], r["team_budget"] = row, sc.planner.iterations
+            results.append(r)
+            print("\n".join(format_probe(row, r, sc.planner.iterations)), flush=True)
+    print("\n" + "\n".join(summary(results)))
+    print(f"plan quality took {time.perf_counter() - t0:.0f} s", flush=True)
+    return results
