@@ -208,7 +208,7 @@ def test_up_whose_world_cannot_listen(tmp_path):
         busy.listen()
         port = str(busy.getsockname()[1])
         code, out, err = run_process(["up", TEAM, "--port", port, "--out", str(tmp_path)],
-                                     timeout=9)
+                                     timeout=60)  # a bound against a hang, not a speed test
     assert code == 1, out + err
     assert "Address already in use" in out and "is another mission running?" in out
     assert "world exited with status 1 before the mission ended; stopping the robots" in out

@@ -11,7 +11,7 @@ from deploy.simulate import simulate
 from miucb_world.scenario import load_scenario
 
 from .conftest import TEAMS
-from .procs import Team, alive, write_team
+from .procs import Team, alive, wait_for, write_team
 
 SHORT = dict(mission={"steps": 8}, planner={"iterations": 300, "rounds": 2})
 
@@ -74,9 +74,11 @@ def test_agent_outlives_a_dead_world_and_stops_on_sigterm(tmp_path):
             time.sleep(0.1)
         world.send_signal(signal.SIGKILL)
         world.wait(timeout=5)
-        time.sleep(3)  # the agents keep retrying and planning; none crashes for it
+        # the agents keep retrying and planning; none crashes for it (waited for, not slept:
+        # a loaded machine may still be planning the step when the world dies)
+        wait_for(lambda: "did not answer" in t.log("red") + t.log("green"), 60,
+                 "an agent to notice that the world does not answer")
         assert all(a.poll() is None for a in agents), [t.log(r) for r in t.robots]
-        assert "did not answer" in t.log("red") + t.log("green")
         for a in agents:
             a.send_signal(signal.SIGTERM)
         t0 = time.monotonic()
