@@ -84,7 +84,7 @@ def probe_states(scenario: Scenario, seed: int = PROBE_SEED) -> list[ProbeState]
     drive = scenario.with_overrides(
         planner={"iterations": min(DRIVE_BUDGET, scenario.planner.iterations)})
 
-    def at(pick: Callable[[int, dict[str, AgentCore]], str | None]) -> ProbeState:
+    def at(label: str, pick: Callable[[int, dict[str, AgentCore]], str | None]) -> ProbeState:
         last = None
         for rec, _, agents in lockstep(drive, seed):
             step = 0 if rec is None else rec.step
@@ -103,20 +103,14 @@ def probe_states(scenario: Scenario, seed: int = PROBE_SEED) -> list[ProbeState]
                 a.on_plan(p)
         return _snapshot(label, agents[robot])
 
-    label = "start"
-    states = [at(lambda step, agents: ids[0])]
-    label = "mid"
-
     def mid(step: int, agents: dict[str, AgentCore]) -> str | None:
         if step < 3:
             return None
         return next((r.id for r in order if _cue_near(agents[r.id], _reach(scenario, r.id))),
                     None)
 
-    states.append(at(mid))
-    label = "late"
-    states.append(at(lambda step, agents: ids[0] if step >= late_step else None))
-    return states
+    return [at("start", lambda step, agents: ids[0]), at("mid", mid),
+            at("late", lambda step, agents: ids[0] if step >= late_step else None)]
 
 
 def fresh_planner(scenario: Scenario, state: ProbeState, seed: int,
