@@ -7,6 +7,7 @@ machines are shared and noisy.
 from __future__ import annotations
 
 import gc
+import statistics
 import time
 import tracemalloc
 from contextlib import contextmanager
@@ -23,6 +24,8 @@ from miucb_world.scenario import Scenario, load_scenario
 from miucb_world.world import World
 
 from .simulate import split_budget
+
+RATE_WINDOWS = 6  # alternating windows per planner when two planners are compared
 
 
 def team_file(name: str) -> str:
@@ -138,26 +141,49 @@ def planner_class(cls: type | None):
         core.DecMCTS = saved
 
 
-def rollout_rate(scenario: Scenario, seconds: float, cls: type | None = None
-                 ) -> tuple[float, float, list[AgentCore], list]:
-    """Steady-state rollouts/s and evaluations/s of robot 0's planner on a warmed team."""
+def warmed(scenario: Scenario, cls: type | None = None) -> tuple[list[AgentCore], list]:
+    """A warmed team whose robot 0 has planned one step's budget (its per-cell caches full)."""
     with planner_class(cls):
         agents, readings = _team(scenario)
         _warm(agents, 200)
-    a = agents[0]
-    pl = a.planner
-    a.think(scenario.planner.iterations)  # one step's budget fills the per-cell caches
+    agents[0].think(scenario.planner.iterations)
+    return agents, readings
+
+
+def _window(agent: AgentCore, seconds: float) -> tuple[int, int, float]:
+    """Rollouts and evaluations of `agent` in about `seconds` of planning, and the time."""
+    pl = agent.planner
     it0, ev0, t0 = pl.iterations, pl.evaluations, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        a.think(100)
-    dt = time.perf_counter() - t0
-    return (pl.iterations - it0) / dt, (pl.evaluations - ev0) / dt, agents, readings
+        agent.think(100)
+    return pl.iterations - it0, pl.evaluations - ev0, time.perf_counter() - t0
+
+
+def rollout_rate(scenario: Scenario, seconds: float, baseline: type | None = None
+                 ) -> tuple[float, float, float | None, list[AgentCore], list]:
+    """Steady-state rollouts/s and evaluations/s of robot 0's planner on a warmed team; with
+    `baseline` (a planner class) also that planner's rollouts/s on the same row, timed in
+    alternating windows so that a shared machine's slow spells fall on both alike."""
+    agents, readings = warmed(scenario)
+    if baseline is None:
+        its, evs, dt = _window(agents[0], seconds)
+        return its / dt, evs / dt, None, agents, readings
+    other = warmed(scenario, baseline)[0][0]
+    new, old, evs = [], [], []
+    for _ in range(RATE_WINDOWS):
+        i, e, dt = _window(agents[0], seconds / RATE_WINDOWS)
+        new.append(i / dt)
+        evs.append(e / dt)
+        i, _, dt = _window(other, seconds / RATE_WINDOWS)
+        old.append(i / dt)
+    med = statistics.median
+    return med(new), med(evs), med(old), agents, readings
 
 
 def bench_row(label: str, scenario: Scenario, seconds: float, legacy: bool = False) -> dict:
-    its, evs, agents, readings = rollout_rate(scenario, seconds)
+    its, evs, old, agents, readings = rollout_rate(
+        scenario, seconds, LegacyDecMCTS if legacy else None)
     a = agents[0]
-    old = rollout_rate(scenario, seconds, LegacyDecMCTS)[0] if legacy else None
     fast, dense, err = _objective_ratio(a, seconds / 4)
     # peak memory of one planner: a fresh agent for robot 0, given what its teammates said,
     # built and run for one step's budget under tracemalloc
@@ -227,8 +253,8 @@ def run_bench(quick: bool = False, seconds: float = 0.8, legacy: bool = False,
           "largest disagreement. peak MiB: one\nplanner over one step's budget.", flush=True)
     if legacy:
         print("legacy/s: the planner as it was before the plan-quality work (miucb_agent/"
-              "decmcts_legacy.py),\ntimed on the same row in the same run; new/old: the ratio.",
-              flush=True)
+              "decmcts_legacy.py),\ntimed on the same row in the same run, in alternating "
+              f"windows (median of {RATE_WINDOWS} each);\nnew/old: the ratio.", flush=True)
     print(HEADER + (f"{'legacy/s':>9}{'new/old':>9}" if legacy else ""), flush=True)
     t0 = time.perf_counter()
     for label, sc in rows:

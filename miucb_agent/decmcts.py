@@ -18,6 +18,7 @@ the top-N selection becomes one numpy argsort over the nodes' best values.
 from __future__ import annotations
 
 import bisect
+import heapq
 import math
 import random
 import time
@@ -34,13 +35,17 @@ from .objectives import (
     PlanFootprint,
     TeamField,
     WindowFootprints,
+    differences,
     localize,
     plan_footprint,
 )
 
-PLANNER_VERSION = 2  # raise on any change that changes plans: experiment results key on it
+PLANNER_VERSION = 3  # raise on any change that changes plans: experiment results key on it
 FIELD_CACHE_BYTES = 32 << 20  # teammate fields kept per planner epoch
 KEEP_WEIGHT = 0.5  # weight of a kept subtree's statistics after the robot moves
+GOALS = 8  # hotspots a goal-directed rollout heads for
+FOLLOW = 0.2  # share of rollouts that vary the incumbent: the parent's best continuation
+GOAL_SHARE = 0.5  # share of rollouts that head for a hotspot before turning greedy
 MOMENTUM = 0.03  # a rollout keeps its heading if that cell's potential is within 3% of the best
 
 
@@ -248,7 +253,10 @@ class DecMCTS:
         self._pc_key: tuple = ()
         self._pc_combos: list[tuple[tuple, float]] = []
         self.best = [-math.inf] * len(self.n)  # best rollout value through each node
-        self._ranked: dict[Pose, list[tuple[int, Pose, int, float]]] | None = None
+        # the top-N of those bests (distinct sequences, by value): a min-heap and its members
+        self._top: list[tuple[float, int, tuple[int, ...]]] = []
+        self._in_top: set[tuple[int, ...]] = set()
+        self._ranked: dict[Pose, tuple[list, dict]] | None = None  # see _ranked_moves
 
     @property
     def max_depth(self) -> int:
@@ -263,6 +271,7 @@ class DecMCTS:
         self._eval_cache.clear()
         self.fmin, self.fmax = math.inf, -math.inf
         self.best = [-math.inf] * len(self.n)  # scored on the old belief
+        self._top, self._in_top = [], set()
         self._ranked = None
 
     # ---- teammates ----------------------------------------------------------------------------
@@ -369,9 +378,24 @@ class DecMCTS:
         h = np.zeros(shape)
         for worth, k in terms:
             h += _convolve(worth.reshape(shape), k)
+        self._goals = self._hotspots(h.ravel())
         h = _convolve(h, blur).ravel()
         jitter = np.random.default_rng(int(self.rng.random() * 2**32)).random(len(h))
         return h + 1e-9 * (1.0 + np.abs(h).max()) * jitter  # ties broken, the same per seed
+
+    def _hotspots(self, worth: np.ndarray) -> tuple[list[tuple[float, float]], list[float]]:
+        """Goal points for goal-directed rollouts: the window cells with the most worth of a
+        look from there (top GOALS), with cumulative weights proportional to that worth."""
+        k = min(GOALS, len(worth))
+        top = np.argpartition(-worth, k - 1)[:k]
+        top = top[worth[top] > 0]
+        if not len(top):
+            return [], []
+        w = worth[top]
+        pts = [tuple(self.grid.centres[self.window[i]].tolist()) for i in top.tolist()]
+        cum = np.cumsum(w / w.sum()).tolist()
+        cum[-1] = 1.0
+        return pts, cum
 
     def _mean_miss(self) -> tuple[np.ndarray, np.ndarray]:
         """The teammates' joint (scout, task) miss probability per window cell, averaged over
@@ -392,6 +416,7 @@ class DecMCTS:
         after any of them changed: the potential and the mean-field team."""
         miss = self._mean_miss()
         self._ranked = {}
+        self._goal_moves: dict[tuple[Pose, int], tuple | None] = {}
         self._h = self._potential(*miss)
         self._mean_field = TeamField(self._local_values, (), miss)
 
@@ -403,16 +428,30 @@ class DecMCTS:
             self._rings[c] = r
         return r
 
-    def _ranked_moves(self, pose: Pose) -> list[tuple[int, Pose, int, float]]:
-        """Legal moves from `pose` with their cell's potential, best first (cached until the
-        potential changes)."""
-        mv = self._ranked.get(pose)
-        if mv is None:
-            h, g2l = self._h, self.g2l
-            mv = sorted(((a, p, c, float(h[g2l[c]])) for a, p, c in self.motion.moves(pose)),
-                        key=lambda m: -m[3])
-            self._ranked[pose] = mv
-        return mv
+    def _ranked_moves(self, pose: Pose) -> tuple[list[tuple[int, Pose, int, float]],
+                                                  dict[int, tuple[int, Pose, int, float]]]:
+        """Legal moves from `pose` with their cell's potential, best first, and the same moves
+        by heading (cached until the potential changes)."""
+        h, g2l = self._h, self.g2l
+        mv = sorted(((a, p, c, float(h[g2l[c]])) for a, p, c in self.motion.moves(pose)),
+                    key=lambda m: -m[3])
+        entry = (mv, {m[0]: m for m in mv})
+        self._ranked[pose] = entry
+        return entry
+
+    def _toward(self, pose: Pose, goal: int, mv: list) -> tuple | None:
+        """The move from `pose` that gets closest to hotspot `goal`; None once within one
+        primitive of it (cached with the ranked moves)."""
+        key = (pose, goal)
+        m = self._goal_moves.get(key, 0)
+        if m == 0:
+            target = self._goals[0][goal]
+            if math.dist(pose, target) <= self.motion.step:
+                m = None
+            else:
+                m = min(mv, key=lambda m: math.dist(m[1], target))
+            self._goal_moves[key] = m
+        return m
 
     # ---- search -------------------------------------------------------------------------------
     def _own(self, cells: list[int]) -> PlanFootprint:
@@ -471,44 +510,67 @@ class DecMCTS:
         acts = [self.action[k] for k in path[1:]]
         pose = self.pose[node]
         rnd = self.rng.random
-        ranked = self._ranked_moves
+        table, ranked = self._ranked, self._ranked_moves
         eps = p.rollout_random
         # a rollout keeps away from where it has been: no cell within one primitive of a
         # pose before the current one (backtracking re-covers what the robot just saw)
-        ring = self._ring
+        rings, ring = self._rings, self._ring
         here = self.cell[0]
         near: set[int] = set()
         for c in cells:
-            near.update(ring(here))
+            near.update(rings.get(here) or ring(here))
             here = c
         prev = acts[-1] if acts else -1
+        # Three kinds of rollout: the best continuation known after the parent, tried after
+        # this node's move instead (a local variation of the incumbent); heading for one of
+        # the potential's hotspots, then greedy; greedy from the start
+        follow: tuple[int, ...] = ()
+        goal = -1
+        if len(path) > 1 and rnd() < FOLLOW:
+            follow = self.seq[path[-2]][self.depth[node]:]
+        if not follow and self._goals[0] and rnd() < GOAL_SHARE:
+            goal = bisect.bisect_right(self._goals[1], rnd())
+        fi = 0
         for _ in range(dmax - self.depth[node]):
-            mv = ranked(pose)
+            entry = table.get(pose) or ranked(pose)
+            mv = entry[0]
             if not mv:
                 break
-            if rnd() < eps:
-                a, pose, c, _ = mv[int(rnd() * len(mv))]
-            else:  # greedy on the potential; straight on when that is nearly as good
-                m = next((m for m in mv if m[2] not in near), mv[0])
-                if m[0] != prev:
-                    for m2 in mv:
-                        if m2[0] == prev:
-                            if m2[3] >= m[3] - MOMENTUM * abs(m[3]) and m2[2] not in near:
-                                m = m2
-                            break
-                a, pose, c, _ = m
+            if fi < len(follow):
+                m = entry[1].get(follow[fi])
+                fi += 1
+                if m is None:  # the variation ran into an obstacle: greedy from here
+                    follow, m = (), mv[0]
+            elif goal >= 0:
+                m = self._toward(pose, goal, mv)
+                if m is None:  # arrived: greedy from here
+                    goal = -1
+            else:
+                m = None
+            if m is None:
+                if rnd() < eps:
+                    m = mv[int(rnd() * len(mv))]
+                else:  # greedy on the potential; straight on when that is nearly as good
+                    m = mv[0]
+                    if m[2] in near:
+                        m = next((m for m in mv if m[2] not in near), m)
+                    if m[0] != prev:
+                        m2 = entry[1].get(prev)
+                        if (m2 is not None and m2[3] >= m[3] - MOMENTUM * abs(m[3])
+                                and m2[2] not in near):
+                            m = m2
+            a, pose, c = m[0], m[1], m[2]
             prev = a
-            near.update(ring(here))
+            near.update(rings.get(here) or ring(here))
             here = c
             acts.append(a)
             cells.append(c)
         if cells:
-            own = self._own(cells)
-            f = self._field(self._sample_combo()).difference(own)
             # the best completion is judged on the teammates' mean field: one sampled plan
             # each is too noisy a judge (a rare plan of theirs that leaves a target open makes
             # a lucky score that no other draw repeats)
-            fm = self._mean_field.difference(own)
+            f, fm = differences(self._field(self._sample_combo()), self._mean_field,
+                                self._own(cells))
         else:
             f = fm = 0.0
         self.evaluations += 1
@@ -534,31 +596,36 @@ class DecMCTS:
                 if seq is None:
                     seq = tuple(acts)
                 self.seq[k] = seq
+        if seq is not None:
+            self._offer(seq, fm)
+
+    def _offer(self, seq: tuple[int, ...], value: float) -> None:
+        """A node's new best completion: into the top-N if it ranks there."""
+        top = self._top
+        if seq in self._in_top:
+            return
+        if len(top) < self.params.top_n:
+            heapq.heappush(top, (value, -self.evaluations, seq))
+        elif value > top[0][0]:
+            _, _, out = heapq.heappushpop(top, (value, -self.evaluations, seq))
+            self._in_top.discard(out)
+        else:
+            return
+        self._in_top.add(seq)
 
     # ---- the plan distribution ----------------------------------------------------------------
     def _resample(self) -> None:
         """X = the top-N distinct best completions found through the tree's nodes, ranked by
-        their value against the teammates' mean field. Compared with the old X as a set: a
+        their value against the teammates' mean field (earlier finds first among equals; kept
+        up to date as they are found, see `_offer`). Compared with the old X as a set: a
         sequence that stays keeps its q, so q can concentrate."""
         if len(self.best) <= 1:
             return
-        best = np.asarray(self.best)
-        order = np.argsort(-best, kind="stable")
-        out: list[tuple[int, ...]] = []
-        seen = set()
-        for k in order.tolist():
-            if not math.isfinite(best[k]):
-                break
-            seq = self.seq[k]
-            if seq and seq not in seen:
-                seen.add(seq)
-                out.append(seq)
-                if len(out) == self.params.top_n:
-                    break
-        self._pc_combos = []  # fresh teammate samples for each new X
+        out = [seq for _, _, seq in sorted(self._top, reverse=True)]
         self.resamples += 1
         if set(out) != set(self.X):
             self.x_changes += 1
+            self._pc_combos = []  # fresh teammate samples for each new X
         # sequences that stay keep their q, new ones enter with a fair share; renormalised
         if not out:
             self.X, self.q = [], []

@@ -36,6 +36,7 @@ from .objectives import (
     plan_footprint,
 )
 
+LEGACY_TAU = 10  # the team files' updates_per_resample when this planner was current
 FIELD_CACHE_BYTES = 32 << 20  # teammate fields kept per planner epoch
 KEEP_WEIGHT = 0.5  # weight of a kept subtree's statistics after the robot moves
 
@@ -481,7 +482,7 @@ class DecMCTS:
             self.iterations += 1
             self._rollouts += 1
             if self._rollouts % p.rollouts_per_update == 0:
-                if not self.X or self._updates % p.updates_per_resample == 0:
+                if not self.X or self._updates % LEGACY_TAU == 0:
                     self._resample()
                 self._update_distribution()
                 self._updates += 1

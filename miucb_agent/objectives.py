@@ -212,6 +212,30 @@ class TeamField:
         return f
 
 
+def differences(a: TeamField, b: TeamField, own: PlanFootprint) -> tuple[float, float]:
+    """`(a.difference(own), b.difference(own))` for two fields on the same cell values, with
+    the own plan's share (its miss probabilities, its cells' weights) computed once: the
+    planner scores every rollout against a sampled teammate plan and their mean field."""
+    v = a.values
+    sc, tc = own.scout_cells, own.task_cells
+    if v.kind == "info" and len(sc):
+        e = np.expm1(own.scout_logmiss)
+        return float(-np.dot(a.w_scout[sc], e)), float(-np.dot(b.w_scout[sc], e))
+    if a.base is None:  # expectimax (or info for a task-only robot)
+        e = np.expm1(own.task_logmiss)
+        return float(-np.dot(a.z[tc], e)), float(-np.dot(b.z[tc], e))
+    fa = fb = 0.0
+    if len(sc):
+        e = np.expm1(own.scout_logmiss)
+        fa, fb = float(-np.dot(a.w_scout[sc], e)), float(-np.dot(b.w_scout[sc], e))
+    if len(tc):
+        m = np.exp(own.task_logmiss)
+        w = v.a[tc]
+        fa += v.delta * float((np.log1p(w - a.z[tc] * m) - a.base[tc]).sum())
+        fb += v.delta * float((np.log1p(w - b.z[tc] * m) - b.base[tc]).sum())
+    return fa, fb
+
+
 def dense_team_objective(values: CellValues, plans: Sequence[tuple[Sequence[int],
                          Footprints | None, Footprints | None]]) -> float:
     """g over a joint plan, the plain way: a dense visibility map per pose. The reference the

@@ -161,7 +161,7 @@ class PlannerParams(_Strict):
     iterations: int = Field(1000, ge=1, description="rollouts per mission step, per robot")
     rounds: int = Field(4, ge=1, description="plan exchanges per step (lockstep)")
     rollouts_per_update: int = Field(10, ge=1, description="GrowTree samples per q update")
-    updates_per_resample: int = Field(10, ge=1, description="tau: q updates between X resamples")
+    updates_per_resample: int = Field(2, ge=1, description="tau: q updates between X resamples")
     top_n: int = Field(10, ge=1, le=64, description="|X_r|, sequences in the plan distribution")
     gamma: float = Field(0.95, gt=0.5, lt=1, description="D-UCT discount")
     c_p: float = Field(0.36, gt=1 / math.sqrt(8), description="D-UCT exploration constant")

@@ -503,10 +503,15 @@ def test_fast_difference_reward_equals_dense(which, kind):
             cells = rng.choice(free, int(rng.integers(1, max_len + 1))).tolist()
             if trial % 5 == 0:
                 cells = cells + cells[:1]  # a repeated pose
-            fast = field.difference(ob.plan_footprint(cells, s, t, n))
+            own = ob.plan_footprint(cells, s, t, n)
+            fast = field.difference(own)
             dense = (ob.dense_team_objective(values, [(cells, s, t)] + others)
                      - ob.dense_team_objective(values, others))
             assert math.isclose(fast, dense, rel_tol=1e-9, abs_tol=1e-12), (trial, s, t)
+            # the planner's fused pair: against these teammates and against none, the same
+            # floats as two separate evaluations
+            alone = ob.TeamField(values, [])
+            assert ob.differences(field, alone, own) == (fast, alone.difference(own))
             if kind == "expectimax" and t is None:
                 assert fast == 0.0  # a scout-only robot earns nothing under expectimax
             nonzero += abs(dense) > 1e-6

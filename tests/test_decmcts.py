@@ -149,11 +149,20 @@ def test_each_node_keeps_the_best_completion_found_through_it(small):
         if kids:  # what a child found was found through k too (k's own first rollout aside)
             assert pl.best[k] >= max(pl.best[c] for c in kids)
     assert scored > 100
-    # X: the top-N distinct best completions
-    ranked = sorted({pl.seq[k]: pl.best[k] for k in range(1, pl.tree_size)
-                     if math.isfinite(pl.best[k])}.items(), key=lambda kv: -kv[1])
+    # X: the top-N distinct best completions found, best first; nothing a node holds now
+    # is better than X's worst
     pl._resample()
-    assert [s for s, _ in ranked[:pl.params.top_n]] == pl.X
+
+    def value(seq):
+        cells = [pl.grid.cell_of(x) for x in pl.motion.rollout_poses(pl.root_pose, seq)]
+        return pl._mean_field.difference(pl._own(cells))
+
+    xs = [value(x) for x in pl.X]
+    assert len(set(pl.X)) == len(pl.X) == pl.params.top_n
+    assert xs == sorted(xs, reverse=True)
+    held = {pl.seq[k]: pl.best[k] for k in range(1, pl.tree_size) if math.isfinite(pl.best[k])}
+    assert max(v for s, v in held.items() if s not in pl.X) <= xs[-1]
+    assert max(held.values()) == xs[0]
 
 
 def test_a_reranked_x_keeps_q(small):
@@ -163,10 +172,7 @@ def test_a_reranked_x_keeps_q(small):
     old = dict(zip(pl.X, pl.q, strict=True))
     assert len(old) >= 3 and max(pl.q) > min(pl.q)
     # reverse the ranking of X's sequences without changing the set
-    nodes = {x: [k for k in range(pl.tree_size) if pl.seq[k] == x] for x in pl.X}
-    for rank, x in enumerate(pl.X):
-        for k in nodes[x]:
-            pl.best[k] = 1e6 + rank
+    pl._top = [(1e6 + rank, 0, x) for rank, x in enumerate(pl.X)]
     changes = pl.x_changes
     pl._resample()
     assert list(reversed(list(old))) == pl.X
@@ -181,9 +187,11 @@ def test_new_sequences_enter_x_with_a_fair_share(small):
     kept = pl.X[:-1]
     old = dict(zip(pl.X, pl.q, strict=True))
     drop = pl.X[-1]
-    for k in range(pl.tree_size):
-        if pl.seq[k] == drop:
-            pl.best[k] = -math.inf
+    pl._top = [e for e in pl._top if e[2] != drop]
+    pl._in_top.discard(drop)
+    fresh = next(pl.seq[k] for k in range(1, pl.tree_size) if len(pl.seq[k]) == pl.max_depth
+                 and pl.seq[k] not in old)
+    pl._offer(fresh, -1e6)  # a newcomer, however poor, fills the free place
     pl._resample()
     new = [x for x in pl.X if x not in old]
     assert set(kept) <= set(pl.X) and len(new) == 1

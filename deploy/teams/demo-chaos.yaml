@@ -61,7 +61,7 @@ planner:                  # more rollouts per step than the paper's file: slower
   iterations: 1500        # costs a few steps, not the rest of the mission
   rounds: 2
   rollouts_per_update: 10
-  updates_per_resample: 10
+  updates_per_resample: 2
   top_n: 10
   gamma: 0.99
   c_p: 0.36

@@ -52,7 +52,7 @@ planner:
   iterations: 1000        # rollouts per robot per step, as for the two-robot file
   rounds: 4
   rollouts_per_update: 10
-  updates_per_resample: 10
+  updates_per_resample: 2
   top_n: 10
   gamma: 0.99
   c_p: 0.36

@@ -59,7 +59,7 @@ planner:
   iterations: 1000        # rollouts per robot per step (chosen on `miucb bench --quality`)
   rounds: 4               # plan exchanges per step
   rollouts_per_update: 10 # Best et al.: 10 rollouts per distribution update
-  updates_per_resample: 10   # tau
+  updates_per_resample: 2    # tau: X re-chosen every 20 rollouts (`miucb bench --quality`)
   top_n: 10               # |X|
   gamma: 0.99
   c_p: 0.36
