@@ -235,12 +235,14 @@ def cmd_world(args: argparse.Namespace) -> int:
 
     from miucb_world.ledger import Ledger
     from miucb_world.server import WorldServer
+    from miucb_world.supervisor import die_with_supervisor
     from miucb_world.transport import ZenohBus, exit_on_sigterm, zenoh_config
 
     scenario, deploy, runtime = _team(args.teamfile, args.clock)
     _logging("world")
     keyring, unsigned = _keyring(args, runtime, scenario, "world")
     exit_on_sigterm()
+    die_with_supervisor()
     listen = args.listen or world_endpoint(deploy)
     cfg = zenoh_config(mode=args.mode, listen=[listen], connect=args.connect or [],
                        lease_ms=runtime.lease_ms)
@@ -279,6 +281,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     from miucb_agent.faults import FaultSpec, FaultyBus
     from miucb_agent.shell import AgentShell, WorldGone
+    from miucb_world.supervisor import die_with_supervisor
     from miucb_world.transport import ZenohBus, exit_on_sigterm, zenoh_config
     from miucb_world.wire import Keys
 
@@ -292,6 +295,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     keyring, unsigned = _keyring(args, runtime, scenario, "agent")
     identity = f"robot:{args.robot}"
     exit_on_sigterm()
+    die_with_supervisor()
     connect = args.connect or [world_endpoint(deploy)]
     cfg = zenoh_config(mode=args.mode, listen=[args.listen], connect=connect,
                        lease_ms=runtime.lease_ms)

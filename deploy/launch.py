@@ -44,6 +44,7 @@ from pydantic import (
 
 from miucb_world.results import format_metrics
 from miucb_world.scenario import ScenarioError, load_team_file, runtime_spec
+from miucb_world.supervisor import SUPERVISOR_ENV
 
 WORLD = "world"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -570,7 +571,7 @@ class Launcher:
 
     def _start(self, name: str, rejoin: bool, why: str = "") -> None:
         argv = self.command_for(self.plan, name, rejoin)
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", SUPERVISOR_ENV: str(os.getpid())}
         env.pop("MIUCB_KEY", None)  # never the key itself in a child's environment
         if self.plan.key_file is not None:  # the key's path, in the environment, never argv
             env["MIUCB_KEY_FILE"] = str(self.plan.key_file)

@@ -33,8 +33,15 @@ from .conftest import TEAMS
 from .procs import BeliefDigests, alive, write_team
 
 ROBOTS = ["red", "green"]
-# Slow enough steps (about 0.1 s each here) that a restarted robot has steps left to rejoin.
-LONG = dict(planner={"iterations": 1500, "rounds": 2}, runtime={"lease_ms": 1000})
+# Slow enough steps (about 0.3 s each on a 2-core machine) that a restarted robot has steps
+# left to rejoin.
+LONG = dict(planner={"iterations": 600, "rounds": 2}, runtime={"lease_ms": 1000})
+
+
+def ran_to_the_end(results: dict, steps: int) -> bool:
+    """The mission completed: all its steps, or fewer because every target was confirmed."""
+    return results["completed"] and (
+        results["steps"] == steps or results["confirmed"] == results["targets"])
 
 
 def chaos(**per_service: list[dict]) -> dict:
@@ -380,19 +387,19 @@ def test_robot_killed_at_step_n_and_started_at_m_rejoins_with_the_team_belief(tm
     assert any("teammate green is gone" in ln for ln in service_lines(text, "red"))
     assert any("recovered the team's belief from red" in ln for ln in service_lines(text, "green"))
     results = json.loads((up.out_dir / "results.json").read_text())
-    assert results["completed"] and results["steps"] == 30
+    assert ran_to_the_end(results, 30)
     # after its first step back (when it may still be catching up), green holds exactly red's
     # belief at every step, to the last
     back = min(s for (r, s) in states.digests if r == "green" and s > 8)
     common = sorted(s for (r, s) in states.digests if r == "green" and s > back
                     and ("red", s) in states.digests)
-    assert common and common[-1] == 30, states.digests
+    assert common and common[-1] == results["steps"], states.digests
     for s in common:
         assert states.digests[("green", s)] == states.digests[("red", s)], s
 
 
 def test_robot_paused_longer_than_the_lease_leaves_and_comes_back(tmp_path):
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 50}, **LONG,
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 30}, **LONG,
                       services=chaos(red=[{"at_step": 4, "action": "pause", "seconds": 3}]))
     assert yaml.safe_load(team.read_text())["runtime"]["lease_ms"] == 1000  # < 3 s
     with Up(tmp_path, team) as up:
@@ -410,7 +417,7 @@ def test_robot_paused_longer_than_the_lease_leaves_and_comes_back(tmp_path):
     assert order[0] == paused[0] and order[-1] == "teammate red is back", order
     assert at[resumed[0]] > max(at["world WARNING robot red left"], at["teammate red is gone"])
     results = json.loads((up.out_dir / "results.json").read_text())
-    assert results["completed"] and results["steps"] == 50
+    assert ran_to_the_end(results, 30)
 
 
 def test_robot_rejoining_while_a_teammate_is_paused_does_not_wait_for_skipped_steps(tmp_path):
@@ -440,7 +447,7 @@ def test_robot_rejoining_while_a_teammate_is_paused_does_not_wait_for_skipped_st
         waits[name] = int(re.search(r"(\d+) waits timed out", over[0])[1])
     assert waits == {"red": 0, "green": 0}, text
     results = json.loads((up.out_dir / "results.json").read_text())
-    assert results["completed"] and results["steps"] == 16
+    assert ran_to_the_end(results, 16)
 
 
 def test_world_killed_by_chaos_resumes_from_its_ledger(tmp_path):
@@ -477,8 +484,26 @@ def test_world_resumed_after_a_robot_was_killed_for_good_goes_on_without_it(tmp_
     assert code == 0, text + err
     assert "resumed without green" in text and "robots never joined" not in text, text
     results = json.loads((up.out_dir / "results.json").read_text())
-    assert results["completed"] and results["steps"] == 20
+    assert ran_to_the_end(results, 20)
     assert results["distance"]["green"] <= 3 * 2.5  # it never came back
+
+
+def test_launcher_killed_leaves_no_process_of_the_mission(tmp_path):
+    """kill -9 of `miucb up`: its children notice their launcher is gone and stop within 2 s,
+    instead of running on unsupervised with their output going nowhere."""
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 40}, **LONG)
+    with Up(tmp_path, team) as up:
+        up.wait_for(r"step 2/40 done", 60)
+        pids = up.child_pids()
+        assert len(pids) == 3, up.text()
+        os.kill(up.proc.pid, signal.SIGKILL)
+        up.wait(timeout=5)
+        t0 = time.monotonic()
+        while (left := [p for p in pids if alive(p)]) and time.monotonic() - t0 < 2.0:
+            time.sleep(0.02)
+        took = time.monotonic() - t0
+    assert not left, (left, up.text())
+    assert took < 2.0
 
 
 def test_sigterm_while_children_are_paused_leaves_no_process(tmp_path):

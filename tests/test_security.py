@@ -355,7 +355,9 @@ def test_up_makes_a_private_mission_key_and_passes_it_in_the_environment(tmp_pat
     key = read_key_file(plan.key_file).hex()
     assert len(seen) == 3
     for child in seen:
-        assert child["env"] == {"MIUCB_KEY_FILE": str(plan.key_file)}  # not the stray key
+        # the key file's path, not the stray key; and the launcher's pid (children die with it)
+        assert child["env"] == {"MIUCB_KEY_FILE": str(plan.key_file),
+                                "MIUCB_SUPERVISOR": str(os.getpid())}
         assert key not in " ".join(child["argv"]) and "--insecure" not in child["argv"]
     # a given key file is used as it is; --insecure, or the team file, turns signing off
     given = write_key_file(tmp_path / "given.key")
