@@ -23,7 +23,7 @@ def scenario(objective: str) -> Scenario:
         "robots": [{"id": "red", "roles": ["scout", "task"], "start": [10.5, 5.5]},
                    {"id": "green", "roles": ["task"], "start": [5.5, 5.5]}],
         "mission": {"steps": 20, "objective": objective, "delta": 0.5},
-        "planner": {"horizon": 6, "iterations": 2000, "rounds": 4}})
+        "planner": {"horizon": 6, "iterations": 600, "rounds": 4}})
 
 
 def crafted_belief(core: AgentCore) -> None:

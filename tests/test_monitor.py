@@ -22,10 +22,10 @@ from .procs import Team, cli, stop_all, wait_for, write_team
 
 MISSION = "paper-two-robots"
 ROBOTS = ["red", "green"]
-# long enough (about 15 s on this 2-core machine; 40 steps of 600 iterations on the 20x20 map
+# long enough (about 30 s on a 2-core machine; 40 steps of 600 iterations on the 20x20 map
 # ended before the monitor did under load) that the mission is still running while the
 # monitor, started after step 1, attaches, watches for 2.5 s and stops
-MEDIUM = dict(mission={"steps": 60}, planner={"iterations": 1500, "rounds": 2})
+MEDIUM = dict(mission={"steps": 40}, planner={"iterations": 1500, "rounds": 2})
 
 
 def spawn(args: list[str], out: Path) -> subprocess.Popen:

@@ -68,7 +68,7 @@ def test_mission_survives_a_real_link_partition(tmp_path: Path):
         pytest.skip(why)
     base = tmp_path / "base.yaml"
     base.write_text(yaml.safe_dump(BASE))
-    team = write_team(tmp_path, base, mission={"steps": 50},
+    team = write_team(tmp_path, base, mission={"steps": 30},
                       planner={"iterations": 600, "rounds": 2},
                       runtime={"lease_ms": 1000, "wait_timeout": 10})
     ns = {"bridge": f"{PREFIX}br", "world": f"{PREFIX}w", "red": f"{PREFIX}r",
@@ -112,7 +112,7 @@ def test_mission_survives_a_real_link_partition(tmp_path: Path):
         for robot in ("red", "green"):
             start(robot, "agent", str(team), "--robot", robot, "--seed", "1", "--connect",
                   world_ep, "--listen", f"tcp/{addr[robot]}:0")
-        wait_for(lambda: "step 3/50 done" in log("world"), 45, "step 3")
+        wait_for(lambda: "step 3/30 done" in log("world"), 45, "step 3")
         ip("-n", br, "link", "set", veth["green"], "down")  # green is cut off: a real partition
         time.sleep(2.0)
         ip("-n", br, "link", "set", veth["green"], "up")

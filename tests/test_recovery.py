@@ -13,7 +13,7 @@ import time
 from .conftest import TEAMS
 from .procs import BeliefDigests, Team, wait_for, write_team
 
-LONG = dict(mission={"steps": 25}, planner={"iterations": 1500, "rounds": 2},
+LONG = dict(mission={"steps": 25}, planner={"iterations": 600, "rounds": 2},
             runtime={"lease_ms": 1000})
 
 

@@ -10,6 +10,7 @@ from deploy.simulate import simulate, split_budget
 from miucb_world.world import World
 
 from .conftest import TEAMS, small_scenario
+from .procs import write_team
 
 
 def test_split_budget():
@@ -44,7 +45,9 @@ def test_same_seed_same_mission(small):
 
 
 def test_cli_simulate_twice_identical_output(tmp_path):
-    team = TEAMS / "paper-two-robots.yaml"
+    # the shipped paper team, shortened: determinism does not need the full budget
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 12},
+                      planner={"iterations": 300})
     outs = []
     for k in range(2):
         js = tmp_path / f"run{k}.json"
@@ -54,6 +57,6 @@ def test_cli_simulate_twice_identical_output(tmp_path):
         outs.append((p.stdout.replace(str(js), "X"), json.loads(js.read_text())))
     assert outs[0] == outs[1]
     assert "targets confirmed" in outs[0][0] and "reward per distance" in outs[0][0]
-    assert "step   1/40" in outs[0][0]
+    assert "step   1/12" in outs[0][0]
     data = outs[0][1]
     assert data["seed"] == 1 and data["targets"] == 3 and len(data["history"]) == data["steps"]
