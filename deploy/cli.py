@@ -26,6 +26,7 @@ def _team(path: str, clock: str | None = None):
     """
     from miucb_agent.faults import FaultSpec
     from miucb_world.scenario import runtime_spec
+    from miucb_world.world import check_targets_fit
 
     from .launch import find_team_file, parse_deploy
 
@@ -35,6 +36,7 @@ def _team(path: str, clock: str | None = None):
         parse_deploy(deploy, [r.id for r in scenario.robots], path)  # services, zenoh
         runtime = runtime_spec(deploy, path)
         FaultSpec.from_section(deploy.get("faults"), path, [r.id for r in scenario.robots])
+        check_targets_fit(scenario, path)
     except ScenarioError as e:
         print(f"miucb: {e}", file=sys.stderr)
         raise SystemExit(2) from None
@@ -252,7 +254,7 @@ def cmd_world(args: argparse.Namespace) -> int:
     except zenoh.ZError as e:
         forget_auth()
         return _zenoh_failed("world", listen, e)
-    ledger = None
+    ledger = server = None
     try:
         if args.resume and not args.ledger:
             print("miucb world: --resume needs --ledger (the mission to resume)", file=sys.stderr)
@@ -267,6 +269,12 @@ def cmd_world(args: argparse.Namespace) -> int:
     finally:
         bus.close()
         forget_auth()
+        if server is not None:
+            # a step request still arriving in a Zenoh callback (after Ctrl-C) is answered
+            # "not open" and writes nothing, instead of finding the ledger closed
+            with server.lock:
+                if server.state == "running":
+                    server.state = "stopping"
         if ledger is not None:
             ledger.close()
     if args.results:

@@ -45,6 +45,7 @@ from pydantic import (
 from miucb_world.results import format_metrics
 from miucb_world.scenario import ScenarioError, load_team_file, runtime_spec
 from miucb_world.supervisor import SUPERVISOR_ENV
+from miucb_world.world import check_targets_fit
 
 WORLD = "world"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -54,6 +55,8 @@ _ENDPOINT = re.compile(r"^tcp/(?P<host>[^\s/]+):(?P<port>\d{1,5})$")
 # What the world server logs (miucb_world/server.py), the only way the launcher learns the step.
 _STEP_DONE = re.compile(r"\bstep (\d+)/\d+ done\b")
 _RESUMED = re.compile(r"\bresuming mission at step (\d+)\b")
+_WORLD_UP = re.compile(r"\bworld up: mission ")  # the world's bus is open: it is listening
+EXIT_BAD_INPUT = 2
 
 
 class DeployError(ScenarioError):
@@ -382,6 +385,7 @@ def make_plan(teamfile: str | Path, seed: int = 1, port: int | None = None,
             raise ScenarioError(f"{e}\n  (scripted chaos goes in each service's entry: "
                                 "services.<name>.chaos)") from None
         raise
+    check_targets_fit(scenario, teamfile)
     robots = tuple(r.id for r in scenario.robots)
     runtime = runtime_spec(sections, teamfile)  # fail here once, not in every child
     dep = parse_deploy(sections, robots, teamfile, scenario.mission.steps, runtime.clock)
@@ -502,7 +506,7 @@ class Launcher:
                  out: IO[str] | None = None, restart_limit: int = RESTART_LIMIT,
                  backoff: float = 0.5, linger: float = 3.0, grace: float = 3.0,
                  timeout: float | None = None, start_gap: float = 0.3,
-                 orphan_wait: float = 10.0, poll: float = 0.05):
+                 orphan_wait: float = 10.0, poll: float = 0.05, world_wait: float = 30.0):
         self.plan = plan
         self.command_for = command_for
         self.out = out if out is not None else sys.stdout
@@ -510,6 +514,10 @@ class Launcher:
             restart_limit, backoff, linger, grace)
         self.timeout, self.start_gap, self.poll = timeout, start_gap, poll
         self.orphan_wait = orphan_wait
+        # robots start once the world says it listens (`miucb world` does; another command
+        # for the world is given `start_gap` instead)
+        self.world_wait = world_wait if command_for is default_command else None
+        self._world_up = threading.Event()
         self.started: list[tuple[str, int, list[str]]] = []  # (service, pid, argv), every start
         self._live: dict[str, _Child] = {}
         self._threads: list[threading.Thread] = []
@@ -558,6 +566,9 @@ class Launcher:
     def _note_step(self, line: str) -> None:
         """The mission's progress from a world line: `step N/M done`, or `resuming mission at
         step K` (steps before K are done). Only ever grows."""
+        if _WORLD_UP.search(line):
+            self._world_up.set()
+            return
         if m := _STEP_DONE.search(line):
             done = int(m[1])
         elif m := _RESUMED.search(line):
@@ -715,6 +726,20 @@ class Launcher:
         while self._stop_signal is None and (left := end - time.monotonic()) > 0:
             time.sleep(min(self.poll, left))
 
+    def _await_world(self) -> bool:
+        """Wait until the world says it listens; False if it exited (say, its port is taken)
+        or stayed silent for `world_wait` seconds. A stop request ends the wait (True: the
+        main loop then stops everything)."""
+        end = time.monotonic() + self.world_wait
+        child = self._live[WORLD]
+        while not self._world_up.is_set():
+            if self._stop_signal is not None:
+                return True
+            if self._exited(child) or time.monotonic() >= end:
+                return False
+            time.sleep(self.poll)
+        return True
+
     # -- the run
 
     def run(self) -> Outcome:
@@ -736,9 +761,15 @@ class Launcher:
                 if self._stop_signal is not None:
                     break
                 self._start(name, rejoin=False)
-                if name in dependents:
+                if name == WORLD and self.world_wait is not None:
+                    if not self._await_world():
+                        code = EXIT_BAD_INPUT
+                        reason = (f"the world did not start listening on {plan.endpoint} "
+                                  "(its output says why); no robot was started")
+                        break
+                elif name in dependents:
                     self._nap(self.start_gap)
-            while True:
+            while code != EXIT_BAD_INPUT:
                 now = time.monotonic()
                 if self._stop_signal is not None:
                     sig = signal.Signals(self._stop_signal)

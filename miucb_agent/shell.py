@@ -436,6 +436,8 @@ class AgentShell:
         result = reply_to_result(reply)
         with self._belief_lock:
             reading = self.core.observe(result, action if step > 0 else None)
+            # the world's record, not this process's count (which restarts from 0 with it)
+            self.core.distance = reply.distance
         # stale buffers from steps we will never wait for again
         for old in [k for k in self.plans if k[0] < self.core.step - 1]:
             del self.plans[old]

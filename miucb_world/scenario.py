@@ -28,6 +28,16 @@ class ScenarioError(ValueError):
     """A team file that cannot be used; the message names the file, the field and the reason."""
 
 
+# Bounds on a team file; generous for real teams, and what keeps a bad file from hanging or
+# exhausting a process (raise them here if a real team needs more).
+MAX_TEAM_FILE_BYTES = 1 << 20
+MAX_DEPTH = 32  # nesting of YAML mappings and lists
+MAX_VALUES = 200_000  # scalars, lists and mappings, aliases counted each time they are used
+MAX_ROBOTS = 256
+MAX_ITERATIONS = 1_000_000  # rollouts per robot per step
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's when there: 5x faster
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -158,8 +168,9 @@ class PlannerParams(_Strict):
     """Dec-MCTS parameters (Best et al. 2019, Algorithms 1-3)."""
 
     horizon: int = Field(8, ge=1, le=64, description="primitives per planned sequence")
-    iterations: int = Field(1000, ge=1, description="rollouts per mission step, per robot")
-    rounds: int = Field(4, ge=1, description="plan exchanges per step (lockstep)")
+    iterations: int = Field(1000, ge=1, le=MAX_ITERATIONS,
+                            description="rollouts per mission step, per robot")
+    rounds: int = Field(4, ge=1, le=1000, description="plan exchanges per step (lockstep)")
     rollouts_per_update: int = Field(10, ge=1, description="GrowTree samples per q update")
     updates_per_resample: int = Field(2, ge=1, description="tau: q updates between X resamples")
     top_n: int = Field(10, ge=1, le=64, description="|X_r|, sequences in the plan distribution")
@@ -173,7 +184,8 @@ class PlannerParams(_Strict):
         0.1, ge=0, le=1, description="share of rollout moves drawn at random; the rest are "
         "greedy on the planner's potential map")
     pc_samples: int = Field(
-        16, ge=1, description="teammate joint plans per q-update expectation (exact if fewer)")
+        16, ge=1, le=10_000,
+        description="teammate joint plans per q-update expectation (exact if fewer)")
 
 
 class MissionSpec(_Strict):
@@ -253,7 +265,7 @@ class Scenario(_Strict):
     targets: TargetSpec
     prior: float = Field(gt=0, lt=1, description="uniform prior P(target) per free cell")
     sensors: dict[str, ScoutSensor | TaskSensor]
-    robots: list[RobotSpec] = Field(min_length=1)
+    robots: list[RobotSpec] = Field(min_length=1, max_length=MAX_ROBOTS)
     mission: MissionSpec
     planner: PlannerParams = PlannerParams()
     perception: PerceptionSpec = Field(
@@ -296,12 +308,20 @@ class Scenario(_Strict):
         if len(set(ids)) != len(ids):
             raise ValueError(f"robot ids must be unique, got {ids}")
         w, h = self.map.extent
+        diagonal = math.hypot(w, h)
+        blocked = self.map.blocked_mask()
         scout_models = set()
-        for r in self.robots:
+        for k, r in enumerate(self.robots):
             x, y = r.start
             if not (0 <= x < w and 0 <= y < h):
                 raise ValueError(f"robot {r.id}: start {list(r.start)} is outside the map "
                                  f"[0,{w}) x [0,{h})")
+            if blocked[int(y // self.map.cell), int(x // self.map.cell)]:
+                raise ValueError(f"robots.{k}.start: robot {r.id} starts at {list(r.start)}, "
+                                 f"inside an obstacle")
+            if r.step > diagonal:
+                raise ValueError(f"robots.{k}.step: {r.step:g} m is longer than the map's "
+                                 f"diagonal ({diagonal:.4g} m): the robot could never move")
             for role, name in (("scout", r.scout_sensor), ("task", r.task_sensor)):
                 if role in r.roles:
                     s = self.sensor_of(r, role)
@@ -317,7 +337,6 @@ class Scenario(_Strict):
                              "p_false): the team's information term is one per cell")
         if self.targets.cells is not None:
             nx, ny = self.map.size
-            blocked = self.map.blocked_mask()
             for c in self.targets.cells:
                 if not (0 <= c[0] < nx and 0 <= c[1] < ny):
                     raise ValueError(f"target cell {list(c)} is outside the {nx}x{ny} grid")
@@ -411,17 +430,49 @@ def parse_scenario(data: object, source: str = "<data>") -> Scenario:
 _DEPLOY_SECTIONS = ("services", "zenoh", "faults", "runtime")
 
 
+def _check_shape(data: object, source: str) -> None:
+    """Bound what validation will walk: nesting depth and the number of values, counted over
+    the parsed YAML (aliases count every time they are used, so a 'billion laughs' file is
+    refused here instead of exploding in validation)."""
+    stack, count = [(data, 1)], 0
+    while stack:
+        v, depth = stack.pop()
+        count += 1
+        if count > MAX_VALUES:
+            raise ScenarioError(f"{source}: more than {MAX_VALUES:,} values; a team file is "
+                                f"much smaller")
+        if depth > MAX_DEPTH:
+            raise ScenarioError(f"{source}: nested deeper than {MAX_DEPTH} levels")
+        if isinstance(v, dict):
+            stack.extend((x, depth + 1) for kv in v.items() for x in kv)
+        elif isinstance(v, list):
+            stack.extend((x, depth + 1) for x in v)
+
+
 def load_team_file(path: str | Path) -> tuple[Scenario, dict]:
-    """Read a team file: the scenario, and the raw deployment sections for the launcher."""
+    """Read a team file: the scenario, and the raw deployment sections for the launcher. Every
+    way a file can be unusable (unreadable, too large, not UTF-8, not YAML, too deep, invalid)
+    is a ScenarioError naming the file, found in bounded time and memory."""
     p = Path(path)
     try:
-        text = p.read_text()
+        size = p.stat().st_size
+        if size > MAX_TEAM_FILE_BYTES:
+            raise ScenarioError(f"{p}: {size:,} bytes; a team file is at most "
+                                f"{MAX_TEAM_FILE_BYTES:,}")
+        raw = p.read_bytes()[:MAX_TEAM_FILE_BYTES + 1]
     except OSError as e:
         raise ScenarioError(f"{p}: cannot read: {e.strerror}") from None
     try:
-        data = yaml.safe_load(text)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ScenarioError(f"{p}: not UTF-8 text (byte {e.start}); a team file is YAML") from None
+    try:
+        data = yaml.load(text, Loader=_YAML_LOADER)
     except yaml.YAMLError as e:
         raise ScenarioError(f"{p}: not valid YAML: {e}") from None
+    except RecursionError:
+        raise ScenarioError(f"{p}: nested deeper than {MAX_DEPTH} levels") from None
+    _check_shape(data, str(p))
     scenario = parse_scenario(data, str(p))
     deploy = {k: data[k] for k in _DEPLOY_SECTIONS if k in data}
     return scenario, deploy

@@ -104,7 +104,8 @@ def write_key_file(path: str | Path, key: bytes | None = None, *, overwrite: boo
         raise KeyFileError(f"a master key is {MASTER_KEY_BYTES} bytes")
     path = Path(path)
     if path.exists() and not overwrite:
-        raise KeyFileError(f"{path}: exists (remove it first, or pick another name)")
+        raise KeyFileError(f"{path}: exists (keep it, pick another name, or replace it with "
+                           f"--force; every process of a running mission needs the same key)")
     if not path.parent.is_dir():
         raise KeyFileError(f"{path.parent}: no such directory")
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".miucb-key-")  # mkstemp: mode 0600

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .geometry import Footprints, GridMap, MotionModel, Pose
-from .scenario import RobotSpec, Scenario, ScoutSensor, TaskSensor
+from .scenario import RobotSpec, Scenario, ScenarioError, ScoutSensor, TaskSensor
 
 HOLD = -1  # the "stay where you are" action, used when no primitive is legal
 
@@ -99,6 +99,17 @@ def free_target_cells(scenario: Scenario, grid: GridMap) -> np.ndarray:
         ok[idx] = False
         ok[c] = False
     return np.flatnonzero(ok)
+
+
+def check_targets_fit(scenario: Scenario, source: str) -> None:
+    """`targets.count` fits on the cells targets may be placed on (free, away from the robots'
+    starts): checked when a team file is loaded, not after every process has started."""
+    count = scenario.targets.count
+    if count:
+        n = len(free_target_cells(scenario, GridMap(scenario.map)))
+        if count > n:
+            raise ScenarioError(f"{source}: targets.count: {count} targets, but only {n} free "
+                                f"cells lie away from the robots' starts")
 
 
 def place_targets(scenario: Scenario, grid: GridMap, seed: int) -> np.ndarray:

@@ -388,6 +388,10 @@ def test_robot_killed_at_step_n_and_started_at_m_rejoins_with_the_team_belief(tm
     assert any("recovered the team's belief from red" in ln for ln in service_lines(text, "green"))
     results = json.loads((up.out_dir / "results.json").read_text())
     assert ran_to_the_end(results, 30)
+    # the restarted green reports the distance the world recorded, not its own since restart
+    said = re.findall(r"mission over at step \d+: ([\d.]+) m travelled",
+                      "\n".join(service_lines(text, "green")))
+    assert said and float(said[-1]) == round(results["distance"]["green"], 1), (said, results)
     # after its first step back (when it may still be catching up), green holds exactly red's
     # belief at every step, to the last
     back = min(s for (r, s) in states.digests if r == "green" and s > 8)

@@ -202,18 +202,20 @@ def test_launcher_says_the_world_failed_and_stops_the_robots_at_once(tmp_path):
 
 
 def test_up_whose_world_cannot_listen(tmp_path):
-    """The real processes: `up` on a port in use names the world's failure, exit 1."""
+    """The real processes: `up` on a port in use names the world's failure, exit 2, and
+    starts no robot (robots start only once the world says it listens)."""
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = str(busy.getsockname()[1])
         code, out, err = run_process(["up", TEAM, "--port", port, "--out", str(tmp_path)],
                                      timeout=60)  # a bound against a hang, not a speed test
-    assert code == 1, out + err
+    assert code == 2, out + err
     assert "Address already in use" in out and "is another mission running?" in out
-    assert "world exited with status 1 before the mission ended; stopping the robots" in out
+    assert "started world" in out and "started red" not in out and "started green" not in out
     assert "still running" not in out
-    assert err == "miucb: world exited with status 1\n"
+    assert err == (f"miucb: the world did not start listening on tcp/127.0.0.1:{port} (its "
+                   "output says why); no robot was started\n")
 
 
 # ---------------------------------------------------------------- 5. help and team names

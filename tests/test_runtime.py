@@ -75,8 +75,11 @@ def test_agent_outlives_a_dead_world_and_stops_on_sigterm(tmp_path):
         world.send_signal(signal.SIGKILL)
         world.wait(timeout=5)
         # the agents keep retrying and planning; none crashes for it (waited for, not slept:
-        # a loaded machine may still be planning the step when the world dies)
-        wait_for(lambda: "did not answer" in t.log("red") + t.log("green"), 60,
+        # a loaded machine may still be planning the step when the world dies). An agent that
+        # was waiting for the next step's clock notices the world's token vanish instead of an
+        # unanswered step request: either is noticing.
+        noticed = ("did not answer", "the world is gone")
+        wait_for(lambda: any(n in t.log("red") + t.log("green") for n in noticed), 60,
                  "an agent to notice that the world does not answer")
         assert all(a.poll() is None for a in agents), [t.log(r) for r in t.robots]
         for a in agents:
