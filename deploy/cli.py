@@ -619,7 +619,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "printed once per second otherwise)")
     mo.add_argument("--full", action="store_true",
                     help="with --json: keep the long cell lists (default: counts)")
-    mo.add_argument("--duration", type=_seconds, metavar="S", help="stop after S seconds")
+    mo.add_argument("--duration", type=_seconds, metavar="S",
+                    help="stop after S seconds (else: once the mission is over, or Ctrl-C)")
     mo.add_argument("--key-file", metavar="FILE",
                     help="the mission key: also verify each message's signature and flag the "
                     "ones that do not verify UNVERIFIED (they are still decoded and shown)")
@@ -649,7 +650,8 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--team", metavar="FILE",
                     help="team file: its zenoh.world_endpoint and scenario name")
     rc.add_argument("--mission", help="mission name (default: the team's scenario, else all)")
-    rc.add_argument("--duration", type=_seconds, metavar="S", help="stop after S seconds")
+    rc.add_argument("--duration", type=_seconds, metavar="S",
+                    help="stop after S seconds (else: once the mission is over, or Ctrl-C)")
     rc.set_defaults(func=cmd_record)
 
     pl = sub.add_parser("plot", help="draw a mission as in the paper's fig. 3 (PNG, GIF)",

@@ -24,8 +24,9 @@ traceback). Step queries (``world/step/<robot>``), outbox queries and liveliness
 publications and are not seen by a subscriber.
 
 The monitor may be started after the mission began (the world repeats its clock every 0.2 s and
-every robot publishes its state every step) and stopped before it ends: ``--duration S``,
-Ctrl-C or SIGTERM stop it, and the session is closed in ``finally`` (a Zenoh session left open
+every robot publishes its state every step). It stops by itself once the world's clock says
+the mission is done (after `AFTER_END` seconds for the robots' last states); ``--duration S``,
+Ctrl-C or SIGTERM stop it before that, and the session is closed in ``finally`` (a Zenoh session left open
 at exit hangs the process). As everywhere in this project, the Zenoh callback only enqueues the
 raw sample; decoding and printing happen on the main thread. If the endpoint is not up yet, the
 monitor keeps trying to connect (every 0.5 s) until it is, or until it is stopped.
@@ -413,6 +414,25 @@ def open_client(endpoints: list[str], stop: Stop, deadline: float | None,
             return None
 
 
+AFTER_END = 1.5  # seconds of the robots' last messages still taken after the mission ended
+
+
+class MissionEnd:
+    """Watching tools stop on their own once the world's clock says the mission is done (and
+    `AFTER_END` seconds have passed for the robots' last states), not only on --duration or a
+    signal."""
+
+    def __init__(self) -> None:
+        self.at: float | None = None
+
+    def see(self, msg: object) -> None:
+        if self.at is None and isinstance(msg, Clock) and msg.state == "done":
+            self.at = time.monotonic()
+
+    def passed(self) -> bool:
+        return self.at is not None and time.monotonic() - self.at >= AFTER_END
+
+
 def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full: bool = False,
                 duration: float | None = None, robots: list[str] | None = None,
                 out: TextIO | None = None, err: TextIO | None = None,
@@ -438,6 +458,7 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
     interval = 0.25 if tty else 1.0
     next_draw = 0.0
     n = bad = unverified = 0
+    end = MissionEnd()
     with Stop() as stop:
         bus = open_client(endpoints, stop, deadline, log)
         if bus is None:
@@ -454,6 +475,9 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
                 now = time.monotonic()
                 if deadline is not None and now >= deadline:
                     break
+                if end.passed():
+                    log("the mission is over")
+                    break
                 wait = 0.1 if deadline is None else max(0.0, min(0.1, deadline - now))
                 try:
                     t, key, payload, att = inbox.get(timeout=wait)
@@ -461,6 +485,7 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
                     t = None
                 if t is not None:
                     s = decode_sample(t, key, payload)
+                    end.see(s.msg)
                     if verify is not None:
                         s.unverified = verify(key, payload, att)
                         unverified += s.unverified is not None

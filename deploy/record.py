@@ -38,7 +38,7 @@ from pydantic import BaseModel
 
 from miucb_world.wire import SCHEMA_VERSION
 
-from .monitor import MODELS, Sample, Stop, decode_sample, open_client
+from .monitor import MODELS, MissionEnd, Sample, Stop, decode_sample, open_client
 
 REJECTED_TOPIC = "_miucb/rejected"
 PROFILE = ""  # no standard MCAP profile fits; readers go by the json/jsonschema encodings
@@ -173,16 +173,22 @@ def run_record(path: str, endpoints: list[str], keyexpr: str, *, mission: str | 
             # the callback only enqueues, and drops the attachment: it is never recorded
             bus.subscribe(keyexpr, lambda k, p, _att: inbox.put_nowait((time.time(), k, p)))
             log(f"recording {keyexpr} from {', '.join(endpoints)} to {path}")
+            end = MissionEnd()
             while not stop:
                 now = time.monotonic()
                 if deadline is not None and now >= deadline:
+                    break
+                if end.passed():
+                    log("the mission is over")
                     break
                 wait = 0.1 if deadline is None else max(0.0, min(0.1, deadline - now))
                 try:
                     t, key, payload = inbox.get(timeout=wait)
                 except queue.Empty:
                     continue
-                rec.add(decode_sample(t, key, payload))
+                sample = decode_sample(t, key, payload)
+                end.see(sample.msg)
+                rec.add(sample)
         finally:
             bus.close()  # first: nothing arrives any more
             if rec is not None:

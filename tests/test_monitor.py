@@ -113,6 +113,40 @@ def test_monitor_and_record_a_running_mission(tmp_path):
     assert n == sum(summary.statistics.channel_message_counts.values()) > len(objs) / 2
 
 
+def test_monitor_and_record_stop_by_themselves_when_the_mission_is_over(tmp_path):
+    """No --duration: both end on their own (exit 0, the recording finished) once the world's
+    clock says the mission is done."""
+    from mcap.reader import make_reader
+
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 8},
+                      planner={"iterations": 300, "rounds": 2})
+    mon_base, rec_base, mcap = tmp_path / "monitor", tmp_path / "record", tmp_path / "m.mcap"
+    procs: list[subprocess.Popen] = []
+    try:
+        with Team(team, tmp_path, 1, ROBOTS) as t:
+            rec = spawn(cli("record", "-o", str(mcap), "--team", str(team), "--connect",
+                            t.endpoint), rec_base)
+            mon = spawn(cli("monitor", "--json", "--mission", MISSION, "--connect",
+                            t.endpoint), mon_base)
+            procs += [rec, mon]
+            t.start_world()
+            for r in ROBOTS:
+                t.start_agent(r)
+            codes = t.wait_all(timeout=180)  # a bound against a hang, not a speed test
+            assert all(c == 0 for c in codes.values()), (codes, t.log("world"))
+            # a bound against a hang: they stop a moment after the end, not at 60 s
+            assert mon.wait(timeout=60) == 0, text(mon_base.with_suffix(".err"))
+            assert rec.wait(timeout=60) == 0, text(rec_base.with_suffix(".err"))
+    finally:
+        stop_all(procs)
+    for base in (mon_base, rec_base):
+        assert "the mission is over" in text(base.with_suffix(".err"))
+    objs = [json.loads(line) for line in text(mon_base.with_suffix(".out")).splitlines()]
+    assert any(o["kind"] == "Clock" and o["msg"]["state"] == "done" for o in objs)
+    with open(mcap, "rb") as f:
+        assert make_reader(f).get_summary() is not None  # finished, not cut off
+
+
 def test_monitor_reports_garbage_and_stops_on_sigint_and_sigterm(tmp_path):
     ep = f"tcp/127.0.0.1:{free_port()}"
     junk = {
