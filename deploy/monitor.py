@@ -26,10 +26,11 @@ publications and are not seen by a subscriber.
 The monitor may be started after the mission began (the world repeats its clock every 0.2 s and
 every robot publishes its state every step). It stops by itself once the world's clock says
 the mission is done (after `AFTER_END` seconds for the robots' last states); ``--duration S``,
-Ctrl-C or SIGTERM stop it before that, and the session is closed in ``finally`` (a Zenoh session left open
-at exit hangs the process). As everywhere in this project, the Zenoh callback only enqueues the
-raw sample; decoding and printing happen on the main thread. If the endpoint is not up yet, the
-monitor keeps trying to connect (every 0.5 s) until it is, or until it is stopped.
+Ctrl-C or SIGTERM stop it before that, and the session is closed in ``finally`` (a Zenoh
+session left open at exit hangs the process). As everywhere in this project, the Zenoh
+callback only enqueues the raw sample; decoding and printing happen on the main thread. If the
+endpoint is not up yet, the monitor keeps trying to connect (every 0.5 s) until it is, or until
+it is stopped.
 
 Third-party clients
 -------------------
@@ -164,6 +165,18 @@ def _counts(d: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(d.items()))
 
 
+# the fault counters a table row shows, short, and only when they are not zero ("inbound" and
+# "outbound", the messages the injector looked at, say nothing about faults)
+_FAULT_SHORT = {"dropped": "drop", "delayed": "delay", "duplicated": "dup", "reordered": "reord",
+                "partitioned": "part", "commands": "cmd", "invalid_commands": "bad cmd"}
+
+
+def _faults(d: dict[str, int]) -> str:
+    shown = [(_FAULT_SHORT.get(k, k), v) for k, v in sorted(d.items())
+             if v and k not in ("inbound", "outbound")]
+    return " ".join(f"{k} {v}" for k, v in shown) or "-"
+
+
 def summary(msg: Message) -> str:
     """A short human summary of a decoded message."""
     if isinstance(msg, PlanMsg):
@@ -286,26 +299,26 @@ class Table:
         head = f"mission {', '.join(sorted(self.missions)) or '?'}"
         if ck is not None:
             head += f"  clock {ck.state} ({ck.clock})"
+        over = ck is not None and ck.state == "done"
         if st is not None:
             head += (f"  step {st.step}/{st.steps}  targets confirmed {st.confirmed}/"
-                     f"{st.targets}  alive {len(st.alive)}")
+                     f"{st.targets}  " + ("mission over" if over else f"alive {len(st.alive)}"))
         head += f"  msgs {self.msgs} ({self.undecodable} undecodable)"
+        # "team conf": the confirmed targets in that robot's belief (the team's, as it knows it)
         cols = ("robot", "roles", "pose", "step", "it/s", "plan age", "in", "out", "faults",
-                "confirmed", "heard")
+                "team conf", "heard")
         rows = []
-        alive = set(st.alive) if st is not None else None
+        alive = set(st.alive) if st is not None and not over else None
         for rid, row in self.robots.items():
             m = row.state
             name = rid if alive is None or rid in alive else f"{rid} (gone)"
             if m is None:
                 rows.append((name, "", "", "", "", "", "", "", "", "", "never"))
                 continue
-            faults = str(sum(m.faults.values()))
-            if m.faults:
-                faults += f" ({_counts(m.faults)})"
             rows.append((name, "+".join(row.roles), _pose(m.pose), str(m.step),
-                         f"{m.iterations_per_s:.0f}", f"{m.plan_age_s:.1f} s", str(m.msgs_in),
-                         str(m.msgs_out), faults, str(m.confirmed), f"{now - row.heard:.1f} s ago"))
+                         f"{m.iterations_per_s:.0f}", f"{m.plan_age_s:.1f}s", str(m.msgs_in),
+                         str(m.msgs_out), _faults(m.faults), str(m.confirmed),
+                         f"{now - row.heard:.1f}s ago"))
         widths = [max(len(c), *(len(r[i]) for r in rows)) if rows else len(c)
                   for i, c in enumerate(cols)]
         lines = [head, "  ".join(c.ljust(w) for c, w in zip(cols, widths, strict=True)).rstrip()]

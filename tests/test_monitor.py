@@ -250,7 +250,7 @@ def test_recorder_writes_decoded_models_and_never_a_secret(tmp_path):
 
 def test_table_rows_from_state_and_status():
     from deploy.monitor import Table
-    from miucb_world.wire import Status
+    from miucb_world.wire import Clock, Status
 
     root = f"miucb/{MISSION}"
     m = StateMsg(robot="red", roles=["scout", "task"], step=3, pose=(1.0, 2.0), distance=5.0,
@@ -265,8 +265,24 @@ def test_table_rows_from_state_and_status():
     head, cols, red, green = text_.splitlines()
     assert "step 3/6" in head and "targets confirmed 1/3" in head and "1 undecodable" in head
     assert cols.split() == ["robot", "roles", "pose", "step", "it/s", "plan", "age", "in", "out",
-                            "faults", "confirmed", "heard"]
-    for cell in ("red", "scout+task", "(1.0, 2.0)", "912", "0.3 s", "40", "12",
-                 "3 (drop 2, dup 1)", "ago"):
+                            "faults", "team", "conf", "heard"]
+    for cell in ("red", "scout+task", "(1.0, 2.0)", "912", "0.3s", "40", "12", "drop 2 dup 1",
+                 "ago"):
         assert cell in red, (cell, red)
     assert green.split() == ["green", "never"]
+    assert "alive 2" in head
+    # the injector's full counters: only the faults that happened, short
+    full = dict.fromkeys(["inbound", "outbound", "dropped", "delayed", "duplicated", "reordered",
+                          "partitioned", "commands", "invalid_commands"], 0)
+    m2 = m.model_copy(update={"robot": "green", "roles": ["task"],
+                              "faults": full | {"inbound": 900, "outbound": 80, "dropped": 7}})
+    table.add(decode_sample(0.0, f"{root}/robot/green/state",
+                            msgpack.packb(m2.model_dump(mode="python"))))
+    rows = table.render().splitlines()
+    assert "drop 7" in rows[3] and "inbound" not in rows[3] and "900" not in rows[3]
+    assert max(len(r) for r in rows) <= 120, rows  # no wrapping in a normal terminal
+    # after the mission, nobody is shown alive
+    done = Clock(step=6, state="done", clock="lockstep")
+    table.add(decode_sample(0.0, f"{root}/world/clock", msgpack.packb(done.model_dump())))
+    head = table.render().splitlines()[0]
+    assert "mission over" in head and "alive" not in head
