@@ -432,8 +432,10 @@ def cmd_fault(args: argparse.Namespace) -> int:
     if not args.insecure:  # signed as the mission's "control" identity when a key is given
         from miucb_world.security import KeyFileError, Keyring, load_master_key
 
-        try:
+        try:  # given (--key-file, environment), else the running `up`'s own key
             master = load_master_key(args.key_file)
+            if master is None and target.key_file:
+                master = load_master_key(target.key_file)
         except KeyFileError as e:
             print(f"miucb fault: {e}", file=sys.stderr)
             return 2

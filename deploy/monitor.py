@@ -350,23 +350,35 @@ class Target:
     endpoints: list[str]
     mission: str | None
     robots: list[str] | None
+    key_file: str | None = None  # the running `up`'s mission key, when it was found
 
 
 def attach_target(team: str | None, connect: list[str] | None, mission: str | None) -> Target:
-    """Where to attach: `--connect` endpoints, else the team file's `zenoh.world_endpoint`,
-    else the default; the mission from `--mission`, else the team's scenario name, else none
-    (all missions). A bad team file exits 2, as for every command."""
+    """Where to attach: `--connect` endpoints; else where a running `miucb up` of the mission
+    announced itself (`deploy/running.py`: its endpoint, whatever `--port` it was given, and
+    its key file); else the team file's `zenoh.world_endpoint`, else the default. The mission
+    from `--mission`, else the team's scenario name, else none (all missions). A bad team file
+    exits 2, as for every command."""
+    from .running import find
+
     robots = None
     endpoints = list(connect or [])
+    team_endpoint = None
     if team:
         from .cli import _team, world_endpoint
 
         scenario, deploy, _ = _team(team)
         mission = mission or scenario.name
         robots = [r.id for r in scenario.robots]
-        if not endpoints:
-            endpoints = [world_endpoint(deploy)]
-    return Target(endpoints or [DEFAULT_ENDPOINT], mission, robots)
+        team_endpoint = world_endpoint(deploy)
+    key_file = None
+    if not endpoints and mission:
+        up = find(mission)
+        if up is not None:
+            endpoints, key_file = [up.endpoint], up.key_file
+    if not endpoints and team_endpoint:
+        endpoints = [team_endpoint]
+    return Target(endpoints or [DEFAULT_ENDPOINT], mission, robots, key_file)
 
 
 def mission_keyexpr(mission: str | None) -> str:

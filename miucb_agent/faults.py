@@ -934,5 +934,5 @@ def send_command(cmd: FaultCommand, endpoints: Sequence[str], mission: str, *,
                 time.sleep(spread / max(1, repeats - 1))
     finally:
         bus.close()
-    out(f"sent to {key}: {command_json(cmd)}")
+    out(f"sent to {key} via {', '.join(endpoints)}: {command_json(cmd)}")
     return 0
