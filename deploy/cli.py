@@ -381,8 +381,18 @@ def cmd_record(args: argparse.Namespace) -> int:
     from .record import run_record
 
     target = attach_target(args.team, args.connect, args.mission)
+    verify = None
+    if args.key_file:  # as for monitor: only the option turns checks on
+        from miucb_world.security import KeyFileError, monitor_verifier, read_key_file
+
+        try:
+            verify = monitor_verifier(read_key_file(args.key_file), target.mission,
+                                      target.robots)
+        except KeyFileError as e:
+            print(f"miucb record: {e}", file=sys.stderr)
+            return 2
     return run_record(args.output, target.endpoints, mission_keyexpr(target.mission),
-                      mission=target.mission, duration=args.duration)
+                      mission=target.mission, duration=args.duration, verify=verify)
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
@@ -654,6 +664,9 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--mission", help="mission name (default: the team's scenario, else all)")
     rc.add_argument("--duration", type=_seconds, metavar="S",
                     help="stop after S seconds (else: once the mission is over, or Ctrl-C)")
+    rc.add_argument("--key-file", metavar="FILE",
+                    help="the mission key: record only messages whose signature verifies "
+                    "(the others are counted and left out)")
     rc.set_defaults(func=cmd_record)
 
     pl = sub.add_parser("plot", help="draw a mission as in the paper's fig. 3 (PNG, GIF)",

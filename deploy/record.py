@@ -31,6 +31,7 @@ import json
 import queue
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TextIO
 
@@ -147,8 +148,11 @@ class McapRecorder:
 
 
 def run_record(path: str, endpoints: list[str], keyexpr: str, *, mission: str | None = None,
-               duration: float | None = None, err: TextIO | None = None) -> int:
-    """Record until `duration` passes or a signal; returns the exit status."""
+               duration: float | None = None, err: TextIO | None = None,
+               verify: Callable[[str, bytes, bytes | None], str | None] | None = None) -> int:
+    """Record until `duration` passes, the mission is over, or a signal; returns the exit
+    status. `verify(key, payload, attachment)` (with a mission key): None for a genuine signed
+    message; any other is left out of the recording and counted."""
     err = err or sys.stderr
 
     def log(text: str) -> None:
@@ -156,7 +160,16 @@ def run_record(path: str, endpoints: list[str], keyexpr: str, *, mission: str | 
 
     t_start = time.monotonic()
     deadline = None if duration is None else t_start + duration
-    inbox: queue.Queue[tuple[float, str, bytes]] = queue.Queue()
+    inbox: queue.Queue[tuple[float, str, bytes, bytes | None]] = queue.Queue()
+    unverified = 0
+
+    def kept(key: str, payload: bytes, att: bytes | None) -> bool:
+        nonlocal unverified
+        if verify is not None and verify(key, payload, att) is not None:
+            unverified += 1
+            return False
+        return True
+
     with Stop() as stop:
         bus = open_client(endpoints, stop, deadline, log)
         if bus is None:
@@ -170,8 +183,10 @@ def run_record(path: str, endpoints: list[str], keyexpr: str, *, mission: str | 
                 "keyexpr": keyexpr, "mission": mission or "", "endpoints": ",".join(endpoints),
                 "schema_version": SCHEMA_VERSION, "models": ",".join(m.__name__ for m in MODELS),
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
-            # the callback only enqueues, and drops the attachment: it is never recorded
-            bus.subscribe(keyexpr, lambda k, p, _att: inbox.put_nowait((time.time(), k, p)))
+            # the callback only enqueues (Zenoh thread); the attachment only goes to `verify`
+            # and is never recorded
+            bus.subscribe(keyexpr, lambda k, p, att: inbox.put_nowait(
+                (time.time(), k, p, att if verify is not None else None)))
             log(f"recording {keyexpr} from {', '.join(endpoints)} to {path}")
             end = MissionEnd()
             while not stop:
@@ -183,8 +198,10 @@ def run_record(path: str, endpoints: list[str], keyexpr: str, *, mission: str | 
                     break
                 wait = 0.1 if deadline is None else max(0.0, min(0.1, deadline - now))
                 try:
-                    t, key, payload = inbox.get(timeout=wait)
+                    t, key, payload, att = inbox.get(timeout=wait)
                 except queue.Empty:
+                    continue
+                if not kept(key, payload, att):
                     continue
                 sample = decode_sample(t, key, payload)
                 end.see(sample.msg)
@@ -195,14 +212,16 @@ def run_record(path: str, endpoints: list[str], keyexpr: str, *, mission: str | 
                 try:
                     while True:  # what was already received is written too
                         try:
-                            t, key, payload = inbox.get_nowait()
+                            t, key, payload, att = inbox.get_nowait()
                         except queue.Empty:
                             break
-                        rec.add(decode_sample(t, key, payload))
+                        if kept(key, payload, att):
+                            rec.add(decode_sample(t, key, payload))
                 finally:
                     rec.finish()
+    left_out = f", {unverified} unverified left out" if verify is not None else ""
     log(f"wrote {path}: {rec.messages} messages on {len(rec.channels)} channels "
-        f"({rec.rejected} rejected) in {time.monotonic() - t_start:.1f} s")
+        f"({rec.rejected} rejected{left_out}) in {time.monotonic() - t_start:.1f} s")
     return 0
 
 

@@ -198,6 +198,46 @@ def test_monitor_reports_garbage_and_stops_on_sigint_and_sigterm(tmp_path):
     assert errors[f"miucb/{MISSION}/something/else"]["kind"] is None
 
 
+def test_record_with_the_key_keeps_only_what_verifies(tmp_path):
+    from mcap.reader import make_reader
+
+    from miucb_world.security import Keyring, SignedBus, new_master_key, write_key_file
+
+    master = new_master_key()
+    key_file = write_key_file(tmp_path / "m.key", master)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    raw = ZenohBus(zenoh_config(mode="peer", listen=[ep]))  # stands in for the robots
+    signed = SignedBus(raw, "robot:red", Keyring(master, MISSION, ROBOTS))
+    key = f"miucb/{MISSION}/robot/red/state"
+
+    def state(step: int) -> bytes:
+        m = StateMsg(robot="red", roles=["scout", "task"], step=step, pose=(1.0, 2.0),
+                     distance=0.0, iterations_per_s=1.0, plan_age_s=0.0, msgs_in=0, msgs_out=0)
+        return msgpack.packb(m.model_dump(mode="python"))
+
+    base, mcap = tmp_path / "record", tmp_path / "r.mcap"
+    rec = spawn(cli("record", "-o", str(mcap), "--mission", MISSION, "--connect", ep,
+                    "--key-file", str(key_file), "--duration", "4"), base)
+    try:
+        wait_for(lambda: "recording" in text(base.with_suffix(".err")), 15, "the recorder")
+        deadline = time.monotonic() + 2.5
+        while time.monotonic() < deadline:
+            signed.publish(key, state(1))  # signed by red: recorded
+            raw.publish(key, state(99))  # unsigned, by anyone: left out
+            time.sleep(0.1)
+        assert rec.wait(timeout=20) == 0, text(base.with_suffix(".err"))
+    finally:
+        raw.close()
+        stop_all([rec])
+    err = text(base.with_suffix(".err"))
+    left = re.search(r"(\d+) unverified left out", err)
+    assert left and int(left[1]) >= 5, err
+    with open(mcap, "rb") as f:
+        steps = [json.loads(m.data)["step"] for _, ch, m in make_reader(f).iter_messages()
+                 if ch.topic == key]
+    assert steps and set(steps) == {1}, steps
+
+
 def test_decoding_in_process():
     key = f"miucb/{MISSION}/robot/red/state"
     m = StateMsg(robot="red", roles=["scout", "task"], step=3, pose=(1.0, 2.0), distance=5.0,
