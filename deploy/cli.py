@@ -457,7 +457,7 @@ def cmd_fault(args: argparse.Namespace) -> int:
                   "command goes out unsigned, and a signed mission (the default of 'miucb up', "
                   "key in DIR/mission.key) rejects it", file=sys.stderr)
     return send_command(cmd, target.endpoints, target.mission, wait=args.wait, wrap=wrap,
-                        out=lambda line: print(line, flush=True))
+                        out=lambda line: print(line, flush=True), expect=target.robots)
 
 
 def _security_arguments(p: argparse.ArgumentParser, suppress: bool = False) -> None:

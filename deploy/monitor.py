@@ -75,6 +75,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TextIO
 
+from miucb_agent.faults import FaultAck
 from miucb_agent.protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
 from miucb_world.wire import Clock, Message, ProtocolError, Status, decode
 
@@ -83,7 +84,7 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 WORLD_TOPICS: dict[str, type[Message]] = {"clock": Clock, "status": Status}
 ROBOT_TOPICS: dict[str, type[Message]] = {
     "plan": PlanMsg, "detections": ReadingMsg, "confirmations": ConfirmationMsg,
-    "state": StateMsg,
+    "state": StateMsg, "fault_ack": FaultAck,
 }
 MODELS: tuple[type[Message], ...] = (*WORLD_TOPICS.values(), *ROBOT_TOPICS.values())
 
@@ -209,6 +210,8 @@ def summary(msg: Message) -> str:
     if isinstance(msg, Status):
         return (f"status step {msg.step}/{msg.steps}: {msg.confirmed}/{msg.targets} confirmed, "
                 f"alive [{', '.join(msg.alive)}], acted [{', '.join(msg.acted)}]")
+    if isinstance(msg, FaultAck):
+        return f"fault_ack {msg.robot}: applied fault command {msg.op} {msg.id}"
     return type(msg).__name__
 
 

@@ -247,6 +247,19 @@ class FaultCommand(Message):
         return self
 
 
+class FaultAck(Message):
+    """`robot/<id>/fault_ack`: this robot applied fault command `id` (published on its own bus,
+    so signed like everything it says): how `miucb fault` learns who obeyed."""
+
+    robot: str = Field(max_length=32)
+    id: str = Field(max_length=64)
+    op: Literal["set", "clear"]
+
+
+ACK_TOPIC = "fault_ack"
+ACK_WAIT = 3.0  # seconds `miucb fault` waits for acknowledgements
+
+
 # --------------------------------------------------------------------------------------------------
 # The timer
 # --------------------------------------------------------------------------------------------------
@@ -390,6 +403,7 @@ class FaultyBus:
         self._watches: list[_Watch] = []
         self._sub_ids = itertools.count()
         self._seen_ids: deque[str] = deque(maxlen=256)
+        self._applied_ids: deque[str] = deque(maxlen=256)
         self._warned_invalid = False
         self._sched = _Scheduler(clock, threaded)
         now = clock()
@@ -711,10 +725,14 @@ class FaultyBus:
         with self._lock:
             if cmd.id:
                 if cmd.id in self._seen_ids:
+                    if cmd.id in self._applied_ids:  # a repeat: the sender may have missed
+                        self._ack(cmd)  # the first acknowledgement
                     return False
                 self._seen_ids.append(cmd.id)
             if cmd.robots is not None and self.robot not in cmd.robots:
                 return False
+            if cmd.id:
+                self._applied_ids.append(cmd.id)
             now = self.clock()
             if cmd.op == "clear":
                 self._install([], now)
@@ -723,7 +741,15 @@ class FaultyBus:
             self._count("commands")
             log.info("fault command %s at %s; in force now: %s", cmd.op, self.robot,
                      self.describe())
+        self._ack(cmd)
         return True
+
+    def _ack(self, cmd: FaultCommand) -> None:
+        """Say on our own (signed) bus that we applied `cmd`; never raises."""
+        if cmd.id:
+            with contextlib.suppress(Exception):
+                self.inner.publish(self.keys.robot(self.robot, ACK_TOPIC),
+                                   encode(FaultAck(robot=self.robot, id=cmd.id, op=cmd.op)))
 
     # ---- the rest of the interface -------------------------------------------------------------
     def run_due(self) -> int:
@@ -901,7 +927,8 @@ def command_json(cmd: FaultCommand) -> str:
 def send_command(cmd: FaultCommand, endpoints: Sequence[str], mission: str, *,
                  wait: float = 10.0, repeats: int = 4, spread: float = 1.0,
                  wrap: Callable[[Bus], Bus] | None = None,
-                 out: Callable[[str], None] = print) -> int:
+                 out: Callable[[str], None] = print,
+                 expect: Sequence[str] | None = None, ack_wait: float = ACK_WAIT) -> int:
     """Publish `cmd` on the mission's control key over a Zenoh client session: keep trying to
     open it for `wait` seconds, publish `repeats` times (BLOCK) over `spread` seconds so that a
     fresh session's first publication is not lost (injectors apply one id once), close.
@@ -924,15 +951,44 @@ def send_command(cmd: FaultCommand, endpoints: Sequence[str], mission: str, *,
                       f"{reason}", file=sys.stderr)
                 return 1
             time.sleep(0.2)
+    acked: set[str] = set()
+    lock = threading.Lock()
+
+    def on_ack(_key: str, payload: bytes, _att: bytes | None) -> None:
+        with contextlib.suppress(ProtocolError):
+            ack = decode_strict(FaultAck, payload)
+            if ack.id == cmd.id:
+                with lock:
+                    acked.add(ack.robot)
+
+    want = set(cmd.robots if cmd.robots is not None else (expect or ()))
     try:
         if wrap is not None:
-            bus = wrap(bus)
+            bus = wrap(bus)  # a signing bus also verifies the acknowledgements
+        bus.subscribe(Keys(mission).robots(ACK_TOPIC), on_ack)
         payload = encode(cmd)
         for i in range(repeats):
             bus.publish(key, payload, reliable=True)
             if i < repeats - 1:
                 time.sleep(spread / max(1, repeats - 1))
+        end = time.monotonic() + ack_wait
+        while time.monotonic() < end:
+            with lock:
+                if want and want <= acked:
+                    break
+            time.sleep(0.05)
     finally:
         bus.close()
     out(f"sent to {key} via {', '.join(endpoints)}: {command_json(cmd)}")
+    with lock:
+        got = sorted(acked)
+    missing = sorted(want - set(got))
+    if got:
+        out(f"applied by {', '.join(got)}")
+    if missing or not got:
+        who = ", ".join(missing) if missing else "any robot"
+        print(f"miucb fault: no acknowledgement from {who} within {ack_wait:g} s (not running, "
+              "not reachable, or the command's signature did not verify: a signed mission "
+              "needs its key)", file=sys.stderr)
+        return 1
     return 0

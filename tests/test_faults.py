@@ -435,11 +435,12 @@ def test_mission_with_drops_and_delays_completes_and_confirms(tmp_path):
           f"measured drop {dropped / n:.3f} of {n} messages, {delayed} delayed")
 
 
-def fault(t: Team, *argv: str, key: Path | None = None) -> subprocess.CompletedProcess:
+def fault(t: Team, *argv: str, key: Path | None = None, code: int = 0
+          ) -> subprocess.CompletedProcess:
     signed = ["--key-file", str(key)] if key else []
     r = subprocess.run(cli("fault", "--mission", "faults-two", *argv, *signed,
-                           "--connect", t.endpoint), capture_output=True, text=True, timeout=20)
-    assert r.returncode == 0, r.stderr
+                           "--connect", t.endpoint), capture_output=True, text=True, timeout=30)
+    assert r.returncode == code, r.stdout + r.stderr
     return r
 
 
@@ -460,6 +461,7 @@ def test_live_partition_then_clear_then_drop(tmp_path):
                 assert f["dropped"] == f["partitioned"] == 0 and f["inbound"] > 0, f
             out = fault(t, "set", "--partition", "red/green", key=key).stdout
             assert '"partition": [["red"], ["green"]]' in out
+            assert "applied by green, red" in out  # both acknowledged (signed, verified)
             wait_for(lambda: "teammate green is gone" in t.log("red")
                      and "teammate red is gone" in t.log("green"), 10, "the partition")
             wait_for(lambda: states.faults("red").get("partitioned", 0) > 0
@@ -473,9 +475,13 @@ def test_live_partition_then_clear_then_drop(tmp_path):
             wait_for(lambda: all(states.faults(r)["inbound"] > heard[r] + 3
                                  for r in ("red", "green")), 15, "traffic after the heal")
             assert {r: states.faults(r)["partitioned"] for r in ("red", "green")} == cut
-            unsigned = fault(t, "set", "--drop", "0.9", "--robots", "green")  # no key
+            # no key: green rejects it, so no acknowledgement, and `fault` says so (exit 1)
+            unsigned = fault(t, "set", "--drop", "0.9", "--robots", "green", code=1)
             assert "goes out unsigned" in unsigned.stderr
-            fault(t, "set", "--drop", "0.5", "--robots", "red", key=key)
+            assert "no acknowledgement from green" in unsigned.stderr
+            assert "applied by" not in unsigned.stdout
+            assert "applied by red" in fault(t, "set", "--drop", "0.5", "--robots", "red",
+                                             key=key).stdout
             wait_for(lambda: states.faults("red").get("dropped", 0) > 0, 15, "drops at red")
             assert states.faults("green")["dropped"] == 0  # the unsigned command changed nothing
             wait_for(lambda: states.rejected("green").get("auth:unsigned", 0) >= 1, 15,
