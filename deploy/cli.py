@@ -356,21 +356,28 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return run_bench(quick=args.quick, seconds=args.seconds, legacy=args.legacy)
 
 
+def _verifier(key_file: str | None, target, who: str):
+    """The signature check for `monitor`/`record --key-file` (None without the option: a key in
+    the environment does not turn checks on); False after printing why the key is bad."""
+    if not key_file:
+        return None
+    from miucb_world.security import KeyFileError, monitor_verifier, read_key_file
+
+    try:
+        return monitor_verifier(read_key_file(key_file), target.mission, target.robots)
+    except KeyFileError as e:
+        print(f"miucb {who}: {e}", file=sys.stderr)
+        return False
+
+
 def cmd_monitor(args: argparse.Namespace) -> int:
     from .monitor import attach_target, mission_keyexpr, run_monitor
 
     target = attach_target(args.team, args.connect, args.mission)
     mode = "json" if args.json else "table" if args.table else "lines"
-    verify = None
-    if args.key_file:  # only the option: a key in the environment does not turn checks on
-        from miucb_world.security import KeyFileError, monitor_verifier, read_key_file
-
-        try:
-            verify = monitor_verifier(read_key_file(args.key_file), target.mission,
-                                      target.robots)
-        except KeyFileError as e:
-            print(f"miucb monitor: {e}", file=sys.stderr)
-            return 2
+    verify = _verifier(args.key_file, target, "monitor")
+    if verify is False:
+        return 2
     return run_monitor(args.keyexpr or mission_keyexpr(target.mission), target.endpoints,
                        mode=mode, full=args.full, duration=args.duration, robots=target.robots,
                        verify=verify)
@@ -381,16 +388,9 @@ def cmd_record(args: argparse.Namespace) -> int:
     from .record import run_record
 
     target = attach_target(args.team, args.connect, args.mission)
-    verify = None
-    if args.key_file:  # as for monitor: only the option turns checks on
-        from miucb_world.security import KeyFileError, monitor_verifier, read_key_file
-
-        try:
-            verify = monitor_verifier(read_key_file(args.key_file), target.mission,
-                                      target.robots)
-        except KeyFileError as e:
-            print(f"miucb record: {e}", file=sys.stderr)
-            return 2
+    verify = _verifier(args.key_file, target, "record")
+    if verify is False:
+        return 2
     return run_record(args.output, target.endpoints, mission_keyexpr(target.mission),
                       mission=target.mission, duration=args.duration, verify=verify)
 

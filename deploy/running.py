@@ -72,14 +72,19 @@ def withdraw(path: Path | None) -> None:
             path.unlink()
 
 
-def _alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """The process is running (a zombie counts as gone: it has exited, only its entry is
+    left until its parent reaps it)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return True  # no /proc (not Linux): the signal said it exists
 
 
 def find(mission: str) -> Running | None:
@@ -90,4 +95,4 @@ def find(mission: str) -> Running | None:
                     str(d.get("out_dir", "")), int(d["pid"]))
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    return r if r.mission == mission and _alive(r.pid) else None
+    return r if r.mission == mission and pid_alive(r.pid) else None

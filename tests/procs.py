@@ -14,6 +14,7 @@ from pathlib import Path
 
 import yaml
 
+from deploy.running import pid_alive
 from miucb_agent.protocol import StateMsg
 from miucb_world.transport import ZenohBus, free_port, zenoh_config
 from miucb_world.wire import decode
@@ -103,15 +104,7 @@ def stop_all(procs) -> None:
             p.wait(timeout=5)
 
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    with contextlib.suppress(OSError):  # a zombie is not alive
-        if Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z":
-            return False
-    return True
+alive = pid_alive  # running; a zombie counts as gone
 
 
 def wait_for(pred, timeout: float, what: str) -> None:

@@ -31,6 +31,7 @@ from deploy.launch import (
 from miucb_world.results import format_metrics
 
 from .conftest import TEAMS
+from .procs import alive
 
 ROBOTS = ["red", "green"]
 
@@ -83,20 +84,6 @@ RESULTS = {"scenario": "paper-two-robots", "seed": 1, "steps": 40, "targets": 3,
 
 FAST = {"backoff": 0.05, "linger": 1.0, "grace": 1.0, "start_gap": 0.05, "poll": 0.02,
         "timeout": 8.0}
-
-
-def alive(pid: int) -> bool:
-    """Running (a zombie counts as dead: it has exited, only its entry is left)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 def survivors(pids: list[int], within: float = 1.0) -> list[int]:
