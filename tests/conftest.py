@@ -6,10 +6,20 @@ from pathlib import Path
 
 import pytest
 
+from deploy.running import RUN_DIR_ENV
 from miucb_world.scenario import Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 TEAMS = ROOT / "deploy" / "teams"
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _private_run_dir(tmp_path_factory):
+    """Every `miucb up` the tests start announces itself in the session's own directory, not
+    in the user's (deploy/running.py); the processes they start inherit it."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(RUN_DIR_ENV, str(tmp_path_factory.mktemp("run")))
+        yield
 
 
 def small_scenario(**over) -> Scenario:

@@ -323,8 +323,10 @@ def test_signed_bus_refuses_foreign_attachments_and_identities():
 
 # ---- the launcher: secure by default ------------------------------------------------------------
 
+# what a child got of miucb's environment, less the suite's private registry directory
 SHOW_ENV = ("import os, sys, json; print(json.dumps({'argv': sys.argv[1:], 'env': "
-            "{k: v for k, v in os.environ.items() if k.startswith('MIUCB')}}))")
+            "{k: v for k, v in os.environ.items() if k.startswith('MIUCB') "
+            "and k != 'MIUCB_RUN_DIR'}}))")
 
 
 def _launch(tmp_path, teamfile, key_file=None, insecure=False):
