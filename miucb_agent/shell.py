@@ -9,7 +9,9 @@ being drained. A teammate's message that has not arrived after a second is pulle
 teammate's outbox (a queryable with its recent messages), again every second; one still missing
 after `wait_timeout` is given up on and counted. A teammate known to have acted past the step a
 message belongs to, whose outbox does not have it, did not take part in that step (it was down or
-behind) and is not waited for. Without the world the robot keeps trying for
+behind) and is not waited for. After a partition heals (or a lease lapses and is renewed),
+each robot fetches the teammates' readings it never fused from their outboxes, so the team's
+beliefs agree again (`_reconcile`). Without the world the robot keeps trying for
 `world_timeout` seconds (the world may be restarting), then exits.
 """
 
@@ -55,6 +57,9 @@ log = logging.getLogger("miucb.agent")
 
 PULL_AFTER = 1.0  # seconds between pulls from a teammate's outbox for a missing message
 OUTBOX = 256  # messages kept for teammates that missed them
+KEPT_READINGS = 4096  # own readings kept for teammates reconciling after a partition
+PULL_TRIES = 3  # outbox requests for one missed reading before it counts as never sent
+MAX_PULLS = 64  # outbox requests per reconciliation pass (one pass per step)
 END_GRACE = 2.0  # seconds to still gather the last readings once the mission is over
 FOREIGN_GRACE = 1.0  # seconds of only another mission's clock before a robot gives up
 MAX_QUERY = 64  # bytes: an outbox request is a short msgpack list; a belief request is empty
@@ -100,6 +105,12 @@ class AgentShell:
         self.acted_upto: dict[str, int] = {}
         self.fused_upto = -1  # last step whose readings were fused (lockstep)
         self.outbox: OrderedDict[tuple, bytes] = OrderedDict()
+        self.kept: OrderedDict[tuple, bytes] = OrderedDict()  # own readings, longer
+        # reconciliation: per teammate, every reading up to this seq is fused or given up on;
+        # and the outbox requests made so far for each reading still missing
+        self.synced: dict[str, int] = {}
+        self.pull_tries: dict[tuple[str, int], int] = {}
+        self.reconciled = 0  # readings fused late by reconciliation
         self.clock: Clock | None = None
         self.world_seen = time.monotonic()
         self.rejected: dict[str, int] = {}
@@ -133,7 +144,7 @@ class AgentShell:
         except ProtocolError as e:
             self._reject(e)
             return None
-        return self.outbox.get(want)
+        return self.outbox.get(want) or self.kept.get(want)
 
     def _outbox_request(self, payload: bytes | None) -> tuple:
         """["plan", step, round], ["reading", seq] or ["confirmation", seq], in the mission."""
@@ -368,7 +379,11 @@ class AgentShell:
 
     def publish_reading(self, reading, new_confirmations: tuple[int, ...]) -> None:
         m = ReadingMsg.from_core(reading)
-        self._publish("detections", encode(m), True, ("reading", m.seq))
+        raw = encode(m)
+        self._publish("detections", raw, True, ("reading", m.seq))
+        self.kept[("reading", m.seq)] = raw
+        while len(self.kept) > KEPT_READINGS:
+            self.kept.popitem(last=False)
         if new_confirmations:
             c = ConfirmationMsg(robot=self.robot, step=m.seq, cells=list(new_confirmations))
             self._publish("confirmations", encode(c), True, ("confirmation", m.seq))
@@ -508,7 +523,60 @@ class AgentShell:
                     self.core.on_reading(have[r].to_core())
         self.readings.pop(step, None)
         self.fused_upto = step
+        self._reconcile(step)
         self.core.refresh()
+
+    def _reconcile(self, upto: int) -> None:
+        """Fetch what a partition, a lapsed lease or lost messages kept from this robot: each
+        present teammate's readings up to step `upto` not fused here, from its outbox. Fusion
+        is order-free and idempotent, so robots that fused the same readings hold the same
+        belief, whatever the order; task hits in those readings carry the confirmations the
+        world credited. A reading the sender's outbox does not have after PULL_TRIES requests
+        (it did not act then, or kept it no longer) is given up on. Without anything missing
+        (every fault-free step) this sends nothing."""
+        seen, pulls, before = self.core.belief.seen, 0, self.reconciled
+        for r in self.teammates:
+            if r not in self.present:
+                continue  # out of reach now: reconciled once it is back
+            last = min(upto, self.acted_upto.get(r, -1))
+            mark = self.synced.get(r, -1)
+            for seq in range(mark + 1, last + 1):
+                key = (r, seq)
+                if key not in seen and pulls < MAX_PULLS:
+                    tries = self.pull_tries.get(key, 0)
+                    if tries < PULL_TRIES:
+                        pulls += 1
+                        if self._pull_reading(r, seq):
+                            self.reconciled += 1
+                        else:
+                            self.pull_tries[key] = tries + 1
+                resolved = key in seen or self.pull_tries.get(key, 0) >= PULL_TRIES
+                if resolved and mark == seq - 1:
+                    mark = seq
+                    self.pull_tries.pop(key, None)
+            self.synced[r] = mark
+        if self.reconciled > before:
+            log.info("reconciled: fused %d readings missed earlier (%d in all)",
+                     self.reconciled - before, self.reconciled)
+
+    def _pull_reading(self, robot: str, seq: int) -> bool:
+        """One missed reading from its sender's outbox, checked and fused; whether it was."""
+        key = self.keys.robot(robot, "detections")
+        raw = self.bus.query(self.keys.robot(robot, "outbox"), msgpack.packb(["reading", seq]),
+                             timeout=0.5)
+        if raw is None:
+            return False
+        try:
+            m = decode_strict(ReadingMsg, raw)
+            m.validate(self.ctx)
+            if m.robot != robot or m.seq != seq:
+                raise ProtocolError("ReadingMsg", f"{m.robot!r} seq {m.seq} on {key}")
+        except ProtocolError as e:
+            self._reject(e)
+            return False
+        with self._belief_lock:  # the caller refreshes the core's values once, after a pass
+            self.core.on_reading(m.to_core())
+        return True
 
     def _wait_open(self, step: int) -> None:
         while self.clock.step < step or self.clock.state != "running":
@@ -568,6 +636,7 @@ class AgentShell:
                 done_step = self.clock.step
                 try:
                     self._step(done_step, self.core.decide())
+                    self._reconcile(done_step - 1)
                     self.core.refresh()
                 except Behind as e:  # too late for that step: the next one is open
                     done_step = e.open_step - 1
