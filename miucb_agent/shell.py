@@ -97,6 +97,9 @@ class AgentShell:
         self.teammates = sorted(self.team - {robot}, key=[r.id for r in scenario.robots].index)
         self.present = set(self.teammates)  # alive: we wait for their readings
         self.planning = set(self.teammates)  # alive and past their (re)join: we wait for plans
+        # back by liveliness token only: present once a message of theirs verified (a token is
+        # unsigned, so alone it can mark a departure but never an arrival)
+        self.joining: set[str] = set()
         self.inbox: queue.Queue[tuple[str, str, bytes | None]] = queue.Queue()
         self.plans: dict[tuple[int, int], dict[str, PlanMsg]] = {}
         self.readings: dict[int, dict[str, ReadingMsg]] = {}
@@ -249,8 +252,17 @@ class AgentShell:
                 self._accept_reading(decode_strict(ReadingMsg, payload), key)
             elif key.endswith("/confirmations"):
                 self._check_confirmation(decode_strict(ConfirmationMsg, payload), key)
+            else:
+                return
         except ProtocolError as e:
             self._reject(e)
+            return
+        who = self.keys.who(key)
+        if who in self.joining:  # it spoke, and (in a signed mission) its signature verified
+            self.joining.discard(who)
+            log.info("teammate %s is back", who)
+            self.present.add(who)  # its plans are awaited once it acts again
+            self.core.planner.rejoin(who)
 
     def _liveliness(self, kind: str, who: str) -> None:
         if who == "world":
@@ -270,10 +282,10 @@ class AgentShell:
             self.present.discard(who)
             self.planning.discard(who)
             self.core.planner.forget(who)
+        elif kind == "leave":
+            self.joining.discard(who)
         elif kind == "join" and who not in self.present:
-            log.info("teammate %s is back", who)
-            self.present.add(who)  # its plans are awaited once it has spoken again
-            self.core.planner.rejoin(who)
+            self.joining.add(who)  # present once it speaks (see _handle)
 
     def _accept_plan(self, m: PlanMsg, key: str) -> None:
         m.validate(self.ctx)

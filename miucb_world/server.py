@@ -63,6 +63,10 @@ class WorldServer:
         self.events: queue.Queue[tuple[str, str]] = queue.Queue()
         self.robots = [r.id for r in scenario.robots]
         self.alive: set[str] = set()
+        # robots waited for once running: those present at the start, and any that joined
+        # later only once a verified step request of theirs came (a liveliness token is
+        # unsigned: alone it can mark a departure, never an arrival)
+        self.heard: set[str] = set()
         self.step = 0
         self.state = "waiting"
         self.actions: dict[int, dict[str, int]] = {}
@@ -131,6 +135,7 @@ class WorldServer:
             self._reject(e)
             return None
         with self.lock:
+            self.heard.add(req.robot)
             return self._execute(req)
 
     def _check_request(self, req: StepRequest) -> None:
@@ -246,6 +251,7 @@ class WorldServer:
                     log.info("robot %s joined", who)
                 elif kind == "leave" and who in self.alive:
                     self.alive.discard(who)
+                    self.heard.discard(who)
                     log.warning("robot %s left", who)
                 if self.state == "waiting":
                     if self.alive >= self.expected:
@@ -254,6 +260,7 @@ class WorldServer:
                         all_present_at = None  # someone left during the grace
                     if all_present_at and time.monotonic() - all_present_at >= START_GRACE:
                         self.state, step_started = "running", time.monotonic()
+                        self.heard |= self.alive
                         log.info("all robots present: mission %s", "resumes" if self.step
                                  else "starts")
                         if self.step and self.expected != set(self.robots):
@@ -267,11 +274,12 @@ class WorldServer:
                     continue
                 if self.state == "running":
                     acted = set(self.actions.get(self.step, {}))
+                    present = self.alive & self.heard
                     period_over = time.monotonic() - step_started >= rt.period
                     if rt.clock == "lockstep":
-                        ready = bool(self.alive) and acted >= self.alive
+                        ready = bool(present) and acted >= present
                     else:
-                        ready = period_over or (self.step == 0 and acted >= self.alive)
+                        ready = period_over or (self.step == 0 and acted >= present)
                     if ready:
                         self._close_step()
                         step_started, last_beat = time.monotonic(), 0.0

@@ -1,0 +1,58 @@
+"""A liveliness token is unsigned: alone it marks a departure, never an arrival. An outsider
+without the mission key who declares a killed robot's token must not stall a signed lockstep
+mission (real processes over Zenoh)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+
+import yaml
+
+from miucb_world.security import write_key_file
+from miucb_world.transport import ZenohBus, zenoh_config
+from miucb_world.wire import Keys
+
+from .procs import Team, wait_for
+from .test_faults import BASE
+
+
+def closed(t: Team) -> int:
+    """The last step the world has closed, from its log."""
+    return max((int(n) for n in re.findall(r"step (\d+)/\d+ done", t.log("world"))), default=-1)
+
+
+def test_an_outsiders_token_for_a_killed_robot_stalls_nothing(tmp_path):
+    team = tmp_path / "team.yaml"
+    team.write_text(yaml.safe_dump({**BASE, "mission": {"steps": 60, "headings": 8},
+                                    "planner": {**BASE["planner"], "iterations": 300}}))
+    key = write_key_file(tmp_path / "mission.key")
+    with Team(team, tmp_path, 1, ["red", "green"], env={"MIUCB_KEY_FILE": str(key)}) as t:
+        t.start_world()
+        t.start_agent("red")
+        green = t.start_agent("green")
+        wait_for(lambda: closed(t) >= 4, 90, "step 4")
+        os.kill(green.pid, signal.SIGKILL)  # killed for good: no restart
+        green.wait(timeout=10)
+        wait_for(lambda: "robot green left" in t.log("world"), 15, "the world to see it leave")
+        before = closed(t)
+        outsider = ZenohBus(zenoh_config(mode="client", listen=[], connect=[t.endpoint]))
+        try:  # no key: it can declare a token, but sign nothing
+            outsider.declare_token(Keys(BASE["name"]).alive("green"))
+            wait_for(lambda: t.log("world").count("robot green joined") >= 2, 15,
+                     "the world to see the forged token")
+            held = closed(t)
+            # with the token held, the mission goes on as it did without green
+            wait_for(lambda: closed(t) >= held + 5, 60, "steps closed while the token is held")
+        finally:
+            outsider.close()
+        codes = {n: p.wait(timeout=120) for n, p in t.procs.items() if n != "green"}
+        logs = {n: t.log(n) for n in t.procs}
+    assert codes == {"world": 0, "red": 0}, (codes, logs)
+    res = json.loads(t.results.read_text())
+    assert res["steps"] == 60 or res["confirmed"] == len(BASE["targets"]["cells"]) - 1, res
+    assert before >= 4
+    assert "teammate green is back" not in logs["red"]  # red never took the token for green
+    assert "Traceback" not in "".join(logs.values())
