@@ -120,6 +120,7 @@ class BeliefDigests:
 
     def __init__(self, endpoint: str):
         self.digests: dict[tuple[str, int], str] = {}
+        self.confirmed: dict[tuple[str, int], int] = {}  # its count of confirmed targets
         self.lock = threading.Lock()
         self.bus = ZenohBus(zenoh_config(mode="client", listen=[], connect=[endpoint]))
         self.bus.subscribe("miucb/**/robot/*/state", self._on)
@@ -128,6 +129,12 @@ class BeliefDigests:
         m = decode(StateMsg, payload)
         with self.lock:
             self.digests[(m.robot, m.step)] = m.belief_digest
+            self.confirmed[(m.robot, m.step)] = m.confirmed
+
+    def step(self) -> int:
+        """The latest step any robot reported."""
+        with self.lock:
+            return max((s for _, s in self.digests), default=-1)
 
     def close(self):
         self.bus.close()

@@ -6,30 +6,20 @@ from __future__ import annotations
 
 import json
 import subprocess
-import threading
 import time
 
 import yaml
 
-from miucb_agent.protocol import StateMsg
-from miucb_world.transport import ZenohBus, zenoh_config
-from miucb_world.wire import decode
-from tests.procs import Team, cli, wait_for
+from .procs import BeliefDigests, Team, cli, wait_for
+from .test_faults import BASE
 
 HALVES = (("r1", "r2"), ("r3", "r4"))
 TEAM = {
+    **BASE,
     "name": "reconcile-four",
     # the far target is walled in: never confirmed, so the mission runs all its steps
-    "map": {"size": [24, 24], "cell": 1.0,
-            "obstacles": [[18, 18, 23, 20], [18, 21, 23, 23], [18, 20, 20, 21],
-                          [21, 20, 23, 21]]},
+    "map": {**BASE["map"], "obstacles": BASE["map"]["obstacles"][1:]},
     "targets": {"cells": [[8, 5], [4, 12], [15, 10], [12, 18], [20, 20]]},
-    "prior": 0.02,
-    "sensors": {
-        "longrange": {"kind": "scout", "range": 8.0, "visibility": [[0, 0.9], [8, 0.3]],
-                      "line_of_sight": True, "p_detect": 0.9, "p_false": 0.03},
-        "camera": {"kind": "task", "radius": 2.0, "p_visible": 1.0, "line_of_sight": True},
-    },
     "robots": [
         {"id": "r1", "roles": ["scout", "task"], "start": [3.0, 3.0], "step": 2.0},
         {"id": "r2", "roles": ["task"], "start": [6.0, 3.0], "step": 2.0},
@@ -39,28 +29,6 @@ TEAM = {
     "mission": {"steps": 40, "headings": 8},
     "planner": {"horizon": 5, "iterations": 400, "rounds": 1},
 }
-
-
-class StateLog:
-    """Every robot's (belief digest, confirmed count) per step, from its StateMsg."""
-
-    def __init__(self, endpoint: str):
-        self.by_step: dict[tuple[str, int], tuple[str, int]] = {}
-        self.lock = threading.Lock()
-        self.bus = ZenohBus(zenoh_config(mode="client", listen=[], connect=[endpoint]))
-        self.bus.subscribe("miucb/**/robot/*/state", self._on)
-
-    def _on(self, key, payload, attachment):
-        m = decode(StateMsg, payload)
-        with self.lock:
-            self.by_step[(m.robot, m.step)] = (m.belief_digest, m.confirmed)
-
-    def step(self) -> int:
-        with self.lock:
-            return max((s for _, s in self.by_step), default=-1)
-
-    def close(self):
-        self.bus.close()
 
 
 def fault(t: Team, *argv: str) -> str:
@@ -82,7 +50,7 @@ def test_halves_reconcile_after_a_partition_heals(tmp_path):
         end = time.monotonic() + 20
         while states is None:  # the world may not listen yet
             try:
-                states = StateLog(t.endpoint)
+                states = BeliefDigests(t.endpoint)
             except Exception:
                 assert time.monotonic() < end, "cannot reach the world"
                 time.sleep(0.1)
@@ -104,10 +72,10 @@ def test_halves_reconcile_after_a_partition_heals(tmp_path):
     assert all(c == 0 for c in codes.values()), (codes, logs)
     res = json.loads(t.results.read_text())
     assert res["steps"] == TEAM["mission"]["steps"], res
-    seen = states.by_step
+    seen = states.digests
 
     def digests(s: int) -> dict[str, str]:
-        return {r: seen[(r, s)][0] for r in robots if (r, s) in seen}
+        return {r: seen[(r, s)] for r in robots if (r, s) in seen}
 
     # the partition did split the team's beliefs: the halves fused different readings
     split = [s for s in range(cut + 1, healed)
@@ -119,5 +87,6 @@ def test_halves_reconcile_after_a_partition_heals(tmp_path):
         assert len(d) == 4 and len(set(d.values())) == 1, (s, d)
     # every robot ends knowing exactly the confirmations the world credited
     last = res["steps"]
-    assert {r: seen[(r, last)][1] for r in robots} == {r: res["confirmed"] for r in robots}
+    assert {r: states.confirmed[(r, last)] for r in robots} == {r: res["confirmed"]
+                                                                 for r in robots}
     assert any("reconciled: fused" in logs[r] for r in robots), logs
