@@ -19,8 +19,8 @@ from miucb_agent import core
 from miucb_agent.core import AgentCore
 from miucb_agent.decmcts_legacy import DecMCTS as LegacyDecMCTS
 from miucb_agent.objectives import dense_team_objective
-from miucb_world.geometry import GridMap
-from miucb_world.scenario import Scenario, load_scenario
+from miucb_world.kernel.geometry import GridMap
+from miucb_world.kernel.scenario import Scenario, load_scenario
 from miucb_world.world import World
 
 from .simulate import split_budget

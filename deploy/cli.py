@@ -9,11 +9,11 @@ import sys
 import tempfile
 from pathlib import Path
 
-from miucb_world.argtypes import nonnegative_int as _seed
-from miucb_world.argtypes import port as _port
-from miucb_world.argtypes import positive_int as _positive_int
-from miucb_world.argtypes import seconds as _seconds
-from miucb_world.scenario import MissionSpec, ScenarioError, load_team_file
+from deploy.argtypes import nonnegative_int as _seed
+from deploy.argtypes import port as _port
+from deploy.argtypes import positive_int as _positive_int
+from deploy.argtypes import seconds as _seconds
+from miucb_world.kernel.scenario import MissionSpec, ScenarioError, load_team_file
 
 TEAMFILE_HELP = ("team file (YAML), e.g. deploy/teams/paper-two-robots.yaml, or the name of a "
                  "shipped team, e.g. paper-two-robots")
@@ -25,7 +25,7 @@ def _team(path: str, clock: str | None = None):
     Returns (scenario, deploy sections, runtime); `path` may be a shipped team's name.
     """
     from miucb_agent.faults import FaultSpec
-    from miucb_world.scenario import runtime_spec
+    from miucb_world.kernel.scenario import runtime_spec
     from miucb_world.world import check_targets_fit
 
     from .launch import find_team_file, parse_deploy
@@ -64,7 +64,7 @@ def _planner_setting(text: str) -> tuple[str, float]:
     """KEY=VALUE for a planner setting, checked as the team file's `planner` section is."""
     import pydantic
 
-    from miucb_world.scenario import PlannerParams
+    from miucb_world.kernel.scenario import PlannerParams
 
     key, sep, value = text.partition("=")
     if not sep or key not in PlannerParams.model_fields:
@@ -123,7 +123,7 @@ def _zenoh_failed(who: str, endpoint: str, err: Exception) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from miucb_world.geometry import GridMap
+    from miucb_world.kernel.geometry import GridMap
 
     from .simulate import format_metrics, simulate
 
@@ -171,7 +171,7 @@ def world_endpoint(deploy: dict) -> str:
 def _keyring(args: argparse.Namespace, runtime, scenario, who: str):
     """(the mission's Keyring from --key-file, $MIUCB_KEY_FILE or $MIUCB_KEY, or None to run
     unsigned; why unsigned). A bad key: exit 2."""
-    from miucb_world.security import KeyFileError, Keyring, load_master_key
+    from miucb_world.kernel.keys import KeyFileError, Keyring, load_master_key
 
     if getattr(args, "insecure", False) or runtime.insecure:
         return None, "insecure: team traffic is neither signed nor verified"
@@ -196,7 +196,7 @@ def _secure_config(cfg, scenario, keyring, runtime, identity: str):
     authenticates links by user/password when the team file asks for it; returns a cleanup."""
     import json
 
-    from miucb_world.security import apply_zenoh_auth, zenoh_rx_limit
+    from miucb_world.kernel.keys import apply_zenoh_auth, zenoh_rx_limit
 
     cfg.insert_json5("transport/link/rx/max_message_size", json.dumps(zenoh_rx_limit(scenario)))
     if keyring is None or not runtime.zenoh_auth:
@@ -213,14 +213,14 @@ def _signed(bus, keyring, identity: str, unsigned: str):
     if keyring is None:
         log.warning(unsigned)
         return bus
-    from miucb_world.security import SignedBus
+    from miucb_world.kernel.security import SignedBus
 
     log.info("team traffic signed and verified as %s", identity)
     return SignedBus(bus, identity, keyring)
 
 
 def cmd_keys(args: argparse.Namespace) -> int:
-    from miucb_world.security import KeyFileError, write_key_file
+    from miucb_world.kernel.keys import KeyFileError, write_key_file
 
     try:
         path = write_key_file(args.output, overwrite=args.force)
@@ -235,10 +235,10 @@ def cmd_keys(args: argparse.Namespace) -> int:
 def cmd_world(args: argparse.Namespace) -> int:
     import zenoh
 
+    from miucb_world.kernel.zenoh_bus import ZenohBus, exit_on_sigterm, zenoh_config
     from miucb_world.ledger import Ledger
     from miucb_world.server import WorldServer
     from miucb_world.supervisor import die_with_supervisor
-    from miucb_world.transport import ZenohBus, exit_on_sigterm, zenoh_config
 
     scenario, deploy, runtime = _team(args.teamfile, args.clock)
     _logging("world")
@@ -289,9 +289,9 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     from miucb_agent.faults import FaultSpec, FaultyBus
     from miucb_agent.shell import AgentShell, WorldGone
+    from miucb_world.kernel.wire import Keys
+    from miucb_world.kernel.zenoh_bus import ZenohBus, exit_on_sigterm, zenoh_config
     from miucb_world.supervisor import die_with_supervisor
-    from miucb_world.transport import ZenohBus, exit_on_sigterm, zenoh_config
-    from miucb_world.wire import Keys
 
     scenario, deploy, runtime = _team(args.teamfile, args.clock)
     try:
@@ -361,7 +361,8 @@ def _verifier(key_file: str | None, target, who: str):
     the environment does not turn checks on); False after printing why the key is bad."""
     if not key_file:
         return None
-    from miucb_world.security import KeyFileError, monitor_verifier, read_key_file
+    from miucb_world.kernel.keys import KeyFileError, read_key_file
+    from miucb_world.kernel.security import monitor_verifier
 
     try:
         return monitor_verifier(read_key_file(key_file), target.mission, target.robots)
@@ -440,7 +441,7 @@ def cmd_fault(args: argparse.Namespace) -> int:
         return 2
     wrap = None
     if not args.insecure:  # signed as the mission's "control" identity when a key is given
-        from miucb_world.security import KeyFileError, Keyring, load_master_key
+        from miucb_world.kernel.keys import KeyFileError, Keyring, load_master_key
 
         try:  # given (--key-file, environment), else the running `up`'s own key
             master = load_master_key(args.key_file)
@@ -700,6 +701,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from miucb_agent.faults import add_arguments as fault_arguments
 
+    from .argtypes import millis, probability
+
     fa = sub.add_parser("fault", help="inject communication faults into a running mission",
                         description="Send a FaultCommand to a running mission's agents "
                         "(control/faults): 'set' replaces the addressed robots' faults with one "
@@ -707,7 +710,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "them. Sent once as a Zenoh client (listening nowhere) to --connect, "
                         "else the team file's zenoh.world_endpoint, else " + DEFAULT_WORLD_ENDPOINT
                         + "; keeps trying for --wait seconds until the endpoint is up.")
-    fault_arguments(fa, endpoint=_endpoint, seconds=_seconds, more=_security_arguments)
+    fault_arguments(fa, endpoint=_endpoint, seconds=_seconds, probability=probability,
+                    millis=millis, more=_security_arguments)
     fa.set_defaults(func=cmd_fault)
     return p
 

@@ -41,9 +41,9 @@ from importlib import resources
 from pathlib import Path
 from typing import IO, Any, get_args
 
+from deploy.argtypes import nonnegative_int, positive_int
 from miucb_agent.decmcts import PLANNER_VERSION
-from miucb_world.argtypes import nonnegative_int, positive_int
-from miucb_world.scenario import (
+from miucb_world.kernel.scenario import (
     MissionSpec,
     PerceptionSpec,
     Scenario,

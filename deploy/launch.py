@@ -42,8 +42,8 @@ from pydantic import (
     model_validator,
 )
 
+from miucb_world.kernel.scenario import ScenarioError, load_team_file, runtime_spec
 from miucb_world.results import format_metrics
-from miucb_world.scenario import ScenarioError, load_team_file, runtime_spec
 from miucb_world.supervisor import SUPERVISOR_ENV
 from miucb_world.world import check_targets_fit
 
@@ -873,7 +873,7 @@ def mission_key(plan: Plan, key_file: str | Path | None, insecure: bool) -> Plan
     with `insecure` or the team file's `runtime.insecure`. Raises KeyFileError."""
     from dataclasses import replace
 
-    from miucb_world.security import read_key_file, write_key_file
+    from miucb_world.kernel.keys import read_key_file, write_key_file
 
     _, sections = load_team_file(plan.teamfile)
     if insecure or runtime_spec(sections, plan.teamfile).insecure:
@@ -908,7 +908,7 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
         print(f"miucb: output directory {plan.out_dir}: cannot create it or files in it "
               f"({e.strerror or e})", file=err)
         return 2
-    from miucb_world.security import KeyFileError
+    from miucb_world.kernel.keys import KeyFileError
 
     try:
         plan = mission_key(plan, key_file, insecure)

@@ -77,7 +77,7 @@ from typing import TextIO
 
 from miucb_agent.faults import FaultAck
 from miucb_agent.protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
-from miucb_world.wire import Clock, Message, ProtocolError, Status, decode
+from miucb_world.kernel.wire import Clock, Message, ProtocolError, Status, decode
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -423,7 +423,7 @@ def open_client(endpoints: list[str], stop: Stop, deadline: float | None,
     deadline passes or a signal arrives (then returns None)."""
     import zenoh
 
-    from miucb_world.transport import ZenohBus, zenoh_config
+    from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
 
     said = False
     while True:

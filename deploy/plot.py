@@ -31,7 +31,7 @@ import numpy as np
 
 from miucb_agent.belief import Belief
 from miucb_agent.core import reading_from, team_belief
-from miucb_world.scenario import Scenario, TaskSensor
+from miucb_world.kernel.scenario import Scenario, TaskSensor
 from miucb_world.world import World
 
 FIGSIZE = (7.0, 6.0)  # inches
@@ -128,7 +128,7 @@ def _load_ledger(p: Path) -> Run:
 
 def find_scenario(run: Run, team: str | None) -> Scenario:
     """The scenario from `team`, else from the shipped team of the run's scenario name."""
-    from miucb_world.scenario import ScenarioError, load_team_file
+    from miucb_world.kernel.scenario import ScenarioError, load_team_file
 
     from .launch import find_team_file
 

@@ -23,8 +23,8 @@ import numpy as np
 from miucb_agent.core import AgentCore
 from miucb_agent.decmcts import DecMCTS, PlanDistribution
 from miucb_agent.objectives import CellValues, ExpectedDifference, localize
-from miucb_world.geometry import GridMap, Pose
-from miucb_world.scenario import Scenario
+from miucb_world.kernel.geometry import GridMap, Pose
+from miucb_world.kernel.scenario import Scenario
 
 from .simulate import lockstep, split_budget
 
@@ -252,7 +252,7 @@ def probe(scenario: Scenario, state: ProbeState, seeds: int, budgets: tuple[int,
 
 
 def quality_rows() -> list[tuple[str, Scenario]]:
-    from miucb_world.scenario import load_scenario
+    from miucb_world.kernel.scenario import load_scenario
 
     from .bench import scaling_scenario, team_file
 

@@ -37,7 +37,7 @@ from typing import TextIO
 
 from pydantic import BaseModel
 
-from miucb_world.wire import SCHEMA_VERSION
+from miucb_world.kernel.wire import SCHEMA_VERSION
 
 from .monitor import MODELS, MissionEnd, Sample, Stop, decode_sample, open_client
 

@@ -10,9 +10,9 @@ import time
 from collections.abc import Callable, Iterator
 
 from miucb_agent.core import AgentCore, split_budget
-from miucb_world.geometry import planning_map
+from miucb_world.kernel.geometry import planning_map
+from miucb_world.kernel.scenario import Scenario
 from miucb_world.results import MissionResult, StepRecord, format_metrics, step_record
-from miucb_world.scenario import Scenario
 from miucb_world.world import World
 
 

@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from miucb_world.geometry import GridMap, planning_map
-from miucb_world.scenario import Scenario
-from miucb_world.world import HOLD, Observation, StepResult
+from miucb_world.kernel.geometry import GridMap, planning_map
+from miucb_world.kernel.scenario import Scenario
+from miucb_world.kernel.sensing import HOLD, Observation, StepResult
 
 from .belief import Belief, Reading
 from .decmcts import DecMCTS, PlanDistribution

@@ -26,9 +26,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from miucb_world.geometry import Footprints, GridMap, MotionModel, Pose, visibility_curve
-from miucb_world.scenario import PlannerParams, Scenario
-from miucb_world.world import HOLD
+from miucb_world.kernel.geometry import Footprints, GridMap, MotionModel, Pose, visibility_curve
+from miucb_world.kernel.scenario import PlannerParams, Scenario
+from miucb_world.kernel.sensing import HOLD
 
 from .objectives import (
     CellValues,

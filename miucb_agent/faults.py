@@ -1,7 +1,7 @@
 """Communication-fault injection: a seeded Bus wrapper that makes an agent hear its team badly.
 
 :class:`FaultyBus` wraps the agent's bus (``FaultyBus(inner, robot, spec, seed, keys)``) and has
-the same interface (:class:`miucb_world.transport.Bus`). It applies fault *rules* to
+the same interface (:class:`miucb_world.kernel.bus.Bus`). It applies fault *rules* to
 robot-to-robot traffic:
 
 * **inbound** (the default): in the subscribe-handler path of the receiving robot, per link
@@ -64,11 +64,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from miucb_world.argtypes import millis, probability
-from miucb_world.scenario import ScenarioError
-from miucb_world.security import decode_strict
-from miucb_world.transport import Bus, BusClosedError, Declaration
-from miucb_world.wire import Keys, Message, ProtocolError, encode
+from miucb_world.kernel.bus import Bus, BusClosedError, Declaration
+from miucb_world.kernel.checks import decode_strict
+from miucb_world.kernel.scenario import ScenarioError
+from miucb_world.kernel.wire import Keys, Message, ProtocolError, encode
 
 __all__ = [
     "COUNTERS",
@@ -827,9 +826,11 @@ def _links(text: str) -> list[tuple[str, str]]:
 
 
 def add_arguments(p, endpoint: Callable[[str], str], seconds: Callable[[str], float],
+                  probability: Callable[[str], float], millis: Callable[[str], float],
                   more: Callable[..., None] | None = None) -> None:
-    """The `miucb fault` arguments (the argparse types of the CLI are passed in; `more(parser,
-    suppress)` adds the CLI's own options, so that they too go before or after set/clear)."""
+    """The `miucb fault` arguments (the argparse types of the CLI are passed in, so that the
+    robot package need not import the command line's; `more(parser, suppress)` adds the CLI's
+    own options, so that they too go before or after set/clear)."""
     import argparse
 
     def common(q, suppress: bool) -> None:
@@ -936,7 +937,7 @@ def send_command(cmd: FaultCommand, endpoints: Sequence[str], mission: str, *,
     Returns an exit status (0 sent, 1 endpoint unreachable)."""
     import zenoh
 
-    from miucb_world.transport import ZenohBus, zenoh_config
+    from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
 
     key = Keys(mission).faults
     deadline = time.monotonic() + wait

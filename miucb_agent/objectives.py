@@ -16,7 +16,7 @@ from typing import Literal
 
 import numpy as np
 
-from miucb_world.geometry import Footprints
+from miucb_world.kernel.geometry import Footprints
 
 E_MINUS_1 = math.e - 1.0
 Objective = Literal["mi_ucb", "expectimax", "info"]

@@ -7,9 +7,9 @@ from __future__ import annotations
 import math
 import random
 
-from miucb_world.geometry import MotionModel, Pose
-from miucb_world.scenario import Scenario
-from miucb_world.world import HOLD
+from miucb_world.kernel.geometry import MotionModel, Pose
+from miucb_world.kernel.scenario import Scenario
+from miucb_world.kernel.sensing import HOLD
 
 
 class RandomWalk:

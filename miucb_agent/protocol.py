@@ -1,7 +1,7 @@
 """Robot-to-robot messages: plan distributions, readings (detections), confirmations and state.
 
 Each is a pydantic model on the wire (msgpack, schema version, size limit: see
-`miucb_world.wire`) and converts to and from the core's plain types. `check` adds what the
+`miucb_world.kernel.wire`) and converts to and from the core's plain types. `check` adds what the
 schema alone cannot know: the team's robot ids and the map's size.
 """
 
@@ -12,10 +12,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import Field
 
-from miucb_world.geometry import GridMap
-from miucb_world.scenario import Scenario
-from miucb_world.security import check_cells, check_pose, check_step
-from miucb_world.wire import Clock, Message, Pose2, ProtocolError, StepReply
+from miucb_world.kernel.checks import check_cells, check_pose, check_step
+from miucb_world.kernel.geometry import GridMap
+from miucb_world.kernel.scenario import Scenario
+from miucb_world.kernel.wire import Clock, Message, Pose2, ProtocolError, StepReply
 
 from .belief import Reading
 from .decmcts import PlanDistribution

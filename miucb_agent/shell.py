@@ -23,11 +23,11 @@ from collections import OrderedDict
 
 import msgpack
 
-from miucb_world.scenario import RuntimeSpec, Scenario
-from miucb_world.security import decode_strict
-from miucb_world.server import reply_to_result
-from miucb_world.transport import Bus
-from miucb_world.wire import (
+from miucb_world.kernel.bus import Bus
+from miucb_world.kernel.checks import decode_strict
+from miucb_world.kernel.scenario import RuntimeSpec, Scenario
+from miucb_world.kernel.sensing import HOLD, reply_to_result
+from miucb_world.kernel.wire import (
     MAX_PAYLOAD,
     Clock,
     Keys,
@@ -37,7 +37,6 @@ from miucb_world.wire import (
     encode,
     fingerprint,
 )
-from miucb_world.world import HOLD
 
 from .core import AgentCore, split_budget
 from .protocol import (

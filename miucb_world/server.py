@@ -22,14 +22,11 @@ import queue
 import threading
 import time
 
-import numpy as np
-
-from .ledger import Ledger
-from .results import MissionResult, StepRecord, step_record
-from .scenario import RuntimeSpec, Scenario
-from .security import decode_strict
-from .transport import Bus
-from .wire import (
+from .kernel.bus import Bus
+from .kernel.checks import decode_strict
+from .kernel.scenario import RuntimeSpec, Scenario
+from .kernel.sensing import HOLD, StepResult
+from .kernel.wire import (
     Clock,
     Keys,
     ProtocolError,
@@ -39,7 +36,9 @@ from .wire import (
     encode,
     fingerprint,
 )
-from .world import HOLD, Confirmation, Observation, StepResult, World
+from .ledger import Ledger
+from .results import MissionResult, StepRecord, step_record
+from .world import Confirmation, World
 
 log = logging.getLogger("miucb.world")
 
@@ -299,12 +298,3 @@ def _reply(robot: str, res: StepResult, distance: float, open_step: int) -> Step
                      new_confirmations=list(res.new_confirmations), open_step=open_step,
                      obstacle_cells=o.obstacle_cells.tolist())
 
-
-def reply_to_result(reply: StepReply) -> StepResult:
-    """The agent side: a StepReply back into the core's StepResult."""
-    i64 = np.int64
-    obs = Observation(reply.robot, reply.step, tuple(reply.pose),
-                      np.array(reply.scout_cells, dtype=i64), np.array(reply.scout_y, dtype=bool),
-                      np.array(reply.task_cells, dtype=i64), np.array(reply.task_hits, dtype=i64),
-                      np.array(reply.obstacle_cells, dtype=i64))
-    return StepResult(reply.ok, reply.reason, obs, tuple(reply.new_confirmations))

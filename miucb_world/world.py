@@ -10,42 +10,15 @@ confirmation is drawn per (seed, robot, step, cell); obstacles seen are determin
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import Footprints, GridMap, MotionModel, Pose
-from .scenario import RobotSpec, Scenario, ScenarioError, ScoutSensor, TaskSensor
+from .kernel.geometry import Footprints, GridMap, MotionModel, Pose
+from .kernel.scenario import RobotSpec, Scenario, ScenarioError, ScoutSensor, TaskSensor
+from .kernel.sensing import HOLD, Observation, StepResult
 
-HOLD = -1  # the "stay where you are" action, used when no primitive is legal
-
-
-NO_CELLS = np.zeros(0, dtype=np.int64)
 UNREPORTED_SALT = 0x0B5C0DE  # the lost-confirmation draws' own stream
-
-
-@dataclass(frozen=True)
-class Observation:
-    """What one robot's sensors returned at one step."""
-
-    robot: str
-    step: int
-    pose: Pose
-    scout_cells: np.ndarray  # int64 cells the scout sensor saw
-    scout_y: np.ndarray  # bool measurement per seen cell
-    task_cells: np.ndarray  # int64 cells the task sensor saw
-    task_hits: np.ndarray  # int64 subset of task_cells holding a target (confirmed)
-    # obstacle cells sensed (only when the robots do not know the map's obstacles): those the
-    # sensors see from here, and the one a refused move ran into
-    obstacle_cells: np.ndarray = field(default_factory=lambda: NO_CELLS)
-
-
-@dataclass(frozen=True)
-class StepResult:
-    ok: bool
-    reason: str
-    observation: Observation
-    new_confirmations: tuple[int, ...]  # targets this robot confirmed first, this step
 
 
 @dataclass

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from miucb_world.scenario import Scenario, load_scenario
+from miucb_world.kernel.scenario import Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 TEAMS = ROOT / "deploy" / "teams"

@@ -16,8 +16,8 @@ import yaml
 
 from deploy.running import pid_alive
 from miucb_agent.protocol import StateMsg
-from miucb_world.transport import ZenohBus, free_port, zenoh_config
-from miucb_world.wire import decode
+from miucb_world.kernel.wire import decode
+from miucb_world.kernel.zenoh_bus import ZenohBus, free_port, zenoh_config
 
 
 def write_team(tmp_path: Path, base: Path, **sections) -> Path:

@@ -15,11 +15,7 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from miucb_world.scenario import (
-    MAX_TEAM_FILE_BYTES,
-    ScenarioError,
-    load_team_file,
-)
+from miucb_world.kernel.scenario import MAX_TEAM_FILE_BYTES, ScenarioError, load_team_file
 from miucb_world.world import World, check_targets_fit
 
 from .conftest import TEAMS

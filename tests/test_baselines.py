@@ -13,7 +13,7 @@ from miucb_agent.objectives import (
     dense_team_objective,
     plan_footprint,
 )
-from miucb_world.geometry import Footprints, GridMap
+from miucb_world.kernel.geometry import Footprints, GridMap
 
 from .conftest import small_scenario
 

@@ -18,8 +18,8 @@ import pytest
 
 from miucb_agent import objectives as ob
 from miucb_agent.belief import Belief, Reading
-from miucb_world.geometry import Footprints, GridMap
-from miucb_world.scenario import MapSpec, ScoutSensor, TaskSensor
+from miucb_world.kernel.geometry import Footprints, GridMap
+from miucb_world.kernel.scenario import MapSpec, ScoutSensor, TaskSensor
 
 EMPTY = np.zeros(0, dtype=np.int64)
 

@@ -27,7 +27,7 @@ from deploy.launch import (
     make_plan,
     parse_deploy,
 )
-from miucb_world.transport import free_port
+from miucb_world.kernel.zenoh_bus import free_port
 
 from .conftest import TEAMS
 from .procs import BeliefDigests, alive, write_team

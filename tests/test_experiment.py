@@ -12,7 +12,7 @@ import yaml
 
 from deploy import cli
 from deploy import experiment as ex
-from miucb_world.scenario import load_scenario
+from miucb_world.kernel.scenario import load_scenario
 
 from .conftest import small_scenario
 

@@ -26,10 +26,11 @@ from miucb_agent.faults import (
     command_from_args,
 )
 from miucb_agent.protocol import StateMsg
-from miucb_world.scenario import ScenarioError
-from miucb_world.security import write_key_file
-from miucb_world.transport import MemoryBus, MemoryHub, ZenohBus, zenoh_config
-from miucb_world.wire import Keys, decode, encode
+from miucb_world.kernel.bus import MemoryBus, MemoryHub
+from miucb_world.kernel.keys import write_key_file
+from miucb_world.kernel.scenario import ScenarioError
+from miucb_world.kernel.wire import Keys, decode, encode
+from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
 
 from .procs import Team, cli, wait_for, write_team
 
@@ -277,7 +278,8 @@ def test_fault_commands_set_clear_address_dedupe_and_invalid():
 
 
 def test_signed_commands_pass_the_signing_layer_unsigned_ones_do_not():
-    from miucb_world.security import Keyring, SignedBus, new_master_key
+    from miucb_world.kernel.keys import Keyring, new_master_key
+    from miucb_world.kernel.security import SignedBus
 
     ring = Keyring(new_master_key(), "m", ["red", "green"])
     hub = MemoryHub()

@@ -22,11 +22,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from miucb_agent.shell import AgentShell
+from miucb_world.kernel.bus import MemoryBus
+from miucb_world.kernel.scenario import RuntimeSpec
+from miucb_world.kernel.wire import Clock, Keys, encode
 from miucb_world.ledger import Ledger
-from miucb_world.scenario import RuntimeSpec
 from miucb_world.server import WorldServer
-from miucb_world.transport import MemoryBus
-from miucb_world.wire import Clock, Keys, encode
 
 from .conftest import small_scenario
 

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from miucb_world.geometry import Footprints, GridMap, MotionModel
-from miucb_world.scenario import MapSpec, ScoutSensor, TaskSensor
+from miucb_world.kernel.geometry import Footprints, GridMap, MotionModel
+from miucb_world.kernel.scenario import MapSpec, ScoutSensor, TaskSensor
 
 
 def grid(obstacles=()):

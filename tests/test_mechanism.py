@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 
 from miucb_agent.core import AgentCore
-from miucb_world.scenario import Scenario
+from miucb_world.kernel.scenario import Scenario
 
 TARGET = (13, 5)
 

@@ -15,7 +15,7 @@ import msgpack
 
 from deploy.monitor import classify, decode_sample, format_json, format_line
 from miucb_agent.protocol import StateMsg
-from miucb_world.transport import ZenohBus, free_port, zenoh_config
+from miucb_world.kernel.zenoh_bus import ZenohBus, free_port, zenoh_config
 
 from .conftest import TEAMS
 from .procs import Team, cli, stop_all, wait_for, write_team
@@ -201,7 +201,8 @@ def test_monitor_reports_garbage_and_stops_on_sigint_and_sigterm(tmp_path):
 def test_record_with_the_key_keeps_only_what_verifies(tmp_path):
     from mcap.reader import make_reader
 
-    from miucb_world.security import Keyring, SignedBus, new_master_key, write_key_file
+    from miucb_world.kernel.keys import Keyring, new_master_key, write_key_file
+    from miucb_world.kernel.security import SignedBus
 
     master = new_master_key()
     key_file = write_key_file(tmp_path / "m.key", master)
@@ -259,7 +260,7 @@ def test_recorder_writes_decoded_models_and_never_a_secret(tmp_path):
     from pydantic import Field
 
     from deploy.record import McapRecorder, json_schema, record_json
-    from miucb_world.wire import Message
+    from miucb_world.kernel.wire import Message
 
     class Signed(Message):  # what a future authenticated message might look like
         robot: str
@@ -290,7 +291,7 @@ def test_recorder_writes_decoded_models_and_never_a_secret(tmp_path):
 
 def test_table_rows_from_state_and_status():
     from deploy.monitor import Table
-    from miucb_world.wire import Clock, Status
+    from miucb_world.kernel.wire import Clock, Status
 
     root = f"miucb/{MISSION}"
     m = StateMsg(robot="red", roles=["scout", "task"], step=3, pose=(1.0, 2.0), distance=5.0,

@@ -21,14 +21,15 @@ from miucb_agent.core import AgentCore
 from miucb_agent.decmcts import PLANNER_VERSION
 from miucb_agent.protocol import BeliefMsg, ReadingMsg, TeamContext, check_step_reply
 from miucb_agent.shell import AgentShell
-from miucb_world.geometry import Footprints, GridMap, MotionModel, planning_map
+from miucb_world.kernel.bus import MemoryBus
+from miucb_world.kernel.checks import decode_strict
+from miucb_world.kernel.geometry import Footprints, GridMap, MotionModel, planning_map
+from miucb_world.kernel.scenario import RuntimeSpec, ScenarioError, load_scenario
+from miucb_world.kernel.sensing import HOLD
+from miucb_world.kernel.wire import Keys, ProtocolError, StepReply, StepRequest, encode
 from miucb_world.ledger import Ledger
-from miucb_world.scenario import RuntimeSpec, ScenarioError, load_scenario
-from miucb_world.security import decode_strict
 from miucb_world.server import WorldServer
-from miucb_world.transport import MemoryBus
-from miucb_world.wire import Keys, ProtocolError, StepReply, StepRequest, encode
-from miucb_world.world import HOLD, World
+from miucb_world.world import World
 
 from .conftest import TEAMS, small_scenario
 from .procs import Team, write_team

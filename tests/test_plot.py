@@ -12,7 +12,7 @@ from PIL import Image
 import deploy.simulate as sim_mod
 from deploy.plot import DPI, FIGSIZE, load_run, replay
 from miucb_agent.core import AgentCore
-from miucb_world.scenario import load_scenario
+from miucb_world.kernel.scenario import load_scenario
 
 from .conftest import TEAMS
 from .procs import Team, cli, write_team

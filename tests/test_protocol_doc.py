@@ -7,7 +7,7 @@ import re
 import pytest
 
 from miucb_agent import faults, protocol
-from miucb_world import wire
+from miucb_world.kernel import wire
 
 from .conftest import ROOT
 

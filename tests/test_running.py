@@ -12,7 +12,7 @@ import sys
 import time
 
 from deploy import running
-from miucb_world.transport import free_port
+from miucb_world.kernel.zenoh_bus import free_port
 
 from .conftest import TEAMS
 from .procs import alive, write_team

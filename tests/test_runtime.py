@@ -8,7 +8,7 @@ import sqlite3
 import time
 
 from deploy.simulate import simulate
-from miucb_world.scenario import load_scenario
+from miucb_world.kernel.scenario import load_scenario
 
 from .conftest import TEAMS
 from .procs import Team, alive, wait_for, write_team

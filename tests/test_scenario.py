@@ -8,7 +8,7 @@ import sys
 import pytest
 import yaml
 
-from miucb_world.scenario import ScenarioError, load_scenario, load_team_file
+from miucb_world.kernel.scenario import ScenarioError, load_scenario, load_team_file
 
 from .conftest import TEAMS
 
@@ -92,6 +92,6 @@ def test_ascii_map(tmp_path):
     data["robots"][0]["start"] = [1.5, 1.5]
     data["robots"][1]["start"] = [2.5, 1.5]
     data["targets"] = {"cells": [[2, 2]]}
-    from miucb_world.geometry import GridMap
+    from miucb_world.kernel.geometry import GridMap
     g = GridMap(load_scenario(write(tmp_path, data)).map)
     assert g.blocked[2, 0] and g.blocked[0, 3] and g.blocked.sum() == 2

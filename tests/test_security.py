@@ -20,26 +20,29 @@ import pytest
 
 from deploy.launch import Launcher, make_plan, mission_key
 from deploy.simulate import simulate
-from miucb_world.scenario import load_scenario
-from miucb_world.security import (
+from miucb_world.kernel.bus import MemoryBus, MemoryHub
+from miucb_world.kernel.keys import (
     KeyFileError,
     Keyring,
+    derive,
+    load_master_key,
+    new_master_key,
+    read_key_file,
+    write_key_file,
+)
+from miucb_world.kernel.scenario import load_scenario
+from miucb_world.kernel.security import (
     ReplayWindow,
     SignedBus,
     _mac,
-    derive,
-    load_master_key,
     make_attachment,
     monitor_verifier,
-    new_master_key,
     next_seq,
-    read_key_file,
     unwrap_reply,
     wrap_reply,
-    write_key_file,
 )
-from miucb_world.transport import MemoryBus, MemoryHub, ZenohBus, free_port, zenoh_config
-from miucb_world.wire import Keys
+from miucb_world.kernel.wire import Keys
+from miucb_world.kernel.zenoh_bus import ZenohBus, free_port, zenoh_config
 
 from .conftest import TEAMS
 from .procs import Team, cli, wait_for, write_team
@@ -380,9 +383,10 @@ def test_up_makes_a_private_mission_key_and_passes_it_in_the_environment(tmp_pat
 OUTSIDER = textwrap.dedent(r'''
     import json, os, queue, sys, time
     import msgpack
-    from miucb_world.security import Keyring, _mac, make_attachment, new_master_key, next_seq
-    from miucb_world.transport import ZenohBus, zenoh_config
-    from miucb_world.wire import Keys, StepRequest, encode
+    from miucb_world.kernel.keys import Keyring, new_master_key
+    from miucb_world.kernel.security import _mac, make_attachment, next_seq
+    from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
+    from miucb_world.kernel.wire import Keys, StepRequest, encode
 
     endpoint, mission, out, stop_at = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
     starts = json.loads(sys.argv[5])
@@ -541,8 +545,8 @@ def test_zenoh_auth_keeps_outsiders_off_the_links(tmp_path):
     session without them cannot connect at all, one with them can."""
     import zenoh
 
-    from miucb_world.security import apply_zenoh_auth
-    from miucb_world.transport import ZenohBus, zenoh_config
+    from miucb_world.kernel.keys import apply_zenoh_auth
+    from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
 
     # long enough that the mission still runs when the two clients try to connect
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 30},
@@ -575,7 +579,7 @@ def test_zenoh_auth_keeps_outsiders_off_the_links(tmp_path):
 
 BIG = textwrap.dedent(r'''
     import sys, time
-    from miucb_world.transport import ZenohBus, zenoh_config
+    from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
     endpoint, plan_key, step_key, rounds = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
     big, over = b"\x00" * (50 << 20), b"\x00" * ((1 << 20) + 1000)
     with ZenohBus(zenoh_config(mode="peer", listen=["tcp/127.0.0.1:0"],

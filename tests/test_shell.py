@@ -11,9 +11,9 @@ import numpy as np
 from miucb_agent.core import reading_from
 from miucb_agent.protocol import BeliefMsg, ReadingMsg
 from miucb_agent.shell import AgentShell
-from miucb_world.scenario import RuntimeSpec
-from miucb_world.transport import MemoryBus
-from miucb_world.wire import Keys, decode
+from miucb_world.kernel.bus import MemoryBus
+from miucb_world.kernel.scenario import RuntimeSpec
+from miucb_world.kernel.wire import Keys, decode
 from miucb_world.world import World
 
 from .conftest import small_scenario

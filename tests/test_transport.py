@@ -19,15 +19,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from miucb_world.transport import (
-    BusClosedError,
-    MemoryBus,
-    MemoryHub,
-    ZenohBus,
-    free_port,
-    keyexpr_intersects,
-    zenoh_config,
-)
+from miucb_world.kernel.bus import BusClosedError, MemoryBus, MemoryHub, keyexpr_intersects
+from miucb_world.kernel.zenoh_bus import ZenohBus, free_port, zenoh_config
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -333,7 +326,7 @@ def test_close_is_idempotent_and_use_after_close_raises() -> None:
 
 CHILD_SCRIPT = """
 import signal, sys, time
-from miucb_world.transport import ZenohBus, zenoh_config
+from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
 
 def on_term(signum, frame):
     raise SystemExit(0)

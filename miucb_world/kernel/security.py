@@ -1,18 +1,8 @@
-"""Securing team traffic: mission keys, signed messages, and the validation helpers every
-inbound message goes through before it touches state.
+"""Signed team traffic: every message a mission's process sends carries a signature by its
+identity's key (see :mod:`miucb_world.kernel.keys`), and every one it receives is verified before
+it touches state.
 
-Keys. A mission has one master key, 32 random bytes (`miucb keys new -o FILE`, a 0600 file of
-64 hex digits). Every identity's signing key is derived from it:
-
-* robot ``r``: ``HMAC-SHA256(master, "robot:" + r)``
-* the world server: ``HMAC-SHA256(master, "world")``
-* an operator tool on ``control/...`` (fault injection): ``HMAC-SHA256(master, "control")``
-
-Every process holds the master key, because it must verify everyone else's messages; so a
-compromised robot can impersonate its teammates (and the world). What the keys keep out is
-everyone *without* the key file.
-
-Signatures. :class:`SignedBus` wraps any :class:`~miucb_world.transport.Bus`. It signs every
+Signatures. :class:`SignedBus` wraps any :class:`~miucb_world.kernel.bus.Bus`. It signs every
 publication and query it sends, and every reply it serves, with its identity's key, over (kind,
 key expression, sender, sequence number, payload); replies also bind the query's (sender,
 sequence), so a reply cannot be replayed to another query. The signature travels in the Zenoh
@@ -42,36 +32,21 @@ Liveliness tokens are not signed (Zenoh gives them no attachment): see README, S
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import hmac
-import json
 import logging
-import math
-import os
-import secrets
-import stat
 import struct
-import tempfile
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping
-from pathlib import Path
-from typing import Any
+from collections.abc import Callable, Iterable
 
-import msgpack
-
-from .transport import Bus, Declaration, LivelinessHandler, ServeHandler, SubscribeHandler
-from .wire import MAX_PAYLOAD, M, ProtocolError, decode
+from .bus import Bus, Declaration, LivelinessHandler, ServeHandler, SubscribeHandler
+from .keys import Keyring
+from .wire import MAX_PAYLOAD, ProtocolError
 
 log = logging.getLogger("miucb.security")
 
-MASTER_KEY_BYTES = 32
-ENV_KEY_FILE = "MIUCB_KEY_FILE"
-ENV_KEY = "MIUCB_KEY"
-WORLD = "world"
-CONTROL = "control"
 REPLAY_WINDOW_S = 60.0
 MAX_REPLY = 64 << 20  # a belief snapshot of a 4,000,000-cell map
 MAX_SENDER = 64
@@ -81,210 +56,6 @@ _REPLY_MAGIC = b"MIUCBREP1"
 _DOMAIN = b"miucb-sig/1\x00"
 _MAC = 32
 _PUB, _QUERY, _REPLY = b"P", b"Q", b"R"
-
-
-class KeyFileError(ValueError):
-    """A key file or key variable that cannot be used. The message never holds key material."""
-
-
-# ---- the master key ----------------------------------------------------------------------------
-
-
-def new_master_key() -> bytes:
-    return secrets.token_bytes(MASTER_KEY_BYTES)
-
-
-def write_key_file(path: str | Path, key: bytes | None = None, *, overwrite: bool = False) -> Path:
-    """Write a master key (default: a new random one) as 64 hex digits, mode 0600.
-
-    The file is created 0600 from the start (never world-readable, not even for a moment) and
-    moved into place; an existing file is kept unless `overwrite`."""
-    key = new_master_key() if key is None else key
-    if len(key) != MASTER_KEY_BYTES:
-        raise KeyFileError(f"a master key is {MASTER_KEY_BYTES} bytes")
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise KeyFileError(f"{path}: exists (keep it, pick another name, or replace it with "
-                           f"--force; every process of a running mission needs the same key)")
-    if not path.parent.is_dir():
-        raise KeyFileError(f"{path.parent}: no such directory")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".miucb-key-")  # mkstemp: mode 0600
-    try:
-        os.fchmod(fd, 0o600)
-        os.write(fd, key.hex().encode() + b"\n")
-        os.fsync(fd)
-        os.close(fd)
-        fd = -1
-        os.replace(tmp, path)
-    except BaseException:
-        if fd >= 0:
-            os.close(fd)
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def _parse_hex(text: str, where: str) -> bytes:
-    text = text.strip()
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        raise KeyFileError(f"{where}: not a hex key ({MASTER_KEY_BYTES * 2} hex digits "
-                           "expected)") from None
-    if len(key) != MASTER_KEY_BYTES:
-        raise KeyFileError(f"{where}: a key of {len(key)} bytes, expected {MASTER_KEY_BYTES}")
-    return key
-
-
-def read_key_file(path: str | Path) -> bytes:
-    """The master key in `path`. Refused if the file is readable or writable by group or others
-    (as ssh does with private keys), so a key never sits in a file others can read."""
-    path = Path(path)
-    try:
-        st = os.stat(path)
-    except OSError as e:
-        raise KeyFileError(f"key file {path}: {e.strerror or e}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise KeyFileError(f"key file {path}: not a regular file")
-    if st.st_mode & 0o077:
-        raise KeyFileError(f"key file {path}: mode {stat.S_IMODE(st.st_mode):04o} lets others "
-                           f"read it; run: chmod 600 {path}")
-    if st.st_size > 4096:
-        raise KeyFileError(f"key file {path}: too large for a key")
-    try:
-        text = path.read_text(encoding="ascii")
-    except (OSError, UnicodeDecodeError) as e:
-        raise KeyFileError(f"key file {path}: cannot read it ({type(e).__name__})") from None
-    return _parse_hex(text, f"key file {path}")
-
-
-def load_master_key(key_file: str | Path | None = None,
-                    env: Mapping[str, str] | None = None) -> bytes | None:
-    """The mission key from `key_file`, else the file named by $MIUCB_KEY_FILE, else the hex in
-    $MIUCB_KEY; None if none is given. Raises KeyFileError for one that is given but bad."""
-    env = os.environ if env is None else env
-    if key_file:
-        return read_key_file(key_file)
-    if env.get(ENV_KEY_FILE):
-        return read_key_file(env[ENV_KEY_FILE])
-    if env.get(ENV_KEY):
-        return _parse_hex(env[ENV_KEY], f"${ENV_KEY}")
-    return None
-
-
-def derive(master: bytes, label: str) -> bytes:
-    return hmac.new(master, label.encode(), hashlib.sha256).digest()
-
-
-def robot_identity(robot: str) -> str:
-    return f"robot:{robot}"
-
-
-class Keyring:
-    """The derived keys of one mission's identities, and who may write where.
-
-    Identities are ``"world"``, ``"control"`` and ``"robot:<id>"`` for each robot of the team
-    (`robots=None`: any robot id, for a monitor that does not know the team); the mission's key
-    space is ``miucb/<mission>/...``."""
-
-    def __init__(self, master: bytes, mission: str, robots: Iterable[str] | None):
-        if len(master) != MASTER_KEY_BYTES:
-            raise KeyFileError(f"a master key is {MASTER_KEY_BYTES} bytes")
-        self.root = f"miucb/{mission}/"
-        self.robots = None if robots is None else tuple(robots)
-        labels = [WORLD, CONTROL, *(robot_identity(r) for r in self.robots or ())]
-        self._master = master
-        self._keys = {label: derive(master, label) for label in labels}
-        self._zenoh = {label: derive(master, "zenoh-usrpwd:" + label).hex() for label in labels}
-
-    def _is_robot(self, rid: str) -> bool:
-        if self.robots is None:
-            return 0 < len(rid) <= 32 and "/" not in rid
-        return rid in self.robots
-
-    def __repr__(self) -> str:  # never the keys
-        return f"<Keyring {self.root}* {len(self._keys)} identities>"
-
-    @property
-    def identities(self) -> tuple[str, ...]:
-        return tuple(self._keys)
-
-    def key(self, identity: str) -> bytes | None:
-        k = self._keys.get(identity)
-        if k is None and identity.startswith("robot:") and self.robots is None \
-                and self._is_robot(identity[6:]) and len(self._keys) < 10_000:
-            k = self._keys[identity] = derive(self._master, identity)
-        return k
-
-    def _rest(self, key: str) -> list[str] | None:
-        if not key.startswith(self.root):
-            return None
-        return key[len(self.root):].split("/")
-
-    def owner(self, key: str) -> str | None:
-        """The only identity that may publish on (or answer queries on) `key`."""
-        rest = self._rest(key)
-        if not rest:
-            return None
-        if rest[0] == "robot" and len(rest) >= 3 and self._is_robot(rest[1]):
-            return robot_identity(rest[1])
-        if rest[0] == "world" and len(rest) >= 2:
-            return WORLD
-        if rest[0] == "control" and len(rest) >= 2:
-            return CONTROL
-        return None
-
-    def may_query(self, sender: str, key: str) -> bool:
-        """`world/step/<r>` only by robot r; a robot's queryables only by the team's robots;
-        other keys of the mission by any identity."""
-        rest = self._rest(key)
-        if not rest or self.key(sender) is None:
-            return False
-        if rest[:2] == ["world", "step"]:
-            return len(rest) == 3 and sender == robot_identity(rest[2])
-        if rest[0] == "robot":
-            return sender.startswith("robot:")
-        return True
-
-    # -- Zenoh user/password authentication (optional, runtime.zenoh_auth) ----------------------
-    def zenoh_credentials(self, identity: str) -> tuple[str, str]:
-        """User and password this identity presents to Zenoh (derived from the master key)."""
-        return identity.replace(":", "-"), self._zenoh[identity]
-
-    def zenoh_dictionary(self) -> str:
-        return "".join(f"{u}:{p}\n" for u, p in (self.zenoh_credentials(i) for i in self._keys))
-
-
-def zenoh_rx_limit(scenario) -> int:
-    """The largest Zenoh message a mission's process needs to receive: a message (1 MiB) or a
-    teammate's whole belief (at most 20 bytes a cell, plus the (sender, step) keys), with room
-    for the key and attachment. Set as `transport/link/rx/max_message_size` (Zenoh's default is
-    1 GiB), Zenoh drops anything larger before it is reassembled or reaches Python."""
-    n = scenario.map.size[0] * scenario.map.size[1]
-    seen = 16 * len(scenario.robots) * (scenario.mission.steps + 1)
-    return max(MAX_PAYLOAD, 20 * n + seen) + (64 << 10)
-
-
-def apply_zenoh_auth(cfg, keyring: Keyring, identity: str) -> Callable[[], None]:
-    """Turn on Zenoh's user/password authentication in a `zenoh.Config`: this process presents
-    its derived credentials, and accepts a link only from a peer that presents those of one of
-    the mission's identities. The dictionary file is written 0600 to a private temporary
-    directory; call the returned function (after the session is closed) to remove it."""
-    d = tempfile.mkdtemp(prefix="miucb-zauth-")  # mode 0700
-    path = Path(d) / "users.txt"
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(keyring.zenoh_dictionary())
-    user, password = keyring.zenoh_credentials(identity)
-    cfg.insert_json5("transport/auth/usrpwd", json.dumps(
-        {"user": user, "password": password, "dictionary_file": str(path)}))
-
-    def cleanup() -> None:
-        path.unlink(missing_ok=True)
-        with contextlib.suppress(OSError):
-            os.rmdir(d)
-
-    return cleanup
 
 
 # ---- signing and verifying -----------------------------------------------------------------------
@@ -625,78 +396,7 @@ class SignedBus:
         self.close()
 
 
-# ---- validation helpers (what the schema alone cannot know: the map, the mission) --------------
-
-
-def _same(raw: Any, val: Any) -> bool:
-    """Whether the decoded msgpack value `raw` is `val` with no type coercion on the way."""
-    if isinstance(val, bool):
-        return type(raw) is bool and raw == val
-    if isinstance(val, int):
-        return type(raw) is int and raw == val
-    if isinstance(val, float):
-        return type(raw) in (int, float) and raw == val
-    if isinstance(val, str):
-        return type(raw) is str and raw == val
-    if isinstance(val, list | tuple):
-        return (type(raw) is list and len(raw) == len(val)
-                and all(_same(a, b) for a, b in zip(raw, val, strict=True)))
-    if isinstance(val, dict):
-        return (type(raw) is dict and raw.keys() == val.keys()
-                and all(_same(raw[k], val[k]) for k in raw))
-    return raw is None and val is None
-
-
-def decode_strict(cls: type[M], payload: bytes | None, max_bytes: int = MAX_PAYLOAD) -> M:
-    """`wire.decode` (size limit, msgpack, schema version, the model's types and ranges), and
-    then no coercion: pydantic's lax mode would take "1" for 1, 2.0 for 2 or b"red" for "red";
-    a message whose fields are not already of their declared types is refused."""
-    msg = decode(cls, payload, max_bytes)
-    raw = msgpack.unpackb(payload, raw=False, strict_map_key=True)  # parsed once already: safe
-    dumped = msg.model_dump(mode="python")
-    for k, v in raw.items():
-        if k not in dumped or not _same(v, dumped[k]):
-            raise ProtocolError(cls.__name__, f"{k}: wrong type (no coercion)")
-    return msg
-
-
-def check_pose(kind: str, pose: Any, grid, name: str = "pose",
-               start: tuple[float, float] | None = None) -> None:
-    """A finite position inside the map, on a free cell (or exactly at `start`, the robot's
-    start pose, which the team file may place anywhere on the map)."""
-    try:
-        x, y = float(pose[0]), float(pose[1])
-    except (TypeError, ValueError, IndexError):
-        raise ProtocolError(kind, f"{name} is not a position") from None
-    if not (math.isfinite(x) and math.isfinite(y)):
-        raise ProtocolError(kind, f"{name} is not finite")
-    c = grid.cell_of((x, y))
-    if c < 0:
-        raise ProtocolError(kind, f"{name} ({x:g}, {y:g}) is outside the map")
-    if grid.blocked_flat[c] and (start is None or (x, y) != tuple(map(float, start))):
-        raise ProtocolError(kind, f"{name} ({x:g}, {y:g}) is inside an obstacle")
-
-
-def check_cells(kind: str, name: str, cells: list[int], n_cells: int, *,
-                unique: bool = True) -> None:
-    if len(cells) > n_cells:
-        raise ProtocolError(kind, f"{name} lists {len(cells)} cells, the map has {n_cells}")
-    if cells and (min(cells) < 0 or max(cells) >= n_cells):
-        raise ProtocolError(kind, f"{name} has a cell outside the map")
-    if unique and len(set(cells)) != len(cells):
-        raise ProtocolError(kind, f"{name} lists a cell twice")
-
-
-def check_step(kind: str, step: int, steps: int, name: str = "step") -> None:
-    if not 0 <= step <= steps:
-        raise ProtocolError(kind, f"{name} {step} is not in the mission (0..{steps})")
-
-
 __all__ = [
-    "CONTROL", "ENV_KEY", "ENV_KEY_FILE", "KeyFileError", "Keyring", "MASTER_KEY_BYTES",
-    "MAX_REPLY", "REPLAY_WINDOW_S", "ReplayWindow", "SignedBus", "Verifier", "WORLD",
-    "apply_zenoh_auth", "check_cells", "check_pose", "check_step", "decode_strict", "derive",
-    "load_master_key", "monitor_verifier", "zenoh_rx_limit",
-    "make_attachment", "new_master_key", "next_seq", "parse_attachment", "read_key_file",
-    "robot_identity", "unwrap_reply", "wrap_reply", "write_key_file",
+    "MAX_REPLY", "REPLAY_WINDOW_S", "ReplayWindow", "SignedBus", "Verifier", "make_attachment",
+    "monitor_verifier", "next_seq", "parse_attachment", "unwrap_reply", "wrap_reply",
 ]

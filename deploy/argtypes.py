@@ -1,6 +1,7 @@
 """Command-line number types: a bad value becomes an argparse error (one line, exit 2) naming
-what was expected, never a traceback. Shared by `deploy.cli`, `deploy.experiment` and the
-`miucb fault` arguments in `miucb_agent.faults`."""
+what was expected, never a traceback. Shared by `deploy.cli` and `deploy.experiment`; the
+`miucb fault` arguments in `miucb_agent.faults` are handed them by `deploy.cli` (the robot package
+does not import deploy)."""
 
 from __future__ import annotations
 
