@@ -1,5 +1,5 @@
 """Objectives over joint plans: information gain, team visibility, the CGF, MI-UCB, expectimax,
-and the difference reward each robot optimises (DESIGN.md sections 3 and 4).
+and the difference reward each robot optimises (docs/architecture.md, "The planning model").
 
 Two layers. The plain functions state the formulas over dense per-cell arrays and are what the
 brute-force tests check. The planner's hot path uses `PlanFootprint` and `TeamField`: a robot's

@@ -1,4 +1,5 @@
-"""Brute-force checks of the belief and objective formulas (DESIGN.md sections 2-4).
+"""Brute-force checks of the belief and objective formulas (docs/architecture.md, "The
+planning model").
 
 Every expected value here is computed from the definitions by enumerating all environments
 E in {0,1}^cells and every sensing outcome (visibility bits, scout readings) with

@@ -1,4 +1,4 @@
-"""Dec-MCTS mechanics (DESIGN.md section 5)."""
+"""Dec-MCTS mechanics (docs/architecture.md, "The planning model")."""
 
 from __future__ import annotations
 

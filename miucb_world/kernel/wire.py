@@ -127,7 +127,7 @@ def fingerprint(scenario, seed: int, clock: str) -> str:
 
 
 class Keys:
-    """The mission's key space, `miucb/<mission>/...` (DESIGN.md section 7)."""
+    """The mission's key space, `miucb/<mission>/...` (docs/protocol.md, "Key space")."""
 
     def __init__(self, mission: str):
         self.root = f"miucb/{mission}"

@@ -4,7 +4,7 @@
 :class:`~miucb_world.kernel.bus.Bus` interface, which :class:`~miucb_world.kernel.bus.MemoryBus`
 shares inside one process. This is the only kernel module that imports zenoh.
 
-Rules that come from measurements of zenoh 1.10.2 on this machine (DESIGN.md section 7):
+Rules that come from measurements of zenoh 1.10.2 on this machine (docs/architecture.md, "Zenoh"):
 
 * Handlers given to :meth:`ZenohBus.subscribe`, :meth:`ZenohBus.serve` and :meth:`ZenohBus.watch`
   run on Zenoh's threads. A subscriber or watch handler must only hand the data over (for instance
