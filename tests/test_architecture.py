@@ -62,6 +62,7 @@ except ImportError:
 """
 
 
+@pytest.mark.processes
 def test_the_message_models_import_with_zenoh_blocked():
     r = subprocess.run([sys.executable, "-c", _BLOCK_ZENOH], cwd=ROOT, capture_output=True,
                        text=True, timeout=120)

@@ -62,6 +62,7 @@ CASES = {
 }
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_bad_team_file_is_one_line_exit_2(tmp_path, case):
     body, says = CASES[case]
@@ -75,6 +76,7 @@ def test_bad_team_file_is_one_line_exit_2(tmp_path, case):
     assert len(p.stderr) < 2000  # a message, not a dump of the file
 
 
+@pytest.mark.processes
 def test_up_refuses_targets_that_do_not_fit_before_starting_anything(tmp_path):
     team = tmp_path / "team.yaml"
     team.write_text(paper(targets={"count": 1_000_000}))
@@ -86,6 +88,7 @@ def test_up_refuses_targets_that_do_not_fit_before_starting_anything(tmp_path):
     assert "started" not in p.stdout  # no process was started
 
 
+@pytest.mark.processes
 def test_keys_new_on_an_existing_file_says_force(tmp_path):
     key = tmp_path / "k.key"
     cmd = [sys.executable, "-m", "deploy.cli", "keys", "new", "-o", str(key)]
@@ -115,6 +118,7 @@ def _paths(d, prefix=()):
 PATHS = list(_paths(PAPER))
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
 @given(edits=st.lists(st.tuples(st.sampled_from(PATHS), LEAVES), min_size=1, max_size=4))
 def test_generated_team_files_load_or_are_refused(tmp_path_factory, edits):

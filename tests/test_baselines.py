@@ -59,6 +59,7 @@ def test_lawnmower_sweeps_its_own_strip():
     assert len({round(x) for x in xs["red"]}) >= 3  # and moves across to new lanes
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("drop, lo, hi", [(0.0, 1.0, 1.0), (1.0, 0.0, 0.0), (0.5, 0.4, 0.6)])
 def test_plan_loss_rate(monkeypatch, drop, lo, hi):
     sc = small_scenario(mission={"steps": 10}, planner={"iterations": 100, "rounds": 5})

@@ -18,7 +18,8 @@ EMPTY = np.zeros(0, dtype=np.int64)
 SETTINGS = settings(max_examples=100, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])
 # Belief.p evaluates exp(-logit) and overflows (harmlessly, to p = 0) for strong negative evidence.
-pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
+pytestmark = [pytest.mark.filterwarnings("error::RuntimeWarning"),
+              pytest.mark.slow]  # property tests: hundreds of examples each
 
 open01 = st.floats(min_value=0.0, max_value=1.0, exclude_min=True, exclude_max=True)
 # p_false is kept normal here: a subnormal p_false is a known bug, see

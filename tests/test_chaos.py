@@ -234,6 +234,7 @@ def dummies(tmp_path: Path):
         d.kill_leftovers()
 
 
+@pytest.mark.processes
 def test_chaos_kill_is_no_failure_and_on_failure_does_not_restart_it(dummies):
     launcher, out = dummies.launcher(chaos(red={"restart": "on-failure",
                                                 "chaos": [{"at_step": 3, "action": "kill"}]}))
@@ -247,6 +248,7 @@ def test_chaos_kill_is_no_failure_and_on_failure_does_not_restart_it(dummies):
     assert not [p for p in dummies.pids() if alive(p)]
 
 
+@pytest.mark.processes
 def test_world_killed_with_restart_no_fails_the_mission(dummies):
     launcher, out = dummies.launcher(chaos(world=[{"at_step": 4, "action": "kill"}]))
     outcome = launcher.run()
@@ -257,6 +259,7 @@ def test_world_killed_with_restart_no_fails_the_mission(dummies):
     assert not [p for p in dummies.pids() if alive(p)]
 
 
+@pytest.mark.processes
 def test_world_killed_with_on_failure_resumes_and_the_script_goes_on(dummies):
     launcher, out = dummies.launcher(chaos(
         world={"restart": "on-failure", "chaos": [{"at_step": 4, "action": "kill"}]},
@@ -275,6 +278,7 @@ def test_world_killed_with_on_failure_resumes_and_the_script_goes_on(dummies):
         False, True]
 
 
+@pytest.mark.processes
 def test_pauses_end_on_time_and_a_paused_robot_can_be_killed(dummies):
     launcher, out = dummies.launcher(chaos(
         red=[{"at_step": 2, "action": "pause", "seconds": 0.3}],
@@ -290,6 +294,7 @@ def test_pauses_end_on_time_and_a_paused_robot_can_be_killed(dummies):
     assert not [p for p in dummies.pids() if alive(p)]
 
 
+@pytest.mark.processes
 def test_events_the_mission_never_reaches_are_reported(dummies):
     launcher, out = dummies.launcher(chaos(red=[{"at_step": 30, "action": "kill"}]), last=5)
     assert launcher.run().code == 0, out.getvalue()
@@ -361,6 +366,7 @@ def service_lines(text: str, name: str) -> list[str]:
     return [ln for ln in text.splitlines() if ln.startswith(f"{name.ljust(5)}  | ")]
 
 
+@pytest.mark.processes
 def test_robot_killed_at_step_n_and_started_at_m_rejoins_with_the_team_belief(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 30}, **LONG,
                       services=chaos(green={"restart": "on-failure", "chaos": [
@@ -402,6 +408,7 @@ def test_robot_killed_at_step_n_and_started_at_m_rejoins_with_the_team_belief(tm
         assert states.digests[("green", s)] == states.digests[("red", s)], s
 
 
+@pytest.mark.processes
 def test_robot_paused_longer_than_the_lease_leaves_and_comes_back(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 30}, **LONG,
                       services=chaos(red=[{"at_step": 4, "action": "pause", "seconds": 3}]))
@@ -424,6 +431,7 @@ def test_robot_paused_longer_than_the_lease_leaves_and_comes_back(tmp_path):
     assert ran_to_the_end(results, 30)
 
 
+@pytest.mark.processes
 def test_robot_rejoining_while_a_teammate_is_paused_does_not_wait_for_skipped_steps(tmp_path):
     """Green starts again while red is stopped, so it never sees red's token come or go and
     counts red as present; the world closes a step without red, which comes back behind and
@@ -454,6 +462,7 @@ def test_robot_rejoining_while_a_teammate_is_paused_does_not_wait_for_skipped_st
     assert ran_to_the_end(results, 16)
 
 
+@pytest.mark.processes
 def test_world_killed_by_chaos_resumes_from_its_ledger(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 25}, **LONG,
                       services=chaos(world={"restart": "on-failure", "chaos": [
@@ -476,6 +485,7 @@ def test_world_killed_by_chaos_resumes_from_its_ledger(tmp_path):
     assert len(cells) == len(set(cells))
 
 
+@pytest.mark.processes
 def test_world_resumed_after_a_robot_was_killed_for_good_goes_on_without_it(tmp_path):
     """A resumed world waits only for the robots still in the mission when it went down."""
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 20}, **LONG,
@@ -492,6 +502,7 @@ def test_world_resumed_after_a_robot_was_killed_for_good_goes_on_without_it(tmp_
     assert results["distance"]["green"] <= 3 * 2.5  # it never came back
 
 
+@pytest.mark.processes
 def test_launcher_killed_leaves_no_process_of_the_mission(tmp_path):
     """kill -9 of `miucb up`: its children notice their launcher is gone and stop within 2 s,
     instead of running on unsupervised with their output going nowhere."""
@@ -510,6 +521,7 @@ def test_launcher_killed_leaves_no_process_of_the_mission(tmp_path):
     assert took < 2.0
 
 
+@pytest.mark.processes
 def test_sigterm_while_children_are_paused_leaves_no_process(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **LONG, services=chaos(
         world=[{"at_step": 2, "action": "pause", "seconds": 60}],

@@ -60,6 +60,7 @@ def run_process(args: list[str], cwd: Path = ROOT, timeout: float = 8.0):
 # ---------------------------------------------------------------- 1. pytest prints its summary
 
 
+@pytest.mark.processes
 def test_pytest_config_keeps_the_summary_line(tmp_path):
     """The project's addopts plus the README/CI `-q` must still print 'N passed'."""
     (tmp_path / "test_one.py").write_text("def test_one():\n    pass\n")
@@ -113,6 +114,7 @@ def test_bad_json_path_fails_before_the_mission_runs(capsys):
     assert capsys.readouterr().out == ""  # no step was run
 
 
+@pytest.mark.processes
 def test_bad_seed_in_a_real_process_is_not_a_traceback():
     code, out, err = run_process(["simulate", TEAM, "--seed", "-1"])
     assert code == 2 and out == ""
@@ -128,6 +130,7 @@ def test_up_out_that_cannot_be_created(capsys):
     assert "started" not in capsys.readouterr().out
 
 
+@pytest.mark.processes
 def test_world_port_in_use_is_a_clear_error():
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
@@ -141,6 +144,7 @@ def test_world_port_in_use_is_a_clear_error():
                                  "--listen with another port)"), err
 
 
+@pytest.mark.processes
 def test_world_address_not_ours_is_a_clear_error():
     endpoint = "tcp/192.0.2.1:7447"  # TEST-NET-1: never an address of this machine
     code, _, err = run_process(["world", TEAM, "--listen", endpoint])
@@ -182,6 +186,7 @@ def test_faults_section_is_validated(tmp_path, capsys):
 # ---------------------------------------------------------------- 4. the launcher, world fails
 
 
+@pytest.mark.processes
 def test_launcher_says_the_world_failed_and_stops_the_robots_at_once(tmp_path):
     env = Env(tmp_path)
     try:
@@ -201,6 +206,7 @@ def test_launcher_says_the_world_failed_and_stops_the_robots_at_once(tmp_path):
         env.kill_leftovers()
 
 
+@pytest.mark.processes
 def test_up_whose_world_cannot_listen(tmp_path):
     """The real processes: `up` on a port in use names the world's failure, exit 2, and
     starts no robot (robots start only once the world says it listens)."""
@@ -243,6 +249,7 @@ def test_bare_team_name_resolves_to_the_shipped_file(tmp_path, monkeypatch):
     assert find_team_file("paper-two-robots") == "paper-two-robots"
 
 
+@pytest.mark.processes
 def test_bare_team_name_from_another_directory(tmp_path):
     code, _, err = run_process(["agent", "paper-two-robots", "--robot", "blue"], cwd=tmp_path)
     assert code == 2

@@ -78,6 +78,7 @@ def test_q_update_moves_mass_toward_the_better_sequence():
     assert new[0] > 0.5
 
 
+@pytest.mark.slow
 def test_q_concentrates_inside_the_planner(small):
     pl = planner(small, seed=5)
     pl.iterate(2000)
@@ -246,6 +247,7 @@ def test_world_surprise_restarts_the_tree(small):
     assert pl.tree_size == 1 and pl.root_pose == (10.0, 17.0)
 
 
+@pytest.mark.slow
 def test_same_seed_same_plan_different_seed_other_rng(small):
     plans = []
     for seed in (11, 11):

@@ -49,6 +49,7 @@ def lines(path):
     return [json.loads(x) for x in path.read_text().splitlines()]
 
 
+@pytest.mark.processes
 def test_outputs_resume_extend_refuse_and_processes(tiny, tmp_path, capsys):
     out = tmp_path / "out"
     code, stdout, err = run(capsys, "--out", str(out))
@@ -203,6 +204,7 @@ def test_progress_line():
         "[#####.....] 106/200 runs, 2.1 s/run, ~3m17s left")
 
 
+@pytest.mark.processes
 def test_a_disagreeing_process_run_exits_1(tiny, tmp_path, capsys, monkeypatch):
     def fake_up(team, seed, run_dir, timeout=None):  # a "multi-process run" that went wrong
         run_dir.mkdir(parents=True, exist_ok=True)

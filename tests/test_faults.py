@@ -66,6 +66,7 @@ def sigma4(n: int, p: float) -> float:
 
 # ---- statistics -------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_drop_rate_is_binomial():
     n, p = 20000, 0.3
     _, sender, fb, got = rig({"drop": p})
@@ -321,6 +322,7 @@ def test_cli_builds_the_command():
 
 # ---- validation -------------------------------------------------------------------------------
 
+@pytest.mark.processes
 def test_faults_section_errors_name_the_field(tmp_path, capsys):
     with pytest.raises(ScenarioError, match=r"faults\.0\.drp: Extra inputs"):
         FaultSpec.from_section([{"drp": 0.3}], "t.yaml")
@@ -407,6 +409,7 @@ def team_file(tmp_path, **sections):
     return write_team(tmp_path, base, **sections)
 
 
+@pytest.mark.processes
 def test_mission_with_drops_and_delays_completes_and_confirms(tmp_path):
     team = team_file(tmp_path, faults=[{"drop": 0.3, "delay_ms": 200}], planner={"rounds": 1})
     with Team(team, tmp_path, 1, ["red", "green"]) as t:
@@ -446,6 +449,7 @@ def fault(t: Team, *argv: str, key: Path | None = None, code: int = 0
     return r
 
 
+@pytest.mark.processes
 def test_live_partition_then_clear_then_drop(tmp_path):
     # long enough to outlast the checks (the team is stopped after them)
     team = team_file(tmp_path, mission={"steps": 400}, planner={"iterations": 1000})

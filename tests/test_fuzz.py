@@ -30,6 +30,8 @@ from miucb_world.server import WorldServer
 
 from .conftest import small_scenario
 
+pytestmark = pytest.mark.slow  # fuzzing: at least 10,000 inputs per handler
+
 N_RANDOM = 10_000
 N_SEMANTIC = 10_000
 MISSION = "fuzz"

@@ -261,6 +261,7 @@ def test_verdict_and_results_table():
 # ---------------------------------------------------------------- the supervisor, dummy children
 
 
+@pytest.mark.processes
 def test_success_prefixes_every_line_and_prints_results(env):
     out, err = io.StringIO(), io.StringIO()
     code = run_up(str(env.team()), 1, None, str(env.out), out=out, err=err,
@@ -276,6 +277,7 @@ def test_success_prefixes_every_line_and_prints_results(env):
     assert not survivors(env.pids())
 
 
+@pytest.mark.processes
 def test_start_order_follows_depends_on(env):
     launcher, _ = env.launcher("services:\n  world: {depends_on: [green]}\n"
                                "  green: {depends_on: []}\n")
@@ -288,6 +290,7 @@ def test_start_order_follows_depends_on(env):
     ({"body": {**RESULTS, "completed": False}}, "mission not completed"),
     ({"results": "elsewhere.json"}, "the world wrote no readable results to"),
 ])
+@pytest.mark.processes
 def test_exit_code_semantics(env, world, reason):
     if "results" in world:  # written where the launcher does not look
         world = {"results": str(env.tmp / world["results"])}
@@ -298,6 +301,7 @@ def test_exit_code_semantics(env, world, reason):
     assert not survivors(env.pids())
 
 
+@pytest.mark.processes
 def test_restart_on_failure_rejoins_until_it_works(env):
     launcher, out = env.launcher("services:\n  red: {restart: on-failure}\n",
                                  world={"sleep": 1.5}, red={"fail_times": 2})
@@ -309,6 +313,7 @@ def test_restart_on_failure_rejoins_until_it_works(env):
     assert "restarting red in" in out.getvalue()
 
 
+@pytest.mark.processes
 def test_restart_gives_up_after_three(env):
     launcher, out = env.launcher("services:\n  red: {restart: on-failure}\n",
                                  world={"sleep": 1.5, "body": {**RESULTS, "completed": False}},
@@ -319,6 +324,7 @@ def test_restart_gives_up_after_three(env):
     assert outcome.reason == "mission not completed; robot red failed 4 times"
 
 
+@pytest.mark.processes
 def test_restart_no_leaves_it_dead_and_the_mission_goes_on(env):
     launcher, out = env.launcher("services:\n  red: {restart: no}\n",
                                  world={"sleep": 0.8}, red={"fail_times": 1})
@@ -328,6 +334,7 @@ def test_restart_no_leaves_it_dead_and_the_mission_goes_on(env):
     assert "giving up on robot red exited with status 3 (restart: no)" in out.getvalue()
 
 
+@pytest.mark.processes
 def test_agent_that_ignores_sigterm_is_killed_after_the_mission(env):
     launcher, out = env.launcher(green={"ignore_term": True, "wait_for": "/nonexistent",
                                         "max_wait": 60})
@@ -339,6 +346,7 @@ def test_agent_that_ignores_sigterm_is_killed_after_the_mission(env):
     assert not survivors(env.pids())
 
 
+@pytest.mark.processes
 def test_timeout_stops_everything(env):
     launcher, out = env.launcher(world={"sleep": 60, "ignore_term": True, "grandchild": True})
     launcher.timeout = 1.0
@@ -349,6 +357,7 @@ def test_timeout_stops_everything(env):
     assert len(env.pids()) == 4 and not survivors(env.pids())
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_signal_stops_every_process_within_5s(env, sig, code):
     """The real thing: `miucb up` as a process, signalled mid-run, default timings."""

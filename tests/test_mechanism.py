@@ -6,8 +6,12 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from miucb_agent.core import AgentCore
 from miucb_world.kernel.scenario import Scenario
+
+pytestmark = pytest.mark.slow  # a full planning step, over ten seeds and two objectives
 
 TARGET = (13, 5)
 

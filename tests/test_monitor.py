@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import msgpack
+import pytest
 
 from deploy.monitor import classify, decode_sample, format_json, format_line
 from miucb_agent.protocol import StateMsg
@@ -38,6 +39,7 @@ def text(path: Path) -> str:
     return path.read_text() if path.exists() else ""
 
 
+@pytest.mark.processes
 def test_monitor_and_record_a_running_mission(tmp_path):
     from mcap.reader import make_reader
 
@@ -113,6 +115,7 @@ def test_monitor_and_record_a_running_mission(tmp_path):
     assert n == sum(summary.statistics.channel_message_counts.values()) > len(objs) / 2
 
 
+@pytest.mark.processes
 def test_monitor_and_record_stop_by_themselves_when_the_mission_is_over(tmp_path):
     """No --duration: both end on their own (exit 0, the recording finished) once the world's
     clock says the mission is done."""
@@ -147,6 +150,7 @@ def test_monitor_and_record_stop_by_themselves_when_the_mission_is_over(tmp_path
         assert make_reader(f).get_summary() is not None  # finished, not cut off
 
 
+@pytest.mark.processes
 def test_monitor_reports_garbage_and_stops_on_sigint_and_sigterm(tmp_path):
     ep = f"tcp/127.0.0.1:{free_port()}"
     junk = {
@@ -198,6 +202,7 @@ def test_monitor_reports_garbage_and_stops_on_sigint_and_sigterm(tmp_path):
     assert errors[f"miucb/{MISSION}/something/else"]["kind"] is None
 
 
+@pytest.mark.processes
 def test_record_with_the_key_keeps_only_what_verifies(tmp_path):
     from mcap.reader import make_reader
 

@@ -24,6 +24,8 @@ import yaml
 from .procs import stop_all, wait_for, write_team
 from .test_faults import BASE
 
+pytestmark = pytest.mark.processes  # every test here starts processes
+
 PREFIX = f"miucbt{os.getpid()}"
 NET = f"10.200.{os.getpid() % 250 + 1}"
 

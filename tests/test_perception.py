@@ -445,6 +445,7 @@ def robots_ids(sc) -> list[str]:
 # ---- missions: simulate, the CLI and the demo team -----------------------------------------
 
 
+@pytest.mark.slow
 def test_features_off_change_nothing():
     """Perception configured so that it never triggers, and unknown obstacles on a map with
     none: the same mission as the plain scenario, action for action."""
@@ -467,6 +468,7 @@ def test_features_off_change_nothing():
         "cells": 0, "discovered": [], "refused": []}
 
 
+@pytest.mark.slow
 def test_simulate_with_every_failure_is_deterministic():
     sc = unknown(perception={"unreported": {"probability": 0.5},
                              "blind": [{"robot": "red", "from_step": 1, "to_step": 3}]},
@@ -476,6 +478,7 @@ def test_simulate_with_every_failure_is_deterministic():
     assert a.obstacles["discovered"]
 
 
+@pytest.mark.processes
 def test_demo_team_completes_and_reports_the_failures(tmp_path):
     js = tmp_path / "demo.json"
     p = subprocess.run([sys.executable, "-m", "deploy.cli", "simulate", "demo-perception.yaml",
@@ -508,6 +511,7 @@ REPORTS_LOST = dict(
                 "blind": [{"robot": "red", "from_step": 3, "to_step": 5}]})
 
 
+@pytest.mark.processes
 def test_unreported_confirmation_is_reconfirmed_by_another_robot_over_processes(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **REPORTS_LOST)
     sc = load_scenario(team)

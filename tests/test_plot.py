@@ -7,6 +7,7 @@ import json
 import subprocess
 
 import numpy as np
+import pytest
 from PIL import Image
 
 import deploy.simulate as sim_mod
@@ -16,6 +17,8 @@ from miucb_world.kernel.scenario import load_scenario
 
 from .conftest import TEAMS
 from .procs import Team, cli, write_team
+
+pytestmark = pytest.mark.processes  # every test here starts processes
 
 TINY = dict(mission={"steps": 6}, planner={"iterations": 200, "rounds": 2})
 SIZE = (int(FIGSIZE[0] * DPI), int(FIGSIZE[1] * DPI))

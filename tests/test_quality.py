@@ -5,10 +5,14 @@ from __future__ import annotations
 import itertools
 import math
 
+import pytest
+
 from deploy import quality
 from deploy.quality import Scorer, fresh_planner, probe, probe_states, reference
 
 from .conftest import small_scenario
+
+pytestmark = pytest.mark.slow  # probe missions, fresh planners per seed, reference searches
 
 
 def test_probe_states_and_exhaustive_reference():

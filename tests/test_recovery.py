@@ -10,8 +10,12 @@ import signal
 import sqlite3
 import time
 
+import pytest
+
 from .conftest import TEAMS
 from .procs import BeliefDigests, Team, wait_for, write_team
+
+pytestmark = pytest.mark.processes  # every test here starts processes
 
 LONG = dict(mission={"steps": 25}, planner={"iterations": 600, "rounds": 2},
             runtime={"lease_ms": 1000})

@@ -11,6 +11,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from deploy import running
 from miucb_world.kernel.zenoh_bus import free_port
 
@@ -31,6 +33,7 @@ def test_announce_find_withdraw(tmp_path, monkeypatch):
     assert running.find("m") is None and not entry.exists()
 
 
+@pytest.mark.processes
 def test_an_entry_whose_launcher_is_gone_is_ignored(tmp_path, monkeypatch):
     monkeypatch.setenv(running.RUN_DIR_ENV, str(tmp_path))
     p = subprocess.Popen([sys.executable, "-c", "pass"])
@@ -42,6 +45,7 @@ def test_an_entry_whose_launcher_is_gone_is_ignored(tmp_path, monkeypatch):
     assert running.find("m") is None
 
 
+@pytest.mark.processes
 def test_fault_reaches_a_mission_on_another_port_and_signs_with_its_key(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 30},
                       planner={"iterations": 600, "rounds": 2})

@@ -7,11 +7,15 @@ import signal
 import sqlite3
 import time
 
+import pytest
+
 from deploy.simulate import simulate
 from miucb_world.kernel.scenario import load_scenario
 
 from .conftest import TEAMS
 from .procs import Team, alive, wait_for, write_team
+
+pytestmark = pytest.mark.processes  # every test here starts processes
 
 SHORT = dict(mission={"steps": 8}, planner={"iterations": 300, "rounds": 2})
 

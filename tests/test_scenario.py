@@ -69,6 +69,7 @@ def test_unreadable_and_malformed_files(tmp_path):
         load_scenario(write(tmp_path, "- a list\n"))
 
 
+@pytest.mark.processes
 def test_cli_reports_bad_file_without_traceback(tmp_path):
     data = base()
     data["mission"]["steps"] = -3

@@ -81,6 +81,7 @@ def test_key_file_is_0600_and_loaded_from_option_or_environment(tmp_path):
     assert "ab" * 16 not in str(e.value)
 
 
+@pytest.mark.processes
 def test_keys_new_command_writes_a_private_key_and_never_prints_it(tmp_path):
     out = tmp_path / "mission.key"
     p = subprocess.run(cli("keys", "new", "-o", str(out)), capture_output=True, text=True,
@@ -349,6 +350,7 @@ def _launch(tmp_path, teamfile, key_file=None, insecure=False):
     return plan, lines
 
 
+@pytest.mark.processes
 def test_up_makes_a_private_mission_key_and_passes_it_in_the_environment(tmp_path, monkeypatch):
     monkeypatch.setenv("MIUCB_KEY", "ab" * 32)  # a stray key in the launcher's environment
     team = TEAMS / "paper-two-robots.yaml"
@@ -484,6 +486,7 @@ def _kinds(text: str) -> dict[str, int]:
     return {k: int(v) for k, v in (p.rsplit(" ", 1) for p in text.split(", ") if p)}
 
 
+@pytest.mark.processes
 def test_outsider_without_the_key_changes_nothing(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 10},
                       planner={"iterations": 600, "rounds": 2})
@@ -540,6 +543,7 @@ def test_outsider_without_the_key_changes_nothing(tmp_path):
           "| world", world.group(0))
 
 
+@pytest.mark.processes
 def test_zenoh_auth_keeps_outsiders_off_the_links(tmp_path):
     """runtime.zenoh_auth: Zenoh user/password on every link, derived from the mission key; a
     session without them cannot connect at all, one with them can."""
@@ -602,6 +606,7 @@ def rss_kib(pid: int) -> tuple[int, int]:
     return get("VmRSS"), get("VmHWM")
 
 
+@pytest.mark.processes
 def test_oversized_payloads_are_rejected_without_growing(tmp_path):
     """50 MB publications and step queries: Zenoh itself drops them (our processes set
     `transport/link/rx/max_message_size` to what the mission needs), before reassembly; a

@@ -6,6 +6,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from deploy.simulate import simulate, split_budget
 from miucb_world.world import World
 
@@ -17,6 +19,7 @@ def test_split_budget():
     assert split_budget(10, 3) == [4, 3, 3] and sum(split_budget(1000, 4)) == 1000
 
 
+@pytest.mark.slow
 def test_mission_metrics_are_consistent(small):
     res = simulate(small, 4)
     assert 1 <= res.steps <= small.mission.steps
@@ -38,12 +41,14 @@ def test_mission_ends_when_every_target_is_confirmed():
     assert res.confirmed == 1 and res.steps < 30
 
 
+@pytest.mark.slow
 def test_same_seed_same_mission(small):
     a, b = simulate(small, 9), simulate(small, 9)
     assert a.to_json() | {"history": None} == b.to_json() | {"history": None}
     assert [h.actions for h in a.history] == [h.actions for h in b.history]
 
 
+@pytest.mark.processes
 def test_cli_simulate_twice_identical_output(tmp_path):
     # the shipped paper team, shortened: determinism does not need the full budget
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 12},

@@ -101,7 +101,7 @@ def all_resamples(n: int) -> np.ndarray:
     return np.array(list(itertools.product(range(n), repeat=n)))
 
 
-@pytest.mark.parametrize("n", [4, 5, 6])
+@pytest.mark.parametrize("n", [4, 5, pytest.param(6, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("stat", ["mean", "median"])
 def test_bootstrap_statistic_equals_brute_force(n, stat):
     a, b = samples(n, n, ties=False)

@@ -345,6 +345,7 @@ finally:
 """
 
 
+@pytest.mark.processes
 def test_killed_process_leaves_within_one_second() -> None:
     port = free_port()
     with ZenohBus(zenoh_config(listen=[f"tcp/127.0.0.1:{port}"])) as bus:
@@ -363,6 +364,7 @@ def test_killed_process_leaves_within_one_second() -> None:
             kill_by_pid(proc)
 
 
+@pytest.mark.processes
 def test_sigterm_closes_session_and_exits() -> None:
     port = free_port()
     with ZenohBus(zenoh_config(listen=[f"tcp/127.0.0.1:{port}"])) as bus:
