@@ -1,5 +1,5 @@
 """Objectives over joint plans: information gain, team visibility, the CGF, MI-UCB, expectimax,
-and the difference reward each robot optimises (DESIGN.md sections 3 and 4).
+and the difference reward each robot optimises (docs/architecture.md, "The planning model").
 
 Two layers. The plain functions state the formulas over dense per-cell arrays and are what the
 brute-force tests check. The planner's hot path uses `PlanFootprint` and `TeamField`: a robot's
@@ -16,7 +16,7 @@ from typing import Literal
 
 import numpy as np
 
-from miucb_world.geometry import Footprints
+from miucb_world.kernel.geometry import Footprints
 
 E_MINUS_1 = math.e - 1.0
 Objective = Literal["mi_ucb", "expectimax", "info"]

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from deploy.running import RUN_DIR_ENV
-from miucb_world.scenario import Scenario, load_scenario
+from miucb_world.kernel.scenario import Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 TEAMS = ROOT / "deploy" / "teams"

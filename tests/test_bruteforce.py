@@ -1,4 +1,5 @@
-"""Brute-force checks of the belief and objective formulas (DESIGN.md sections 2-4).
+"""Brute-force checks of the belief and objective formulas (docs/architecture.md, "The
+planning model").
 
 Every expected value here is computed from the definitions by enumerating all environments
 E in {0,1}^cells and every sensing outcome (visibility bits, scout readings) with
@@ -18,8 +19,8 @@ import pytest
 
 from miucb_agent import objectives as ob
 from miucb_agent.belief import Belief, Reading
-from miucb_world.geometry import Footprints, GridMap
-from miucb_world.scenario import MapSpec, ScoutSensor, TaskSensor
+from miucb_world.kernel.geometry import Footprints, GridMap
+from miucb_world.kernel.scenario import MapSpec, ScoutSensor, TaskSensor
 
 EMPTY = np.zeros(0, dtype=np.int64)
 

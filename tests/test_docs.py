@@ -15,8 +15,6 @@ from .conftest import ROOT
 
 README = ROOT / "README.md"
 DOCS = sorted((ROOT / "docs").glob("*.md"))
-# Written on another branch at the same time as this test; drop it from here once merged.
-PENDING = {ROOT / "docs" / "architecture.md"}
 
 
 def _code_blocks(text: str, lang: str) -> list[str]:
@@ -85,8 +83,6 @@ def test_relative_links_resolve(page):
             continue
         file, _, anchor = target.partition("#")
         dest = (page.parent / file).resolve() if file else page
-        if dest in PENDING:
-            continue
         assert dest.exists(), f"{page.name}: link to missing {target}"
         if anchor and dest.suffix == ".md":
             assert anchor in _anchors(dest), f"{page.name}: no heading for {target}"

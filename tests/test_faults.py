@@ -26,10 +26,11 @@ from miucb_agent.faults import (
     command_from_args,
 )
 from miucb_agent.protocol import StateMsg
-from miucb_world.scenario import ScenarioError
-from miucb_world.security import write_key_file
-from miucb_world.transport import MemoryBus, MemoryHub, ZenohBus, zenoh_config
-from miucb_world.wire import Keys, decode, encode
+from miucb_world.kernel.bus import MemoryBus, MemoryHub
+from miucb_world.kernel.keys import write_key_file
+from miucb_world.kernel.scenario import ScenarioError
+from miucb_world.kernel.wire import Keys, decode, encode
+from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
 
 from .procs import Team, cli, wait_for, write_team
 
@@ -65,6 +66,7 @@ def sigma4(n: int, p: float) -> float:
 
 # ---- statistics -------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_drop_rate_is_binomial():
     n, p = 20000, 0.3
     _, sender, fb, got = rig({"drop": p})
@@ -277,7 +279,8 @@ def test_fault_commands_set_clear_address_dedupe_and_invalid():
 
 
 def test_signed_commands_pass_the_signing_layer_unsigned_ones_do_not():
-    from miucb_world.security import Keyring, SignedBus, new_master_key
+    from miucb_world.kernel.keys import Keyring, new_master_key
+    from miucb_world.kernel.security import SignedBus
 
     ring = Keyring(new_master_key(), "m", ["red", "green"])
     hub = MemoryHub()
@@ -319,6 +322,7 @@ def test_cli_builds_the_command():
 
 # ---- validation -------------------------------------------------------------------------------
 
+@pytest.mark.processes
 def test_faults_section_errors_name_the_field(tmp_path, capsys):
     with pytest.raises(ScenarioError, match=r"faults\.0\.drp: Extra inputs"):
         FaultSpec.from_section([{"drp": 0.3}], "t.yaml")
@@ -405,6 +409,7 @@ def team_file(tmp_path, **sections):
     return write_team(tmp_path, base, **sections)
 
 
+@pytest.mark.processes
 def test_mission_with_drops_and_delays_completes_and_confirms(tmp_path):
     team = team_file(tmp_path, faults=[{"drop": 0.3, "delay_ms": 200}], planner={"rounds": 1})
     with Team(team, tmp_path, 1, ["red", "green"]) as t:
@@ -444,6 +449,7 @@ def fault(t: Team, *argv: str, key: Path | None = None, code: int = 0
     return r
 
 
+@pytest.mark.processes
 def test_live_partition_then_clear_then_drop(tmp_path):
     # long enough to outlast the checks (the team is stopped after them)
     team = team_file(tmp_path, mission={"steps": 400}, planner={"iterations": 1000})

@@ -9,14 +9,17 @@ import os
 import re
 import signal
 
+import pytest
 import yaml
 
-from miucb_world.security import write_key_file
-from miucb_world.transport import ZenohBus, zenoh_config
-from miucb_world.wire import Keys
+from miucb_world.kernel.keys import write_key_file
+from miucb_world.kernel.wire import Keys
+from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
 
 from .procs import Team, wait_for
 from .test_faults import BASE
+
+pytestmark = pytest.mark.processes
 
 
 def closed(t: Team) -> int:

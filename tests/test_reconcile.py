@@ -8,10 +8,13 @@ import json
 import subprocess
 import time
 
+import pytest
 import yaml
 
 from .procs import BeliefDigests, Team, cli, wait_for
 from .test_faults import BASE
+
+pytestmark = pytest.mark.processes
 
 HALVES = (("r1", "r2"), ("r3", "r4"))
 TEAM = {

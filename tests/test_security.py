@@ -20,26 +20,29 @@ import pytest
 
 from deploy.launch import Launcher, make_plan, mission_key
 from deploy.simulate import simulate
-from miucb_world.scenario import load_scenario
-from miucb_world.security import (
+from miucb_world.kernel.bus import MemoryBus, MemoryHub
+from miucb_world.kernel.keys import (
     KeyFileError,
     Keyring,
+    derive,
+    load_master_key,
+    new_master_key,
+    read_key_file,
+    write_key_file,
+)
+from miucb_world.kernel.scenario import load_scenario
+from miucb_world.kernel.security import (
     ReplayWindow,
     SignedBus,
     _mac,
-    derive,
-    load_master_key,
     make_attachment,
     monitor_verifier,
-    new_master_key,
     next_seq,
-    read_key_file,
     unwrap_reply,
     wrap_reply,
-    write_key_file,
 )
-from miucb_world.transport import MemoryBus, MemoryHub, ZenohBus, free_port, zenoh_config
-from miucb_world.wire import Keys
+from miucb_world.kernel.wire import Keys
+from miucb_world.kernel.zenoh_bus import ZenohBus, free_port, zenoh_config
 
 from .conftest import TEAMS
 from .procs import Team, cli, wait_for, write_team
@@ -78,6 +81,7 @@ def test_key_file_is_0600_and_loaded_from_option_or_environment(tmp_path):
     assert "ab" * 16 not in str(e.value)
 
 
+@pytest.mark.processes
 def test_keys_new_command_writes_a_private_key_and_never_prints_it(tmp_path):
     out = tmp_path / "mission.key"
     p = subprocess.run(cli("keys", "new", "-o", str(out)), capture_output=True, text=True,
@@ -348,6 +352,7 @@ def _launch(tmp_path, teamfile, key_file=None, insecure=False):
     return plan, lines
 
 
+@pytest.mark.processes
 def test_up_makes_a_private_mission_key_and_passes_it_in_the_environment(tmp_path, monkeypatch):
     monkeypatch.setenv("MIUCB_KEY", "ab" * 32)  # a stray key in the launcher's environment
     team = TEAMS / "paper-two-robots.yaml"
@@ -382,9 +387,10 @@ def test_up_makes_a_private_mission_key_and_passes_it_in_the_environment(tmp_pat
 OUTSIDER = textwrap.dedent(r'''
     import json, os, queue, sys, time
     import msgpack
-    from miucb_world.security import Keyring, _mac, make_attachment, new_master_key, next_seq
-    from miucb_world.transport import ZenohBus, zenoh_config
-    from miucb_world.wire import Keys, StepRequest, encode
+    from miucb_world.kernel.keys import Keyring, new_master_key
+    from miucb_world.kernel.security import _mac, make_attachment, next_seq
+    from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
+    from miucb_world.kernel.wire import Keys, StepRequest, encode
 
     endpoint, mission, out, stop_at = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
     starts = json.loads(sys.argv[5])
@@ -482,6 +488,7 @@ def _kinds(text: str) -> dict[str, int]:
     return {k: int(v) for k, v in (p.rsplit(" ", 1) for p in text.split(", ") if p)}
 
 
+@pytest.mark.processes
 def test_outsider_without_the_key_changes_nothing(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 10},
                       planner={"iterations": 600, "rounds": 2})
@@ -538,13 +545,14 @@ def test_outsider_without_the_key_changes_nothing(tmp_path):
           "| world", world.group(0))
 
 
+@pytest.mark.processes
 def test_zenoh_auth_keeps_outsiders_off_the_links(tmp_path):
     """runtime.zenoh_auth: Zenoh user/password on every link, derived from the mission key; a
     session without them cannot connect at all, one with them can."""
     import zenoh
 
-    from miucb_world.security import apply_zenoh_auth
-    from miucb_world.transport import ZenohBus, zenoh_config
+    from miucb_world.kernel.keys import apply_zenoh_auth
+    from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
 
     # long enough that the mission still runs when the two clients try to connect
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 30},
@@ -577,7 +585,7 @@ def test_zenoh_auth_keeps_outsiders_off_the_links(tmp_path):
 
 BIG = textwrap.dedent(r'''
     import sys, time
-    from miucb_world.transport import ZenohBus, zenoh_config
+    from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
     endpoint, plan_key, step_key, rounds = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
     big, over = b"\x00" * (50 << 20), b"\x00" * ((1 << 20) + 1000)
     with ZenohBus(zenoh_config(mode="peer", listen=["tcp/127.0.0.1:0"],
@@ -600,6 +608,7 @@ def rss_kib(pid: int) -> tuple[int, int]:
     return get("VmRSS"), get("VmHWM")
 
 
+@pytest.mark.processes
 def test_oversized_payloads_are_rejected_without_growing(tmp_path):
     """50 MB publications and step queries: Zenoh itself drops them (our processes set
     `transport/link/rx/max_message_size` to what the mission needs), before reassembly; a
