@@ -701,17 +701,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     from miucb_agent.faults import add_arguments as fault_arguments
 
-    from .argtypes import millis, probability
+    from .argtypes import metres, millis, probability
 
     fa = sub.add_parser("fault", help="inject communication faults into a running mission",
                         description="Send a FaultCommand to a running mission's agents "
                         "(control/faults): 'set' replaces the addressed robots' faults with one "
-                        "rule (drop, delay, duplicate, reorder, partition), 'clear' removes "
+                        "rule (drop, delay, duplicate, reorder, partition, range), 'clear' removes "
                         "them. Sent once as a Zenoh client (listening nowhere) to --connect, "
                         "else the team file's zenoh.world_endpoint, else " + DEFAULT_WORLD_ENDPOINT
                         + "; keeps trying for --wait seconds until the endpoint is up.")
     fault_arguments(fa, endpoint=_endpoint, seconds=_seconds, probability=probability,
-                    millis=millis, more=_security_arguments)
+                    millis=millis, metres=metres, more=_security_arguments)
     fa.set_defaults(func=cmd_fault)
     return p
 

@@ -13,9 +13,12 @@ robot-to-robot traffic:
 
 Faults: ``drop`` probability, ``delay_ms`` + uniform ``jitter_ms``, ``duplicate`` probability,
 ``reorder`` probability (the message is held and released right after the next one on the same
-link and topic, or after ``HOLD_MAX`` seconds), and ``partition`` (groups of robots: a robot does
+link and topic, or after ``HOLD_MAX`` seconds), ``partition`` (groups of robots: a robot does
 not hear, get query replies from, nor see the liveliness token of robots outside its group;
-robots named in no group form one more group together). Several active rules combine: drop,
+robots named in no group form one more group together), and ``range_m`` (a simulated radio's
+range: a link is cut like a partition while the two robots are more than that many metres
+apart, by the positions the world's clock carries, so links come and go as robots move; the
+world's own link is never range-limited). Several active rules combine: drop,
 duplicate and reorder probabilities as independent events, delays and jitters add up.
 
 Scope of a rule: all links (default), ``robots: [red]`` (applied by those robots' injectors: to
@@ -41,7 +44,8 @@ sends one (see :func:`add_arguments`, :func:`command_from_args`, :func:`send_com
 
 Counters (``fault_counters()``, put in ``StateMsg.faults``): ``inbound``/``outbound`` (messages
 the injector considered), ``dropped``, ``delayed`` (deliveries), ``duplicated``, ``reordered``
-(messages held back), ``partitioned`` (messages and queries cut by a partition), ``commands``
+(messages held back), ``partitioned`` (messages and queries cut by a partition),
+``out_of_range`` (those cut by a range rule), ``commands``
 (applied), ``invalid_commands``.
 """
 
@@ -52,6 +56,7 @@ import heapq
 import itertools
 import json
 import logging
+import math
 import random
 import sys
 import threading
@@ -67,7 +72,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from miucb_world.kernel.bus import Bus, BusClosedError, Declaration
 from miucb_world.kernel.checks import decode_strict
 from miucb_world.kernel.scenario import ScenarioError
-from miucb_world.kernel.wire import Keys, Message, ProtocolError, encode
+from miucb_world.kernel.wire import Clock, Keys, Message, ProtocolError, encode
 
 __all__ = [
     "COUNTERS",
@@ -84,7 +89,7 @@ log = logging.getLogger("miucb.faults")
 
 HOLD_MAX = 0.5  # seconds a message held for reordering waits for a successor at most
 COUNTERS = ("inbound", "outbound", "dropped", "delayed", "duplicated", "reordered",
-            "partitioned", "commands", "invalid_commands")
+            "partitioned", "out_of_range", "commands", "invalid_commands")
 WORLD = "world"
 _DRAWS = 5  # uniforms drawn per message: drop, duplicate, reorder, jitter of each of 2 copies
 
@@ -109,6 +114,8 @@ class FaultRule(BaseModel):
                            "until after the next one")
     partition: list[list[str]] | None = Field(None, description="groups of robots that cannot "
                                               "hear each other; unlisted ones form one more group")
+    range_m: float | None = Field(None, gt=0, le=1e6, description="a robot-to-robot link is up "
+                                  "only while the two robots are within this many metres")
     robots: list[str] | None = Field(None, description="apply only at these robots")
     links: list[tuple[str, str]] | None = Field(None, description="apply only to these directed "
                                                 "(sender, receiver) links")
@@ -122,9 +129,12 @@ class FaultRule(BaseModel):
         if self.robots is not None and self.links is not None:
             raise ValueError("give 'robots' or 'links', not both")
         if not (self.drop or self.delay_ms or self.jitter_ms or self.duplicate or self.reorder
-                or self.partition):
+                or self.partition or self.range_m):
             raise ValueError("a rule must set at least one of drop, delay_ms, jitter_ms, "
-                             "duplicate, reorder, partition")
+                             "duplicate, reorder, partition, range_m")
+        if self.range_m is not None and self.direction == "out":
+            raise ValueError("a range applies to what is received: use direction 'in' or "
+                             "'both'")
         if self.links is not None and self.direction != "in":
             raise ValueError("links are applied where they are received: use direction 'in'")
         if self.partition is not None:
@@ -166,6 +176,8 @@ class FaultRule(BaseModel):
         parts = []
         if self.partition:
             parts.append("partition " + " / ".join(",".join(g) for g in self.partition))
+        if self.range_m:
+            parts.append(f"range {self.range_m:g} m")
         if self.drop:
             parts.append(f"drop {self.drop:g}")
         if self.delay_ms or self.jitter_ms:
@@ -400,6 +412,7 @@ class FaultyBus:
         self._rngs: dict[tuple[str, str, str], random.Random] = {}
         self._held: dict[tuple, tuple[object, list[tuple[float, Callable[[], None]]]]] = {}
         self._watches: list[_Watch] = []
+        self._poses: dict[str, tuple[float, float]] = {}  # from the world's clock (range_m)
         self._sub_ids = itertools.count()
         self._seen_ids: deque[str] = deque(maxlen=256)
         self._applied_ids: deque[str] = deque(maxlen=256)
@@ -472,18 +485,39 @@ class FaultyBus:
         with self._lock:
             return any(r.include_world for r in self._live(self.clock()))
 
-    def _cut(self, other: str, now: float) -> bool:
-        """Whether a partition in force here separates this robot from `other`."""
+    def _cut(self, other: str, now: float) -> str | None:
+        """What in force here separates this robot from `other`: "partitioned" (a partition),
+        "out_of_range" (a range rule, with both positions known), or None."""
         for r in self._live(now):
-            if r.partition is None or not self._matches(r, other, self.robot, "in"):
+            if (r.partition is None and r.range_m is None) or not self._matches(
+                    r, other, self.robot, "in"):
                 continue
-            if _group(r.partition, other) != _group(r.partition, self.robot):
-                return True
-        return False
+            if r.partition is not None and (_group(r.partition, other)
+                                            != _group(r.partition, self.robot)):
+                return "partitioned"
+            if r.range_m is not None:
+                p, q = self._poses.get(self.robot), self._poses.get(other)
+                if p is not None and q is not None and math.dist(p, q) > r.range_m:
+                    return "out_of_range"
+        return None
+
+    def _note_poses(self, payload: bytes) -> None:
+        """The world's clock carries every robot's position: while a range rule is in force,
+        links follow them (tokens of robots gone out of range leave, back in range join)."""
+        with self._lock:
+            if not any(r.range_m for r in self._live(self.clock())):
+                return
+        try:
+            poses = decode_strict(Clock, payload).poses
+        except ProtocolError:
+            return  # the shell rejects and counts it
+        with self._lock:
+            self._poses = {r: (float(p[0]), float(p[1])) for r, p in poses.items()}
+            self._refresh_visibility()
 
     def partitioned_from(self, other: str) -> bool:
         with self._lock:
-            return self._cut(other, self.clock())
+            return self._cut(other, self.clock()) is not None
 
     # ---- counters ------------------------------------------------------------------------------
     def fault_counters(self) -> dict[str, int]:
@@ -527,8 +561,9 @@ class FaultyBus:
         now = self.clock()
         u = self._draws(direction, sender, topic=stream[-1])
         self._count("inbound" if direction == "in" else "outbound")
-        if direction == "in" and self._cut(sender, now):
-            self._count("partitioned")
+        cut = self._cut(sender, now) if direction == "in" else None
+        if cut:
+            self._count(cut)
             return []
         e = self._effect(sender, receiver, direction, now)
         if u[0] < e.drop:
@@ -607,6 +642,8 @@ class FaultyBus:
                 handler(key, payload, attachment)
                 return
             sender, topic = who
+            if sender == WORLD and topic == "clock":
+                self._note_poses(payload)
             if sender == WORLD and not self._world_faulted():
                 handler(key, payload, attachment)  # the world's traffic: untouched, uncounted
                 return
@@ -633,8 +670,9 @@ class FaultyBus:
         who = self._sender(key)
         if who is not None:
             with self._lock:
-                if self._cut(who[0], self.clock()):
-                    self._count("partitioned")
+                cut = self._cut(who[0], self.clock())
+                if cut:
+                    self._count(cut)
                     return None
         return self.inner.query(key, payload, timeout=timeout, attachment=attachment,
                                 accept=accept)
@@ -649,7 +687,7 @@ class FaultyBus:
         who = self.keys.who(key)
         if who == self.robot or not who:
             return False
-        return self._cut(who, self.clock())
+        return self._cut(who, self.clock()) is not None
 
     def watch(self, keyexpr: str, on_join: Callable[[str], None],
               on_leave: Callable[[str], None]) -> Declaration:
@@ -827,6 +865,7 @@ def _links(text: str) -> list[tuple[str, str]]:
 
 def add_arguments(p, endpoint: Callable[[str], str], seconds: Callable[[str], float],
                   probability: Callable[[str], float], millis: Callable[[str], float],
+                  metres: Callable[[str], float],
                   more: Callable[..., None] | None = None) -> None:
     """The `miucb fault` arguments (the argparse types of the CLI are passed in, so that the
     robot package need not import the command line's; `more(parser, suppress)` adds the CLI's
@@ -863,6 +902,9 @@ def add_arguments(p, endpoint: Callable[[str], str], seconds: Callable[[str], fl
                    help="probability a message is held until after the next one")
     s.add_argument("--partition", type=_partition, metavar="GROUPS",
                    help="robot groups that cannot hear each other, e.g. red,green/blue")
+    s.add_argument("--range-m", type=metres, metavar="R",
+                   help="robot-to-robot links are up only while the two robots are within R "
+                   "metres (by the world's positions), so they come and go as robots move")
     s.add_argument("--direction", choices=["in", "out", "both"], default="in",
                    help="apply to what robots receive (default), publish, or both")
     s.add_argument("--include-world", action="store_true",
@@ -894,6 +936,8 @@ def command_from_args(args) -> FaultCommand:
                             getattr(args, k)}
     if args.partition:
         rule["partition"] = args.partition
+    if args.range_m:
+        rule["range_m"] = args.range_m
     if args.direction != "in":
         rule["direction"] = args.direction
     if args.include_world:

@@ -274,6 +274,10 @@ def check_clock(clock: Clock, ctx: TeamContext, config: str) -> None:
     check_step("Clock", clock.step, ctx.steps)
     if clock.period < 0:
         raise ProtocolError("Clock", "negative period")
+    for robot, pose in clock.poses.items():
+        if robot not in ctx.robots:
+            raise ProtocolError("Clock", f"a pose for {robot!r}, not in the team")
+        check_pose("Clock", pose, ctx.grid, f"{robot}'s pose", start=ctx.start(robot))
 
 
 def check_step_reply(reply: StepReply, ctx: TeamContext, robot: str, step: int) -> None:

@@ -59,6 +59,8 @@ OUTBOX = 256  # messages kept for teammates that missed them
 KEPT_READINGS = 4096  # own readings kept for teammates reconciling after a partition
 PULL_TRIES = 3  # outbox requests for one missed reading before it counts as never sent
 MAX_PULLS = 64  # outbox requests per reconciliation pass (one pass per step)
+RELAY_MAX = 64  # readings of one robot a teammate relays per request
+SETTLE = 2.0  # seconds of reconciliation after the last step, for what only relays can bring
 END_GRACE = 2.0  # seconds to still gather the last readings once the mission is over
 FOREIGN_GRACE = 1.0  # seconds of only another mission's clock before a robot gives up
 MAX_QUERY = 64  # bytes: an outbox request is a short msgpack list; a belief request is empty
@@ -108,6 +110,8 @@ class AgentShell:
         self.fused_upto = -1  # last step whose readings were fused (lockstep)
         self.outbox: OrderedDict[tuple, bytes] = OrderedDict()
         self.kept: OrderedDict[tuple, bytes] = OrderedDict()  # own readings, longer
+        # teammates' readings as received, to relay to a robot out of their reach
+        self.heard: OrderedDict[tuple[str, int], bytes] = OrderedDict()
         # reconciliation: per teammate, every reading up to this seq is fused or given up on;
         # and the outbox requests made so far for each reading still missing
         self.synced: dict[str, int] = {}
@@ -146,10 +150,28 @@ class AgentShell:
         except ProtocolError as e:
             self._reject(e)
             return None
-        return self.outbox.get(want) or self.kept.get(want)
+        if want[0] == "relay":
+            return self._relay(want[1], want[2])
+        # an empty reply: not kept here (no reply at all means the robot is out of reach)
+        return self.outbox.get(want) or self.kept.get(want) or b""
+
+    def _relay(self, robot: str, since: int) -> bytes:
+        """Up to RELAY_MAX readings of `robot` from step `since` on that this robot holds (its
+        own, or a teammate's as it heard them), as a msgpack list of their payloads."""
+        if robot == self.robot:
+            out = [raw for (_, seq), raw in self.kept.items() if seq >= since]
+        else:
+            out = [raw for (r, seq), raw in self.heard.items() if r == robot and seq >= since]
+        return msgpack.packb(out[:RELAY_MAX])
+
+    def _keep_heard(self, m: ReadingMsg, raw: bytes) -> None:
+        self.heard[(m.robot, m.seq)] = raw
+        while len(self.heard) > KEPT_READINGS * max(1, len(self.teammates)):
+            self.heard.popitem(last=False)
 
     def _outbox_request(self, payload: bytes | None) -> tuple:
-        """["plan", step, round], ["reading", seq] or ["confirmation", seq], in the mission."""
+        """["plan", step, round], ["reading", seq] or ["confirmation", seq], in the mission;
+        or ["relay", robot, since]: a teammate's readings from step `since` on."""
         k = "OutboxQuery"
         if payload is None or len(payload) > MAX_QUERY:
             raise ProtocolError(k, "empty payload" if payload is None else
@@ -158,6 +180,11 @@ class AgentShell:
             want = msgpack.unpackb(payload, raw=False)
         except Exception as e:  # msgpack raises several unrelated types on junk
             raise ProtocolError(k, f"not msgpack ({type(e).__name__})") from None
+        if isinstance(want, list) and len(want) == 3 and want[0] == "relay":
+            if want[1] not in self.team or type(want[2]) is not int or not (
+                    0 <= want[2] <= self.scenario.mission.steps + 1):
+                raise ProtocolError(k, "not [\"relay\", robot of the team, step]")
+            return tuple(want)
         arity = {"plan": 3, "reading": 2, "confirmation": 2}
         if not (isinstance(want, list) and want and isinstance(want[0], str)
                 and arity.get(want[0]) == len(want)):
@@ -248,7 +275,9 @@ class AgentShell:
             elif key.endswith("/plan"):
                 self._accept_plan(decode_strict(PlanMsg, payload), key)
             elif key.endswith("/detections"):
-                self._accept_reading(decode_strict(ReadingMsg, payload), key)
+                m = decode_strict(ReadingMsg, payload)
+                self._accept_reading(m, key)
+                self._keep_heard(m, payload)
             elif key.endswith("/confirmations"):
                 self._check_confirmation(decode_strict(ConfirmationMsg, payload), key)
             else:
@@ -256,8 +285,12 @@ class AgentShell:
         except ProtocolError as e:
             self._reject(e)
             return
-        who = self.keys.who(key)
-        if who in self.joining:  # it spoke, and (in a signed mission) its signature verified
+        self._back(self.keys.who(key))
+
+    def _back(self, who: str) -> None:
+        """`who` spoke (a message or an answer of its own, its signature verified in a signed
+        mission): a teammate back by its token is present again."""
+        if who in self.joining:
             self.joining.discard(who)
             log.info("teammate %s is back", who)
             self.present.add(who)  # its plans are awaited once it acts again
@@ -267,7 +300,7 @@ class AgentShell:
         if who == "world":
             if kind == "join":
                 self.world_seen = time.monotonic()
-            else:
+            elif self.clock is None or self.clock.state != "done":
                 log.warning("the world is gone; waiting up to %g s for it to come back",
                             self.runtime.world_timeout)
             return
@@ -325,7 +358,7 @@ class AgentShell:
     def _pull(self, robot: str, topic: str, want: list) -> None:
         """Ask a teammate's outbox for a message we should have had by now."""
         raw = self.bus.query(self.keys.robot(robot, "outbox"), msgpack.packb(want), timeout=0.5)
-        if raw is not None:
+        if raw:  # b"": it has no such message
             self._handle("sample", self.keys.robot(robot, topic), raw)
 
     def _gather(self, have: dict, who: set[str], topic: str, want: list, what: str,
@@ -517,13 +550,23 @@ class AgentShell:
                 self._run_realtime()
         except MissionOver:
             pass
+        self._settle()
         self.publish_state()
+        seen = self.core.belief.seen
+        gaps = {r: [q for q in range(self.acted_upto.get(r, -1) + 1) if (r, q) not in seen]
+                for r in self.teammates}
+        gaps = {r: g for r, g in gaps.items() if g}
+        if gaps:
+            log.info("readings never fused: %s", "; ".join(
+                f"{r} steps {','.join(map(str, g[:8]))}{' ...' if len(g) > 8 else ''}"
+                for r, g in gaps.items()))
         rejected = self.rejections()
         kinds = ", ".join(f"{k} {n}" for k, n in sorted(rejected.items()))
         log.info("mission over at step %d: %.1f m travelled, %d messages in, %d out, "
-                 "%d rejected%s, %d waits timed out", self.core.step, self.core.distance,
-                 self.msgs_in, self.msgs_out, sum(rejected.values()),
-                 f" ({kinds})" if kinds else "", self.wait_timeouts)
+                 "%d rejected%s, %d waits timed out; belief %s, %d confirmed", self.core.step,
+                 self.core.distance, self.msgs_in, self.msgs_out, sum(rejected.values()),
+                 f" ({kinds})" if kinds else "", self.wait_timeouts, self.core.belief.digest(),
+                 int(self.core.belief.confirmed.sum()))
 
     def _fuse_step(self, step: int) -> None:
         have = self._gather(self.readings.setdefault(step, {}), self.present, "detections",
@@ -542,13 +585,14 @@ class AgentShell:
         present teammate's readings up to step `upto` not fused here, from its outbox. Fusion
         is order-free and idempotent, so robots that fused the same readings hold the same
         belief, whatever the order; task hits in those readings carry the confirmations the
-        world credited. A reading the sender's outbox does not have after PULL_TRIES requests
-        (it did not act then, or kept it no longer) is given up on. Without anything missing
+        world credited. A reading the sender's outbox says it does not have (an empty answer) after
+        PULL_TRIES requests (it did not act then, or kept it no longer) is given up on; no
+        answer at all (out of reach for now) is no try. Without anything missing
         (every fault-free step) this sends nothing."""
         seen, pulls, before = self.core.belief.seen, 0, self.reconciled
         for r in self.teammates:
-            if r not in self.present:
-                continue  # out of reach now: reconciled once it is back
+            if r not in self.present and r not in self.joining:
+                continue  # out of reach now: reconciled once it is back (or via others)
             last = min(upto, self.acted_upto.get(r, -1))
             mark = self.synced.get(r, -1)
             for seq in range(mark + 1, last + 1):
@@ -557,7 +601,10 @@ class AgentShell:
                     tries = self.pull_tries.get(key, 0)
                     if tries < PULL_TRIES:
                         pulls += 1
-                        if self._pull_reading(r, seq):
+                        got = self._pull_reading(r, seq)
+                        if got is None:  # no answer: out of reach for now, try next pass
+                            break
+                        if got:
                             self.reconciled += 1
                         else:
                             self.pull_tries[key] = tries + 1
@@ -566,16 +613,79 @@ class AgentShell:
                     mark = seq
                     self.pull_tries.pop(key, None)
             self.synced[r] = mark
+        for r in self.teammates:  # out of reach: what reachable teammates heard of it
+            if r not in self.present:
+                for via in self.teammates:
+                    if (via in self.present or via in self.joining) and self._relayed(r, via):
+                        break
         if self.reconciled > before:
             log.info("reconciled: fused %d readings missed earlier (%d in all)",
                      self.reconciled - before, self.reconciled)
 
-    def _pull_reading(self, robot: str, seq: int) -> bool:
-        """One missed reading from its sender's outbox, checked and fused; whether it was."""
+    def _settle(self) -> None:
+        """After the last step, if this robot ever had to reconcile: a few more passes for
+        SETTLE seconds, while every teammate does the same, so that the last step's readings
+        also reach robots that only a relay can reach. A fault-free mission skips it."""
+        if not self.reconciled:
+            return
+        end = time.monotonic() + SETTLE
+        while time.monotonic() < end:
+            self.pump(timeout=0.25)
+            self._reconcile(self.core.step)
+            self.core.refresh()
+
+    def _relayed(self, robot: str, via: str) -> bool:
+        """Fuse what teammate `via` relays of `robot`'s readings from our watermark on; whether
+        it relayed any we lacked."""
+        since = self.synced.get(robot, -1) + 1
+        raw = self.bus.query(self.keys.robot(via, "outbox"),
+                             msgpack.packb(["relay", robot, since]), timeout=0.5)
+        if raw is None:
+            return False
+        self._back(via)  # it answered
+        try:
+            try:
+                items = msgpack.unpackb(raw, raw=True)
+            except Exception as e:  # msgpack raises several unrelated types on junk
+                raise ProtocolError("ReadingMsg", f"a relay from {via} that is not msgpack "
+                                    f"({type(e).__name__})") from None
+            if not isinstance(items, list) or len(items) > RELAY_MAX:
+                raise ProtocolError("ReadingMsg", f"a relay from {via} that is not a list of "
+                                    f"at most {RELAY_MAX} readings")
+            msgs = []
+            for item in items:
+                m = decode_strict(ReadingMsg, item if isinstance(item, bytes) else b"")
+                m.validate(self.ctx)
+                if m.robot != robot or m.seq < since:
+                    raise ProtocolError("ReadingMsg", f"{via} relayed {m.robot!r} seq {m.seq} "
+                                        f"for {robot!r} from {since}")
+                msgs.append((m, item))
+        except ProtocolError as e:
+            self._reject(e)
+            return False
+        fresh = 0
+        with self._belief_lock:
+            for m, item in msgs:
+                if self.core.on_reading(m.to_core()):
+                    fresh += 1
+                    self._keep_heard(m, item)
+        self.reconciled += fresh
+        mark, seen = since - 1, self.core.belief.seen
+        while (robot, mark + 1) in seen:
+            mark += 1
+        self.synced[robot] = mark
+        return fresh > 0
+
+    def _pull_reading(self, robot: str, seq: int) -> bool | None:
+        """One missed reading from its sender's outbox, checked and fused: True if it was,
+        False if the sender has no such reading (or sent a bad one), None without an answer."""
         key = self.keys.robot(robot, "detections")
         raw = self.bus.query(self.keys.robot(robot, "outbox"), msgpack.packb(["reading", seq]),
                              timeout=0.5)
         if raw is None:
+            return None
+        self._back(robot)  # it answered
+        if not raw:
             return False
         try:
             m = decode_strict(ReadingMsg, raw)
@@ -587,6 +697,7 @@ class AgentShell:
             return False
         with self._belief_lock:  # the caller refreshes the core's values once, after a pass
             self.core.on_reading(m.to_core())
+        self._keep_heard(m, raw)
         return True
 
     def _wait_open(self, step: int) -> None:

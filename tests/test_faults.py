@@ -29,7 +29,7 @@ from miucb_agent.protocol import StateMsg
 from miucb_world.kernel.bus import MemoryBus, MemoryHub
 from miucb_world.kernel.keys import write_key_file
 from miucb_world.kernel.scenario import ScenarioError
-from miucb_world.kernel.wire import Keys, decode, encode
+from miucb_world.kernel.wire import Clock, Keys, decode, encode
 from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
 
 from .procs import Team, cli, wait_for, write_team
@@ -242,6 +242,51 @@ def test_partition_cuts_messages_queries_and_liveliness_and_heals():
     sender.publish(KEYS.robot("green", "plan"), b"g2")
     assert got[-1][1] == b"g2"
     assert fb.query(KEYS.robot("green", "outbox"), b"") == b"green-outbox"
+
+
+def test_range_cuts_links_by_the_clocks_positions_and_they_come_back():
+    # red hears green only while they are within 10 m, by the positions the world's clock
+    # carries; the world's own traffic and blue (2 m away) are never cut
+    hub, sender, fb, got = rig({"range_m": 10.0})
+    green = MemoryBus(hub)
+    green.serve(KEYS.robot("green", "outbox"), lambda k, p: b"green-outbox")
+    events = []
+    fb.watch(KEYS.alive_all, lambda k: events.append(("join", k)),
+             lambda k: events.append(("leave", k)))
+    green.declare_token(KEYS.alive("green"))
+
+    def tick(green_at):
+        clock = Clock(step=1, state="running", clock="lockstep",
+                      poses={"red": (0.0, 0.0), "green": green_at, "blue": (2.0, 0.0)})
+        sender.publish(KEYS.clock, encode(clock))
+
+    sender.publish(KEYS.robot("green", "plan"), b"g0")  # no positions yet: the link is up
+    tick((6.0, 8.0))  # exactly 10 m: still in range
+    sender.publish(KEYS.robot("green", "plan"), b"g1")
+    tick((6.0, 8.1))  # just out of range
+    sender.publish(KEYS.robot("green", "plan"), b"g2")
+    sender.publish(KEYS.robot("blue", "plan"), b"b")
+    assert fb.query(KEYS.robot("green", "outbox"), b"") is None
+    plans = [p for k, p in got if k != KEYS.clock]
+    assert plans == [b"g0", b"g1", b"b"]
+    assert sum(k == KEYS.clock for k, _ in got) == 2  # the clock itself always comes through
+    assert events == [("join", KEYS.alive("green")), ("leave", KEYS.alive("green"))]
+    assert fb.fault_counters()["out_of_range"] == 2 and fb.fault_counters()["partitioned"] == 0
+    tick((3.0, 4.0))  # back in range: the token joins again, messages and queries flow
+    assert events[-1] == ("join", KEYS.alive("green"))
+    sender.publish(KEYS.robot("green", "plan"), b"g3")
+    assert got[-1][1] == b"g3"
+    assert fb.query(KEYS.robot("green", "outbox"), b"") == b"green-outbox"
+
+
+def test_range_rule_schema_and_command_line():
+    assert FaultRule(range_m=12).summary() == "range 12 m"
+    with pytest.raises(ValueError, match="range applies to what is received"):
+        FaultRule(range_m=12, direction="out")
+    with pytest.raises(ValueError):
+        FaultRule(range_m=0)
+    args = build_parser().parse_args(["fault", "set", "--range-m", "15"])
+    assert command_from_args(args).rules[0].range_m == 15
 
 
 # ---- live control -----------------------------------------------------------------------------

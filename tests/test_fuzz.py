@@ -21,10 +21,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from miucb_agent.protocol import ReadingMsg
 from miucb_agent.shell import AgentShell
 from miucb_world.kernel.bus import MemoryBus
 from miucb_world.kernel.scenario import RuntimeSpec
-from miucb_world.kernel.wire import Clock, Keys, encode
+from miucb_world.kernel.wire import Clock, Keys, decode, encode
 from miucb_world.ledger import Ledger
 from miucb_world.server import WorldServer
 
@@ -349,8 +350,14 @@ def test_agent_outbox_queryable_rejects_junk_and_bad_requests():
     assert shell._on_outbox(key, None) is None
     r = total()
     assert shell._on_outbox(key, msgpack.packb(["plan", 0, 0])) is not None  # a genuine one
-    assert shell._on_outbox(key, msgpack.packb(["reading", 3])) is None  # a miss, not junk
+    assert shell._on_outbox(key, msgpack.packb(["reading", 3])) == b""  # a miss, not junk
+    relay = msgpack.unpackb(shell._on_outbox(key, msgpack.packb(["relay", "green", 0])))
+    assert all(decode(ReadingMsg, raw).robot == "green" for raw in relay)  # what it heard
     assert total() == r
+    for bad in (["relay", "nobody", 0], ["relay", "green", -1], ["relay", "green", 10**6],
+                ["relay", 7, 0], ["relay", "green", "0"]):
+        assert shell._on_outbox(key, msgpack.packb(bad)) is None, bad
+    assert total() == r + 5
 
 
 def test_agent_belief_queryable_rejects_any_payload():

@@ -315,8 +315,10 @@ def test_restart_on_failure_rejoins_until_it_works(env):
 
 @pytest.mark.processes
 def test_restart_gives_up_after_three(env):
+    # the world outlives red's four failing starts even on a loaded machine (each start is a
+    # Python start-up)
     launcher, out = env.launcher("services:\n  red: {restart: on-failure}\n",
-                                 world={"sleep": 1.5, "body": {**RESULTS, "completed": False}},
+                                 world={"sleep": 5.0, "body": {**RESULTS, "completed": False}},
                                  red={"fail_times": 99})
     outcome = launcher.run()
     assert sum(name == "red" for name, _, _ in launcher.started) == 4  # 1 start + 3 restarts

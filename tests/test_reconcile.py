@@ -5,6 +5,8 @@ every robot holds the confirmations the world credited (real processes over Zeno
 from __future__ import annotations
 
 import json
+import math
+import re
 import subprocess
 import time
 
@@ -34,6 +36,19 @@ TEAM = {
 }
 
 
+RANGE = 14.0  # metres, on a 24 m map: links come and go, and the team rarely ends apart
+
+
+def _digests(t: Team) -> BeliefDigests:
+    end = time.monotonic() + 20
+    while True:  # the world may not listen yet
+        try:
+            return BeliefDigests(t.endpoint)
+        except Exception:
+            assert time.monotonic() < end, "cannot reach the world"
+            time.sleep(0.1)
+
+
 def fault(t: Team, *argv: str) -> str:
     r = subprocess.run(cli("fault", "--mission", TEAM["name"], *argv, "--connect", t.endpoint),
                        capture_output=True, text=True, timeout=30)
@@ -49,14 +64,7 @@ def test_halves_reconcile_after_a_partition_heals(tmp_path):
         t.start_world()
         for r in robots:
             t.start_agent(r)
-        states = None
-        end = time.monotonic() + 20
-        while states is None:  # the world may not listen yet
-            try:
-                states = BeliefDigests(t.endpoint)
-            except Exception:
-                assert time.monotonic() < end, "cannot reach the world"
-                time.sleep(0.1)
+        states = _digests(t)
         try:
             wait_for(lambda: states.step() >= 3, 60, "step 3")
             out = fault(t, "set", "--partition", "/".join(",".join(h) for h in HALVES))
@@ -93,3 +101,50 @@ def test_halves_reconcile_after_a_partition_heals(tmp_path):
     assert {r: states.confirmed[(r, last)] for r in robots} == {r: res["confirmed"]
                                                                  for r in robots}
     assert any("reconciled: fused" in logs[r] for r in robots), logs
+
+
+def test_range_limited_links_flap_and_the_team_ends_agreeing(tmp_path):
+    # links are up only within RANGE m (by the world's positions): they come and go all
+    # mission long; what a robot missed while out of range it fetches once back in range
+    team = tmp_path / "team.yaml"
+    team.write_text(yaml.safe_dump({**TEAM, "faults": [{"range_m": RANGE}]}))
+    robots = [r["id"] for r in TEAM["robots"]]
+    with Team(team, tmp_path, 1, robots) as t:
+        t.start_world()
+        for r in robots:
+            t.start_agent(r)
+        states = _digests(t)
+        try:
+            codes = t.wait_all(timeout=180)
+            time.sleep(0.5)
+        finally:
+            states.close()
+        logs = {n: t.log(n) for n in t.procs}
+    assert all(c == 0 for c in codes.values()), (codes, logs)
+    res = json.loads(t.results.read_text())
+    last = res["steps"]
+    assert last == TEAM["mission"]["steps"], res
+    # links flapped: some robot saw a teammate go out of range and come back
+    assert any("is gone" in logs[r] and "is back" in logs[r] for r in robots), logs
+    assert any("reconciled: fused" in logs[r] for r in robots), logs
+    # each robot's own last word (its final state message may not outlive the process)
+    final = {r: re.findall(r"belief (\w+), (\d+) confirmed$", logs[r], re.M)[-1]
+             for r in robots}
+    # robots that end in radio reach of each other, directly or through teammates, agree; a
+    # group out of reach of the rest cannot hear what it lacks (nothing crosses the gap)
+    groups = _groups(res["history"][-1]["poses"], RANGE)
+    for g in groups:
+        assert len({final[r][0] for r in g}) == 1, (groups, final)
+        if len(groups) == 1:
+            assert {int(final[r][1]) for r in g} == {res["confirmed"]}, (final, res)
+    print(f"radio groups at the end: {groups}; beliefs {final}")
+
+
+def _groups(poses: dict[str, list[float]], reach: float) -> list[set[str]]:
+    """The robots' connected groups when each links to those within `reach` metres."""
+    groups: list[set[str]] = []
+    for r in poses:
+        linked = [g for g in groups if any(math.dist(poses[r], poses[o]) <= reach for o in g)]
+        merged = {r}.union(*linked)
+        groups = [g for g in groups if g not in linked] + [merged]
+    return sorted(groups, key=sorted)

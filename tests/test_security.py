@@ -288,7 +288,7 @@ def test_a_forged_reply_early_or_late_does_not_hide_the_genuine_one():
         world.serve(KEYS.step("red"), late("world", lambda p: b"genuine " + p))
         forger.serve(KEYS.step("red"), late("forger", lambda p: b"junk"))
         time.sleep(0.5)  # declarations propagate
-        for order in ({"forger": 0.1, "world": 0.0}, {"forger": 0.0, "world": 0.1}):
+        for order in ({"forger": 0.1, "world": 0.0}, {"forger": 0.0, "world": 0.3}):
             delay.update(order)
             for i in range(5):
                 assert red.query(KEYS.step("red"), b"%d" % i, timeout=2.0) == b"genuine %d" % i

@@ -104,6 +104,9 @@ class Clock(Message):
     clock: Literal["lockstep", "realtime"]
     period: float = 0.0
     config: str = ""  # fingerprint of (scenario, seed, clock): every process must agree
+    # every robot's position now: only a simulated radio's range reads it (fault injection,
+    # `range_m`); planners know teammates only from what those say
+    poses: dict[str, Pose2] = {}
 
 
 class Status(Message):
