@@ -4,6 +4,7 @@ every robot holds the confirmations the world credited (real processes over Zeno
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import re
@@ -39,14 +40,24 @@ TEAM = {
 RANGE = 14.0  # metres, on a 24 m map: links come and go, and the team rarely ends apart
 
 
-def _digests(t: Team) -> BeliefDigests:
-    end = time.monotonic() + 20
-    while True:  # the world may not listen yet
-        try:
-            return BeliefDigests(t.endpoint)
-        except Exception:
-            assert time.monotonic() < end, "cannot reach the world"
-            time.sleep(0.1)
+@contextlib.contextmanager
+def _mission(tmp_path, data: dict):
+    """The world and an agent per robot of team `data`, and a watcher of their states."""
+    team = tmp_path / "team.yaml"
+    team.write_text(yaml.safe_dump(data))
+    with Team(team, tmp_path, 1, [r["id"] for r in data["robots"]]) as t:
+        t.start_world()
+        for r in data["robots"]:
+            t.start_agent(r["id"])
+        end = time.monotonic() + 20
+        while True:  # the world may not listen yet
+            try:
+                states = BeliefDigests(t.endpoint)
+                break
+            except Exception:
+                assert time.monotonic() < end, "cannot reach the world"
+                time.sleep(0.1)
+        yield t, states
 
 
 def fault(t: Team, *argv: str) -> str:
@@ -57,14 +68,8 @@ def fault(t: Team, *argv: str) -> str:
 
 
 def test_halves_reconcile_after_a_partition_heals(tmp_path):
-    team = tmp_path / "team.yaml"
-    team.write_text(yaml.safe_dump(TEAM))
     robots = [r["id"] for r in TEAM["robots"]]
-    with Team(team, tmp_path, 1, robots) as t:
-        t.start_world()
-        for r in robots:
-            t.start_agent(r)
-        states = _digests(t)
+    with _mission(tmp_path, TEAM) as (t, states):
         try:
             wait_for(lambda: states.step() >= 3, 60, "step 3")
             out = fault(t, "set", "--partition", "/".join(",".join(h) for h in HALVES))
@@ -106,14 +111,8 @@ def test_halves_reconcile_after_a_partition_heals(tmp_path):
 def test_range_limited_links_flap_and_the_team_ends_agreeing(tmp_path):
     # links are up only within RANGE m (by the world's positions): they come and go all
     # mission long; what a robot missed while out of range it fetches once back in range
-    team = tmp_path / "team.yaml"
-    team.write_text(yaml.safe_dump({**TEAM, "faults": [{"range_m": RANGE}]}))
     robots = [r["id"] for r in TEAM["robots"]]
-    with Team(team, tmp_path, 1, robots) as t:
-        t.start_world()
-        for r in robots:
-            t.start_agent(r)
-        states = _digests(t)
+    with _mission(tmp_path, {**TEAM, "faults": [{"range_m": RANGE}]}) as (t, states):
         try:
             codes = t.wait_all(timeout=180)
             time.sleep(0.5)
