@@ -640,7 +640,7 @@ def build_parser() -> argparse.ArgumentParser:
     mo.set_defaults(func=cmd_monitor)
 
     ke = sub.add_parser("keys", help="mission keys: 'keys new -o FILE' makes one",
-                        description="Mission keys (README, Security). 'new' writes 32 random "
+                        description="Mission keys (docs/security.md). 'new' writes 32 random "
                         "bytes as hex to FILE, mode 0600; every process of the mission then "
                         "takes it with --key-file FILE or MIUCB_KEY_FILE=FILE. A key is never "
                         "printed.")

@@ -7,7 +7,7 @@
 name: paper-two-robots
 description: one scout-and-task robot (red) and one task-only robot (green), three targets
 
-# Chosen on tuning seeds 1000-1031 (never reported; README "Results" lists what was tried):
+# Chosen on tuning seeds 1000-1031 (never reported; docs/results.md lists what was tried):
 # 2 m cells, delta 1, task sensors that report confirmations only (as in the paper's belief
 # model, where only scouts' measurements are fused), 40 steps.
 map:

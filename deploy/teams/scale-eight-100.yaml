@@ -1,6 +1,6 @@
 # Scale test: eight robot processes and the world server on one machine, a 100 x 100 grid,
 # lockstep. Four robots are scout-and-task, four task-only; sensors as in the paper files.
-# `miucb up deploy/teams/scale-eight-100.yaml` runs it (see README, "Scale").
+# `miucb up deploy/teams/scale-eight-100.yaml` runs it (see docs/results.md, "Scale").
 name: scale-eight-100
 description: eight robots (four scouts) on a 100 m x 100 m grid
 map:

@@ -392,7 +392,7 @@ class RuntimeSpec(_Strict):
     lease_ms: int = Field(2000, ge=100, description="Zenoh lease: how soon a hung peer is gone")
     insecure: bool = Field(
         False, description="debugging only: do not sign nor verify team traffic (no mission "
-        "key); by default every message is signed with the mission key (README, Security)")
+        "key); by default every message is signed with the mission key (docs/security.md)")
     zenoh_auth: bool = Field(
         False, description="also require Zenoh user/password authentication on every link, "
         "with credentials derived from the mission key: a process without the key cannot even "

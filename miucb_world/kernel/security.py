@@ -27,7 +27,8 @@ microseconds (``max(last + 1, now_us)``), so a restarted process (``--rejoin``, 
 carries on above everything it signed before. Hosts' clocks must agree to within the replay
 window (:data:`REPLAY_WINDOW_S`, 60 s).
 
-Liveliness tokens are not signed (Zenoh gives them no attachment): see README, Security.
+Liveliness tokens are not signed (Zenoh gives them no attachment), so a token alone never
+makes a robot present (docs/security.md).
 """
 
 from __future__ import annotations
