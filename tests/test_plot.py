@@ -136,3 +136,14 @@ def test_plot_ledger_of_a_world_run(tmp_path):
     assert not (tmp_path / "x.png").exists()
     p = run_cli("plot", str(team))  # a YAML file is neither a ledger nor a results JSON
     assert p.returncode == 2 and "neither an SQLite ledger nor a results JSON" in p.stderr
+
+
+def test_partition_digest_figure_draws_agreement(tmp_path):
+    # the deploy.digests figure from a made-up run: r1/r2 and r3/r4 split at step 2, agree at 4
+    from deploy.digests import draw
+
+    d = {"r1": {1: "a", 2: "b", 3: "b", 4: "z"}, "r2": {1: "a", 2: "b", 3: "b", 4: "z"},
+         "r3": {1: "a", 2: "c", 3: "c", 4: "z"}, "r4": {1: "a", 2: "c", 3: "c", 4: "z"}}
+    out = tmp_path / "fig.png"
+    draw({"a run": {"digests": d, "split": 2, "healed": 4}}, out)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 5000
