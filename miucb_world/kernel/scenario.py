@@ -8,6 +8,7 @@ traced to the file that produced it.
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 from typing import Literal
 
@@ -430,6 +431,17 @@ def parse_scenario(data: object, source: str = "<data>") -> Scenario:
 _DEPLOY_SECTIONS = ("services", "zenoh", "faults", "runtime")
 
 
+def _flow_depth(text: str) -> int:
+    """The deepest nesting of YAML flow collections (`[...]`, `{...}`) outside quotes and
+    comments, found before parsing: the parser recurses on it, slowly, until Python's
+    recursion limit (a little over counting plain scalars with brackets in them is harmless)."""
+    t = re.sub(r"'[^'\n]*'|\"(?:[^\"\\\n]|\\.)*\"|#[^\n]*", "", text)
+    a = np.frombuffer(t.encode(), dtype=np.uint8)
+    step = ((a == ord("[")).astype(np.int32) + (a == ord("{")) - (a == ord("]"))
+            - (a == ord("}")))
+    return int(np.cumsum(step).max(initial=0))
+
+
 def _check_shape(data: object, source: str) -> None:
     """Bound what validation will walk: nesting depth and the number of values, counted over
     the parsed YAML (aliases count every time they are used, so a 'billion laughs' file is
@@ -466,6 +478,8 @@ def load_team_file(path: str | Path) -> tuple[Scenario, dict]:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
         raise ScenarioError(f"{p}: not UTF-8 text (byte {e.start}); a team file is YAML") from None
+    if _flow_depth(text) > MAX_DEPTH:
+        raise ScenarioError(f"{p}: nested deeper than {MAX_DEPTH} levels")
     try:
         data = yaml.load(text, Loader=_YAML_LOADER)
     except yaml.YAMLError as e:
