@@ -31,11 +31,13 @@ SPLIT_AT = 5  # the step from which the team is split
 HELD = 8  # steps the partition lasts
 
 
-class _States:
-    """Every robot's belief digest per step, as a Zenoh client of the mission."""
+class BeliefDigests:
+    """Every robot's belief digest and confirmed count per step, from its StateMsg, as a Zenoh
+    client of the mission (waits up to 30 s for the endpoint to listen)."""
 
     def __init__(self, endpoint: str):
         self.digests: dict[tuple[str, int], str] = {}
+        self.confirmed: dict[tuple[str, int], int] = {}
         self.lock = threading.Lock()
         end = time.monotonic() + 30
         while True:  # the world may not listen yet
@@ -52,10 +54,15 @@ class _States:
         m = decode(StateMsg, payload)
         with self.lock:
             self.digests[(m.robot, m.step)] = m.belief_digest
+            self.confirmed[(m.robot, m.step)] = m.confirmed
 
     def step(self) -> int:
+        """The latest step any robot reported."""
         with self.lock:
             return max((s for _, s in self.digests), default=-1)
+
+    def close(self) -> None:
+        self.bus.close()
 
 
 def run(code: Path | None, out: Path) -> dict[str, dict[int, str]]:
@@ -76,7 +83,7 @@ def run(code: Path | None, out: Path) -> dict[str, dict[int, str]]:
                           cwd=cwd, start_new_session=True)
     states = None
     try:
-        states = _States(f"tcp/127.0.0.1:{port}")
+        states = BeliefDigests(f"tcp/127.0.0.1:{port}")
 
         def fault(*argv: str) -> None:
             subprocess.run([*cli, "fault", "--mission", TEAM, *argv, "--insecure", "--connect",
@@ -101,7 +108,7 @@ def run(code: Path | None, out: Path) -> dict[str, dict[int, str]]:
             up.wait(timeout=30)
         log.close()
         if states is not None:
-            states.bus.close()
+            states.close()
     by_robot: dict[str, dict[int, str]] = {}
     for (robot, step), d in sorted(states.digests.items()):
         by_robot.setdefault(robot, {})[step] = d

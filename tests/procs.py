@@ -8,16 +8,14 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import yaml
 
+from deploy.digests import BeliefDigests  # noqa: F401 (the tests' watcher of states)
 from deploy.running import pid_alive
-from miucb_agent.protocol import StateMsg
-from miucb_world.kernel.wire import decode
-from miucb_world.kernel.zenoh_bus import ZenohBus, free_port, zenoh_config
+from miucb_world.kernel.zenoh_bus import free_port
 
 
 def write_team(tmp_path: Path, base: Path, **sections) -> Path:
@@ -113,28 +111,3 @@ def wait_for(pred, timeout: float, what: str) -> None:
     while not pred():
         assert time.monotonic() < end, f"timed out waiting for {what}"
         time.sleep(0.05)
-
-
-class BeliefDigests:
-    """Every robot's belief digest per step, from its StateMsg (a Zenoh client in the test)."""
-
-    def __init__(self, endpoint: str):
-        self.digests: dict[tuple[str, int], str] = {}
-        self.confirmed: dict[tuple[str, int], int] = {}  # its count of confirmed targets
-        self.lock = threading.Lock()
-        self.bus = ZenohBus(zenoh_config(mode="client", listen=[], connect=[endpoint]))
-        self.bus.subscribe("miucb/**/robot/*/state", self._on)
-
-    def _on(self, key, payload, attachment):
-        m = decode(StateMsg, payload)
-        with self.lock:
-            self.digests[(m.robot, m.step)] = m.belief_digest
-            self.confirmed[(m.robot, m.step)] = m.confirmed
-
-    def step(self) -> int:
-        """The latest step any robot reported."""
-        with self.lock:
-            return max((s for _, s in self.digests), default=-1)
-
-    def close(self):
-        self.bus.close()

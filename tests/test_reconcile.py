@@ -14,27 +14,16 @@ import time
 import pytest
 import yaml
 
+from .conftest import TEAMS
 from .procs import BeliefDigests, Team, cli, wait_for
-from .test_faults import BASE
 
 pytestmark = pytest.mark.processes
 
 HALVES = (("r1", "r2"), ("r3", "r4"))
-TEAM = {
-    **BASE,
-    "name": "reconcile-four",
-    # the far target is walled in: never confirmed, so the mission runs all its steps
-    "map": {**BASE["map"], "obstacles": BASE["map"]["obstacles"][1:]},
-    "targets": {"cells": [[8, 5], [4, 12], [15, 10], [12, 18], [20, 20]]},
-    "robots": [
-        {"id": "r1", "roles": ["scout", "task"], "start": [3.0, 3.0], "step": 2.0},
-        {"id": "r2", "roles": ["task"], "start": [6.0, 3.0], "step": 2.0},
-        {"id": "r3", "roles": ["scout", "task"], "start": [17.0, 3.0], "step": 2.0},
-        {"id": "r4", "roles": ["task"], "start": [14.0, 3.0], "step": 2.0},
-    ],
-    "mission": {"steps": 40, "headings": 8},
-    "planner": {"horizon": 5, "iterations": 400, "rounds": 1},
-}
+# the shipped demo team (its far target walled in, so the mission runs all its steps), planning
+# less per step so that the test is short
+TEAM = yaml.safe_load((TEAMS / "demo-partition.yaml").read_text())
+TEAM["planner"]["iterations"] = 400
 
 
 RANGE = 14.0  # metres, on a 24 m map: links come and go, and the team rarely ends apart
@@ -49,15 +38,11 @@ def _mission(tmp_path, data: dict):
         t.start_world()
         for r in data["robots"]:
             t.start_agent(r["id"])
-        end = time.monotonic() + 20
-        while True:  # the world may not listen yet
-            try:
-                states = BeliefDigests(t.endpoint)
-                break
-            except Exception:
-                assert time.monotonic() < end, "cannot reach the world"
-                time.sleep(0.1)
-        yield t, states
+        states = BeliefDigests(t.endpoint)
+        try:
+            yield t, states
+        finally:
+            states.close()
 
 
 def fault(t: Team, *argv: str) -> str:
@@ -70,20 +55,17 @@ def fault(t: Team, *argv: str) -> str:
 def test_halves_reconcile_after_a_partition_heals(tmp_path):
     robots = [r["id"] for r in TEAM["robots"]]
     with _mission(tmp_path, TEAM) as (t, states):
-        try:
-            wait_for(lambda: states.step() >= 3, 60, "step 3")
-            out = fault(t, "set", "--partition", "/".join(",".join(h) for h in HALVES))
-            assert "applied by r1, r2, r3, r4" in out, out
-            wait_for(lambda: "teammate r3 is gone" in t.log("r1")
-                     and "teammate r1 is gone" in t.log("r3"), 15, "the partition")
-            cut = states.step()
-            wait_for(lambda: states.step() >= cut + 5, 60, "five partitioned steps")
-            fault(t, "clear")
-            healed = states.step() + 1  # the first step that may begin after the heal
-            codes = t.wait_all(timeout=120)
-            time.sleep(0.5)
-        finally:
-            states.close()
+        wait_for(lambda: states.step() >= 3, 60, "step 3")
+        out = fault(t, "set", "--partition", "/".join(",".join(h) for h in HALVES))
+        assert "applied by r1, r2, r3, r4" in out, out
+        wait_for(lambda: "teammate r3 is gone" in t.log("r1")
+                 and "teammate r1 is gone" in t.log("r3"), 15, "the partition")
+        cut = states.step()
+        wait_for(lambda: states.step() >= cut + 5, 60, "five partitioned steps")
+        fault(t, "clear")
+        healed = states.step() + 1  # the first step that may begin after the heal
+        codes = t.wait_all(timeout=120)
+        time.sleep(0.5)
         logs = {n: t.log(n) for n in t.procs}
     assert all(c == 0 for c in codes.values()), (codes, logs)
     res = json.loads(t.results.read_text())
@@ -113,11 +95,8 @@ def test_range_limited_links_flap_and_the_team_ends_agreeing(tmp_path):
     # mission long; what a robot missed while out of range it fetches once back in range
     robots = [r["id"] for r in TEAM["robots"]]
     with _mission(tmp_path, {**TEAM, "faults": [{"range_m": RANGE}]}) as (t, states):
-        try:
-            codes = t.wait_all(timeout=180)
-            time.sleep(0.5)
-        finally:
-            states.close()
+        codes = t.wait_all(timeout=180)
+        time.sleep(0.5)
         logs = {n: t.log(n) for n in t.procs}
     assert all(c == 0 for c in codes.values()), (codes, logs)
     res = json.loads(t.results.read_text())
