@@ -7,6 +7,7 @@ machines are shared and noisy.
 from __future__ import annotations
 
 import gc
+import random
 import statistics
 import time
 import tracemalloc
@@ -25,7 +26,7 @@ from miucb_world.world import World
 
 from .simulate import split_budget
 
-RATE_WINDOWS = 6  # alternating windows per planner when two planners are compared
+STEP_REPEATS = 5  # alternating timed steps per planner when two planners are compared
 
 
 def team_file(name: str) -> str:
@@ -159,52 +160,79 @@ def _window(agent: AgentCore, seconds: float) -> tuple[int, int, float]:
     return pl.iterations - it0, pl.evaluations - ev0, time.perf_counter() - t0
 
 
-def rollout_rate(scenario: Scenario, seconds: float, baseline: type | None = None
-                 ) -> tuple[float, float, float | None, list[AgentCore], list]:
-    """Steady-state rollouts/s and evaluations/s of robot 0's planner on a warmed team; with
-    `baseline` (a planner class) also that planner's rollouts/s on the same row, timed in
-    alternating windows so that a shared machine's slow spells fall on both alike."""
+def rollout_rate(scenario: Scenario, seconds: float) -> tuple[float, float, list[AgentCore],
+                                                                list]:
+    """Steady-state rollouts/s and evaluations/s of robot 0's planner on a warmed team."""
     agents, readings = warmed(scenario)
-    if baseline is None:
-        its, evs, dt = _window(agents[0], seconds)
-        return its / dt, evs / dt, None, agents, readings
-    other = warmed(scenario, baseline)[0][0]
-    new, old, evs = [], [], []
-    for _ in range(RATE_WINDOWS):
-        i, e, dt = _window(agents[0], seconds / RATE_WINDOWS)
-        new.append(i / dt)
-        evs.append(e / dt)
-        i, _, dt = _window(other, seconds / RATE_WINDOWS)
-        old.append(i / dt)
+    its, evs, dt = _window(agents[0], seconds)
+    return its / dt, evs / dt, agents, readings
+
+
+def _robot0(scenario: Scenario, readings: list, plans: list, cls: type | None = None
+            ) -> AgentCore:
+    """Robot 0 built afresh (with planner class `cls`) on a team's state: every reading fused,
+    every teammate's plan received."""
+    with planner_class(cls):
+        a = AgentCore(scenario, scenario.robots[0].id, 1, GridMap(scenario.map))
+    for r in readings:
+        a.on_reading(r)
+    a.refresh()
+    for p in plans:
+        a.on_plan(p)
+    return a
+
+
+def _step_seconds(agent: AgentCore, budget: int) -> float:
+    """CPU time of one step's planning from an empty tree, the same work every call (the tree
+    is forgotten and the random stream restarted; global footprint caches stay warm). CPU
+    time, not wall: other processes on a shared machine then cost it far less."""
+    pl = agent.planner
+    pl.reset(pl.root_pose, pl.root_step)
+    pl.rng = random.Random(0)
+    t0 = time.process_time()
+    agent.think(budget)
+    return time.process_time() - t0
+
+
+def step_rates(scenario: Scenario, readings: list, plans: list, baseline: type
+               ) -> tuple[float, float]:
+    """Rollouts/s over one step's budget of this planner and of `baseline`, both as robot 0 on
+    the same team state, timed alternately (median of STEP_REPEATS each) so that a shared
+    machine's slow spells fall on both alike."""
+    budget = scenario.planner.iterations
+    pair = [_robot0(scenario, readings, plans), _robot0(scenario, readings, plans, baseline)]
+    for a in pair:  # fill the per-cell caches both planners share the cost of
+        _step_seconds(a, budget)
+    times: list[list[float]] = [[], []]
+    for _ in range(STEP_REPEATS):
+        for a, t in zip(pair, times, strict=True):
+            t.append(_step_seconds(a, budget))
     med = statistics.median
-    return med(new), med(evs), med(old), agents, readings
+    return budget / med(times[0]), budget / med(times[1])
 
 
 def bench_row(label: str, scenario: Scenario, seconds: float, legacy: bool = False) -> dict:
-    its, evs, old, agents, readings = rollout_rate(
-        scenario, seconds, LegacyDecMCTS if legacy else None)
+    its, evs, agents, readings = rollout_rate(scenario, seconds)
     a = agents[0]
     fast, dense, err = _objective_ratio(a, seconds / 4)
+    plans = [b.plan() for b in agents[1:]]  # what robot 0's teammates said
+    step_new = step_old = None
+    if legacy:
+        step_new, step_old = step_rates(scenario, readings, plans, LegacyDecMCTS)
     # peak memory of one planner: a fresh agent for robot 0, given what its teammates said,
     # built and run for one step's budget under tracemalloc
-    plans = [b.plan() for b in agents[1:]]
-    del agents
+    del agents, a
     gc.collect()
     tracemalloc.start()
-    fresh = AgentCore(scenario, scenario.robots[0].id, 1, GridMap(scenario.map))
-    for r in readings:
-        fresh.on_reading(r)
-    fresh.refresh()
-    for p in plans:
-        fresh.on_plan(p)
-    fresh.think(scenario.planner.iterations)
+    _robot0(scenario, readings, plans).think(scenario.planner.iterations)
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     return {"row": label, "grid": "x".join(map(str, scenario.map.size)),
             "robots": len(scenario.robots), "horizon": scenario.planner.horizon,
             "iter_per_s": its, "eval_per_s": evs, "fast_eval_per_s": fast,
             "dense_eval_per_s": dense, "ratio": fast / dense, "max_abs_err": err,
-            "peak_mib": peak / 2**20, "legacy_iter_per_s": old}
+            "peak_mib": peak / 2**20, "step_iter_per_s": step_new,
+            "legacy_iter_per_s": step_old}
 
 
 HEADER = (f"{'row':<22}{'grid':>9}{'robots':>7}{'H':>4}{'iter/s':>9}{'eval/s':>9}"
@@ -217,7 +245,8 @@ def format_row(r: dict) -> str:
             f"{r['dense_eval_per_s']:>9.0f}{r['ratio']:>7.1f}x{r['max_abs_err']:>9.1e}"
             f"{r['peak_mib']:>9.2f}")
     if r.get("legacy_iter_per_s"):
-        line += f"{r['legacy_iter_per_s']:>9.0f}{r['iter_per_s'] / r['legacy_iter_per_s']:>8.2f}x"
+        line += (f"{r['step_iter_per_s']:>9.0f}{r['legacy_iter_per_s']:>9.0f}"
+                 f"{r['step_iter_per_s'] / r['legacy_iter_per_s']:>8.2f}x")
     return line
 
 
@@ -252,10 +281,12 @@ def run_bench(quick: bool = False, seconds: float = 0.8, legacy: bool = False,
           "evaluations done the fast way\nand the plain dense way; ratio = fast/dense; |err|: "
           "largest disagreement. peak MiB: one\nplanner over one step's budget.", flush=True)
     if legacy:
-        print("legacy/s: the planner as it was before the plan-quality work (miucb_agent/"
-              "decmcts_legacy.py),\ntimed on the same row in the same run, in alternating "
-              f"windows (median of {RATE_WINDOWS} each);\nnew/old: the ratio.", flush=True)
-    print(HEADER + (f"{'legacy/s':>9}{'new/old':>9}" if legacy else ""), flush=True)
+        print("step/s, legacy/s: rollouts per second over one step's budget from an empty "
+              "tree, of this planner\nand of the one before the plan-quality work (miucb_agent/"
+              "decmcts_legacy.py), both as robot 0\non the same team state, timed alternately "
+              f"(median of {STEP_REPEATS} steps each); new/old: the ratio.", flush=True)
+    print(HEADER + (f"{'step/s':>9}{'legacy/s':>9}{'new/old':>9}" if legacy else ""),
+          flush=True)
     t0 = time.perf_counter()
     for label, sc in rows:
         print(format_row(bench_row(label, sc, 0.3 if quick else seconds, legacy)), flush=True)

@@ -250,6 +250,8 @@ class DecMCTS:
         self._own_cache: dict[tuple[int, ...], PlanFootprint] = {}
         self._field_cache: dict[tuple, TeamField] = {}
         self._eval_cache: dict[tuple, float] = {}
+        self._cond: dict[tuple[int, ...], float] = {}  # E_q[f | x] per x, see _update_distribution
+        self._cond_key: tuple = ()
         self._pc_key: tuple = ()
         self._pc_combos: list[tuple[tuple, float]] = []
         self.best = [-math.inf] * len(self.n)  # best rollout value through each node
@@ -269,6 +271,7 @@ class DecMCTS:
         self._field_cache.clear()
         self._field_bytes = 0
         self._eval_cache.clear()
+        self._cond_key = ()
         self.fmin, self.fmax = math.inf, -math.inf
         self.best = [-math.inf] * len(self.n)  # scored on the old belief
         self._top, self._in_top = [], set()
@@ -299,6 +302,7 @@ class DecMCTS:
             self._ranked = None
             self._field_cache.clear()
             self._eval_cache.clear()
+            self._cond_key = ()
 
     def rejoin(self, robot: str) -> None:
         """A teammate that came back: assumed to stay put until its next plan arrives."""
@@ -569,10 +573,10 @@ class DecMCTS:
             # the best completion is judged on the teammates' mean field: one sampled plan
             # each is too noisy a judge (a rare plan of theirs that leaves a target open makes
             # a lucky score that no other draw repeats)
-            f, fm = differences(self._field(self._sample_combo()), self._mean_field,
-                                self._own(cells))
+            own = self._own(cells)
+            f, fm = differences(self._field(self._sample_combo()), self._mean_field, own)
         else:
-            f = fm = 0.0
+            own, f, fm = None, 0.0, 0.0
         self.evaluations += 1
         if f < self.fmin:
             self.fmin = f
@@ -596,22 +600,26 @@ class DecMCTS:
                 if seq is None:
                     seq = tuple(acts)
                 self.seq[k] = seq
-        if seq is not None:
-            self._offer(seq, fm)
+        if seq is not None and own is not None and self._offer(seq, fm):
+            self._own_cache[seq] = own  # X may take it: the q update scores it again
 
-    def _offer(self, seq: tuple[int, ...], value: float) -> None:
-        """A node's new best completion: into the top-N if it ranks there."""
+    def _offer(self, seq: tuple[int, ...], value: float) -> bool:
+        """A node's new best completion: into the top-N if it ranks there (True if it went
+        in). The footprint of a sequence that drops out is forgotten unless X holds it."""
         top = self._top
         if seq in self._in_top:
-            return
+            return False
         if len(top) < self.params.top_n:
             heapq.heappush(top, (value, -self.evaluations, seq))
         elif value > top[0][0]:
             _, _, out = heapq.heappushpop(top, (value, -self.evaluations, seq))
             self._in_top.discard(out)
+            if out not in self.X:
+                self._own_cache.pop(out, None)
         else:
-            return
+            return False
         self._in_top.add(seq)
+        return True
 
     # ---- the plan distribution ----------------------------------------------------------------
     def _resample(self) -> None:
@@ -678,7 +686,18 @@ class DecMCTS:
         combos = self._combos()
         lo = self.fmin if self.fmin < self.fmax else 0.0
         inv = 1.0 / (self.fmax - self.fmin) if self.fmin < self.fmax else 1.0
-        cond = [sum(w * (self._evaluate(x, c) - lo) * inv for c, w in combos) for x in self.X]
+        # E_q[f | x] is kept per x while the teammate samples and the reward range stay (most
+        # updates between two resamples change neither): the same sums, not re-done
+        key = (combos, lo, inv)
+        if not (self._cond_key and self._cond_key[0] is combos and self._cond_key[1:] == key[1:]):
+            self._cond, self._cond_key = {}, key
+        known = self._cond
+        cond = []
+        for x in self.X:
+            v = known.get(x)
+            if v is None:
+                v = known[x] = sum(w * (self._evaluate(x, c) - lo) * inv for c, w in combos)
+            cond.append(v)
         p = self.params
         self.q = pc_update(self.q, cond, p.alpha, self.beta)
         self.beta = max(p.beta_min, self.beta * p.beta_cooling)
