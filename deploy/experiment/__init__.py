@@ -200,7 +200,7 @@ register(Experiment(
 
 
 def missing_simulate_keywords(exp: Experiment) -> list[str]:
-    from .simulate import simulate
+    from ..simulate import simulate
 
     params = inspect.signature(simulate).parameters
     return [k for k in exp.requires if k not in params]
@@ -303,7 +303,7 @@ def _worker_init() -> None:
 
 def run_task(task: dict) -> dict:
     """One run, in a worker: simulate, and the record that goes into runs.jsonl."""
-    from .simulate import simulate
+    from ..simulate import simulate
 
     scenario = Scenario.model_validate(task["scenario"])
     t0 = time.perf_counter()
@@ -506,7 +506,7 @@ def _metric(rec: dict, metric: str) -> float:
 
 def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, str, int], dict],
               seeds: Sequence[int]) -> dict:
-    from . import stats
+    from .. import stats
 
     seedset = set(seeds)
     by_cell: dict[tuple[str, str], dict[int, dict]] = {c.key: {} for c in cells}
@@ -842,7 +842,7 @@ def write_figures(out: Path, exp: Experiment, cells: Sequence[Cell], summary: di
 
     # one mission per method, side by side (paper figs. 3c, 3d): the first configuration at
     # the first evaluation seed, whatever its outcome (not a chosen example)
-    from .plot import run_of_record, side_by_side
+    from ..plot import run_of_record, side_by_side
 
     first = cells[0].config.name
     shown = [c for c in cells if c.config.name == first
