@@ -12,6 +12,7 @@ import yaml
 
 from deploy import cli
 from deploy import experiment as ex
+from deploy.experiment import registry
 from miucb_world.kernel.scenario import load_scenario
 
 from .conftest import small_scenario
@@ -144,7 +145,7 @@ def test_registry(monkeypatch, capsys):
     # a method the core does not accept yet is left out, and appears once it does
     ghost = ex.Method("ghost", {"mission": {"objective": "ghost"}})
     assert not ghost.available and "ghost" not in ex.methods()
-    monkeypatch.setattr(ex, "ALL_METHODS", (*ex.ALL_METHODS, ghost))
+    monkeypatch.setattr(registry, "ALL_METHODS", (*ex.ALL_METHODS, ghost))  # where it lives
     assert "ghost" not in ex.methods() and "not accepted by the core yet: ghost" in (
         ex.registry_text())
     assert {"mi_ucb", "expectimax"} <= set(ex.methods())

@@ -24,8 +24,6 @@ import argparse
 import concurrent.futures as cf
 import contextlib
 import csv
-import hashlib
-import inspect
 import json
 import math
 import multiprocessing
@@ -35,262 +33,41 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
-from importlib import resources
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import IO, Any, get_args
+from typing import IO, Any
 
 from deploy.argtypes import nonnegative_int, positive_int
-from miucb_agent.decmcts import PLANNER_VERSION
-from miucb_world.kernel.scenario import (
-    MissionSpec,
-    PerceptionSpec,
-    Scenario,
-    ScenarioError,
-    load_team_file,
+from miucb_world.kernel.scenario import Scenario, ScenarioError, load_team_file
+
+from .plan import (
+    COMPARED_KEYS,
+    METRIC_KEYS,
+    Cell,
+    confirmed_over_time,
+    plan_cells,
+    run_record,
+    scenario_hash,
+)
+from .registry import (
+    ALL_METHODS,
+    EVAL_SEED_BASE,
+    EXPERIMENTS,
+    TUNING_SEEDS,
+    Configuration,
+    Experiment,
+    Method,
+    methods,
+    missing_simulate_keywords,
+    objective_available,
+    register,
+    registry_text,
+    scouts,
+    team_path,
 )
 
-EVAL_SEED_BASE = 10_000
-TUNING_SEEDS = range(1000, 10_000)  # reserved for tuning: never report results on these
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 COMPARE_SEED = 0  # seed of the bootstrap and of the random sign flips in the summary
-
-
-# --------------------------------------------------------------------------------------------
-# The registry
-
-
-def objective_available(objective: str) -> bool:
-    """Whether the core accepts this `mission.objective` (the MissionSpec Literal)."""
-    return objective in get_args(MissionSpec.model_fields["objective"].annotation)
-
-
-@dataclass(frozen=True)
-class Method:
-    name: str
-    overrides: dict
-    description: str = ""
-
-    @property
-    def available(self) -> bool:
-        objective = (self.overrides.get("mission") or {}).get("objective")
-        return objective is None or objective_available(objective)
-
-
-def _objective(name: str, description: str) -> Method:
-    return Method(name, {"mission": {"objective": name}}, description)
-
-
-# One line per method. Those the core does not accept yet are skipped (see `methods()`).
-ALL_METHODS: tuple[Method, ...] = (
-    _objective("mi_ucb", "MI-UCB: information gain + delta * CGF of confirmations"),
-    _objective("expectimax", "expected number of confirmations"),
-    _objective("info", "greedy information gain"),
-    _objective("lawnmower", "boustrophedon sweep, no planning"),
-    _objective("random", "random walk, no planning"),
-)
-
-
-def methods() -> dict[str, Method]:
-    """The methods the core accepts now, by name."""
-    return {m.name: m for m in ALL_METHODS if m.available}
-
-
-Overrides = dict | Callable[[Scenario], dict]
-
-
-@dataclass(frozen=True)
-class Configuration:
-    name: str
-    overrides: Overrides = field(default_factory=dict)  # or a function of the base scenario
-    value: float | None = None  # the swept value / number of scouts, for the figures
-    methods: tuple[str, ...] | None = None  # None: every method of the experiment
-    simulate: dict = field(default_factory=dict)  # keyword arguments of simulate(), e.g. drop
-
-    def overrides_for(self, base: Scenario) -> dict:
-        return self.overrides(base) if callable(self.overrides) else self.overrides
-
-
-@dataclass(frozen=True)
-class Experiment:
-    name: str
-    team: str  # a team file shipped in deploy/teams/, or a path
-    description: str
-    configurations: tuple[Configuration, ...]
-    methods: tuple[str, ...] | None = None  # None: every available method
-    metric: str = "fraction"  # a key of a run's metrics
-    runs: int = 10
-    figures: tuple[str, ...] = ("box",)  # box, over_time, vs_value, improvement
-    x_label: str | None = None
-    x_log: bool = False
-    reference_config: str | None = None  # where a method not run in a configuration is taken
-    requires: tuple[str, ...] = ()  # keywords simulate() must accept
-    compare: str = "mi_ucb"  # compared, paired by seed, with every other method
-    baseline: str = "expectimax"  # the comparison the figures and the table lead with
-
-    def method_names(self) -> list[str]:
-        avail = methods()
-        names = list(avail) if self.methods is None else list(self.methods)
-        seen = dict.fromkeys(n for n in names if n in avail)
-        for c in self.configurations:  # methods named only by a configuration
-            for n in c.methods or ():
-                if n in avail:
-                    seen.setdefault(n, None)
-        return list(seen)
-
-
-def scouts(k: int) -> Callable[[Scenario], dict]:
-    """The first k robots are [scout, task], the rest [task] (paper fig. 4)."""
-    def overrides(base: Scenario) -> dict:
-        robots = [r.model_dump(mode="json") for r in base.robots]
-        for i, r in enumerate(robots):
-            r["roles"] = ["scout", "task"] if i < k else ["task"]
-        return {"robots": robots}
-    return overrides
-
-
-TWO = "paper-two-robots.yaml"
-EXPERIMENTS: dict[str, Experiment] = {}
-
-
-def register(exp: Experiment) -> Experiment:
-    EXPERIMENTS[exp.name] = exp
-    return exp
-
-
-register(Experiment(
-    "paper-two-robots", TWO,
-    "paper fig. 3: one scout-and-task and one task-only robot, three targets; fraction of "
-    "targets confirmed at the end and over time",
-    (Configuration("two-robots"),), metric="fraction", runs=20,
-    figures=("box", "over_time")))
-register(Experiment(
-    "paper-composition", "paper-composition.yaml",
-    "paper fig. 4: four task robots, the first k of them also scouts (k = 1..4), five targets; "
-    "reward per unit distance travelled and MI-UCB's improvement over expectimax per k",
-    tuple(Configuration(f"{k}-scout" + ("s" if k > 1 else ""), scouts(k), value=k)
-          for k in range(1, 5)),
-    metric="reward_per_distance", runs=10, figures=("box", "vs_value", "improvement"),
-    x_label="number of scouts"))
-register(Experiment(
-    "sweep-delta", TWO,
-    "MI-UCB's delta (weight of the CGF) on the two-robot team; expectimax (which ignores "
-    "delta) once, as the reference",
-    (*(Configuration(f"delta-{d}", {"mission": {"delta": d}}, value=d, methods=("mi_ucb",))
-       for d in (0.1, 0.25, 0.5, 1.0)),
-     Configuration("reference", methods=("expectimax",))),
-    methods=("mi_ucb", "expectimax"), metric="fraction", runs=10,
-    figures=("box", "vs_value"), x_label="delta", reference_config="reference"))
-register(Experiment(
-    "sweep-budget", TWO,
-    "planning budget (Dec-MCTS rollouts per robot per step) on the two-robot team",
-    tuple(Configuration(f"iter-{n}", {"planner": {"iterations": n}}, value=n)
-          for n in (50, 100, 300, 1000)),
-    methods=("mi_ucb", "expectimax"), metric="fraction", runs=10,
-    figures=("box", "vs_value"), x_label="rollouts per robot per step", x_log=True))
-register(Experiment(
-    "sweep-drops", TWO,
-    "plan-message drop rate (each plan lost on its way to each teammate with this probability) "
-    "on the two-robot team",
-    tuple(Configuration(f"drop-{p}", value=p, simulate={"drop": p})
-          for p in (0.0, 0.3, 0.6, 0.9)),
-    methods=("mi_ucb", "expectimax"), metric="fraction", runs=10,
-    figures=("box", "vs_value"), x_label="plan message drop rate", requires=("drop",)))
-
-
-def missing_simulate_keywords(exp: Experiment) -> list[str]:
-    from ..simulate import simulate
-
-    params = inspect.signature(simulate).parameters
-    return [k for k in exp.requires if k not in params]
-
-
-def team_path(team: str) -> Path:
-    p = Path(team)
-    if p.is_absolute() or p.exists():
-        return p
-    shipped = resources.files("deploy") / "teams" / team
-    return Path(str(shipped))
-
-
-# --------------------------------------------------------------------------------------------
-# Planning the runs (pure)
-
-
-def scenario_hash(scenario: Scenario, simulate_kwargs: dict | None = None) -> str:
-    """sha256 of the scenario's model_dump JSON (and of the simulate keywords, if any), and of
-    the planner's version."""
-    data: Any = scenario.model_dump(mode="json")
-    # fields added after docs/results/ was recorded: left out at their defaults, so old hashes hold
-    if data.get("perception") == PerceptionSpec().model_dump(mode="json"):
-        del data["perception"]
-    if data["map"].get("obstacles_known") is True:
-        del data["map"]["obstacles_known"]
-    if simulate_kwargs:
-        data = {"scenario": data, "simulate": simulate_kwargs}
-    # a run is only reused on the planner code that made it (version 1 was never stated)
-    data = {"planner_version": PLANNER_VERSION, "scenario": data}
-    text = json.dumps(data, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-@dataclass(frozen=True)
-class Cell:
-    """One (configuration, method): the scenario its runs use."""
-
-    config: Configuration
-    method: Method
-    scenario: Scenario
-    hash: str
-
-    @property
-    def key(self) -> tuple[str, str]:
-        return self.config.name, self.method.name
-
-
-def plan_cells(exp: Experiment, base: Scenario, method_names: Sequence[str]) -> list[Cell]:
-    avail = methods()
-    cells = []
-    for c in exp.configurations:
-        scenario_c = base.with_overrides(**c.overrides_for(base))
-        for name in method_names:
-            if c.methods is not None and name not in c.methods:
-                continue
-            m = avail[name]
-            sc = scenario_c.with_overrides(**m.overrides)
-            cells.append(Cell(c, m, sc, scenario_hash(sc, c.simulate)))
-    return cells
-
-
-def confirmed_over_time(result: dict, steps: int) -> list[int]:
-    """Targets confirmed by the end of step t, t = 0..steps (flat after an early end)."""
-    per_step = [0] * (steps + 1)
-    for c in result["confirmations"]:
-        per_step[min(int(c["step"]), steps)] += 1
-    out, total = [], 0
-    for n in per_step:
-        total += n
-        out.append(total)
-    return out
-
-
-COMPARED_KEYS = ("confirmations", "distance", "fraction", "reward_per_distance", "steps",
-                 "history")
-METRIC_KEYS = ("fraction", "confirmed", "targets", "reward_per_distance", "total_distance",
-               "steps", "completed")
-
-
-def run_record(experiment: str, cell_key: tuple[str, str], value: float | None, seed: int,
-               digest: str, result: dict, mission_steps: int, wall: float) -> dict:
-    return {
-        "experiment": experiment, "config": cell_key[0], "method": cell_key[1], "seed": seed,
-        "scenario_hash": digest, "value": value,
-        "metrics": {k: result[k] for k in METRIC_KEYS},
-        "confirmed_over_time": confirmed_over_time(result, mission_steps),
-        "wall_seconds": round(wall, 3),
-        "result": {k: result[k] for k in COMPARED_KEYS},
-    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -945,20 +722,6 @@ def process_runs(exp: Experiment, cells: Sequence[Cell], done: dict, seeds: Sequ
 # The command
 
 
-def registry_text() -> str:
-    avail = methods()
-    lines = ["experiments:"]
-    for e in EXPERIMENTS.values():
-        ms = "every method" if e.methods is None else ", ".join(e.method_names())
-        lines += [f"  {e.name}: {e.team}, metric {e.metric}, default --runs {e.runs}",
-                  f"      configurations: {', '.join(c.name for c in e.configurations)}",
-                  f"      methods: {ms}"]
-    lines.append("methods: " + ", ".join(avail) + (
-        "" if len(avail) == len(ALL_METHODS) else "  (not accepted by the core yet: "
-        + ", ".join(m.name for m in ALL_METHODS if m.name not in avail) + ")"))
-    return "\n".join(lines)
-
-
 class _LinesFormatter(argparse.HelpFormatter):
     """Wraps each line of the description and epilog on its own, keeping its indentation."""
 
@@ -1121,8 +884,29 @@ def run_experiment(args: argparse.Namespace, out_stream: IO[str] | None = None,
 
 
 __all__ = [
-    "EVAL_SEED_BASE", "TUNING_SEEDS", "Method", "ALL_METHODS", "methods", "objective_available",
-    "Configuration", "Experiment", "EXPERIMENTS", "register", "scouts", "scenario_hash",
-    "plan_cells", "run_task", "summarize", "format_table", "compare_results", "add_arguments",
+    "EVAL_SEED_BASE",
+    "TUNING_SEEDS",
+    "Method",
+    "ALL_METHODS",
+    "methods",
+    "objective_available",
+    "Configuration",
+    "Experiment",
+    "EXPERIMENTS",
+    "register",
+    "scouts",
+    "scenario_hash",
+    "plan_cells",
+    "run_task",
+    "summarize",
+    "format_table",
+    "compare_results",
+    "add_arguments",
     "run_experiment",
+    "COMPARED_KEYS",
+    "CSV_FIELDS",
+    "confirmed_over_time",
+    "progress_line",
+    "registry_text",
+    "team_path",
 ]
