@@ -21,34 +21,23 @@ left out silently and appears once the core accepts it.
 from __future__ import annotations
 
 import argparse
-import concurrent.futures as cf
 import contextlib
-import csv
 import json
 import math
-import multiprocessing
 import os
 import re
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
 from deploy.argtypes import nonnegative_int, positive_int
 from miucb_world.kernel.scenario import Scenario, ScenarioError, load_team_file
 
-from .plan import (
-    COMPARED_KEYS,
-    METRIC_KEYS,
-    Cell,
-    confirmed_over_time,
-    plan_cells,
-    run_record,
-    scenario_hash,
-)
+from .plan import COMPARED_KEYS, Cell, confirmed_over_time, plan_cells, scenario_hash
 from .registry import (
     ALL_METHODS,
     EVAL_SEED_BASE,
@@ -65,212 +54,11 @@ from .registry import (
     scouts,
     team_path,
 )
+from .runner import Progress, execute, progress_line, run_task, sigterm_interrupts
+from .store import CSV_FIELDS, Refused, check_existing, locked, read_jsonl, write_csv
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 COMPARE_SEED = 0  # seed of the bootstrap and of the random sign flips in the summary
-
-
-# --------------------------------------------------------------------------------------------
-# The worker (a spawned process)
-
-
-def _worker_init() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what Ctrl-C stops
-
-
-def run_task(task: dict) -> dict:
-    """One run, in a worker: simulate, and the record that goes into runs.jsonl."""
-    from ..simulate import simulate
-
-    scenario = Scenario.model_validate(task["scenario"])
-    t0 = time.perf_counter()
-    res = simulate(scenario, task["seed"], **task["simulate"])
-    wall = time.perf_counter() - t0
-    result = json.loads(json.dumps(res.to_json()))  # exactly what a results.json reads back as
-    return run_record(task["experiment"], (task["config"], task["method"]), task["value"],
-                      task["seed"], task["hash"], result, scenario.mission.steps, wall)
-
-
-# --------------------------------------------------------------------------------------------
-# runs.jsonl
-
-
-class Refused(Exception):
-    """DIR holds runs that do not belong to this experiment as defined now."""
-
-
-def read_jsonl(path: Path, err: IO[str]) -> list[dict]:
-    """Records of a JSONL file; a torn last line (killed mid-write) is cut off with a note."""
-    if not path.exists():
-        return []
-    raw = path.read_bytes()
-    if raw and not raw.endswith(b"\n"):
-        cut = raw.rfind(b"\n") + 1
-        print(f"miucb experiment: {path}: dropping an incomplete last line", file=err)
-        with open(path, "r+b") as f:
-            f.truncate(cut)
-        raw = raw[:cut]
-    records = []
-    for i, line in enumerate(raw.decode().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError as e:
-            raise Refused(f"{path}:{i}: not a JSON line ({e.msg})") from None
-    return records
-
-
-def check_existing(records: Iterable[dict], exp: Experiment, cells: Sequence[Cell],
-                   path: Path) -> dict[tuple[str, str, int], dict]:
-    """Done runs by (config, method, seed); Refused if DIR holds another experiment's runs or
-    runs of a (config, method) whose scenario has changed since."""
-    hashes = {c.key: c.hash for c in cells}
-    done: dict[tuple[str, str, int], dict] = {}
-    for r in records:
-        if r.get("experiment") != exp.name:
-            raise Refused(f"{path} holds runs of experiment '{r.get('experiment')}', not "
-                          f"'{exp.name}': use another --out")
-        key = (r["config"], r["method"])
-        if key in hashes and r["scenario_hash"] != hashes[key]:
-            raise Refused(
-                f"{path} holds runs of configuration '{key[0]}', method '{key[1]}' made with a "
-                f"different scenario (hash {r['scenario_hash']}, now {hashes[key]}): the team "
-                f"file, the experiment's overrides or the scenario schema changed. Use another "
-                f"--out, or remove {path} to start again")
-        done.setdefault((r["config"], r["method"], int(r["seed"])), r)
-    return done
-
-
-@contextlib.contextmanager
-def sigterm_interrupts():
-    """SIGTERM stops an experiment as Ctrl-C does (keeping what is done)."""
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
-@contextlib.contextmanager
-def locked(directory: Path):
-    import fcntl
-
-    with open(directory / ".lock", "w") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            raise Refused(f"{directory}: another 'miucb experiment' is using it") from None
-        yield
-
-
-# --------------------------------------------------------------------------------------------
-# Progress
-
-
-def _duration(seconds: float) -> str:
-    s = int(round(seconds))
-    if s >= 3600:
-        return f"{s // 3600}h{s % 3600 // 60:02d}m"
-    if s >= 60:
-        return f"{s // 60}m{s % 60:02d}s"
-    return f"{s}s"
-
-
-def progress_line(done: int, total: int, fresh: int, elapsed: float, width: int = 30) -> str:
-    filled = width * done // total if total else width
-    bar = "#" * filled + "." * (width - filled)
-    text = f"[{bar}] {done}/{total} runs"
-    if fresh:
-        per = elapsed / fresh
-        text += f", {per:.1f} s/run, ~{_duration(per * (total - done))} left"
-    return text
-
-
-class Progress:
-    def __init__(self, total: int, done: int, stream: IO[str]):
-        self.total, self.done, self.fresh = total, done, 0
-        self.stream = stream
-        self.tty = hasattr(stream, "isatty") and stream.isatty()
-        self.t0 = time.monotonic()
-        self.width = 0
-
-    def show(self) -> None:
-        line = progress_line(self.done, self.total, self.fresh, time.monotonic() - self.t0)
-        if self.tty:  # redraw in place, blanking what a longer line left
-            self.width = max(self.width, len(line))
-            self.stream.write("\r" + line.ljust(self.width))
-        else:
-            self.stream.write(line + "\n")
-        self.stream.flush()
-
-    def tick(self) -> None:
-        self.done += 1
-        self.fresh += 1
-        self.show()
-
-    def close(self) -> None:
-        if self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
-# --------------------------------------------------------------------------------------------
-# Running
-
-
-def _stop_workers(pool: cf.ProcessPoolExecutor) -> None:
-    """Ctrl-C: drop the queued runs and end the running ones (our own children, by pid)."""
-    workers = list((getattr(pool, "_processes", None) or {}).values())  # before shutdown
-    pool.shutdown(wait=False, cancel_futures=True)
-    for p in workers:
-        with contextlib.suppress(Exception):
-            if p.is_alive():
-                p.terminate()
-    for p in workers:
-        with contextlib.suppress(Exception):
-            p.join(5)
-
-
-def execute(tasks: list[dict], jobs: int, runs_path: Path, progress: Progress,
-            err: IO[str]) -> tuple[list[dict], int]:
-    """Run the tasks in `jobs` spawned workers, appending each record as it comes; returns the
-    new records and the number of failed runs. KeyboardInterrupt propagates after cleanup."""
-    new: list[dict] = []
-    failed = 0
-    ctx = multiprocessing.get_context("spawn")
-    pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init)
-    try:
-        futures = {pool.submit(run_task, t): t for t in tasks}
-        with open(runs_path, "a") as out:
-            for fut in cf.as_completed(futures):
-                t = futures[fut]
-                try:
-                    rec = fut.result()
-                except Exception as e:  # a run that crashed: reported, not recorded
-                    failed += 1
-                    progress.close()
-                    print(f"miucb experiment: run {t['config']}/{t['method']}/seed {t['seed']} "
-                          f"failed: {type(e).__name__}: {e}", file=err, flush=True)
-                    continue
-                out.write(json.dumps(rec, separators=(",", ":")) + "\n")
-                out.flush()
-                new.append(rec)
-                progress.tick()
-    except BaseException:
-        _stop_workers(pool)
-        raise
-    pool.shutdown(wait=True)
-    return new, failed
 
 
 # --------------------------------------------------------------------------------------------
@@ -435,10 +223,6 @@ def format_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-CSV_FIELDS = ("experiment", "config", "value", "method", "seed", "scenario_hash", *METRIC_KEYS,
-              "wall_seconds", "confirmed_over_time")
-
-
 def _finite(obj: Any) -> Any:
     """NaN and infinities as null: summary.json stays strict JSON."""
     if isinstance(obj, float) and not math.isfinite(obj):
@@ -458,18 +242,6 @@ def write_atomic(path: Path, text: str) -> None:
 
 def write_summary(path: Path, summary: dict) -> None:
     write_atomic(path, json.dumps(_finite(summary), indent=1, allow_nan=False) + "\n")
-
-
-def write_csv(path: Path, records: Iterable[dict]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(CSV_FIELDS)
-        for r in records:
-            w.writerow([r["experiment"], r["config"], r["value"], r["method"], r["seed"],
-                        r["scenario_hash"], *(r["metrics"][k] for k in METRIC_KEYS),
-                        r["wall_seconds"], ";".join(map(str, r["confirmed_over_time"]))])
-    os.replace(tmp, path)
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,0 +1,157 @@
+"""Running the missions: each run a `simulate()` in a spawned worker process, its record appended
+to runs.jsonl as it finishes, a progress line, and Ctrl-C or SIGTERM ending the workers while
+keeping the runs done."""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import json
+import multiprocessing
+import signal
+import time
+from pathlib import Path
+from typing import IO
+
+from miucb_world.kernel.scenario import Scenario
+
+from .plan import run_record
+
+# --------------------------------------------------------------------------------------------
+# The worker (a spawned process)
+
+
+def _worker_init() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what Ctrl-C stops
+
+
+def run_task(task: dict) -> dict:
+    """One run, in a worker: simulate, and the record that goes into runs.jsonl."""
+    from ..simulate import simulate
+
+    scenario = Scenario.model_validate(task["scenario"])
+    t0 = time.perf_counter()
+    res = simulate(scenario, task["seed"], **task["simulate"])
+    wall = time.perf_counter() - t0
+    result = json.loads(json.dumps(res.to_json()))  # exactly what a results.json reads back as
+    return run_record(task["experiment"], (task["config"], task["method"]), task["value"],
+                      task["seed"], task["hash"], result, scenario.mission.steps, wall)
+
+
+# --------------------------------------------------------------------------------------------
+# Progress
+
+
+def _duration(seconds: float) -> str:
+    s = int(round(seconds))
+    if s >= 3600:
+        return f"{s // 3600}h{s % 3600 // 60:02d}m"
+    if s >= 60:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s}s"
+
+
+def progress_line(done: int, total: int, fresh: int, elapsed: float, width: int = 30) -> str:
+    filled = width * done // total if total else width
+    bar = "#" * filled + "." * (width - filled)
+    text = f"[{bar}] {done}/{total} runs"
+    if fresh:
+        per = elapsed / fresh
+        text += f", {per:.1f} s/run, ~{_duration(per * (total - done))} left"
+    return text
+
+
+class Progress:
+    def __init__(self, total: int, done: int, stream: IO[str]):
+        self.total, self.done, self.fresh = total, done, 0
+        self.stream = stream
+        self.tty = hasattr(stream, "isatty") and stream.isatty()
+        self.t0 = time.monotonic()
+        self.width = 0
+
+    def show(self) -> None:
+        line = progress_line(self.done, self.total, self.fresh, time.monotonic() - self.t0)
+        if self.tty:  # redraw in place, blanking what a longer line left
+            self.width = max(self.width, len(line))
+            self.stream.write("\r" + line.ljust(self.width))
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def tick(self) -> None:
+        self.done += 1
+        self.fresh += 1
+        self.show()
+
+    def close(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+# --------------------------------------------------------------------------------------------
+# Running
+
+
+@contextlib.contextmanager
+def sigterm_interrupts():
+    """SIGTERM stops an experiment as Ctrl-C does (keeping what is done)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _stop_workers(pool: cf.ProcessPoolExecutor) -> None:
+    """Ctrl-C: drop the queued runs and end the running ones (our own children, by pid)."""
+    workers = list((getattr(pool, "_processes", None) or {}).values())  # before shutdown
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in workers:
+        with contextlib.suppress(Exception):
+            if p.is_alive():
+                p.terminate()
+    for p in workers:
+        with contextlib.suppress(Exception):
+            p.join(5)
+
+
+def execute(tasks: list[dict], jobs: int, runs_path: Path, progress: Progress,
+            err: IO[str]) -> tuple[list[dict], int]:
+    """Run the tasks in `jobs` spawned workers, appending each record as it comes; returns the
+    new records and the number of failed runs. KeyboardInterrupt propagates after cleanup."""
+    new: list[dict] = []
+    failed = 0
+    ctx = multiprocessing.get_context("spawn")
+    pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init)
+    try:
+        futures = {pool.submit(run_task, t): t for t in tasks}
+        with open(runs_path, "a") as out:
+            for fut in cf.as_completed(futures):
+                t = futures[fut]
+                try:
+                    rec = fut.result()
+                except Exception as e:  # a run that crashed: reported, not recorded
+                    failed += 1
+                    progress.close()
+                    print(f"miucb experiment: run {t['config']}/{t['method']}/seed {t['seed']} "
+                          f"failed: {type(e).__name__}: {e}", file=err, flush=True)
+                    continue
+                out.write(json.dumps(rec, separators=(",", ":")) + "\n")
+                out.flush()
+                new.append(rec)
+                progress.tick()
+    except BaseException:
+        _stop_workers(pool)
+        raise
+    pool.shutdown(wait=True)
+    return new, failed
