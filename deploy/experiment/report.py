@@ -1,0 +1,196 @@
+"""The report, pure given the records: summary.json (each method's statistics, the paired
+comparisons by seed, the fraction confirmed over time) and the table of statistics the command
+prints."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from .plan import Cell
+from .registry import TUNING_SEEDS, Experiment
+
+COMPARE_SEED = 0  # seed of the bootstrap and of the random sign flips in the summary
+
+
+def _metric(rec: dict, metric: str) -> float:
+    return float(rec["metrics"][metric])
+
+
+def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, str, int], dict],
+              seeds: Sequence[int]) -> dict:
+    from .. import stats
+
+    seedset = set(seeds)
+    by_cell: dict[tuple[str, str], dict[int, dict]] = {c.key: {} for c in cells}
+    for (cfg, m, s), r in records.items():
+        if (cfg, m) in by_cell and s in seedset:
+            by_cell[(cfg, m)][s] = r
+    method_names = list(dict.fromkeys(c.method.name for c in cells))
+    configs: dict[str, dict] = {}
+    for conf in exp.configurations:
+        entry: dict = {"value": conf.value, "methods": {}, "scenario_hash": {},
+                       "comparisons": {}}
+        for cell in cells:
+            if cell.config.name != conf.name:
+                continue
+            runs = by_cell[cell.key]
+            vals = [_metric(runs[s], exp.metric) for s in sorted(runs)]
+            entry["methods"][cell.method.name] = {
+                **stats.describe(vals),
+                "mean_ci": list(stats.bootstrap_ci(vals, seed=COMPARE_SEED)) if vals else None,
+                "wall_seconds_mean": stats.mean([runs[s]["wall_seconds"] for s in runs])
+                if runs else None}
+            entry["scenario_hash"][cell.method.name] = cell.hash
+        a_key = (conf.name, exp.compare)
+        if a_key in by_cell:
+            for other in method_names:
+                if other == exp.compare:
+                    continue
+                b_key = (conf.name, other)
+                if b_key not in by_cell and exp.reference_config:
+                    b_key = (exp.reference_config, other)
+                if b_key not in by_cell:
+                    continue
+                a_runs, b_runs = by_cell[a_key], by_cell[b_key]
+                paired = sorted(set(a_runs) & set(b_runs))
+                cmp = stats.paired_comparison([_metric(a_runs[s], exp.metric) for s in paired],
+                                              [_metric(b_runs[s], exp.metric) for s in paired],
+                                              seed=COMPARE_SEED)
+                cmp["baseline_config"] = b_key[0]
+                entry["comparisons"][f"{exp.compare}_vs_{other}"] = cmp
+        configs[conf.name] = entry
+    summary: dict = {
+        "experiment": exp.name, "description": exp.description, "team": exp.team,
+        "metric": exp.metric, "seeds": [min(seeds), max(seeds)] if seeds else None,
+        "runs_requested": len(seeds),
+        "tuning_seeds_used": any(s in TUNING_SEEDS for s in seeds),
+        "methods": method_names, "configs": configs,
+        "notes": {
+            "comparison": f"{exp.compare} minus the other method, paired by seed; CIs are "
+                          f"percentile bootstrap over seeds ({stats.BOOTSTRAP_SAMPLES} resamples, "
+                          f"seed {COMPARE_SEED}); median_diff is a difference of medians",
+            "sign_flip": "two-sided, statistic |sum of differences|; exact when n <= "
+                         f"{stats.EXACT_SIGN_FLIP_MAX_N}, else {stats.SIGN_FLIP_SAMPLES} "
+                         "random flips",
+            "wilcoxon": "normal approximation with tie correction, zeros dropped (Wilcoxon's "
+                        "zero method), no continuity correction",
+            "relative_improvement": "(a - b) / |b|; null when b is 0",
+        },
+    }
+    if "improvement" in exp.figures or exp.x_label:
+        rows = []
+        for conf in exp.configurations:
+            cmp = configs[conf.name]["comparisons"].get(f"{exp.compare}_vs_{exp.baseline}")
+            if cmp is None or conf.value is None:
+                continue
+            rows.append({"config": conf.name, "value": conf.value, "n": cmp["n"],
+                         "rel_improvement_median": cmp.get("rel_improvement_median"),
+                         "rel_improvement_mean": cmp.get("rel_improvement_mean"),
+                         "mean_diff": cmp.get("mean_diff"),
+                         "mean_diff_ci": cmp.get("mean_diff_ci")})
+        summary["improvement_vs_value"] = rows
+    if "over_time" in exp.figures:
+        import numpy as np
+
+        over: dict = {}
+        for cell in cells:
+            runs = by_cell[cell.key]
+            if not runs:
+                continue
+            frac = np.array([np.array(runs[s]["confirmed_over_time"], dtype=float)
+                             / max(1, runs[s]["metrics"]["targets"]) for s in sorted(runs)])
+            q25, med, q75 = np.quantile(frac, [0.25, 0.5, 0.75], axis=0)
+            over.setdefault(cell.config.name, {})[cell.method.name] = {
+                "median": med.tolist(), "q25": q25.tolist(), "q75": q75.tolist()}
+        summary["fraction_over_time"] = over
+    return summary
+
+
+def _f(x: float | None, digits: int = 4) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    return f"{x:.{digits}g}"
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:+.1f}%"
+
+
+def _p(x: float | None) -> str:
+    return "-" if x is None else (f"{x:.4f}" if x >= 1e-3 else f"{x:.0e}")
+
+
+def format_table(summary: dict) -> str:
+    lines = [f"{summary['experiment']}: {summary['metric']}, seeds "
+             f"{summary['seeds'][0]}..{summary['seeds'][1]}" if summary["seeds"] else
+             summary["experiment"]]
+    if summary.get("tuning_seeds_used"):
+        lines.append("  WARNING: seeds 1000-9999 are reserved for tuning; do not report these")
+    lines.append(f"{'config':<14} {'method':<12} {'n':>4} {'median':>9} {'mean':>9} "
+                 f"{'IQR':>9} {'wall s':>7}")
+    for cfg, entry in summary["configs"].items():
+        for m, d in entry["methods"].items():
+            lines.append(f"{cfg:<14} {m:<12} {d['n']:>4} {_f(d['median']):>9} "
+                         f"{_f(d['mean']):>9} {_f(d['iqr']):>9} "
+                         f"{_f(d['wall_seconds_mean'], 3):>7}")
+    compare = next((n.split("_vs_")[0] for e in summary["configs"].values()
+                    for n in e["comparisons"]), None)
+    head = (f"{'config':<14} {'vs':<11} {'n':>3} {'mean diff':>9} {'95% CI':>19} "
+            f"{'median diff':>11} {'95% CI':>19} {'p flip':>7} {'p Wilc.':>7} "
+            f"{'rel.med':>8} {'rel.mean':>8} {'W/L/T':>8}")
+    rows = []
+    for cfg, entry in summary["configs"].items():
+        for name, c in entry["comparisons"].items():
+            other = name.split("_vs_", 1)[1]
+            if not c["n"]:
+                rows.append(f"{cfg:<14} {other:<11} {0:>3}  (no paired runs)")
+                continue
+            mci, dci = c["mean_diff_ci"], c["median_diff_ci"]
+            rows.append(
+                f"{cfg:<14} {other:<11} {c['n']:>3} {_f(c['mean_diff'], 3):>9} "
+                f"{'[' + _f(mci[0], 3) + ', ' + _f(mci[1], 3) + ']':>19} "
+                f"{_f(c['median_diff'], 3):>11} "
+                f"{'[' + _f(dci[0], 3) + ', ' + _f(dci[1], 3) + ']':>19} "
+                f"{_p(c['sign_flip_p']):>7} {_p(c['wilcoxon_p']):>7} "
+                f"{_pct(c['rel_improvement_median']):>8} {_pct(c['rel_improvement_mean']):>8} "
+                f"{str(c['wins']) + '/' + str(c['losses']) + '/' + str(c['ties']):>8}")
+    if rows:
+        lines += ["", f"{compare} minus each other method, paired by seed (p: two-sided "
+                  "sign-flip and Wilcoxon; rel.: improvement of the median / mean; W/L/T: "
+                  f"seeds where {compare} is above / below / equal):", head, *rows]
+    if summary.get("processes"):
+        ok = summary["processes_agree"]
+        lines.append("")
+        lines.append(f"multi-process runs ({len(summary['processes'])}): "
+                     + ("all agree exactly with the in-process runs" if ok else "DISAGREE"))
+        for p in summary["processes"]:
+            if not p["agree"]:
+                lines.append(f"  {p['config']}/{p['method']}/seed {p['seed']}: "
+                             f"{p.get('error') or 'differ in ' + ', '.join(p['differences'])}")
+    return "\n".join(lines)
+
+
+def _finite(obj: Any) -> Any:
+    """NaN and infinities as null: summary.json stays strict JSON."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_summary(path: Path, summary: dict) -> None:
+    write_atomic(path, json.dumps(_finite(summary), indent=1, allow_nan=False) + "\n")
