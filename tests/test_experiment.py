@@ -12,7 +12,7 @@ import yaml
 
 from deploy import cli
 from deploy import experiment as ex
-from deploy.experiment import registry
+from deploy.experiment import processes, registry
 from miucb_world.kernel.scenario import load_scenario
 
 from .conftest import small_scenario
@@ -212,7 +212,7 @@ def test_a_disagreeing_process_run_exits_1(tiny, tmp_path, capsys, monkeypatch):
         (run_dir / "results.json").write_text(json.dumps({"steps": 999}))
         return 0
 
-    monkeypatch.setattr(ex, "run_process", fake_up)
+    monkeypatch.setattr(processes, "run_process", fake_up)
     out = tmp_path / "o"
     code, stdout, err = run(capsys, "--out", str(out), "--runs", "1", "--methods", "mi_ucb",
                             "--processes", "1")

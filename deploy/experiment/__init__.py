@@ -1,6 +1,6 @@
 """`miucb experiment NAME`: the paper's experiments and parameter sweeps, run in-process.
 
-An *experiment* (the registry `EXPERIMENTS` below) is a base team file, a list of
+An *experiment* (the registry `EXPERIMENTS`, in registry.py) is a base team file, a list of
 *configurations* (scenario overrides such as the number of scouts), a list of *methods* (scenario
 overrides such as the objective), a metric and a default number of runs. Every (configuration,
 method, seed) is one run of `deploy.simulate.simulate` in a worker process (spawned, never
@@ -16,28 +16,19 @@ reported. The same seed gives every method the same targets, so comparisons are 
 Adding a method: one line in `ALL_METHODS`, name + scenario overrides. A method whose
 `mission.objective` the core does not accept yet (not in `MissionSpec`'s `objective` Literal) is
 left out silently and appears once the core accepts it.
+
+The modules: registry (the experiments and methods), plan (cells, scenario hashes, the run
+record), store (runs.jsonl, the DIR lock, runs.csv), runner (the worker processes), processes
+(`--processes K` through `miucb up`), report (summary.json, the table), figures (matplotlib) and
+command (the arguments and `run_experiment`). This package re-exports what the rest of deploy
+and the tests use.
 """
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import json
-import os
-import re
-import signal
-import subprocess
-import sys
-import time
-from collections.abc import Sequence
-from pathlib import Path
-from typing import IO
-
-from deploy.argtypes import nonnegative_int, positive_int
-from miucb_world.kernel.scenario import Scenario, ScenarioError, load_team_file
-
-from .figures import write_figures
-from .plan import COMPARED_KEYS, Cell, confirmed_over_time, plan_cells, scenario_hash
+from .command import add_arguments, run_experiment
+from .plan import COMPARED_KEYS, confirmed_over_time, plan_cells, scenario_hash
+from .processes import compare_results
 from .registry import (
     ALL_METHODS,
     EVAL_SEED_BASE,
@@ -47,294 +38,20 @@ from .registry import (
     Experiment,
     Method,
     methods,
-    missing_simulate_keywords,
     objective_available,
     register,
     registry_text,
     scouts,
     team_path,
 )
-from .report import format_table, summarize, write_summary
-from .runner import Progress, execute, progress_line, run_task, sigterm_interrupts
-from .store import CSV_FIELDS, Refused, check_existing, locked, read_jsonl, write_csv
-
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
-
-
-# --------------------------------------------------------------------------------------------
-# Multi-process runs (`--processes K`)
-
-
-def compare_results(process: dict, inproc: dict) -> list[str]:
-    """The keys of COMPARED_KEYS on which a results.json and an in-process run differ."""
-    a = json.loads(json.dumps({k: process.get(k) for k in COMPARED_KEYS}))
-    return [k for k in COMPARED_KEYS if a[k] != inproc.get(k)]
-
-
-def write_team_yaml(path: Path, scenario: Scenario, deploy_sections: dict) -> None:
-    import yaml
-
-    data = {**scenario.model_dump(mode="json"), **deploy_sections}
-    path.write_text("# written by 'miucb experiment' (the overridden scenario)\n"
-                    + yaml.safe_dump(data, sort_keys=False))
-
-
-def run_process(team: Path, seed: int, out_dir: Path, timeout: float | None = None) -> int:
-    """`miucb up TEAM --seed S --port 0 --out DIR`, output to DIR/up.log; its exit status."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "deploy.cli", "up", str(team), "--seed", str(seed),
-           "--port", "0", "--out", str(out_dir)]
-    with open(out_dir / "up.log", "wb") as log:
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-        try:
-            return proc.wait(timeout=timeout)
-        except BaseException:  # Ctrl-C or timeout: `up` stops its own children on SIGINT
-            with contextlib.suppress(ProcessLookupError):
-                proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-            raise
-
-
-def process_runs(exp: Experiment, cells: Sequence[Cell], done: dict, seeds: Sequence[int],
-                 k: int, out: Path, deploy_sections: dict, err: IO[str]) -> list[dict]:
-    """The first k seeds of the first configuration, each method, through `miucb up`."""
-    first = exp.configurations[0].name
-    pdir = out / "processes"
-    pdir.mkdir(exist_ok=True)
-    path = out / "processes.jsonl"
-    previous = {(r["config"], r["method"], r["seed"], r["scenario_hash"]): r
-                for r in read_jsonl(path, err)}
-    results = []
-    for cell in cells:
-        if cell.config.name != first:
-            continue
-        team = pdir / f"{cell.config.name}-{cell.method.name}.yaml"
-        write_team_yaml(team, cell.scenario, deploy_sections)
-        for seed in seeds[:k]:
-            key = (cell.config.name, cell.method.name, seed, cell.hash)
-            if key in previous and previous[key]["exit_code"] == 0:
-                results.append(previous[key])
-                continue
-            inproc = done.get((cell.config.name, cell.method.name, seed))
-            if inproc is None:  # its in-process run failed: nothing to compare with
-                continue
-            run_dir = pdir / f"{cell.config.name}-{cell.method.name}-{seed}"
-            print(f"miucb experiment: multi-process run {cell.config.name}/{cell.method.name}"
-                  f"/seed {seed} (miucb up, log in {run_dir}/up.log)", file=err, flush=True)
-            t0 = time.monotonic()
-            code = run_process(team, seed, run_dir)
-            rec = {"config": cell.config.name, "method": cell.method.name, "seed": seed,
-                   "scenario_hash": cell.hash, "exit_code": code,
-                   "wall_seconds": round(time.monotonic() - t0, 2)}
-            try:
-                got = json.loads((run_dir / "results.json").read_text())
-            except (OSError, json.JSONDecodeError) as e:
-                rec.update(agree=False, differences=[], error=f"no results.json ({e}); "
-                           f"miucb up exited {code}")
-            else:
-                diff = compare_results(got, inproc["result"])
-                rec.update(agree=code == 0 and not diff, differences=diff)
-                if code != 0:
-                    rec["error"] = f"miucb up exited {code}"
-            with open(path, "a") as f:
-                f.write(json.dumps(rec) + "\n")
-            results.append(rec)
-    return results
-
-
-# --------------------------------------------------------------------------------------------
-# The command
-
-
-class _LinesFormatter(argparse.HelpFormatter):
-    """Wraps each line of the description and epilog on its own, keeping its indentation."""
-
-    def _fill_text(self, text: str, width: int, indent: str) -> str:
-        import textwrap
-
-        out = []
-        for line in text.splitlines():
-            lead = indent + line[:len(line) - len(line.lstrip())]
-            hang = "    " if line[:1].isspace() or re.match(r"^[\w .-]{1,30}:", line) else ""
-            out.append(textwrap.fill(line.strip(), width, initial_indent=lead,
-                                     subsequent_indent=lead + hang) if line.strip() else "")
-        return "\n".join(out)
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.formatter_class = _LinesFormatter
-    p.epilog = (registry_text() + f"\n\nseeds: evaluation uses seed-base + 0..runs-1 (default "
-                f"seed-base {EVAL_SEED_BASE}); seeds 1000-9999 are reserved for tuning and must "
-                "not be used for reported results.\noutputs in DIR: runs.jsonl (one line per "
-                "run, appended as runs finish; resumable), runs.csv, summary.json, fig_*.png"
-                "\nexit status: 0 done, 1 a run failed or a multi-process run disagreed, 2 bad "
-                "input or a refused DIR, 130 interrupted (what is done is kept)")
-    p.add_argument("name", metavar="NAME", help="experiment name (listed below)")
-    p.add_argument("--runs", type=positive_int, metavar="N",
-                   help="seeds per configuration and method (default: the experiment's)")
-    p.add_argument("--jobs", type=positive_int, metavar="J",
-                   default=max(1, (os.cpu_count() or 2) - 1),
-                   help="worker processes (default: CPUs - 1, at least 1)")
-    p.add_argument("--out", metavar="DIR",
-                   help="output directory (default runs/experiment-NAME)")
-    p.add_argument("--seed-base", type=nonnegative_int, default=EVAL_SEED_BASE, metavar="B",
-                   help=f"first seed (default {EVAL_SEED_BASE}; 1000-9999 are for tuning only)")
-    p.add_argument("--processes", type=nonnegative_int, default=0, metavar="K",
-                   help="also run the first K seeds of the first configuration, each method, "
-                   "as a team of processes (miucb up) and check they agree exactly with the "
-                   "in-process runs")
-    p.add_argument("--methods", metavar="M1,M2",
-                   help="only these methods (comma-separated; default: the experiment's)")
-
-
-def run_experiment(args: argparse.Namespace, out_stream: IO[str] | None = None,
-                   err: IO[str] | None = None) -> int:
-    out_stream = out_stream or sys.stdout
-    err = err or sys.stderr
-
-    def fail(msg: str, code: int = EXIT_USAGE) -> int:
-        print(f"miucb experiment: {msg}", file=err, flush=True)
-        return code
-
-    exp = EXPERIMENTS.get(args.name)
-    if exp is None:
-        return fail(f"no experiment '{args.name}'; experiments are {', '.join(EXPERIMENTS)}")
-    missing = missing_simulate_keywords(exp)
-    if missing:
-        return fail(f"'{exp.name}' is not available yet: deploy.simulate.simulate() takes no "
-                    f"{', '.join(repr(k) for k in missing)} keyword (the in-process runner has "
-                    "no fault injection yet)")
-    names = exp.method_names()
-    if args.methods:
-        wanted = [m.strip() for m in args.methods.split(",") if m.strip()]
-        known = {m.name for m in ALL_METHODS}
-        for m in wanted:
-            if m not in known:
-                return fail(f"--methods: no method '{m}'; methods are {', '.join(methods())}")
-            if m not in methods():
-                return fail(f"--methods: '{m}' is not available yet (the core does not accept "
-                            f"its objective)")
-            if m not in names:
-                return fail(f"--methods: '{m}' is not a method of '{exp.name}' "
-                            f"({', '.join(names)})")
-        names = [n for n in names if n in wanted]
-    runs = args.runs or exp.runs
-    if args.processes > runs:
-        return fail(f"--processes {args.processes} is more than --runs {runs}")
-    seeds = list(range(args.seed_base, args.seed_base + runs))
-    if any(s in TUNING_SEEDS for s in seeds):
-        print("miucb experiment: WARNING: seeds 1000-9999 are reserved for tuning; results on "
-              "them must not be reported", file=err, flush=True)
-    try:
-        base, deploy_sections = load_team_file(team_path(exp.team))
-        cells = plan_cells(exp, base, names)
-    except ScenarioError as e:
-        return fail(str(e))
-    if not cells:
-        return fail("nothing to run: no configuration runs any of the chosen methods")
-    first_cfg = exp.configurations[0]
-    if args.processes and any(first_cfg.simulate.values()):
-        return fail(f"--processes: the first configuration ({first_cfg.name}) uses simulate() "
-                    f"options {first_cfg.simulate} that the multi-process runtime does not have")
-    out = Path(args.out) if args.out else Path("runs") / f"experiment-{exp.name}"
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        return fail(f"--out {out}: cannot create it ({e.strerror or e})")
-    runs_path = out / "runs.jsonl"
-    try:
-        with sigterm_interrupts(), locked(out):
-            all_records = read_jsonl(runs_path, err)
-            done = check_existing(all_records, exp, cells, runs_path)
-            tasks = [{"experiment": exp.name, "config": c.config.name, "method": c.method.name,
-                      "seed": s, "value": c.config.value, "hash": c.hash,
-                      "scenario": c.scenario.model_dump(mode="json"),
-                      "simulate": dict(c.config.simulate)}
-                     for s in seeds for c in cells if (*c.key, s) not in done]
-            total = len(seeds) * len(cells)
-            print(f"miucb experiment {exp.name}: {len(cells)} (configuration, method) x "
-                  f"{len(seeds)} seeds ({seeds[0]}..{seeds[-1]}) = {total} runs; "
-                  f"{total - len(tasks)} already in {runs_path}, {len(tasks)} to do"
-                  + (f" on {min(args.jobs, len(tasks))} worker(s)" if tasks else ""),
-                  file=err, flush=True)
-            failed = 0
-            if tasks:
-                progress = Progress(total, total - len(tasks), err)
-                progress.show()
-                try:
-                    new, failed = execute(tasks, min(args.jobs, len(tasks)), runs_path,
-                                          progress, err)
-                except KeyboardInterrupt:
-                    progress.close()
-                    return fail(f"interrupted; the runs done are kept in {runs_path} (run the "
-                                "same command again to resume)", EXIT_INTERRUPTED)
-                progress.close()
-                all_records += new
-                for r in new:
-                    done.setdefault((r["config"], r["method"], int(r["seed"])), r)
-            summary = summarize(exp, cells, done, seeds)
-            summary["failed_runs"] = failed
-            proc_bad = False
-            if args.processes:
-                try:
-                    procs = process_runs(exp, cells, done, seeds, args.processes, out,
-                                         deploy_sections, err)
-                except KeyboardInterrupt:
-                    return fail("interrupted during the multi-process runs", EXIT_INTERRUPTED)
-            else:  # earlier --processes runs of these scenarios still count
-                hashes = {c.key: c.hash for c in cells}
-                latest = {(r["config"], r["method"], r["seed"]): r
-                          for r in read_jsonl(out / "processes.jsonl", err)
-                          if hashes.get((r["config"], r["method"])) == r["scenario_hash"]
-                          and r["seed"] in seeds}
-                procs = list(latest.values())
-            if procs:
-                summary["processes"] = procs
-                summary["processes_agree"] = all(p["agree"] for p in procs)
-                proc_bad = args.processes > 0 and not summary["processes_agree"]
-            write_csv(out / "runs.csv", all_records)
-            write_summary(out / "summary.json", summary)
-            figs = write_figures(out, exp, cells, summary, done, seeds)
-    except Refused as e:
-        return fail(str(e))
-    print(format_table(summary), file=out_stream)
-    print(f"\nwrote {runs_path}, {out / 'runs.csv'}, {out / 'summary.json'}, "
-          + ", ".join(p.name for p in figs), file=out_stream, flush=True)
-    if failed:
-        return fail(f"{failed} run(s) failed (see above); run again to retry them", EXIT_FAILED)
-    if proc_bad:
-        return fail("a multi-process run does not agree with its in-process run", EXIT_FAILED)
-    return EXIT_OK
-
+from .report import format_table, summarize
+from .runner import progress_line, run_task
+from .store import CSV_FIELDS
 
 __all__ = [
-    "EVAL_SEED_BASE",
-    "TUNING_SEEDS",
-    "Method",
-    "ALL_METHODS",
-    "methods",
-    "objective_available",
-    "Configuration",
-    "Experiment",
-    "EXPERIMENTS",
-    "register",
-    "scouts",
-    "scenario_hash",
-    "plan_cells",
-    "run_task",
-    "summarize",
-    "format_table",
-    "compare_results",
-    "add_arguments",
-    "run_experiment",
-    "COMPARED_KEYS",
-    "CSV_FIELDS",
-    "confirmed_over_time",
-    "progress_line",
-    "registry_text",
-    "team_path",
+    "EVAL_SEED_BASE", "TUNING_SEEDS", "Method", "ALL_METHODS", "methods", "objective_available",
+    "Configuration", "Experiment", "EXPERIMENTS", "register", "scouts", "scenario_hash",
+    "plan_cells", "run_task", "summarize", "format_table", "compare_results", "add_arguments",
+    "run_experiment", "COMPARED_KEYS", "CSV_FIELDS", "confirmed_over_time", "progress_line",
+    "registry_text", "team_path",
 ]
