@@ -49,6 +49,7 @@ class _LinesFormatter(argparse.HelpFormatter):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of `miucb experiment`, and the epilog listing experiments, seeds and outputs."""
     p.formatter_class = _LinesFormatter
     p.epilog = (registry_text() + f"\n\nseeds: evaluation uses seed-base + 0..runs-1 (default "
                 f"seed-base {EVAL_SEED_BASE}); seeds 1000-9999 are reserved for tuning and must "
@@ -76,6 +77,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_experiment(args: argparse.Namespace, out_stream: IO[str] | None = None,
                    err: IO[str] | None = None) -> int:
+    """`miucb experiment`: check the arguments, run what runs.jsonl lacks, then write the
+    summary and figures and print the table; the exit status."""
     out_stream = out_stream or sys.stdout
     err = err or sys.stderr
 

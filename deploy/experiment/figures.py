@@ -7,9 +7,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from .plan import Cell
+from .plan import Cell, run_metric
 from .registry import Experiment
-from .report import _metric
 
 _COLOURS = {"mi_ucb": "#d62728", "expectimax": "#1f77b4", "info": "#2ca02c",
             "lawnmower": "#9467bd", "random": "#7f7f7f"}
@@ -23,6 +22,7 @@ def _colour(method: str, i: int) -> str:
 
 def write_figures(out: Path, exp: Experiment, cells: Sequence[Cell], summary: dict,
                   records: dict[tuple[str, str, int], dict], seeds: Sequence[int]) -> list[Path]:
+    """The fig_*.png files the experiment asks for, in OUT; the paths written."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -35,7 +35,7 @@ def write_figures(out: Path, exp: Experiment, cells: Sequence[Cell], summary: di
     method_names = summary["methods"]
 
     def values(cfg: str, m: str) -> list[float]:
-        return [_metric(r, exp.metric) for (c, mm, s), r in sorted(records.items())
+        return [run_metric(r, exp.metric) for (c, mm, s), r in sorted(records.items())
                 if c == cfg and mm == m and s in seedset]
 
     def save(fig, name: str) -> None:

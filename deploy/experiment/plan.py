@@ -47,6 +47,8 @@ class Cell:
 
 
 def plan_cells(exp: Experiment, base: Scenario, method_names: Sequence[str]) -> list[Cell]:
+    """Every (configuration, method) that runs: the base scenario with the configuration's and
+    then the method's overrides."""
     avail = methods()
     cells = []
     for c in exp.configurations:
@@ -80,6 +82,8 @@ METRIC_KEYS = ("fraction", "confirmed", "targets", "reward_per_distance", "total
 
 def run_record(experiment: str, cell_key: tuple[str, str], value: float | None, seed: int,
                digest: str, result: dict, mission_steps: int, wall: float) -> dict:
+    """A line of runs.jsonl: the metrics, the compared result (to check a multi-process run
+    against) and what keys it (configuration, method, seed, scenario hash)."""
     return {
         "experiment": experiment, "config": cell_key[0], "method": cell_key[1], "seed": seed,
         "scenario_hash": digest, "value": value,
@@ -88,3 +92,8 @@ def run_record(experiment: str, cell_key: tuple[str, str], value: float | None, 
         "wall_seconds": round(wall, 3),
         "result": {k: result[k] for k in COMPARED_KEYS},
     }
+
+
+def run_metric(rec: dict, metric: str) -> float:
+    """A run record's value of the experiment's metric (the summary and the figures read it)."""
+    return float(rec["metrics"][metric])

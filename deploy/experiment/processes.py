@@ -27,6 +27,8 @@ def compare_results(process: dict, inproc: dict) -> list[str]:
 
 
 def write_team_yaml(path: Path, scenario: Scenario, deploy_sections: dict) -> None:
+    """The overridden scenario as a team file `miucb up` can run, with the base's deploy
+    sections."""
     import yaml
 
     data = {**scenario.model_dump(mode="json"), **deploy_sections}

@@ -25,6 +25,8 @@ def objective_available(objective: str) -> bool:
 
 @dataclass(frozen=True)
 class Method:
+    """A way of choosing moves: scenario overrides applied to every configuration."""
+
     name: str
     overrides: dict
     description: str = ""
@@ -59,6 +61,8 @@ Overrides = dict | Callable[[Scenario], dict]
 
 @dataclass(frozen=True)
 class Configuration:
+    """One point of an experiment (e.g. a number of scouts): overrides of the base scenario."""
+
     name: str
     overrides: Overrides = field(default_factory=dict)  # or a function of the base scenario
     value: float | None = None  # the swept value / number of scouts, for the figures
@@ -71,6 +75,8 @@ class Configuration:
 
 @dataclass(frozen=True)
 class Experiment:
+    """A base team, its configurations and methods, the metric compared and how to draw it."""
+
     name: str
     team: str  # a team file shipped in deploy/teams/, or a path
     description: str
@@ -112,6 +118,7 @@ EXPERIMENTS: dict[str, Experiment] = {}
 
 
 def register(exp: Experiment) -> Experiment:
+    """Put EXP in the registry, by name (so `miucb experiment NAME` finds it)."""
     EXPERIMENTS[exp.name] = exp
     return exp
 
@@ -157,6 +164,7 @@ register(Experiment(
 
 
 def missing_simulate_keywords(exp: Experiment) -> list[str]:
+    """The keywords EXP needs that simulate() does not take yet (then it cannot run)."""
     from ..simulate import simulate
 
     params = inspect.signature(simulate).parameters
@@ -164,6 +172,7 @@ def missing_simulate_keywords(exp: Experiment) -> list[str]:
 
 
 def team_path(team: str) -> Path:
+    """A path as given, else the team file of that name shipped in deploy/teams/."""
     p = Path(team)
     if p.is_absolute() or p.exists():
         return p
@@ -172,6 +181,7 @@ def team_path(team: str) -> Path:
 
 
 def registry_text() -> str:
+    """Every experiment and method, for the epilog of `miucb experiment -h`."""
     avail = methods()
     lines = ["experiments:"]
     for e in EXPERIMENTS.values():

@@ -11,18 +11,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .plan import Cell
+from .plan import Cell, run_metric
 from .registry import TUNING_SEEDS, Experiment
 
 COMPARE_SEED = 0  # seed of the bootstrap and of the random sign flips in the summary
 
 
-def _metric(rec: dict, metric: str) -> float:
-    return float(rec["metrics"][metric])
-
-
 def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, str, int], dict],
               seeds: Sequence[int]) -> dict:
+    """summary.json: each method's statistics per configuration, `compare` against every other
+    method paired by seed, and what the figures draw; only the requested seeds count."""
     from .. import stats
 
     seedset = set(seeds)
@@ -39,7 +37,7 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
             if cell.config.name != conf.name:
                 continue
             runs = by_cell[cell.key]
-            vals = [_metric(runs[s], exp.metric) for s in sorted(runs)]
+            vals = [run_metric(runs[s], exp.metric) for s in sorted(runs)]
             entry["methods"][cell.method.name] = {
                 **stats.describe(vals),
                 "mean_ci": list(stats.bootstrap_ci(vals, seed=COMPARE_SEED)) if vals else None,
@@ -58,9 +56,9 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
                     continue
                 a_runs, b_runs = by_cell[a_key], by_cell[b_key]
                 paired = sorted(set(a_runs) & set(b_runs))
-                cmp = stats.paired_comparison([_metric(a_runs[s], exp.metric) for s in paired],
-                                              [_metric(b_runs[s], exp.metric) for s in paired],
-                                              seed=COMPARE_SEED)
+                cmp = stats.paired_comparison(
+                    [run_metric(a_runs[s], exp.metric) for s in paired],
+                    [run_metric(b_runs[s], exp.metric) for s in paired], seed=COMPARE_SEED)
                 cmp["baseline_config"] = b_key[0]
                 entry["comparisons"][f"{exp.compare}_vs_{other}"] = cmp
         configs[conf.name] = entry
@@ -126,6 +124,8 @@ def _p(x: float | None) -> str:
 
 
 def format_table(summary: dict) -> str:
+    """The summary as the text the command prints: a line per (configuration, method), then the
+    paired comparisons and the multi-process verdict."""
     lines = [f"{summary['experiment']}: {summary['metric']}, seeds "
              f"{summary['seeds'][0]}..{summary['seeds'][1]}" if summary["seeds"] else
              summary["experiment"]]
@@ -187,10 +187,12 @@ def _finite(obj: Any) -> Any:
 
 
 def write_atomic(path: Path, text: str) -> None:
+    """Write beside, then rename: an interrupted write never leaves half a file."""
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
 
 
 def write_summary(path: Path, summary: dict) -> None:
+    """summary.json, strict JSON (NaN as null), written atomically."""
     write_atomic(path, json.dumps(_finite(summary), indent=1, allow_nan=False) + "\n")

@@ -10,6 +10,7 @@ import json
 import multiprocessing
 import signal
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
@@ -52,6 +53,7 @@ def _duration(seconds: float) -> str:
 
 
 def progress_line(done: int, total: int, fresh: int, elapsed: float, width: int = 30) -> str:
+    """A bar, the runs done, and the time left at the pace of the FRESH runs of this call."""
     filled = width * done // total if total else width
     bar = "#" * filled + "." * (width - filled)
     text = f"[{bar}] {done}/{total} runs"
@@ -62,6 +64,8 @@ def progress_line(done: int, total: int, fresh: int, elapsed: float, width: int 
 
 
 class Progress:
+    """The progress line on stderr: redrawn in place on a terminal, a line a run elsewhere."""
+
     def __init__(self, total: int, done: int, stream: IO[str]):
         self.total, self.done, self.fresh = total, done, 0
         self.stream = stream
@@ -94,7 +98,7 @@ class Progress:
 
 
 @contextlib.contextmanager
-def sigterm_interrupts():
+def sigterm_interrupts() -> Iterator[None]:
     """SIGTERM stops an experiment as Ctrl-C does (keeping what is done)."""
     import threading
 
@@ -102,7 +106,7 @@ def sigterm_interrupts():
         yield
         return
 
-    def handler(signum, frame):
+    def handler(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
     old = signal.signal(signal.SIGTERM, handler)

@@ -8,7 +8,7 @@ import contextlib
 import csv
 import json
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import IO
 
@@ -64,7 +64,8 @@ def check_existing(records: Iterable[dict], exp: Experiment, cells: Sequence[Cel
 
 
 @contextlib.contextmanager
-def locked(directory: Path):
+def locked(directory: Path) -> Iterator[None]:
+    """DIR/.lock held for the block: Refused if another experiment holds it."""
     import fcntl
 
     with open(directory / ".lock", "w") as f:
@@ -80,6 +81,7 @@ CSV_FIELDS = ("experiment", "config", "value", "method", "seed", "scenario_hash"
 
 
 def write_csv(path: Path, records: Iterable[dict]) -> None:
+    """runs.csv, a row a run (CSV_FIELDS), written beside and renamed into place."""
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", newline="") as f:
         w = csv.writer(f)
