@@ -11,7 +11,6 @@ import statistics
 import time
 import tracemalloc
 from contextlib import contextmanager
-from importlib import resources
 
 import numpy as np
 
@@ -24,17 +23,14 @@ from miucb_world.kernel.scenario import Scenario, load_scenario
 from miucb_world.world import World
 
 from .simulate import split_budget
+from .teamfile import shipped_team
 
 RATE_WINDOWS = 6  # alternating windows per planner when two planners are compared
 
 
-def team_file(name: str) -> str:
-    return str(resources.files("deploy") / "teams" / f"{name}.yaml")
-
-
 def scaling_scenario(size: int, robots: int, horizon: int) -> Scenario:
     """A synthetic square map with a few buildings; half the robots scout-and-task."""
-    base = load_scenario(team_file("paper-two-robots"))
+    base = load_scenario(shipped_team("paper-two-robots"))
     rng = np.random.default_rng(size * 100 + robots)
     obstacles = []
     for _ in range(size * size // 400):
@@ -235,11 +231,11 @@ def mission_rate(scenario: Scenario, seed: int = 1) -> tuple[float, int, float]:
 def run_bench(quick: bool = False, seconds: float = 0.8, legacy: bool = False,
               quality: bool = True) -> int:
     rows: list[tuple[str, Scenario]] = []
-    two = load_scenario(team_file("paper-two-robots"))
+    two = load_scenario(shipped_team("paper-two-robots"))
     rows.append(("paper-two-robots", two))
     for obj in ("expectimax",):
         rows.append((f"paper-two-robots/{obj[:6]}", two.with_overrides(mission={"objective": obj})))
-    rows.append(("paper-composition", load_scenario(team_file("paper-composition"))))
+    rows.append(("paper-composition", load_scenario(shipped_team("paper-composition"))))
     sizes, teams, horizons = ([40, 100], [2, 4], [4, 8]) if quick else (
         [40, 100, 200], [2, 4, 8], [4, 8, 12])
     for size in sizes:

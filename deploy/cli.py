@@ -13,36 +13,12 @@ from deploy.argtypes import nonnegative_int as _seed
 from deploy.argtypes import port as _port
 from deploy.argtypes import positive_int as _positive_int
 from deploy.argtypes import seconds as _seconds
-from miucb_world.kernel.scenario import MissionSpec, ScenarioError, load_team_file
+from miucb_world.kernel.scenario import MissionSpec
+
+from .teamfile import DEFAULT_ENDPOINT, load_team, world_endpoint
 
 TEAMFILE_HELP = ("team file (YAML), e.g. deploy/teams/paper-two-robots.yaml, or the name of a "
                  "shipped team, e.g. paper-two-robots")
-
-
-def _team(path: str, clock: str | None = None):
-    """Load and check a team file, every section, as every command must; exit 2 if it is bad.
-
-    Returns (scenario, deploy sections, runtime); `path` may be a shipped team's name.
-    """
-    from miucb_agent.faults import FaultSpec
-    from miucb_world.kernel.scenario import runtime_spec
-    from miucb_world.world import check_targets_fit
-
-    from .launch import find_team_file, parse_deploy
-
-    try:
-        path = find_team_file(path)
-        scenario, deploy = load_team_file(path)
-        parse_deploy(deploy, [r.id for r in scenario.robots], path)  # services, zenoh
-        runtime = runtime_spec(deploy, path)
-        FaultSpec.from_section(deploy.get("faults"), path, [r.id for r in scenario.robots])
-        check_targets_fit(scenario, path)
-    except ScenarioError as e:
-        print(f"miucb: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
-    if clock:
-        runtime = runtime.model_copy(update={"clock": clock})
-    return scenario, deploy, runtime
 
 
 # -- argument types: a bad value is an argparse error (one line, exit 2), not a traceback
@@ -127,7 +103,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     from .simulate import format_metrics, simulate
 
-    scenario, _, _ = _team(args.teamfile)
+    scenario, _, _ = load_team(args.teamfile)
     overrides = {}
     if args.objective:
         overrides["mission"] = {"objective": args.objective}
@@ -153,19 +129,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-DEFAULT_WORLD_ENDPOINT = "tcp/127.0.0.1:7447"
-
-
 def _logging(name: str) -> None:
     import logging
 
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format=f"%(asctime)s.%(msecs)03d {name} %(levelname)s %(message)s",
                         datefmt="%H:%M:%S")
-
-
-def world_endpoint(deploy: dict) -> str:
-    return (deploy.get("zenoh") or {}).get("world_endpoint", DEFAULT_WORLD_ENDPOINT)
 
 
 def _keyring(args: argparse.Namespace, runtime, scenario, who: str):
@@ -240,7 +209,7 @@ def cmd_world(args: argparse.Namespace) -> int:
     from miucb_world.server import WorldServer
     from miucb_world.supervisor import die_with_supervisor
 
-    scenario, deploy, runtime = _team(args.teamfile, args.clock)
+    scenario, deploy, runtime = load_team(args.teamfile, args.clock)
     _logging("world")
     keyring, unsigned = _keyring(args, runtime, scenario, "world")
     exit_on_sigterm()
@@ -293,7 +262,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from miucb_world.kernel.zenoh_bus import ZenohBus, exit_on_sigterm, zenoh_config
     from miucb_world.supervisor import die_with_supervisor
 
-    scenario, deploy, runtime = _team(args.teamfile, args.clock)
+    scenario, deploy, runtime = load_team(args.teamfile, args.clock)
     try:
         scenario.robot(args.robot)
     except KeyError as e:
@@ -403,7 +372,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     if png is None and args.gif is None:
         png = str(Path(args.run).with_suffix(".png"))
     if args.team:
-        _team(args.team)  # a bad team file: one clear error, exit 2, as everywhere
+        load_team(args.team)  # a bad team file: one clear error, exit 2, as everywhere
     try:
         out = plot(args.run, team=args.team, png=png, gif=args.gif, step=args.step)
     except PlotError as e:
@@ -510,7 +479,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--seed", type=_seed, default=1, metavar="S", help="mission seed (default 1)")
     w.add_argument("--listen", metavar="ENDPOINT", type=_endpoint,
                    help=f"Zenoh endpoint to listen on (default: the team file's "
-                   f"zenoh.world_endpoint, else {DEFAULT_WORLD_ENDPOINT})")
+                   f"zenoh.world_endpoint, else {DEFAULT_ENDPOINT})")
     w.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
                    help="also connect to this Zenoh endpoint (a router, say); repeatable")
     w.add_argument("--mode", choices=["peer", "router", "client"], default="peer",
@@ -607,7 +576,7 @@ def build_parser() -> argparse.ArgumentParser:
     u.set_defaults(func=cmd_up)
 
     attach = ("Attaches as a Zenoh client (listening nowhere) to --connect, else the team "
-              "file's zenoh.world_endpoint, else " + DEFAULT_WORLD_ENDPOINT + "; keeps trying "
+              "file's zenoh.world_endpoint, else " + DEFAULT_ENDPOINT + "; keeps trying "
               "until the endpoint is up. May start after the mission began and stop before it "
               "ends (--duration, Ctrl-C or SIGTERM).")
     from .monitor import keyexpr_arg
@@ -708,7 +677,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(control/faults): 'set' replaces the addressed robots' faults with one "
                         "rule (drop, delay, duplicate, reorder, partition, range), 'clear' removes "
                         "them. Sent once as a Zenoh client (listening nowhere) to --connect, "
-                        "else the team file's zenoh.world_endpoint, else " + DEFAULT_WORLD_ENDPOINT
+                        "else the team file's zenoh.world_endpoint, else " + DEFAULT_ENDPOINT
                         + "; keeps trying for --wait seconds until the endpoint is up.")
     fault_arguments(fa, endpoint=_endpoint, seconds=_seconds, probability=probability,
                     millis=millis, metres=metres, more=_security_arguments)

@@ -23,7 +23,7 @@ from miucb_agent.protocol import StateMsg
 from miucb_world.kernel.wire import decode
 from miucb_world.kernel.zenoh_bus import ZenohBus, free_port, zenoh_config
 
-from .bench import team_file
+from .teamfile import shipped_team
 
 TEAM = "demo-partition"
 HALVES = "r1,r2/r3,r4"
@@ -78,7 +78,7 @@ def run(code: Path | None, out: Path) -> dict[str, dict[int, str]]:
     cli = [sys.executable, "-m", "deploy.cli"]
     out.mkdir(parents=True, exist_ok=True)
     log = open(out / "up.log", "wb")  # noqa: SIM115 (closed below)
-    up = subprocess.Popen([*cli, "up", team_file(TEAM), "--port", str(port), "--insecure",
+    up = subprocess.Popen([*cli, "up", shipped_team(TEAM), "--port", str(port), "--insecure",
                            "--out", str(out)], stdout=log, stderr=subprocess.STDOUT, env=env,
                           cwd=cwd, start_new_session=True)
     states = None

@@ -79,7 +79,7 @@ from miucb_agent.faults import FaultAck
 from miucb_agent.protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
 from miucb_world.kernel.wire import Clock, Message, ProtocolError, Status, decode
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+from .teamfile import DEFAULT_ENDPOINT, load_team, world_endpoint
 
 WORLD_TOPICS: dict[str, type[Message]] = {"clock": Clock, "status": Status}
 ROBOT_TOPICS: dict[str, type[Message]] = {
@@ -368,9 +368,7 @@ def attach_target(team: str | None, connect: list[str] | None, mission: str | No
     endpoints = list(connect or [])
     team_endpoint = None
     if team:
-        from .cli import _team, world_endpoint
-
-        scenario, deploy, _ = _team(team)
+        scenario, deploy, _ = load_team(team)
         mission = mission or scenario.name
         robots = [r.id for r in scenario.robots]
         team_endpoint = world_endpoint(deploy)

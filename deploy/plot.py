@@ -130,7 +130,7 @@ def find_scenario(run: Run, team: str | None) -> Scenario:
     """The scenario from `team`, else from the shipped team of the run's scenario name."""
     from miucb_world.kernel.scenario import ScenarioError, load_team_file
 
-    from .launch import find_team_file
+    from .teamfile import find_team_file
 
     try:
         path = find_team_file(team or run.scenario)

@@ -254,10 +254,11 @@ def probe(scenario: Scenario, state: ProbeState, seeds: int, budgets: tuple[int,
 def quality_rows() -> list[tuple[str, Scenario]]:
     from miucb_world.kernel.scenario import load_scenario
 
-    from .bench import scaling_scenario, team_file
+    from .bench import scaling_scenario
+    from .teamfile import shipped_team
 
-    return [("paper-two-robots", load_scenario(team_file("paper-two-robots"))),
-            ("paper-composition", load_scenario(team_file("paper-composition"))),
+    return [("paper-two-robots", load_scenario(shipped_team("paper-two-robots"))),
+            ("paper-composition", load_scenario(shipped_team("paper-composition"))),
             ("scale-40-4-8", scaling_scenario(40, 4, 8))]
 
 

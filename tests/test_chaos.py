@@ -20,13 +20,8 @@ import pytest
 import yaml
 
 from deploy import cli
-from deploy.launch import (
-    DeployError,
-    Launcher,
-    chaos_schedule,
-    make_plan,
-    parse_deploy,
-)
+from deploy.launch import Launcher, chaos_schedule, make_plan
+from deploy.teamfile import DeployError, parse_deploy
 from miucb_world.kernel.zenoh_bus import free_port
 
 from .conftest import TEAMS

@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 
 from deploy import cli
-from deploy.launch import default_command, find_team_file, make_plan
+from deploy.launch import default_command, make_plan
+from deploy.teamfile import find_team_file, load_team
 
 from .conftest import ROOT, TEAMS
 from .test_launch import Env, survivors
@@ -178,7 +179,7 @@ def test_faults_section_is_validated(tmp_path, capsys):
     team = tmp_path / "team.yaml"
     team.write_text(Path(TEAM).read_text() + "\nfaults: [{dorp: 0.1}]\n")
     with pytest.raises(SystemExit) as e:
-        cli._team(str(team))
+        load_team(str(team))
     assert e.value.code == 2
     assert "faults.0.dorp: Extra inputs are not permitted" in capsys.readouterr().err
 
@@ -241,7 +242,7 @@ def test_bare_team_name_resolves_to_the_shipped_file(tmp_path, monkeypatch):
     shipped = find_team_file("paper-two-robots")
     assert Path(shipped) == TEAMS / "paper-two-robots.yaml"
     assert find_team_file("paper-two-robots.yaml") == shipped
-    assert cli._team("paper-two-robots")[0].name == "paper-two-robots"
+    assert load_team("paper-two-robots")[0].name == "paper-two-robots"
     plan = make_plan("paper-two-robots", out_dir=tmp_path / "out")
     assert plan.teamfile == shipped  # the children get the path, not the name
     assert default_command(plan, "world", False)[4] == shipped

@@ -18,16 +18,13 @@ import yaml
 
 from deploy import cli
 from deploy.launch import (
-    WORLD,
-    DeployError,
     Launcher,
     default_command,
     make_plan,
-    parse_deploy,
     run_up,
-    start_order,
     verdict,
 )
+from deploy.teamfile import WORLD, DeployError, parse_deploy, start_order
 from miucb_world.results import format_metrics
 
 from .conftest import TEAMS
