@@ -3,87 +3,25 @@
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import sys
-import tempfile
 from pathlib import Path
 
+from deploy.argtypes import budgets as _budgets
+from deploy.argtypes import endpoint as _endpoint
 from deploy.argtypes import nonnegative_int as _seed
+from deploy.argtypes import output_file as _output_file
+from deploy.argtypes import planner_setting as _planner_setting
 from deploy.argtypes import port as _port
 from deploy.argtypes import positive_int as _positive_int
 from deploy.argtypes import seconds as _seconds
+from deploy.argtypes import security_arguments as _security_arguments
 from miucb_world.kernel.scenario import MissionSpec
 
 from .teamfile import DEFAULT_ENDPOINT, load_team, world_endpoint
 
 TEAMFILE_HELP = ("team file (YAML), e.g. deploy/teams/paper-two-robots.yaml, or the name of a "
                  "shipped team, e.g. paper-two-robots")
-
-
-# -- argument types: a bad value is an argparse error (one line, exit 2), not a traceback
-
-_ENDPOINT = re.compile(r"^(tcp|udp)/[^\s/?#]+:(?P<port>\d{1,5})([?#]\S*)?$")
-
-
-def _budgets(text: str) -> tuple[int, ...]:
-    try:
-        out = tuple(sorted({int(x) for x in text.split(",")}))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"want rollout counts like 300,1000: {text!r}") from None
-    if out[0] < 1:
-        raise argparse.ArgumentTypeError(f"rollout counts must be >= 1: {text!r}")
-    return out
-
-
-def _planner_setting(text: str) -> tuple[str, float]:
-    """KEY=VALUE for a planner setting, checked as the team file's `planner` section is."""
-    import pydantic
-
-    from miucb_world.kernel.scenario import PlannerParams
-
-    key, sep, value = text.partition("=")
-    if not sep or key not in PlannerParams.model_fields:
-        raise argparse.ArgumentTypeError(
-            f"want KEY=VALUE with KEY one of {', '.join(PlannerParams.model_fields)}: {text!r}")
-    try:
-        return key, getattr(PlannerParams.model_validate({key: value}), key)
-    except pydantic.ValidationError as e:
-        raise argparse.ArgumentTypeError(f"{key}: {e.errors()[0]['msg']}: {value!r}") from None
-
-
-def _endpoint(text: str) -> str:
-    m = _ENDPOINT.match(text)
-    if not m or int(m["port"]) > 65535:
-        raise argparse.ArgumentTypeError(
-            f"expected a Zenoh endpoint tcp/HOST:PORT or udp/HOST:PORT, got {text!r}")
-    return text
-
-
-def unwritable_dir(directory: str | Path) -> str | None:
-    """Why files cannot be created in `directory`, or None if they can (tried, not guessed)."""
-    d = Path(directory)
-    if not d.is_dir():
-        return f"{d}: no such directory" if not d.exists() else f"{d}: not a directory"
-    try:
-        with tempfile.TemporaryFile(dir=d):
-            pass
-    except OSError as e:
-        return f"{d}: cannot create files there ({e.strerror or e})"
-    return None
-
-
-def _output_file(text: str) -> str:
-    """A file to write at the end: checked now, so a long run's output is never lost."""
-    p = Path(text)
-    if p.is_dir():
-        raise argparse.ArgumentTypeError(f"{text}: is a directory")
-    if p.exists() and not os.access(p, os.W_OK):
-        raise argparse.ArgumentTypeError(f"{text}: not writable")
-    why = unwritable_dir(p.parent)
-    if why:
-        raise argparse.ArgumentTypeError(why)
-    return text
 
 
 def _zenoh_failed(who: str, endpoint: str, err: Exception) -> int:
@@ -394,8 +332,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def cmd_fault(args: argparse.Namespace) -> int:
-    from miucb_agent.faults import check_command, command_from_args, send_command
-
+    from .faults_cli import check_command, command_from_args, send_command
     from .monitor import attach_target
 
     target = attach_target(args.teamfile, args.connect, args.mission)
@@ -428,17 +365,6 @@ def cmd_fault(args: argparse.Namespace) -> int:
                   "key in DIR/mission.key) rejects it", file=sys.stderr)
     return send_command(cmd, target.endpoints, target.mission, wait=args.wait, wrap=wrap,
                         out=lambda line: print(line, flush=True), expect=target.robots)
-
-
-def _security_arguments(p: argparse.ArgumentParser, suppress: bool = False) -> None:
-    """--key-file and --insecure; `suppress`: on a sub-command, where the parent has them."""
-    d = {"default": argparse.SUPPRESS} if suppress else {}
-    p.add_argument("--key-file", metavar="FILE",
-                   help="the mission key (from 'miucb keys new'; default $MIUCB_KEY_FILE, else "
-                   "the hex in $MIUCB_KEY): sign and verify every message. Without one, "
-                   "traffic is unsigned (a warning)", **d)
-    p.add_argument("--insecure", action="store_true",
-                   help="debugging only: neither sign nor verify, even with a key", **d)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -668,9 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
     experiment_arguments(ex)
     ex.set_defaults(func=cmd_experiment)
 
-    from miucb_agent.faults import add_arguments as fault_arguments
-
-    from .argtypes import metres, millis, probability
+    from .faults_cli import add_arguments as fault_arguments
 
     fa = sub.add_parser("fault", help="inject communication faults into a running mission",
                         description="Send a FaultCommand to a running mission's agents "
@@ -679,8 +603,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "them. Sent once as a Zenoh client (listening nowhere) to --connect, "
                         "else the team file's zenoh.world_endpoint, else " + DEFAULT_ENDPOINT
                         + "; keeps trying for --wait seconds until the endpoint is up.")
-    fault_arguments(fa, endpoint=_endpoint, seconds=_seconds, probability=probability,
-                    millis=millis, metres=metres, more=_security_arguments)
+    fault_arguments(fa)
     fa.set_defaults(func=cmd_fault)
     return p
 

@@ -1,6 +1,6 @@
 """Communication-fault injection (miucb_agent/faults.py): exact statistics with the in-memory bus
 and a fake clock, then missions over real processes with faults from the team file and live
-`miucb fault` commands."""
+`miucb fault` commands (deploy/faults_cli.py)."""
 
 from __future__ import annotations
 
@@ -17,13 +17,13 @@ import yaml
 import zenoh
 
 from deploy.cli import build_parser
+from deploy.faults_cli import command_from_args
 from miucb_agent.faults import (
     HOLD_MAX,
     FaultCommand,
     FaultRule,
     FaultSpec,
     FaultyBus,
-    command_from_args,
 )
 from miucb_agent.protocol import StateMsg
 from miucb_world.kernel.bus import MemoryBus, MemoryHub

@@ -1,0 +1,229 @@
+"""`miucb fault`: build a FaultCommand from command-line arguments and send it to a running
+mission's fault injectors (`miucb_agent/faults.py`) as a Zenoh client, then print who
+acknowledged it.
+
+The command-line side of fault injection, apart from the injector: a robot process needs only
+the injector and the models (FaultRule, FaultCommand, FaultAck), never argparse or this sender.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from pydantic import ValidationError
+
+from miucb_agent.faults import ACK_TOPIC, FaultAck, FaultCommand, FaultRule
+from miucb_world.kernel.bus import Bus
+from miucb_world.kernel.checks import decode_strict
+from miucb_world.kernel.wire import Keys, ProtocolError, encode
+
+from .argtypes import endpoint, metres, millis, probability, seconds, security_arguments
+
+ACK_WAIT = 3.0  # seconds `miucb fault` waits for acknowledgements
+
+
+def _names(text: str) -> list[str]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError(f"expected robot ids separated by commas, got {text!r}")
+    return names
+
+
+def _partition(text: str) -> list[list[str]]:
+    groups = [[n.strip() for n in g.split(",") if n.strip()] for g in text.split("/")]
+    if not groups or any(not g for g in groups):
+        raise argparse.ArgumentTypeError(
+            f"expected groups of robot ids like red,green/blue, got {text!r}")
+    return groups
+
+
+def _links(text: str) -> list[tuple[str, str]]:
+    out = []
+    for part in text.split(","):
+        s, sep, r = part.strip().partition(":")
+        if not sep or not s or not r:
+            raise argparse.ArgumentTypeError(
+                f"expected SENDER:RECEIVER[,SENDER:RECEIVER...], got {text!r}")
+        out.append((s, r))
+    return out
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The `miucb fault` arguments; the security options go before or after set/clear."""
+    def common(q, suppress: bool) -> None:
+        security_arguments(q, suppress)
+        d = {"default": argparse.SUPPRESS} if suppress else {}
+        q.add_argument("--mission", help="mission name (default: the team file's scenario)", **d)
+        q.add_argument("--connect", metavar="ENDPOINT", action="append", type=endpoint,
+                       help="Zenoh endpoint to connect to, repeatable (default: the team file's "
+                       "zenoh.world_endpoint, else tcp/127.0.0.1:7447)", **d)
+        q.add_argument("--wait", type=seconds, metavar="S",
+                       help="seconds to keep trying to reach the endpoint (default 10)",
+                       **({"default": argparse.SUPPRESS} if suppress else {"default": 10.0}))
+
+    p.add_argument("teamfile", nargs="?", metavar="TEAMFILE",
+                   help="team file of the running mission (its name, robots, endpoint)")
+    common(p, False)
+    ops = p.add_subparsers(dest="op", required=True, metavar="{set,clear}")
+    s = ops.add_parser("set", help="replace the faults of the addressed robots",
+                       description="Replace the faults of the addressed robots (all, unless "
+                       "--robots; with --link, the receivers) with one rule.")
+    s.add_argument("--drop", type=probability, default=0.0, metavar="P",
+                   help="probability a robot-to-robot message is lost")
+    s.add_argument("--delay-ms", type=millis, default=0.0, metavar="MS", help="fixed delay")
+    s.add_argument("--jitter-ms", type=millis, default=0.0, metavar="MS",
+                   help="plus a uniform random delay up to this")
+    s.add_argument("--duplicate", type=probability, default=0.0, metavar="P",
+                   help="probability a message is delivered twice")
+    s.add_argument("--reorder", type=probability, default=0.0, metavar="P",
+                   help="probability a message is held until after the next one")
+    s.add_argument("--partition", type=_partition, metavar="GROUPS",
+                   help="robot groups that cannot hear each other, e.g. red,green/blue")
+    s.add_argument("--range-m", type=metres, metavar="R",
+                   help="robot-to-robot links are up only while the two robots are within R "
+                   "metres (by the world's positions), so they come and go as robots move")
+    s.add_argument("--direction", choices=["in", "out", "both"], default="in",
+                   help="apply to what robots receive (default), publish, or both")
+    s.add_argument("--include-world", action="store_true",
+                   help="also fault the world's clock/status traffic")
+    c = ops.add_parser("clear", help="remove the faults of the addressed robots",
+                       description="Remove every fault rule of the addressed robots (all, "
+                       "unless --robots).")
+    for q in (s, c):
+        scope = q.add_mutually_exclusive_group()
+        scope.add_argument("--robots", type=_names, metavar="IDS",
+                           help="only these robots' injectors, e.g. red,green")
+        if q is s:
+            scope.add_argument("--link", type=_links, metavar="S:R",
+                               help="only these directed links, e.g. red:green (applied at "
+                               "the receiver)")
+            q.add_argument("--duration", type=seconds, metavar="S",
+                           help="the faults clear themselves after S seconds")
+        common(q, True)
+
+
+def command_from_args(args) -> FaultCommand:
+    """The FaultCommand `miucb fault ... set|clear ...` describes; ValueError if it is not
+    one (for instance `set` with nothing to do)."""
+    cmd_id = uuid.uuid4().hex
+    if args.op == "clear":
+        return FaultCommand(op="clear", robots=args.robots, id=cmd_id)
+    rule: dict[str, Any] = {k: getattr(args, k) for k in
+                            ("drop", "delay_ms", "jitter_ms", "duplicate", "reorder") if
+                            getattr(args, k)}
+    if args.partition:
+        rule["partition"] = args.partition
+    if args.range_m:
+        rule["range_m"] = args.range_m
+    if args.direction != "in":
+        rule["direction"] = args.direction
+    if args.include_world:
+        rule["include_world"] = True
+    robots = args.robots
+    if args.link:
+        rule["links"] = [list(x) for x in args.link]
+        robots = sorted({r for _, r in args.link})
+    try:
+        return FaultCommand(op="set", rules=[FaultRule(**rule)], robots=robots,
+                            duration=args.duration, id=cmd_id)
+    except ValidationError as err:
+        e = err.errors()[0]
+        raise ValueError(e["msg"].removeprefix("Value error, ")) from None
+
+
+def check_command(cmd: FaultCommand, team: Sequence[str] | None) -> None:
+    """ValueError if the command names a robot the team does not have."""
+    bad = cmd.unknown(team)
+    if bad:
+        raise ValueError(f"unknown robot {bad[0]!r} (the team has {', '.join(team or ())})")
+
+
+def command_json(cmd: FaultCommand) -> str:
+    """The command as sent, in JSON without defaults: what `miucb fault` prints."""
+    data = cmd.model_dump(mode="json", exclude_defaults=True)
+    data = {"v": cmd.v, **data}
+    if cmd.rules:
+        data["rules"] = [r.model_dump(mode="json", exclude_defaults=True) for r in cmd.rules]
+    return json.dumps(data)
+
+
+def send_command(cmd: FaultCommand, endpoints: Sequence[str], mission: str, *,
+                 wait: float = 10.0, repeats: int = 4, spread: float = 1.0,
+                 wrap: Callable[[Bus], Bus] | None = None,
+                 out: Callable[[str], None] = print,
+                 expect: Sequence[str] | None = None, ack_wait: float = ACK_WAIT) -> int:
+    """Publish `cmd` on the mission's control key over a Zenoh client session: keep trying to
+    open it for `wait` seconds, publish `repeats` times (BLOCK) over `spread` seconds so that a
+    fresh session's first publication is not lost (injectors apply one id once), close.
+    `wrap` wraps the session's bus (to sign as the mission's "control" identity, say).
+    Returns an exit status (0 sent, 1 endpoint unreachable)."""
+    import zenoh
+
+    from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
+
+    key = Keys(mission).faults
+    deadline = time.monotonic() + wait
+    while True:
+        try:
+            bus = ZenohBus(zenoh_config(mode="client", listen=[], connect=list(endpoints)))
+            break
+        except zenoh.ZError as e:
+            if time.monotonic() > deadline:
+                reason = str(e).split(" at ")[0]
+                print(f"miucb fault: cannot reach {', '.join(endpoints)} after {wait:g} s: "
+                      f"{reason}", file=sys.stderr)
+                return 1
+            time.sleep(0.2)
+    acked: set[str] = set()
+    lock = threading.Lock()
+
+    def on_ack(_key: str, payload: bytes, _att: bytes | None) -> None:
+        with contextlib.suppress(ProtocolError):
+            ack = decode_strict(FaultAck, payload)
+            if ack.id == cmd.id:
+                with lock:
+                    acked.add(ack.robot)
+
+    want = set(cmd.robots if cmd.robots is not None else (expect or ()))
+    try:
+        if wrap is not None:
+            bus = wrap(bus)  # a signing bus also verifies the acknowledgements
+        bus.subscribe(Keys(mission).robots(ACK_TOPIC), on_ack)
+        payload = encode(cmd)
+        for i in range(repeats):
+            bus.publish(key, payload, reliable=True)
+            if i < repeats - 1:
+                time.sleep(spread / max(1, repeats - 1))
+        end = time.monotonic() + ack_wait
+        while time.monotonic() < end:
+            with lock:
+                if want and want <= acked:
+                    break
+            time.sleep(0.05)
+    finally:
+        bus.close()
+    out(f"sent to {key} via {', '.join(endpoints)}: {command_json(cmd)}")
+    with lock:
+        got = sorted(acked)
+    missing = sorted(want - set(got))
+    if got:
+        out(f"applied by {', '.join(got)}")
+    if missing or not got:
+        who = ", ".join(missing) if missing else "any robot"
+        print(f"miucb fault: no acknowledgement from {who} within {ack_wait:g} s (not running, "
+              "not reachable, or the command's signature did not verify: a signed mission "
+              "needs its key)", file=sys.stderr)
+        return 1
+    return 0
+
+
+__all__ = ["ACK_WAIT", "add_arguments", "check_command", "command_from_args", "command_json",
+           "send_command"]
