@@ -21,8 +21,9 @@ from pathlib import Path
 
 from miucb_agent.protocol import StateMsg
 from miucb_world.kernel.wire import decode
-from miucb_world.kernel.zenoh_bus import ZenohBus, free_port, zenoh_config
+from miucb_world.kernel.zenoh_bus import free_port
 
+from .client import open_client
 from .teamfile import shipped_team
 
 TEAM = "demo-partition"
@@ -39,15 +40,8 @@ class BeliefDigests:
         self.digests: dict[tuple[str, int], str] = {}
         self.confirmed: dict[tuple[str, int], int] = {}
         self.lock = threading.Lock()
-        end = time.monotonic() + 30
-        while True:  # the world may not listen yet
-            try:
-                self.bus = ZenohBus(zenoh_config(mode="client", listen=[], connect=[endpoint]))
-                break
-            except Exception:
-                if time.monotonic() > end:
-                    raise
-                time.sleep(0.2)
+        # the world may not listen yet
+        self.bus = open_client([endpoint], deadline=time.monotonic() + 30, retry=0.2)
         self.bus.subscribe("miucb/**/robot/*/state", self._on)
 
     def _on(self, key, payload, attachment):

@@ -26,6 +26,7 @@ from miucb_world.kernel.checks import decode_strict
 from miucb_world.kernel.wire import Keys, ProtocolError, encode
 
 from .argtypes import endpoint, metres, millis, probability, seconds, security_arguments
+from .client import Unreachable, open_client
 
 ACK_WAIT = 3.0  # seconds `miucb fault` waits for acknowledgements
 
@@ -165,23 +166,14 @@ def send_command(cmd: FaultCommand, endpoints: Sequence[str], mission: str, *,
     fresh session's first publication is not lost (injectors apply one id once), close.
     `wrap` wraps the session's bus (to sign as the mission's "control" identity, say).
     Returns an exit status (0 sent, 1 endpoint unreachable)."""
-    import zenoh
-
-    from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
-
     key = Keys(mission).faults
-    deadline = time.monotonic() + wait
-    while True:
-        try:
-            bus = ZenohBus(zenoh_config(mode="client", listen=[], connect=list(endpoints)))
-            break
-        except zenoh.ZError as e:
-            if time.monotonic() > deadline:
-                reason = str(e).split(" at ")[0]
-                print(f"miucb fault: cannot reach {', '.join(endpoints)} after {wait:g} s: "
-                      f"{reason}", file=sys.stderr)
-                return 1
-            time.sleep(0.2)
+    try:
+        client = open_client(endpoints, deadline=time.monotonic() + wait, retry=0.2)
+    except Unreachable as e:
+        reason = str(e.error).split(" at ")[0]
+        print(f"miucb fault: cannot reach {', '.join(endpoints)} after {wait:g} s: {reason}",
+              file=sys.stderr)
+        return 1
     acked: set[str] = set()
     lock = threading.Lock()
 
@@ -193,9 +185,9 @@ def send_command(cmd: FaultCommand, endpoints: Sequence[str], mission: str, *,
                     acked.add(ack.robot)
 
     want = set(cmd.robots if cmd.robots is not None else (expect or ()))
-    try:
-        if wrap is not None:
-            bus = wrap(bus)  # a signing bus also verifies the acknowledgements
+    with client:
+        # a signing bus also verifies the acknowledgements
+        bus = wrap(client) if wrap is not None else client
         bus.subscribe(Keys(mission).robots(ACK_TOPIC), on_ack)
         payload = encode(cmd)
         for i in range(repeats):
@@ -208,8 +200,6 @@ def send_command(cmd: FaultCommand, endpoints: Sequence[str], mission: str, *,
                 if want and want <= acked:
                     break
             time.sleep(0.05)
-    finally:
-        bus.close()
     out(f"sent to {key} via {', '.join(endpoints)}: {command_json(cmd)}")
     with lock:
         got = sorted(acked)

@@ -26,11 +26,11 @@ publications and are not seen by a subscriber.
 The monitor may be started after the mission began (the world repeats its clock every 0.2 s and
 every robot publishes its state every step). It stops by itself once the world's clock says
 the mission is done (after `AFTER_END` seconds for the robots' last states); ``--duration S``,
-Ctrl-C or SIGTERM stop it before that, and the session is closed in ``finally`` (a Zenoh
+Ctrl-C or SIGTERM stop it before that, and the session is closed by a ``with`` block (a Zenoh
 session left open at exit hangs the process). As everywhere in this project, the Zenoh
 callback only enqueues the raw sample; decoding and printing happen on the main thread. If the
-endpoint is not up yet, the monitor keeps trying to connect (every 0.5 s) until it is, or until
-it is stopped.
+endpoint is not up yet, the monitor keeps trying to connect (every 0.5 s, ``deploy/client.py``)
+until it is, or until it is stopped.
 
 Third-party clients
 -------------------
@@ -73,13 +73,17 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 from miucb_agent.faults import FaultAck
 from miucb_agent.protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
 from miucb_world.kernel.wire import Clock, Message, ProtocolError, Status, decode
 
+from .client import Unreachable, open_client
 from .teamfile import DEFAULT_ENDPOINT, load_team, world_endpoint
+
+if TYPE_CHECKING:
+    from miucb_world.kernel.zenoh_bus import ZenohBus
 
 WORLD_TOPICS: dict[str, type[Message]] = {"clock": Clock, "status": Status}
 ROBOT_TOPICS: dict[str, type[Message]] = {
@@ -390,7 +394,7 @@ def mission_keyexpr(mission: str | None) -> str:
 
 class Stop:
     """SIGINT/SIGTERM set a flag the main loop polls (a second signal exits at once), so the
-    loop ends between two messages and the `finally` that closes the session always runs."""
+    loop ends between two messages and the `with` block that closes the session always exits."""
 
     def __init__(self) -> None:
         self.event = threading.Event()
@@ -415,29 +419,18 @@ class Stop:
         return self.event.is_set()
 
 
-def open_client(endpoints: list[str], stop: Stop, deadline: float | None,
-                log: Callable[[str], None]):
-    """A client-mode ZenohBus connected to one of `endpoints`; retries until it connects, the
-    deadline passes or a signal arrives (then returns None)."""
-    import zenoh
+def attach(endpoints: list[str], stop: Stop, deadline: float | None,
+           log: Callable[[str], None]) -> ZenohBus | None:
+    """The watching tools' client session (`deploy/client.py`), saying once that it waits for
+    the mission; None if the deadline passed or a signal came first."""
+    def waiting(e: Exception) -> None:
+        reason = str(e).split(" at /")[0].strip()
+        log(f"waiting for the mission at {', '.join(endpoints)} ({reason})")
 
-    from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
-
-    said = False
-    while True:
-        try:
-            return ZenohBus(zenoh_config(mode="client", listen=[], connect=endpoints))
-        except zenoh.ZError as e:
-            if not said:
-                reason = str(e).split(" at /")[0].strip()
-                log(f"waiting for the mission at {', '.join(endpoints)} ({reason})")
-                said = True
-        remaining = None if deadline is None else deadline - time.monotonic()
-        if stop or (remaining is not None and remaining <= 0):
-            return None
-        stop.event.wait(0.5 if remaining is None else min(0.5, remaining))
-        if stop:
-            return None
+    try:
+        return open_client(endpoints, deadline=deadline, stop=stop.event, waiting=waiting)
+    except Unreachable:
+        return None
 
 
 AFTER_END = 1.5  # seconds of the robots' last messages still taken after the mission ended
@@ -486,13 +479,13 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
     n = bad = unverified = 0
     end = MissionEnd()
     with Stop() as stop:
-        bus = open_client(endpoints, stop, deadline, log)
+        bus = attach(endpoints, stop, deadline, log)
         if bus is None:
             if stop:
                 return 0
             log(f"could not connect to {', '.join(endpoints)} within {duration:g} s")
             return 1
-        try:
+        with bus:
             # the callback only enqueues (Zenoh thread); the attachment only goes to `verify`
             bus.subscribe(keyexpr, lambda k, p, att: inbox.put_nowait(
                 (time.time(), k, p, att if verify is not None else None)))
@@ -528,8 +521,6 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
                     print(("\x1b[H\x1b[2J" + text) if tty else text + "\n", file=out,
                           flush=True)
                     next_draw = time.monotonic() + interval
-        finally:
-            bus.close()
     if mode == "table":
         with contextlib.suppress(Exception):
             print(table.render(), file=out, flush=True)

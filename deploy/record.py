@@ -39,7 +39,7 @@ from pydantic import BaseModel
 
 from miucb_world.kernel.wire import SCHEMA_VERSION
 
-from .monitor import MODELS, MissionEnd, Sample, Stop, decode_sample, open_client
+from .monitor import MODELS, MissionEnd, Sample, Stop, attach, decode_sample
 
 REJECTED_TOPIC = "_miucb/rejected"
 PROFILE = ""  # no standard MCAP profile fits; readers go by the json/jsonschema encodings
@@ -171,7 +171,7 @@ def run_record(path: str, endpoints: list[str], keyexpr: str, *, mission: str | 
         return True
 
     with Stop() as stop:
-        bus = open_client(endpoints, stop, deadline, log)
+        bus = attach(endpoints, stop, deadline, log)
         if bus is None:
             if stop:
                 return 0
@@ -179,35 +179,36 @@ def run_record(path: str, endpoints: list[str], keyexpr: str, *, mission: str | 
             return 1
         rec = None
         try:
-            rec = McapRecorder(path, {
-                "keyexpr": keyexpr, "mission": mission or "", "endpoints": ",".join(endpoints),
-                "schema_version": SCHEMA_VERSION, "models": ",".join(m.__name__ for m in MODELS),
-                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
-            # the callback only enqueues (Zenoh thread); the attachment only goes to `verify`
-            # and is never recorded
-            bus.subscribe(keyexpr, lambda k, p, att: inbox.put_nowait(
-                (time.time(), k, p, att if verify is not None else None)))
-            log(f"recording {keyexpr} from {', '.join(endpoints)} to {path}")
-            end = MissionEnd()
-            while not stop:
-                now = time.monotonic()
-                if deadline is not None and now >= deadline:
-                    break
-                if end.passed():
-                    log("the mission is over")
-                    break
-                wait = 0.1 if deadline is None else max(0.0, min(0.1, deadline - now))
-                try:
-                    t, key, payload, att = inbox.get(timeout=wait)
-                except queue.Empty:
-                    continue
-                if not kept(key, payload, att):
-                    continue
-                sample = decode_sample(t, key, payload)
-                end.see(sample.msg)
-                rec.add(sample)
+            with bus:  # closed before the drain below: nothing arrives any more
+                rec = McapRecorder(path, {
+                    "keyexpr": keyexpr, "mission": mission or "",
+                    "endpoints": ",".join(endpoints), "schema_version": SCHEMA_VERSION,
+                    "models": ",".join(m.__name__ for m in MODELS),
+                    "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+                # the callback only enqueues (Zenoh thread); the attachment only goes to `verify`
+                # and is never recorded
+                bus.subscribe(keyexpr, lambda k, p, att: inbox.put_nowait(
+                    (time.time(), k, p, att if verify is not None else None)))
+                log(f"recording {keyexpr} from {', '.join(endpoints)} to {path}")
+                end = MissionEnd()
+                while not stop:
+                    now = time.monotonic()
+                    if deadline is not None and now >= deadline:
+                        break
+                    if end.passed():
+                        log("the mission is over")
+                        break
+                    wait = 0.1 if deadline is None else max(0.0, min(0.1, deadline - now))
+                    try:
+                        t, key, payload, att = inbox.get(timeout=wait)
+                    except queue.Empty:
+                        continue
+                    if not kept(key, payload, att):
+                        continue
+                    sample = decode_sample(t, key, payload)
+                    end.see(sample.msg)
+                    rec.add(sample)
         finally:
-            bus.close()  # first: nothing arrives any more
             if rec is not None:
                 try:
                     while True:  # what was already received is written too

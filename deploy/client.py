@@ -1,0 +1,61 @@
+"""The Zenoh client session of every tool that attaches to a running mission from outside
+(`miucb monitor`, `miucb record`, `miucb fault`, the partition figure's watcher).
+
+Client mode, listening nowhere, connected to the given endpoints: such a tool never joins the
+team's mesh. Zenoh refuses to open a client session while no endpoint answers, so the session is
+retried until the mission is up. Use the bus it returns in a ``with`` block, as Zenoh's own
+examples do with ``zenoh.open``: a session left open at exit hangs the process
+(docs/architecture.md, "Zenoh"). `miucb up` never calls this: the launcher opens no session.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from miucb_world.kernel.zenoh_bus import ZenohBus
+
+RETRY = 0.5  # seconds between two tries to open the session
+
+
+class Unreachable(Exception):
+    """No session opened before the deadline, or a stop came first; `error` is Zenoh's last
+    refusal (the caller words it)."""
+
+    def __init__(self, error: Exception):
+        super().__init__(str(error))
+        self.error = error
+
+
+def open_client(endpoints: Sequence[str], *, deadline: float | None = None,
+                stop: threading.Event | None = None, retry: float = RETRY,
+                waiting: Callable[[Exception], None] | None = None) -> ZenohBus:
+    """A client-mode ZenohBus connected to one of `endpoints`, tried every `retry` seconds
+    until it opens, the `time.monotonic()` `deadline` passes (None: no deadline) or `stop` is
+    set; then Unreachable. `waiting(error)` is called once, at the first refusal."""
+    import zenoh
+
+    from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
+
+    while True:
+        try:
+            return ZenohBus(zenoh_config(mode="client", listen=[], connect=list(endpoints)))
+        except zenoh.ZError as e:
+            if waiting is not None:
+                waiting(e)
+                waiting = None
+            remaining = None if deadline is None else deadline - time.monotonic()
+            stopped = stop is not None and stop.is_set()
+            if stopped or (remaining is not None and remaining <= 0):
+                raise Unreachable(e) from None
+            pause = retry if remaining is None else min(retry, remaining)
+            if stop is not None and stop.wait(pause):
+                raise Unreachable(e) from None
+            if stop is None:
+                time.sleep(pause)
+
+
+__all__ = ["RETRY", "Unreachable", "open_client"]
