@@ -376,12 +376,16 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"miucb: {where}{message} (see '{self.prog} --help')\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(
-        prog="miucb",
-        description="MI-UCB + Dec-MCTS planning for heterogeneous scout/task robot teams.")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+_Commands = argparse._SubParsersAction  # what `add_subparsers` returns
 
+_ATTACH = ("Attaches as a Zenoh client (listening nowhere) to --connect, else the team "
+           "file's zenoh.world_endpoint, else " + DEFAULT_ENDPOINT + "; keeps trying "
+           "until the endpoint is up. May start after the mission began and stop before it "
+           "ends (--duration, Ctrl-C or SIGTERM).")
+
+
+def _add_simulate(sub: _Commands) -> None:
+    """`miucb simulate`: one lockstep mission in this process."""
     s = sub.add_parser("simulate", help="run one whole mission in this process (lockstep)",
                        description="Run one lockstep mission in-process: world truth plus one "
                        "planner per robot, plans exchanged through an in-memory bus. Prints "
@@ -397,6 +401,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no per-step lines")
     s.set_defaults(func=cmd_simulate)
 
+
+def _add_world(sub: _Commands) -> None:
+    """`miucb world`: the world-server process."""
     w = sub.add_parser("world", help="run the world server (one process)",
                        description="The world-server process: places the targets, keeps every "
                        "robot's pose, answers each robot's step query with what its sensors "
@@ -422,6 +429,9 @@ def build_parser() -> argparse.ArgumentParser:
     _security_arguments(w)
     w.set_defaults(func=cmd_world)
 
+
+def _add_agent(sub: _Commands) -> None:
+    """`miucb agent`: one robot's process."""
     a = sub.add_parser("agent", help="run one robot's agent (one process)",
                        description="One robot: fuses every teammate's readings, plans with "
                        "Dec-MCTS, and asks the world server to execute its steps.")
@@ -444,6 +454,9 @@ def build_parser() -> argparse.ArgumentParser:
     _security_arguments(a)
     a.set_defaults(func=cmd_agent)
 
+
+def _add_bench(sub: _Commands) -> None:
+    """`miucb bench`: planner speed, memory and plan quality."""
     b = sub.add_parser("bench", help="planner speed, memory and plan quality",
                        description="Dec-MCTS iterations/s per agent, objective evaluations/s and "
                        "peak memory of one planner, on the paper scenarios and a scaling table; "
@@ -472,6 +485,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "every row (repeatable), e.g. rollout_random=1 for uniform random rollouts")
     b.set_defaults(func=cmd_bench)
 
+
+def _add_up(sub: _Commands) -> None:
+    """`miucb up`: the whole team as supervised processes."""
     u = sub.add_parser("up", help="run the team as processes: the world server and one agent "
                        "per robot, supervised",
                        description="Compose-style launcher: starts the world server and one "
@@ -501,16 +517,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "(also team file runtime: {insecure: true})")
     u.set_defaults(func=cmd_up)
 
-    attach = ("Attaches as a Zenoh client (listening nowhere) to --connect, else the team "
-              "file's zenoh.world_endpoint, else " + DEFAULT_ENDPOINT + "; keeps trying "
-              "until the endpoint is up. May start after the mission began and stop before it "
-              "ends (--duration, Ctrl-C or SIGTERM).")
+
+def _add_monitor(sub: _Commands) -> None:
+    """`miucb monitor`: watch a running mission."""
     from .monitor import keyexpr_arg
 
     mo = sub.add_parser("monitor", help="watch a running mission: one line per message, JSON, "
                         "or a live table",
                         description="Subscribe to a mission's key space and decode every message "
-                        "with the protocol's schemas (docs/protocol.md). " + attach)
+                        "with the protocol's schemas (docs/protocol.md). " + _ATTACH)
     mo.add_argument("keyexpr", nargs="?", type=keyexpr_arg, metavar="KEYEXPR",
                     help="Zenoh key expression (default miucb/<mission>/** with --mission or "
                     "--team, else miucb/**)")
@@ -534,6 +549,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "ones that do not verify UNVERIFIED (they are still decoded and shown)")
     mo.set_defaults(func=cmd_monitor)
 
+
+def _add_keys(sub: _Commands) -> None:
+    """`miucb keys new`: a mission key."""
     ke = sub.add_parser("keys", help="mission keys: 'keys new -o FILE' makes one",
                         description="Mission keys (docs/security.md). 'new' writes 32 random "
                         "bytes as hex to FILE, mode 0600; every process of the mission then "
@@ -545,12 +563,15 @@ def build_parser() -> argparse.ArgumentParser:
     kn.add_argument("--force", action="store_true", help="replace FILE if it exists")
     kn.set_defaults(func=cmd_keys)
 
+
+def _add_record(sub: _Commands) -> None:
+    """`miucb record`: a running mission's messages to MCAP."""
     rc = sub.add_parser("record", help="record a running mission's messages to an MCAP file",
                         description="Write every message of the mission to MCAP: one channel "
                         "per key, JSON messages (the decoded model) with a JSON schema per "
                         "channel from the protocol's models, log time = receive time. "
                         "Undecodable samples are logged, without content, on _miucb/rejected. "
-                        + attach)
+                        + _ATTACH)
     rc.add_argument("-o", "--output", required=True, metavar="FILE.mcap", type=_output_file,
                     help="MCAP file to write")
     rc.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
@@ -565,6 +586,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "(the others are counted and left out)")
     rc.set_defaults(func=cmd_record)
 
+
+def _add_plot(sub: _Commands) -> None:
+    """`miucb plot`: a mission drawn as in the paper's fig. 3."""
     pl = sub.add_parser("plot", help="draw a mission as in the paper's fig. 3 (PNG, GIF)",
                         description="From a world ledger (SQLite) or a results JSON: the map, "
                         "the team's belief (rebuilt by replaying every reading against the "
@@ -582,6 +606,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the step to draw in the PNG (default: the last)")
     pl.set_defaults(func=cmd_plot)
 
+
+def _add_experiment(sub: _Commands) -> None:
+    """`miucb experiment`: a registered experiment's runs, summary and figures."""
     from .experiment import add_arguments as experiment_arguments
 
     ex = sub.add_parser("experiment", help="run a paper experiment or a sweep: many seeds, "
@@ -594,6 +621,9 @@ def build_parser() -> argparse.ArgumentParser:
     experiment_arguments(ex)
     ex.set_defaults(func=cmd_experiment)
 
+
+def _add_fault(sub: _Commands) -> None:
+    """`miucb fault`: faults injected into a running mission."""
     from .faults_cli import add_arguments as fault_arguments
 
     fa = sub.add_parser("fault", help="inject communication faults into a running mission",
@@ -605,6 +635,17 @@ def build_parser() -> argparse.ArgumentParser:
                         + "; keeps trying for --wait seconds until the endpoint is up.")
     fault_arguments(fa)
     fa.set_defaults(func=cmd_fault)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `miucb` parser: one `_add_<command>` per subcommand, in the order --help lists them."""
+    p = _Parser(
+        prog="miucb",
+        description="MI-UCB + Dec-MCTS planning for heterogeneous scout/task robot teams.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in (_add_simulate, _add_world, _add_agent, _add_bench, _add_up, _add_monitor,
+                _add_keys, _add_record, _add_plot, _add_experiment, _add_fault):
+        add(sub)
     return p
 
 
