@@ -41,6 +41,16 @@ def test_the_agent_contract_names_every_module_outside_the_kernel():
     assert outside <= set(_contract("agent")["forbidden_modules"])
 
 
+def test_nothing_imports_the_command_line():
+    """`deploy.cli` is the `miucb` entry point only: what other modules need of a command (the
+    team file, the argument types) lives in its own module, so no import circle runs through
+    the command line (grimp: import-linter's graph; no contract can say "all of deploy but")."""
+    import grimp
+
+    graph = grimp.build_graph("deploy", "miucb_agent", "miucb_world", cache_dir=None)
+    assert graph.find_modules_that_directly_import("deploy.cli") == set()
+
+
 _BLOCK_ZENOH = """
 import sys
 
