@@ -27,6 +27,7 @@ from miucb_world.kernel.wire import Keys, ProtocolError, encode
 
 from .argtypes import endpoint, metres, millis, probability, seconds, security_arguments
 from .client import Unreachable, open_client
+from .teamfile import DEFAULT_ENDPOINT
 
 ACK_WAIT = 3.0  # seconds `miucb fault` waits for acknowledgements
 
@@ -65,7 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         q.add_argument("--mission", help="mission name (default: the team file's scenario)", **d)
         q.add_argument("--connect", metavar="ENDPOINT", action="append", type=endpoint,
                        help="Zenoh endpoint to connect to, repeatable (default: the team file's "
-                       "zenoh.world_endpoint, else tcp/127.0.0.1:7447)", **d)
+                       f"zenoh.world_endpoint, else {DEFAULT_ENDPOINT})", **d)
         q.add_argument("--wait", type=seconds, metavar="S",
                        help="seconds to keep trying to reach the endpoint (default 10)",
                        **({"default": argparse.SUPPRESS} if suppress else {"default": 10.0}))
