@@ -71,7 +71,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, TextIO
 
@@ -433,6 +433,26 @@ def attach(endpoints: list[str], stop: Stop, deadline: float | None,
         return None
 
 
+def receive(inbox: queue.Queue[tuple[float, str, bytes, bytes | None]], stop: Stop,
+            deadline: float | None, end: MissionEnd, log: Callable[[str], None],
+            ) -> Iterator[tuple[float, str, bytes, bytes | None] | None]:
+    """What the watching tools' Zenoh callback put in `inbox`, taken on the main thread until
+    the deadline, the end of the mission (said) or a signal; None after 0.1 s of nothing (a
+    moment to redraw)."""
+    while not stop:
+        now = time.monotonic()
+        if deadline is not None and now >= deadline:
+            return
+        if end.passed():
+            log("the mission is over")
+            return
+        wait = 0.1 if deadline is None else max(0.0, min(0.1, deadline - now))
+        try:
+            yield inbox.get(timeout=wait)
+        except queue.Empty:
+            yield None
+
+
 AFTER_END = 1.5  # seconds of the robots' last messages still taken after the mission ended
 
 
@@ -490,19 +510,9 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
             bus.subscribe(keyexpr, lambda k, p, att: inbox.put_nowait(
                 (time.time(), k, p, att if verify is not None else None)))
             log(f"subscribed to {keyexpr} as a client of {', '.join(endpoints)}")
-            while not stop:
-                now = time.monotonic()
-                if deadline is not None and now >= deadline:
-                    break
-                if end.passed():
-                    log("the mission is over")
-                    break
-                wait = 0.1 if deadline is None else max(0.0, min(0.1, deadline - now))
-                try:
-                    t, key, payload, att = inbox.get(timeout=wait)
-                except queue.Empty:
-                    t = None
-                if t is not None:
+            for got in receive(inbox, stop, deadline, end, log):
+                if got is not None:
+                    t, key, payload, att = got
                     s = decode_sample(t, key, payload)
                     end.see(s.msg)
                     if verify is not None:

@@ -39,7 +39,7 @@ from pydantic import BaseModel
 
 from miucb_world.kernel.wire import SCHEMA_VERSION
 
-from .monitor import MODELS, MissionEnd, Sample, Stop, attach, decode_sample
+from .monitor import MODELS, MissionEnd, Sample, Stop, attach, decode_sample, receive
 
 REJECTED_TOPIC = "_miucb/rejected"
 PROFILE = ""  # no standard MCAP profile fits; readers go by the json/jsonschema encodings
@@ -191,18 +191,10 @@ def run_record(path: str, endpoints: list[str], keyexpr: str, *, mission: str | 
                     (time.time(), k, p, att if verify is not None else None)))
                 log(f"recording {keyexpr} from {', '.join(endpoints)} to {path}")
                 end = MissionEnd()
-                while not stop:
-                    now = time.monotonic()
-                    if deadline is not None and now >= deadline:
-                        break
-                    if end.passed():
-                        log("the mission is over")
-                        break
-                    wait = 0.1 if deadline is None else max(0.0, min(0.1, deadline - now))
-                    try:
-                        t, key, payload, att = inbox.get(timeout=wait)
-                    except queue.Empty:
+                for got in receive(inbox, stop, deadline, end, log):
+                    if got is None:
                         continue
+                    t, key, payload, att = got
                     if not kept(key, payload, att):
                         continue
                     sample = decode_sample(t, key, payload)
