@@ -111,7 +111,8 @@ def _verifier(key_file: str | None, target, who: str):
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
-    from .monitor import attach_target, mission_keyexpr, run_monitor
+    from .client import attach_target, mission_keyexpr
+    from .monitor import run_monitor
 
     target = attach_target(args.team, args.connect, args.mission)
     mode = "json" if args.json else "table" if args.table else "lines"
@@ -124,7 +125,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from .monitor import attach_target, mission_keyexpr
+    from .client import attach_target, mission_keyexpr
     from .record import run_record
 
     target = attach_target(args.team, args.connect, args.mission)
@@ -164,8 +165,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def cmd_fault(args: argparse.Namespace) -> int:
+    from .client import attach_target
     from .faults_cli import check_command, command_from_args, send_command
-    from .monitor import attach_target
 
     target = attach_target(args.teamfile, args.connect, args.mission)
     if not target.mission:

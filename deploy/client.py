@@ -6,6 +6,7 @@ team's mesh. Zenoh refuses to open a client session while no endpoint answers, s
 retried until the mission is up. Use the bus it returns in a ``with`` block, as Zenoh's own
 examples do with ``zenoh.open``: a session left open at exit hangs the process
 (docs/architecture.md, "Zenoh"). `miucb up` never calls this: the launcher opens no session.
+Where to attach (`attach_target`) is the same for every such tool too.
 """
 
 from __future__ import annotations
@@ -13,7 +14,10 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
+
+from .teamfile import DEFAULT_ENDPOINT, load_team, world_endpoint
 
 if TYPE_CHECKING:
     from miucb_world.kernel.zenoh_bus import ZenohBus
@@ -58,4 +62,45 @@ def open_client(endpoints: Sequence[str], *, deadline: float | None = None,
                 time.sleep(pause)
 
 
-__all__ = ["RETRY", "Unreachable", "open_client"]
+@dataclass(frozen=True)
+class Target:
+    """Where a tool attaches, the mission it watches and its robots (None: not known)."""
+
+    endpoints: list[str]
+    mission: str | None
+    robots: list[str] | None
+    key_file: str | None = None  # the running `up`'s mission key, when it was found
+
+
+def attach_target(team: str | None, connect: list[str] | None, mission: str | None) -> Target:
+    """Where to attach: `--connect` endpoints; else where a running `miucb up` of the mission
+    announced itself (`deploy/running.py`: its endpoint, whatever `--port` it was given, and
+    its key file); else the team file's `zenoh.world_endpoint`, else the default. The mission
+    from `--mission`, else the team's scenario name, else none (all missions). A bad team file
+    exits 2, as for every command."""
+    from .running import find
+
+    robots = None
+    endpoints = list(connect or [])
+    team_endpoint = None
+    if team:
+        scenario, deploy, _ = load_team(team)
+        mission = mission or scenario.name
+        robots = [r.id for r in scenario.robots]
+        team_endpoint = world_endpoint(deploy)
+    key_file = None
+    if not endpoints and mission:
+        up = find(mission)
+        if up is not None:
+            endpoints, key_file = [up.endpoint], up.key_file
+    if not endpoints and team_endpoint:
+        endpoints = [team_endpoint]
+    return Target(endpoints or [DEFAULT_ENDPOINT], mission, robots, key_file)
+
+
+def mission_keyexpr(mission: str | None) -> str:
+    """The key expression of one mission's traffic, or of every mission's."""
+    return f"miucb/{mission}/**" if mission else "miucb/**"
+
+
+__all__ = ["RETRY", "Target", "Unreachable", "attach_target", "mission_keyexpr", "open_client"]

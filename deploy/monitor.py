@@ -80,7 +80,6 @@ from miucb_agent.protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
 from miucb_world.kernel.wire import Clock, Message, ProtocolError, Status, decode
 
 from .client import Unreachable, open_client
-from .teamfile import DEFAULT_ENDPOINT, load_team, world_endpoint
 
 if TYPE_CHECKING:
     from miucb_world.kernel.zenoh_bus import ZenohBus
@@ -336,7 +335,7 @@ class Table:
         return "\n".join(lines)
 
 
-# ---- command-line helpers (used by deploy/cli.py) -----------------------------------------------
+# ---- command-line helpers (used by deploy/cli.py; where to attach: deploy/client.py) ------------
 
 def keyexpr_arg(text: str) -> str:
     """argparse type: a Zenoh key expression, checked by Zenoh itself."""
@@ -350,44 +349,6 @@ def keyexpr_arg(text: str) -> str:
     except zenoh.ZError as e:
         reason = re.sub(r" at \S+\.rs:\d+\.?", "", str(e)).strip()
         raise argparse.ArgumentTypeError(reason) from None
-
-
-@dataclass(frozen=True)
-class Target:
-    endpoints: list[str]
-    mission: str | None
-    robots: list[str] | None
-    key_file: str | None = None  # the running `up`'s mission key, when it was found
-
-
-def attach_target(team: str | None, connect: list[str] | None, mission: str | None) -> Target:
-    """Where to attach: `--connect` endpoints; else where a running `miucb up` of the mission
-    announced itself (`deploy/running.py`: its endpoint, whatever `--port` it was given, and
-    its key file); else the team file's `zenoh.world_endpoint`, else the default. The mission
-    from `--mission`, else the team's scenario name, else none (all missions). A bad team file
-    exits 2, as for every command."""
-    from .running import find
-
-    robots = None
-    endpoints = list(connect or [])
-    team_endpoint = None
-    if team:
-        scenario, deploy, _ = load_team(team)
-        mission = mission or scenario.name
-        robots = [r.id for r in scenario.robots]
-        team_endpoint = world_endpoint(deploy)
-    key_file = None
-    if not endpoints and mission:
-        up = find(mission)
-        if up is not None:
-            endpoints, key_file = [up.endpoint], up.key_file
-    if not endpoints and team_endpoint:
-        endpoints = [team_endpoint]
-    return Target(endpoints or [DEFAULT_ENDPOINT], mission, robots, key_file)
-
-
-def mission_keyexpr(mission: str | None) -> str:
-    return f"miucb/{mission}/**" if mission else "miucb/**"
 
 
 # ---- running ---------------------------------------------------------------------------------
