@@ -68,6 +68,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from miucb_world.kernel.bus import Bus, BusClosedError, Declaration
 from miucb_world.kernel.checks import decode_strict
+from miucb_world.kernel.keys import WORLD
 from miucb_world.kernel.scenario import ScenarioError
 from miucb_world.kernel.wire import Clock, Keys, Message, ProtocolError, encode
 
@@ -84,7 +85,6 @@ log = logging.getLogger("miucb.faults")
 HOLD_MAX = 0.5  # seconds a message held for reordering waits for a successor at most
 COUNTERS = ("inbound", "outbound", "dropped", "delayed", "duplicated", "reordered",
             "partitioned", "out_of_range", "commands", "invalid_commands")
-WORLD = "world"
 _DRAWS = 5  # uniforms drawn per message: drop, duplicate, reorder, jitter of each of 2 copies
 
 RobotId = str
