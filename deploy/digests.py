@@ -21,9 +21,10 @@ from pathlib import Path
 
 from miucb_agent.protocol import StateMsg
 from miucb_world.kernel.wire import decode
-from miucb_world.kernel.zenoh_bus import ZenohBus, free_port, zenoh_config
+from miucb_world.kernel.zenoh_bus import free_port
 
-from .bench import team_file
+from .client import open_client
+from .teamfile import shipped_team
 
 TEAM = "demo-partition"
 HALVES = "r1,r2/r3,r4"
@@ -39,15 +40,8 @@ class BeliefDigests:
         self.digests: dict[tuple[str, int], str] = {}
         self.confirmed: dict[tuple[str, int], int] = {}
         self.lock = threading.Lock()
-        end = time.monotonic() + 30
-        while True:  # the world may not listen yet
-            try:
-                self.bus = ZenohBus(zenoh_config(mode="client", listen=[], connect=[endpoint]))
-                break
-            except Exception:
-                if time.monotonic() > end:
-                    raise
-                time.sleep(0.2)
+        # the world may not listen yet
+        self.bus = open_client([endpoint], deadline=time.monotonic() + 30, retry=0.2)
         self.bus.subscribe("miucb/**/robot/*/state", self._on)
 
     def _on(self, key, payload, attachment):
@@ -78,7 +72,7 @@ def run(code: Path | None, out: Path) -> dict[str, dict[int, str]]:
     cli = [sys.executable, "-m", "deploy.cli"]
     out.mkdir(parents=True, exist_ok=True)
     log = open(out / "up.log", "wb")  # noqa: SIM115 (closed below)
-    up = subprocess.Popen([*cli, "up", team_file(TEAM), "--port", str(port), "--insecure",
+    up = subprocess.Popen([*cli, "up", shipped_team(TEAM), "--port", str(port), "--insecure",
                            "--out", str(out)], stdout=log, stderr=subprocess.STDOUT, env=env,
                           cwd=cwd, start_new_session=True)
     states = None

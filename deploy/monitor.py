@@ -26,11 +26,11 @@ publications and are not seen by a subscriber.
 The monitor may be started after the mission began (the world repeats its clock every 0.2 s and
 every robot publishes its state every step). It stops by itself once the world's clock says
 the mission is done (after `AFTER_END` seconds for the robots' last states); ``--duration S``,
-Ctrl-C or SIGTERM stop it before that, and the session is closed in ``finally`` (a Zenoh
+Ctrl-C or SIGTERM stop it before that, and the session is closed by a ``with`` block (a Zenoh
 session left open at exit hangs the process). As everywhere in this project, the Zenoh
 callback only enqueues the raw sample; decoding and printing happen on the main thread. If the
-endpoint is not up yet, the monitor keeps trying to connect (every 0.5 s) until it is, or until
-it is stopped.
+endpoint is not up yet, the monitor keeps trying to connect (every 0.5 s, ``deploy/client.py``)
+until it is, or until it is stopped.
 
 Third-party clients
 -------------------
@@ -71,15 +71,18 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 from miucb_agent.faults import FaultAck
 from miucb_agent.protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
 from miucb_world.kernel.wire import Clock, Message, ProtocolError, Status, decode
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+from .client import Unreachable, open_client
+
+if TYPE_CHECKING:
+    from miucb_world.kernel.zenoh_bus import ZenohBus
 
 WORLD_TOPICS: dict[str, type[Message]] = {"clock": Clock, "status": Status}
 ROBOT_TOPICS: dict[str, type[Message]] = {
@@ -332,7 +335,7 @@ class Table:
         return "\n".join(lines)
 
 
-# ---- command-line helpers (used by deploy/cli.py) -----------------------------------------------
+# ---- command-line helpers (used by deploy/cli.py; where to attach: deploy/client.py) ------------
 
 def keyexpr_arg(text: str) -> str:
     """argparse type: a Zenoh key expression, checked by Zenoh itself."""
@@ -348,51 +351,11 @@ def keyexpr_arg(text: str) -> str:
         raise argparse.ArgumentTypeError(reason) from None
 
 
-@dataclass(frozen=True)
-class Target:
-    endpoints: list[str]
-    mission: str | None
-    robots: list[str] | None
-    key_file: str | None = None  # the running `up`'s mission key, when it was found
-
-
-def attach_target(team: str | None, connect: list[str] | None, mission: str | None) -> Target:
-    """Where to attach: `--connect` endpoints; else where a running `miucb up` of the mission
-    announced itself (`deploy/running.py`: its endpoint, whatever `--port` it was given, and
-    its key file); else the team file's `zenoh.world_endpoint`, else the default. The mission
-    from `--mission`, else the team's scenario name, else none (all missions). A bad team file
-    exits 2, as for every command."""
-    from .running import find
-
-    robots = None
-    endpoints = list(connect or [])
-    team_endpoint = None
-    if team:
-        from .cli import _team, world_endpoint
-
-        scenario, deploy, _ = _team(team)
-        mission = mission or scenario.name
-        robots = [r.id for r in scenario.robots]
-        team_endpoint = world_endpoint(deploy)
-    key_file = None
-    if not endpoints and mission:
-        up = find(mission)
-        if up is not None:
-            endpoints, key_file = [up.endpoint], up.key_file
-    if not endpoints and team_endpoint:
-        endpoints = [team_endpoint]
-    return Target(endpoints or [DEFAULT_ENDPOINT], mission, robots, key_file)
-
-
-def mission_keyexpr(mission: str | None) -> str:
-    return f"miucb/{mission}/**" if mission else "miucb/**"
-
-
 # ---- running ---------------------------------------------------------------------------------
 
 class Stop:
     """SIGINT/SIGTERM set a flag the main loop polls (a second signal exits at once), so the
-    loop ends between two messages and the `finally` that closes the session always runs."""
+    loop ends between two messages and the `with` block that closes the session always exits."""
 
     def __init__(self) -> None:
         self.event = threading.Event()
@@ -417,29 +380,38 @@ class Stop:
         return self.event.is_set()
 
 
-def open_client(endpoints: list[str], stop: Stop, deadline: float | None,
-                log: Callable[[str], None]):
-    """A client-mode ZenohBus connected to one of `endpoints`; retries until it connects, the
-    deadline passes or a signal arrives (then returns None)."""
-    import zenoh
+def attach(endpoints: list[str], stop: Stop, deadline: float | None,
+           log: Callable[[str], None]) -> ZenohBus | None:
+    """The watching tools' client session (`deploy/client.py`), saying once that it waits for
+    the mission; None if the deadline passed or a signal came first."""
+    def waiting(e: Exception) -> None:
+        reason = str(e).split(" at /")[0].strip()
+        log(f"waiting for the mission at {', '.join(endpoints)} ({reason})")
 
-    from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
+    try:
+        return open_client(endpoints, deadline=deadline, stop=stop.event, waiting=waiting)
+    except Unreachable:
+        return None
 
-    said = False
-    while True:
+
+def receive(inbox: queue.Queue[tuple[float, str, bytes, bytes | None]], stop: Stop,
+            deadline: float | None, end: MissionEnd, log: Callable[[str], None],
+            ) -> Iterator[tuple[float, str, bytes, bytes | None] | None]:
+    """What the watching tools' Zenoh callback put in `inbox`, taken on the main thread until
+    the deadline, the end of the mission (said) or a signal; None after 0.1 s of nothing (a
+    moment to redraw)."""
+    while not stop:
+        now = time.monotonic()
+        if deadline is not None and now >= deadline:
+            return
+        if end.passed():
+            log("the mission is over")
+            return
+        wait = 0.1 if deadline is None else max(0.0, min(0.1, deadline - now))
         try:
-            return ZenohBus(zenoh_config(mode="client", listen=[], connect=endpoints))
-        except zenoh.ZError as e:
-            if not said:
-                reason = str(e).split(" at /")[0].strip()
-                log(f"waiting for the mission at {', '.join(endpoints)} ({reason})")
-                said = True
-        remaining = None if deadline is None else deadline - time.monotonic()
-        if stop or (remaining is not None and remaining <= 0):
-            return None
-        stop.event.wait(0.5 if remaining is None else min(0.5, remaining))
-        if stop:
-            return None
+            yield inbox.get(timeout=wait)
+        except queue.Empty:
+            yield None
 
 
 AFTER_END = 1.5  # seconds of the robots' last messages still taken after the mission ended
@@ -488,30 +460,20 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
     n = bad = unverified = 0
     end = MissionEnd()
     with Stop() as stop:
-        bus = open_client(endpoints, stop, deadline, log)
+        bus = attach(endpoints, stop, deadline, log)
         if bus is None:
             if stop:
                 return 0
             log(f"could not connect to {', '.join(endpoints)} within {duration:g} s")
             return 1
-        try:
+        with bus:
             # the callback only enqueues (Zenoh thread); the attachment only goes to `verify`
             bus.subscribe(keyexpr, lambda k, p, att: inbox.put_nowait(
                 (time.time(), k, p, att if verify is not None else None)))
             log(f"subscribed to {keyexpr} as a client of {', '.join(endpoints)}")
-            while not stop:
-                now = time.monotonic()
-                if deadline is not None and now >= deadline:
-                    break
-                if end.passed():
-                    log("the mission is over")
-                    break
-                wait = 0.1 if deadline is None else max(0.0, min(0.1, deadline - now))
-                try:
-                    t, key, payload, att = inbox.get(timeout=wait)
-                except queue.Empty:
-                    t = None
-                if t is not None:
+            for got in receive(inbox, stop, deadline, end, log):
+                if got is not None:
+                    t, key, payload, att = got
                     s = decode_sample(t, key, payload)
                     end.see(s.msg)
                     if verify is not None:
@@ -530,8 +492,6 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
                     print(("\x1b[H\x1b[2J" + text) if tty else text + "\n", file=out,
                           flush=True)
                     next_draw = time.monotonic() + interval
-        finally:
-            bus.close()
     if mode == "table":
         with contextlib.suppress(Exception):
             print(table.render(), file=out, flush=True)
