@@ -17,7 +17,7 @@ from deploy.argtypes import seconds as _seconds
 from deploy.argtypes import security_arguments as _security_arguments
 from miucb_world.kernel.scenario import MissionSpec
 
-from .processes import cmd_agent, cmd_world, signed
+from .process_commands import cmd_agent, cmd_world, signed
 from .teamfile import DEFAULT_ENDPOINT, load_team
 
 TEAMFILE_HELP = ("team file (YAML), e.g. deploy/teams/paper-two-robots.yaml, or the name of a "
