@@ -80,15 +80,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from .quality import run_quality
 
         if args.planner:
-            print(f"planner settings changed on every row (not for the team that makes the "
-                  f"probe states): {dict(args.planner)}")
+            print(f"planner settings changed on every row: {dict(args.planner)}")
         cls = None
         if args.legacy:
             from miucb_agent.decmcts_legacy import DecMCTS as cls
 
             print("the planner as it was before the plan-quality work (decmcts_legacy.py)")
         run_quality(seeds=args.seeds, cls=cls, budgets=args.budgets,
-                    planner=dict(args.planner))
+                    planner=dict(args.planner), remake=args.remake_states)
         return 0
     from .bench import run_bench
 
@@ -316,6 +315,10 @@ def _add_bench(sub: _Commands) -> None:
     b.add_argument("--planner", type=_planner_setting, action="append", default=[],
                    metavar="KEY=VALUE", help="with --quality: change a planner setting of "
                    "every row (repeatable), e.g. rollout_random=1 for uniform random rollouts")
+    b.add_argument("--remake-states", action="store_true",
+                   help="with --quality: make the stored probe states again, by a mission on "
+                   "today's planner, before measuring (they are otherwise fixed, so that "
+                   "planner versions compare on the same states)")
     b.set_defaults(func=cmd_bench)
 
 

@@ -1,13 +1,13 @@
 """`miucb bench --quality`: what the planner's rollouts buy.
 
-Plan quality per unit of compute is the figure that matters (docs/planner.md). At fixed probe
-states of a mission (the start; mid-mission with a likely unconfirmed target within the
-robot's reach; late) a fresh planner per seed searches with the teammates' plan distributions
-frozen, and after each budget the sequence it would act on (and broadcasts as its best) is scored
-exactly: its difference reward averaged over every teammate's distribution
-(`objectives.ExpectedDifference`). The reference per state is a much stronger search: beam
-search with exact evaluation from every first move (exhaustive where the sequences are few
-enough), and the best sequence any planner run found.
+Plan quality per unit of compute is the figure that matters (docs/planner.md). At stored
+probe states of a mission (deploy/probes.py: the start; mid-mission with a likely unconfirmed
+target within the robot's reach; late) a fresh planner per seed searches with the teammates'
+plan distributions frozen, and after each budget the sequence it would act on (and broadcasts
+as its best) is scored exactly: its difference reward averaged over every teammate's
+distribution (`objectives.ExpectedDifference`). The reference per state is a much stronger
+search: beam search with exact evaluation from every first move (exhaustive where the
+sequences are few enough), and the best sequence any planner run found.
 """
 
 from __future__ import annotations
@@ -15,102 +15,21 @@ from __future__ import annotations
 import math
 import statistics
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
-from miucb_agent.core import AgentCore
-from miucb_agent.decmcts import DecMCTS, PlanDistribution
-from miucb_agent.objectives import CellValues, ExpectedDifference, localize
-from miucb_world.kernel.geometry import GridMap, Pose
+from miucb_agent.decmcts import DecMCTS
+from miucb_agent.objectives import ExpectedDifference, localize
+from miucb_world.kernel.geometry import Pose
 from miucb_world.kernel.scenario import Scenario
 
-from .simulate import lockstep, split_budget
+from .probes import PROBE_SEED, ProbeState, states_for
 
-PROBE_SEED = 1000  # a tuning seed: probe states never come from evaluation seeds
 BUDGETS = (100, 300, 1000, 3000, 10000)
 EXHAUSTIVE_MAX = 40_000  # sequences; above this the reference is beam search
 BEAM_WIDTH = 64
-CUE = 0.2  # P(unconfirmed target) that makes a cell a likely target
-DRIVE_BUDGET = 300  # rollouts per robot per step on the way to a probe state (a cheap bench)
-
-
-@dataclass(frozen=True)
-class ProbeState:
-    """What one robot knows at a moment of a mission: enough to rebuild its planner."""
-
-    label: str
-    robot: str
-    step: int
-    pose: Pose
-    values: CellValues
-    grid: GridMap
-    plans: tuple[PlanDistribution, ...]  # the teammates' latest broadcasts
-    moved: tuple[tuple[str, int, Pose], ...]  # teammates' latest known (step, pose)
-
-
-def _snapshot(label: str, agent: AgentCore) -> ProbeState:
-    pl = agent.planner
-    plans = tuple(tm.plan for tm in pl.teammates.values() if tm.plan is not None)
-    moved = tuple((tm.robot, tm.step, tm.pose) for tm in pl.teammates.values())
-    return ProbeState(label, agent.robot, pl.root_step, pl.root_pose, pl.values, pl.grid,
-                      plans, moved)
-
-
-def _reach(scenario: Scenario, robot: str) -> float:
-    spec = scenario.robot(robot)
-    task = scenario.sensor_of(spec, "task") if spec.is_task else None
-    return scenario.planner.horizon * spec.step + (task.radius if task is not None else 0.0)
-
-
-def _cue_near(agent: AgentCore, reach: float) -> bool:
-    cells = np.flatnonzero(agent.belief.open_reward > CUE)
-    d = np.hypot(*(agent.grid.centres[cells] - np.asarray(agent.pose)).T)
-    return bool(np.any(d <= reach))
-
-
-def probe_states(scenario: Scenario, seed: int = PROBE_SEED) -> list[ProbeState]:
-    """Three states of one mission on `seed`: start, mid (the first step from 3 on where a
-    task robot has a likely unconfirmed target within its planning reach; that robot is
-    probed, a task-only one first), late (horizon + 2 steps before the end, or the last step
-    the mission reached). The mission gets there planning DRIVE_BUDGET rollouts per step; at
-    the state, one round of the team file's own budget has been exchanged, so every robot holds
-    its teammates' plans for this very step."""
-    ids = [r.id for r in scenario.robots]
-    order = sorted((r for r in scenario.robots if r.is_task), key=lambda r: r.is_scout)
-    late_step = max(1, scenario.mission.steps - scenario.planner.horizon - 2)
-    budget = split_budget(scenario.planner.iterations, scenario.planner.rounds)[0]
-    drive = scenario.with_overrides(
-        planner={"iterations": min(DRIVE_BUDGET, scenario.planner.iterations)})
-
-    def at(label: str, pick: Callable[[int, dict[str, AgentCore]], str | None]) -> ProbeState:
-        last = None
-        for rec, _, agents in lockstep(drive, seed):
-            step = 0 if rec is None else rec.step
-            robot = pick(step, agents)
-            last = (step, agents)
-            if robot is not None:
-                break
-        else:
-            robot = ids[0]
-        step, agents = last
-        for a in agents.values():  # one round of this step: plans about this very step
-            a.think(budget)
-        plans = [agents[r].plan() for r in ids]
-        for a in agents.values():
-            for p in plans:
-                a.on_plan(p)
-        return _snapshot(label, agents[robot])
-
-    def mid(step: int, agents: dict[str, AgentCore]) -> str | None:
-        if step < 3:
-            return None
-        return next((r.id for r in order if _cue_near(agents[r.id], _reach(scenario, r.id))),
-                    None)
-
-    return [at("start", lambda step, agents: ids[0]), at("mid", mid),
-            at("late", lambda step, agents: ids[0] if step >= late_step else None)]
 
 
 def fresh_planner(scenario: Scenario, state: ProbeState, seed: int,
@@ -299,12 +218,13 @@ def summary(results: list[dict]) -> list[str]:
 
 def run_quality(seeds: int = 8, budgets: tuple[int, ...] = BUDGETS, cls: type | None = None,
                 rows: list[tuple[str, Scenario]] | None = None,
-                planner: dict | None = None) -> list[dict]:
-    """The plan-quality section. `cls` and `planner` (setting overrides) change the planner
-    that is probed, never the team that makes the probe states, so variants compare on the
-    same states."""
+                planner: dict | None = None, remake: bool = False) -> list[dict]:
+    """The plan-quality section, on the stored probe states (deploy/probes.py; `remake`
+    makes them again with today's planner). `cls` and `planner` (setting overrides) change
+    the planner that is probed, never the states, so variants compare on the same states."""
     cls = cls or DecMCTS
-    print(f"Probe states from seed {PROBE_SEED} (a tuning seed); {seeds} planner seeds each; "
+    print(f"Stored probe states from seed {PROBE_SEED} (a tuning seed); {seeds} planner seeds "
+          f"each; "
           f"values are exact expected\ndifference rewards of the sequence each planner would "
           f"act on, as % of the reference.", flush=True)
     results = []
@@ -312,7 +232,7 @@ def run_quality(seeds: int = 8, budgets: tuple[int, ...] = BUDGETS, cls: type | 
     for row, sc in rows or quality_rows():
         bs = tuple(sorted(set(budgets) | {sc.planner.iterations}))
         probed = sc.with_overrides(planner=planner) if planner else sc
-        for state in probe_states(sc):
+        for state in states_for(row, sc, remake):
             r = probe(probed, state, seeds, bs, cls)
             r["row"], r["team_budget"] = row, sc.planner.iterations
             results.append(r)

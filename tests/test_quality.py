@@ -8,7 +8,8 @@ import math
 import pytest
 
 from deploy import quality
-from deploy.quality import Scorer, fresh_planner, probe, probe_states, reference
+from deploy.probes import load_states, probe_states, save_states
+from deploy.quality import Scorer, fresh_planner, probe, reference
 
 from .conftest import small_scenario
 
@@ -48,3 +49,23 @@ def test_probe_figures_are_shares_of_the_reference():
     assert r["resamples"] > 0 and 0 <= r["x_changed"] <= r["resamples"]
     lines = quality.summary([{**r, "row": "small", "team_budget": 200}])
     assert lines[1].startswith("small / mid")
+
+
+def test_stored_probe_states_round_trip_and_plan_alike(tmp_path):
+    """A state read back from its file is the state that was stored: the same planner seed
+    plans the same sequences and q on both; a state is refused for another scenario."""
+    sc = small_scenario(mission={"steps": 12}, planner={"horizon": 3, "iterations": 60})
+    states = probe_states(sc)
+    save_states(tmp_path / "s.npz", sc, states)
+    back = load_states(tmp_path / "s.npz", sc)
+    assert [s.label for s in back] == [s.label for s in states]
+    for a, b in zip(states, back, strict=True):
+        assert (a.robot, a.step, a.pose, a.plans, a.moved) == (b.robot, b.step, b.pose, b.plans,
+                                                             b.moved)
+        pa, pb = fresh_planner(sc, a, 3), fresh_planner(sc, b, 3)
+        pa.iterate(150)
+        pb.iterate(150)
+        assert (pa.X, pa.q) == (pb.X, pb.q)
+    other = sc.with_overrides(mission={"steps": 13})
+    with pytest.raises(ValueError, match="another scenario"):
+        load_states(tmp_path / "s.npz", other)

@@ -1,0 +1,174 @@
+"""The probe states of `miucb bench --quality`, made once and kept in the package.
+
+A probe state is what one robot knows at a moment of a mission: its belief's cell values, the
+map, its pose and step, and its teammates' latest broadcasts. The states are made by driving a
+mission on a tuning seed with the planner of the day, then stored (deploy/probe_states/*.npz)
+so that every later planner is measured on the same states: otherwise a planner change moves
+the states too, and two planners' figures cannot be compared. `miucb bench --quality
+--remake-states` makes them again (do it when a quality row's team file changes: a stored state
+names the scenario it was made on and is refused for another).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from miucb_agent.core import AgentCore
+from miucb_agent.decmcts import PlanDistribution
+from miucb_agent.objectives import CellValues
+from miucb_world.kernel.geometry import GridMap, Pose
+from miucb_world.kernel.scenario import Scenario
+
+from .simulate import lockstep, split_budget
+
+PROBE_SEED = 1000  # a tuning seed: probe states never come from evaluation seeds
+CUE = 0.2  # P(unconfirmed target) that makes a cell a likely target
+DRIVE_BUDGET = 300  # rollouts per robot per step on the way to a probe state (a cheap bench)
+ARRAYS = ("info", "open_p", "a")  # the CellValues arrays a state stores
+
+
+@dataclass(frozen=True)
+class ProbeState:
+    """What one robot knows at a moment of a mission: enough to rebuild its planner."""
+
+    label: str
+    robot: str
+    step: int
+    pose: Pose
+    values: CellValues
+    grid: GridMap
+    plans: tuple[PlanDistribution, ...]  # the teammates' latest broadcasts
+    moved: tuple[tuple[str, int, Pose], ...]  # teammates' latest known (step, pose)
+
+
+def _snapshot(label: str, agent: AgentCore) -> ProbeState:
+    pl = agent.planner
+    plans = tuple(tm.plan for tm in pl.teammates.values() if tm.plan is not None)
+    moved = tuple((tm.robot, tm.step, tm.pose) for tm in pl.teammates.values())
+    return ProbeState(label, agent.robot, pl.root_step, pl.root_pose, pl.values, pl.grid,
+                      plans, moved)
+
+
+def _reach(scenario: Scenario, robot: str) -> float:
+    spec = scenario.robot(robot)
+    task = scenario.sensor_of(spec, "task") if spec.is_task else None
+    return scenario.planner.horizon * spec.step + (task.radius if task is not None else 0.0)
+
+
+def _cue_near(agent: AgentCore, reach: float) -> bool:
+    cells = np.flatnonzero(agent.belief.open_reward > CUE)
+    d = np.hypot(*(agent.grid.centres[cells] - np.asarray(agent.pose)).T)
+    return bool(np.any(d <= reach))
+
+
+def probe_states(scenario: Scenario, seed: int = PROBE_SEED) -> list[ProbeState]:
+    """Three states of one mission on `seed`: start, mid (the first step from 3 on where a
+    task robot has a likely unconfirmed target within its planning reach; that robot is
+    probed, a task-only one first), late (horizon + 2 steps before the end, or the last step
+    the mission reached). The mission gets there planning DRIVE_BUDGET rollouts per step; at
+    the state, one round of the team file's own budget has been exchanged, so every robot holds
+    its teammates' plans for this very step."""
+    ids = [r.id for r in scenario.robots]
+    order = sorted((r for r in scenario.robots if r.is_task), key=lambda r: r.is_scout)
+    late_step = max(1, scenario.mission.steps - scenario.planner.horizon - 2)
+    budget = split_budget(scenario.planner.iterations, scenario.planner.rounds)[0]
+    drive = scenario.with_overrides(
+        planner={"iterations": min(DRIVE_BUDGET, scenario.planner.iterations)})
+
+    def at(label: str, pick: Callable[[int, dict[str, AgentCore]], str | None]) -> ProbeState:
+        last = None
+        for rec, _, agents in lockstep(drive, seed):
+            step = 0 if rec is None else rec.step
+            robot = pick(step, agents)
+            last = (step, agents)
+            if robot is not None:
+                break
+        else:
+            robot = ids[0]
+        step, agents = last
+        for a in agents.values():  # one round of this step: plans about this very step
+            a.think(budget)
+        plans = [agents[r].plan() for r in ids]
+        for a in agents.values():
+            for p in plans:
+                a.on_plan(p)
+        return _snapshot(label, agents[robot])
+
+    def mid(step: int, agents: dict[str, AgentCore]) -> str | None:
+        if step < 3:
+            return None
+        return next((r.id for r in order if _cue_near(agents[r.id], _reach(scenario, r.id))),
+                    None)
+
+    return [at("start", lambda step, agents: ids[0]), at("mid", mid),
+            at("late", lambda step, agents: ids[0] if step >= late_step else None)]
+
+
+def scenario_digest(scenario: Scenario) -> str:
+    """What a stored state was made on (the planner's version left out on purpose)."""
+    text = json.dumps(scenario.model_dump(mode="json"), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def stored_path(row: str) -> Path:
+    return Path(str(resources.files("deploy") / "probe_states" / f"{row}.npz"))
+
+
+def save_states(path: Path, scenario: Scenario, states: list[ProbeState]) -> None:
+    """The states as one .npz: the cell values and blocked cells as arrays, the rest as JSON."""
+    arrays, meta = {}, []
+    for st in states:
+        for name in ARRAYS:
+            arrays[f"{st.label}.{name}"] = getattr(st.values, name)
+        arrays[f"{st.label}.blocked"] = st.grid.blocked
+        meta.append({
+            "label": st.label, "robot": st.robot, "step": st.step, "pose": list(st.pose),
+            "kind": st.values.kind, "delta": st.values.delta,
+            "plans": [{"robot": p.robot, "step": p.step, "pose": list(p.pose),
+                       "sequences": [list(x) for x in p.sequences], "q": list(p.q)}
+                      for p in st.plans],
+            "moved": [[r, k, list(pose)] for r, k, pose in st.moved]})
+    head = {"scenario": scenario_digest(scenario), "seed": PROBE_SEED, "states": meta}
+    arrays["meta"] = np.frombuffer(json.dumps(head).encode(), dtype=np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:
+        np.savez_compressed(f, **arrays)
+
+
+def load_states(path: Path, scenario: Scenario) -> list[ProbeState]:
+    """The states stored at `path`; ValueError if they were made on another scenario."""
+    with np.load(path) as z:
+        head = json.loads(z["meta"].tobytes().decode())
+        if head["scenario"] != scenario_digest(scenario):
+            raise ValueError(f"{path} was made on another scenario than this row's; remake "
+                             "the probe states (`miucb bench --quality --remake-states`)")
+        out = []
+        for m in head["states"]:
+            lab = m["label"]
+            values = CellValues(m["kind"], m["delta"], *(z[f"{lab}.{n}"] for n in ARRAYS))
+            plans = tuple(PlanDistribution(p["robot"], p["step"], tuple(p["pose"]),
+                                           tuple(tuple(x) for x in p["sequences"]),
+                                           tuple(p["q"])) for p in m["plans"])
+            moved = tuple((r, k, tuple(pose)) for r, k, pose in m["moved"])
+            grid = GridMap(scenario.map, z[f"{lab}.blocked"])
+            out.append(ProbeState(lab, m["robot"], m["step"], tuple(m["pose"]), values, grid,
+                                  plans, moved))
+    return out
+
+
+def states_for(row: str, scenario: Scenario, remake: bool = False) -> list[ProbeState]:
+    """The stored probe states of a quality row, made (and stored) if missing or `remake`."""
+    path = stored_path(row)
+    if path.exists() and not remake:
+        return load_states(path, scenario)
+    states = probe_states(scenario)
+    save_states(path, scenario, states)
+    print(f"probe states of {row} made on seed {PROBE_SEED} and stored in {path}", flush=True)
+    return states
