@@ -34,8 +34,8 @@ Determinism: every message draws the same fixed number of uniforms from a ``rand
 keyed by (seed, robot, direction, sender, topic), whatever the rules, so with the same seed the
 i-th message of a link and topic meets the same fate.
 
-Delays never block Zenoh's callback threads: one timer thread keeps a heap of due deliveries and
-later calls the inner handler (which only enqueues).
+Delays never block Zenoh's callback threads: one timer thread (``fault_timer.py``) keeps a heap
+of due deliveries and later calls the inner handler (which only enqueues).
 
 Live control: the injector subscribes to ``miucb/<mission>/control/faults``; a
 :class:`FaultCommand` (``op: set`` replaces the addressed robots' rules, ``op: clear`` removes
@@ -52,7 +52,6 @@ the injector considered), ``dropped``, ``delayed`` (deliveries), ``duplicated``,
 from __future__ import annotations
 
 import contextlib
-import heapq
 import itertools
 import logging
 import math
@@ -71,6 +70,8 @@ from miucb_world.kernel.checks import decode_strict
 from miucb_world.kernel.keys import WORLD
 from miucb_world.kernel.scenario import ScenarioError
 from miucb_world.kernel.wire import Clock, Keys, Message, ProtocolError, encode
+
+from .fault_timer import Scheduler
 
 __all__ = [
     "COUNTERS",
@@ -271,82 +272,6 @@ ACK_TOPIC = "fault_ack"
 
 
 # --------------------------------------------------------------------------------------------------
-# The timer
-# --------------------------------------------------------------------------------------------------
-
-
-class _Scheduler:
-    """A heap of (due, seq, fn). Threaded: one daemon thread runs each fn when due. Not threaded
-    (tests with a fake clock): `run_due()` runs what is due now."""
-
-    def __init__(self, clock: Callable[[], float], threaded: bool) -> None:
-        self.clock = clock
-        self._heap: list[tuple[float, int, Callable[[], None]]] = []
-        self._seq = itertools.count()
-        self._cv = threading.Condition()
-        self._stop = False
-        self._thread: threading.Thread | None = None
-        if threaded:
-            self._thread = threading.Thread(target=self._run, name="miucb-faults", daemon=True)
-            self._thread.start()
-
-    def at(self, due: float, fn: Callable[[], None]) -> None:
-        with self._cv:
-            if self._stop:
-                return
-            heapq.heappush(self._heap, (due, next(self._seq), fn))
-            self._cv.notify()
-
-    def pending(self) -> int:
-        with self._cv:
-            return len(self._heap)
-
-    @staticmethod
-    def _call(fn: Callable[[], None]) -> None:
-        try:
-            fn()
-        except BusClosedError:
-            pass
-        except Exception:
-            log.exception("delayed delivery failed")
-
-    def run_due(self) -> int:
-        """Run everything due by the clock (in due order); returns how many ran."""
-        n = 0
-        while True:
-            with self._cv:
-                if not self._heap or self._heap[0][0] > self.clock():
-                    return n
-                _, _, fn = heapq.heappop(self._heap)
-            self._call(fn)
-            n += 1
-
-    def _run(self) -> None:
-        while True:
-            with self._cv:
-                while not self._stop:
-                    if not self._heap:
-                        self._cv.wait()
-                        continue
-                    wait = self._heap[0][0] - self.clock()
-                    if wait <= 0:
-                        break
-                    self._cv.wait(wait)
-                if self._stop:
-                    return
-                _, _, fn = heapq.heappop(self._heap)
-            self._call(fn)
-
-    def close(self) -> None:
-        with self._cv:
-            self._stop = True
-            self._heap.clear()
-            self._cv.notify_all()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=2.0)
-
-
-# --------------------------------------------------------------------------------------------------
 # The injector
 # --------------------------------------------------------------------------------------------------
 
@@ -416,7 +341,7 @@ class FaultyBus:
         self._seen_ids: deque[str] = deque(maxlen=256)
         self._applied_ids: deque[str] = deque(maxlen=256)
         self._warned_invalid = False
-        self._sched = _Scheduler(clock, threaded)
+        self._sched = Scheduler(clock, threaded)
         now = clock()
         self._rules: list[_Active] = []
         self._install([(r, r.duration) for r in (spec.rules if spec else [])], now)
