@@ -3,7 +3,8 @@ mission's fault injectors (`miucb_agent/faults.py`) as a Zenoh client, then prin
 acknowledged it.
 
 The command-line side of fault injection, apart from the injector: a robot process needs only
-the injector and the models (FaultRule, FaultCommand, FaultAck), never argparse or this sender.
+the injector and the models (FaultRule, FaultCommand, FaultAck: `miucb_agent/fault_rules.py`),
+never argparse or this sender.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from miucb_agent.faults import ACK_TOPIC, FaultAck, FaultCommand, FaultRule
+from miucb_agent.fault_rules import ACK_TOPIC, FaultAck, FaultCommand, FaultRule
 from miucb_world.kernel.bus import Bus
 from miucb_world.kernel.checks import decode_strict
 from miucb_world.kernel.wire import Keys, ProtocolError, encode

@@ -75,7 +75,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, TextIO
 
-from miucb_agent.faults import FaultAck
+from miucb_agent.fault_rules import FaultAck
 from miucb_agent.protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
 from miucb_world.kernel.wire import Clock, Message, ProtocolError, Status, decode
 

@@ -142,7 +142,8 @@ def cmd_world(args: argparse.Namespace) -> int:
 def cmd_agent(args: argparse.Namespace) -> int:
     import zenoh
 
-    from miucb_agent.faults import FaultSpec, FaultyBus
+    from miucb_agent.fault_rules import FaultSpec
+    from miucb_agent.faults import FaultyBus
     from miucb_agent.shell import AgentShell, WorldGone
     from miucb_world.kernel.wire import Keys
     from miucb_world.kernel.zenoh_bus import ZenohBus, exit_on_sigterm, zenoh_config

@@ -5,7 +5,7 @@ service's scripted `chaos`, and `zenoh`).
 One module so that every command checks a team file the same way and no command module imports
 another for it. The scenario's own sections are `miucb_world/kernel/scenario.py`'s (every process
 reads them; the kernel must not import deploy), the `faults` section is the agent's
-(`miucb_agent/faults.py`, which every robot applies); this module only calls their checks.
+(`miucb_agent/fault_rules.py`, the rules every robot applies); this module only calls their checks.
 """
 
 from __future__ import annotations
@@ -319,7 +319,7 @@ def load_team(path: str, clock: str | None = None) -> tuple[Scenario, dict, Runt
 
     Returns (scenario, deploy sections, runtime); `path` may be a shipped team's name.
     """
-    from miucb_agent.faults import FaultSpec
+    from miucb_agent.fault_rules import FaultSpec
     from miucb_world.world import check_targets_fit
 
     try:

@@ -1,8 +1,8 @@
 """Communication-fault injection: a seeded Bus wrapper that makes an agent hear its team badly.
 
 :class:`FaultyBus` wraps the agent's bus (``FaultyBus(inner, robot, spec, seed, keys)``) and has
-the same interface (:class:`miucb_world.kernel.bus.Bus`). It applies fault *rules* to
-robot-to-robot traffic:
+the same interface (:class:`miucb_world.kernel.bus.Bus`). It applies fault *rules* (the models
+and what they do to a message: ``fault_rules.py``) to robot-to-robot traffic:
 
 * **inbound** (the default): in the subscribe-handler path of the receiving robot, per link
   (sender, receiver), the sender taken from the key ``.../robot/<sender>/...``. A drop means "this
@@ -11,28 +11,14 @@ robot-to-robot traffic:
   hears it). The robot's own outbox is filled before the publication, so a teammate can still
   pull a dropped message.
 
-Faults: ``drop`` probability, ``delay_ms`` + uniform ``jitter_ms``, ``duplicate`` probability,
-``reorder`` probability (the message is held and released right after the next one on the same
-link and topic, or after ``HOLD_MAX`` seconds), ``partition`` (groups of robots: a robot does
-not hear, get query replies from, nor see the liveliness token of robots outside its group;
-robots named in no group form one more group together), and ``range_m`` (a simulated radio's
-range: a link is cut like a partition while the two robots are more than that many metres
-apart, by the positions the world's clock carries, so links come and go as robots move; the
-world's own link is never range-limited). Several active rules combine: drop,
-duplicate and reorder probabilities as independent events, delays and jitters add up.
+This module is the imperative shell around the pure decisions of ``fault_rules.py``: it keeps the
+rules in force and their expiry, each link's random stream, the robots' last positions, the
+messages held for reordering (released after the next one, or after ``HOLD_MAX`` seconds) and
+the liveliness watches, and carries out each message's fate.
 
-Scope of a rule: all links (default), ``robots: [red]`` (applied by those robots' injectors: to
-what they receive, and with ``direction: out`` to what they publish), or ``links: [[red, green]]``
-(directed sender -> receiver, applied where it is received). ``duration`` (s) makes a rule clear
-by itself. The world's traffic (clock, status, step replies) is never touched unless a rule says
-``include_world: true`` (then "world" is a sender, and may be named in links and partition
-groups). Queries (outbox pulls, belief, world steps) are never dropped or delayed, only cut by a
+Queries (outbox pulls, belief, world steps) are never dropped or delayed, only cut by a
 partition: that is how lockstep survives drops, by pulling what is missing from the sender's
 outbox after a second.
-
-Determinism: every message draws the same fixed number of uniforms from a ``random.Random``
-keyed by (seed, robot, direction, sender, topic), whatever the rules, so with the same seed the
-i-th message of a link and topic meets the same fate.
 
 Delays never block Zenoh's callback threads: one timer thread (``fault_timer.py``) keeps a heap
 of due deliveries and later calls the inner handler (which only enqueues).
@@ -54,241 +40,40 @@ from __future__ import annotations
 import contextlib
 import itertools
 import logging
-import math
 import random
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
-from typing import Any, Literal
-
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from collections.abc import Callable, Sequence
+from typing import Any
 
 from miucb_world.kernel.bus import Bus, BusClosedError, Declaration
 from miucb_world.kernel.checks import decode_strict
 from miucb_world.kernel.keys import WORLD
-from miucb_world.kernel.scenario import ScenarioError
-from miucb_world.kernel.wire import Clock, Keys, Message, ProtocolError, encode
+from miucb_world.kernel.wire import Clock, Keys, ProtocolError, encode
 
+from .fault_rules import (
+    ACK_TOPIC,
+    DRAWS,
+    ActiveRule,
+    FaultAck,
+    FaultCommand,
+    FaultRule,
+    FaultSpec,
+    cut,
+    decide,
+    in_force,
+    stream_rng,
+)
 from .fault_timer import Scheduler
 
-__all__ = [
-    "COUNTERS",
-    "FaultCommand",
-    "FaultRule",
-    "FaultSpec",
-    "FaultyBus",
-]
+__all__ = ["COUNTERS", "HOLD_MAX", "FaultyBus"]
 
 log = logging.getLogger("miucb.faults")
 
 HOLD_MAX = 0.5  # seconds a message held for reordering waits for a successor at most
 COUNTERS = ("inbound", "outbound", "dropped", "delayed", "duplicated", "reordered",
             "partitioned", "out_of_range", "commands", "invalid_commands")
-_DRAWS = 5  # uniforms drawn per message: drop, duplicate, reorder, jitter of each of 2 copies
-
-RobotId = str
-
-
-# --------------------------------------------------------------------------------------------------
-# Models
-# --------------------------------------------------------------------------------------------------
-
-
-class FaultRule(BaseModel):
-    """One fault rule (an item of the team file's `faults:` list, or of `FaultCommand.rules`)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
-
-    drop: float = Field(0.0, ge=0, le=1, description="probability a message is lost")
-    delay_ms: float = Field(0.0, ge=0, le=60_000, description="fixed delay, ms")
-    jitter_ms: float = Field(0.0, ge=0, le=60_000, description="plus a uniform 0..jitter, ms")
-    duplicate: float = Field(0.0, ge=0, le=1, description="probability a message comes twice")
-    reorder: float = Field(0.0, ge=0, le=1, description="probability a message is held back "
-                           "until after the next one")
-    partition: list[list[str]] | None = Field(None, description="groups of robots that cannot "
-                                              "hear each other; unlisted ones form one more group")
-    range_m: float | None = Field(None, gt=0, le=1e6, description="a robot-to-robot link is up "
-                                  "only while the two robots are within this many metres")
-    robots: list[str] | None = Field(None, description="apply only at these robots")
-    links: list[tuple[str, str]] | None = Field(None, description="apply only to these directed "
-                                                "(sender, receiver) links")
-    direction: Literal["in", "out", "both"] = Field(
-        "in", description="in: what the robot receives; out: what it publishes")
-    include_world: bool = Field(False, description="also the world's clock/status/step traffic")
-    duration: float | None = Field(None, gt=0, description="seconds until the rule clears itself")
-
-    @model_validator(mode="after")
-    def _check(self) -> FaultRule:
-        if self.robots is not None and self.links is not None:
-            raise ValueError("give 'robots' or 'links', not both")
-        if not (self.drop or self.delay_ms or self.jitter_ms or self.duplicate or self.reorder
-                or self.partition or self.range_m):
-            raise ValueError("a rule must set at least one of drop, delay_ms, jitter_ms, "
-                             "duplicate, reorder, partition, range_m")
-        if self.range_m is not None and self.direction == "out":
-            raise ValueError("a range applies to what is received: use direction 'in' or "
-                             "'both'")
-        if self.links is not None and self.direction != "in":
-            raise ValueError("links are applied where they are received: use direction 'in'")
-        if self.partition is not None:
-            if self.direction == "out":
-                raise ValueError("a partition applies to what is received: use direction "
-                                 "'in' or 'both'")
-            seen: set[str] = set()
-            for group in self.partition:
-                if not group:
-                    raise ValueError("partition: empty group")
-                for name in group:
-                    if name in seen:
-                        raise ValueError(f"partition: {name!r} is in two groups")
-                    seen.add(name)
-            if WORLD in seen and not self.include_world:
-                raise ValueError("partition: 'world' needs include_world: true")
-        for name in self.robots or ():
-            if name == WORLD:
-                raise ValueError("robots: the world has no injector; use include_world and "
-                                 "links or partition groups")
-        for s, r in self.links or ():
-            if r == WORLD:
-                raise ValueError("links: the world has no injector, it cannot be a receiver")
-            if s == WORLD and not self.include_world:
-                raise ValueError("links: a link from 'world' needs include_world: true")
-        return self
-
-    def names(self) -> set[str]:
-        """Every robot id the rule mentions ('world' excluded)."""
-        out = set(self.robots or ())
-        for s, r in self.links or ():
-            out |= {s, r}
-        for group in self.partition or ():
-            out |= set(group)
-        out.discard(WORLD)
-        return out
-
-    def summary(self) -> str:
-        parts = []
-        if self.partition:
-            parts.append("partition " + " / ".join(",".join(g) for g in self.partition))
-        if self.range_m:
-            parts.append(f"range {self.range_m:g} m")
-        if self.drop:
-            parts.append(f"drop {self.drop:g}")
-        if self.delay_ms or self.jitter_ms:
-            jitter = f" + U(0, {self.jitter_ms:g})" if self.jitter_ms else ""
-            parts.append(f"delay {self.delay_ms:g}{jitter} ms")
-        if self.duplicate:
-            parts.append(f"duplicate {self.duplicate:g}")
-        if self.reorder:
-            parts.append(f"reorder {self.reorder:g}")
-        if self.links is not None:
-            parts.append("on " + ", ".join(f"{s}->{r}" for s, r in self.links))
-        elif self.robots is not None:
-            parts.append("at " + ",".join(self.robots))
-        if self.direction != "in":
-            parts.append(f"direction {self.direction}")
-        if self.include_world:
-            parts.append("world included")
-        if self.duration:
-            parts.append(f"for {self.duration:g} s")
-        return ", ".join(parts)
-
-
-def _unknown(names: Iterable[str], team: Sequence[str] | None) -> list[str]:
-    if team is None:
-        return []
-    return sorted(set(names) - set(team))
-
-
-class FaultSpec(BaseModel):
-    """The fault rules an injector starts with (the team file's top-level `faults:` list)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    rules: list[FaultRule] = []
-
-    @classmethod
-    def from_section(cls, section: object, source: str = "<team file>",
-                     robots: Sequence[str] | None = None) -> FaultSpec:
-        """Validate a team file's `faults` section (a list of rules, or absent).
-
-        Raises ScenarioError naming the file, the field (`faults.0.drop`) and the reason.
-        """
-        head = f"{source}: invalid team file (faults section)"
-        if section is None:
-            return cls()
-        if not isinstance(section, list):
-            raise ScenarioError(f"{head}\n  faults: must be a list of fault rules, got "
-                                f"{type(section).__name__}")
-        try:
-            spec = cls.model_validate({"rules": section})
-        except ValidationError as err:
-            lines = [head]
-            for e in err.errors():
-                loc = ".".join(str(p) for p in ("faults", *e["loc"][1:]))
-                lines.append(f"  {loc}: {e['msg']}")
-            raise ScenarioError("\n".join(lines)) from None
-        for i, rule in enumerate(spec.rules):
-            bad = _unknown(rule.names(), robots)
-            if bad:
-                raise ScenarioError(f"{head}\n  faults.{i}: unknown robot {bad[0]!r} (the team "
-                                    f"has {', '.join(robots or ())})")
-        return spec
-
-
-class FaultCommand(Message):
-    """`control/faults`: change the faults of a running mission."""
-
-    op: Literal["set", "clear"]
-    rules: list[FaultRule] = []
-    robots: list[str] | None = None  # the robots whose injectors obey; None: every robot
-    duration: float | None = Field(None, gt=0)  # for rules that give none
-    id: str = Field("", max_length=64)  # repeats of one command (same id) are applied once
-
-    @model_validator(mode="after")
-    def _check(self) -> FaultCommand:
-        if self.op == "clear" and self.rules:
-            raise ValueError("'clear' takes no rules")
-        return self
-
-    def unknown(self, team: Sequence[str] | None) -> list[str]:
-        """The robots it names (in its rules or `robots`) that `team` does not have: checked
-        by `miucb fault` before sending, and by every injector on receipt."""
-        return _unknown([n for r in self.rules for n in r.names()] + list(self.robots or ()),
-                        team)
-
-
-class FaultAck(Message):
-    """`robot/<id>/fault_ack`: this robot applied fault command `id` (published on its own bus,
-    so signed like everything it says): how `miucb fault` learns who obeyed."""
-
-    robot: str = Field(max_length=32)
-    id: str = Field(max_length=64)
-    op: Literal["set", "clear"]
-
-
-ACK_TOPIC = "fault_ack"
-
-
-# --------------------------------------------------------------------------------------------------
-# The injector
-# --------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class _Active:
-    rule: FaultRule
-    expires: float | None  # clock time, None: until cleared
-
-
-@dataclass
-class _Effect:
-    drop: float = 0.0
-    duplicate: float = 0.0
-    reorder: float = 0.0
-    delay: float = 0.0  # s
-    jitter: float = 0.0  # s
 
 
 class _Watch:
@@ -296,13 +81,6 @@ class _Watch:
         self.on_join, self.on_leave = on_join, on_leave
         self.present: set[str] = set()
         self.hidden: set[str] = set()
-
-
-def _group(groups: list[list[str]], who: str) -> int:
-    for i, g in enumerate(groups):
-        if who in g:
-            return i
-    return -1
 
 
 class FaultyBus:
@@ -343,7 +121,7 @@ class FaultyBus:
         self._warned_invalid = False
         self._sched = Scheduler(clock, threaded)
         now = clock()
-        self._rules: list[_Active] = []
+        self._rules: list[ActiveRule] = []
         self._install([(r, r.duration) for r in (spec.rules if spec else [])], now)
         if self._rules:
             log.info("fault injection at %s: %s", robot, self.describe())
@@ -352,14 +130,14 @@ class FaultyBus:
     # ---- rules ---------------------------------------------------------------------------------
     def _install(self, rules: list[tuple[FaultRule, float | None]], now: float) -> None:
         with self._lock:
-            self._rules = [_Active(r, None if d is None else now + d) for r, d in rules]
+            self._rules = [ActiveRule(r, None if d is None else now + d) for r, d in rules]
             for a in self._rules:
                 if a.expires is not None:
                     self._sched.at(a.expires, self._expired)
             self._refresh_visibility()
 
     def _live(self, now: float) -> list[FaultRule]:
-        return [a.rule for a in self._rules if a.expires is None or now < a.expires]
+        return in_force(self._rules, now)
 
     def rules(self) -> list[FaultRule]:
         """The rules in force now."""
@@ -374,56 +152,19 @@ class FaultyBus:
         with self._lock:
             now = self.clock()
             before = len(self._rules)
-            self._rules = [a for a in self._rules if a.expires is None or now < a.expires]
+            self._rules = [a for a in self._rules if a.live(now)]
             if len(self._rules) != before:
                 log.info("fault rule(s) expired at %s; in force now: %s", self.robot,
                          self.describe())
             self._refresh_visibility()
-
-    def _matches(self, r: FaultRule, sender: str, receiver: str, direction: str) -> bool:
-        if direction == "in" and r.direction == "out":
-            return False
-        if direction == "out" and r.direction == "in":
-            return False
-        if sender == WORLD and not r.include_world:
-            return False
-        if r.links is not None:
-            return direction == "in" and (sender, receiver) in r.links
-        return r.robots is None or self.robot in r.robots
-
-    def _effect(self, sender: str, receiver: str, direction: str, now: float) -> _Effect:
-        e = _Effect()
-        keep_drop = keep_dup = keep_reorder = 1.0
-        for r in self._live(now):
-            if not self._matches(r, sender, receiver, direction):
-                continue
-            keep_drop *= 1 - r.drop
-            keep_dup *= 1 - r.duplicate
-            keep_reorder *= 1 - r.reorder
-            e.delay += r.delay_ms / 1000
-            e.jitter += r.jitter_ms / 1000
-        e.drop, e.duplicate, e.reorder = 1 - keep_drop, 1 - keep_dup, 1 - keep_reorder
-        return e
 
     def _world_faulted(self) -> bool:
         with self._lock:
             return any(r.include_world for r in self._live(self.clock()))
 
     def _cut(self, other: str, now: float) -> str | None:
-        """What in force here separates this robot from `other`: "partitioned" (a partition),
-        "out_of_range" (a range rule, with both positions known), or None."""
-        for r in self._live(now):
-            if (r.partition is None and r.range_m is None) or not self._matches(
-                    r, other, self.robot, "in"):
-                continue
-            if r.partition is not None and (_group(r.partition, other)
-                                            != _group(r.partition, self.robot)):
-                return "partitioned"
-            if r.range_m is not None:
-                p, q = self._poses.get(self.robot), self._poses.get(other)
-                if p is not None and q is not None and math.dist(p, q) > r.range_m:
-                    return "out_of_range"
-        return None
+        """What in force here separates this robot from `other` (see `fault_rules.cut`)."""
+        return cut(self._live(now), self.robot, other, self._poses)
 
     def _note_poses(self, payload: bytes) -> None:
         """The world's clock carries every robot's position: while a range rule is in force,
@@ -472,10 +213,9 @@ class FaultyBus:
         stream = (direction, sender, topic)
         rng = self._rngs.get(stream)
         if rng is None:
-            rng = random.Random(f"miucb-faults/{self.seed}/{self.robot}/{direction}/{sender}/"
-                                f"{topic}")
+            rng = stream_rng(self.seed, self.robot, direction, sender, topic)
             self._rngs[stream] = rng
-        return [rng.random() for _ in range(_DRAWS)]
+        return [rng.random() for _ in range(DRAWS)]
 
     # ---- the fault pipeline --------------------------------------------------------------------
     def _route(self, stream: tuple, sender: str, receiver: str, direction: str,
@@ -485,21 +225,19 @@ class FaultyBus:
         now = self.clock()
         u = self._draws(direction, sender, topic=stream[-1])
         self._count("inbound" if direction == "in" else "outbound")
-        cut = self._cut(sender, now) if direction == "in" else None
-        if cut:
-            self._count(cut)
+        fate = decide(self._live(now), self.robot, sender, receiver, direction, u, self._poses)
+        if fate.cut:
+            self._count(fate.cut)
             return []
-        e = self._effect(sender, receiver, direction, now)
-        if u[0] < e.drop:
+        if fate.dropped:
             self._count("dropped")
             return []
-        copies = 2 if u[1] < e.duplicate else 1
-        if copies == 2:
+        if len(fate.delays) == 2:
             self._count("duplicated")
-        out = [(e.delay + u[3 + i] * e.jitter, deliver) for i in range(copies)]
+        out = [(d, deliver) for d in fate.delays]
         self._count("delayed", sum(1 for d, _ in out if d > 0))
         held = self._held.pop(stream, None)
-        if held is None and u[2] < e.reorder:
+        if held is None and fate.reorder:
             token = object()
             self._held[stream] = (token, out)
             self._count("reordered")

@@ -1,6 +1,6 @@
-"""Communication-fault injection (miucb_agent/faults.py): exact statistics with the in-memory bus
-and a fake clock, then missions over real processes with faults from the team file and live
-`miucb fault` commands (deploy/faults_cli.py)."""
+"""Communication-fault injection (miucb_agent/faults.py over the rules of fault_rules.py): exact
+statistics with the in-memory bus and a fake clock, then missions over real processes with faults
+from the team file and live `miucb fault` commands (deploy/faults_cli.py)."""
 
 from __future__ import annotations
 
@@ -18,13 +18,8 @@ import zenoh
 
 from deploy.cli import build_parser
 from deploy.faults_cli import command_from_args
-from miucb_agent.faults import (
-    HOLD_MAX,
-    FaultCommand,
-    FaultRule,
-    FaultSpec,
-    FaultyBus,
-)
+from miucb_agent.fault_rules import FaultCommand, FaultRule, FaultSpec
+from miucb_agent.faults import HOLD_MAX, FaultyBus
 from miucb_agent.protocol import StateMsg
 from miucb_world.kernel.bus import MemoryBus, MemoryHub
 from miucb_world.kernel.keys import write_key_file
