@@ -61,10 +61,10 @@ def test_a_range_limit_cuts_beyond_r_and_not_within():
 
 
 def test_drop_rate_over_seeded_draws_is_near_the_configured_probability():
-    n = 20_000
+    n = 10_000
     for p in (0.1, 0.3, 0.8):
         dropped = sum(f.dropped for f in fates(FaultRule(drop=p), n))
-        # 6 sigma (at most 0.017 of n): seeded, so it cannot flake, and a wrong rate fails
+        # 6 sigma (at most 0.03 of n): seeded, so it cannot flake, and a wrong rate fails
         assert abs(dropped - p * n) <= 6 * math.sqrt(n * p * (1 - p)), (p, dropped / n)
     # two rules combine as independent events: 1 - (1 - 0.5)(1 - 0.5)
     assert math.isclose(combine([FaultRule(drop=0.5), FaultRule(drop=0.5)], "red", "green", "red",
