@@ -85,7 +85,8 @@ class _Watch:
 
 class FaultyBus:
     """A :class:`Bus` that injects communication faults into what robot `robot` hears (and,
-    for rules with direction out/both, publishes). See the module docstring.
+    for rules with direction out/both, publishes). See the module docstring; the rules are
+    fault_rules.py's.
 
     Args:
         inner: the bus to wrap (a ZenohBus, a MemoryBus, or another wrapper).
