@@ -256,6 +256,8 @@ def _add_world(sub: _Commands) -> None:
                    help="restarted mid-mission: continue the mission recorded in --ledger")
     w.add_argument("--results", metavar="FILE", type=_output_file,
                    help="results JSON to write at the end")
+    w.add_argument("--events", metavar="FILE", type=_output_file,
+                   help="append the mission's progress to FILE as JSON lines (`miucb up` does)")
     w.add_argument("--mission", help="mission name in the key space (default: scenario name)")
     w.add_argument("--clock", choices=["lockstep", "realtime"],
                    help="override the team file's runtime.clock")

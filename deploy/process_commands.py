@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import re
 import sys
+from pathlib import Path
 
 from .teamfile import load_team, world_endpoint
 
@@ -116,7 +117,8 @@ def cmd_world(args: argparse.Namespace) -> int:
             return 2
         ledger = Ledger(args.ledger, fresh=not args.resume) if args.ledger else None
         server = WorldServer(scenario, args.seed, bus, args.mission or scenario.name, runtime,
-                             ledger, resume=args.resume)
+                             ledger, resume=args.resume,
+                             events=Path(args.events) if args.events else None)
         res = server.run()
     except (TimeoutError, ValueError) as e:
         print(f"miucb world: {e}", file=sys.stderr)
@@ -136,6 +138,7 @@ def cmd_world(args: argparse.Namespace) -> int:
         res.dump(args.results)
     print(f"mission over after {res.steps} steps: {res.confirmed}/{len(res.targets)} targets "
           f"confirmed" + (f"; results in {args.results}" if args.results else ""), flush=True)
+    server.tell("over")
     return 0
 
 

@@ -21,6 +21,7 @@ import logging
 import queue
 import threading
 import time
+from pathlib import Path
 
 from .kernel.bus import Bus
 from .kernel.checks import decode_strict
@@ -37,6 +38,7 @@ from .kernel.wire import (
     fingerprint,
 )
 from .ledger import Ledger
+from .progress import Event, Progress, append_event
 from .results import MissionResult, StepRecord, step_record
 from .world import Confirmation, World
 
@@ -49,7 +51,8 @@ START_GRACE = 0.5  # seconds after the last robot joined, for its subscriptions 
 
 class WorldServer:
     def __init__(self, scenario: Scenario, seed: int, bus: Bus, mission: str,
-                 runtime: RuntimeSpec, ledger: Ledger | None = None, resume: bool = False):
+                 runtime: RuntimeSpec, ledger: Ledger | None = None, resume: bool = False,
+                 events: Path | None = None):
         self.scenario = scenario
         self.seed = seed
         self.world = World(scenario, seed)
@@ -57,6 +60,7 @@ class WorldServer:
         self.keys = Keys(mission)
         self.runtime = runtime
         self.ledger = ledger
+        self.events_file = events  # --events: progress for the launcher (miucb_world/progress)
         self.config = fingerprint(scenario, seed, runtime.clock)
         self.lock = threading.Lock()
         self.events: queue.Queue[tuple[str, str]] = queue.Queue()
@@ -122,6 +126,16 @@ class WorldServer:
         self.expected = last or set(self.robots)
         log.info("resuming mission at step %d: %d/%d targets confirmed", self.step,
                  len(w.confirmed), len(w.targets))
+        self.tell("resumed")
+
+    def tell(self, event: Event) -> None:
+        """Append a progress event (at `self.step`) to the --events file, if one was named:
+        the launcher's way to follow the mission (always after the log line saying the same,
+        which people read)."""
+        if self.events_file is not None:
+            append_event(self.events_file, Progress(
+                event=event, step=self.step, steps=self.scenario.mission.steps,
+                confirmed=len(self.world.confirmed), targets=len(self.world.targets)))
 
     # ---- Zenoh threads: only quick work, under the lock ----------------------------------------
     def on_step(self, key: str, payload: bytes | None) -> bytes | None:
@@ -219,6 +233,7 @@ class WorldServer:
             self.history.append(step_record(self.world, t, self.actions.get(t, {})))
             log.info("step %d/%d done: %d/%d targets confirmed", t, self.scenario.mission.steps,
                      len(self.world.confirmed), len(self.world.targets))
+            self.tell("step")
         if self.world.all_confirmed or t >= self.scenario.mission.steps:
             self.state = "done"
         else:
@@ -233,6 +248,7 @@ class WorldServer:
         self.bus.declare_token(keys.alive("world"))
         log.info("world up: mission %s, %d robots, %d targets, %s clock", keys.root,
                  len(self.robots), len(self.world.targets), rt.clock)
+        self.tell("up")
         deadline = time.monotonic() + rt.startup_timeout
         last_beat, step_started = 0.0, time.monotonic()
         all_present_at: float | None = None
