@@ -69,7 +69,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from .launch import run_up
+    from .up import run_up
 
     return run_up(args.teamfile, args.seed, args.port, args.out, args.timeout,
                   key_file=args.key_file, insecure=args.insecure)

@@ -20,7 +20,8 @@ import pytest
 import yaml
 
 from deploy import cli
-from deploy.launch import Launcher, chaos_schedule, make_plan
+from deploy.launch import Launcher
+from deploy.launch_plan import chaos_schedule, make_plan
 from deploy.teamfile import DeployError, parse_deploy
 from miucb_world.kernel.zenoh_bus import free_port
 
@@ -159,22 +160,31 @@ def test_up_rejects_bad_chaos_with_the_file_and_field(tmp_path, capsys):
 
 # ---------------------------------------------------------------- the supervisor, dummy children
 
-# A world that logs its steps as the real one does (and resumes where it stopped), and robots
-# that wait for the results; every pid goes to a file so the test can check and clean up.
+# A world that logs its steps and writes its progress events as the real one does (and resumes
+# where it stopped), and robots that wait for the results; every pid goes to a file so the test
+# can check and clean up.
 DUMMY = r'''
 import json, os, sys, time
 cfg = json.loads(sys.argv[1])
 with open(cfg["pids"], "a") as f:
     f.write(f"{os.getpid()}\n")
+
+def tell(event, step):
+    line = {"event": event, "step": step, "steps": cfg["steps"], "confirmed": 0, "targets": 3}
+    with open(cfg["events"], "a") as f:
+        f.write(json.dumps(line) + "\n")
+
 if cfg["name"] == "world":
     done = int(open(cfg["progress"]).read()) if os.path.exists(cfg["progress"]) else 0
     if cfg["rejoin"]:
         print(f"resuming mission at step {done + 1}", file=sys.stderr, flush=True)
+        tell("resumed", done + 1)
     for t in range(done + 1, cfg["last"] + 1):
         time.sleep(0.1)
         open(cfg["progress"], "w").write(str(t))
         print(f"12:00:00.000 world INFO step {t}/{cfg['steps']} done: 0/3 targets confirmed",
               file=sys.stderr, flush=True)
+        tell("step", t)
     json.dump({"completed": True, "steps": cfg["last"], "targets": 3, "confirmed": 0,
                "confirmations": [], "distance": {}, "reward_per_distance": 0.0,
                "scenario": "paper-two-robots", "seed": 1, "fraction": 0.0},
@@ -200,7 +210,8 @@ class Dummies:
         team = write_team(self.tmp, TEAMS / "paper-two-robots.yaml", services=services)
         plan = make_plan(team, 1, None, self.out)
         cfg = {"pids": str(self.pids_file), "progress": str(self.tmp / "progress"),
-               "results": str(plan.results_path), "steps": 40, "last": last}
+               "results": str(plan.results_path), "events": str(plan.events_path),
+               "steps": 40, "last": last}
 
         def command_for(plan, name, rejoin):
             return [sys.executable, str(self.script),

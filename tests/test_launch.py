@@ -17,14 +17,10 @@ import pytest
 import yaml
 
 from deploy import cli
-from deploy.launch import (
-    Launcher,
-    default_command,
-    make_plan,
-    run_up,
-    verdict,
-)
+from deploy.launch import Launcher
+from deploy.launch_plan import default_command, make_plan, verdict
 from deploy.teamfile import WORLD, DeployError, parse_deploy, start_order
+from deploy.up import run_up
 from miucb_world.results import format_metrics
 
 from .conftest import TEAMS
@@ -67,7 +63,7 @@ sys.exit(cfg.get("exit", 0))
 # `miucb up` as its own process, with the dummy children and the real default timings.
 DRIVER = r'''
 import json, sys
-from deploy.launch import run_up
+from deploy.up import run_up
 team, dummy, out, behave = sys.argv[1], sys.argv[2], sys.argv[3], json.loads(sys.argv[4])
 def command_for(plan, name, rejoin):
     return [sys.executable, dummy, json.dumps({**behave[name], "name": name, "rejoin": rejoin})]
@@ -224,7 +220,8 @@ def test_plan_ports_paths_and_commands(env, monkeypatch):
     assert w[4:] == [str(team), "--seed", "3", "--listen", "tcp/127.0.0.1:7447",
                      "--results", "runs/paper-two-robots-seed3/results.json",
                      "--ledger", "runs/paper-two-robots-seed3/ledger.sqlite",
-                     "--results", "elsewhere.json"]
+                     "--results", "elsewhere.json",  # the user's `command`, then
+                     "--events", "runs/paper-two-robots-seed3/events.jsonl"]  # what up follows
     assert default_command(plan, "red", False)[3:] == [
         "agent", str(team), "--robot", "red", "--seed", "3", "--connect", "tcp/127.0.0.1:7447",
         "--listen", "tcp/127.0.0.1:0"]
