@@ -24,6 +24,7 @@ from deploy.launch import Launcher
 from deploy.launch_plan import chaos_schedule, make_plan
 from deploy.teamfile import DeployError, parse_deploy
 from miucb_world.kernel.zenoh_bus import free_port
+from miucb_world.progress import EVENTS_FILE, Progress
 
 from .conftest import TEAMS
 from .procs import BeliefDigests, alive, write_team
@@ -489,6 +490,38 @@ def test_world_killed_by_chaos_resumes_from_its_ledger(tmp_path):
     assert results["completed"] and len(results["history"]) == results["steps"]
     cells = [c["cell"] for c in results["confirmations"]]
     assert len(cells) == len(set(cells))
+
+
+@pytest.mark.processes
+def test_the_events_file_follows_the_mission_across_a_world_restart(tmp_path):
+    """DIR/events.jsonl, what the launcher follows: the first world's `up` and steps, the
+    second's `resumed` and `up` at the step it took up, its steps, `over` with the results."""
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 8}, **LONG,
+                      services=chaos(world={"restart": "on-failure", "chaos": [
+                          {"at_step": 3, "action": "kill"}]}))
+    with Up(tmp_path, team) as up:
+        code = up.wait(timeout=120)
+        text, err = up.text(), up.stderr.read_text()
+    assert code == 0, text + err
+    events = [Progress.model_validate_json(ln)
+              for ln in (up.out_dir / EVENTS_FILE).read_text().splitlines()]
+    first, second = (int(p) for p in re.findall(r"started world \(pid (\d+)\)", text))
+    assert {(e.steps, e.targets) for e in events} == {(8, 3)}
+    kinds = [(e.event, e.pid) for e in events]
+    at = kinds.index(("resumed", second))
+    before, after = events[:at], events[at + 2:]
+    assert kinds[0] == ("up", first) and events[0].step == 0
+    assert [e.step for e in before[1:]] == list(range(1, len(before)))
+    assert {(e.event, e.pid) for e in before[1:]} == {("step", first)} and len(before) > 3
+    resumed = events[at].step  # the step open in the ledger: the last one done, or the next
+    assert resumed in (len(before) - 1, len(before)) and kinds[at + 1] == ("up", second)
+    assert events[at + 1].step == resumed
+    results = json.loads((up.out_dir / "results.json").read_text())
+    assert [e.step for e in after] == [*range(resumed, results["steps"] + 1), results["steps"]]
+    assert [(e.event, e.pid) for e in after] == [("step", second)] * (len(after) - 1) + [
+        ("over", second)]
+    confirmed = [e.confirmed for e in events]
+    assert confirmed == sorted(confirmed) and confirmed[-1] == results["confirmed"]
 
 
 @pytest.mark.processes

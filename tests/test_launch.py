@@ -21,6 +21,7 @@ from deploy.launch import Launcher
 from deploy.launch_plan import default_command, make_plan, verdict
 from deploy.teamfile import WORLD, DeployError, parse_deploy, start_order
 from deploy.up import run_up
+from miucb_world.progress import Progress, ProgressTail, append_event
 from miucb_world.results import format_metrics
 
 from .conftest import TEAMS
@@ -236,6 +237,22 @@ def test_cli_rejects_a_bad_services_section(env, capsys):
     assert f"{team}: invalid team file" in err and "services.blue" in err
     team = env.team("runtime: {clock: sometimes}\n")
     assert cli.main(["up", str(team)]) == 2 and "runtime" in capsys.readouterr().err
+
+
+def test_progress_tail_reads_whole_events_only_across_writers(tmp_path):
+    path = tmp_path / "events.jsonl"
+    tail = ProgressTail(path)
+    assert tail.read() == []  # no world has written yet
+    append_event(path, Progress(event="up", step=0, steps=40, confirmed=0, targets=3, pid=1))
+    append_event(path, Progress(event="step", step=1, steps=40, confirmed=0, targets=3, pid=1))
+    with open(path, "a") as f:
+        f.write("not an event\n" + '{"event": "step", "step": 2, "steps": 40, "conf')
+    assert [(e.event, e.step, e.done) for e in tail.read()] == [("up", 0, 0), ("step", 1, 1)]
+    with open(path, "a") as f:  # the rest of the line, then a restarted world's events
+        f.write('irmed": 0, "targets": 3}\n')
+    append_event(path, Progress(event="resumed", step=3, steps=40, confirmed=1, targets=3))
+    assert [(e.event, e.step, e.done) for e in tail.read()] == [("step", 2, 2), ("resumed", 3, 2)]
+    assert tail.read() == []
 
 
 def test_verdict_and_results_table():
