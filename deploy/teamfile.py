@@ -69,7 +69,7 @@ class ChaosEvent(_Strict):
     step `at_step` done: `kill` (SIGKILL to its process group), `start` (start a killed robot
     again, with --rejoin), `pause` (SIGSTOP, then SIGCONT `seconds` later)."""
 
-    at_step: StrictInt = Field(ge=1, description="fires once the world has logged this step done")
+    at_step: StrictInt = Field(ge=1, description="fires once the world has reported this step done")
     action: Literal["kill", "start", "pause"]
     seconds: StrictFloat | None = Field(None, gt=0, description="pause only: how long (s)")
 

@@ -7,6 +7,7 @@ import re
 import pytest
 
 from miucb_agent import faults, protocol
+from miucb_world import progress
 from miucb_world.kernel import wire
 
 from .conftest import ROOT
@@ -14,7 +15,7 @@ from .conftest import ROOT
 DOC = (ROOT / "docs" / "protocol.md").read_text()
 MODELS = [wire.StepRequest, wire.StepReply, wire.Clock, wire.Status, protocol.PlanMsg,
           protocol.ReadingMsg, protocol.ConfirmationMsg, protocol.StateMsg, protocol.BeliefMsg,
-          faults.FaultCommand]
+          faults.FaultCommand, progress.Progress]
 
 
 @pytest.mark.parametrize("model", MODELS, ids=lambda m: m.__name__)

@@ -1,7 +1,7 @@
 # Scripted chaos (`miucb up deploy/teams/demo-chaos.yaml`): the paper's two-robot team (see
 # paper-two-robots.yaml) while the launcher kills, restarts and pauses its processes at given
 # mission steps. Each service's `chaos` list is played by `miucb up` only (the other commands
-# ignore it); an event fires once the world has logged `step N/M done` for its `at_step`:
+# ignore it); an event fires once the world has reported its `at_step` done (DIR/events.jsonl):
 #   {at_step: N, action: kill}               SIGKILL the service's process group
 #   {at_step: M, action: start}              start a killed robot again, with --rejoin (M > N)
 #   {at_step: N, action: pause, seconds: T}  SIGSTOP, then SIGCONT T seconds later
