@@ -20,9 +20,11 @@ import pytest
 import yaml
 
 from deploy import cli
-from deploy.launch import Launcher, chaos_schedule, make_plan
+from deploy.launch import Launcher
+from deploy.launch_plan import chaos_schedule, make_plan
 from deploy.teamfile import DeployError, parse_deploy
 from miucb_world.kernel.zenoh_bus import free_port
+from miucb_world.progress import EVENTS_FILE, Progress
 
 from .conftest import TEAMS
 from .procs import BeliefDigests, alive, write_team
@@ -159,22 +161,31 @@ def test_up_rejects_bad_chaos_with_the_file_and_field(tmp_path, capsys):
 
 # ---------------------------------------------------------------- the supervisor, dummy children
 
-# A world that logs its steps as the real one does (and resumes where it stopped), and robots
-# that wait for the results; every pid goes to a file so the test can check and clean up.
+# A world that logs its steps and writes its progress events as the real one does (and resumes
+# where it stopped), and robots that wait for the results; every pid goes to a file so the test
+# can check and clean up.
 DUMMY = r'''
 import json, os, sys, time
 cfg = json.loads(sys.argv[1])
 with open(cfg["pids"], "a") as f:
     f.write(f"{os.getpid()}\n")
+
+def tell(event, step):
+    line = {"event": event, "step": step, "steps": cfg["steps"], "confirmed": 0, "targets": 3}
+    with open(cfg["events"], "a") as f:
+        f.write(json.dumps(line) + "\n")
+
 if cfg["name"] == "world":
     done = int(open(cfg["progress"]).read()) if os.path.exists(cfg["progress"]) else 0
     if cfg["rejoin"]:
         print(f"resuming mission at step {done + 1}", file=sys.stderr, flush=True)
+        tell("resumed", done + 1)
     for t in range(done + 1, cfg["last"] + 1):
         time.sleep(0.1)
         open(cfg["progress"], "w").write(str(t))
         print(f"12:00:00.000 world INFO step {t}/{cfg['steps']} done: 0/3 targets confirmed",
               file=sys.stderr, flush=True)
+        tell("step", t)
     json.dump({"completed": True, "steps": cfg["last"], "targets": 3, "confirmed": 0,
                "confirmations": [], "distance": {}, "reward_per_distance": 0.0,
                "scenario": "paper-two-robots", "seed": 1, "fraction": 0.0},
@@ -200,7 +211,8 @@ class Dummies:
         team = write_team(self.tmp, TEAMS / "paper-two-robots.yaml", services=services)
         plan = make_plan(team, 1, None, self.out)
         cfg = {"pids": str(self.pids_file), "progress": str(self.tmp / "progress"),
-               "results": str(plan.results_path), "steps": 40, "last": last}
+               "results": str(plan.results_path), "events": str(plan.events_path),
+               "steps": 40, "last": last}
 
         def command_for(plan, name, rejoin):
             return [sys.executable, str(self.script),
@@ -478,6 +490,38 @@ def test_world_killed_by_chaos_resumes_from_its_ledger(tmp_path):
     assert results["completed"] and len(results["history"]) == results["steps"]
     cells = [c["cell"] for c in results["confirmations"]]
     assert len(cells) == len(set(cells))
+
+
+@pytest.mark.processes
+def test_the_events_file_follows_the_mission_across_a_world_restart(tmp_path):
+    """DIR/events.jsonl, what the launcher follows: the first world's `up` and steps, the
+    second's `resumed` and `up` at the step it took up, its steps, `over` with the results."""
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 8}, **LONG,
+                      services=chaos(world={"restart": "on-failure", "chaos": [
+                          {"at_step": 3, "action": "kill"}]}))
+    with Up(tmp_path, team) as up:
+        code = up.wait(timeout=120)
+        text, err = up.text(), up.stderr.read_text()
+    assert code == 0, text + err
+    events = [Progress.model_validate_json(ln)
+              for ln in (up.out_dir / EVENTS_FILE).read_text().splitlines()]
+    first, second = (int(p) for p in re.findall(r"started world \(pid (\d+)\)", text))
+    assert {(e.steps, e.targets) for e in events} == {(8, 3)}
+    kinds = [(e.event, e.pid) for e in events]
+    at = kinds.index(("resumed", second))
+    before, after = events[:at], events[at + 2:]
+    assert kinds[0] == ("up", first) and events[0].step == 0
+    assert [e.step for e in before[1:]] == list(range(1, len(before)))
+    assert {(e.event, e.pid) for e in before[1:]} == {("step", first)} and len(before) > 3
+    resumed = events[at].step  # the step open in the ledger: the last one done, or the next
+    assert resumed in (len(before) - 1, len(before)) and kinds[at + 1] == ("up", second)
+    assert events[at + 1].step == resumed
+    results = json.loads((up.out_dir / "results.json").read_text())
+    assert [e.step for e in after] == [*range(resumed, results["steps"] + 1), results["steps"]]
+    assert [(e.event, e.pid) for e in after] == [("step", second)] * (len(after) - 1) + [
+        ("over", second)]
+    confirmed = [e.confirmed for e in events]
+    assert confirmed == sorted(confirmed) and confirmed[-1] == results["confirmed"]
 
 
 @pytest.mark.processes

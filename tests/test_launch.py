@@ -17,14 +17,11 @@ import pytest
 import yaml
 
 from deploy import cli
-from deploy.launch import (
-    Launcher,
-    default_command,
-    make_plan,
-    run_up,
-    verdict,
-)
+from deploy.launch import Launcher
+from deploy.launch_plan import default_command, make_plan, verdict
 from deploy.teamfile import WORLD, DeployError, parse_deploy, start_order
+from deploy.up import run_up
+from miucb_world.progress import Progress, ProgressTail, append_event
 from miucb_world.results import format_metrics
 
 from .conftest import TEAMS
@@ -67,7 +64,7 @@ sys.exit(cfg.get("exit", 0))
 # `miucb up` as its own process, with the dummy children and the real default timings.
 DRIVER = r'''
 import json, sys
-from deploy.launch import run_up
+from deploy.up import run_up
 team, dummy, out, behave = sys.argv[1], sys.argv[2], sys.argv[3], json.loads(sys.argv[4])
 def command_for(plan, name, rejoin):
     return [sys.executable, dummy, json.dumps({**behave[name], "name": name, "rejoin": rejoin})]
@@ -224,7 +221,8 @@ def test_plan_ports_paths_and_commands(env, monkeypatch):
     assert w[4:] == [str(team), "--seed", "3", "--listen", "tcp/127.0.0.1:7447",
                      "--results", "runs/paper-two-robots-seed3/results.json",
                      "--ledger", "runs/paper-two-robots-seed3/ledger.sqlite",
-                     "--results", "elsewhere.json"]
+                     "--results", "elsewhere.json",  # the user's `command`, then
+                     "--events", "runs/paper-two-robots-seed3/events.jsonl"]  # what up follows
     assert default_command(plan, "red", False)[3:] == [
         "agent", str(team), "--robot", "red", "--seed", "3", "--connect", "tcp/127.0.0.1:7447",
         "--listen", "tcp/127.0.0.1:0"]
@@ -239,6 +237,22 @@ def test_cli_rejects_a_bad_services_section(env, capsys):
     assert f"{team}: invalid team file" in err and "services.blue" in err
     team = env.team("runtime: {clock: sometimes}\n")
     assert cli.main(["up", str(team)]) == 2 and "runtime" in capsys.readouterr().err
+
+
+def test_progress_tail_reads_whole_events_only_across_writers(tmp_path):
+    path = tmp_path / "events.jsonl"
+    tail = ProgressTail(path)
+    assert tail.read() == []  # no world has written yet
+    append_event(path, Progress(event="up", step=0, steps=40, confirmed=0, targets=3, pid=1))
+    append_event(path, Progress(event="step", step=1, steps=40, confirmed=0, targets=3, pid=1))
+    with open(path, "a") as f:
+        f.write("not an event\n" + '{"event": "step", "step": 2, "steps": 40, "conf')
+    assert [(e.event, e.step, e.done) for e in tail.read()] == [("up", 0, 0), ("step", 1, 1)]
+    with open(path, "a") as f:  # the rest of the line, then a restarted world's events
+        f.write('irmed": 0, "targets": 3}\n')
+    append_event(path, Progress(event="resumed", step=3, steps=40, confirmed=1, targets=3))
+    assert [(e.event, e.step, e.done) for e in tail.read()] == [("step", 2, 2), ("resumed", 3, 2)]
+    assert tail.read() == []
 
 
 def test_verdict_and_results_table():
