@@ -3,123 +3,25 @@
 from __future__ import annotations
 
 import argparse
-import os
-import re
 import sys
-import tempfile
 from pathlib import Path
 
+from deploy.argtypes import budgets as _budgets
+from deploy.argtypes import endpoint as _endpoint
 from deploy.argtypes import nonnegative_int as _seed
+from deploy.argtypes import output_file as _output_file
+from deploy.argtypes import planner_setting as _planner_setting
 from deploy.argtypes import port as _port
 from deploy.argtypes import positive_int as _positive_int
 from deploy.argtypes import seconds as _seconds
-from miucb_world.kernel.scenario import MissionSpec, ScenarioError, load_team_file
+from deploy.argtypes import security_arguments as _security_arguments
+from miucb_world.kernel.scenario import MissionSpec
+
+from .process_commands import cmd_agent, cmd_world, signed
+from .teamfile import DEFAULT_ENDPOINT, load_team
 
 TEAMFILE_HELP = ("team file (YAML), e.g. deploy/teams/paper-two-robots.yaml, or the name of a "
                  "shipped team, e.g. paper-two-robots")
-
-
-def _team(path: str, clock: str | None = None):
-    """Load and check a team file, every section, as every command must; exit 2 if it is bad.
-
-    Returns (scenario, deploy sections, runtime); `path` may be a shipped team's name.
-    """
-    from miucb_agent.faults import FaultSpec
-    from miucb_world.kernel.scenario import runtime_spec
-    from miucb_world.world import check_targets_fit
-
-    from .launch import find_team_file, parse_deploy
-
-    try:
-        path = find_team_file(path)
-        scenario, deploy = load_team_file(path)
-        parse_deploy(deploy, [r.id for r in scenario.robots], path)  # services, zenoh
-        runtime = runtime_spec(deploy, path)
-        FaultSpec.from_section(deploy.get("faults"), path, [r.id for r in scenario.robots])
-        check_targets_fit(scenario, path)
-    except ScenarioError as e:
-        print(f"miucb: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
-    if clock:
-        runtime = runtime.model_copy(update={"clock": clock})
-    return scenario, deploy, runtime
-
-
-# -- argument types: a bad value is an argparse error (one line, exit 2), not a traceback
-
-_ENDPOINT = re.compile(r"^(tcp|udp)/[^\s/?#]+:(?P<port>\d{1,5})([?#]\S*)?$")
-
-
-def _budgets(text: str) -> tuple[int, ...]:
-    try:
-        out = tuple(sorted({int(x) for x in text.split(",")}))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"want rollout counts like 300,1000: {text!r}") from None
-    if out[0] < 1:
-        raise argparse.ArgumentTypeError(f"rollout counts must be >= 1: {text!r}")
-    return out
-
-
-def _planner_setting(text: str) -> tuple[str, float]:
-    """KEY=VALUE for a planner setting, checked as the team file's `planner` section is."""
-    import pydantic
-
-    from miucb_world.kernel.scenario import PlannerParams
-
-    key, sep, value = text.partition("=")
-    if not sep or key not in PlannerParams.model_fields:
-        raise argparse.ArgumentTypeError(
-            f"want KEY=VALUE with KEY one of {', '.join(PlannerParams.model_fields)}: {text!r}")
-    try:
-        return key, getattr(PlannerParams.model_validate({key: value}), key)
-    except pydantic.ValidationError as e:
-        raise argparse.ArgumentTypeError(f"{key}: {e.errors()[0]['msg']}: {value!r}") from None
-
-
-def _endpoint(text: str) -> str:
-    m = _ENDPOINT.match(text)
-    if not m or int(m["port"]) > 65535:
-        raise argparse.ArgumentTypeError(
-            f"expected a Zenoh endpoint tcp/HOST:PORT or udp/HOST:PORT, got {text!r}")
-    return text
-
-
-def unwritable_dir(directory: str | Path) -> str | None:
-    """Why files cannot be created in `directory`, or None if they can (tried, not guessed)."""
-    d = Path(directory)
-    if not d.is_dir():
-        return f"{d}: no such directory" if not d.exists() else f"{d}: not a directory"
-    try:
-        with tempfile.TemporaryFile(dir=d):
-            pass
-    except OSError as e:
-        return f"{d}: cannot create files there ({e.strerror or e})"
-    return None
-
-
-def _output_file(text: str) -> str:
-    """A file to write at the end: checked now, so a long run's output is never lost."""
-    p = Path(text)
-    if p.is_dir():
-        raise argparse.ArgumentTypeError(f"{text}: is a directory")
-    if p.exists() and not os.access(p, os.W_OK):
-        raise argparse.ArgumentTypeError(f"{text}: not writable")
-    why = unwritable_dir(p.parent)
-    if why:
-        raise argparse.ArgumentTypeError(why)
-    return text
-
-
-def _zenoh_failed(who: str, endpoint: str, err: Exception) -> int:
-    """Print why a Zenoh session did not open (no Rust source locations); exit status 1."""
-    reason = re.sub(r" at \S+\.rs:\d+\.?", "", str(err)).replace("\n", " ").strip()
-    hint = ""
-    if "address already in use" in reason.lower():
-        hint = (" (is another mission running? use --port 0 with 'up', or --listen with "
-                "another port)")
-    print(f"miucb {who}: cannot open Zenoh session on {endpoint}: {reason}{hint}",
-          file=sys.stderr)
-    return 1
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -127,7 +29,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     from .simulate import format_metrics, simulate
 
-    scenario, _, _ = _team(args.teamfile)
+    scenario, _, _ = load_team(args.teamfile)
     overrides = {}
     if args.objective:
         overrides["mission"] = {"objective": args.objective}
@@ -153,72 +55,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-DEFAULT_WORLD_ENDPOINT = "tcp/127.0.0.1:7447"
-
-
-def _logging(name: str) -> None:
-    import logging
-
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                        format=f"%(asctime)s.%(msecs)03d {name} %(levelname)s %(message)s",
-                        datefmt="%H:%M:%S")
-
-
-def world_endpoint(deploy: dict) -> str:
-    return (deploy.get("zenoh") or {}).get("world_endpoint", DEFAULT_WORLD_ENDPOINT)
-
-
-def _keyring(args: argparse.Namespace, runtime, scenario, who: str):
-    """(the mission's Keyring from --key-file, $MIUCB_KEY_FILE or $MIUCB_KEY, or None to run
-    unsigned; why unsigned). A bad key: exit 2."""
-    from miucb_world.kernel.keys import KeyFileError, Keyring, load_master_key
-
-    if getattr(args, "insecure", False) or runtime.insecure:
-        return None, "insecure: team traffic is neither signed nor verified"
-    try:
-        master = load_master_key(getattr(args, "key_file", None))
-    except KeyFileError as e:
-        print(f"miucb {who}: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
-    if master is None:
-        if runtime.zenoh_auth:
-            print(f"miucb {who}: runtime.zenoh_auth needs the mission key (--key-file, "
-                  "$MIUCB_KEY_FILE or $MIUCB_KEY)", file=sys.stderr)
-            raise SystemExit(2)
-        return None, ("no mission key (--key-file, $MIUCB_KEY_FILE or $MIUCB_KEY): team "
-                      "traffic is neither signed nor verified")
-    ring = Keyring(master, args.mission or scenario.name, [r.id for r in scenario.robots])
-    return ring, ""
-
-
-def _secure_config(cfg, scenario, keyring, runtime, identity: str):
-    """Zenoh drops messages larger than the mission needs (before reassembling them), and
-    authenticates links by user/password when the team file asks for it; returns a cleanup."""
-    import json
-
-    from miucb_world.kernel.keys import apply_zenoh_auth, zenoh_rx_limit
-
-    cfg.insert_json5("transport/link/rx/max_message_size", json.dumps(zenoh_rx_limit(scenario)))
-    if keyring is None or not runtime.zenoh_auth:
-        return lambda: None
-    return apply_zenoh_auth(cfg, keyring, identity)
-
-
-def _signed(bus, keyring, identity: str, unsigned: str):
-    """The bus, signing and verifying as `identity` with a keyring; else said (a warning) once
-    the session is open, so a failure to open stays the first line on stderr."""
-    import logging
-
-    log = logging.getLogger("miucb.security")
-    if keyring is None:
-        log.warning(unsigned)
-        return bus
-    from miucb_world.kernel.security import SignedBus
-
-    log.info("team traffic signed and verified as %s", identity)
-    return SignedBus(bus, identity, keyring)
-
-
 def cmd_keys(args: argparse.Namespace) -> int:
     from miucb_world.kernel.keys import KeyFileError, write_key_file
 
@@ -229,103 +65,6 @@ def cmd_keys(args: argparse.Namespace) -> int:
         return 1
     print(f"wrote a new mission key to {path} (mode 0600); give it to every process of the "
           f"mission: --key-file {path} or MIUCB_KEY_FILE={path}")
-    return 0
-
-
-def cmd_world(args: argparse.Namespace) -> int:
-    import zenoh
-
-    from miucb_world.kernel.zenoh_bus import ZenohBus, exit_on_sigterm, zenoh_config
-    from miucb_world.ledger import Ledger
-    from miucb_world.server import WorldServer
-    from miucb_world.supervisor import die_with_supervisor
-
-    scenario, deploy, runtime = _team(args.teamfile, args.clock)
-    _logging("world")
-    keyring, unsigned = _keyring(args, runtime, scenario, "world")
-    exit_on_sigterm()
-    die_with_supervisor()
-    listen = args.listen or world_endpoint(deploy)
-    cfg = zenoh_config(mode=args.mode, listen=[listen], connect=args.connect or [],
-                       lease_ms=runtime.lease_ms)
-    forget_auth = _secure_config(cfg, scenario, keyring, runtime, "world")
-    try:
-        bus = _signed(ZenohBus(cfg), keyring, "world", unsigned)
-    except zenoh.ZError as e:
-        forget_auth()
-        return _zenoh_failed("world", listen, e)
-    ledger = server = None
-    try:
-        if args.resume and not args.ledger:
-            print("miucb world: --resume needs --ledger (the mission to resume)", file=sys.stderr)
-            return 2
-        ledger = Ledger(args.ledger, fresh=not args.resume) if args.ledger else None
-        server = WorldServer(scenario, args.seed, bus, args.mission or scenario.name, runtime,
-                             ledger, resume=args.resume)
-        res = server.run()
-    except (TimeoutError, ValueError) as e:
-        print(f"miucb world: {e}", file=sys.stderr)
-        return 1
-    finally:
-        bus.close()
-        forget_auth()
-        if server is not None:
-            # a step request still arriving in a Zenoh callback (after Ctrl-C) is answered
-            # "not open" and writes nothing, instead of finding the ledger closed
-            with server.lock:
-                if server.state == "running":
-                    server.state = "stopping"
-        if ledger is not None:
-            ledger.close()
-    if args.results:
-        res.dump(args.results)
-    print(f"mission over after {res.steps} steps: {res.confirmed}/{len(res.targets)} targets "
-          f"confirmed" + (f"; results in {args.results}" if args.results else ""), flush=True)
-    return 0
-
-
-def cmd_agent(args: argparse.Namespace) -> int:
-    import zenoh
-
-    from miucb_agent.faults import FaultSpec, FaultyBus
-    from miucb_agent.shell import AgentShell, WorldGone
-    from miucb_world.kernel.wire import Keys
-    from miucb_world.kernel.zenoh_bus import ZenohBus, exit_on_sigterm, zenoh_config
-    from miucb_world.supervisor import die_with_supervisor
-
-    scenario, deploy, runtime = _team(args.teamfile, args.clock)
-    try:
-        scenario.robot(args.robot)
-    except KeyError as e:
-        print(f"miucb: {e.args[0]}", file=sys.stderr)
-        return 2
-    _logging(args.robot)
-    keyring, unsigned = _keyring(args, runtime, scenario, "agent")
-    identity = f"robot:{args.robot}"
-    exit_on_sigterm()
-    die_with_supervisor()
-    connect = args.connect or [world_endpoint(deploy)]
-    cfg = zenoh_config(mode=args.mode, listen=[args.listen], connect=connect,
-                       lease_ms=runtime.lease_ms)
-    forget_auth = _secure_config(cfg, scenario, keyring, runtime, identity)
-    try:
-        bus = _signed(ZenohBus(cfg), keyring, identity, unsigned)  # innermost, next to Zenoh
-    except zenoh.ZError as e:
-        forget_auth()
-        where = args.listen if args.mode == "peer" else ", ".join(connect)
-        return _zenoh_failed("agent", where, e)
-    try:
-        team = [r.id for r in scenario.robots]  # faults on what this robot hears (outermost)
-        bus = FaultyBus(bus, args.robot, FaultSpec.from_section(deploy.get("faults")), args.seed,
-                        Keys(args.mission or scenario.name), team=team)
-        AgentShell(scenario, args.robot, args.seed, bus, args.mission or scenario.name,
-                   runtime, rejoin=args.rejoin).run()
-    except WorldGone as e:
-        print(f"miucb agent {args.robot}: {e}", file=sys.stderr)
-        return 1
-    finally:
-        bus.close()
-        forget_auth()
     return 0
 
 
@@ -341,15 +80,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from .quality import run_quality
 
         if args.planner:
-            print(f"planner settings changed on every row (not for the team that makes the "
-                  f"probe states): {dict(args.planner)}")
+            print(f"planner settings changed on every row: {dict(args.planner)}")
         cls = None
         if args.legacy:
             from miucb_agent.decmcts_legacy import DecMCTS as cls
 
             print("the planner as it was before the plan-quality work (decmcts_legacy.py)")
         run_quality(seeds=args.seeds, cls=cls, budgets=args.budgets,
-                    planner=dict(args.planner))
+                    planner=dict(args.planner), remake=args.remake_states)
         return 0
     from .bench import run_bench
 
@@ -372,7 +110,8 @@ def _verifier(key_file: str | None, target, who: str):
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
-    from .monitor import attach_target, mission_keyexpr, run_monitor
+    from .client import attach_target, mission_keyexpr
+    from .monitor import run_monitor
 
     target = attach_target(args.team, args.connect, args.mission)
     mode = "json" if args.json else "table" if args.table else "lines"
@@ -385,7 +124,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from .monitor import attach_target, mission_keyexpr
+    from .client import attach_target, mission_keyexpr
     from .record import run_record
 
     target = attach_target(args.team, args.connect, args.mission)
@@ -403,7 +142,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     if png is None and args.gif is None:
         png = str(Path(args.run).with_suffix(".png"))
     if args.team:
-        _team(args.team)  # a bad team file: one clear error, exit 2, as everywhere
+        load_team(args.team)  # a bad team file: one clear error, exit 2, as everywhere
     try:
         out = plot(args.run, team=args.team, png=png, gif=args.gif, step=args.step)
     except PlotError as e:
@@ -425,9 +164,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def cmd_fault(args: argparse.Namespace) -> int:
-    from miucb_agent.faults import check_command, command_from_args, send_command
-
-    from .monitor import attach_target
+    from .client import attach_target
+    from .faults_cli import check_command, command_from_args, send_command
 
     target = attach_target(args.teamfile, args.connect, args.mission)
     if not target.mission:
@@ -452,24 +190,13 @@ def cmd_fault(args: argparse.Namespace) -> int:
             return 2
         if master is not None:
             keyring = Keyring(master, target.mission, target.robots)
-            wrap = lambda bus: _signed(bus, keyring, "control", "")  # noqa: E731
+            wrap = lambda bus: signed(bus, keyring, "control", "")  # noqa: E731
         else:
             print("miucb fault: no mission key (--key-file, $MIUCB_KEY_FILE or $MIUCB_KEY): the "
                   "command goes out unsigned, and a signed mission (the default of 'miucb up', "
                   "key in DIR/mission.key) rejects it", file=sys.stderr)
     return send_command(cmd, target.endpoints, target.mission, wait=args.wait, wrap=wrap,
                         out=lambda line: print(line, flush=True), expect=target.robots)
-
-
-def _security_arguments(p: argparse.ArgumentParser, suppress: bool = False) -> None:
-    """--key-file and --insecure; `suppress`: on a sub-command, where the parent has them."""
-    d = {"default": argparse.SUPPRESS} if suppress else {}
-    p.add_argument("--key-file", metavar="FILE",
-                   help="the mission key (from 'miucb keys new'; default $MIUCB_KEY_FILE, else "
-                   "the hex in $MIUCB_KEY): sign and verify every message. Without one, "
-                   "traffic is unsigned (a warning)", **d)
-    p.add_argument("--insecure", action="store_true",
-                   help="debugging only: neither sign nor verify, even with a key", **d)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -481,12 +208,16 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"miucb: {where}{message} (see '{self.prog} --help')\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(
-        prog="miucb",
-        description="MI-UCB + Dec-MCTS planning for heterogeneous scout/task robot teams.")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+_Commands = argparse._SubParsersAction  # what `add_subparsers` returns
 
+_ATTACH = ("Attaches as a Zenoh client (listening nowhere) to --connect, else the team "
+           "file's zenoh.world_endpoint, else " + DEFAULT_ENDPOINT + "; keeps trying "
+           "until the endpoint is up. May start after the mission began and stop before it "
+           "ends (--duration, Ctrl-C or SIGTERM).")
+
+
+def _add_simulate(sub: _Commands) -> None:
+    """`miucb simulate`: one lockstep mission in this process."""
     s = sub.add_parser("simulate", help="run one whole mission in this process (lockstep)",
                        description="Run one lockstep mission in-process: world truth plus one "
                        "planner per robot, plans exchanged through an in-memory bus. Prints "
@@ -502,6 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no per-step lines")
     s.set_defaults(func=cmd_simulate)
 
+
+def _add_world(sub: _Commands) -> None:
+    """`miucb world`: the world-server process."""
     w = sub.add_parser("world", help="run the world server (one process)",
                        description="The world-server process: places the targets, keeps every "
                        "robot's pose, answers each robot's step query with what its sensors "
@@ -510,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--seed", type=_seed, default=1, metavar="S", help="mission seed (default 1)")
     w.add_argument("--listen", metavar="ENDPOINT", type=_endpoint,
                    help=f"Zenoh endpoint to listen on (default: the team file's "
-                   f"zenoh.world_endpoint, else {DEFAULT_WORLD_ENDPOINT})")
+                   f"zenoh.world_endpoint, else {DEFAULT_ENDPOINT})")
     w.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
                    help="also connect to this Zenoh endpoint (a router, say); repeatable")
     w.add_argument("--mode", choices=["peer", "router", "client"], default="peer",
@@ -527,6 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
     _security_arguments(w)
     w.set_defaults(func=cmd_world)
 
+
+def _add_agent(sub: _Commands) -> None:
+    """`miucb agent`: one robot's process."""
     a = sub.add_parser("agent", help="run one robot's agent (one process)",
                        description="One robot: fuses every teammate's readings, plans with "
                        "Dec-MCTS, and asks the world server to execute its steps.")
@@ -549,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     _security_arguments(a)
     a.set_defaults(func=cmd_agent)
 
+
+def _add_bench(sub: _Commands) -> None:
+    """`miucb bench`: planner speed, memory and plan quality."""
     b = sub.add_parser("bench", help="planner speed, memory and plan quality",
                        description="Dec-MCTS iterations/s per agent, objective evaluations/s and "
                        "peak memory of one planner, on the paper scenarios and a scaling table; "
@@ -575,8 +315,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--planner", type=_planner_setting, action="append", default=[],
                    metavar="KEY=VALUE", help="with --quality: change a planner setting of "
                    "every row (repeatable), e.g. rollout_random=1 for uniform random rollouts")
+    b.add_argument("--remake-states", action="store_true",
+                   help="with --quality: make the stored probe states again, by a mission on "
+                   "today's planner, before measuring (they are otherwise fixed, so that "
+                   "planner versions compare on the same states)")
     b.set_defaults(func=cmd_bench)
 
+
+def _add_up(sub: _Commands) -> None:
+    """`miucb up`: the whole team as supervised processes."""
     u = sub.add_parser("up", help="run the team as processes: the world server and one agent "
                        "per robot, supervised",
                        description="Compose-style launcher: starts the world server and one "
@@ -606,16 +353,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "(also team file runtime: {insecure: true})")
     u.set_defaults(func=cmd_up)
 
-    attach = ("Attaches as a Zenoh client (listening nowhere) to --connect, else the team "
-              "file's zenoh.world_endpoint, else " + DEFAULT_WORLD_ENDPOINT + "; keeps trying "
-              "until the endpoint is up. May start after the mission began and stop before it "
-              "ends (--duration, Ctrl-C or SIGTERM).")
+
+def _add_monitor(sub: _Commands) -> None:
+    """`miucb monitor`: watch a running mission."""
     from .monitor import keyexpr_arg
 
     mo = sub.add_parser("monitor", help="watch a running mission: one line per message, JSON, "
                         "or a live table",
                         description="Subscribe to a mission's key space and decode every message "
-                        "with the protocol's schemas (docs/protocol.md). " + attach)
+                        "with the protocol's schemas (docs/protocol.md). " + _ATTACH)
     mo.add_argument("keyexpr", nargs="?", type=keyexpr_arg, metavar="KEYEXPR",
                     help="Zenoh key expression (default miucb/<mission>/** with --mission or "
                     "--team, else miucb/**)")
@@ -639,6 +385,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "ones that do not verify UNVERIFIED (they are still decoded and shown)")
     mo.set_defaults(func=cmd_monitor)
 
+
+def _add_keys(sub: _Commands) -> None:
+    """`miucb keys new`: a mission key."""
     ke = sub.add_parser("keys", help="mission keys: 'keys new -o FILE' makes one",
                         description="Mission keys (docs/security.md). 'new' writes 32 random "
                         "bytes as hex to FILE, mode 0600; every process of the mission then "
@@ -650,12 +399,15 @@ def build_parser() -> argparse.ArgumentParser:
     kn.add_argument("--force", action="store_true", help="replace FILE if it exists")
     kn.set_defaults(func=cmd_keys)
 
+
+def _add_record(sub: _Commands) -> None:
+    """`miucb record`: a running mission's messages to MCAP."""
     rc = sub.add_parser("record", help="record a running mission's messages to an MCAP file",
                         description="Write every message of the mission to MCAP: one channel "
                         "per key, JSON messages (the decoded model) with a JSON schema per "
                         "channel from the protocol's models, log time = receive time. "
                         "Undecodable samples are logged, without content, on _miucb/rejected. "
-                        + attach)
+                        + _ATTACH)
     rc.add_argument("-o", "--output", required=True, metavar="FILE.mcap", type=_output_file,
                     help="MCAP file to write")
     rc.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
@@ -670,6 +422,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "(the others are counted and left out)")
     rc.set_defaults(func=cmd_record)
 
+
+def _add_plot(sub: _Commands) -> None:
+    """`miucb plot`: a mission drawn as in the paper's fig. 3."""
     pl = sub.add_parser("plot", help="draw a mission as in the paper's fig. 3 (PNG, GIF)",
                         description="From a world ledger (SQLite) or a results JSON: the map, "
                         "the team's belief (rebuilt by replaying every reading against the "
@@ -687,6 +442,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the step to draw in the PNG (default: the last)")
     pl.set_defaults(func=cmd_plot)
 
+
+def _add_experiment(sub: _Commands) -> None:
+    """`miucb experiment`: a registered experiment's runs, summary and figures."""
     from .experiment import add_arguments as experiment_arguments
 
     ex = sub.add_parser("experiment", help="run a paper experiment or a sweep: many seeds, "
@@ -699,20 +457,31 @@ def build_parser() -> argparse.ArgumentParser:
     experiment_arguments(ex)
     ex.set_defaults(func=cmd_experiment)
 
-    from miucb_agent.faults import add_arguments as fault_arguments
 
-    from .argtypes import metres, millis, probability
+def _add_fault(sub: _Commands) -> None:
+    """`miucb fault`: faults injected into a running mission."""
+    from .faults_cli import add_arguments as fault_arguments
 
     fa = sub.add_parser("fault", help="inject communication faults into a running mission",
                         description="Send a FaultCommand to a running mission's agents "
                         "(control/faults): 'set' replaces the addressed robots' faults with one "
                         "rule (drop, delay, duplicate, reorder, partition, range), 'clear' removes "
                         "them. Sent once as a Zenoh client (listening nowhere) to --connect, "
-                        "else the team file's zenoh.world_endpoint, else " + DEFAULT_WORLD_ENDPOINT
+                        "else the team file's zenoh.world_endpoint, else " + DEFAULT_ENDPOINT
                         + "; keeps trying for --wait seconds until the endpoint is up.")
-    fault_arguments(fa, endpoint=_endpoint, seconds=_seconds, probability=probability,
-                    millis=millis, metres=metres, more=_security_arguments)
+    fault_arguments(fa)
     fa.set_defaults(func=cmd_fault)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `miucb` parser: one `_add_<command>` per subcommand, in the order --help lists them."""
+    p = _Parser(
+        prog="miucb",
+        description="MI-UCB + Dec-MCTS planning for heterogeneous scout/task robot teams.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in (_add_simulate, _add_world, _add_agent, _add_bench, _add_up, _add_monitor,
+                _add_keys, _add_record, _add_plot, _add_experiment, _add_fault):
+        add(sub)
     return p
 
 
