@@ -21,7 +21,6 @@ import logging
 import queue
 import threading
 import time
-from collections import OrderedDict
 
 import msgpack
 
@@ -41,6 +40,7 @@ from miucb_world.kernel.wire import (
 )
 
 from .core import AgentCore, split_budget
+from .outbox import Outbox, belief_snapshot, read_belief, read_relay
 from .protocol import (
     BeliefMsg,
     ConfirmationMsg,
@@ -55,15 +55,11 @@ from .protocol import (
 log = logging.getLogger("miucb.agent")
 
 PULL_AFTER = 1.0  # seconds between pulls from a teammate's outbox for a missing message
-OUTBOX = 256  # messages kept for teammates that missed them
-KEPT_READINGS = 4096  # own readings kept for teammates reconciling after a partition
 PULL_TRIES = 3  # outbox requests for one missed reading before it counts as never sent
 MAX_PULLS = 64  # outbox requests per reconciliation pass (one pass per step)
-RELAY_MAX = 64  # readings of one robot a teammate relays per request
 SETTLE = 2.0  # seconds of reconciliation after the last step, for what only relays can bring
 END_GRACE = 2.0  # seconds to still gather the last readings once the mission is over
 FOREIGN_GRACE = 1.0  # seconds of only another mission's clock before a robot gives up
-MAX_QUERY = 64  # bytes: an outbox request is a short msgpack list; a belief request is empty
 
 
 class MissionOver(Exception):
@@ -108,10 +104,7 @@ class AgentShell:
         # a teammate past step s without a message for s in its outbox did not act (or plan) in s
         self.acted_upto: dict[str, int] = {}
         self.fused_upto = -1  # last step whose readings were fused (lockstep)
-        self.outbox: OrderedDict[tuple, bytes] = OrderedDict()
-        self.kept: OrderedDict[tuple, bytes] = OrderedDict()  # own readings, longer
-        # teammates' readings as received, to relay to a robot out of their reach
-        self.heard: OrderedDict[tuple[str, int], bytes] = OrderedDict()
+        self.outbox = Outbox(scenario, robot)
         # reconciliation: per teammate, every reading up to this seq is fused or given up on;
         # and the outbox requests made so far for each reading still missing
         self.synced: dict[str, int] = {}
@@ -146,79 +139,18 @@ class AgentShell:
 
     def _on_outbox(self, key: str, payload: bytes | None) -> bytes | None:
         try:
-            want = self._outbox_request(payload)
+            return self.outbox.answer(payload)
         except ProtocolError as e:
             self._reject(e)
             return None
-        if want[0] == "relay":
-            return self._relay(want[1], want[2])
-        # an empty reply: not kept here (no reply at all means the robot is out of reach)
-        return self.outbox.get(want) or self.kept.get(want) or b""
-
-    def _relay(self, robot: str, since: int) -> bytes:
-        """Up to RELAY_MAX readings of `robot` from step `since` on that this robot holds (its
-        own, or a teammate's as it heard them), as a msgpack list of their payloads."""
-        if robot == self.robot:
-            out = [raw for (_, seq), raw in self.kept.items() if seq >= since]
-        else:
-            out = [raw for (r, seq), raw in self.heard.items() if r == robot and seq >= since]
-        return msgpack.packb(out[:RELAY_MAX])
-
-    def _keep_heard(self, m: ReadingMsg, raw: bytes) -> None:
-        self.heard[(m.robot, m.seq)] = raw
-        while len(self.heard) > KEPT_READINGS * max(1, len(self.teammates)):
-            self.heard.popitem(last=False)
-
-    def _outbox_request(self, payload: bytes | None) -> tuple:
-        """["plan", step, round], ["reading", seq] or ["confirmation", seq], in the mission;
-        or ["relay", robot, since]: a teammate's readings from step `since` on."""
-        k = "OutboxQuery"
-        if payload is None or len(payload) > MAX_QUERY:
-            raise ProtocolError(k, "empty payload" if payload is None else
-                                f"payload of {len(payload)} bytes exceeds {MAX_QUERY}")
-        try:
-            want = msgpack.unpackb(payload, raw=False)
-        except Exception as e:  # msgpack raises several unrelated types on junk
-            raise ProtocolError(k, f"not msgpack ({type(e).__name__})") from None
-        if isinstance(want, list) and len(want) == 3 and want[0] == "relay":
-            if want[1] not in self.team or type(want[2]) is not int or not (
-                    0 <= want[2] <= self.scenario.mission.steps + 1):
-                raise ProtocolError(k, "not [\"relay\", robot of the team, step]")
-            return tuple(want)
-        arity = {"plan": 3, "reading": 2, "confirmation": 2}
-        if not (isinstance(want, list) and want and isinstance(want[0], str)
-                and arity.get(want[0]) == len(want)):
-            raise ProtocolError(k, "not [\"plan\", step, round], [\"reading\", seq] or "
-                                   "[\"confirmation\", seq]")
-        nums = want[1:]
-        if not all(type(x) is int for x in nums):
-            raise ProtocolError(k, "step, round and seq must be integers")
-        if not 0 <= nums[0] <= self.scenario.mission.steps:
-            raise ProtocolError(k, f"step {nums[0]} is not in the mission")
-        rounds = self.scenario.planner.rounds
-        if len(nums) == 2 and not 0 <= nums[1] < rounds:
-            raise ProtocolError(k, f"round {nums[1]} is not in 0..{rounds - 1}")
-        return tuple(want)
 
     def _on_belief(self, key: str, payload: bytes | None) -> bytes | None:
         if payload:  # a belief request carries nothing
             self._reject(ProtocolError("BeliefQuery", f"a payload of {len(payload)} bytes "
                                        "(a belief request is empty)"))
             return None
-        # read on a Zenoh thread while the main thread may fuse: copy under the lock, then encode
-        import numpy as np
-
-        b = self.core.belief
-        with self._belief_lock:
-            n_pos, n_neg = b.n_pos.copy(), b.n_neg.copy()
-            conf, empty, seen = b.confirmed.copy(), b.empty.copy(), list(b.seen)
-            learnt = b.blocked & ~self.ctx.grid.blocked_flat  # obstacles found, not at start
-            step = self.core.step
-        return encode(BeliefMsg(robot=self.robot, step=step, n=b.n,
-                                n_pos=n_pos.tolist(), n_neg=n_neg.tolist(),
-                                confirmed=np.flatnonzero(conf).tolist(),
-                                empty=np.flatnonzero(empty).tolist(), seen=sorted(seen),
-                                obstacles=np.flatnonzero(learnt).tolist()))
+        # read on a Zenoh thread while the main thread may fuse
+        return belief_snapshot(self.robot, self.core, self._belief_lock, self.ctx)
 
     # ---- inbox ----------------------------------------------------------------------------------
     def _reject(self, e: ProtocolError) -> None:
@@ -277,7 +209,7 @@ class AgentShell:
             elif key.endswith("/detections"):
                 m = decode_strict(ReadingMsg, payload)
                 self._accept_reading(m, key)
-                self._keep_heard(m, payload)
+                self.outbox.keep_heard(m, payload)
             elif key.endswith("/confirmations"):
                 self._check_confirmation(decode_strict(ConfirmationMsg, payload), key)
             else:
@@ -409,9 +341,7 @@ class AgentShell:
 
     # ---- publishing -----------------------------------------------------------------------------
     def _publish(self, topic: str, payload: bytes, reliable: bool, outbox_key: tuple) -> None:
-        self.outbox[outbox_key] = payload
-        while len(self.outbox) > OUTBOX:
-            self.outbox.popitem(last=False)
+        self.outbox.put(outbox_key, payload)
         self.bus.publish(self.keys.robot(self.robot, topic), payload, reliable=reliable)
         self.msgs_out += 1
 
@@ -425,9 +355,7 @@ class AgentShell:
         m = ReadingMsg.from_core(reading)
         raw = encode(m)
         self._publish("detections", raw, True, ("reading", m.seq))
-        self.kept[("reading", m.seq)] = raw
-        while len(self.kept) > KEPT_READINGS:
-            self.kept.popitem(last=False)
+        self.outbox.keep(m.seq, raw)
         if new_confirmations:
             c = ConfirmationMsg(robot=self.robot, step=m.seq, cells=list(new_confirmations))
             self._publish("confirmations", encode(c), True, ("confirmation", m.seq))
@@ -483,8 +411,7 @@ class AgentShell:
     def _belief_reply(self, raw: bytes) -> BeliefMsg | None:
         """A teammate's belief snapshot, decoded and checked; None if bad."""
         try:
-            m = decode_strict(BeliefMsg, raw, max_bytes=64 << 20)
-            m.validate(self.ctx)
+            m = read_belief(raw, self.ctx)
         except ProtocolError as e:
             self._reject(e)
             return None
@@ -644,22 +571,7 @@ class AgentShell:
             return False
         self._back(via)  # it answered
         try:
-            try:
-                items = msgpack.unpackb(raw, raw=True)
-            except Exception as e:  # msgpack raises several unrelated types on junk
-                raise ProtocolError("ReadingMsg", f"a relay from {via} that is not msgpack "
-                                    f"({type(e).__name__})") from None
-            if not isinstance(items, list) or len(items) > RELAY_MAX:
-                raise ProtocolError("ReadingMsg", f"a relay from {via} that is not a list of "
-                                    f"at most {RELAY_MAX} readings")
-            msgs = []
-            for item in items:
-                m = decode_strict(ReadingMsg, item if isinstance(item, bytes) else b"")
-                m.validate(self.ctx)
-                if m.robot != robot or m.seq < since:
-                    raise ProtocolError("ReadingMsg", f"{via} relayed {m.robot!r} seq {m.seq} "
-                                        f"for {robot!r} from {since}")
-                msgs.append((m, item))
+            msgs = read_relay(raw, via, robot, since, self.ctx)
         except ProtocolError as e:
             self._reject(e)
             return False
@@ -668,7 +580,7 @@ class AgentShell:
             for m, item in msgs:
                 if self.core.on_reading(m.to_core()):
                     fresh += 1
-                    self._keep_heard(m, item)
+                    self.outbox.keep_heard(m, item)
         self.reconciled += fresh
         mark, seen = since - 1, self.core.belief.seen
         while (robot, mark + 1) in seen:
@@ -697,7 +609,7 @@ class AgentShell:
             return False
         with self._belief_lock:  # the caller refreshes the core's values once, after a pass
             self.core.on_reading(m.to_core())
-        self._keep_heard(m, raw)
+        self.outbox.keep_heard(m, raw)
         return True
 
     def _wait_open(self, step: int) -> None:

@@ -144,7 +144,7 @@ def agent_state(shell: AgentShell):
         {k: dict(v) for k, v in shell.plans.items()},
         {k: dict(v) for k, v in shell.readings.items()},
         shell.clock, frozenset(shell.present), frozenset(shell.planning), shell.fused_upto,
-        tuple(shell.outbox), shell.msgs_out, shell.inbox.qsize(),
+        tuple(shell.outbox.recent), shell.msgs_out, shell.inbox.qsize(),
     )
 
 
