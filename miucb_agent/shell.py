@@ -40,7 +40,7 @@ from miucb_world.kernel.wire import (
 )
 
 from .core import AgentCore, split_budget
-from .outbox import Outbox, belief_snapshot, read_belief, read_relay
+from .outbox import Outbox, belief_snapshot, read_belief
 from .protocol import (
     BeliefMsg,
     ConfirmationMsg,
@@ -51,13 +51,11 @@ from .protocol import (
     check_clock,
     check_step_reply,
 )
+from .reconcile import SETTLE, Reconciler
 
 log = logging.getLogger("miucb.agent")
 
 PULL_AFTER = 1.0  # seconds between pulls from a teammate's outbox for a missing message
-PULL_TRIES = 3  # outbox requests for one missed reading before it counts as never sent
-MAX_PULLS = 64  # outbox requests per reconciliation pass (one pass per step)
-SETTLE = 2.0  # seconds of reconciliation after the last step, for what only relays can bring
 END_GRACE = 2.0  # seconds to still gather the last readings once the mission is over
 FOREIGN_GRACE = 1.0  # seconds of only another mission's clock before a robot gives up
 
@@ -105,11 +103,6 @@ class AgentShell:
         self.acted_upto: dict[str, int] = {}
         self.fused_upto = -1  # last step whose readings were fused (lockstep)
         self.outbox = Outbox(scenario, robot)
-        # reconciliation: per teammate, every reading up to this seq is fused or given up on;
-        # and the outbox requests made so far for each reading still missing
-        self.synced: dict[str, int] = {}
-        self.pull_tries: dict[tuple[str, int], int] = {}
-        self.reconciled = 0  # readings fused late by reconciliation
         self.clock: Clock | None = None
         self.world_seen = time.monotonic()
         self.rejected: dict[str, int] = {}
@@ -118,6 +111,8 @@ class AgentShell:
         # only under this lock, so a snapshot never has a reading's counts without its key
         self._belief_lock = threading.Lock()
         self.ctx = TeamContext(scenario, self.core.grid)
+        self.reconciler = Reconciler(self.teammates, self.keys, self.ctx, self._ask,
+                                     self._fuse_late, self._reject)
         self.foreign_since: float | None = None  # first clock of another mission, before ours
         self.msgs_in = self.msgs_out = 0
         self.wait_timeouts = 0
@@ -287,9 +282,12 @@ class AgentShell:
         if self.keys.who(key) != m.robot:
             raise ProtocolError("ConfirmationMsg", f"robot {m.robot!r} on key {key}")
 
+    def _query_outbox(self, robot: str, want: list) -> bytes | None:
+        return self.bus.query(self.keys.robot(robot, "outbox"), msgpack.packb(want), timeout=0.5)
+
     def _pull(self, robot: str, topic: str, want: list) -> None:
         """Ask a teammate's outbox for a message we should have had by now."""
-        raw = self.bus.query(self.keys.robot(robot, "outbox"), msgpack.packb(want), timeout=0.5)
+        raw = self._query_outbox(robot, want)
         if raw:  # b"": it has no such message
             self._handle("sample", self.keys.robot(robot, topic), raw)
 
@@ -479,14 +477,9 @@ class AgentShell:
             pass
         self._settle()
         self.publish_state()
-        seen = self.core.belief.seen
-        gaps = {r: [q for q in range(self.acted_upto.get(r, -1) + 1) if (r, q) not in seen]
-                for r in self.teammates}
-        gaps = {r: g for r, g in gaps.items() if g}
+        gaps = self.reconciler.never_fused(self.core.belief.seen, self.acted_upto)
         if gaps:
-            log.info("readings never fused: %s", "; ".join(
-                f"{r} steps {','.join(map(str, g[:8]))}{' ...' if len(g) > 8 else ''}"
-                for r, g in gaps.items()))
+            log.info("readings never fused: %s", gaps)
         rejected = self.rejections()
         kinds = ", ".join(f"{k} {n}" for k, n in sorted(rejected.items()))
         log.info("mission over at step %d: %.1f m travelled, %d messages in, %d out, "
@@ -508,52 +501,15 @@ class AgentShell:
         self.core.refresh()
 
     def _reconcile(self, upto: int) -> None:
-        """Fetch what a partition, a lapsed lease or lost messages kept from this robot: each
-        present teammate's readings up to step `upto` not fused here, from its outbox. Fusion
-        is order-free and idempotent, so robots that fused the same readings hold the same
-        belief, whatever the order; task hits in those readings carry the confirmations the
-        world credited. A reading the sender's outbox says it does not have (an empty answer) after
-        PULL_TRIES requests (it did not act then, or kept it no longer) is given up on; no
-        answer at all (out of reach for now) is no try. Without anything missing
-        (every fault-free step) this sends nothing."""
-        seen, pulls, before = self.core.belief.seen, 0, self.reconciled
-        for r in self.teammates:
-            if r not in self.present and r not in self.joining:
-                continue  # out of reach now: reconciled once it is back (or via others)
-            last = min(upto, self.acted_upto.get(r, -1))
-            mark = self.synced.get(r, -1)
-            for seq in range(mark + 1, last + 1):
-                key = (r, seq)
-                if key not in seen and pulls < MAX_PULLS:
-                    tries = self.pull_tries.get(key, 0)
-                    if tries < PULL_TRIES:
-                        pulls += 1
-                        got = self._pull_reading(r, seq)
-                        if got is None:  # no answer: out of reach for now, try next pass
-                            break
-                        if got:
-                            self.reconciled += 1
-                        else:
-                            self.pull_tries[key] = tries + 1
-                resolved = key in seen or self.pull_tries.get(key, 0) >= PULL_TRIES
-                if resolved and mark == seq - 1:
-                    mark = seq
-                    self.pull_tries.pop(key, None)
-            self.synced[r] = mark
-        for r in self.teammates:  # out of reach: what reachable teammates heard of it
-            if r not in self.present:
-                for via in self.teammates:
-                    if (via in self.present or via in self.joining) and self._relayed(r, via):
-                        break
-        if self.reconciled > before:
-            log.info("reconciled: fused %d readings missed earlier (%d in all)",
-                     self.reconciled - before, self.reconciled)
+        """A reconciliation pass over the readings up to step `upto` (see reconcile.py)."""
+        self.reconciler.reconcile(upto, self.core.belief.seen, self.present, self.joining,
+                                  self.acted_upto)
 
     def _settle(self) -> None:
         """After the last step, if this robot ever had to reconcile: a few more passes for
         SETTLE seconds, while every teammate does the same, so that the last step's readings
         also reach robots that only a relay can reach. A fault-free mission skips it."""
-        if not self.reconciled:
+        if not self.reconciler.reconciled:
             return
         end = time.monotonic() + SETTLE
         while time.monotonic() < end:
@@ -561,56 +517,24 @@ class AgentShell:
             self._reconcile(self.core.step)
             self.core.refresh()
 
-    def _relayed(self, robot: str, via: str) -> bool:
-        """Fuse what teammate `via` relays of `robot`'s readings from our watermark on; whether
-        it relayed any we lacked."""
-        since = self.synced.get(robot, -1) + 1
-        raw = self.bus.query(self.keys.robot(via, "outbox"),
-                             msgpack.packb(["relay", robot, since]), timeout=0.5)
-        if raw is None:
-            return False
-        self._back(via)  # it answered
-        try:
-            msgs = read_relay(raw, via, robot, since, self.ctx)
-        except ProtocolError as e:
-            self._reject(e)
-            return False
+    def _ask(self, who: str, want: list) -> bytes | None:
+        """Teammate `who`'s outbox answer to `want` (None: no answer); one that answers is
+        back."""
+        raw = self._query_outbox(who, want)
+        if raw is not None:
+            self._back(who)  # it answered
+        return raw
+
+    def _fuse_late(self, msgs: list[tuple[ReadingMsg, bytes]]) -> int:
+        """Fuse readings reconciliation fetched, keeping each new one to relay; how many were
+        new. The caller refreshes the core's values once, after a pass."""
         fresh = 0
         with self._belief_lock:
-            for m, item in msgs:
+            for m, raw in msgs:
                 if self.core.on_reading(m.to_core()):
                     fresh += 1
-                    self.outbox.keep_heard(m, item)
-        self.reconciled += fresh
-        mark, seen = since - 1, self.core.belief.seen
-        while (robot, mark + 1) in seen:
-            mark += 1
-        self.synced[robot] = mark
-        return fresh > 0
-
-    def _pull_reading(self, robot: str, seq: int) -> bool | None:
-        """One missed reading from its sender's outbox, checked and fused: True if it was,
-        False if the sender has no such reading (or sent a bad one), None without an answer."""
-        key = self.keys.robot(robot, "detections")
-        raw = self.bus.query(self.keys.robot(robot, "outbox"), msgpack.packb(["reading", seq]),
-                             timeout=0.5)
-        if raw is None:
-            return None
-        self._back(robot)  # it answered
-        if not raw:
-            return False
-        try:
-            m = decode_strict(ReadingMsg, raw)
-            m.validate(self.ctx)
-            if m.robot != robot or m.seq != seq:
-                raise ProtocolError("ReadingMsg", f"{m.robot!r} seq {m.seq} on {key}")
-        except ProtocolError as e:
-            self._reject(e)
-            return False
-        with self._belief_lock:  # the caller refreshes the core's values once, after a pass
-            self.core.on_reading(m.to_core())
-        self.outbox.keep_heard(m, raw)
-        return True
+                    self.outbox.keep_heard(m, raw)
+        return fresh
 
     def _wait_open(self, step: int) -> None:
         while self.clock.step < step or self.clock.state != "running":

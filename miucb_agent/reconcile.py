@@ -1,0 +1,140 @@
+"""Reconciliation: the teammates' readings a partition, a lapsed lease or lost messages kept
+from this robot, fetched afterwards from their outboxes, directly or through a teammate that
+heard them (docs/faults-and-chaos.md).
+
+Fusion is order-free and idempotent, so robots that fused the same readings hold the same
+belief, whatever the order. The bookkeeping here (how far each teammate is reconciled, the
+tries per missing reading, when to give up) never touches the bus: the shell passes in how to
+ask a teammate's outbox and how to fuse what comes back.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+
+from miucb_world.kernel.checks import decode_strict
+from miucb_world.kernel.wire import Keys, ProtocolError
+
+from .outbox import read_relay
+from .protocol import ReadingMsg, TeamContext
+
+log = logging.getLogger("miucb.agent")
+
+PULL_TRIES = 3  # outbox requests for one missed reading before it counts as never sent
+MAX_PULLS = 64  # outbox requests per reconciliation pass (one pass per step)
+SETTLE = 2.0  # seconds of reconciliation after the last step, for what only relays can bring
+
+# a teammate's outbox answer to a request (None: no answer, out of reach for now)
+Ask = Callable[[str, list], bytes | None]
+# fuse checked readings with their payloads; how many were new
+Fuse = Callable[[list[tuple[ReadingMsg, bytes]]], int]
+
+
+class Reconciler:
+    """How far this robot has reconciled each teammate's readings, and the passes that fetch
+    the rest."""
+
+    def __init__(self, teammates: list[str], keys: Keys, ctx: TeamContext, ask: Ask,
+                 fuse: Fuse, reject: Callable[[ProtocolError], None]):
+        self.teammates = teammates
+        self.keys = keys
+        self.ctx = ctx
+        self._ask, self._fuse, self._reject = ask, fuse, reject
+        # per teammate, every reading up to this seq is fused or given up on; and the outbox
+        # requests made so far for each reading still missing
+        self.synced: dict[str, int] = {}
+        self.pull_tries: dict[tuple[str, int], int] = {}
+        self.reconciled = 0  # readings fused late by reconciliation
+
+    def reconcile(self, upto: int, seen: set[tuple[str, int]], present: set[str],
+                  joining: set[str], acted_upto: dict[str, int]) -> None:
+        """One pass: each present teammate's readings up to step `upto` not in `seen` (the
+        belief's fused keys), from its outbox; task hits in those readings carry the
+        confirmations the world credited. A reading the sender's outbox says it does not have
+        (an empty answer) after PULL_TRIES requests (it did not act then, or kept it no longer)
+        is given up on; no answer at all (out of reach for now) is no try. `present` and
+        `joining` are the shell's own sets: a teammate that answers moves from one to the
+        other during the pass. Without anything missing (every fault-free step) this sends
+        nothing."""
+        pulls, before = 0, self.reconciled
+        for r in self.teammates:
+            if r not in present and r not in joining:
+                continue  # out of reach now: reconciled once it is back (or via others)
+            last = min(upto, acted_upto.get(r, -1))
+            mark = self.synced.get(r, -1)
+            for seq in range(mark + 1, last + 1):
+                key = (r, seq)
+                if key not in seen and pulls < MAX_PULLS:
+                    tries = self.pull_tries.get(key, 0)
+                    if tries < PULL_TRIES:
+                        pulls += 1
+                        got = self._pull_reading(r, seq)
+                        if got is None:  # no answer: out of reach for now, try next pass
+                            break
+                        if got:
+                            self.reconciled += 1
+                        else:
+                            self.pull_tries[key] = tries + 1
+                resolved = key in seen or self.pull_tries.get(key, 0) >= PULL_TRIES
+                if resolved and mark == seq - 1:
+                    mark = seq
+                    self.pull_tries.pop(key, None)
+            self.synced[r] = mark
+        for r in self.teammates:  # out of reach: what reachable teammates heard of it
+            if r not in present:
+                for via in self.teammates:
+                    if (via in present or via in joining) and self._relayed(r, via, seen):
+                        break
+        if self.reconciled > before:
+            log.info("reconciled: fused %d readings missed earlier (%d in all)",
+                     self.reconciled - before, self.reconciled)
+
+    def _relayed(self, robot: str, via: str, seen: set[tuple[str, int]]) -> bool:
+        """Fuse what teammate `via` relays of `robot`'s readings from our watermark on; whether
+        it relayed any we lacked."""
+        since = self.synced.get(robot, -1) + 1
+        raw = self._ask(via, ["relay", robot, since])
+        if raw is None:
+            return False
+        try:
+            msgs = read_relay(raw, via, robot, since, self.ctx)
+        except ProtocolError as e:
+            self._reject(e)
+            return False
+        fresh = self._fuse(msgs)
+        self.reconciled += fresh
+        mark = since - 1
+        while (robot, mark + 1) in seen:
+            mark += 1
+        self.synced[robot] = mark
+        return fresh > 0
+
+    def _pull_reading(self, robot: str, seq: int) -> bool | None:
+        """One missed reading from its sender's outbox, checked and fused: True if it was,
+        False if the sender has no such reading (or sent a bad one), None without an answer."""
+        key = self.keys.robot(robot, "detections")
+        raw = self._ask(robot, ["reading", seq])
+        if raw is None:
+            return None
+        if not raw:
+            return False
+        try:
+            m = decode_strict(ReadingMsg, raw)
+            m.validate(self.ctx)
+            if m.robot != robot or m.seq != seq:
+                raise ProtocolError("ReadingMsg", f"{m.robot!r} seq {m.seq} on {key}")
+        except ProtocolError as e:
+            self._reject(e)
+            return False
+        self._fuse([(m, raw)])  # new: the pass asks only for readings not in `seen`
+        return True
+
+    def never_fused(self, seen: set[tuple[str, int]], acted_upto: dict[str, int]) -> str:
+        """The teammates' readings, up to the last step each is known to have acted in, that
+        were never fused here, for the log ("" if none)."""
+        gaps = {r: [q for q in range(acted_upto.get(r, -1) + 1) if (r, q) not in seen]
+                for r in self.teammates}
+        return "; ".join(
+            f"{r} steps {','.join(map(str, g[:8]))}{' ...' if len(g) > 8 else ''}"
+            for r, g in gaps.items() if g)
