@@ -30,11 +30,8 @@ from miucb_world.kernel.scenario import RuntimeSpec, Scenario
 from miucb_world.kernel.sensing import HOLD, reply_to_result
 from miucb_world.kernel.wire import (
     MAX_PAYLOAD,
-    Clock,
     Keys,
     ProtocolError,
-    StepReply,
-    StepRequest,
     encode,
     fingerprint,
 )
@@ -48,33 +45,14 @@ from .protocol import (
     ReadingMsg,
     StateMsg,
     TeamContext,
-    check_clock,
-    check_step_reply,
 )
 from .reconcile import SETTLE, Reconciler
+from .world_link import Behind, MissionOver, WorldGone, WorldLink
 
 log = logging.getLogger("miucb.agent")
 
 PULL_AFTER = 1.0  # seconds between pulls from a teammate's outbox for a missing message
 END_GRACE = 2.0  # seconds to still gather the last readings once the mission is over
-FOREIGN_GRACE = 1.0  # seconds of only another mission's clock before a robot gives up
-
-
-class MissionOver(Exception):
-    pass
-
-
-class WorldGone(Exception):
-    """The world has not been heard from for `world_timeout` seconds, or speaks of another
-    mission."""
-
-
-class Behind(Exception):
-    """The world has moved past the step this robot tried to act in."""
-
-    def __init__(self, open_step: int):
-        super().__init__(open_step)
-        self.open_step = open_step
 
 
 class AgentShell:
@@ -103,17 +81,16 @@ class AgentShell:
         self.acted_upto: dict[str, int] = {}
         self.fused_upto = -1  # last step whose readings were fused (lockstep)
         self.outbox = Outbox(scenario, robot)
-        self.clock: Clock | None = None
-        self.world_seen = time.monotonic()
         self.rejected: dict[str, int] = {}
         self._reject_lock = threading.Lock()  # queryables reject on Zenoh threads
         # the belief queryable copies on a Zenoh thread: the main thread changes the belief
         # only under this lock, so a snapshot never has a reading's counts without its key
         self._belief_lock = threading.Lock()
         self.ctx = TeamContext(scenario, self.core.grid)
+        self.world = WorldLink(bus, self.keys, robot, self.ctx, runtime, self.config,
+                               self._reject)
         self.reconciler = Reconciler(self.teammates, self.keys, self.ctx, self._ask,
                                      self._fuse_late, self._reject)
-        self.foreign_since: float | None = None  # first clock of another mission, before ours
         self.msgs_in = self.msgs_out = 0
         self.wait_timeouts = 0
         self.rate = 0.0
@@ -175,12 +152,7 @@ class AgentShell:
                 item = self.inbox.get_nowait()
             except queue.Empty:
                 item = None
-        if time.monotonic() - self.world_seen > self.runtime.world_timeout:
-            raise WorldGone(f"no word from the world for {self.runtime.world_timeout:g} s")
-        if (self.clock is None and self.foreign_since is not None
-                and time.monotonic() - self.foreign_since > FOREIGN_GRACE):
-            raise WorldGone("the world runs another mission (its scenario, seed or clock "
-                            "differ from ours)")
+        self.world.check_there()
 
     def _handle(self, kind: str, key: str, payload: bytes | None) -> None:
         if kind in ("join", "leave"):
@@ -194,11 +166,7 @@ class AgentShell:
                 raise ProtocolError(_kind_of(key), f"payload on {key} exceeds {MAX_PAYLOAD} "
                                     "bytes")
             if key == self.keys.clock:
-                clock = decode_strict(Clock, payload)
-                if clock.config != self.config and self.foreign_since is None:
-                    self.foreign_since = time.monotonic()
-                check_clock(clock, self.ctx, self.config)
-                self.clock, self.world_seen = clock, time.monotonic()
+                self.world.on_clock(payload)
             elif key.endswith("/plan"):
                 self._accept_plan(decode_strict(PlanMsg, payload), key)
             elif key.endswith("/detections"):
@@ -225,17 +193,14 @@ class AgentShell:
 
     def _liveliness(self, kind: str, who: str) -> None:
         if who == "world":
-            if kind == "join":
-                self.world_seen = time.monotonic()
-            elif self.clock is None or self.clock.state != "done":
-                log.warning("the world is gone; waiting up to %g s for it to come back",
-                            self.runtime.world_timeout)
+            self.world.on_token(kind)
             return
         if who not in self.teammates:
             return
         if kind == "leave" and who in self.present:
-            ending = self.clock is not None and (
-                self.clock.state == "done" or self.clock.step >= self.scenario.mission.steps)
+            clock = self.world.clock
+            ending = clock is not None and (
+                clock.state == "done" or clock.step >= self.scenario.mission.steps)
             (log.info if ending else log.warning)("teammate %s is gone: planning without it",
                                                   who)
             self.present.discard(who)
@@ -318,8 +283,8 @@ class AgentShell:
                 continue
             now = time.monotonic()
             if not finish:
-                self._check_over()
-            elif self.clock.state == "done" and now - start > END_GRACE:
+                self.world.check_over()
+            elif self.world.clock.state == "done" and now - start > END_GRACE:
                 return have
             if now - start > self.runtime.wait_timeout:
                 self.wait_timeouts += 1
@@ -332,10 +297,6 @@ class AgentShell:
                 last_pull = time.monotonic()
                 continue
             self.pump(timeout=0.05)
-
-    def _check_over(self) -> None:
-        if self.clock is not None and self.clock.state == "done":
-            raise MissionOver
 
     # ---- publishing -----------------------------------------------------------------------------
     def _publish(self, topic: str, payload: bytes, reliable: bool, outbox_key: tuple) -> None:
@@ -370,41 +331,12 @@ class AgentShell:
         self.bus.publish(self.keys.robot(self.robot, "state"), encode(s), reliable=False)
 
     # ---- acting ---------------------------------------------------------------------------------
-    def act(self, step: int, action: int) -> StepReply:
-        """Ask the world to execute our step; retry with backoff while draining the inbox (and,
-        in real time, planning). Raises Behind if the world has moved past `step`."""
-        req = encode(StepRequest(robot=self.robot, step=step, action=action))
-        backoff = 0.05
-        while True:
-            raw = self.bus.query(self.keys.step(self.robot), req, timeout=2.0)
-            reply = None if raw is None else self._step_reply(raw, step)
-            if reply is not None:
-                self.world_seen = time.monotonic()
-                if reply.executed:
-                    return reply
-                if reply.mission_over:
-                    raise MissionOver
-                if reply.open_step > step:
-                    raise Behind(reply.open_step)
-            else:
-                log.warning("world did not answer step %d; retrying in %.2f s", step, backoff)
-            end = time.monotonic() + backoff
-            while time.monotonic() < end:
-                if self.runtime.clock == "realtime":
-                    self._think(20)
-                self.pump(timeout=0.02)
-                self._check_over()
-            backoff = min(2.0, backoff * 2)
-
-    def _step_reply(self, raw: bytes, step: int) -> StepReply | None:
-        """The world's reply to our request for `step`, decoded and checked; None if bad."""
-        try:
-            reply = decode_strict(StepReply, raw)
-            check_step_reply(reply, self.ctx, self.robot, step)
-        except ProtocolError as e:
-            self._reject(e)
-            return None
-        return reply
+    def _idle(self) -> None:
+        """While the world does not answer: plan on (in real time), drain the inbox."""
+        if self.runtime.clock == "realtime":
+            self._think(20)
+        self.pump(timeout=0.02)
+        self.world.check_over()
 
     def _belief_reply(self, raw: bytes) -> BeliefMsg | None:
         """A teammate's belief snapshot, decoded and checked; None if bad."""
@@ -416,7 +348,7 @@ class AgentShell:
         return m
 
     def _step(self, step: int, action: int):
-        reply = self.act(step, action)
+        reply = self.world.act(step, action, self._idle)
         result = reply_to_result(reply)
         with self._belief_lock:
             reading = self.core.observe(result, action if step > 0 else None)
@@ -462,11 +394,11 @@ class AgentShell:
                  "+".join(self.core.spec.roles))
         try:
             deadline = time.monotonic() + self.runtime.startup_timeout
-            while self.clock is None or self.clock.state == "waiting":
+            while self.world.clock is None or self.world.clock.state == "waiting":
                 self.pump(timeout=0.1)
-                if self.clock is None and time.monotonic() > deadline:
+                if self.world.clock is None and time.monotonic() > deadline:
                     raise WorldGone(f"no world after {self.runtime.startup_timeout:g} s")
-            self._check_over()
+            self.world.check_over()
             if self.rejoin:
                 self._recover_belief()
             if self.runtime.clock == "lockstep":
@@ -537,8 +469,8 @@ class AgentShell:
         return fresh
 
     def _wait_open(self, step: int) -> None:
-        while self.clock.step < step or self.clock.state != "running":
-            self._check_over()
+        while self.world.clock.step < step or self.world.clock.state != "running":
+            self.world.check_over()
             self.pump(timeout=0.05)
 
     def _think(self, n: int) -> None:
@@ -552,7 +484,7 @@ class AgentShell:
         """The same calls as `deploy.simulate`, in the same order, with waits between them."""
         p = self.scenario.planner
         budget = split_budget(p.iterations, p.rounds)
-        step = self.clock.step if self.rejoin else 0
+        step = self.world.clock.step if self.rejoin else 0
         while True:
             try:
                 self._step(step, HOLD)  # the start look; or, (re)joining, a HOLD in the open step
@@ -584,14 +516,14 @@ class AgentShell:
 
     def _run_realtime(self) -> None:
         rt = self.runtime
-        done_step = self.clock.step if self.rejoin else 0
+        done_step = self.world.clock.step if self.rejoin else 0
         self._step(done_step, HOLD)
         self.core.refresh()
         while True:
             self.pump()
-            self._check_over()
-            if self.clock.step > done_step:
-                done_step = self.clock.step
+            self.world.check_over()
+            if self.world.clock.step > done_step:
+                done_step = self.world.clock.step
                 try:
                     self._step(done_step, self.core.decide())
                     self._reconcile(done_step - 1)

@@ -143,7 +143,7 @@ def agent_state(shell: AgentShell):
         p.root_step, p.root_pose, p.iterations,
         {k: dict(v) for k, v in shell.plans.items()},
         {k: dict(v) for k, v in shell.readings.items()},
-        shell.clock, frozenset(shell.present), frozenset(shell.planning), shell.fused_upto,
+        shell.world.clock, frozenset(shell.present), frozenset(shell.planning), shell.fused_upto,
         tuple(shell.outbox.recent), shell.msgs_out, shell.inbox.qsize(),
     )
 
@@ -416,7 +416,7 @@ def check_replies_rejected(what: str, seed: str, bad, read, good: dict) -> None:
 
 def test_agent_step_replies_are_checked():
     check_replies_rejected("agent step reply", "fuzz:reply", bad_reply,
-                           lambda shell, p: shell._step_reply(p, 1), GOOD_REPLY)
+                           lambda shell, p: shell.world.step_reply(p, 1), GOOD_REPLY)
 
 
 GOOD_BELIEF = {"v": 1, "robot": "green", "step": 1, "n": N_CELLS, "n_pos": [0] * N_CELLS,
