@@ -18,7 +18,6 @@ beliefs agree again (`_reconcile`). Without the world the robot keeps trying for
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 
@@ -37,6 +36,7 @@ from miucb_world.kernel.wire import (
 )
 
 from .core import AgentCore, split_budget
+from .inbox import Inbox, Rejections, check_from, kind_of
 from .outbox import Outbox, belief_snapshot, read_belief
 from .protocol import (
     BeliefMsg,
@@ -73,7 +73,7 @@ class AgentShell:
         # back by liveliness token only: present once a message of theirs verified (a token is
         # unsigned, so alone it can mark a departure but never an arrival)
         self.joining: set[str] = set()
-        self.inbox: queue.Queue[tuple[str, str, bytes | None]] = queue.Queue()
+        self.inbox = Inbox()
         self.plans: dict[tuple[int, int], dict[str, PlanMsg]] = {}
         self.readings: dict[int, dict[str, ReadingMsg]] = {}
         # the latest step each teammate is known to have acted in (from its readings and plans):
@@ -81,77 +81,41 @@ class AgentShell:
         self.acted_upto: dict[str, int] = {}
         self.fused_upto = -1  # last step whose readings were fused (lockstep)
         self.outbox = Outbox(scenario, robot)
-        self.rejected: dict[str, int] = {}
-        self._reject_lock = threading.Lock()  # queryables reject on Zenoh threads
+        self.rejected = Rejections(bus)  # also on Zenoh threads (the queryables)
         # the belief queryable copies on a Zenoh thread: the main thread changes the belief
         # only under this lock, so a snapshot never has a reading's counts without its key
         self._belief_lock = threading.Lock()
         self.ctx = TeamContext(scenario, self.core.grid)
         self.world = WorldLink(bus, self.keys, robot, self.ctx, runtime, self.config,
-                               self._reject)
+                               self.rejected.add)
         self.reconciler = Reconciler(self.teammates, self.keys, self.ctx, self._ask,
-                                     self._fuse_late, self._reject)
+                                     self._fuse_late, self.rejected.add)
         self.msgs_in = self.msgs_out = 0
         self.wait_timeouts = 0
         self.rate = 0.0
         self.last_plan = time.monotonic()
 
-    # ---- Zenoh threads: enqueue only ------------------------------------------------------------
-    def _on_sample(self, key: str, payload: bytes, attachment: bytes | None) -> None:
-        if payload is not None and len(payload) > MAX_PAYLOAD:  # never queue junk that big
-            self.inbox.put(("oversize", key, None))
-            return
-        self.inbox.put(("sample", key, payload))
-
-    def _on_join(self, key: str) -> None:
-        self.inbox.put(("join", key, None))
-
-    def _on_leave(self, key: str) -> None:
-        self.inbox.put(("leave", key, None))
-
+    # ---- queryables: answered on Zenoh threads ---------------------------------------------------
     def _on_outbox(self, key: str, payload: bytes | None) -> bytes | None:
         try:
             return self.outbox.answer(payload)
         except ProtocolError as e:
-            self._reject(e)
+            self.rejected.add(e)
             return None
 
     def _on_belief(self, key: str, payload: bytes | None) -> bytes | None:
         if payload:  # a belief request carries nothing
-            self._reject(ProtocolError("BeliefQuery", f"a payload of {len(payload)} bytes "
-                                       "(a belief request is empty)"))
+            self.rejected.add(ProtocolError("BeliefQuery", f"a payload of {len(payload)} "
+                                            "bytes (a belief request is empty)"))
             return None
         # read on a Zenoh thread while the main thread may fuse
         return belief_snapshot(self.robot, self.core, self._belief_lock, self.ctx)
 
     # ---- inbox ----------------------------------------------------------------------------------
-    def _reject(self, e: ProtocolError) -> None:
-        with self._reject_lock:
-            n = self.rejected.get(e.kind, 0)
-            self.rejected[e.kind] = n + 1
-        if n == 0:
-            log.warning("rejected %s (further ones are only counted)", e)
-
-    def rejections(self) -> dict[str, int]:
-        """Messages rejected here, and by a signing bus underneath (auth:...), per kind."""
-        with self._reject_lock:
-            out = dict(self.rejected)
-        for kind, n in getattr(self.bus, "rejections", dict)().items():
-            out[kind] = out.get(kind, 0) + n
-        return out
-
     def pump(self, timeout: float = 0.0) -> None:
         """Handle everything queued; wait up to `timeout` for the first item."""
-        try:
-            item = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
-        except queue.Empty:
-            item = None
-        while item is not None:
+        for item in self.inbox.take(timeout):
             self._handle(*item)
-            try:
-                item = self.inbox.get_nowait()
-            except queue.Empty:
-                item = None
         self.world.check_there()
 
     def _handle(self, kind: str, key: str, payload: bytes | None) -> None:
@@ -163,7 +127,7 @@ class AgentShell:
         self.msgs_in += 1
         try:
             if kind == "oversize":
-                raise ProtocolError(_kind_of(key), f"payload on {key} exceeds {MAX_PAYLOAD} "
+                raise ProtocolError(kind_of(key), f"payload on {key} exceeds {MAX_PAYLOAD} "
                                     "bytes")
             if key == self.keys.clock:
                 self.world.on_clock(payload)
@@ -174,11 +138,14 @@ class AgentShell:
                 self._accept_reading(m, key)
                 self.outbox.keep_heard(m, payload)
             elif key.endswith("/confirmations"):
-                self._check_confirmation(decode_strict(ConfirmationMsg, payload), key)
+                # checked and counted only: the same cells come in the sender's reading
+                # (task_hits), which is what gets fused, at the lockstep point, so runs stay
+                # reproducible
+                check_from(decode_strict(ConfirmationMsg, payload), key, self.keys, self.ctx)
             else:
                 return
         except ProtocolError as e:
-            self._reject(e)
+            self.rejected.add(e)
             return
         self._back(self.keys.who(key))
 
@@ -212,9 +179,7 @@ class AgentShell:
             self.joining.add(who)  # present once it speaks (see _handle)
 
     def _accept_plan(self, m: PlanMsg, key: str) -> None:
-        m.validate(self.ctx)
-        if self.keys.who(key) != m.robot:
-            raise ProtocolError("PlanMsg", f"robot {m.robot!r} on key {key}")
+        check_from(m, key, self.keys, self.ctx)
         self._moved_to(m.robot, m.step)  # a plan from step s is made after acting in s
         if self.runtime.clock == "realtime":
             self.core.on_plan(m.to_core())
@@ -222,9 +187,7 @@ class AgentShell:
             self.plans.setdefault((m.step, m.round), {})[m.robot] = m
 
     def _accept_reading(self, m: ReadingMsg, key: str) -> None:
-        m.validate(self.ctx)
-        if self.keys.who(key) != m.robot:
-            raise ProtocolError("ReadingMsg", f"robot {m.robot!r} on key {key}")
+        check_from(m, key, self.keys, self.ctx)
         self._moved_to(m.robot, m.seq)
         if m.robot in self.present and m.robot not in self.planning:
             self.planning.add(m.robot)  # a rejoined teammate that acts again will plan again
@@ -239,13 +202,6 @@ class AgentShell:
     def _moved_to(self, robot: str, step: int) -> None:
         if step > self.acted_upto.get(robot, -1):
             self.acted_upto[robot] = step
-
-    def _check_confirmation(self, m: ConfirmationMsg, key: str) -> None:
-        """Checked and counted only: the same cells come in the sender's reading (task_hits),
-        which is what gets fused, at the lockstep point, so runs stay reproducible."""
-        m.validate(self.ctx)
-        if self.keys.who(key) != m.robot:
-            raise ProtocolError("ConfirmationMsg", f"robot {m.robot!r} on key {key}")
 
     def _query_outbox(self, robot: str, want: list) -> bytes | None:
         return self.bus.query(self.keys.robot(robot, "outbox"), msgpack.packb(want), timeout=0.5)
@@ -324,7 +280,7 @@ class AgentShell:
         s = StateMsg(robot=self.robot, roles=list(c.spec.roles), step=c.step, pose=c.pose,
                      distance=c.distance, iterations_per_s=self.rate,
                      plan_age_s=time.monotonic() - self.last_plan, msgs_in=self.msgs_in,
-                     msgs_out=self.msgs_out, rejected=self.rejections(),
+                     msgs_out=self.msgs_out, rejected=self.rejected.counts(),
                      faults=getattr(self.bus, "fault_counters", dict)(),
                      confirmed=int(c.belief.confirmed.sum()), wait_timeouts=self.wait_timeouts,
                      belief_digest=c.belief.digest())
@@ -343,7 +299,7 @@ class AgentShell:
         try:
             m = read_belief(raw, self.ctx)
         except ProtocolError as e:
-            self._reject(e)
+            self.rejected.add(e)
             return None
         return m
 
@@ -382,13 +338,13 @@ class AgentShell:
     # ---- the mission ----------------------------------------------------------------------------
     def run(self) -> None:
         k = self.keys
-        self.bus.subscribe(k.robots("plan"), self._on_sample)
-        self.bus.subscribe(k.robots("detections"), self._on_sample)
-        self.bus.subscribe(k.robots("confirmations"), self._on_sample)  # checked, counted
-        self.bus.subscribe(k.clock, self._on_sample)
+        self.bus.subscribe(k.robots("plan"), self.inbox.on_sample)
+        self.bus.subscribe(k.robots("detections"), self.inbox.on_sample)
+        self.bus.subscribe(k.robots("confirmations"), self.inbox.on_sample)  # checked, counted
+        self.bus.subscribe(k.clock, self.inbox.on_sample)
         self.bus.serve(k.robot(self.robot, "outbox"), self._on_outbox)
         self.bus.serve(k.robot(self.robot, "belief"), self._on_belief)
-        self.bus.watch(k.alive_all, self._on_join, self._on_leave)
+        self.bus.watch(k.alive_all, self.inbox.on_join, self.inbox.on_leave)
         self.bus.declare_token(k.alive(self.robot))
         log.info("agent %s up (%s), waiting for the world", self.robot,
                  "+".join(self.core.spec.roles))
@@ -412,7 +368,7 @@ class AgentShell:
         gaps = self.reconciler.never_fused(self.core.belief.seen, self.acted_upto)
         if gaps:
             log.info("readings never fused: %s", gaps)
-        rejected = self.rejections()
+        rejected = self.rejected.counts()
         kinds = ", ".join(f"{k} {n}" for k, n in sorted(rejected.items()))
         log.info("mission over at step %d: %.1f m travelled, %d messages in, %d out, "
                  "%d rejected%s, %d waits timed out; belief %s, %d confirmed", self.core.step,
@@ -535,9 +491,3 @@ class AgentShell:
             if time.monotonic() - self.last_plan >= 1.0 / rt.plan_rate:
                 self.publish_plan(0)
 
-
-def _kind_of(key: str) -> str:
-    """The message kind a key carries (for rejections that happen before decoding)."""
-    topic = key.rsplit("/", 1)[-1]
-    return {"clock": "Clock", "plan": "PlanMsg", "detections": "ReadingMsg",
-            "confirmations": "ConfirmationMsg"}.get(topic, topic)

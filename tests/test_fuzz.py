@@ -130,7 +130,7 @@ def new_agent(clock: str = "lockstep") -> AgentShell:
     shell._handle("sample", KEYS.robot("blue", "detections"), msgpack.packb(GOOD_READING_BLUE))
     shell._fuse_step(0)
     shell._handle("sample", KEYS.robot("green", "plan"), msgpack.packb(GOOD_PLAN))
-    assert sum(shell.rejections().values()) == 0, shell.rejected
+    assert sum(shell.rejected.counts().values()) == 0, shell.rejected.counts()
     return shell
 
 
@@ -144,7 +144,7 @@ def agent_state(shell: AgentShell):
         {k: dict(v) for k, v in shell.plans.items()},
         {k: dict(v) for k, v in shell.readings.items()},
         shell.world.clock, frozenset(shell.present), frozenset(shell.planning), shell.fused_upto,
-        tuple(shell.outbox.recent), shell.msgs_out, shell.inbox.qsize(),
+        tuple(shell.outbox.recent), shell.msgs_out, shell.inbox.queue.qsize(),
     )
 
 
@@ -244,7 +244,7 @@ def test_agent_handle_rejects_junk_and_bad_messages(topic):
     rng = random.Random(f"fuzz:{topic}")
     key_of, make = AGENT_TOPICS[topic]
     make = make or bad_clock(shell.config)
-    total = lambda: sum(shell.rejections().values())  # noqa: E731
+    total = lambda: sum(shell.rejected.counts().values())  # noqa: E731
     junk = random_bytes(rng, N_RANDOM)
     wrong = packs(rng, N_SEMANTIC, make)
     if topic == "plan":  # wrong keys: a good plan on an unknown robot's key, or another's
@@ -263,7 +263,7 @@ def test_agent_handle_rejects_junk_and_bad_messages(topic):
                        lambda: agent_state(shell), total,
                        [("msgs_in", lambda: shell.msgs_in, n_in + len(junk) + len(wrong))])
     # and an oversized payload never reaches the queue
-    shell._on_sample(key_of(shell), b"\x00" * (2 << 20), None)
+    shell.inbox.on_sample(key_of(shell), b"\x00" * (2 << 20), None)
     before = total()
     shell.pump()
     assert total() == before + 1
@@ -276,7 +276,7 @@ def test_agent_handle_rejects_junk_and_bad_messages(topic):
             "confirmations": msgpack.packb(GOOD_CONFIRMATION)}[topic]
     r = total()
     shell._handle("sample", KEYS.robot("green", topic) if topic != "clock" else KEYS.clock, good)
-    assert total() == r, shell.rejections()
+    assert total() == r, shell.rejected.counts()
     if topic != "confirmations":  # confirmations are only checked, never stored
         assert agent_state(shell) != before_state
 
@@ -284,7 +284,7 @@ def test_agent_handle_rejects_junk_and_bad_messages(topic):
 def test_agent_realtime_plans_and_readings_reject_without_touching_the_planner():
     shell = new_agent("realtime")
     rng = random.Random("fuzz:realtime")
-    total = lambda: sum(shell.rejections().values())  # noqa: E731
+    total = lambda: sum(shell.rejected.counts().values())  # noqa: E731
     wrong = packs(rng, 2000, bad_plan) + packs(rng, 2000, bad_reading)
     keys = [KEYS.robot("green", "plan")] * 2000 + [
         KEYS.robot(rng.choice(["green", "blue"]), "detections") for _ in range(2000)]
@@ -315,9 +315,9 @@ def test_agent_handle_rejects_arbitrary_msgpack(value, topic):
     """Property: any msgpack value on any topic (none is a valid message) is rejected, once."""
     shell = HYPO_SHELL
     key = KEYS.clock if topic == "clock" else KEYS.robot("green", topic)
-    before, r = agent_state(shell), sum(shell.rejections().values())
+    before, r = agent_state(shell), sum(shell.rejected.counts().values())
     shell._handle("sample", key, msgpack.packb(value, use_bin_type=True))
-    assert sum(shell.rejections().values()) == r + 1
+    assert sum(shell.rejected.counts().values()) == r + 1
     assert agent_state(shell) == before
 
 
@@ -337,7 +337,7 @@ def test_agent_outbox_queryable_rejects_junk_and_bad_requests():
     shell = new_agent()
     shell.publish_plan(0)  # something in the outbox to leak
     rng = random.Random("fuzz:outbox")
-    total = lambda: sum(shell.rejections().values())  # noqa: E731
+    total = lambda: sum(shell.rejected.counts().values())  # noqa: E731
     key = KEYS.robot("red", "outbox")
     junk = random_bytes(rng, N_RANDOM)
     wrong = packs(rng, N_SEMANTIC, bad_outbox)
@@ -363,7 +363,7 @@ def test_agent_outbox_queryable_rejects_junk_and_bad_requests():
 def test_agent_belief_queryable_rejects_any_payload():
     shell = new_agent()
     rng = random.Random("fuzz:belief")
-    total = lambda: sum(shell.rejections().values())  # noqa: E731
+    total = lambda: sum(shell.rejected.counts().values())  # noqa: E731
     key = KEYS.robot("red", "belief")
     junk = random_bytes(rng, N_RANDOM, min_len=1)
     wrong = packs(rng, N_SEMANTIC, lambda r: r.choice(
@@ -403,7 +403,7 @@ def check_replies_rejected(what: str, seed: str, bad, read, good: dict) -> None:
     semantically wrong payload, counts it, changes nothing; and takes the good one."""
     shell = new_agent()
     rng = random.Random(seed)
-    total = lambda: sum(shell.rejections().values())  # noqa: E731
+    total = lambda: sum(shell.rejected.counts().values())  # noqa: E731
     junk = random_bytes(rng, N_RANDOM)
     wrong = packs(rng, N_SEMANTIC, bad)
     for name, payloads in (("random bytes", junk), ("semantic", wrong)):
