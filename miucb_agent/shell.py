@@ -5,14 +5,11 @@ plans, acts and publishes. In lockstep the calls into the core happen in exactly
 `deploy.simulate` makes them, so a fault-free multi-process mission reproduces an in-process one.
 
 Nothing here blocks on the network for long: waits are bounded, and while waiting the inbox keeps
-being drained. A teammate's message that has not arrived after a second is pulled from that
-teammate's outbox (a queryable with its recent messages), again every second; one still missing
-after `wait_timeout` is given up on and counted. A teammate known to have acted past the step a
-message belongs to, whose outbox does not have it, did not take part in that step (it was down or
-behind) and is not waited for. After a partition heals (or a lease lapses and is renewed),
-each robot fetches the teammates' readings it never fused from their outboxes, so the team's
-beliefs agree again (`_reconcile`). Without the world the robot keeps trying for
-`world_timeout` seconds (the world may be restarting), then exits.
+being drained. The shell wires the bus and runs the mission; the parts it is made of are
+`inbox` (the queue, the checks, the rejection counts), `outbox` (what it keeps and answers for
+teammates), `gather` (the lockstep waits for teammates' messages, with pulls from their
+outboxes), `reconcile` (the readings a partition or a lapsed lease kept from it, fetched
+afterwards) and `world_link` (the clock, and step requests retried while the world restarts).
 """
 
 from __future__ import annotations
@@ -27,35 +24,23 @@ from miucb_world.kernel.bus import Bus
 from miucb_world.kernel.checks import decode_strict
 from miucb_world.kernel.scenario import RuntimeSpec, Scenario
 from miucb_world.kernel.sensing import HOLD, reply_to_result
-from miucb_world.kernel.wire import (
-    MAX_PAYLOAD,
-    Keys,
-    ProtocolError,
-    encode,
-    fingerprint,
-)
+from miucb_world.kernel.wire import MAX_PAYLOAD, Keys, ProtocolError, encode, fingerprint
 
 from .core import AgentCore, split_budget
+from .gather import Gatherer
 from .inbox import Inbox, Rejections, check_from, kind_of
 from .outbox import Outbox, belief_snapshot, read_belief
-from .protocol import (
-    BeliefMsg,
-    ConfirmationMsg,
-    PlanMsg,
-    ReadingMsg,
-    StateMsg,
-    TeamContext,
-)
+from .protocol import BeliefMsg, ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg, TeamContext
 from .reconcile import SETTLE, Reconciler
 from .world_link import Behind, MissionOver, WorldGone, WorldLink
 
 log = logging.getLogger("miucb.agent")
 
-PULL_AFTER = 1.0  # seconds between pulls from a teammate's outbox for a missing message
-END_GRACE = 2.0  # seconds to still gather the last readings once the mission is over
-
 
 class AgentShell:
+    """One robot's process: its bus, its inbox and outbox, and the mission loop around its
+    core."""
+
     def __init__(self, scenario: Scenario, robot: str, seed: int, bus: Bus, mission: str,
                  runtime: RuntimeSpec, rejoin: bool = False):
         self.scenario = scenario
@@ -88,10 +73,11 @@ class AgentShell:
         self.ctx = TeamContext(scenario, self.core.grid)
         self.world = WorldLink(bus, self.keys, robot, self.ctx, runtime, self.config,
                                self.rejected.add)
+        self.gatherer = Gatherer(self.teammates, self.acted_upto, self.world, runtime,
+                                 self._pull, self.pump)
         self.reconciler = Reconciler(self.teammates, self.keys, self.ctx, self._ask,
                                      self._fuse_late, self.rejected.add)
         self.msgs_in = self.msgs_out = 0
-        self.wait_timeouts = 0
         self.rate = 0.0
         self.last_plan = time.monotonic()
 
@@ -212,48 +198,6 @@ class AgentShell:
         if raw:  # b"": it has no such message
             self._handle("sample", self.keys.robot(robot, topic), raw)
 
-    def _gather(self, have: dict, who: set[str], topic: str, want: list, what: str,
-                sent_by: int, finish: bool = False) -> dict:
-        """Wait until every robot of `who` still there has its message in `have` (filled by
-        the inbox). A teammate sends the message before it acts in step `sent_by` (a reading of
-        step s before acting in s + 1, a plan for step t before acting in t), and keeps it in
-        its outbox: one known to have acted in `sent_by` or later whose outbox has nothing for
-        us did not send it (it was down or behind, and the world went on without it), so it is
-        not waited for. With `finish`, the end of the mission does not stop the wait (for at
-        most END_GRACE more seconds): the last readings are still fused."""
-        start = last_pull = time.monotonic()
-        skipped: set[str] = set()
-        while True:
-            missing = [r for r in self.teammates if r in who and r not in have
-                       and r not in skipped]
-            if not missing:
-                return have
-            past = [r for r in missing if self.acted_upto.get(r, -1) >= sent_by]
-            if past:
-                for r in past:
-                    self._pull(r, topic, want)
-                    if r not in have:
-                        skipped.add(r)
-                        log.info("no %s from %s: it acted in step %d without one; going on",
-                                 what, r, self.acted_upto[r])
-                continue
-            now = time.monotonic()
-            if not finish:
-                self.world.check_over()
-            elif self.world.clock.state == "done" and now - start > END_GRACE:
-                return have
-            if now - start > self.runtime.wait_timeout:
-                self.wait_timeouts += 1
-                log.warning("no %s from %s after %.0f s: going on without", what,
-                            ", ".join(missing), now - start)
-                return have
-            if now - last_pull > PULL_AFTER:
-                for r in missing:
-                    self._pull(r, topic, want)
-                last_pull = time.monotonic()
-                continue
-            self.pump(timeout=0.05)
-
     # ---- publishing -----------------------------------------------------------------------------
     def _publish(self, topic: str, payload: bytes, reliable: bool, outbox_key: tuple) -> None:
         self.outbox.put(outbox_key, payload)
@@ -282,8 +226,8 @@ class AgentShell:
                      plan_age_s=time.monotonic() - self.last_plan, msgs_in=self.msgs_in,
                      msgs_out=self.msgs_out, rejected=self.rejected.counts(),
                      faults=getattr(self.bus, "fault_counters", dict)(),
-                     confirmed=int(c.belief.confirmed.sum()), wait_timeouts=self.wait_timeouts,
-                     belief_digest=c.belief.digest())
+                     confirmed=int(c.belief.confirmed.sum()),
+                     wait_timeouts=self.gatherer.timeouts, belief_digest=c.belief.digest())
         self.bus.publish(self.keys.robot(self.robot, "state"), encode(s), reliable=False)
 
     # ---- acting ---------------------------------------------------------------------------------
@@ -373,12 +317,13 @@ class AgentShell:
         log.info("mission over at step %d: %.1f m travelled, %d messages in, %d out, "
                  "%d rejected%s, %d waits timed out; belief %s, %d confirmed", self.core.step,
                  self.core.distance, self.msgs_in, self.msgs_out, sum(rejected.values()),
-                 f" ({kinds})" if kinds else "", self.wait_timeouts, self.core.belief.digest(),
-                 int(self.core.belief.confirmed.sum()))
+                 f" ({kinds})" if kinds else "", self.gatherer.timeouts,
+                 self.core.belief.digest(), int(self.core.belief.confirmed.sum()))
 
     def _fuse_step(self, step: int) -> None:
-        have = self._gather(self.readings.setdefault(step, {}), self.present, "detections",
-                            ["reading", step], f"step-{step} readings", step + 1, finish=True)
+        have = self.gatherer.gather(self.readings.setdefault(step, {}), self.present,
+                                    "detections", ["reading", step], f"step-{step} readings",
+                                    step + 1, finish=True)
         with self._belief_lock:
             for r in self.teammates:
                 if r in have:
@@ -456,8 +401,9 @@ class AgentShell:
                     self._think(n)
                     self.publish_plan(rnd)
                     at = self.core.planner.root_step
-                    have = self._gather(self.plans.setdefault((at, rnd), {}), self.planning,
-                                        "plan", ["plan", at, rnd], f"round-{rnd} plans", at + 1)
+                    have = self.gatherer.gather(self.plans.setdefault((at, rnd), {}),
+                                                self.planning, "plan", ["plan", at, rnd],
+                                                f"round-{rnd} plans", at + 1)
                     for r in self.teammates:
                         if r in have:
                             self.core.on_plan(have[r].to_core())
