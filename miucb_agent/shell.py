@@ -189,7 +189,9 @@ class AgentShell:
         if step > self.acted_upto.get(robot, -1):
             self.acted_upto[robot] = step
 
+    # ---- teammates' outboxes --------------------------------------------------------------------
     def _query_outbox(self, robot: str, want: list) -> bytes | None:
+        """One request to a teammate's outbox (None: no answer, out of reach for now)."""
         return self.bus.query(self.keys.robot(robot, "outbox"), msgpack.packb(want), timeout=0.5)
 
     def _pull(self, robot: str, topic: str, want: list) -> None:
@@ -197,6 +199,14 @@ class AgentShell:
         raw = self._query_outbox(robot, want)
         if raw:  # b"": it has no such message
             self._handle("sample", self.keys.robot(robot, topic), raw)
+
+    def _ask(self, who: str, want: list) -> bytes | None:
+        """Teammate `who`'s outbox answer to `want` (None: no answer); one that answers is
+        back."""
+        raw = self._query_outbox(who, want)
+        if raw is not None:
+            self._back(who)  # it answered
+        return raw
 
     # ---- publishing -----------------------------------------------------------------------------
     def _publish(self, topic: str, payload: bytes, reliable: bool, outbox_key: tuple) -> None:
@@ -349,14 +359,6 @@ class AgentShell:
             self.pump(timeout=0.25)
             self._reconcile(self.core.step)
             self.core.refresh()
-
-    def _ask(self, who: str, want: list) -> bytes | None:
-        """Teammate `who`'s outbox answer to `want` (None: no answer); one that answers is
-        back."""
-        raw = self._query_outbox(who, want)
-        if raw is not None:
-            self._back(who)  # it answered
-        return raw
 
     def _fuse_late(self, msgs: list[tuple[ReadingMsg, bytes]]) -> int:
         """Fuse readings reconciliation fetched, keeping each new one to relay; how many were
