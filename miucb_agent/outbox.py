@@ -56,6 +56,7 @@ class Outbox:
             self.kept.popitem(last=False)
 
     def keep_heard(self, m: ReadingMsg, raw: bytes) -> None:
+        """A teammate's reading as it came, to relay to robots that cannot reach its sender."""
         self.heard[(m.robot, m.seq)] = raw
         while len(self.heard) > KEPT_READINGS * max(1, len(self.team - {self.robot})):
             self.heard.popitem(last=False)

@@ -82,6 +82,7 @@ class WorldLink:
                             "differ from ours)")
 
     def check_over(self) -> None:
+        """Raise MissionOver once the world's clock says the mission is done."""
         if self.clock is not None and self.clock.state == "done":
             raise MissionOver
 
