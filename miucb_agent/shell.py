@@ -5,23 +5,18 @@ plans, acts and publishes. In lockstep the calls into the core happen in exactly
 `deploy.simulate` makes them, so a fault-free multi-process mission reproduces an in-process one.
 
 Nothing here blocks on the network for long: waits are bounded, and while waiting the inbox keeps
-being drained. A teammate's message that has not arrived after a second is pulled from that
-teammate's outbox (a queryable with its recent messages), again every second; one still missing
-after `wait_timeout` is given up on and counted. A teammate known to have acted past the step a
-message belongs to, whose outbox does not have it, did not take part in that step (it was down or
-behind) and is not waited for. After a partition heals (or a lease lapses and is renewed),
-each robot fetches the teammates' readings it never fused from their outboxes, so the team's
-beliefs agree again (`_reconcile`). Without the world the robot keeps trying for
-`world_timeout` seconds (the world may be restarting), then exits.
+being drained. The shell wires the bus and runs the mission; the parts it is made of are
+`inbox` (the queue, the checks, the rejection counts), `outbox` (what it keeps and answers for
+teammates), `gather` (the lockstep waits for teammates' messages, with pulls from their
+outboxes), `reconcile` (the readings a partition or a lapsed lease kept from it, fetched
+afterwards) and `world_link` (the clock, and step requests retried while the world restarts).
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
-from collections import OrderedDict
 
 import msgpack
 
@@ -29,61 +24,23 @@ from miucb_world.kernel.bus import Bus
 from miucb_world.kernel.checks import decode_strict
 from miucb_world.kernel.scenario import RuntimeSpec, Scenario
 from miucb_world.kernel.sensing import HOLD, reply_to_result
-from miucb_world.kernel.wire import (
-    MAX_PAYLOAD,
-    Clock,
-    Keys,
-    ProtocolError,
-    StepReply,
-    StepRequest,
-    encode,
-    fingerprint,
-)
+from miucb_world.kernel.wire import MAX_PAYLOAD, Keys, ProtocolError, encode, fingerprint
 
 from .core import AgentCore, split_budget
-from .protocol import (
-    BeliefMsg,
-    ConfirmationMsg,
-    PlanMsg,
-    ReadingMsg,
-    StateMsg,
-    TeamContext,
-    check_clock,
-    check_step_reply,
-)
+from .gather import Gatherer
+from .inbox import Inbox, Rejections, check_from, kind_of
+from .outbox import Outbox, belief_snapshot, read_belief
+from .protocol import BeliefMsg, ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg, TeamContext
+from .reconcile import SETTLE, Reconciler
+from .world_link import Behind, MissionOver, WorldGone, WorldLink
 
 log = logging.getLogger("miucb.agent")
 
-PULL_AFTER = 1.0  # seconds between pulls from a teammate's outbox for a missing message
-OUTBOX = 256  # messages kept for teammates that missed them
-KEPT_READINGS = 4096  # own readings kept for teammates reconciling after a partition
-PULL_TRIES = 3  # outbox requests for one missed reading before it counts as never sent
-MAX_PULLS = 64  # outbox requests per reconciliation pass (one pass per step)
-RELAY_MAX = 64  # readings of one robot a teammate relays per request
-SETTLE = 2.0  # seconds of reconciliation after the last step, for what only relays can bring
-END_GRACE = 2.0  # seconds to still gather the last readings once the mission is over
-FOREIGN_GRACE = 1.0  # seconds of only another mission's clock before a robot gives up
-MAX_QUERY = 64  # bytes: an outbox request is a short msgpack list; a belief request is empty
-
-
-class MissionOver(Exception):
-    pass
-
-
-class WorldGone(Exception):
-    """The world has not been heard from for `world_timeout` seconds, or speaks of another
-    mission."""
-
-
-class Behind(Exception):
-    """The world has moved past the step this robot tried to act in."""
-
-    def __init__(self, open_step: int):
-        super().__init__(open_step)
-        self.open_step = open_step
-
 
 class AgentShell:
+    """One robot's process: its bus, its inbox and outbox, and the mission loop around its
+    core."""
+
     def __init__(self, scenario: Scenario, robot: str, seed: int, bus: Bus, mission: str,
                  runtime: RuntimeSpec, rejoin: bool = False):
         self.scenario = scenario
@@ -101,159 +58,51 @@ class AgentShell:
         # back by liveliness token only: present once a message of theirs verified (a token is
         # unsigned, so alone it can mark a departure but never an arrival)
         self.joining: set[str] = set()
-        self.inbox: queue.Queue[tuple[str, str, bytes | None]] = queue.Queue()
+        self.inbox = Inbox()
         self.plans: dict[tuple[int, int], dict[str, PlanMsg]] = {}
         self.readings: dict[int, dict[str, ReadingMsg]] = {}
         # the latest step each teammate is known to have acted in (from its readings and plans):
         # a teammate past step s without a message for s in its outbox did not act (or plan) in s
         self.acted_upto: dict[str, int] = {}
         self.fused_upto = -1  # last step whose readings were fused (lockstep)
-        self.outbox: OrderedDict[tuple, bytes] = OrderedDict()
-        self.kept: OrderedDict[tuple, bytes] = OrderedDict()  # own readings, longer
-        # teammates' readings as received, to relay to a robot out of their reach
-        self.heard: OrderedDict[tuple[str, int], bytes] = OrderedDict()
-        # reconciliation: per teammate, every reading up to this seq is fused or given up on;
-        # and the outbox requests made so far for each reading still missing
-        self.synced: dict[str, int] = {}
-        self.pull_tries: dict[tuple[str, int], int] = {}
-        self.reconciled = 0  # readings fused late by reconciliation
-        self.clock: Clock | None = None
-        self.world_seen = time.monotonic()
-        self.rejected: dict[str, int] = {}
-        self._reject_lock = threading.Lock()  # queryables reject on Zenoh threads
+        self.outbox = Outbox(scenario, robot)
+        self.rejected = Rejections(bus)  # also on Zenoh threads (the queryables)
         # the belief queryable copies on a Zenoh thread: the main thread changes the belief
         # only under this lock, so a snapshot never has a reading's counts without its key
         self._belief_lock = threading.Lock()
         self.ctx = TeamContext(scenario, self.core.grid)
-        self.foreign_since: float | None = None  # first clock of another mission, before ours
+        self.world = WorldLink(bus, self.keys, robot, self.ctx, runtime, self.config,
+                               self.rejected.add)
+        self.gatherer = Gatherer(self.teammates, self.acted_upto, self.world, runtime,
+                                 self._pull, self.pump)
+        self.reconciler = Reconciler(self.teammates, self.keys, self.ctx, self._ask,
+                                     self._fuse_late, self.rejected.add)
         self.msgs_in = self.msgs_out = 0
-        self.wait_timeouts = 0
         self.rate = 0.0
         self.last_plan = time.monotonic()
 
-    # ---- Zenoh threads: enqueue only ------------------------------------------------------------
-    def _on_sample(self, key: str, payload: bytes, attachment: bytes | None) -> None:
-        if payload is not None and len(payload) > MAX_PAYLOAD:  # never queue junk that big
-            self.inbox.put(("oversize", key, None))
-            return
-        self.inbox.put(("sample", key, payload))
-
-    def _on_join(self, key: str) -> None:
-        self.inbox.put(("join", key, None))
-
-    def _on_leave(self, key: str) -> None:
-        self.inbox.put(("leave", key, None))
-
+    # ---- queryables: answered on Zenoh threads ---------------------------------------------------
     def _on_outbox(self, key: str, payload: bytes | None) -> bytes | None:
         try:
-            want = self._outbox_request(payload)
+            return self.outbox.answer(payload)
         except ProtocolError as e:
-            self._reject(e)
+            self.rejected.add(e)
             return None
-        if want[0] == "relay":
-            return self._relay(want[1], want[2])
-        # an empty reply: not kept here (no reply at all means the robot is out of reach)
-        return self.outbox.get(want) or self.kept.get(want) or b""
-
-    def _relay(self, robot: str, since: int) -> bytes:
-        """Up to RELAY_MAX readings of `robot` from step `since` on that this robot holds (its
-        own, or a teammate's as it heard them), as a msgpack list of their payloads."""
-        if robot == self.robot:
-            out = [raw for (_, seq), raw in self.kept.items() if seq >= since]
-        else:
-            out = [raw for (r, seq), raw in self.heard.items() if r == robot and seq >= since]
-        return msgpack.packb(out[:RELAY_MAX])
-
-    def _keep_heard(self, m: ReadingMsg, raw: bytes) -> None:
-        self.heard[(m.robot, m.seq)] = raw
-        while len(self.heard) > KEPT_READINGS * max(1, len(self.teammates)):
-            self.heard.popitem(last=False)
-
-    def _outbox_request(self, payload: bytes | None) -> tuple:
-        """["plan", step, round], ["reading", seq] or ["confirmation", seq], in the mission;
-        or ["relay", robot, since]: a teammate's readings from step `since` on."""
-        k = "OutboxQuery"
-        if payload is None or len(payload) > MAX_QUERY:
-            raise ProtocolError(k, "empty payload" if payload is None else
-                                f"payload of {len(payload)} bytes exceeds {MAX_QUERY}")
-        try:
-            want = msgpack.unpackb(payload, raw=False)
-        except Exception as e:  # msgpack raises several unrelated types on junk
-            raise ProtocolError(k, f"not msgpack ({type(e).__name__})") from None
-        if isinstance(want, list) and len(want) == 3 and want[0] == "relay":
-            if want[1] not in self.team or type(want[2]) is not int or not (
-                    0 <= want[2] <= self.scenario.mission.steps + 1):
-                raise ProtocolError(k, "not [\"relay\", robot of the team, step]")
-            return tuple(want)
-        arity = {"plan": 3, "reading": 2, "confirmation": 2}
-        if not (isinstance(want, list) and want and isinstance(want[0], str)
-                and arity.get(want[0]) == len(want)):
-            raise ProtocolError(k, "not [\"plan\", step, round], [\"reading\", seq] or "
-                                   "[\"confirmation\", seq]")
-        nums = want[1:]
-        if not all(type(x) is int for x in nums):
-            raise ProtocolError(k, "step, round and seq must be integers")
-        if not 0 <= nums[0] <= self.scenario.mission.steps:
-            raise ProtocolError(k, f"step {nums[0]} is not in the mission")
-        rounds = self.scenario.planner.rounds
-        if len(nums) == 2 and not 0 <= nums[1] < rounds:
-            raise ProtocolError(k, f"round {nums[1]} is not in 0..{rounds - 1}")
-        return tuple(want)
 
     def _on_belief(self, key: str, payload: bytes | None) -> bytes | None:
         if payload:  # a belief request carries nothing
-            self._reject(ProtocolError("BeliefQuery", f"a payload of {len(payload)} bytes "
-                                       "(a belief request is empty)"))
+            self.rejected.add(ProtocolError("BeliefQuery", f"a payload of {len(payload)} "
+                                            "bytes (a belief request is empty)"))
             return None
-        # read on a Zenoh thread while the main thread may fuse: copy under the lock, then encode
-        import numpy as np
-
-        b = self.core.belief
-        with self._belief_lock:
-            n_pos, n_neg = b.n_pos.copy(), b.n_neg.copy()
-            conf, empty, seen = b.confirmed.copy(), b.empty.copy(), list(b.seen)
-            learnt = b.blocked & ~self.ctx.grid.blocked_flat  # obstacles found, not at start
-            step = self.core.step
-        return encode(BeliefMsg(robot=self.robot, step=step, n=b.n,
-                                n_pos=n_pos.tolist(), n_neg=n_neg.tolist(),
-                                confirmed=np.flatnonzero(conf).tolist(),
-                                empty=np.flatnonzero(empty).tolist(), seen=sorted(seen),
-                                obstacles=np.flatnonzero(learnt).tolist()))
+        # read on a Zenoh thread while the main thread may fuse
+        return belief_snapshot(self.robot, self.core, self._belief_lock, self.ctx)
 
     # ---- inbox ----------------------------------------------------------------------------------
-    def _reject(self, e: ProtocolError) -> None:
-        with self._reject_lock:
-            n = self.rejected.get(e.kind, 0)
-            self.rejected[e.kind] = n + 1
-        if n == 0:
-            log.warning("rejected %s (further ones are only counted)", e)
-
-    def rejections(self) -> dict[str, int]:
-        """Messages rejected here, and by a signing bus underneath (auth:...), per kind."""
-        with self._reject_lock:
-            out = dict(self.rejected)
-        for kind, n in getattr(self.bus, "rejections", dict)().items():
-            out[kind] = out.get(kind, 0) + n
-        return out
-
     def pump(self, timeout: float = 0.0) -> None:
         """Handle everything queued; wait up to `timeout` for the first item."""
-        try:
-            item = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
-        except queue.Empty:
-            item = None
-        while item is not None:
+        for item in self.inbox.take(timeout):
             self._handle(*item)
-            try:
-                item = self.inbox.get_nowait()
-            except queue.Empty:
-                item = None
-        if time.monotonic() - self.world_seen > self.runtime.world_timeout:
-            raise WorldGone(f"no word from the world for {self.runtime.world_timeout:g} s")
-        if (self.clock is None and self.foreign_since is not None
-                and time.monotonic() - self.foreign_since > FOREIGN_GRACE):
-            raise WorldGone("the world runs another mission (its scenario, seed or clock "
-                            "differ from ours)")
+        self.world.check_there()
 
     def _handle(self, kind: str, key: str, payload: bytes | None) -> None:
         if kind in ("join", "leave"):
@@ -264,26 +113,25 @@ class AgentShell:
         self.msgs_in += 1
         try:
             if kind == "oversize":
-                raise ProtocolError(_kind_of(key), f"payload on {key} exceeds {MAX_PAYLOAD} "
+                raise ProtocolError(kind_of(key), f"payload on {key} exceeds {MAX_PAYLOAD} "
                                     "bytes")
             if key == self.keys.clock:
-                clock = decode_strict(Clock, payload)
-                if clock.config != self.config and self.foreign_since is None:
-                    self.foreign_since = time.monotonic()
-                check_clock(clock, self.ctx, self.config)
-                self.clock, self.world_seen = clock, time.monotonic()
+                self.world.on_clock(payload)
             elif key.endswith("/plan"):
                 self._accept_plan(decode_strict(PlanMsg, payload), key)
             elif key.endswith("/detections"):
                 m = decode_strict(ReadingMsg, payload)
                 self._accept_reading(m, key)
-                self._keep_heard(m, payload)
+                self.outbox.keep_heard(m, payload)
             elif key.endswith("/confirmations"):
-                self._check_confirmation(decode_strict(ConfirmationMsg, payload), key)
+                # checked and counted only: the same cells come in the sender's reading
+                # (task_hits), which is what gets fused, at the lockstep point, so runs stay
+                # reproducible
+                check_from(decode_strict(ConfirmationMsg, payload), key, self.keys, self.ctx)
             else:
                 return
         except ProtocolError as e:
-            self._reject(e)
+            self.rejected.add(e)
             return
         self._back(self.keys.who(key))
 
@@ -298,17 +146,14 @@ class AgentShell:
 
     def _liveliness(self, kind: str, who: str) -> None:
         if who == "world":
-            if kind == "join":
-                self.world_seen = time.monotonic()
-            elif self.clock is None or self.clock.state != "done":
-                log.warning("the world is gone; waiting up to %g s for it to come back",
-                            self.runtime.world_timeout)
+            self.world.on_token(kind)
             return
         if who not in self.teammates:
             return
         if kind == "leave" and who in self.present:
-            ending = self.clock is not None and (
-                self.clock.state == "done" or self.clock.step >= self.scenario.mission.steps)
+            clock = self.world.clock
+            ending = clock is not None and (
+                clock.state == "done" or clock.step >= self.scenario.mission.steps)
             (log.info if ending else log.warning)("teammate %s is gone: planning without it",
                                                   who)
             self.present.discard(who)
@@ -320,9 +165,7 @@ class AgentShell:
             self.joining.add(who)  # present once it speaks (see _handle)
 
     def _accept_plan(self, m: PlanMsg, key: str) -> None:
-        m.validate(self.ctx)
-        if self.keys.who(key) != m.robot:
-            raise ProtocolError("PlanMsg", f"robot {m.robot!r} on key {key}")
+        check_from(m, key, self.keys, self.ctx)
         self._moved_to(m.robot, m.step)  # a plan from step s is made after acting in s
         if self.runtime.clock == "realtime":
             self.core.on_plan(m.to_core())
@@ -330,9 +173,7 @@ class AgentShell:
             self.plans.setdefault((m.step, m.round), {})[m.robot] = m
 
     def _accept_reading(self, m: ReadingMsg, key: str) -> None:
-        m.validate(self.ctx)
-        if self.keys.who(key) != m.robot:
-            raise ProtocolError("ReadingMsg", f"robot {m.robot!r} on key {key}")
+        check_from(m, key, self.keys, self.ctx)
         self._moved_to(m.robot, m.seq)
         if m.robot in self.present and m.robot not in self.planning:
             self.planning.add(m.robot)  # a rejoined teammate that acts again will plan again
@@ -348,70 +189,28 @@ class AgentShell:
         if step > self.acted_upto.get(robot, -1):
             self.acted_upto[robot] = step
 
-    def _check_confirmation(self, m: ConfirmationMsg, key: str) -> None:
-        """Checked and counted only: the same cells come in the sender's reading (task_hits),
-        which is what gets fused, at the lockstep point, so runs stay reproducible."""
-        m.validate(self.ctx)
-        if self.keys.who(key) != m.robot:
-            raise ProtocolError("ConfirmationMsg", f"robot {m.robot!r} on key {key}")
+    # ---- teammates' outboxes --------------------------------------------------------------------
+    def _query_outbox(self, robot: str, want: list) -> bytes | None:
+        """One request to a teammate's outbox (None: no answer, out of reach for now)."""
+        return self.bus.query(self.keys.robot(robot, "outbox"), msgpack.packb(want), timeout=0.5)
 
     def _pull(self, robot: str, topic: str, want: list) -> None:
         """Ask a teammate's outbox for a message we should have had by now."""
-        raw = self.bus.query(self.keys.robot(robot, "outbox"), msgpack.packb(want), timeout=0.5)
+        raw = self._query_outbox(robot, want)
         if raw:  # b"": it has no such message
             self._handle("sample", self.keys.robot(robot, topic), raw)
 
-    def _gather(self, have: dict, who: set[str], topic: str, want: list, what: str,
-                sent_by: int, finish: bool = False) -> dict:
-        """Wait until every robot of `who` still there has its message in `have` (filled by
-        the inbox). A teammate sends the message before it acts in step `sent_by` (a reading of
-        step s before acting in s + 1, a plan for step t before acting in t), and keeps it in
-        its outbox: one known to have acted in `sent_by` or later whose outbox has nothing for
-        us did not send it (it was down or behind, and the world went on without it), so it is
-        not waited for. With `finish`, the end of the mission does not stop the wait (for at
-        most END_GRACE more seconds): the last readings are still fused."""
-        start = last_pull = time.monotonic()
-        skipped: set[str] = set()
-        while True:
-            missing = [r for r in self.teammates if r in who and r not in have
-                       and r not in skipped]
-            if not missing:
-                return have
-            past = [r for r in missing if self.acted_upto.get(r, -1) >= sent_by]
-            if past:
-                for r in past:
-                    self._pull(r, topic, want)
-                    if r not in have:
-                        skipped.add(r)
-                        log.info("no %s from %s: it acted in step %d without one; going on",
-                                 what, r, self.acted_upto[r])
-                continue
-            now = time.monotonic()
-            if not finish:
-                self._check_over()
-            elif self.clock.state == "done" and now - start > END_GRACE:
-                return have
-            if now - start > self.runtime.wait_timeout:
-                self.wait_timeouts += 1
-                log.warning("no %s from %s after %.0f s: going on without", what,
-                            ", ".join(missing), now - start)
-                return have
-            if now - last_pull > PULL_AFTER:
-                for r in missing:
-                    self._pull(r, topic, want)
-                last_pull = time.monotonic()
-                continue
-            self.pump(timeout=0.05)
-
-    def _check_over(self) -> None:
-        if self.clock is not None and self.clock.state == "done":
-            raise MissionOver
+    def _ask(self, who: str, want: list) -> bytes | None:
+        """Teammate `who`'s outbox answer to `want` (None: no answer); one that answers is
+        back."""
+        raw = self._query_outbox(who, want)
+        if raw is not None:
+            self._back(who)  # it answered
+        return raw
 
     # ---- publishing -----------------------------------------------------------------------------
     def _publish(self, topic: str, payload: bytes, reliable: bool, outbox_key: tuple) -> None:
-        self.outbox[outbox_key] = payload
-        while len(self.outbox) > OUTBOX:
-            self.outbox.popitem(last=False)
+        self.outbox.put(outbox_key, payload)
         self.bus.publish(self.keys.robot(self.robot, topic), payload, reliable=reliable)
         self.msgs_out += 1
 
@@ -425,9 +224,7 @@ class AgentShell:
         m = ReadingMsg.from_core(reading)
         raw = encode(m)
         self._publish("detections", raw, True, ("reading", m.seq))
-        self.kept[("reading", m.seq)] = raw
-        while len(self.kept) > KEPT_READINGS:
-            self.kept.popitem(last=False)
+        self.outbox.keep(m.seq, raw)
         if new_confirmations:
             c = ConfirmationMsg(robot=self.robot, step=m.seq, cells=list(new_confirmations))
             self._publish("confirmations", encode(c), True, ("confirmation", m.seq))
@@ -437,61 +234,31 @@ class AgentShell:
         s = StateMsg(robot=self.robot, roles=list(c.spec.roles), step=c.step, pose=c.pose,
                      distance=c.distance, iterations_per_s=self.rate,
                      plan_age_s=time.monotonic() - self.last_plan, msgs_in=self.msgs_in,
-                     msgs_out=self.msgs_out, rejected=self.rejections(),
+                     msgs_out=self.msgs_out, rejected=self.rejected.counts(),
                      faults=getattr(self.bus, "fault_counters", dict)(),
-                     confirmed=int(c.belief.confirmed.sum()), wait_timeouts=self.wait_timeouts,
-                     belief_digest=c.belief.digest())
+                     confirmed=int(c.belief.confirmed.sum()),
+                     wait_timeouts=self.gatherer.timeouts, belief_digest=c.belief.digest())
         self.bus.publish(self.keys.robot(self.robot, "state"), encode(s), reliable=False)
 
     # ---- acting ---------------------------------------------------------------------------------
-    def act(self, step: int, action: int) -> StepReply:
-        """Ask the world to execute our step; retry with backoff while draining the inbox (and,
-        in real time, planning). Raises Behind if the world has moved past `step`."""
-        req = encode(StepRequest(robot=self.robot, step=step, action=action))
-        backoff = 0.05
-        while True:
-            raw = self.bus.query(self.keys.step(self.robot), req, timeout=2.0)
-            reply = None if raw is None else self._step_reply(raw, step)
-            if reply is not None:
-                self.world_seen = time.monotonic()
-                if reply.executed:
-                    return reply
-                if reply.mission_over:
-                    raise MissionOver
-                if reply.open_step > step:
-                    raise Behind(reply.open_step)
-            else:
-                log.warning("world did not answer step %d; retrying in %.2f s", step, backoff)
-            end = time.monotonic() + backoff
-            while time.monotonic() < end:
-                if self.runtime.clock == "realtime":
-                    self._think(20)
-                self.pump(timeout=0.02)
-                self._check_over()
-            backoff = min(2.0, backoff * 2)
-
-    def _step_reply(self, raw: bytes, step: int) -> StepReply | None:
-        """The world's reply to our request for `step`, decoded and checked; None if bad."""
-        try:
-            reply = decode_strict(StepReply, raw)
-            check_step_reply(reply, self.ctx, self.robot, step)
-        except ProtocolError as e:
-            self._reject(e)
-            return None
-        return reply
+    def _idle(self) -> None:
+        """While the world does not answer: plan on (in real time), drain the inbox."""
+        if self.runtime.clock == "realtime":
+            self._think(20)
+        self.pump(timeout=0.02)
+        self.world.check_over()
 
     def _belief_reply(self, raw: bytes) -> BeliefMsg | None:
         """A teammate's belief snapshot, decoded and checked; None if bad."""
         try:
-            m = decode_strict(BeliefMsg, raw, max_bytes=64 << 20)
-            m.validate(self.ctx)
+            m = read_belief(raw, self.ctx)
         except ProtocolError as e:
-            self._reject(e)
+            self.rejected.add(e)
             return None
         return m
 
     def _step(self, step: int, action: int):
-        reply = self.act(step, action)
+        reply = self.world.act(step, action, self._idle)
         result = reply_to_result(reply)
         with self._belief_lock:
             reading = self.core.observe(result, action if step > 0 else None)
@@ -525,23 +292,23 @@ class AgentShell:
     # ---- the mission ----------------------------------------------------------------------------
     def run(self) -> None:
         k = self.keys
-        self.bus.subscribe(k.robots("plan"), self._on_sample)
-        self.bus.subscribe(k.robots("detections"), self._on_sample)
-        self.bus.subscribe(k.robots("confirmations"), self._on_sample)  # checked, counted
-        self.bus.subscribe(k.clock, self._on_sample)
+        self.bus.subscribe(k.robots("plan"), self.inbox.on_sample)
+        self.bus.subscribe(k.robots("detections"), self.inbox.on_sample)
+        self.bus.subscribe(k.robots("confirmations"), self.inbox.on_sample)  # checked, counted
+        self.bus.subscribe(k.clock, self.inbox.on_sample)
         self.bus.serve(k.robot(self.robot, "outbox"), self._on_outbox)
         self.bus.serve(k.robot(self.robot, "belief"), self._on_belief)
-        self.bus.watch(k.alive_all, self._on_join, self._on_leave)
+        self.bus.watch(k.alive_all, self.inbox.on_join, self.inbox.on_leave)
         self.bus.declare_token(k.alive(self.robot))
         log.info("agent %s up (%s), waiting for the world", self.robot,
                  "+".join(self.core.spec.roles))
         try:
             deadline = time.monotonic() + self.runtime.startup_timeout
-            while self.clock is None or self.clock.state == "waiting":
+            while self.world.clock is None or self.world.clock.state == "waiting":
                 self.pump(timeout=0.1)
-                if self.clock is None and time.monotonic() > deadline:
+                if self.world.clock is None and time.monotonic() > deadline:
                     raise WorldGone(f"no world after {self.runtime.startup_timeout:g} s")
-            self._check_over()
+            self.world.check_over()
             if self.rejoin:
                 self._recover_belief()
             if self.runtime.clock == "lockstep":
@@ -552,25 +319,21 @@ class AgentShell:
             pass
         self._settle()
         self.publish_state()
-        seen = self.core.belief.seen
-        gaps = {r: [q for q in range(self.acted_upto.get(r, -1) + 1) if (r, q) not in seen]
-                for r in self.teammates}
-        gaps = {r: g for r, g in gaps.items() if g}
+        gaps = self.reconciler.never_fused(self.core.belief.seen, self.acted_upto)
         if gaps:
-            log.info("readings never fused: %s", "; ".join(
-                f"{r} steps {','.join(map(str, g[:8]))}{' ...' if len(g) > 8 else ''}"
-                for r, g in gaps.items()))
-        rejected = self.rejections()
+            log.info("readings never fused: %s", gaps)
+        rejected = self.rejected.counts()
         kinds = ", ".join(f"{k} {n}" for k, n in sorted(rejected.items()))
         log.info("mission over at step %d: %.1f m travelled, %d messages in, %d out, "
                  "%d rejected%s, %d waits timed out; belief %s, %d confirmed", self.core.step,
                  self.core.distance, self.msgs_in, self.msgs_out, sum(rejected.values()),
-                 f" ({kinds})" if kinds else "", self.wait_timeouts, self.core.belief.digest(),
-                 int(self.core.belief.confirmed.sum()))
+                 f" ({kinds})" if kinds else "", self.gatherer.timeouts,
+                 self.core.belief.digest(), int(self.core.belief.confirmed.sum()))
 
     def _fuse_step(self, step: int) -> None:
-        have = self._gather(self.readings.setdefault(step, {}), self.present, "detections",
-                            ["reading", step], f"step-{step} readings", step + 1, finish=True)
+        have = self.gatherer.gather(self.readings.setdefault(step, {}), self.present,
+                                    "detections", ["reading", step], f"step-{step} readings",
+                                    step + 1, finish=True)
         with self._belief_lock:
             for r in self.teammates:
                 if r in have:
@@ -581,52 +344,15 @@ class AgentShell:
         self.core.refresh()
 
     def _reconcile(self, upto: int) -> None:
-        """Fetch what a partition, a lapsed lease or lost messages kept from this robot: each
-        present teammate's readings up to step `upto` not fused here, from its outbox. Fusion
-        is order-free and idempotent, so robots that fused the same readings hold the same
-        belief, whatever the order; task hits in those readings carry the confirmations the
-        world credited. A reading the sender's outbox says it does not have (an empty answer) after
-        PULL_TRIES requests (it did not act then, or kept it no longer) is given up on; no
-        answer at all (out of reach for now) is no try. Without anything missing
-        (every fault-free step) this sends nothing."""
-        seen, pulls, before = self.core.belief.seen, 0, self.reconciled
-        for r in self.teammates:
-            if r not in self.present and r not in self.joining:
-                continue  # out of reach now: reconciled once it is back (or via others)
-            last = min(upto, self.acted_upto.get(r, -1))
-            mark = self.synced.get(r, -1)
-            for seq in range(mark + 1, last + 1):
-                key = (r, seq)
-                if key not in seen and pulls < MAX_PULLS:
-                    tries = self.pull_tries.get(key, 0)
-                    if tries < PULL_TRIES:
-                        pulls += 1
-                        got = self._pull_reading(r, seq)
-                        if got is None:  # no answer: out of reach for now, try next pass
-                            break
-                        if got:
-                            self.reconciled += 1
-                        else:
-                            self.pull_tries[key] = tries + 1
-                resolved = key in seen or self.pull_tries.get(key, 0) >= PULL_TRIES
-                if resolved and mark == seq - 1:
-                    mark = seq
-                    self.pull_tries.pop(key, None)
-            self.synced[r] = mark
-        for r in self.teammates:  # out of reach: what reachable teammates heard of it
-            if r not in self.present:
-                for via in self.teammates:
-                    if (via in self.present or via in self.joining) and self._relayed(r, via):
-                        break
-        if self.reconciled > before:
-            log.info("reconciled: fused %d readings missed earlier (%d in all)",
-                     self.reconciled - before, self.reconciled)
+        """A reconciliation pass over the readings up to step `upto` (see reconcile.py)."""
+        self.reconciler.reconcile(upto, self.core.belief.seen, self.present, self.joining,
+                                  self.acted_upto)
 
     def _settle(self) -> None:
         """After the last step, if this robot ever had to reconcile: a few more passes for
         SETTLE seconds, while every teammate does the same, so that the last step's readings
         also reach robots that only a relay can reach. A fault-free mission skips it."""
-        if not self.reconciled:
+        if not self.reconciler.reconciled:
             return
         end = time.monotonic() + SETTLE
         while time.monotonic() < end:
@@ -634,75 +360,20 @@ class AgentShell:
             self._reconcile(self.core.step)
             self.core.refresh()
 
-    def _relayed(self, robot: str, via: str) -> bool:
-        """Fuse what teammate `via` relays of `robot`'s readings from our watermark on; whether
-        it relayed any we lacked."""
-        since = self.synced.get(robot, -1) + 1
-        raw = self.bus.query(self.keys.robot(via, "outbox"),
-                             msgpack.packb(["relay", robot, since]), timeout=0.5)
-        if raw is None:
-            return False
-        self._back(via)  # it answered
-        try:
-            try:
-                items = msgpack.unpackb(raw, raw=True)
-            except Exception as e:  # msgpack raises several unrelated types on junk
-                raise ProtocolError("ReadingMsg", f"a relay from {via} that is not msgpack "
-                                    f"({type(e).__name__})") from None
-            if not isinstance(items, list) or len(items) > RELAY_MAX:
-                raise ProtocolError("ReadingMsg", f"a relay from {via} that is not a list of "
-                                    f"at most {RELAY_MAX} readings")
-            msgs = []
-            for item in items:
-                m = decode_strict(ReadingMsg, item if isinstance(item, bytes) else b"")
-                m.validate(self.ctx)
-                if m.robot != robot or m.seq < since:
-                    raise ProtocolError("ReadingMsg", f"{via} relayed {m.robot!r} seq {m.seq} "
-                                        f"for {robot!r} from {since}")
-                msgs.append((m, item))
-        except ProtocolError as e:
-            self._reject(e)
-            return False
+    def _fuse_late(self, msgs: list[tuple[ReadingMsg, bytes]]) -> int:
+        """Fuse readings reconciliation fetched, keeping each new one to relay; how many were
+        new. The caller refreshes the core's values once, after a pass."""
         fresh = 0
         with self._belief_lock:
-            for m, item in msgs:
+            for m, raw in msgs:
                 if self.core.on_reading(m.to_core()):
                     fresh += 1
-                    self._keep_heard(m, item)
-        self.reconciled += fresh
-        mark, seen = since - 1, self.core.belief.seen
-        while (robot, mark + 1) in seen:
-            mark += 1
-        self.synced[robot] = mark
-        return fresh > 0
-
-    def _pull_reading(self, robot: str, seq: int) -> bool | None:
-        """One missed reading from its sender's outbox, checked and fused: True if it was,
-        False if the sender has no such reading (or sent a bad one), None without an answer."""
-        key = self.keys.robot(robot, "detections")
-        raw = self.bus.query(self.keys.robot(robot, "outbox"), msgpack.packb(["reading", seq]),
-                             timeout=0.5)
-        if raw is None:
-            return None
-        self._back(robot)  # it answered
-        if not raw:
-            return False
-        try:
-            m = decode_strict(ReadingMsg, raw)
-            m.validate(self.ctx)
-            if m.robot != robot or m.seq != seq:
-                raise ProtocolError("ReadingMsg", f"{m.robot!r} seq {m.seq} on {key}")
-        except ProtocolError as e:
-            self._reject(e)
-            return False
-        with self._belief_lock:  # the caller refreshes the core's values once, after a pass
-            self.core.on_reading(m.to_core())
-        self._keep_heard(m, raw)
-        return True
+                    self.outbox.keep_heard(m, raw)
+        return fresh
 
     def _wait_open(self, step: int) -> None:
-        while self.clock.step < step or self.clock.state != "running":
-            self._check_over()
+        while self.world.clock.step < step or self.world.clock.state != "running":
+            self.world.check_over()
             self.pump(timeout=0.05)
 
     def _think(self, n: int) -> None:
@@ -716,7 +387,7 @@ class AgentShell:
         """The same calls as `deploy.simulate`, in the same order, with waits between them."""
         p = self.scenario.planner
         budget = split_budget(p.iterations, p.rounds)
-        step = self.clock.step if self.rejoin else 0
+        step = self.world.clock.step if self.rejoin else 0
         while True:
             try:
                 self._step(step, HOLD)  # the start look; or, (re)joining, a HOLD in the open step
@@ -732,8 +403,9 @@ class AgentShell:
                     self._think(n)
                     self.publish_plan(rnd)
                     at = self.core.planner.root_step
-                    have = self._gather(self.plans.setdefault((at, rnd), {}), self.planning,
-                                        "plan", ["plan", at, rnd], f"round-{rnd} plans", at + 1)
+                    have = self.gatherer.gather(self.plans.setdefault((at, rnd), {}),
+                                                self.planning, "plan", ["plan", at, rnd],
+                                                f"round-{rnd} plans", at + 1)
                     for r in self.teammates:
                         if r in have:
                             self.core.on_plan(have[r].to_core())
@@ -748,14 +420,14 @@ class AgentShell:
 
     def _run_realtime(self) -> None:
         rt = self.runtime
-        done_step = self.clock.step if self.rejoin else 0
+        done_step = self.world.clock.step if self.rejoin else 0
         self._step(done_step, HOLD)
         self.core.refresh()
         while True:
             self.pump()
-            self._check_over()
-            if self.clock.step > done_step:
-                done_step = self.clock.step
+            self.world.check_over()
+            if self.world.clock.step > done_step:
+                done_step = self.world.clock.step
                 try:
                     self._step(done_step, self.core.decide())
                     self._reconcile(done_step - 1)
@@ -767,9 +439,3 @@ class AgentShell:
             if time.monotonic() - self.last_plan >= 1.0 / rt.plan_rate:
                 self.publish_plan(0)
 
-
-def _kind_of(key: str) -> str:
-    """The message kind a key carries (for rejections that happen before decoding)."""
-    topic = key.rsplit("/", 1)[-1]
-    return {"clock": "Clock", "plan": "PlanMsg", "detections": "ReadingMsg",
-            "confirmations": "ConfirmationMsg"}.get(topic, topic)
