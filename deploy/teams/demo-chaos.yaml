@@ -81,4 +81,4 @@ services:
   world:                  #                          and come back
     restart: on-failure   # so that the killed world comes back, resuming from its ledger
     chaos:
-      - {at_step: 50, action: kill}
+      - {at_step: 25, action: kill}
