@@ -10,10 +10,8 @@ from __future__ import annotations
 
 import logging
 import queue
-import threading
 from collections.abc import Iterator
 
-from miucb_world.kernel.bus import Bus
 from miucb_world.kernel.wire import MAX_PAYLOAD, Keys, ProtocolError
 
 from .protocol import ConfirmationMsg, PlanMsg, ReadingMsg, TeamContext
@@ -55,31 +53,6 @@ class Inbox:
                 item = self.queue.get_nowait()
             except queue.Empty:
                 return
-
-
-class Rejections:
-    """Messages rejected, per kind: counted on the main thread and on the queryables' Zenoh
-    threads, and logged the first time each kind comes up."""
-
-    def __init__(self, bus: Bus):
-        self._bus = bus
-        self._counts: dict[str, int] = {}
-        self._lock = threading.Lock()
-
-    def add(self, e: ProtocolError) -> None:
-        with self._lock:
-            n = self._counts.get(e.kind, 0)
-            self._counts[e.kind] = n + 1
-        if n == 0:
-            log.warning("rejected %s (further ones are only counted)", e)
-
-    def counts(self) -> dict[str, int]:
-        """Messages rejected here, and by a signing bus underneath (auth:...), per kind."""
-        with self._lock:
-            out = dict(self._counts)
-        for kind, n in getattr(self._bus, "rejections", dict)().items():
-            out[kind] = out.get(kind, 0) + n
-        return out
 
 
 def check_from(m: PlanMsg | ReadingMsg | ConfirmationMsg, key: str, keys: Keys,

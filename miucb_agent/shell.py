@@ -21,14 +21,14 @@ import time
 import msgpack
 
 from miucb_world.kernel.bus import Bus
-from miucb_world.kernel.checks import decode_strict
+from miucb_world.kernel.checks import Rejections, decode_strict
 from miucb_world.kernel.scenario import RuntimeSpec, Scenario
 from miucb_world.kernel.sensing import HOLD, reply_to_result
 from miucb_world.kernel.wire import MAX_PAYLOAD, Keys, ProtocolError, encode, fingerprint
 
 from .core import AgentCore, split_budget
 from .gather import Gatherer
-from .inbox import Inbox, Rejections, check_from, kind_of
+from .inbox import Inbox, check_from, kind_of
 from .outbox import Outbox, belief_snapshot, read_belief
 from .protocol import BeliefMsg, ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg, TeamContext
 from .reconcile import SETTLE, Reconciler
@@ -66,7 +66,7 @@ class AgentShell:
         self.acted_upto: dict[str, int] = {}
         self.fused_upto = -1  # last step whose readings were fused (lockstep)
         self.outbox = Outbox(scenario, robot)
-        self.rejected = Rejections(bus)  # also on Zenoh threads (the queryables)
+        self.rejected = Rejections(bus, log)  # also on Zenoh threads (the queryables)
         # the belief queryable copies on a Zenoh thread: the main thread changes the belief
         # only under this lock, so a snapshot never has a reading's counts without its key
         self._belief_lock = threading.Lock()

@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 from .kernel.bus import Bus
-from .kernel.checks import decode_strict
+from .kernel.checks import Rejections, decode_strict
 from .kernel.scenario import RuntimeSpec, Scenario
 from .kernel.sensing import HOLD, StepResult
 from .kernel.wire import (
@@ -75,7 +75,7 @@ class WorldServer:
         self.actions: dict[int, dict[str, int]] = {}
         self.replies: dict[str, tuple[int, bytes]] = {}  # robot -> its latest (step, reply)
         self.history: list[StepRecord] = []
-        self.rejected: dict[str, int] = {}
+        self.rejected = Rejections(bus, log)
         self.t0 = time.monotonic()
         self.expected = set(self.robots)  # who must be present before the mission (re)starts
         if resume:
@@ -166,11 +166,7 @@ class WorldServer:
 
     def rejections(self) -> dict[str, int]:
         """Requests rejected here, and by a signing bus underneath (auth:...), per kind."""
-        with self.lock:
-            out = dict(self.rejected)
-        for kind, n in getattr(self.bus, "rejections", dict)().items():
-            out[kind] = out.get(kind, 0) + n
-        return out
+        return self.rejected.counts()
 
     def _execute(self, req: StepRequest) -> bytes:
         last = self.replies.get(req.robot)
@@ -200,11 +196,7 @@ class WorldServer:
         return reply
 
     def _reject(self, e: ProtocolError) -> None:
-        with self.lock:
-            n = self.rejected.get(e.kind, 0)
-            self.rejected[e.kind] = n + 1
-        if n == 0:
-            log.warning("rejected %s (further ones are only counted)", e)
+        self.rejected.add(e)
 
     def on_join(self, key: str) -> None:
         self.events.put(("join", self.keys.who(key)))

@@ -455,7 +455,7 @@ def world(tmp_path):
             {"v": 1, "robot": r, "step": 0, "action": -1})) is not None
     with srv.lock:
         srv._close_step()
-    assert srv.step == 1 and not srv.rejected
+    assert srv.step == 1 and not srv.rejections()
     yield srv
     ledger.close()
 

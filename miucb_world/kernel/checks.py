@@ -7,7 +7,9 @@ Apart from the signing layer and free of zenoh, so that the message models impor
 
 from __future__ import annotations
 
+import logging
 import math
+import threading
 from typing import Any
 
 import msgpack
@@ -80,3 +82,28 @@ def check_step(kind: str, step: int, steps: int, name: str = "step") -> None:
 
 
 __all__ = ["check_cells", "check_pose", "check_step", "decode_strict"]
+
+
+class Rejections:
+    """Messages rejected, per kind, by a world or an agent: counted on the main thread and on
+    Zenoh's threads, and logged the first time each kind comes up."""
+
+    def __init__(self, bus: Any, log: logging.Logger):
+        self._bus, self._log = bus, log
+        self._counts: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def add(self, e: ProtocolError) -> None:
+        with self._lock:
+            n = self._counts.get(e.kind, 0)
+            self._counts[e.kind] = n + 1
+        if n == 0:
+            self._log.warning("rejected %s (further ones are only counted)", e)
+
+    def counts(self) -> dict[str, int]:
+        """Messages rejected here, and by a signing bus underneath (auth:...), per kind."""
+        with self._lock:
+            out = dict(self._counts)
+        for kind, n in getattr(self._bus, "rejections", dict)().items():
+            out[kind] = out.get(kind, 0) + n
+        return out
