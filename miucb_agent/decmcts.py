@@ -40,14 +40,13 @@ from .objectives import (
     plan_footprint,
 )
 
-PLANNER_VERSION = 4  # raise on any change that changes plans: experiment results key on it
+PLANNER_VERSION = 3  # raise on any change that changes plans: experiment results key on it
 FIELD_CACHE_BYTES = 32 << 20  # teammate fields kept per planner epoch
 KEEP_WEIGHT = 0.5  # weight of a kept subtree's statistics after the robot moves
 GOALS = 8  # hotspots a goal-directed rollout heads for
 FOLLOW = 0.2  # share of rollouts that vary the incumbent: the parent's best continuation
 GOAL_SHARE = 0.5  # share of rollouts that head for a hotspot before turning greedy
 MOMENTUM = 0.03  # a rollout keeps its heading if that cell's potential is within 3% of the best
-OVERLAP = 2.0  # a task-only robot's rollout charges a move this times the worth it sees again
 
 
 @dataclass(frozen=True)
@@ -260,7 +259,6 @@ class DecMCTS:
         self._top: list[tuple[float, int, tuple[int, ...]]] = []
         self._in_top: set[tuple[int, ...]] = set()
         self._ranked: dict[Pose, tuple[list, dict]] | None = None  # see _ranked_moves
-        self._task_worth: list[float] | None = None  # see _potential
 
     @property
     def max_depth(self) -> int:
@@ -381,10 +379,6 @@ class DecMCTS:
         step = self.motion.step
         blur = _kernel(g.cell, 3 * step, lambda d: np.exp(-d / step))
         shape = self._window_shape
-        # a task-only robot's camera footprint is small and exact: its rollouts charge a move
-        # for the worth it would see again (scouts' footprints are too large to track)
-        self._task_worth = (task_worth.tolist() if self.task is not None and self.scout is None
-                            else None)
         h = np.zeros(shape)
         for worth, k in terms:
             h += _convolve(worth.reshape(shape), k)
@@ -531,12 +525,6 @@ class DecMCTS:
             near.update(rings.get(here) or ring(here))
             here = c
         prev = acts[-1] if acts else -1
-        tw = self._task_worth
-        if tw is not None:  # window cells the robot's camera has seen along the path
-            tfp = self._task_w
-            seen = set(tfp.get(self.cell[0])[0].tolist())
-            for c in cells:
-                seen.update(tfp.get(c)[0].tolist())
         # Three kinds of rollout: the best continuation known after the parent, tried after
         # this node's move instead (a local variation of the incumbent); heading for one of
         # the potential's hotspots, then greedy; greedy from the start
@@ -566,8 +554,6 @@ class DecMCTS:
             if m is None:
                 if rnd() < eps:
                     m = mv[int(rnd() * len(mv))]
-                elif tw is not None:
-                    m = self._greedy_task_only(mv, entry[1], prev, near, seen, tw)
                 else:  # greedy on the potential; straight on when that is nearly as good
                     m = mv[0]
                     if m[2] in near:
@@ -579,8 +565,6 @@ class DecMCTS:
                             m = m2
             a, pose, c = m[0], m[1], m[2]
             prev = a
-            if tw is not None:
-                seen.update(tfp.get(c)[0].tolist())
             near.update(rings.get(here) or ring(here))
             here = c
             acts.append(a)
@@ -618,26 +602,6 @@ class DecMCTS:
                 self.seq[k] = seq
         if seq is not None and own is not None and self._offer(seq, fm):
             self._own_cache[seq] = own  # X may take it: the q update scores it again
-
-    def _greedy_task_only(self, mv: list, by_heading: dict, prev: int, near: set[int],
-                          seen: set[int], tw: list[float]) -> tuple:
-        """The greedy rollout move of a task-only robot: the best potential less OVERLAP times
-        the worth of cells its camera has already seen on this path, away from where it has
-        been; straight on when that is nearly as good."""
-        fp = self._task_w
-        best, best_v, kept = mv[0], -math.inf, {}
-        for m in mv:
-            if m[2] in near:
-                continue
-            v = m[3] - OVERLAP * sum(tw[j] for j in fp.get(m[2])[0].tolist() if j in seen)
-            kept[m[0]] = v
-            if v > best_v:
-                best, best_v = m, v
-        if not kept:  # every move goes back near the path: the best potential
-            return mv[0]
-        if best[0] != prev and kept.get(prev, -math.inf) >= best_v - MOMENTUM * abs(best_v):
-            best = by_heading[prev]
-        return best
 
     def _offer(self, seq: tuple[int, ...], value: float) -> bool:
         """A node's new best completion: into the top-N if it ranks there (True if it went

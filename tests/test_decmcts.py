@@ -10,8 +10,6 @@ import pytest
 from miucb_agent.core import AgentCore
 from miucb_agent.decmcts import (
     KEEP_WEIGHT,
-    MOMENTUM,
-    OVERLAP,
     DecMCTS,
     PlanDistribution,
     _convolve,
@@ -166,45 +164,6 @@ def test_each_node_keeps_the_best_completion_found_through_it(small):
     held = {pl.seq[k]: pl.best[k] for k in range(1, pl.tree_size) if math.isfinite(pl.best[k])}
     assert max(v for s, v in held.items() if s not in pl.X) <= xs[-1]
     assert max(held.values()) == xs[0]
-
-
-def test_task_only_rollouts_charge_what_the_camera_sees_again(small):
-    # green (task only): each greedy move is the best potential less OVERLAP x the worth of
-    # the camera cells already seen on the path, computed here by brute force
-    pl = planner(small, robot="green")
-    pl.iterate(20)  # builds the potential
-    tw = pl._task_worth
-    red = planner(small)
-    red.iterate(20)
-    assert tw is not None and red._task_worth is None  # red scouts: not for it
-    rng = np.random.default_rng(0)
-    charged = 0
-    for _ in range(200):
-        pose, path = pl.root_pose, [pl.cell[0]]
-        for _ in range(int(rng.integers(1, 4))):
-            mv = pl.motion.moves(pose)
-            _, pose, c = mv[int(rng.integers(len(mv)))]
-            path.append(c)
-        seen = {int(j) for c in path for j in pl._task_w.get(c)[0]}
-        near = {int(j) for c in path[:-1] for j in pl.grid.cells_within(
-            c, 0.9 * pl.motion.step)[0]}
-        mv, by_heading = pl._ranked_moves(pose)
-        prev = -1
-        got = pl._greedy_task_only(mv, by_heading, prev, near, seen, tw)
-        score = {m[0]: m[3] - OVERLAP * sum(tw[j] for j in pl._task_w.get(m[2])[0].tolist()
-                                             if j in seen) for m in mv if m[2] not in near}
-        if not score:
-            assert got == mv[0]
-            continue
-        assert math.isclose(score[got[0]], max(score.values()), rel_tol=0, abs_tol=1e-12)
-        charged += any(score[m[0]] < m[3] for m in mv if m[0] in score)
-    assert charged > 20  # the rule did bite on many of these paths
-    # straight on when nearly as good: the previous heading wins within MOMENTUM
-    mv, by_heading = pl._ranked_moves(pl.root_pose)
-    if len(mv) > 1:
-        a, b = mv[0], mv[1]
-        if b[3] >= a[3] - MOMENTUM * abs(a[3]):
-            assert pl._greedy_task_only(mv, by_heading, b[0], set(), set(), tw) == b
 
 
 def test_a_reranked_x_keeps_q(small):
