@@ -111,8 +111,9 @@ def test_range_limited_links_flap_and_the_team_ends_agreeing(tmp_path):
     # robots that end in radio reach of each other, directly or through teammates, agree; a
     # group out of reach of the rest cannot hear what it lacks (nothing crosses the gap)
     groups = _groups(res["history"][-1]["poses"], RANGE)
+    tails = {r: logs[r].splitlines()[-12:] for r in robots}  # why, if they disagree
     for g in groups:
-        assert len({final[r][0] for r in g}) == 1, (groups, final)
+        assert len({final[r][0] for r in g}) == 1, (groups, final, tails)
         if len(groups) == 1:
             assert {int(final[r][1]) for r in g} == {res["confirmed"]}, (final, res)
     print(f"radio groups at the end: {groups}; beliefs {final}")
