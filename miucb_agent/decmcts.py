@@ -251,7 +251,7 @@ class DecMCTS:
         self._field_cache: dict[tuple, TeamField] = {}
         self._eval_cache: dict[tuple, float] = {}
         self._cond: dict[tuple[int, ...], float] = {}  # E_q[f | x] per x, see _update_distribution
-        self._cond_key: tuple = ()
+        self._cond_for: tuple | None = None  # (teammate samples, reward range) it holds for
         self._pc_key: tuple = ()
         self._pc_combos: list[tuple[tuple, float]] = []
         self.best = [-math.inf] * len(self.n)  # best rollout value through each node
@@ -271,7 +271,7 @@ class DecMCTS:
         self._field_cache.clear()
         self._field_bytes = 0
         self._eval_cache.clear()
-        self._cond_key = ()
+        self._cond_for = None
         self.fmin, self.fmax = math.inf, -math.inf
         self.best = [-math.inf] * len(self.n)  # scored on the old belief
         self._top, self._in_top = [], set()
@@ -302,7 +302,7 @@ class DecMCTS:
             self._ranked = None
             self._field_cache.clear()
             self._eval_cache.clear()
-            self._cond_key = ()
+            self._cond_for = None
 
     def rejoin(self, robot: str) -> None:
         """A teammate that came back: assumed to stay put until its next plan arrives."""
@@ -688,9 +688,9 @@ class DecMCTS:
         inv = 1.0 / (self.fmax - self.fmin) if self.fmin < self.fmax else 1.0
         # E_q[f | x] is kept per x while the teammate samples and the reward range stay (most
         # updates between two resamples change neither): the same sums, not re-done
-        key = (combos, lo, inv)
-        if not (self._cond_key and self._cond_key[0] is combos and self._cond_key[1:] == key[1:]):
-            self._cond, self._cond_key = {}, key
+        held = self._cond_for
+        if held is None or held[0] is not combos or held[1] != (lo, inv):
+            self._cond, self._cond_for = {}, (combos, (lo, inv))
         known = self._cond
         cond = []
         for x in self.X:
