@@ -17,6 +17,7 @@ import numpy as np
 
 from miucb_agent import core
 from miucb_agent.core import AgentCore
+from miucb_agent.decmcts import PureDecMCTS
 from miucb_agent.decmcts_legacy import DecMCTS as LegacyDecMCTS
 from miucb_agent.objectives import dense_team_objective
 from miucb_world.kernel.geometry import GridMap
@@ -190,21 +191,21 @@ def _step_seconds(agent: AgentCore, budget: int) -> float:
     return time.process_time() - t0
 
 
-def step_rates(scenario: Scenario, readings: list, plans: list, baseline: type
-               ) -> tuple[float, float]:
-    """Rollouts/s over one step's budget of this planner and of `baseline`, both as robot 0 on
-    the same team state, timed alternately (median of STEP_REPEATS each) so that a shared
-    machine's slow spells fall on both alike."""
+def step_rates(scenario: Scenario, readings: list, plans: list, baselines: list[type]
+               ) -> list[float]:
+    """Rollouts/s over one step's budget of this planner and of each of `baselines`, all as
+    robot 0 on the same team state, timed in turn (median of STEP_REPEATS each) so that a
+    shared machine's slow spells fall on all alike."""
     budget = scenario.planner.iterations
-    pair = [_robot0(scenario, readings, plans), _robot0(scenario, readings, plans, baseline)]
-    for a in pair:  # fill the per-cell caches both planners share the cost of
+    team = [_robot0(scenario, readings, plans)] + [
+        _robot0(scenario, readings, plans, cls) for cls in baselines]
+    for a in team:  # fill the per-cell caches every planner shares the cost of
         _step_seconds(a, budget)
-    times: list[list[float]] = [[], []]
+    times: list[list[float]] = [[] for _ in team]
     for _ in range(STEP_REPEATS):
-        for a, t in zip(pair, times, strict=True):
+        for a, t in zip(team, times, strict=True):
             t.append(_step_seconds(a, budget))
-    med = statistics.median
-    return budget / med(times[0]), budget / med(times[1])
+    return [budget / statistics.median(t) for t in times]
 
 
 def bench_row(label: str, scenario: Scenario, seconds: float, legacy: bool = False) -> dict:
@@ -212,9 +213,8 @@ def bench_row(label: str, scenario: Scenario, seconds: float, legacy: bool = Fal
     a = agents[0]
     fast, dense, err = _objective_ratio(a, seconds / 4)
     plans = [b.plan() for b in agents[1:]]  # what robot 0's teammates said
-    step_new = step_old = None
-    if legacy:
-        step_new, step_old = step_rates(scenario, readings, plans, LegacyDecMCTS)
+    rates = step_rates(scenario, readings, plans,
+                       [PureDecMCTS] + ([LegacyDecMCTS] if legacy else []))
     # peak memory of one planner: a fresh agent for robot 0, given what its teammates said,
     # built and run for one step's budget under tracemalloc
     del agents, a
@@ -227,21 +227,23 @@ def bench_row(label: str, scenario: Scenario, seconds: float, legacy: bool = Fal
             "robots": len(scenario.robots), "horizon": scenario.planner.horizon,
             "iter_per_s": its, "eval_per_s": evs, "fast_eval_per_s": fast,
             "dense_eval_per_s": dense, "ratio": fast / dense, "max_abs_err": err,
-            "peak_mib": peak / 2**20, "step_iter_per_s": step_new,
-            "legacy_iter_per_s": step_old}
+            "peak_mib": peak / 2**20, "step_iter_per_s": rates[0],
+            "pure_iter_per_s": rates[1], "legacy_iter_per_s": rates[2] if legacy else None}
 
 
 HEADER = (f"{'row':<22}{'grid':>9}{'robots':>7}{'H':>4}{'iter/s':>9}{'eval/s':>9}"
-          f"{'fast/s':>9}{'dense/s':>9}{'ratio':>8}{'|err|':>9}{'peak MiB':>9}")
+          f"{'fast/s':>9}{'dense/s':>9}{'ratio':>8}{'|err|':>9}{'peak MiB':>9}"
+          f"{'step/s':>9}{'pure/s':>9}{'x pure':>8}")
 
 
 def format_row(r: dict) -> str:
     line = (f"{r['row']:<22}{r['grid']:>9}{r['robots']:>7}{r['horizon']:>4}"
             f"{r['iter_per_s']:>9.0f}{r['eval_per_s']:>9.0f}{r['fast_eval_per_s']:>9.0f}"
             f"{r['dense_eval_per_s']:>9.0f}{r['ratio']:>7.1f}x{r['max_abs_err']:>9.1e}"
-            f"{r['peak_mib']:>9.2f}")
+            f"{r['peak_mib']:>9.2f}{r['step_iter_per_s']:>9.0f}{r['pure_iter_per_s']:>9.0f}"
+            f"{r['step_iter_per_s'] / r['pure_iter_per_s']:>7.2f}x")
     if r.get("legacy_iter_per_s"):
-        line += (f"{r['step_iter_per_s']:>9.0f}{r['legacy_iter_per_s']:>9.0f}"
+        line += (f"{r['legacy_iter_per_s']:>9.0f}"
                  f"{r['step_iter_per_s'] / r['legacy_iter_per_s']:>8.2f}x")
     return line
 
@@ -275,14 +277,15 @@ def run_bench(quick: bool = False, seconds: float = 0.8, legacy: bool = False,
           "teammates,\nroll out, evaluate, back up; q updates included). eval/s: objective "
           "evaluations per second\ninside planning. fast/s, dense/s: the same difference-reward "
           "evaluations done the fast way\nand the plain dense way; ratio = fast/dense; |err|: "
-          "largest disagreement. peak MiB: one\nplanner over one step's budget.", flush=True)
+          "largest disagreement. peak MiB: one\nplanner over one step's budget.\n"
+          "step/s, pure/s: rollouts per second over one step's budget from an empty tree, of "
+          "this planner\n(rollouts scored by the compiled kernel) and of the same planner on the"
+          " pure numpy path,\nboth as robot 0 on the same team state, timed in turn (CPU time, "
+          f"median of {STEP_REPEATS} steps\neach); x pure: the ratio.", flush=True)
     if legacy:
-        print("step/s, legacy/s: rollouts per second over one step's budget from an empty "
-              "tree, of this planner\nand of the one before the plan-quality work (miucb_agent/"
-              "decmcts_legacy.py), both as robot 0\non the same team state, timed alternately "
-              f"(median of {STEP_REPEATS} steps each); new/old: the ratio.", flush=True)
-    print(HEADER + (f"{'step/s':>9}{'legacy/s':>9}{'new/old':>9}" if legacy else ""),
-          flush=True)
+        print("legacy/s: the same for the planner before the plan-quality work (miucb_agent/"
+              "decmcts_legacy.py);\nnew/old: step/s over legacy/s.", flush=True)
+    print(HEADER + (f"{'legacy/s':>9}{'new/old':>9}" if legacy else ""), flush=True)
     t0 = time.perf_counter()
     for label, sc in rows:
         print(format_row(bench_row(label, sc, 0.3 if quick else seconds, legacy)), flush=True)

@@ -39,8 +39,10 @@ from .objectives import (
     localize,
     plan_footprint,
 )
+from .rollout_kernel import RolloutScorer, packed
 
-PLANNER_VERSION = 3  # raise on any change that changes plans: experiment results key on it
+PLANNER_VERSION = 5  # raise on any change that changes plans: experiment results key on it
+# (5: version 3 with rollouts scored by the compiled kernel, equal to rounding; 4 was a trial)
 FIELD_CACHE_BYTES = 32 << 20  # teammate fields kept per planner epoch
 KEEP_WEIGHT = 0.5  # weight of a kept subtree's statistics after the robot moves
 GOALS = 8  # hotspots a goal-directed rollout heads for
@@ -135,6 +137,8 @@ def _convolve(a: np.ndarray, k: np.ndarray) -> np.ndarray:
 
 
 class DecMCTS:
+    compiled = True  # rollouts scored by the compiled kernel (rollout_kernel.py), else by numpy
+
     def __init__(self, scenario: Scenario, robot: str, seed: int, grid: GridMap | None = None,
                  params: PlannerParams | None = None):
         self.scenario = scenario
@@ -149,6 +153,8 @@ class DecMCTS:
         self._sensor_fps: dict[int, Footprints] = {}
         self.motion = self._motion(spec.step)
         self.scout, self.task = self._footprints(spec)
+        self._scorer = RolloutScorer(self.grid.n, self.scout, self.task) if self.compiled \
+            else None
         self.teammates: dict[str, _Teammate] = {}
         for r in scenario.robots:
             if r.id != robot:
@@ -196,6 +202,8 @@ class DecMCTS:
         self.motion = self._motions[self.motion.step]
         self.scout = None if self.scout is None else swap[id(self.scout)]
         self.task = None if self.task is None else swap[id(self.task)]
+        if self.compiled:  # footprints the new obstacles may change: made again as needed
+            self._scorer = RolloutScorer(grid.n, self.scout, self.task)
         for tm in self._absent.values():  # every teammate, present or not
             tm.motion = self._motions[tm.motion.step]
             tm.scout = None if tm.scout is None else swap[id(tm.scout)]
@@ -239,6 +247,8 @@ class DecMCTS:
         self.g2l[self.window] = np.arange(len(self.window))
         self._scout_w = WindowFootprints(self.scout, self.g2l) if self.scout else None
         self._task_w = WindowFootprints(self.task, self.g2l) if self.task else None
+        if self._scorer is not None:
+            self._scorer.set_window(self.window, self.g2l)
         self._local_values = None if self.values is None else self.values.restrict(self.window)
         self._field_bytes = 0
         self.fmin, self.fmax = math.inf, -math.inf
@@ -352,6 +362,9 @@ class DecMCTS:
                 self._field_bytes = 0
             fps = [localize(self.teammates[r].footprints[i], self.g2l) for r, _, i in combo]
             f = TeamField(self._local_values, fps)
+            if self.compiled:
+                f.packed = packed(f)
+                f.nbytes += f.packed.nbytes
             self._field_cache[combo] = f
             self._field_bytes += f.nbytes
         return f
@@ -423,6 +436,9 @@ class DecMCTS:
         self._goal_moves: dict[tuple[Pose, int], tuple | None] = {}
         self._h = self._potential(*miss)
         self._mean_field = TeamField(self._local_values, (), miss)
+        if self.compiled:
+            self._mean_packed = packed(self._mean_field)
+            self._scorer.set_values(self._local_values)
 
     def _ring(self, c: int) -> tuple[int, ...]:
         """Cells within one primitive's length (less a little) of cell c's centre."""
@@ -573,8 +589,13 @@ class DecMCTS:
             # the best completion is judged on the teammates' mean field: one sampled plan
             # each is too noisy a judge (a rare plan of theirs that leaves a target open makes
             # a lucky score that no other draw repeats)
-            own = self._own(cells)
-            f, fm = differences(self._field(self._sample_combo()), self._mean_field, own)
+            sampled = self._field(self._sample_combo())
+            if self.compiled:  # the same values, without building the footprint
+                own = None
+                f, fm = self._scorer.differences(cells, sampled.packed, self._mean_packed)
+            else:
+                own = self._own(cells)
+                f, fm = differences(sampled, self._mean_field, own)
         else:
             own, f, fm = None, 0.0, 0.0
         self.evaluations += 1
@@ -600,7 +621,7 @@ class DecMCTS:
                 if seq is None:
                     seq = tuple(acts)
                 self.seq[k] = seq
-        if seq is not None and own is not None and self._offer(seq, fm):
+        if seq is not None and cells and self._offer(seq, fm) and own is not None:
             self._own_cache[seq] = own  # X may take it: the q update scores it again
 
     def _offer(self, seq: tuple[int, ...], value: float) -> bool:
@@ -784,3 +805,10 @@ class DecMCTS:
     @property
     def tree_size(self) -> int:
         return len(self.n)
+
+
+class PureDecMCTS(DecMCTS):
+    """The same planner with rollouts scored by numpy alone: the reference the compiled path is
+    tested and benchmarked against."""
+
+    compiled = False

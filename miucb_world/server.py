@@ -285,7 +285,8 @@ class WorldServer:
                     present = self.alive & self.heard
                     period_over = time.monotonic() - step_started >= rt.period
                     if rt.clock == "lockstep":
-                        ready = bool(present) and acted >= present
+                        ready = (bool(present) and acted >= present and time.monotonic()
+                                 - step_started >= rt.min_step_seconds)
                     else:
                         ready = period_over or (self.step == 0 and acted >= present)
                     if ready:

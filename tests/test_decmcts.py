@@ -158,7 +158,10 @@ def test_each_node_keeps_the_best_completion_found_through_it(small):
         cells = [pl.grid.cell_of(x) for x in pl.motion.rollout_poses(pl.root_pose, seq)]
         return pl._mean_field.difference(pl._own(cells))
 
-    xs = [value(x) for x in pl.X]
+    kept = {seq: v for v, _, seq in pl._top}  # as the rollouts scored them (the kernel)
+    for x in pl.X:
+        assert math.isclose(kept[x], value(x), rel_tol=1e-12, abs_tol=1e-15)
+    xs = [kept[x] for x in pl.X]
     assert len(set(pl.X)) == len(pl.X) == pl.params.top_n
     assert xs == sorted(xs, reverse=True)
     held = {pl.seq[k]: pl.best[k] for k in range(1, pl.tree_size) if math.isfinite(pl.best[k])}

@@ -515,7 +515,7 @@ REPORTS_LOST = dict(
 def test_unreported_confirmation_is_reconfirmed_by_another_robot_over_processes(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **REPORTS_LOST)
     sc = load_scenario(team)
-    seed = 8  # one where the scripted loss happens: red does look at the target on this seed
+    seed = 14  # one where the scripted loss happens (PLANNER_VERSION 5; 8 on version 3)
     sim = json.loads(json.dumps(simulate(sc, seed).to_json()))
     lost = cell(2, 6)  # the paper map is 20 x 20 cells too
     with Team(team, tmp_path, seed, [r.id for r in sc.robots]) as t:

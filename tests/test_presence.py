@@ -30,7 +30,8 @@ def closed(t: Team) -> int:
 def test_an_outsiders_token_for_a_killed_robot_stalls_nothing(tmp_path):
     team = tmp_path / "team.yaml"
     team.write_text(yaml.safe_dump({**BASE, "mission": {"steps": 60, "headings": 8},
-                                    "planner": {**BASE["planner"], "iterations": 300}}))
+                                    "planner": {**BASE["planner"], "iterations": 300},
+                                    "runtime": {"min_step_seconds": 0.2}}))  # outlives the test
     key = write_key_file(tmp_path / "mission.key")
     with Team(team, tmp_path, 1, ["red", "green"], env={"MIUCB_KEY_FILE": str(key)}) as t:
         t.start_world()

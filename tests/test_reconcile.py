@@ -11,6 +11,7 @@ import re
 import subprocess
 import time
 
+import numpy as np
 import pytest
 import yaml
 
@@ -24,6 +25,9 @@ HALVES = (("r1", "r2"), ("r3", "r4"))
 # less per step so that the test is short
 TEAM = yaml.safe_load((TEAMS / "demo-partition.yaml").read_text())
 TEAM["planner"]["iterations"] = 400
+# steps last at least 0.4 s: the test acts on the mission while it runs (a partition, a heal),
+# which a fast planner would otherwise outrun
+TEAM.setdefault("runtime", {})["min_step_seconds"] = 0.4
 
 
 RANGE = 14.0  # metres, on a 24 m map: links come and go, and the team rarely ends apart
@@ -70,6 +74,11 @@ def test_halves_reconcile_after_a_partition_heals(tmp_path):
     assert all(c == 0 for c in codes.values()), (codes, logs)
     res = json.loads(t.results.read_text())
     assert res["steps"] == TEAM["mission"]["steps"], res
+    # the world paced the steps (runtime.min_step_seconds): none closed sooner after the last
+    done = [_clock(m) for m in re.findall(r"^(\S+) world INFO step \d+/\d+ done", logs["world"],
+                                          re.M)]
+    gaps = np.diff(done) % 86400  # across midnight too
+    assert len(done) == res["steps"] and gaps.min() >= 0.39, gaps
     seen = states.digests
 
     def digests(s: int) -> dict[str, str]:
@@ -117,6 +126,12 @@ def test_range_limited_links_flap_and_the_team_ends_agreeing(tmp_path):
         if len(groups) == 1:
             assert {int(final[r][1]) for r in g} == {res["confirmed"]}, (final, res)
     print(f"radio groups at the end: {groups}; beliefs {final}")
+
+
+def _clock(stamp: str) -> float:
+    """Seconds since midnight of a log line's HH:MM:SS.mmm stamp."""
+    h, m, sec = stamp.split(":")
+    return 3600 * int(h) + 60 * int(m) + float(sec)
 
 
 def _groups(poses: dict[str, list[float]], reach: float) -> list[set[str]]:

@@ -17,8 +17,9 @@ from .procs import BeliefDigests, Team, wait_for, write_team
 
 pytestmark = pytest.mark.processes  # every test here starts processes
 
+# steps last at least 0.3 s: a restarted process must find the mission still running
 LONG = dict(mission={"steps": 25}, planner={"iterations": 600, "rounds": 2},
-            runtime={"lease_ms": 1000})
+            runtime={"lease_ms": 1000, "min_step_seconds": 0.3})
 
 
 def log_time(line: str) -> float:

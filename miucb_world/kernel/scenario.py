@@ -381,6 +381,10 @@ class RuntimeSpec(_Strict):
         "lockstep", description="lockstep: reproducible, budget in iterations; realtime: a step "
         "every `period` seconds, budget in wall time")
     period: float = Field(1.0, gt=0, description="realtime: seconds per step")
+    min_step_seconds: float = Field(
+        0.0, ge=0, description="lockstep: a step lasts at least this long (0: it ends as soon "
+        "as every robot acted); paces a mission to watch it or act on it live, results "
+        "unchanged")
     plan_rate: float = Field(4.0, gt=0, le=100, description="realtime: plan broadcasts per s")
     wait_timeout: float = Field(
         20.0, gt=0, description="lockstep: seconds to wait for a teammate's message before "

@@ -1,0 +1,168 @@
+"""The planner's hot path compiled: one call scores a rollout's difference reward against two
+teammate fields (a sampled plan and their mean field) from the robot's future cells.
+
+It computes what `objectives.plan_footprint` followed by `objectives.differences` computes (the
+pure path, which stays the reference the tests compare against), without building the sparse
+footprint: the own looks' log-miss is accumulated per cell in the order `np.bincount` adds it
+(so the per-cell sums are the same bits), then folded with the fields in one pass. The totals
+may differ from the pure path's in the last bits (numpy's `dot` and `sum` add in other orders).
+
+Compiled by numba on first use and cached on disk (`cache=True`): the first agent process on a
+machine pays the compile, later ones load it (docs/planner.md, "The compiled hot path").
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from miucb_world.kernel.geometry import Footprints
+
+from .objectives import CellValues, TeamField
+
+_MODES = {"info": 0, "expectimax": 1, "mi_ucb": 2}
+_kernel = None
+
+
+def _compile():
+    """numba is imported here, not at module import: `miucb` commands that never plan (monitor,
+    fault, the world) do not pay its import."""
+    import numba
+
+    @numba.njit(cache=True, nogil=True)
+    def score(cells, table, idx, lm, g2l, fa, fb, av, acc, touched, mode, delta):
+        """(f_a, f_b, -1) for the rollout through grid cells `cells`, or (0, 0, c) if cell c's
+        footprints are not in `table` yet. table[c] = (scout start, scout length, task start,
+        task length) into idx/lm (grid cells seen, their log-miss), start -1 if not filled;
+        g2l maps a grid cell to its window index (-1 outside). fa/fb rows: w_scout, z, base of
+        each field, per window cell; av: the window cells' CGF weight a. acc/touched:
+        scratch of 2 x window cells, left zeroed."""
+        for c in cells:
+            if table[c, 0] < 0:
+                return 0.0, 0.0, c
+        n = av.shape[0]
+        nt = 0
+        ns = 0
+        for s in range(2):  # 0: scout looks, 1: task looks (cell j + s*n)
+            if s == 0 and mode == 1:  # expectimax values confirmations only
+                continue
+            if s == 1 and mode == 0 and ns > 0:  # a scout under 'info': information only
+                continue
+            for c in cells:
+                start, length = table[c, 2 * s], table[c, 2 * s + 1]
+                for k in range(start, start + length):
+                    j = g2l[idx[k]]
+                    if j < 0:
+                        continue
+                    j += s * n
+                    if acc[j] == 0.0:  # first look at j (a log-miss is < 0)
+                        touched[nt] = j
+                        nt += 1
+                    acc[j] += lm[k]
+            if s == 0:
+                ns = nt
+        ra = 0.0
+        rb = 0.0
+        if mode == 0 and ns > 0:  # a scout valuing information only
+            for t in range(nt):
+                j = touched[t]
+                if j < n:
+                    e = math.expm1(acc[j])
+                    ra -= fa[0, j] * e
+                    rb -= fb[0, j] * e
+        elif mode <= 1:  # expectimax, or 'info' for a task-only robot: sum z (1 - m)
+            for t in range(nt):
+                j = touched[t]
+                if j >= n:
+                    e = math.expm1(acc[j])
+                    ra -= fa[1, j - n] * e
+                    rb -= fb[1, j - n] * e
+        else:  # MI-UCB: information plus delta x the CGF's gain
+            sa = 0.0
+            sb = 0.0
+            ga = 0.0
+            gb = 0.0
+            for t in range(nt):
+                j = touched[t]
+                if j < n:
+                    e = math.expm1(acc[j])
+                    sa -= fa[0, j] * e
+                    sb -= fb[0, j] * e
+                else:
+                    u = j - n
+                    m = math.exp(acc[j])
+                    w = av[u]
+                    ga += math.log1p(w - fa[1, u] * m) - fa[2, u]
+                    gb += math.log1p(w - fb[1, u] * m) - fb[2, u]
+            ra = sa + delta * ga
+            rb = sb + delta * gb
+        for t in range(nt):
+            acc[touched[t]] = 0.0
+        return ra, rb, -1
+
+    return score
+
+
+def packed(field: TeamField) -> np.ndarray:
+    """A field's per-cell arrays as the kernel reads them: rows w_scout, z, base (0 if none)."""
+    base = np.zeros_like(field.z) if field.base is None else field.base
+    return np.ascontiguousarray(np.stack([field.w_scout, field.z, base]))
+
+
+class RolloutScorer:
+    """The kernel's state for one planner and map: the own sensors' footprints of every cell a
+    rollout has stood in, copied once into flat arrays (kept across steps: they depend on the
+    map only), and per window (one root) the scratch the kernel sums in."""
+
+    def __init__(self, n: int, scout: Footprints | None, task: Footprints | None):
+        global _kernel
+        if _kernel is None:
+            _kernel = _compile()
+        self.scout, self.task = scout, task
+        self.table = np.full((n, 4), -1, dtype=np.int64)
+        self.idx = np.zeros(4096, dtype=np.int64)
+        self.lm = np.zeros(4096)
+        self.used = 0
+        self.set_window(np.zeros(0, dtype=np.int64), np.full(n, -1, dtype=np.int64))
+
+    def set_window(self, window: np.ndarray, g2l: np.ndarray) -> None:
+        """A new root: rollouts are summed over `window` (g2l: grid cell -> window index)."""
+        n = len(window)
+        self.g2l = g2l
+        self.acc = np.zeros(2 * n)
+        self.touched = np.zeros(2 * n, dtype=np.int64)
+
+    def set_values(self, values: CellValues) -> None:
+        """The window's cell values (a new belief or a new window)."""
+        self.mode = _MODES[values.kind]
+        self.delta = float(values.delta)
+        self.av = np.ascontiguousarray(values.a, dtype=float)
+
+    def _fill(self, cell: int) -> None:
+        """Copy grid cell `cell`'s footprints into the flat arrays."""
+        parts = [fp.get(cell) if fp is not None else None for fp in (self.scout, self.task)]
+        need = sum(len(p[0]) for p in parts if p is not None)
+        if self.used + need > len(self.idx):
+            size = max(2 * len(self.idx), self.used + need)
+            self.idx = np.concatenate([self.idx, np.zeros(size - len(self.idx), np.int64)])
+            self.lm = np.concatenate([self.lm, np.zeros(size - len(self.lm))])
+        for s, p in enumerate(parts):
+            k = len(p[0]) if p is not None else 0
+            self.table[cell, 2 * s], self.table[cell, 2 * s + 1] = self.used, k
+            if k:
+                self.idx[self.used:self.used + k] = p[0]
+                self.lm[self.used:self.used + k] = p[2]
+                self.used += k
+
+    def differences(self, cells: list[int], fa: np.ndarray, fb: np.ndarray
+                    ) -> tuple[float, float]:
+        """(f_a, f_b) of the own plan through grid cells `cells`, for the packed fields fa and
+        fb: `objectives.differences(a, b, plan_footprint(cells, ...))` in window indices."""
+        cells = np.array(cells, dtype=np.int64)
+        while True:
+            ra, rb, missing = _kernel(cells, self.table, self.idx, self.lm, self.g2l, fa, fb,
+                                      self.av, self.acc, self.touched, self.mode, self.delta)
+            if missing < 0:
+                return ra, rb
+            self._fill(int(missing))

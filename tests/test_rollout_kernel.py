@@ -1,0 +1,107 @@
+"""The compiled rollout scorer against the pure numpy path it replaces in the planner's hot path
+(and, where a team objective exists, against the dense brute force): the same difference
+rewards for random own plans, teammates, beliefs, windows and objectives."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from miucb_agent import objectives as ob
+from miucb_agent.decmcts import DecMCTS, PureDecMCTS
+from miucb_agent.rollout_kernel import RolloutScorer, packed
+from miucb_world.kernel.geometry import Footprints, GridMap
+from miucb_world.kernel.scenario import ScoutSensor, TaskSensor, load_scenario
+
+from .conftest import TEAMS
+from .test_bruteforce import random_belief, random_obstacle_grid
+
+
+def _window(g: GridMap, rng) -> tuple[np.ndarray, np.ndarray]:
+    """A random rectangle of cells (or the whole grid) and its grid -> window index map."""
+    if rng.random() < 0.3:
+        window = np.arange(g.n)
+    else:
+        i0, j0 = rng.integers(0, g.nx // 2, 2)
+        ii, jj = np.meshgrid(np.arange(i0, g.nx), np.arange(j0, g.ny))
+        window = (jj * g.nx + ii).ravel()
+    g2l = np.full(g.n, -1, dtype=np.int64)
+    g2l[window] = np.arange(len(window))
+    return window, g2l
+
+
+@pytest.mark.parametrize("kind", ["mi_ucb", "expectimax", "info"])
+def test_compiled_scorer_equals_the_pure_path_and_the_dense_objective(kind):
+    rng = np.random.default_rng({"mi_ucb": 1, "expectimax": 2, "info": 3}[kind])
+    g = random_obstacle_grid(rng, size=14)
+    ss = ScoutSensor(kind="scout", range=4.0, visibility=[(0, 0.95), (2, 0.6), (4, 0.2)],
+                     line_of_sight=True, p_detect=0.8, p_false=0.1)
+    ts = TaskSensor(kind="task", radius=1.5, p_visible=1.0, line_of_sight=True)
+    sfp, tfp = Footprints(g, ss), Footprints(g, ts)
+    kinds = [(sfp, None), (None, tfp), (sfp, tfp)]
+    free = np.flatnonzero(~g.blocked_flat)
+    checked = nonzero = 0
+    for trial in range(40):
+        b = random_belief(g, rng)
+        window, g2l = _window(g, rng)
+        values = ob.CellValues.from_belief(b, kind, float(rng.uniform(0.05, 1.0))).restrict(
+            window)
+        others = [ob.plan_footprint(rng.choice(free, int(rng.integers(1, 9))).tolist(),
+                                    *kinds[int(rng.integers(3))], g.n)
+                  for _ in range(int(rng.integers(0, 4)))]
+        local = [ob.localize(f, g2l) for f in others]
+        a = ob.TeamField(values, local)
+        mean = ob.TeamField(values, local[:1])  # another field, as the planner's mean field
+        for s, t in kinds:  # own robot: scout only, task only, both
+            scorer = RolloutScorer(g.n, s, t)  # empty: every cell is filled on first use
+            scorer.set_window(window, g2l)
+            scorer.set_values(values)
+            cells = rng.choice(free, int(rng.integers(1, 9))).tolist()
+            if trial % 4 == 0:
+                cells += cells[:2]  # poses visited twice
+            sw = None if s is None else ob.WindowFootprints(s, g2l)
+            tw = None if t is None else ob.WindowFootprints(t, g2l)
+            own = ob.plan_footprint(cells, sw, tw, len(window))
+            pure = ob.differences(a, mean, own)
+            fast = scorer.differences(cells, packed(a), packed(mean))
+            again = scorer.differences(cells, packed(a), packed(mean))  # footprints now held
+            assert fast == again
+            for x, y in zip(fast, pure, strict=True):
+                assert math.isclose(x, y, rel_tol=1e-12, abs_tol=1e-15), (trial, s, t, fast,
+                                                                            pure)
+            if kind != "info" and len(window) == g.n:  # the brute force, on the whole grid
+                plans = [(cells, s, t)]
+                dense = (ob.dense_team_objective(values, plans)
+                         - ob.dense_team_objective(values, []))
+                alone = scorer.differences(cells, packed(ob.TeamField(values, [])),
+                                           packed(mean))[0]
+                assert math.isclose(alone, dense, rel_tol=1e-9, abs_tol=1e-12)
+            checked += 1
+            nonzero += abs(pure[0]) > 1e-6
+    assert checked == 120 and nonzero > 60  # the comparison is not between zeros
+
+
+def test_compiled_planner_is_deterministic_and_its_values_are_the_pure_ones():
+    sc = load_scenario(TEAMS / "paper-two-robots.yaml")
+    plans = []
+    for _ in range(2):
+        p = DecMCTS(sc, sc.robots[0].id, seed=3)
+        assert p.compiled and not PureDecMCTS.compiled
+        b = random_belief(p.grid, np.random.default_rng(0), p_detect=0.9, p_false=0.03)
+        p.set_values(ob.CellValues.from_belief(b, "mi_ucb", 1.0))
+        p.iterate(300)
+        a = p.best_action()
+        p.advance(a, p.motion.apply(p.root_pose, a), 1)
+        p.iterate(300)
+        plans.append(p.plan())
+        # every best completion the kernel scored (after a move: a new window) is worth what
+        # the pure path gives it against the teammates' mean field
+        assert len(p._top) == p.params.top_n
+        for value, _, seq in p._top:
+            poses = p.motion.rollout_poses(p.root_pose, seq)
+            own = p._own([p.grid.cell_of(x) for x in poses])
+            assert math.isclose(p._mean_field.difference(own), value, rel_tol=1e-12,
+                                abs_tol=1e-15)
+    assert plans[0] == plans[1]  # same seed, same plan
