@@ -257,7 +257,8 @@ class DecMCTS:
         self.beta = self.params.beta0
         self._rollouts = 0
         self._updates = 0
-        self._own_cache: dict[tuple[int, ...], PlanFootprint] = {}
+        # what the q update needs to score a sequence again: its cells (compiled) or footprint
+        self._own_cache: dict[tuple[int, ...], list[int] | PlanFootprint] = {}
         self._field_cache: dict[tuple, TeamField] = {}
         self._eval_cache: dict[tuple, float] = {}
         self._cond: dict[tuple[int, ...], float] = {}  # E_q[f | x] per x, see _update_distribution
@@ -621,8 +622,9 @@ class DecMCTS:
                 if seq is None:
                     seq = tuple(acts)
                 self.seq[k] = seq
-        if seq is not None and cells and self._offer(seq, fm) and own is not None:
-            self._own_cache[seq] = own  # X may take it: the q update scores it again
+        if seq is not None and cells and self._offer(seq, fm):
+            # X may take it: the q update scores it again
+            self._own_cache[seq] = cells if own is None else own
 
     def _offer(self, seq: tuple[int, ...], value: float) -> bool:
         """A node's new best completion: into the top-N if it ranks there (True if it went
@@ -692,9 +694,15 @@ class DecMCTS:
             own = self._own_cache.get(seq)
             if own is None:
                 poses = self.motion.rollout_poses(self.root_pose, seq)
-                own = self._own([self.grid.cell_of(x) for x in poses])
+                own = [self.grid.cell_of(x) for x in poses]
+                if not self.compiled:
+                    own = self._own(own)
                 self._own_cache[seq] = own
-            v = self._field(combo).difference(own)
+            field = self._field(combo)
+            if self.compiled:
+                v = self._scorer.differences(own, field.packed, field.packed)[0]
+            else:
+                v = field.difference(own)
             self.evaluations += 1
             if len(self._eval_cache) > 50_000:
                 self._eval_cache.clear()
