@@ -76,6 +76,10 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.scale:
+        from .scale_bench import run_scale
+
+        return run_scale(sizes=args.scale, steps=args.steps)
     if args.quality:
         from .quality import run_quality
 
@@ -321,7 +325,24 @@ def _add_bench(sub: _Commands) -> None:
                    help="with --quality: make the stored probe states again, by a mission on "
                    "today's planner, before measuring (they are otherwise fixed, so that "
                    "planner versions compare on the same states)")
+    b.add_argument("--scale", type=_sizes, nargs="?", const=(2, 4, 8, 16, 32), metavar="N,N,...",
+                   help="only the growth table: lockstep teams of 2, 4, 8, 16 and 32 robot "
+                   "processes (or the sizes given) on a 100 x 100 grid, 500 rollouts per robot "
+                   "per step, run through `miucb up`: wall time, messages and bytes per step, "
+                   "RSS and start-up per process (several minutes; exit 1 if a mission failed)")
+    b.add_argument("--steps", type=_positive_int, default=30, metavar="N",
+                   help="with --scale: mission length (default 30)")
     b.set_defaults(func=cmd_bench)
+
+
+def _sizes(text: str) -> tuple[int, ...]:
+    try:
+        sizes = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError("want team sizes like 2,4,8") from None
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError("team sizes must be >= 1")
+    return sizes
 
 
 def _add_up(sub: _Commands) -> None:

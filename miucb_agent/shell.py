@@ -15,6 +15,8 @@ afterwards) and `world_link` (the clock, and step requests retried while the wor
 from __future__ import annotations
 
 import logging
+import os
+import resource
 import threading
 import time
 
@@ -78,6 +80,7 @@ class AgentShell:
         self.reconciler = Reconciler(self.teammates, self.keys, self.ctx, self._ask,
                                      self._fuse_late, self.rejected.add)
         self.msgs_in = self.msgs_out = 0
+        self.bytes_in = self.bytes_out = 0  # payload bytes, for `miucb bench --scale`
         self.rate = 0.0
         self.last_plan = time.monotonic()
 
@@ -111,6 +114,7 @@ class AgentShell:
         if key.startswith(self.keys.robot(self.robot, "")):
             return  # our own publication, looped back by the subscription to robot/*/...
         self.msgs_in += 1
+        self.bytes_in += len(payload or b"")
         try:
             if kind == "oversize":
                 raise ProtocolError(kind_of(key), f"payload on {key} exceeds {MAX_PAYLOAD} "
@@ -213,6 +217,7 @@ class AgentShell:
         self.outbox.put(outbox_key, payload)
         self.bus.publish(self.keys.robot(self.robot, topic), payload, reliable=reliable)
         self.msgs_out += 1
+        self.bytes_out += len(payload)
 
     def publish_plan(self, round_: int) -> None:
         m = PlanMsg.from_core(self.core.plan(), round_)
@@ -300,8 +305,10 @@ class AgentShell:
         self.bus.serve(k.robot(self.robot, "belief"), self._on_belief)
         self.bus.watch(k.alive_all, self.inbox.on_join, self.inbox.on_leave)
         self.bus.declare_token(k.alive(self.robot))
-        log.info("agent %s up (%s), waiting for the world", self.robot,
-                 "+".join(self.core.spec.roles))
+        age = process_age()
+        log.info("agent %s up (%s), waiting for the world%s", self.robot,
+                 "+".join(self.core.spec.roles),
+                 "" if age is None else f"; started in {age:.2f} s")
         try:
             deadline = time.monotonic() + self.runtime.startup_timeout
             while self.world.clock is None or self.world.clock.state == "waiting":
@@ -329,6 +336,8 @@ class AgentShell:
                  self.core.distance, self.msgs_in, self.msgs_out, sum(rejected.values()),
                  f" ({kinds})" if kinds else "", self.gatherer.timeouts,
                  self.core.belief.digest(), int(self.core.belief.confirmed.sum()))
+        log.info("traffic: %d payload bytes in, %d out; peak RSS %.1f MiB", self.bytes_in,
+                 self.bytes_out, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 
     def _fuse_step(self, step: int) -> None:
         have = self.gatherer.gather(self.readings.setdefault(step, {}), self.present,
@@ -439,3 +448,16 @@ class AgentShell:
             if time.monotonic() - self.last_plan >= 1.0 / rt.plan_rate:
                 self.publish_plan(0)
 
+
+
+def process_age() -> float | None:
+    """Seconds since this process started (Linux /proc; None elsewhere): an agent's start-up
+    time, imports, Zenoh session and the planner's compiled kernel included."""
+    try:
+        with open("/proc/self/stat") as f:
+            start = int(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as f:
+            up = float(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+    return max(0.0, up - start / os.sysconf("SC_CLK_TCK"))

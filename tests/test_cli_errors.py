@@ -98,6 +98,8 @@ def test_pytest_config_keeps_the_summary_line(tmp_path):
     (["bench", "--quality", "--seeds", "0"], "--seeds: must be >= 1"),
     (["bench", "--quality", "--budgets", "300,x"], "--budgets: want rollout counts like"),
     (["bench", "--quality", "--budgets", "0,300"], "--budgets: rollout counts must be >= 1"),
+    (["bench", "--scale", "2,x"], "--scale: want team sizes like 2,4,8"),
+    (["bench", "--scale", "0,4"], "--scale: team sizes must be >= 1"),
     (["up", TEAM, "--timeout", "-1"], "--timeout: must be a number of seconds > 0"),
     (["up", TEAM, "--timeout", "0"], "--timeout: must be a number of seconds > 0"),
 ])

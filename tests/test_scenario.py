@@ -8,7 +8,13 @@ import sys
 import pytest
 import yaml
 
-from miucb_world.kernel.scenario import ScenarioError, load_scenario, load_team_file
+from miucb_world.kernel.geometry import GridMap
+from miucb_world.kernel.scenario import (
+    ScenarioError,
+    load_scenario,
+    load_team_file,
+    parse_scenario,
+)
 
 from .conftest import TEAMS
 
@@ -96,3 +102,15 @@ def test_ascii_map(tmp_path):
     from miucb_world.kernel.geometry import GridMap
     g = GridMap(load_scenario(write(tmp_path, data)).map)
     assert g.blocked[2, 0] and g.blocked[0, 3] and g.blocked.sum() == 2
+
+
+@pytest.mark.parametrize("robots", [2, 32])
+def test_scale_bench_teams_are_valid_team_files(robots):
+    # `miucb bench --scale` runs these through `miucb up`: every robot starts on a free cell
+    from deploy.scale_bench import scale_team
+
+    sc = parse_scenario(scale_team(robots, steps=30, iterations=500), "<scale team>")
+    assert len(sc.robots) == robots and sc.mission.steps == 30 and sc.planner.iterations == 500
+    grid = GridMap(sc.map)
+    assert all(not grid.blocked_flat[grid.cell_of(tuple(r.start))] for r in sc.robots)
+    assert sum("scout" in r.roles for r in sc.robots) == robots // 2

@@ -1,0 +1,147 @@
+"""`miucb bench --scale`: how a team of robot processes grows on one machine.
+
+Lockstep teams of 2 to 32 robot processes plus the world on a 100 x 100 grid, each robot
+planning the same budget per step, run through the real launcher (`miucb up`, signed traffic,
+Zenoh peers on loopback). Per team size: wall time per step (from the world's progress
+events), messages and payload bytes per step (every agent's own count), peak RSS per process,
+agent start-up time, and whether any lockstep wait timed out. Then how per-step time and
+messages grow with the team (a power-law fit). Figures, not assertions: the machine is shared.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from .teamfile import shipped_team
+
+SIZES = (2, 4, 8, 16, 32)
+MISSION = re.compile(r"^(\S+)\s+\| .* mission over at step (\d+): [\d.]+ m travelled, (\d+) "
+                     r"messages in, (\d+) out, \d+ rejected.*?, (\d+) waits timed out", re.M)
+TRAFFIC = re.compile(r"^(\S+)\s+\| .* traffic: (\d+) payload bytes in, (\d+) out; peak RSS "
+                     r"([\d.]+) MiB", re.M)
+STARTED = re.compile(r"^(\S+)\s+\| .* agent \S+ up .*; started in ([\d.]+) s", re.M)
+
+
+def scale_team(robots: int, steps: int, iterations: int) -> dict:
+    """The shipped eight-robot 100 x 100 team file with `robots` robots (every other one a
+    scout-and-task robot), spread along the south edge, and the given length and budget."""
+    data = yaml.safe_load(Path(shipped_team("scale-eight-100")).read_text())
+    spacing = 100.0 / (robots + 1)
+    data["name"] = f"scale-{robots}-100"
+    data["description"] = f"{robots} robots on a 100 m x 100 m grid (miucb bench --scale)"
+    data["robots"] = [{"id": f"r{k + 1}", "roles": ["scout", "task"] if k % 2 == 0 else ["task"],
+                       "start": [round(spacing * (k + 1), 2), 2.0], "step": 2.5}
+                      for k in range(robots)]
+    data["mission"] = {**data["mission"], "steps": steps}
+    data["planner"] = {**data["planner"], "iterations": iterations}
+    return data
+
+
+def run_team(robots: int, steps: int, iterations: int, out: Path) -> dict:
+    """One `miucb up` of a team of `robots` processes; its figures, parsed from its output."""
+    team = out / f"scale-{robots}.yaml"
+    team.write_text(yaml.safe_dump(scale_team(robots, steps, iterations), sort_keys=False))
+    run_dir = out / f"run-{robots}"
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "deploy.cli", "up", str(team), "--port", "0",
+                        "--out", str(run_dir)], capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    text = p.stdout + p.stderr
+    events = [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines()] \
+        if (run_dir / "events.jsonl").exists() else []
+    done = [e["time"] for e in events if e["event"] == "step"]
+    per_step = list(np.diff(done)) if len(done) > 1 else []
+    agents = {m[0]: m for m in MISSION.findall(text)}
+    traffic = {m[0]: m for m in TRAFFIC.findall(text)}
+    started = {m[0]: float(m[1]) for m in STARTED.findall(text)}
+    n_steps = len(done)
+    row = {"robots": robots, "exit": p.returncode, "wall_s": wall, "steps": n_steps,
+           "step_s": statistics.median(per_step) if per_step else math.nan,
+           "agents_reporting": len(agents),
+           "timeouts": sum(int(m[4]) for m in agents.values())}
+    if n_steps and agents:
+        row["msgs_per_step"] = sum(int(m[2]) for m in agents.values()) / n_steps
+        row["sent_per_step"] = sum(int(m[3]) for m in agents.values()) / n_steps
+    if n_steps and traffic:
+        row["kb_in_per_step"] = sum(int(m[1]) for m in traffic.values()) / n_steps / 1024
+        rss = [float(m[3]) for m in traffic.values()]
+        row["rss_mib_median"], row["rss_mib_max"] = statistics.median(rss), max(rss)
+    if started:
+        row["start_s_median"], row["start_s_max"] = (statistics.median(started.values()),
+                                                     max(started.values()))
+    if p.returncode != 0:
+        row["tail"] = text.splitlines()[-15:]
+    return row
+
+
+def kernel_start() -> tuple[float, float]:
+    """Seconds to the first compiled rollout score in a new process: with an empty numba cache
+    (the first run on a machine) and then with the cache that run left (every later start)."""
+    code = ("import time; t = time.perf_counter(); import numpy as np; "
+            "from miucb_agent.rollout_kernel import RolloutScorer; "
+            "s = RolloutScorer(4, None, None); s.set_window(np.arange(4), np.arange(4)); "
+            "s.mode, s.delta, s.av = 2, 1.0, np.zeros(4); s.table[:] = 0; "
+            "s.differences([0], np.zeros((3, 4)), np.zeros((3, 4))); "
+            "print(time.perf_counter() - t)")
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        times = [float(subprocess.run([sys.executable, "-c", code], env=env, check=True,
+                                      capture_output=True, text=True).stdout) for _ in range(2)]
+    return times[0], times[1]
+
+
+def _fit(xs: list[float], ys: list[float]) -> float:
+    """Exponent k of y ~ x^k, least squares in log-log."""
+    lx, ly = np.log(xs), np.log(ys)
+    return float(np.polyfit(lx, ly, 1)[0])
+
+
+def run_scale(sizes: tuple[int, ...] = SIZES, steps: int = 30, iterations: int = 500) -> int:
+    """Print the growth table; exit status 1 if any team's mission failed."""
+    first, warm = kernel_start()
+    print(f"planner kernel start-up in a new process: {first:.2f} s with an empty numba cache "
+          f"(first run on a machine), {warm:.2f} s from the cache", flush=True)
+    print(f"lockstep teams on a 100 x 100 grid, {steps} steps, {iterations} rollouts per robot "
+          "per step, through `miucb up` (signed traffic, Zenoh peers on loopback)\n"
+          "s/step: median wall time per step; msgs in/step: messages every agent received, per"
+          " step; KiB in/step: their payload; RSS: peak per agent process; start: an agent's "
+          "start-up (process start to\n'agent up', kernel included); timeouts: lockstep waits "
+          "that gave up", flush=True)
+    head = (f"{'robots':>6}{'exit':>5}{'steps':>6}{'s/step':>8}{'wall s':>8}{'msgs in/step':>13}"
+            f"{'sent/step':>10}{'KiB in/step':>12}{'RSS MiB med/max':>16}{'start s med/max':>16}"
+            f"{'timeouts':>9}")
+    print(head, flush=True)
+    rows, failed = [], False
+    with tempfile.TemporaryDirectory() as d:
+        for n in sizes:
+            r = run_team(n, steps, iterations, Path(d))
+            rows.append(r)
+            failed |= r["exit"] != 0
+            g = lambda k, r=r: r.get(k, math.nan)  # noqa: E731
+            print(f"{n:>6}{r['exit']:>5}{r['steps']:>6}{r['step_s']:>8.2f}{r['wall_s']:>8.0f}"
+                  f"{g('msgs_per_step'):>13.0f}{g('sent_per_step'):>10.0f}"
+                  f"{g('kb_in_per_step'):>12.0f}{g('rss_mib_median'):>9.0f}/"
+                  f"{g('rss_mib_max'):<6.0f}{g('start_s_median'):>10.2f}/"
+                  f"{g('start_s_max'):<5.2f}{r['timeouts']:>9}", flush=True)
+            if r["exit"] != 0:
+                print("  mission failed; its last lines:\n    " + "\n    ".join(r["tail"]))
+    ok = [r for r in rows if r["exit"] == 0 and r["steps"] > 1 and "msgs_per_step" in r]
+    if len(ok) >= 3:
+        ns = [r["robots"] for r in ok]
+        print(f"\ngrowth with the team (fit y ~ robots^k over {len(ok)} sizes): s/step k = "
+              f"{_fit(ns, [r['step_s'] for r in ok]):.2f}, messages in/step k = "
+              f"{_fit(ns, [r['msgs_per_step'] for r in ok]):.2f}, KiB in/step k = "
+              f"{_fit(ns, [r['kb_in_per_step'] for r in ok]):.2f}")
+    return 1 if failed else 0
