@@ -1,36 +1,55 @@
-"""Statistics for paired experiments (numpy only): summaries, paired bootstrap intervals, the
-sign-flip permutation test and the Wilcoxon signed-rank test.
+"""Statistics for paired experiments: summaries (numpy), and the paired bootstrap interval, the
+sign-flip permutation test and the Wilcoxon signed-rank test from `scipy.stats`, so that the
+tests a reader checks are the library's, not this project's own.
 
 Conventions. `a` and `b` are paired samples, `a[i]` and `b[i]` from the same seed; the per-seed
 differences are `d = a - b`, so a positive difference means `a` scored higher.
 
-- Quantiles (median, IQR, percentile intervals) use numpy's default linear interpolation.
-- Bootstrap: resample *pairs* (seeds) with replacement; the interval is the percentile interval
-  of the resampled statistic. "Difference of medians" is `median(a*) - median(b*)` (not the
-  median of the differences), so it matches the relative improvement of the median.
-- Sign-flip test: under H0 (no difference) each per-seed difference is as likely to have either
-  sign; the statistic is `|sum(d)|` (equivalently `|mean(d)|`), two-sided. Exact enumeration of
-  all 2^n sign vectors when n <= 16, else 20,000 random sign vectors with p = (1 + k) / (1 + R)
-  (never 0, valid for a Monte Carlo test).
-- Wilcoxon signed-rank: normal approximation, average ranks for ties with the tie correction of
-  the variance, no continuity correction unless asked. Zeros: `zero_method="wilcox"` (the default,
-  as in scipy) drops zero differences before ranking; `"pratt"` ranks them with the others and
-  then drops their ranks (Pratt 1959), the mean and variance adjusted accordingly.
+- Quantiles (median, IQR, percentile intervals) use linear interpolation (numpy's and
+  `scipy.stats.quantile`'s default).
+- Bootstrap (`scipy.stats.bootstrap`, `method="percentile"`, `paired=True` for two samples):
+  resample *pairs* (seeds) with replacement, 10,000 resamples drawn by
+  `numpy.random.default_rng(seed)`; the interval is the percentile interval of the resampled
+  statistic. "Difference of medians" is `median(a*) - median(b*)` (not the median of the
+  differences), so it matches the relative improvement of the median. Percentile, not scipy's
+  default BCa: it is what summary.json has always reported (the figures up to this change were
+  made by a hand-written percentile bootstrap drawing the very same indices, and are
+  reproduced to the last bit; tests/test_stats.py checks it on the committed runs).
+- Sign-flip test (`scipy.stats.permutation_test`, `permutation_type="samples"`: each pair's
+  members swap, i.e. each difference's sign flips): two-sided through its statistic
+  `|mean(d)|` and the upper tail, `p = P(|T*| >= |T|)`. Exact (all 2^n sign vectors) when
+  n <= 16, else 20,000 random sign vectors with p = (1 + k) / (1 + R) (never 0). scipy's own
+  `alternative="two-sided"` doubles the smaller tail of `mean(d)`: the same p for an exact test
+  (the null is symmetric), but a Monte Carlo floor of 2 / (1 + R) instead of 1 / (1 + R).
+- Wilcoxon signed-rank (`scipy.stats.wilcoxon`, `method="asymptotic"`): normal approximation,
+  average ranks for ties with the tie correction of the variance, no continuity correction
+  unless asked. Zeros: `zero_method="wilcox"` (the default) drops zero differences before
+  ranking; `"pratt"` ranks them with the others and then drops their ranks (Pratt 1959), the
+  mean and variance adjusted accordingly. p = 1 when every difference is 0 (scipy gives NaN).
 - Relative improvement: `(s(a) - s(b)) / |s(b)|`, None when `s(b) == 0`.
+- Fewer than two pairs: scipy's resampling functions refuse them; the bootstrap interval of one
+  pair is its own difference (every resample is that pair) and the sign-flip p is 1 (both sign
+  vectors give the same |d|).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
+import scipy
+from scipy import stats as sps
 
 EXACT_SIGN_FLIP_MAX_N = 16
 SIGN_FLIP_SAMPLES = 20_000
 BOOTSTRAP_SAMPLES = 10_000
 ArrayLike = Sequence[float] | np.ndarray
+ZeroMethod = Literal["wilcox", "pratt"]
+# what summary.json's notes name as the source of its tests (the figures depend on the version)
+IMPLEMENTATION = (f"scipy {scipy.__version__}: scipy.stats.bootstrap (percentile, paired), "
+                  "permutation_test (samples: sign flips), wilcoxon (asymptotic)")
 
 
 def _arr(x: ArrayLike) -> np.ndarray:
@@ -90,37 +109,32 @@ def relative_improvement(new: float, reference: float) -> float | None:
     return (new - reference) / abs(reference)
 
 
-# -- bootstrap
+# -- bootstrap (scipy.stats.bootstrap)
 
 
-def _median_rows(x: np.ndarray) -> np.ndarray:
-    return np.median(x, axis=-1)
+STATISTICS: dict[str, Callable[..., Any]] = {"mean": np.mean, "median": np.median}
 
 
-def _mean_rows(x: np.ndarray) -> np.ndarray:
-    return np.mean(x, axis=-1)
+def _statistic(stat: str) -> Callable[..., Any]:
+    if stat not in STATISTICS:
+        raise ValueError(f"stat must be one of {', '.join(STATISTICS)}, got {stat!r}")
+    return STATISTICS[stat]
 
 
-STATISTICS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
-    "mean": _mean_rows, "median": _median_rows}
-
-
-def bootstrap_indices(n: int, resamples: int = BOOTSTRAP_SAMPLES, seed: int = 0) -> np.ndarray:
-    """`resamples` rows of n indices drawn with replacement (seeded)."""
-    return np.random.default_rng(seed).integers(0, n, size=(resamples, n))
-
-
-def paired_differences_from_indices(a: ArrayLike, b: ArrayLike, idx: np.ndarray,
-                                    stat: str = "mean") -> np.ndarray:
-    """stat(a[rows]) - stat(b[rows]) for every row of resampled indices `idx`."""
+def paired_bootstrap(a: ArrayLike, b: ArrayLike, stat: str = "mean", *,
+                     resamples: int = BOOTSTRAP_SAMPLES, seed: int = 0,
+                     level: float = 0.95) -> Any:
+    """scipy's percentile bootstrap of stat(a) - stat(b), resampling pairs (seeded); its
+    result keeps the bootstrap distribution, which the tests check against brute force."""
     a, b = _pair(a, b)
-    f = STATISTICS[stat]
-    return f(a[idx]) - f(b[idx])
+    f = _statistic(stat)
 
+    def difference(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+        return f(x, axis=axis) - f(y, axis=axis)
 
-def percentile_interval(values: np.ndarray, level: float = 0.95) -> tuple[float, float]:
-    lo, hi = np.quantile(values, [(1 - level) / 2, (1 + level) / 2])
-    return float(lo), float(hi)
+    return sps.bootstrap((a, b), difference, paired=True, vectorized=True,
+                         n_resamples=resamples, confidence_level=level, method="percentile",
+                         rng=np.random.default_rng(seed))
 
 
 def paired_bootstrap_ci(a: ArrayLike, b: ArrayLike, stat: str = "mean", *,
@@ -130,8 +144,12 @@ def paired_bootstrap_ci(a: ArrayLike, b: ArrayLike, stat: str = "mean", *,
     a, b = _pair(a, b)
     if a.size == 0:
         return math.nan, math.nan
-    idx = bootstrap_indices(a.size, resamples, seed)
-    return percentile_interval(paired_differences_from_indices(a, b, idx, stat), level)
+    if a.size == 1:  # every resample is the one pair
+        d = float(a[0] - b[0])
+        return d, d
+    ci = paired_bootstrap(a, b, stat, resamples=resamples, seed=seed,
+                          level=level).confidence_interval
+    return float(ci.low), float(ci.high)
 
 
 def bootstrap_ci(x: ArrayLike, stat: str = "mean", *, resamples: int = BOOTSTRAP_SAMPLES,
@@ -140,17 +158,31 @@ def bootstrap_ci(x: ArrayLike, stat: str = "mean", *, resamples: int = BOOTSTRAP
     x = _arr(x)
     if x.size == 0:
         return math.nan, math.nan
-    idx = bootstrap_indices(x.size, resamples, seed)
-    return percentile_interval(STATISTICS[stat](x[idx]), level)
+    if x.size == 1:
+        return float(x[0]), float(x[0])
+    ci = sps.bootstrap((x,), _statistic(stat), vectorized=True, n_resamples=resamples,
+                       confidence_level=level, method="percentile",
+                       rng=np.random.default_rng(seed)).confidence_interval
+    return float(ci.low), float(ci.high)
 
 
-# -- sign-flip permutation test
+# -- sign-flip permutation test (scipy.stats.permutation_test)
 
 
-def all_sign_vectors(n: int) -> np.ndarray:
-    """Every vector in {-1, +1}^n, shape (2^n, n)."""
-    bits = (np.arange(2 ** n)[:, None] >> np.arange(n)[None, :]) & 1
-    return 1 - 2 * bits.astype(np.int8)
+def _abs_mean_difference(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.abs(np.mean(x - y, axis=axis))
+
+
+def sign_flip_test(a: ArrayLike, b: ArrayLike, *, seed: int = 0,
+                   samples: int = SIGN_FLIP_SAMPLES,
+                   exact_max_n: int = EXACT_SIGN_FLIP_MAX_N) -> Any:
+    """scipy's paired permutation test of |mean(a - b)| (sign flips), upper tail: exact when
+    n <= `exact_max_n`, else `samples` random sign vectors. Needs n >= 2."""
+    a, b = _pair(a, b)
+    return sps.permutation_test(
+        (a, b), _abs_mean_difference, permutation_type="samples", vectorized=True,
+        n_resamples=np.inf if a.size <= exact_max_n else samples, alternative="greater",
+        rng=np.random.default_rng(seed))
 
 
 def sign_flip_p(a: ArrayLike, b: ArrayLike, *, seed: int = 0,
@@ -161,80 +193,34 @@ def sign_flip_p(a: ArrayLike, b: ArrayLike, *, seed: int = 0,
     Exact (all 2^n sign vectors, the observed one included) when n <= `exact_max_n`; otherwise
     `samples` random sign vectors, p = (1 + #{|T*| >= |T|}) / (1 + samples)."""
     a, b = _pair(a, b)
-    d = a - b
-    n = d.size
-    if n == 0:
+    if a.size < 2:  # both sign vectors of one pair give the same |d|
         return 1.0
-    observed = abs(float(d.sum()))
-    tol = 1e-9 * max(1.0, float(np.abs(d).sum()))  # sums of the same numbers in another order
-    if n <= exact_max_n:
-        t = np.abs(all_sign_vectors(n) @ d)
-        return float(np.count_nonzero(t >= observed - tol)) / t.size
-    rng = np.random.default_rng(seed)
-    hits = 0
-    for start in range(0, samples, 2000):
-        m = min(2000, samples - start)
-        signs = rng.integers(0, 2, size=(m, n), dtype=np.int8) * 2 - 1
-        hits += int(np.count_nonzero(np.abs(signs @ d) >= observed - tol))
-    return (1 + hits) / (1 + samples)
+    return float(sign_flip_test(a, b, seed=seed, samples=samples,
+                                exact_max_n=exact_max_n).pvalue)
 
 
-# -- Wilcoxon signed-rank, normal approximation
+# -- Wilcoxon signed-rank, normal approximation (scipy.stats.wilcoxon)
 
 
-def rank_average(x: ArrayLike) -> np.ndarray:
-    """Ranks 1..n of x, ties given their average rank."""
-    x = _arr(x)
-    order = np.argsort(x, kind="mergesort")
-    xs = x[order]
-    ranks = np.empty(x.size)
-    i = 0
-    while i < x.size:
-        j = i
-        while j + 1 < x.size and xs[j + 1] == xs[i]:
-            j += 1
-        ranks[order[i:j + 1]] = (i + j) / 2 + 1
-        i = j + 1
-    return ranks
-
-
-def wilcoxon_z(a: ArrayLike, b: ArrayLike,
-               zero_method: Literal["wilcox", "pratt"] = "wilcox",
-               continuity: bool = False) -> tuple[float, float, float, float]:
-    """(T+, mean, sd, z) of the signed-rank statistic T+ (sum of ranks of positive d)."""
+def wilcoxon(a: ArrayLike, b: ArrayLike, zero_method: ZeroMethod = "wilcox",
+             continuity: bool = False) -> Any | None:
+    """scipy's two-sided signed-rank test of a - b by the normal approximation (its
+    `zstatistic` is -|z|); None when every difference is 0 (no ranks to test)."""
+    if zero_method not in ("wilcox", "pratt"):
+        raise ValueError(f"zero_method must be 'wilcox' or 'pratt', got {zero_method!r}")
     a, b = _pair(a, b)
     d = a - b
-    if zero_method == "wilcox":
-        d = d[d != 0]
-    elif zero_method != "pratt":
-        raise ValueError(f"zero_method must be 'wilcox' or 'pratt', got {zero_method!r}")
-    n = d.size
-    if n == 0:
-        return 0.0, 0.0, 0.0, 0.0
-    r = rank_average(np.abs(d))
-    n0 = int(np.count_nonzero(d == 0))  # 0 for "wilcox"
-    t_plus = float(r[d > 0].sum())
-    mu = (n * (n + 1) - n0 * (n0 + 1)) / 4
-    var = (n * (n + 1) * (2 * n + 1) - n0 * (n0 + 1) * (2 * n0 + 1)) / 24
-    _, counts = np.unique(r[d != 0], return_counts=True)  # ties among the non-zero ranks
-    var -= float((counts ** 3 - counts).sum()) / 48
-    sd = math.sqrt(max(var, 0.0))
-    if sd == 0:
-        return t_plus, mu, 0.0, 0.0
-    diff = t_plus - mu
-    if continuity:
-        diff = math.copysign(max(abs(diff) - 0.5, 0.0), diff)
-    return t_plus, mu, sd, diff / sd
+    if not np.any(d):
+        return None
+    return sps.wilcoxon(d, zero_method=zero_method, correction=continuity,
+                        method="asymptotic", alternative="two-sided")
 
 
-def wilcoxon_p(a: ArrayLike, b: ArrayLike,
-               zero_method: Literal["wilcox", "pratt"] = "wilcox",
+def wilcoxon_p(a: ArrayLike, b: ArrayLike, zero_method: ZeroMethod = "wilcox",
                continuity: bool = False) -> float:
     """Two-sided Wilcoxon signed-rank p-value, normal approximation (1.0 if every d is 0)."""
-    _, _, sd, z = wilcoxon_z(a, b, zero_method, continuity)
-    if sd == 0:
-        return 1.0
-    return math.erfc(abs(z) / math.sqrt(2))
+    res = wilcoxon(a, b, zero_method, continuity)
+    return 1.0 if res is None else float(res.pvalue)
 
 
 # -- everything for one paired comparison
@@ -242,7 +228,7 @@ def wilcoxon_p(a: ArrayLike, b: ArrayLike,
 
 def paired_comparison(a: ArrayLike, b: ArrayLike, *, seed: int = 0,
                       resamples: int = BOOTSTRAP_SAMPLES, level: float = 0.95,
-                      zero_method: Literal["wilcox", "pratt"] = "wilcox") -> dict:
+                      zero_method: ZeroMethod = "wilcox") -> dict:
     """a vs b, paired: differences of means and medians with bootstrap CIs, sign-flip and
     Wilcoxon p-values, relative improvements, wins / losses / ties (a above / below / equal)."""
     a, b = _pair(a, b)
@@ -254,16 +240,16 @@ def paired_comparison(a: ArrayLike, b: ArrayLike, *, seed: int = 0,
                 "median_diff_ci": None, "sign_flip_p": None, "wilcoxon_p": None,
                 "rel_improvement_mean": None, "rel_improvement_median": None,
                 "wins": 0, "losses": 0, "ties": 0}
-    idx = bootstrap_indices(n, resamples, seed)
     ma, mb, meda, medb = mean(a), mean(b), median(a), median(b)
     out.update(
         mean_a=ma, mean_b=mb, median_a=meda, median_b=medb,
         mean_diff=ma - mb,
-        mean_diff_ci=list(percentile_interval(
-            paired_differences_from_indices(a, b, idx, "mean"), level)),
+        # the same seed: both intervals come from the same resampled seeds
+        mean_diff_ci=list(paired_bootstrap_ci(a, b, "mean", resamples=resamples, seed=seed,
+                                              level=level)),
         median_diff=meda - medb,
-        median_diff_ci=list(percentile_interval(
-            paired_differences_from_indices(a, b, idx, "median"), level)),
+        median_diff_ci=list(paired_bootstrap_ci(a, b, "median", resamples=resamples,
+                                                seed=seed, level=level)),
         sign_flip_p=sign_flip_p(a, b, seed=seed),
         sign_flip_exact=n <= EXACT_SIGN_FLIP_MAX_N,
         wilcoxon_p=wilcoxon_p(a, b, zero_method),
@@ -278,8 +264,7 @@ def paired_comparison(a: ArrayLike, b: ArrayLike, *, seed: int = 0,
 
 
 __all__ = [
-    "median", "mean", "quartiles", "iqr", "describe", "relative_improvement",
-    "bootstrap_indices", "paired_differences_from_indices", "percentile_interval",
-    "paired_bootstrap_ci", "bootstrap_ci", "all_sign_vectors", "sign_flip_p", "rank_average",
-    "wilcoxon_z", "wilcoxon_p", "paired_comparison",
+    "IMPLEMENTATION", "median", "mean", "quartiles", "iqr", "describe", "relative_improvement",
+    "paired_bootstrap", "paired_bootstrap_ci", "bootstrap_ci", "sign_flip_test", "sign_flip_p",
+    "wilcoxon", "wilcoxon_p", "paired_comparison",
 ]

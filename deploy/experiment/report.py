@@ -78,6 +78,7 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
             "wilcoxon": "normal approximation with tie correction, zeros dropped (Wilcoxon's "
                         "zero method), no continuity correction",
             "relative_improvement": "(a - b) / |b|; null when b is 0",
+            "implementation": stats.IMPLEMENTATION,
         },
     }
     if "improvement" in exp.figures or exp.x_label:
