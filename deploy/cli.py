@@ -473,10 +473,11 @@ def _add_experiment(sub: _Commands) -> None:
     ex = sub.add_parser("experiment", help="run a paper experiment or a sweep: many seeds, "
                         "in-process, resumable; summary, statistics and figures",
                         description="Run every (configuration, method, seed) of a registered "
-                        "experiment with the in-process engine in worker processes, append each "
-                        "run to DIR/runs.jsonl (runs already there are not redone), then write "
-                        "runs.csv, summary.json (medians, means, IQRs; paired bootstrap CIs, "
-                        "sign-flip and Wilcoxon tests) and figures, and print the table.")
+                        "experiment with the in-process engine in worker processes (or on a "
+                        "dask cluster, --cluster), append each run to DIR/runs.jsonl (runs "
+                        "already there are not redone), then write runs.csv, summary.json "
+                        "(medians, means, IQRs; scipy.stats' paired bootstrap CIs, sign-flip and "
+                        "Wilcoxon tests) and figures, and print the table.")
     experiment_arguments(ex)
     ex.set_defaults(func=cmd_experiment)
 

@@ -1,21 +1,29 @@
 """`miucb experiment`: runs.jsonl, CSV, summary and figures; resuming and extending; refusing a
-changed scenario; a multi-process run agreeing with the in-process one. A tiny experiment is put
+changed scenario; a multi-process run agreeing with the in-process one; the same runs through a
+dask cluster of processes. A tiny experiment is put
 in the registry for the test (12 x 12 map, 2 robots, 4 steps, 30 rollouts per step)."""
 
 from __future__ import annotations
 
 import csv
 import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import yaml
 
 from deploy import cli
 from deploy import experiment as ex
-from deploy.experiment import processes, registry
+from deploy.experiment import cluster, processes, registry
 from miucb_world.kernel.scenario import load_scenario
+from miucb_world.kernel.zenoh_bus import free_port
 
-from .conftest import small_scenario
+from .conftest import ROOT, small_scenario
+from .procs import stop_all, wait_for
 
 TINY = dict(name="tiny", map={"size": [12, 12], "obstacles": [[5, 5, 7, 7]]},
             mission={"steps": 4}, planner={"iterations": 30, "rounds": 2, "horizon": 3})
@@ -219,3 +227,113 @@ def test_a_disagreeing_process_run_exits_1(tiny, tmp_path, capsys, monkeypatch):
     assert code == 1
     assert "DISAGREE" in stdout and "does not agree" in err
     assert json.loads((out / "summary.json").read_text())["processes_agree"] is False
+
+
+# -- --cluster: the same runs on a dask.distributed cluster
+
+
+def _without_wall_time(path) -> list[bytes]:
+    """runs.jsonl's lines, byte for byte but for the wall_seconds value, in a fixed order (runs
+    finish in any order, on the pool as on a cluster)."""
+    return sorted(re.sub(rb'"wall_seconds":[-+.0-9eE]+', b'"wall_seconds":_', line)
+                  for line in path.read_bytes().splitlines())
+
+
+def _start(cmd: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen:
+    with open(log, "wb") as f:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=env,
+                                start_new_session=True)
+
+
+@pytest.mark.processes
+def test_a_cluster_gives_the_local_pools_runs(tiny, tmp_path, capsys):
+    """A dask scheduler and two workers, started here as processes on loopback: the tiny
+    experiment (2 seeds, one method, both configurations) run through them gives the very
+    runs.jsonl of the local pool (but for wall times), resumes like it, and the processes are
+    ended by PID whatever happens."""
+    from distributed import Client
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    sched_file = tmp_path / "scheduler.json"
+    dask = [sys.executable, "-m", "dask"]
+    procs: list[subprocess.Popen] = []
+    logs = [tmp_path / "scheduler.log", tmp_path / "worker-1.log", tmp_path / "worker-2.log"]
+
+    def logs_text() -> str:
+        return "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}" for p in logs if p.exists())
+
+    try:
+        procs.append(_start([*dask, "scheduler", "--host", "127.0.0.1", "--port", "0",
+                             "--no-dashboard", "--scheduler-file", str(sched_file),
+                             "--idle-timeout", "300"], logs[0], env))
+        wait_for(lambda: sched_file.exists() and sched_file.stat().st_size > 0, 60,
+                 "the scheduler's file")
+        address = json.loads(sched_file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:"), address
+        for i, log in enumerate(logs[1:], 1):
+            procs.append(_start([*dask, "worker", address, "--name", f"w{i}", "--nthreads", "1",
+                                 "--no-nanny", "--no-dashboard", "--host", "127.0.0.1",
+                                 "--local-directory", str(tmp_path / f"w{i}"),
+                                 "--death-timeout", "60"], log, env))
+        with Client(address, timeout=30, set_as_default=False) as client:
+            client.wait_for_workers(2, timeout=60)
+
+        common = ["--runs", "2", "--methods", "mi_ucb"]
+        on_cluster, local = tmp_path / "cluster", tmp_path / "local"
+        code = cli.main(["experiment", "tiny", *common, "--cluster", address,
+                         "--out", str(on_cluster)])
+        out, err = capsys.readouterr()
+        assert code == 0, (err, logs_text())
+        assert f"4 to do on the cluster at {address} (2 worker(s) now)" in err
+        assert "4/4 runs" in err
+        code, out_l, err_l = run(capsys, *common, "--out", str(local))
+        assert code == 0, err_l
+        assert len(_without_wall_time(on_cluster / "runs.jsonl")) == 4
+        assert _without_wall_time(on_cluster / "runs.jsonl") == _without_wall_time(
+            local / "runs.jsonl")
+        assert (on_cluster / "summary.json").exists() and "mi_ucb" in out
+
+        # the same resumable store: nothing redone, through the cluster or the pool
+        before = (on_cluster / "runs.jsonl").read_bytes()
+        assert cli.main(["experiment", "tiny", *common, "--cluster", address,
+                         "--out", str(on_cluster)]) == 0
+        assert "4 already in" in capsys.readouterr().err
+        assert (on_cluster / "runs.jsonl").read_bytes() == before
+    finally:
+        stop_all(procs)
+    assert all(p.poll() is not None for p in procs)
+
+
+def test_cluster_errors_are_one_line_and_exit_2(tiny, tmp_path, capsys, monkeypatch):
+    out = str(tmp_path / "o")
+    # dask not installed (an import that fails, as it does without the cluster extra)
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    assert cli.main(["experiment", "tiny", "--out", out, "--cluster", "tcp://127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "needs dask.distributed" in err and "[cluster]" in err
+    assert not (tmp_path / "o").exists()  # refused before anything was made
+    monkeypatch.delitem(sys.modules, "distributed")
+    # no scheduler there: a free loopback port nobody listens on
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT", 1.0)
+    address = f"tcp://127.0.0.1:{free_port()}"
+    assert cli.main(["experiment", "tiny", "--out", out, "--cluster", address]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--cluster {address}: cannot reach the scheduler" in err
+    assert not (tmp_path / "o" / "runs.jsonl").exists()  # nothing run
+    # --jobs belongs to the local pool
+    assert cli.main(["experiment", "tiny", "--out", out, "--cluster", address,
+                     "--jobs", "2"]) == 2
+    assert "--jobs is for the local pool" in capsys.readouterr().err
+
+
+def test_a_worker_with_other_code_refuses_the_run(tiny):
+    """run_task rechecks the scenario hash: a worker whose miucb keys the run otherwise (other
+    code on another machine) fails it rather than record a run of another experiment."""
+    e = ex.EXPERIMENTS["tiny"]
+    cell = ex.plan_cells(e, load_scenario(tiny), ["mi_ucb"])[0]
+    task = {"experiment": "tiny", "config": cell.config.name, "method": "mi_ucb",
+            "seed": 10_000, "value": None, "hash": "0123456789abcdef",
+            "scenario": cell.scenario.model_dump(mode="json"), "simulate": {}}
+    with pytest.raises(RuntimeError, match="same miucb code on every machine"):
+        ex.run_task(task)

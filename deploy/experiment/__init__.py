@@ -4,10 +4,10 @@ An *experiment* (the registry `EXPERIMENTS`, in registry.py) is a base team file
 *configurations* (scenario overrides such as the number of scouts), a list of *methods* (scenario
 overrides such as the objective), a metric and a default number of runs. Every (configuration,
 method, seed) is one run of `deploy.simulate.simulate` in a worker process (spawned, never
-forked). Runs are appended to DIR/runs.jsonl as they finish; a run already there (same
-configuration, method, seed and scenario hash) is not redone, so an interrupted experiment resumes
-and a larger `--runs` extends one. At the end come DIR/runs.csv, DIR/summary.json, a table and
-figures.
+forked), or with `--cluster` in a dask.distributed worker. Runs are appended to DIR/runs.jsonl
+as they finish; a run already there (same configuration, method, seed and scenario hash) is not
+redone, so an interrupted experiment resumes and a larger `--runs` extends one. At the end come
+DIR/runs.csv, DIR/summary.json, a table and figures.
 
 Seeds. Evaluation uses seeds `seed_base + 0 .. runs-1` with `seed_base` 10,000 by default. Seeds
 1000-9999 are reserved for tuning (choosing delta, budgets, ...): results on them must not be
@@ -18,10 +18,10 @@ Adding a method: one line in `ALL_METHODS`, name + scenario overrides. A method 
 left out silently and appears once the core accepts it.
 
 The modules: registry (the experiments and methods), plan (cells, scenario hashes, the run
-record), store (runs.jsonl, the DIR lock, runs.csv), runner (the worker processes), processes
-(`--processes K` through `miucb up`), report (summary.json, the table), figures (matplotlib) and
-command (the arguments and `run_experiment`). This package re-exports what the rest of deploy
-and the tests use.
+record), store (runs.jsonl, the DIR lock, runs.csv), runner (the worker processes), cluster
+(`--cluster`: the same runs on dask), processes (`--processes K` through `miucb up`), report
+(summary.json, the table), figures (matplotlib) and command (the arguments and
+`run_experiment`). This package re-exports what the rest of deploy and the tests use.
 """
 
 from __future__ import annotations

@@ -4,6 +4,7 @@ plans, runs or resumes, summarizes and draws the experiment (exit status 0, 1, 2
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import sys
@@ -13,6 +14,14 @@ from typing import IO
 from deploy.argtypes import nonnegative_int, positive_int
 from miucb_world.kernel.scenario import ScenarioError, load_team_file
 
+from .cluster import (
+    INSTALL_HINT,
+    ClusterError,
+    connect,
+    execute_on_cluster,
+    require_dask,
+    worker_count,
+)
 from .figures import write_figures
 from .plan import plan_cells
 from .processes import process_runs
@@ -56,13 +65,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                 "not be used for reported results.\noutputs in DIR: runs.jsonl (one line per "
                 "run, appended as runs finish; resumable), runs.csv, summary.json, fig_*.png"
                 "\nexit status: 0 done, 1 a run failed or a multi-process run disagreed, 2 bad "
-                "input or a refused DIR, 130 interrupted (what is done is kept)")
+                "input, a refused DIR, or a --cluster without dask or whose scheduler cannot "
+                "be reached, 130 interrupted (what is done is kept)")
     p.add_argument("name", metavar="NAME", help="experiment name (listed below)")
     p.add_argument("--runs", type=positive_int, metavar="N",
                    help="seeds per configuration and method (default: the experiment's)")
     p.add_argument("--jobs", type=positive_int, metavar="J",
-                   default=max(1, (os.cpu_count() or 2) - 1),
-                   help="worker processes (default: CPUs - 1, at least 1)")
+                   help=f"worker processes of the local pool (default: CPUs - 1, at least 1: "
+                   f"{default_jobs()} here)")
+    p.add_argument("--cluster", metavar="ADDRESS",
+                   help="run on the dask.distributed scheduler at ADDRESS (e.g. "
+                   "tcp://HOST:8786) and its workers instead of the local pool: the same runs "
+                   f"and store (needs the cluster extra: {INSTALL_HINT})")
     p.add_argument("--out", metavar="DIR",
                    help="output directory (default runs/experiment-NAME)")
     p.add_argument("--seed-base", type=nonnegative_int, default=EVAL_SEED_BASE, metavar="B",
@@ -73,6 +87,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "in-process runs")
     p.add_argument("--methods", metavar="M1,M2",
                    help="only these methods (comma-separated; default: the experiment's)")
+
+
+def default_jobs() -> int:
+    """The local pool's size: one core left for the rest of the machine."""
+    return max(1, (os.cpu_count() or 2) - 1)
+
+
+def _run(tasks: list[dict], total: int, cluster: str | None, jobs: int, runs_path: Path,
+         head: str, err: IO[str]) -> tuple[list[dict], int]:
+    """The tasks on the local pool or the cluster (reached first, so that a cluster that is
+    not there is the only line printed), `head` and where they run, and the progress; the new
+    records and the failed runs."""
+    with contextlib.ExitStack() as stack:
+        if cluster is not None:
+            client = stack.enter_context(connect(cluster))
+            print(f"{head} on the cluster at {cluster} ({worker_count(client)} worker(s) "
+                  "now)", file=err, flush=True)
+        else:
+            print(f"{head} on {min(jobs, len(tasks))} worker(s)", file=err, flush=True)
+        progress = Progress(total, total - len(tasks), err)
+        progress.show()
+        try:
+            if cluster is not None:
+                return execute_on_cluster(tasks, client, runs_path, progress, err)
+            return execute(tasks, min(jobs, len(tasks)), runs_path, progress, err)
+        finally:
+            progress.close()
 
 
 def run_experiment(args: argparse.Namespace, out_stream: IO[str] | None = None,
@@ -108,6 +149,15 @@ def run_experiment(args: argparse.Namespace, out_stream: IO[str] | None = None,
                 return fail(f"--methods: '{m}' is not a method of '{exp.name}' "
                             f"({', '.join(names)})")
         names = [n for n in names if n in wanted]
+    if args.cluster is not None:
+        if args.jobs is not None:
+            return fail("--jobs is for the local pool; on a cluster each worker's --nworkers "
+                        "sets how many runs go at once")
+        try:
+            require_dask()
+        except ClusterError as e:
+            return fail(str(e))
+    jobs = args.jobs or default_jobs()
     runs = args.runs or exp.runs
     if args.processes > runs:
         return fail(f"--processes {args.processes} is more than --runs {runs}")
@@ -142,26 +192,23 @@ def run_experiment(args: argparse.Namespace, out_stream: IO[str] | None = None,
                       "simulate": dict(c.config.simulate)}
                      for s in seeds for c in cells if (*c.key, s) not in done]
             total = len(seeds) * len(cells)
-            print(f"miucb experiment {exp.name}: {len(cells)} (configuration, method) x "
-                  f"{len(seeds)} seeds ({seeds[0]}..{seeds[-1]}) = {total} runs; "
-                  f"{total - len(tasks)} already in {runs_path}, {len(tasks)} to do"
-                  + (f" on {min(args.jobs, len(tasks))} worker(s)" if tasks else ""),
-                  file=err, flush=True)
+            head = (f"miucb experiment {exp.name}: {len(cells)} (configuration, method) x "
+                    f"{len(seeds)} seeds ({seeds[0]}..{seeds[-1]}) = {total} runs; "
+                    f"{total - len(tasks)} already in {runs_path}, {len(tasks)} to do")
             failed = 0
             if tasks:
-                progress = Progress(total, total - len(tasks), err)
-                progress.show()
                 try:
-                    new, failed = execute(tasks, min(args.jobs, len(tasks)), runs_path,
-                                          progress, err)
+                    new, failed = _run(tasks, total, args.cluster, jobs, runs_path, head, err)
+                except ClusterError as e:
+                    return fail(str(e))
                 except KeyboardInterrupt:
-                    progress.close()
                     return fail(f"interrupted; the runs done are kept in {runs_path} (run the "
                                 "same command again to resume)", EXIT_INTERRUPTED)
-                progress.close()
                 all_records += new
                 for r in new:
                     done.setdefault((r["config"], r["method"], int(r["seed"])), r)
+            else:
+                print(head, file=err, flush=True)
             summary = summarize(exp, cells, done, seeds)
             summary["failed_runs"] = failed
             proc_bad = False

@@ -1,6 +1,6 @@
-"""Running the missions: each run a `simulate()` in a spawned worker process, its record appended
-to runs.jsonl as it finishes, a progress line, and Ctrl-C or SIGTERM ending the workers while
-keeping the runs done."""
+"""Running the missions: each run a `simulate()` in a spawned worker process (or a dask worker:
+cluster.py), its record appended to runs.jsonl as it finishes, a progress line, and Ctrl-C or
+SIGTERM ending the workers while keeping the runs done."""
 
 from __future__ import annotations
 
@@ -10,13 +10,14 @@ import json
 import multiprocessing
 import signal
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
+from miucb_agent.decmcts import PLANNER_VERSION
 from miucb_world.kernel.scenario import Scenario
 
-from .plan import run_record
+from .plan import run_record, scenario_hash
 
 # --------------------------------------------------------------------------------------------
 # The worker (a spawned process)
@@ -27,10 +28,18 @@ def _worker_init() -> None:
 
 
 def run_task(task: dict) -> dict:
-    """One run, in a worker: simulate, and the record that goes into runs.jsonl."""
+    """One run, in a worker (a pool process or a dask worker): simulate, and the record that
+    goes into runs.jsonl. Refused where this code would key the run otherwise (a worker on
+    another machine with other miucb code would record runs that are not the experiment's)."""
     from ..simulate import simulate
 
     scenario = Scenario.model_validate(task["scenario"])
+    here = scenario_hash(scenario, task["simulate"])
+    if here != task["hash"]:
+        raise RuntimeError(f"this worker's miucb gives the run scenario hash {here}, the "
+                           f"experiment's is {task['hash']} (PLANNER_VERSION "
+                           f"{PLANNER_VERSION} here): install the same miucb code on every "
+                           "machine")
     t0 = time.perf_counter()
     res = simulate(scenario, task["seed"], **task["simulate"])
     wall = time.perf_counter() - t0
@@ -129,33 +138,41 @@ def _stop_workers(pool: cf.ProcessPoolExecutor) -> None:
             p.join(5)
 
 
+def collect(completed: Iterable[tuple[dict, Any]], runs_path: Path, progress: Progress,
+            err: IO[str]) -> tuple[list[dict], int]:
+    """Append each finished run's record to runs.jsonl as it comes, (task, future) pairs in
+    the order they finish, whatever ran them; returns the new records and the failed runs."""
+    new: list[dict] = []
+    failed = 0
+    with open(runs_path, "a") as out:
+        for t, fut in completed:
+            try:
+                rec = fut.result()
+            except Exception as e:  # a run that crashed: reported, not recorded
+                failed += 1
+                progress.close()
+                print(f"miucb experiment: run {t['config']}/{t['method']}/seed {t['seed']} "
+                      f"failed: {type(e).__name__}: {e}", file=err, flush=True)
+                continue
+            out.write(json.dumps(rec, separators=(",", ":")) + "\n")
+            out.flush()
+            new.append(rec)
+            progress.tick()
+    return new, failed
+
+
 def execute(tasks: list[dict], jobs: int, runs_path: Path, progress: Progress,
             err: IO[str]) -> tuple[list[dict], int]:
     """Run the tasks in `jobs` spawned workers, appending each record as it comes; returns the
     new records and the number of failed runs. KeyboardInterrupt propagates after cleanup."""
-    new: list[dict] = []
-    failed = 0
     ctx = multiprocessing.get_context("spawn")
     pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init)
     try:
         futures = {pool.submit(run_task, t): t for t in tasks}
-        with open(runs_path, "a") as out:
-            for fut in cf.as_completed(futures):
-                t = futures[fut]
-                try:
-                    rec = fut.result()
-                except Exception as e:  # a run that crashed: reported, not recorded
-                    failed += 1
-                    progress.close()
-                    print(f"miucb experiment: run {t['config']}/{t['method']}/seed {t['seed']} "
-                          f"failed: {type(e).__name__}: {e}", file=err, flush=True)
-                    continue
-                out.write(json.dumps(rec, separators=(",", ":")) + "\n")
-                out.flush()
-                new.append(rec)
-                progress.tick()
+        result = collect(((futures[f], f) for f in cf.as_completed(futures)), runs_path,
+                         progress, err)
     except BaseException:
         _stop_workers(pool)
         raise
     pool.shutdown(wait=True)
-    return new, failed
+    return result
