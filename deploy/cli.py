@@ -113,30 +113,77 @@ def _verifier(key_file: str | None, target, who: str):
         return False
 
 
+def _target(args: argparse.Namespace, who: str, wait: bool = False):
+    """Where `monitor`, `record` or `fault` attaches (deploy/client.py); None after saying why
+    there is nothing running where --run points. `wait` (monitor, record): a --run DIR whose
+    `up` has not started yet is waited for (no endpoint yet: the watching loop looks for it),
+    so they may be started first."""
+    from .client import Target, attach_target
+    from .running import NotRunning, OtherMission
+
+    team = getattr(args, "team", None) or getattr(args, "teamfile", None)
+    try:
+        return attach_target(team, args.connect, args.mission, args.run)
+    except NotRunning as e:
+        if not (wait and args.run and not args.connect) or isinstance(e, OtherMission):
+            print(f"miucb {who}: {e}", file=sys.stderr)
+            return None
+        print(f"miucb {who}: waiting for a 'miucb up' in {args.run} (none is running there "
+              "yet)", file=sys.stderr, flush=True)
+        there = attach_target(team, None, args.mission)
+        return Target([], there.mission, there.robots)
+
+
+def _relocate(args: argparse.Namespace, mission: str | None):
+    """Without --connect: where the mission is announced now (by its `up`, in --run DIR or by
+    name; deploy/running.py), so that an `up` started after the tool, or the next `up` of the
+    mission with --follow, is found on whatever port it has."""
+    if args.connect or not (mission or args.run):
+        return None
+    from .running import NotRunning, find, find_run
+
+    def where() -> list[str] | None:
+        try:
+            up = find_run(args.run) if args.run else find(mission)
+        except NotRunning:
+            return None
+        if up is None or (mission and up.mission != mission):
+            return None
+        return [up.endpoint]
+
+    return where
+
+
 def cmd_monitor(args: argparse.Namespace) -> int:
-    from .client import attach_target, mission_keyexpr
+    from .client import mission_keyexpr
     from .monitor import run_monitor
 
-    target = attach_target(args.team, args.connect, args.mission)
+    target = _target(args, "monitor", wait=True)
+    if target is None:
+        return 1
     mode = "json" if args.json else "table" if args.table else "lines"
     verify = _verifier(args.key_file, target, "monitor")
     if verify is False:
         return 2
     return run_monitor(args.keyexpr or mission_keyexpr(target.mission), target.endpoints,
                        mode=mode, full=args.full, duration=args.duration, robots=target.robots,
-                       verify=verify)
+                       verify=verify, follow=args.follow,
+                       relocate=_relocate(args, target.mission))
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from .client import attach_target, mission_keyexpr
+    from .client import mission_keyexpr
     from .record import run_record
 
-    target = attach_target(args.team, args.connect, args.mission)
+    target = _target(args, "record", wait=True)
+    if target is None:
+        return 1
     verify = _verifier(args.key_file, target, "record")
     if verify is False:
         return 2
     return run_record(args.output, target.endpoints, mission_keyexpr(target.mission),
-                      mission=target.mission, duration=args.duration, verify=verify)
+                      mission=target.mission, duration=args.duration, verify=verify,
+                      follow=args.follow, relocate=_relocate(args, target.mission))
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
@@ -168,12 +215,14 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def cmd_fault(args: argparse.Namespace) -> int:
-    from .client import attach_target
     from .faults_cli import check_command, command_from_args, send_command
 
-    target = attach_target(args.teamfile, args.connect, args.mission)
+    target = _target(args, "fault")
+    if target is None:
+        return 1
     if not target.mission:
-        print("miucb fault: give the mission's team file or --mission", file=sys.stderr)
+        print("miucb fault: give the mission's team file, --run DIR or --mission",
+              file=sys.stderr)
         return 2
     try:
         cmd = command_from_args(args)
@@ -181,12 +230,14 @@ def cmd_fault(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"miucb fault: {e}", file=sys.stderr)
         return 2
-    wrap = None
+    wrap = verify = None
     if not args.insecure:  # signed as the mission's "control" identity when a key is given
         from miucb_world.kernel.keys import KeyFileError, Keyring, load_master_key
+        from miucb_world.kernel.security import monitor_verifier
 
-        try:  # given (--key-file, environment), else the running `up`'s own key
-            master = load_master_key(args.key_file)
+        try:  # --key-file, else --run's, else the environment's, else the running `up`'s own
+            run_key = target.key_file if args.run and not args.key_file else None
+            master = load_master_key(args.key_file or run_key)
             if master is None and target.key_file:
                 master = load_master_key(target.key_file)
         except KeyFileError as e:
@@ -195,12 +246,15 @@ def cmd_fault(args: argparse.Namespace) -> int:
         if master is not None:
             keyring = Keyring(master, target.mission, target.robots)
             wrap = lambda bus: signed(bus, keyring, "control", "")  # noqa: E731
+            verify = monitor_verifier(master, target.mission, target.robots)
         else:
-            print("miucb fault: no mission key (--key-file, $MIUCB_KEY_FILE or $MIUCB_KEY): the "
-                  "command goes out unsigned, and a signed mission (the default of 'miucb up', "
-                  "key in DIR/mission.key) rejects it", file=sys.stderr)
+            print("miucb fault: no mission key (--key-file, --run DIR, $MIUCB_KEY_FILE or "
+                  "$MIUCB_KEY): the command goes out unsigned, and a signed mission (the "
+                  "default of 'miucb up', key in DIR/mission.key) refuses it", file=sys.stderr)
     return send_command(cmd, target.endpoints, target.mission, wait=args.wait, wrap=wrap,
-                        out=lambda line: print(line, flush=True), expect=target.robots)
+                        verify=verify, out=lambda line: print(line, flush=True),
+                        err=lambda line: print(line, file=sys.stderr, flush=True),
+                        expect=target.robots, ack_wait=args.ack_wait)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -214,10 +268,15 @@ class _Parser(argparse.ArgumentParser):
 
 _Commands = argparse._SubParsersAction  # what `add_subparsers` returns
 
-_ATTACH = ("Attaches as a Zenoh client (listening nowhere) to --connect, else the team "
-           "file's zenoh.world_endpoint, else " + DEFAULT_ENDPOINT + "; keeps trying "
-           "until the endpoint is up. May start after the mission began and stop before it "
-           "ends (--duration, Ctrl-C or SIGTERM).")
+_ATTACH = ("Attaches as a Zenoh client (listening nowhere) to --connect, else the running "
+           "'miucb up' of --run DIR or of the mission's name, else the team file's "
+           "zenoh.world_endpoint, else " + DEFAULT_ENDPOINT + "; keeps trying until the "
+           "endpoint is up. May start after the mission began; stops by itself once the world "
+           "says the mission is over (exit 0), or before on --duration, Ctrl-C or SIGTERM.")
+_RUN_HELP = ("the output directory of a running 'miucb up' (e.g. runs/<scenario>-seed<S>): "
+             "attach to its endpoint and mission")
+_FOLLOW_HELP = ("at the end of a mission, wait for the next one instead of stopping (until "
+                "--duration, Ctrl-C or SIGTERM)")
 
 
 def _add_simulate(sub: _Commands) -> None:
@@ -393,6 +452,7 @@ def _add_monitor(sub: _Commands) -> None:
     mo.add_argument("--team", metavar="FILE",
                     help="team file: its zenoh.world_endpoint, scenario name and robots")
     mo.add_argument("--mission", help="mission name (default: the team's scenario, else all)")
+    mo.add_argument("--run", metavar="DIR", help=_RUN_HELP)
     how = mo.add_mutually_exclusive_group()
     how.add_argument("--json", action="store_true",
                      help="one JSON object per line: t, key, kind, mission, robot, msg (or error)")
@@ -403,6 +463,7 @@ def _add_monitor(sub: _Commands) -> None:
                     help="with --json: keep the long cell lists (default: counts)")
     mo.add_argument("--duration", type=_seconds, metavar="S",
                     help="stop after S seconds (else: once the mission is over, or Ctrl-C)")
+    mo.add_argument("--follow", action="store_true", help=_FOLLOW_HELP)
     mo.add_argument("--key-file", metavar="FILE",
                     help="the mission key: also verify each message's signature and flag the "
                     "ones that do not verify UNVERIFIED (they are still decoded and shown)")
@@ -438,11 +499,16 @@ def _add_record(sub: _Commands) -> None:
     rc.add_argument("--team", metavar="FILE",
                     help="team file: its zenoh.world_endpoint and scenario name")
     rc.add_argument("--mission", help="mission name (default: the team's scenario, else all)")
+    rc.add_argument("--run", metavar="DIR", help=_RUN_HELP)
     rc.add_argument("--duration", type=_seconds, metavar="S",
                     help="stop after S seconds (else: once the mission is over, or Ctrl-C)")
+    rc.add_argument("--follow", action="store_true",
+                    help=_FOLLOW_HELP + "; each mission in its own file: FILE, then FILE-2, "
+                    "FILE-3, ... (the number before the suffix)")
     rc.add_argument("--key-file", metavar="FILE",
                     help="the mission key: record only messages whose signature verifies "
-                    "(the others are counted and left out)")
+                    "(the others are counted, left out, and noted without their content on "
+                    "_miucb/rejected)")
     rc.set_defaults(func=cmd_record)
 
 

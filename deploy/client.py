@@ -24,6 +24,10 @@ if TYPE_CHECKING:
 
 RETRY = 0.5  # seconds between two tries to open the session
 
+Verify = Callable[[str, bytes, "bytes | None"], "str | None"]
+"""verify(key, payload, attachment) with a mission key: None for a genuine signed message, else
+why not (`miucb_world.kernel.security.monitor_verifier`)."""
+
 
 class Unreachable(Exception):
     """No session opened before the deadline, or a stop came first; `error` is Zenoh's last
@@ -72,13 +76,16 @@ class Target:
     key_file: str | None = None  # the running `up`'s mission key, when it was found
 
 
-def attach_target(team: str | None, connect: list[str] | None, mission: str | None) -> Target:
-    """Where to attach: `--connect` endpoints; else where a running `miucb up` of the mission
-    announced itself (`deploy/running.py`: its endpoint, whatever `--port` it was given, and
-    its key file); else the team file's `zenoh.world_endpoint`, else the default. The mission
-    from `--mission`, else the team's scenario name, else none (all missions). A bad team file
-    exits 2, as for every command."""
-    from .running import find
+def attach_target(team: str | None, connect: list[str] | None, mission: str | None,
+                  run: str | None = None) -> Target:
+    """Where to attach: `--connect` endpoints; else the running `miucb up` whose output
+    directory is `run` (`--run DIR`), or where a running `up` of the mission announced itself
+    (`deploy/running.py`: its endpoint, whatever `--port` it was given, and its key file); else
+    the team file's `zenoh.world_endpoint`, else the default. The mission from `--mission`,
+    else the team's scenario name, else the run's, else none (all missions). A bad team file
+    exits 2, as for every command; a `run` with no running `up` raises NotRunning, one of
+    another mission than the one given OtherMission."""
+    from .running import OtherMission, Running, find, find_run
 
     robots = None
     endpoints = list(connect or [])
@@ -88,11 +95,20 @@ def attach_target(team: str | None, connect: list[str] | None, mission: str | No
         mission = mission or scenario.name
         robots = [r.id for r in scenario.robots]
         team_endpoint = world_endpoint(deploy)
-    key_file = None
-    if not endpoints and mission:
+    up: Running | None = None
+    if run:
+        up = find_run(run)
+        if mission and up.mission != mission:
+            raise OtherMission(f"{run}: its 'miucb up' runs mission {up.mission!r}, not "
+                               f"{mission!r}")
+        mission = up.mission
+        robots = robots or up.robots
+    elif not endpoints and mission:
         up = find(mission)
-        if up is not None:
-            endpoints, key_file = [up.endpoint], up.key_file
+    key_file = None
+    if up is not None:
+        key_file = up.key_file
+        endpoints = endpoints or [up.endpoint]
     if not endpoints and team_endpoint:
         endpoints = [team_endpoint]
     return Target(endpoints or [DEFAULT_ENDPOINT], mission, robots, key_file)
@@ -103,4 +119,5 @@ def mission_keyexpr(mission: str | None) -> str:
     return f"miucb/{mission}/**" if mission else "miucb/**"
 
 
-__all__ = ["RETRY", "Target", "Unreachable", "attach_target", "mission_keyexpr", "open_client"]
+__all__ = ["RETRY", "Target", "Unreachable", "Verify", "attach_target", "mission_keyexpr",
+           "open_client"]

@@ -10,7 +10,6 @@ never argparse or this sender.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import sys
 import threading
@@ -27,7 +26,7 @@ from miucb_world.kernel.checks import decode_strict
 from miucb_world.kernel.wire import Keys, ProtocolError, encode
 
 from .argtypes import endpoint, metres, millis, probability, seconds, security_arguments
-from .client import Unreachable, open_client
+from .client import Unreachable, Verify, open_client
 from .teamfile import DEFAULT_ENDPOINT
 
 ACK_WAIT = 3.0  # seconds `miucb fault` waits for acknowledgements
@@ -68,9 +67,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         q.add_argument("--connect", metavar="ENDPOINT", action="append", type=endpoint,
                        help="Zenoh endpoint to connect to, repeatable (default: the team file's "
                        f"zenoh.world_endpoint, else {DEFAULT_ENDPOINT})", **d)
+        q.add_argument("--run", metavar="DIR",
+                       help="the output directory of the running 'miucb up' (e.g. "
+                       "runs/<scenario>-seed<S>): its endpoint, mission, robots and key", **d)
         q.add_argument("--wait", type=seconds, metavar="S",
                        help="seconds to keep trying to reach the endpoint (default 10)",
                        **({"default": argparse.SUPPRESS} if suppress else {"default": 10.0}))
+        q.add_argument("--ack-wait", type=seconds, metavar="S",
+                       help=f"seconds to wait for every addressed robot's answer (default "
+                       f"{ACK_WAIT:g})",
+                       **({"default": argparse.SUPPRESS} if suppress else {"default": ACK_WAIT}))
 
     p.add_argument("teamfile", nargs="?", metavar="TEAMFILE",
                    help="team file of the running mission (its name, robots, endpoint)")
@@ -158,64 +164,137 @@ def command_json(cmd: FaultCommand) -> str:
     return json.dumps(data)
 
 
+# what to do about a refusal, by the kind of error the robots gave (ProtocolError.kind)
+_HINTS = {
+    "auth:unsigned": "the command went out unsigned and this mission is signed: give its key "
+                     "(--key-file FILE, or --run DIR, the output directory of its 'miucb up')",
+    "auth:forged": "the key is not this mission's: give the running mission's key (--key-file "
+                   "FILE, or --run DIR)",
+    "auth:wrong-sender": "the mission does not take commands from this identity",
+    "auth:replayed": "the robots' clocks and this machine's differ by more than the replay "
+                     "window (60 s)",
+}
+
+
+def _robot_of(key: str) -> str:
+    """The `<id>` of `.../robot/<id>/fault_ack`."""
+    parts = key.split("/")
+    return parts[-2] if len(parts) >= 3 else key
+
+
+class Answers:
+    """What the robots answered to one fault command (their FaultAcks, taken on a Zenoh thread):
+    who applied it, who refused it and why, and whose answer did not verify with our key; and
+    what `miucb fault` makes of it."""
+
+    def __init__(self, cmd_id: str, verify: Verify | None = None):
+        self.cmd_id, self.verify = cmd_id, verify
+        self.applied: set[str] = set()
+        self.refused: dict[str, str] = {}  # robot -> the reason it gave
+        self.unverified: dict[str, str] = {}  # robot -> why its answer did not verify
+        self._lock = threading.Lock()
+
+    def take(self, key: str, payload: bytes, att: bytes | None) -> None:
+        """One sample on `robot/*/fault_ack` (a Zenoh thread: only quick work, under a lock)."""
+        robot = _robot_of(key)
+        why = self.verify(key, payload, att) if self.verify is not None else None
+        try:
+            ack = decode_strict(FaultAck, payload)
+        except ProtocolError:
+            return
+        if ack.id != self.cmd_id or ack.robot != robot:
+            return
+        with self._lock:
+            if why is not None:
+                self.unverified.setdefault(robot, why)
+            elif ack.applied:
+                self.applied.add(robot)
+                self.refused.pop(robot, None)
+            elif robot not in self.applied:
+                self.refused[robot] = ack.reason or "no reason given"
+
+    def complete(self, want: set[str]) -> bool:
+        """Every robot in `want` has answered (an empty `want`: never, wait it out)."""
+        with self._lock:
+            return bool(want) and want <= self.applied | set(self.refused)
+
+    def report(self, want: set[str], ack_wait: float) -> tuple[list[str], list[str], int]:
+        """(lines for stdout, lines for stderr, exit status): 0 only if every addressed robot
+        (`want`; empty: any that answered) applied the command and none refused it."""
+        with self._lock:
+            applied, refused = sorted(self.applied), dict(self.refused)
+            unverified = {r: w for r, w in self.unverified.items()
+                          if r not in self.applied and r not in refused}
+        out, err = [], []
+        if applied:
+            out.append(f"applied by {', '.join(applied)}")
+        by_reason: dict[str, list[str]] = {}
+        for robot, reason in sorted(refused.items()):
+            by_reason.setdefault(reason, []).append(robot)
+        for reason, robots in by_reason.items():
+            err.append(f"miucb fault: refused by {', '.join(robots)}: {reason}")
+            hint = _HINTS.get(reason.split(": ", 1)[0])  # the kind: "auth:unsigned", ...
+            if hint:
+                err.append(f"miucb fault: {hint}")
+        if unverified:
+            first = next(iter(unverified.values()))
+            err.append(f"miucb fault: the answers of {', '.join(sorted(unverified))} do not "
+                       f"verify with this key ({first}): is it this mission's key?")
+        missing = sorted(want - set(applied) - set(refused) - set(unverified))
+        if missing:
+            err.append(f"miucb fault: no answer from {', '.join(missing)} within {ack_wait:g} s "
+                       "(not running, or not reachable from this endpoint)")
+        elif not (applied or refused or unverified):
+            err.append(f"miucb fault: no robot answered within {ack_wait:g} s (is the mission "
+                       "running, and is this its endpoint?)")
+        ok = bool(applied) and not refused and not unverified and not missing
+        return out, err, 0 if ok else 1
+
+
 def send_command(cmd: FaultCommand, endpoints: Sequence[str], mission: str, *,
                  wait: float = 10.0, repeats: int = 4, spread: float = 1.0,
-                 wrap: Callable[[Bus], Bus] | None = None,
+                 wrap: Callable[[Bus], Bus] | None = None, verify: Verify | None = None,
                  out: Callable[[str], None] = print,
+                 err: Callable[[str], None] = lambda line: print(line, file=sys.stderr),
                  expect: Sequence[str] | None = None, ack_wait: float = ACK_WAIT) -> int:
     """Publish `cmd` on the mission's control key over a Zenoh client session: keep trying to
     open it for `wait` seconds, publish `repeats` times (BLOCK) over `spread` seconds so that a
-    fresh session's first publication is not lost (injectors apply one id once), close.
-    `wrap` wraps the session's bus (to sign as the mission's "control" identity, say).
-    Returns an exit status (0 sent, 1 endpoint unreachable)."""
+    fresh session's first publication is not lost (injectors apply one id once), then wait up
+    to `ack_wait` seconds for every addressed robot's answer (`Answers`), close.
+    `wrap` wraps the session's bus for publishing (to sign as the mission's "control"
+    identity, say); `verify(key, payload, attachment)` checks the answers' signatures (they are
+    taken from the plain session, so an answer that does not verify is seen and said).
+    Returns an exit status (0 applied by every addressed robot, 1 otherwise: unreachable,
+    refused, unverified or unanswered)."""
     key = Keys(mission).faults
     try:
         client = open_client(endpoints, deadline=time.monotonic() + wait, retry=0.2)
     except Unreachable as e:
         reason = str(e.error).split(" at ")[0]
-        print(f"miucb fault: cannot reach {', '.join(endpoints)} after {wait:g} s: {reason}",
-              file=sys.stderr)
+        err(f"miucb fault: cannot reach {', '.join(endpoints)} after {wait:g} s: {reason}")
         return 1
-    acked: set[str] = set()
-    lock = threading.Lock()
-
-    def on_ack(_key: str, payload: bytes, _att: bytes | None) -> None:
-        with contextlib.suppress(ProtocolError):
-            ack = decode_strict(FaultAck, payload)
-            if ack.id == cmd.id:
-                with lock:
-                    acked.add(ack.robot)
-
+    answers = Answers(cmd.id, verify)
     want = set(cmd.robots if cmd.robots is not None else (expect or ()))
     with client:
-        # a signing bus also verifies the acknowledgements
+        client.subscribe(Keys(mission).robots(ACK_TOPIC), answers.take)
         bus = wrap(client) if wrap is not None else client
-        bus.subscribe(Keys(mission).robots(ACK_TOPIC), on_ack)
         payload = encode(cmd)
         for i in range(repeats):
             bus.publish(key, payload, reliable=True)
+            if i == 0:
+                out(f"sent to {key} via {', '.join(endpoints)}: {command_json(cmd)}")
             if i < repeats - 1:
                 time.sleep(spread / max(1, repeats - 1))
         end = time.monotonic() + ack_wait
-        while time.monotonic() < end:
-            with lock:
-                if want and want <= acked:
-                    break
+        while time.monotonic() < end and not answers.complete(want):
             time.sleep(0.05)
-    out(f"sent to {key} via {', '.join(endpoints)}: {command_json(cmd)}")
-    with lock:
-        got = sorted(acked)
-    missing = sorted(want - set(got))
-    if got:
-        out(f"applied by {', '.join(got)}")
-    if missing or not got:
-        who = ", ".join(missing) if missing else "any robot"
-        print(f"miucb fault: no acknowledgement from {who} within {ack_wait:g} s (not running, "
-              "not reachable, or the command's signature did not verify: a signed mission "
-              "needs its key)", file=sys.stderr)
-        return 1
-    return 0
+    lines, problems, code = answers.report(want, ack_wait)
+    for line in lines:
+        out(line)
+    for line in problems:
+        err(line)
+    return code
 
 
-__all__ = ["ACK_WAIT", "add_arguments", "check_command", "command_from_args", "command_json",
-           "send_command"]
+__all__ = ["ACK_WAIT", "Answers", "add_arguments", "check_command", "command_from_args",
+           "command_json", "send_command"]

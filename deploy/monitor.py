@@ -4,18 +4,8 @@ The monitor opens a Zenoh session in *client* mode (it listens nowhere, so it ne
 of the team's mesh), connects to one endpoint of the mission (by default the world server's,
 ``tcp/127.0.0.1:7447``), subscribes to a key expression (by default ``miucb/**``, every mission;
 ``--mission NAME`` narrows it to ``miucb/NAME/**``) and decodes every sample with the protocol's
-own schemas (``docs/protocol.md``), choosing the model from the key's last chunks:
-
-==========================  =================
-key (under ``miucb/<m>/``)  model
-==========================  =================
-``world/clock``             ``Clock``
-``world/status``            ``Status``
-``robot/<id>/plan``         ``PlanMsg``
-``robot/<id>/detections``   ``ReadingMsg``
-``robot/<id>/confirmations`` ``ConfirmationMsg``
-``robot/<id>/state``        ``StateMsg``
-==========================  =================
+own schemas (``docs/protocol.md``), choosing the model from the key's last chunks
+(``deploy/samples.py`` has the table).
 
 Output: one line per message (receive time, key, a short summary); ``--json`` one JSON object
 per line instead (long cell lists shortened to counts unless ``--full``); ``--table`` a live
@@ -25,12 +15,10 @@ publications and are not seen by a subscriber.
 
 The monitor may be started after the mission began (the world repeats its clock every 0.2 s and
 every robot publishes its state every step). It stops by itself once the world's clock says
-the mission is done (after `AFTER_END` seconds for the robots' last states); ``--duration S``,
-Ctrl-C or SIGTERM stop it before that, and the session is closed by a ``with`` block (a Zenoh
-session left open at exit hangs the process). As everywhere in this project, the Zenoh
-callback only enqueues the raw sample; decoding and printing happen on the main thread. If the
-endpoint is not up yet, the monitor keeps trying to connect (every 0.5 s, ``deploy/client.py``)
-until it is, or until it is stopped.
+the mission is done, saying so (``--follow``: it waits for the next mission instead);
+``--duration S``, Ctrl-C or SIGTERM stop it before that (the loop, shared with `miucb record`,
+is ``deploy/watch.py``). If the endpoint is not up yet, the monitor keeps trying to connect
+(every 0.5 s, ``deploy/client.py``) until it is, or until it is stopped.
 
 Third-party clients
 -------------------
@@ -64,99 +52,24 @@ running mission::
 
 from __future__ import annotations
 
-import contextlib
 import json
-import queue
-import signal
 import sys
-import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, TextIO
+from typing import TextIO
 
-from miucb_agent.fault_rules import FaultAck
+from miucb_agent.fault_rules import FaultAck, FaultCommand
 from miucb_agent.protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
-from miucb_world.kernel.wire import Clock, Message, ProtocolError, Status, decode
+from miucb_world.kernel.wire import Clock, Message, Status
 
-from .client import Unreachable, open_client
-
-if TYPE_CHECKING:
-    from miucb_world.kernel.zenoh_bus import ZenohBus
-
-WORLD_TOPICS: dict[str, type[Message]] = {"clock": Clock, "status": Status}
-ROBOT_TOPICS: dict[str, type[Message]] = {
-    "plan": PlanMsg, "detections": ReadingMsg, "confirmations": ConfirmationMsg,
-    "state": StateMsg, "fault_ack": FaultAck,
-}
-MODELS: tuple[type[Message], ...] = (*WORLD_TOPICS.values(), *ROBOT_TOPICS.values())
+from .samples import MODELS, KeyInfo, Sample, classify, decode_sample
+from .watch import Verify, watch
 
 # Cell lists that can hold thousands of entries: shortened to counts in --json unless --full.
 LONG_CELL_FIELDS = ("scout_cells", "scout_y", "task_empty")
 
-
-# ---- keys and decoding ---------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class KeyInfo:
-    """What a key says about its sample: the mission, the topic, the robot, and the model."""
-
-    mission: str | None
-    topic: str | None  # "clock", "status", "plan", ... or None for a key we have no schema for
-    robot: str | None
-    model: type[Message] | None
-
-
-def classify(key: str) -> KeyInfo:
-    """Choose the model from the key's last chunks (`.../world/<topic>`,
-    `.../robot/<id>/<topic>`); the mission is what lies between `miucb/` and those."""
-    parts = key.split("/")
-    if len(parts) >= 4 and parts[0] == "miucb" and parts[-2] == "world" \
-            and parts[-1] in WORLD_TOPICS:
-        return KeyInfo("/".join(parts[1:-2]), parts[-1], None, WORLD_TOPICS[parts[-1]])
-    if len(parts) >= 5 and parts[0] == "miucb" and parts[-3] == "robot" \
-            and parts[-1] in ROBOT_TOPICS:
-        return KeyInfo("/".join(parts[1:-3]), parts[-1], parts[-2], ROBOT_TOPICS[parts[-1]])
-    mission = parts[1] if len(parts) > 2 and parts[0] == "miucb" else None
-    return KeyInfo(mission, None, None, None)
-
-
-@dataclass
-class Sample:
-    """One received sample, decoded (``msg``) or not (``error`` says why)."""
-
-    t: float  # wall-clock receive time, seconds since the epoch
-    key: str
-    size: int
-    info: KeyInfo
-    msg: Message | None = None
-    error: str | None = None
-    unverified: str | None = None  # with a mission key: why the signature did not verify
-
-    @property
-    def kind(self) -> str | None:
-        return self.info.model.__name__ if self.info.model else None
-
-
-def decode_sample(t: float, key: str, payload: bytes | None) -> Sample:
-    """Decode one sample with the schema its key calls for. Never raises."""
-    info = classify(key)
-    size = len(payload) if payload is not None else 0
-    s = Sample(t, key, size, info)
-    if info.model is None:
-        s.error = "no schema for this key"
-        return s
-    try:
-        s.msg = decode(info.model, payload)
-        if info.robot is not None and getattr(s.msg, "robot", info.robot) != info.robot:
-            s.error = (f"{info.model.__name__}: robot {s.msg.robot!r} "  # type: ignore[attr-defined]
-                       f"on the key of {info.robot!r}")
-            s.msg = None
-    except ProtocolError as e:
-        s.error = str(e)
-    except Exception as e:  # noqa: BLE001 - a monitor must survive anything on the wire
-        s.error = f"{info.model.__name__}: {type(e).__name__}: {e}"
-    return s
+WIDTH = 120  # columns the live table fits in (a normal terminal): nothing wraps
 
 
 # ---- one line per message ------------------------------------------------------------------------
@@ -169,16 +82,42 @@ def _counts(d: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(d.items()))
 
 
-# the fault counters a table row shows, short, and only when they are not zero ("inbound" and
-# "outbound", the messages the injector looked at, say nothing about faults)
-_FAULT_SHORT = {"dropped": "drop", "delayed": "delay", "duplicated": "dup", "reordered": "reord",
-                "partitioned": "part", "commands": "cmd", "invalid_commands": "bad cmd"}
+# the fault counters a table row shows, short, most telling first, and only when they are not
+# zero ("inbound" and "outbound", the messages the injector looked at, say nothing about faults)
+_FAULT_SHORT = {"dropped": "drop", "partitioned": "part", "out_of_range": "range",
+                "delayed": "delay", "duplicated": "dup", "reordered": "reord",
+                "commands": "cmd", "invalid_commands": "bad cmd"}
 
 
-def _faults(d: dict[str, int]) -> str:
-    shown = [(_FAULT_SHORT.get(k, k), v) for k, v in sorted(d.items())
+def _num(n: float) -> str:
+    """A count in at most 5 characters: 912, 9120, 91k, 1.2M."""
+    if n < 10_000:
+        return f"{n:.0f}"
+    return f"{n / 1e3:.0f}k" if n < 999_500 else f"{n / 1e6:.1f}M"
+
+
+def _faults(d: dict[str, int], rejected: dict[str, int] | None = None) -> str:
+    """A robot's trouble in a few words: the faults that happened to it, then the messages it
+    rejected (`rej N`), or "-"."""
+    order = list(_FAULT_SHORT)
+    shown = [(_FAULT_SHORT.get(k, k), v) for k, v in
+             sorted(d.items(), key=lambda kv: (order.index(kv[0]) if kv[0] in order
+                                               else len(order), kv[0]))
              if v and k not in ("inbound", "outbound")]
-    return " ".join(f"{k} {v}" for k, v in shown) or "-"
+    n_rejected = sum((rejected or {}).values())
+    if n_rejected:
+        shown.append(("rej", n_rejected))
+    return " ".join(f"{k} {_num(v)}" for k, v in shown) or "-"
+
+
+def _command(cmd: FaultCommand) -> str:
+    """A fault command in a few words: what it does, to whom."""
+    who = ", ".join(cmd.robots) if cmd.robots is not None else "every robot"
+    if cmd.op == "clear":
+        return f"clear at {who}"
+    rules = "; ".join(" ".join(f"{k} {v}" for k, v in r.model_dump(exclude_defaults=True).items())
+                      or "no faults" for r in cmd.rules) or "no rules"
+    return f"set {rules} at {who}"
 
 
 def summary(msg: Message) -> str:
@@ -202,11 +141,12 @@ def summary(msg: Message) -> str:
             extra += f", faults {_counts(msg.faults)}"
         if msg.rejected:
             extra += f", rejected {_counts(msg.rejected)}"
-        if getattr(msg, "wait_timeouts", 0):
+        if msg.wait_timeouts:
             extra += f", waits given up {msg.wait_timeouts}"
         return (f"state {msg.robot} step {msg.step} at {_pose(msg.pose)}: "
                 f"{msg.iterations_per_s:.0f} it/s, plan age {msg.plan_age_s:.1f} s, "
-                f"in {msg.msgs_in} out {msg.msgs_out}, confirmed {msg.confirmed}{extra}")
+                f"in {msg.msgs_in} out {msg.msgs_out}, confirmed {msg.credited} itself "
+                f"({msg.confirmed} in its belief){extra}")
     if isinstance(msg, Clock):
         period = f", {msg.period:g} s per step" if msg.clock == "realtime" else ""
         return f"clock step {msg.step} {msg.state} ({msg.clock}{period})"
@@ -214,7 +154,11 @@ def summary(msg: Message) -> str:
         return (f"status step {msg.step}/{msg.steps}: {msg.confirmed}/{msg.targets} confirmed, "
                 f"alive [{', '.join(msg.alive)}], acted [{', '.join(msg.acted)}]")
     if isinstance(msg, FaultAck):
+        if not msg.applied:
+            return f"fault_ack {msg.robot}: refused fault command {msg.op} {msg.id}: {msg.reason}"
         return f"fault_ack {msg.robot}: applied fault command {msg.op} {msg.id}"
+    if isinstance(msg, FaultCommand):
+        return f"fault command {msg.id or '(no id)'}: {_command(msg)}"
     return type(msg).__name__
 
 
@@ -266,16 +210,57 @@ class RobotRow:
     roles: list[str] = field(default_factory=list)
     state: StateMsg | None = None
     heard: float = 0.0  # monotonic time of the last state
+    credited: set[int] = field(default_factory=set)  # cells of its ConfirmationMsgs heard
+
+
+COLUMNS = ("robot", "roles", "state", "pose", "step", "it/s", "plan age", "in", "out", "faults",
+           "confirmed", "heard")  # heard: seconds since its last state
+# when the rows are too wide: the columns that give way first, down to how many characters
+_SHRINK = (("faults", 12), ("robot", 10), ("roles", 5), ("pose", 7))
+
+
+def _cut(text: str, width: int, middle: bool = False) -> str:
+    """`text` in `width` characters, "…" for what is left out: its end, or (`middle`, for
+    robot ids like scout-and-task-07) its middle, so that ids stay apart."""
+    if len(text) <= width:
+        return text
+    if middle and width >= 5:
+        tail = (width - 1) // 2
+        return text[:width - 1 - tail] + "…" + text[len(text) - tail:]
+    return text[:max(0, width - 1)] + "…"
+
+
+def fit(cols: tuple[str, ...], rows: list[tuple[str, ...]], width: int) -> list[str]:
+    """Header and rows as aligned lines of at most `width` characters: the columns of `_SHRINK`
+    give way first (their cells cut with "…"), then every line is cut."""
+    widths = [max(len(c), *(len(r[i]) for r in rows)) if rows else len(c)
+              for i, c in enumerate(cols)]
+    for name, least in _SHRINK:
+        excess = sum(widths) + 2 * (len(cols) - 1) - width
+        if excess <= 0:
+            break
+        i = cols.index(name)
+        widths[i] = min(widths[i], max(least, widths[i] - excess))
+    out = []
+    for r in (cols, *rows):
+        line = "  ".join(_cut(v, w, middle=c == "robot").ljust(w)
+                         for v, w, c in zip(r, widths, cols, strict=True)).rstrip()
+        out.append(_cut(line, width))
+    return out
 
 
 class Table:
-    """The robots' latest state and the world's latest status, as a text table."""
+    """The robots' latest state and the world's latest status, as a text table that fits
+    `width` columns: one row per robot with its own confirmations (not the team's) and whether
+    it is up, left, or done with the mission."""
 
-    def __init__(self, robots: list[str] | None = None):
+    def __init__(self, robots: list[str] | None = None, width: int = WIDTH):
         self.robots: dict[str, RobotRow] = {r: RobotRow() for r in robots or []}
+        self.width = width
         self.missions: set[str] = set()
         self.status: Status | None = None
         self.clock: Clock | None = None
+        self.seen: set[str] = set()  # robots heard from or listed alive by the world
         self.msgs = 0
         self.undecodable = 0
 
@@ -290,46 +275,70 @@ class Table:
         if isinstance(m, StateMsg):
             row = self.robots.setdefault(m.robot, RobotRow())
             row.state, row.roles, row.heard = m, list(m.roles), time.monotonic()
+            self.seen.add(m.robot)
+        elif isinstance(m, ConfirmationMsg):
+            self.robots.setdefault(m.robot, RobotRow()).credited.update(m.cells)
         elif isinstance(m, Status):
             self.status = m
             for r in m.alive:
                 self.robots.setdefault(r, RobotRow())
+            self.seen.update(m.alive)
         elif isinstance(m, Clock):
             self.clock = m
         elif s.info.robot:
             self.robots.setdefault(s.info.robot, RobotRow())
 
+    @property
+    def over(self) -> bool:
+        return self.clock is not None and self.clock.state == "done"
+
+    def state_of(self, rid: str) -> str:
+        """"up" (the world lists it alive), "left" (it was there and is not any more), "done"
+        (alive when the mission ended), "-" (never seen)."""
+        alive = set(self.status.alive) if self.status is not None else None
+        if alive is None:
+            return "up" if rid in self.seen else "-"
+        if rid in alive:
+            return "done" if self.over else "up"
+        return "left" if rid in self.seen else "-"
+
+    def head(self) -> str:
+        """The mission's line: its progress first; the clock and message counts only if they
+        fit; the mission name cut if even that does not."""
+        st, ck = self.status, self.clock
+        parts = []
+        if st is not None:
+            up = sum(self.state_of(r) == "up" for r in self.robots)
+            left = sum(self.state_of(r) == "left" for r in self.robots)
+            parts += [f"step {st.step}/{st.steps}", f"targets confirmed {st.confirmed}/"
+                      f"{st.targets}", "mission over" if self.over else f"alive {up}"]
+            if left:
+                parts.append(f"left {left}")
+        extra = [f"msgs {self.msgs} ({self.undecodable} undecodable)"]
+        if ck is not None and not self.over:
+            extra.insert(0, f"clock {ck.state} ({ck.clock})")
+        tail = "  ".join(parts)
+        name = f"mission {', '.join(sorted(self.missions)) or '?'}"
+        for more in extra:
+            if len(name) + len(tail) + len(more) + 4 <= self.width:
+                tail = f"{tail}  {more}" if tail else more
+        room = self.width - len(tail) - 2
+        return f"{_cut(name, max(room, 12))}  {tail}" if tail else _cut(name, self.width)
+
     def render(self) -> str:
         now = time.monotonic()
-        st, ck = self.status, self.clock
-        head = f"mission {', '.join(sorted(self.missions)) or '?'}"
-        if ck is not None:
-            head += f"  clock {ck.state} ({ck.clock})"
-        over = ck is not None and ck.state == "done"
-        if st is not None:
-            head += (f"  step {st.step}/{st.steps}  targets confirmed {st.confirmed}/"
-                     f"{st.targets}  " + ("mission over" if over else f"alive {len(st.alive)}"))
-        head += f"  msgs {self.msgs} ({self.undecodable} undecodable)"
-        # "team conf": the confirmed targets in that robot's belief (the team's, as it knows it)
-        cols = ("robot", "roles", "pose", "step", "it/s", "plan age", "in", "out", "faults",
-                "team conf", "heard")
         rows = []
-        alive = set(st.alive) if st is not None and not over else None
         for rid, row in self.robots.items():
             m = row.state
-            name = rid if alive is None or rid in alive else f"{rid} (gone)"
             if m is None:
-                rows.append((name, "", "", "", "", "", "", "", "", "", "never"))
+                rows.append((rid, "", self.state_of(rid), "", "", "", "", "", "", "",
+                             str(len(row.credited)) if row.credited else "", "never"))
                 continue
-            rows.append((name, "+".join(row.roles), _pose(m.pose), str(m.step),
-                         f"{m.iterations_per_s:.0f}", f"{m.plan_age_s:.1f}s", str(m.msgs_in),
-                         str(m.msgs_out), _faults(m.faults), str(m.confirmed),
-                         f"{now - row.heard:.1f}s ago"))
-        widths = [max(len(c), *(len(r[i]) for r in rows)) if rows else len(c)
-                  for i, c in enumerate(cols)]
-        lines = [head, "  ".join(c.ljust(w) for c, w in zip(cols, widths, strict=True)).rstrip()]
-        lines += ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip()
-                  for r in rows]
+            rows.append((rid, "+".join(row.roles), self.state_of(rid), _pose(m.pose),
+                         str(m.step), _num(m.iterations_per_s), f"{m.plan_age_s:.1f}s",
+                         _num(m.msgs_in), _num(m.msgs_out), _faults(m.faults, m.rejected),
+                         str(max(m.credited, len(row.credited))), f"{now - row.heard:.1f}s"))
+        lines = [_cut(self.head(), self.width), *fit(COLUMNS, rows, self.width)]
         if not rows:
             lines.append("(no robot heard from yet)")
         return "\n".join(lines)
@@ -353,91 +362,57 @@ def keyexpr_arg(text: str) -> str:
 
 # ---- running ---------------------------------------------------------------------------------
 
-class Stop:
-    """SIGINT/SIGTERM set a flag the main loop polls (a second signal exits at once), so the
-    loop ends between two messages and the `with` block that closes the session always exits."""
+class _Show:
+    """The monitor's side of the watching loop (`deploy/watch.py`): print, or draw the table."""
 
-    def __init__(self) -> None:
-        self.event = threading.Event()
-        self._old: dict[int, object] = {}
+    def __init__(self, mode: str, full: bool, robots: list[str] | None, out: TextIO,
+                 log: Callable[[str], None]):
+        self.mode, self.full, self.robots, self.out, self.log = mode, full, robots, out, log
+        self.table = Table(robots)
+        tty = out.isatty() if hasattr(out, "isatty") else False
+        self.tty = tty
+        self.interval = 0.25 if tty else 1.0
+        self.next_draw = 0.0
+        self.n = self.bad = self.unverified = 0
 
-    def __enter__(self) -> Stop:
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
+    def subscribed(self, keyexpr: str, endpoints: list[str]) -> None:
+        self.log(f"subscribed to {keyexpr} as a client of {', '.join(endpoints)}")
 
-    def _handle(self, signum: int, _frame: object) -> None:
-        if self.event.is_set():
-            raise SystemExit(128 + signum)
-        self.event.set()
+    def sample(self, s: Sample) -> None:
+        self.n += 1
+        self.bad += s.msg is None
+        self.unverified += s.unverified is not None
+        if self.mode == "table":
+            self.table.add(s)
+        elif self.mode == "json":
+            print(format_json(s, self.full), file=self.out, flush=True)
+        else:
+            print(format_line(s), file=self.out, flush=True)
 
-    def __exit__(self, *_exc: object) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)  # type: ignore[arg-type]
+    def idle(self) -> None:
+        if self.mode == "table" and time.monotonic() >= self.next_draw:
+            self.draw()
+            self.next_draw = time.monotonic() + self.interval
 
-    def __bool__(self) -> bool:
-        return self.event.is_set()
+    def draw(self) -> None:
+        text = self.table.render()
+        print(("\x1b[H\x1b[2J" + text) if self.tty else text + "\n", file=self.out, flush=True)
 
+    def over(self) -> None:
+        if self.mode == "table":
+            self.draw()
 
-def attach(endpoints: list[str], stop: Stop, deadline: float | None,
-           log: Callable[[str], None]) -> ZenohBus | None:
-    """The watching tools' client session (`deploy/client.py`), saying once that it waits for
-    the mission; None if the deadline passed or a signal came first."""
-    def waiting(e: Exception) -> None:
-        reason = str(e).split(" at /")[0].strip()
-        log(f"waiting for the mission at {', '.join(endpoints)} ({reason})")
-
-    try:
-        return open_client(endpoints, deadline=deadline, stop=stop.event, waiting=waiting)
-    except Unreachable:
-        return None
-
-
-def receive(inbox: queue.Queue[tuple[float, str, bytes, bytes | None]], stop: Stop,
-            deadline: float | None, end: MissionEnd, log: Callable[[str], None],
-            ) -> Iterator[tuple[float, str, bytes, bytes | None] | None]:
-    """What the watching tools' Zenoh callback put in `inbox`, taken on the main thread until
-    the deadline, the end of the mission (said) or a signal; None after 0.1 s of nothing (a
-    moment to redraw)."""
-    while not stop:
-        now = time.monotonic()
-        if deadline is not None and now >= deadline:
-            return
-        if end.passed():
-            log("the mission is over")
-            return
-        wait = 0.1 if deadline is None else max(0.0, min(0.1, deadline - now))
-        try:
-            yield inbox.get(timeout=wait)
-        except queue.Empty:
-            yield None
-
-
-AFTER_END = 1.5  # seconds of the robots' last messages still taken after the mission ended
-
-
-class MissionEnd:
-    """Watching tools stop on their own once the world's clock says the mission is done (and
-    `AFTER_END` seconds have passed for the robots' last states), not only on --duration or a
-    signal."""
-
-    def __init__(self) -> None:
-        self.at: float | None = None
-
-    def see(self, msg: object) -> None:
-        if self.at is None and isinstance(msg, Clock) and msg.state == "done":
-            self.at = time.monotonic()
-
-    def passed(self) -> bool:
-        return self.at is not None and time.monotonic() - self.at >= AFTER_END
+    def next(self) -> None:
+        self.table = Table(self.robots)
 
 
 def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full: bool = False,
                 duration: float | None = None, robots: list[str] | None = None,
                 out: TextIO | None = None, err: TextIO | None = None,
-                verify: Callable[[str, bytes, bytes | None], str | None] | None = None) -> int:
-    """Subscribe to `keyexpr` and print what arrives until `duration` passes or a signal.
+                verify: Verify | None = None, follow: bool = False,
+                relocate: Callable[[], list[str] | None] | None = None) -> int:
+    """Subscribe to `keyexpr` and print what arrives until the mission is over (with `follow`:
+    until `duration` passes or a signal).
 
     `mode`: "lines" (one line per message), "json" (one JSON object per line) or "table".
     `verify(key, payload, attachment)`: with a mission key, None for a genuine signed message,
@@ -451,50 +426,19 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
         print(f"miucb monitor: {text}", file=err, flush=True)
 
     t_start = time.monotonic()
-    deadline = None if duration is None else t_start + duration
-    inbox: queue.Queue[tuple[float, str, bytes, bytes | None]] = queue.Queue()
-    table = Table(robots)
-    tty = out.isatty() if hasattr(out, "isatty") else False
-    interval = 0.25 if tty else 1.0
-    next_draw = 0.0
-    n = bad = unverified = 0
-    end = MissionEnd()
-    with Stop() as stop:
-        bus = attach(endpoints, stop, deadline, log)
-        if bus is None:
-            if stop:
-                return 0
-            log(f"could not connect to {', '.join(endpoints)} within {duration:g} s")
-            return 1
-        with bus:
-            # the callback only enqueues (Zenoh thread); the attachment only goes to `verify`
-            bus.subscribe(keyexpr, lambda k, p, att: inbox.put_nowait(
-                (time.time(), k, p, att if verify is not None else None)))
-            log(f"subscribed to {keyexpr} as a client of {', '.join(endpoints)}")
-            for got in receive(inbox, stop, deadline, end, log):
-                if got is not None:
-                    t, key, payload, att = got
-                    s = decode_sample(t, key, payload)
-                    end.see(s.msg)
-                    if verify is not None:
-                        s.unverified = verify(key, payload, att)
-                        unverified += s.unverified is not None
-                    n += 1
-                    bad += s.msg is None
-                    if mode == "table":
-                        table.add(s)
-                    elif mode == "json":
-                        print(format_json(s, full), file=out, flush=True)
-                    else:
-                        print(format_line(s), file=out, flush=True)
-                if mode == "table" and time.monotonic() >= next_draw:
-                    text = table.render()
-                    print(("\x1b[H\x1b[2J" + text) if tty else text + "\n", file=out,
-                          flush=True)
-                    next_draw = time.monotonic() + interval
+    show = _Show(mode, full, robots, out, log)
+    code = watch(keyexpr, endpoints, show, duration=duration, follow=follow,
+                 verify=verify, relocate=relocate, log=log)
+    if code != 0:
+        return code
     if mode == "table":
-        with contextlib.suppress(Exception):
-            print(table.render(), file=out, flush=True)
-    checked = f", {unverified} unverified" if verify is not None else ""
-    log(f"{n} messages ({bad} undecodable{checked}) in {time.monotonic() - t_start:.1f} s")
+        show.draw()
+    checked = f", {show.unverified} unverified" if verify is not None else ""
+    log(f"{show.n} messages ({show.bad} undecodable{checked}) in "
+        f"{time.monotonic() - t_start:.1f} s")
     return 0
+
+
+__all__ = ["LONG_CELL_FIELDS", "MODELS", "WIDTH", "KeyInfo", "Sample", "Table", "classify",
+           "decode_sample", "fit", "format_json", "format_line", "json_fields", "keyexpr_arg",
+           "run_monitor", "summary"]

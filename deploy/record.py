@@ -14,8 +14,15 @@ endpoint by default; it keeps trying until the endpoint is up), subscribes to
   ``_miucb/rejected`` (schema ``miucb.Rejected``): key, expected model, reason, size. Their
   content is never written.
 
-It stops on SIGINT, SIGTERM or after ``--duration`` seconds, between two messages, and always
-finishes the file (summary and index) before closing the session.
+It stops by itself once the world says the mission is over (``deploy/watch.py``, the loop it
+shares with `miucb monitor`), on SIGINT, SIGTERM or after ``--duration`` seconds, between two
+messages, and always finishes the file (summary and index). With ``--follow`` it records
+mission after mission, each in its own file: the first in FILE, the next ones in FILE with
+``-2``, ``-3``, ... before its suffix, each finished when its mission is over.
+
+With ``--key-file``, a sample whose signature does not verify is left out, like one that does
+not decode, and noted on ``_miucb/rejected`` the same way (key, model, why, size: never its
+content), so the file says what was left out and why, as the monitor's UNVERIFIED lines do.
 
 What is never written: only fields of a protocol model are recorded, after validation
 (``extra="forbid"``: nothing unknown gets through); Zenoh attachments are dropped in the
@@ -28,7 +35,6 @@ channel's schema (see :func:`secret_fields`).
 from __future__ import annotations
 
 import json
-import queue
 import sys
 import time
 from collections.abc import Callable
@@ -39,7 +45,8 @@ from pydantic import BaseModel
 
 from miucb_world.kernel.wire import SCHEMA_VERSION
 
-from .monitor import MODELS, MissionEnd, Sample, Stop, attach, decode_sample, receive
+from .samples import MODELS, Sample
+from .watch import Verify, watch
 
 REJECTED_TOPIC = "_miucb/rejected"
 PROFILE = ""  # no standard MCAP profile fits; readers go by the json/jsonschema encodings
@@ -147,76 +154,90 @@ class McapRecorder:
             self._file.close()
 
 
+def numbered(path: str | Path, n: int) -> Path:
+    """The file of the `n`-th mission recorded with --follow: FILE, then FILE-2, FILE-3, ...
+    (the number before the suffix: run.mcap, run-2.mcap)."""
+    p = Path(path)
+    return p if n == 1 else p.with_name(f"{p.stem}-{n}{p.suffix}")
+
+
+class _Write:
+    """The recorder's side of the watching loop: each mission's samples to its MCAP file."""
+
+    def __init__(self, path: str, meta: dict[str, str], verifying: bool,
+                 log: Callable[[str], None]):
+        self.path, self.meta, self.verifying, self.log = path, meta, verifying, log
+        self.n_files = 0
+        self.rec: McapRecorder | None = None
+        self.t_open = 0.0
+        self.unverified = 0
+        self.between = 0  # samples after one mission ended and before the next began
+
+    def open(self) -> None:
+        self.n_files += 1
+        path = numbered(self.path, self.n_files)
+        self.rec = McapRecorder(path, {**self.meta,
+                                       "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+        self.t_open, self.unverified = time.monotonic(), 0
+        if self.n_files > 1:
+            self.log(f"recording the next mission to {path}")
+
+    def close(self) -> None:
+        rec, self.rec = self.rec, None
+        if rec is None:
+            return
+        rec.finish()
+        left_out = f", {self.unverified} unverified left out" if self.verifying else ""
+        self.log(f"wrote {rec.path}: {rec.messages} messages on {len(rec.channels)} channels "
+                 f"({rec.rejected} rejected{left_out}) in {time.monotonic() - self.t_open:.1f} s")
+
+    def subscribed(self, keyexpr: str, endpoints: list[str]) -> None:
+        if self.n_files == 0:  # the first file, once there is something to record
+            self.open()
+            self.log(f"recording {keyexpr} from {', '.join(endpoints)} to {self.path}")
+
+    def sample(self, s: Sample) -> None:
+        if self.rec is None:
+            self.between += 1
+            return
+        if s.unverified is not None:
+            self.unverified += 1
+            s = Sample(s.t, s.key, s.size, s.info, error=f"unverified: {s.unverified}")
+        self.rec.add(s)
+
+    def idle(self) -> None:
+        pass
+
+    def over(self) -> None:
+        self.close()
+
+    def next(self) -> None:
+        self.open()
+
+
 def run_record(path: str, endpoints: list[str], keyexpr: str, *, mission: str | None = None,
                duration: float | None = None, err: TextIO | None = None,
-               verify: Callable[[str, bytes, bytes | None], str | None] | None = None) -> int:
-    """Record until `duration` passes, the mission is over, or a signal; returns the exit
-    status. `verify(key, payload, attachment)` (with a mission key): None for a genuine signed
-    message; any other is left out of the recording and counted."""
+               verify: Verify | None = None, follow: bool = False,
+               relocate: Callable[[], list[str] | None] | None = None) -> int:
+    """Record until the mission is over (with `follow`: each mission in its own file until
+    `duration` passes or a signal), `duration` passes, or a signal; returns the exit status.
+    `verify(key, payload, attachment)` (with a mission key): None for a genuine signed
+    message; any other is left out of the recording, counted, and noted on _miucb/rejected."""
     err = err or sys.stderr
 
     def log(text: str) -> None:
         print(f"miucb record: {text}", file=err, flush=True)
 
-    t_start = time.monotonic()
-    deadline = None if duration is None else t_start + duration
-    inbox: queue.Queue[tuple[float, str, bytes, bytes | None]] = queue.Queue()
-    unverified = 0
-
-    def kept(key: str, payload: bytes, att: bytes | None) -> bool:
-        nonlocal unverified
-        if verify is not None and verify(key, payload, att) is not None:
-            unverified += 1
-            return False
-        return True
-
-    with Stop() as stop:
-        bus = attach(endpoints, stop, deadline, log)
-        if bus is None:
-            if stop:
-                return 0
-            log(f"could not connect to {', '.join(endpoints)} within {duration:g} s")
-            return 1
-        rec = None
-        try:
-            with bus:  # closed before the drain below: nothing arrives any more
-                rec = McapRecorder(path, {
-                    "keyexpr": keyexpr, "mission": mission or "",
-                    "endpoints": ",".join(endpoints), "schema_version": SCHEMA_VERSION,
-                    "models": ",".join(m.__name__ for m in MODELS),
-                    "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
-                # the callback only enqueues (Zenoh thread); the attachment only goes to `verify`
-                # and is never recorded
-                bus.subscribe(keyexpr, lambda k, p, att: inbox.put_nowait(
-                    (time.time(), k, p, att if verify is not None else None)))
-                log(f"recording {keyexpr} from {', '.join(endpoints)} to {path}")
-                end = MissionEnd()
-                for got in receive(inbox, stop, deadline, end, log):
-                    if got is None:
-                        continue
-                    t, key, payload, att = got
-                    if not kept(key, payload, att):
-                        continue
-                    sample = decode_sample(t, key, payload)
-                    end.see(sample.msg)
-                    rec.add(sample)
-        finally:
-            if rec is not None:
-                try:
-                    while True:  # what was already received is written too
-                        try:
-                            t, key, payload, att = inbox.get_nowait()
-                        except queue.Empty:
-                            break
-                        if kept(key, payload, att):
-                            rec.add(decode_sample(t, key, payload))
-                finally:
-                    rec.finish()
-    left_out = f", {unverified} unverified left out" if verify is not None else ""
-    log(f"wrote {path}: {rec.messages} messages on {len(rec.channels)} channels "
-        f"({rec.rejected} rejected{left_out}) in {time.monotonic() - t_start:.1f} s")
-    return 0
+    meta = {"keyexpr": keyexpr, "mission": mission or "", "endpoints": ",".join(endpoints),
+            "schema_version": SCHEMA_VERSION, "models": ",".join(m.__name__ for m in MODELS)}
+    writer = _Write(path, meta, verify is not None, log)
+    try:
+        code = watch(keyexpr, endpoints, writer, duration=duration, follow=follow,
+                     verify=verify, relocate=relocate, log=log)
+    finally:
+        writer.close()  # the file is finished whatever happens
+    return code
 
 
-__all__ = ["McapRecorder", "Rejected", "json_schema", "record_json", "run_record",
+__all__ = ["McapRecorder", "Rejected", "json_schema", "numbered", "record_json", "run_record",
            "secret_fields"]

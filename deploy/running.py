@@ -1,11 +1,14 @@
-"""Where a running `miucb up` can be found, by mission name: its world endpoint and its mission
-key file. `up` announces itself here and withdraws at exit, so that `miucb fault TEAMFILE`,
-`monitor --team` and `record --team` reach a mission started with `--port P` (or `--port 0`)
-and sign with its key, without `--connect` or `--key-file`.
+"""Where a running `miucb up` can be found, by mission name or by its output directory: its
+world endpoint, its mission key file and its robots. `up` announces itself and withdraws at
+exit, so that `miucb fault TEAMFILE`, `monitor --team` and `record --team` reach a mission
+started with `--port P` (or `--port 0`) and sign with its key, without `--connect` or
+`--key-file`; and `--run DIR` reaches the `up` whose output directory is DIR, from any shell.
 
 One small JSON file per mission in a private directory (mode 0700): `$MIUCB_RUN_DIR`, else
-`$XDG_RUNTIME_DIR/miucb`, else `~/.cache/miucb/running`. It holds the key file's path, never the
-key. An entry whose launcher pid is gone is ignored (a launcher killed with -9 cannot withdraw).
+`$XDG_RUNTIME_DIR/miucb`, else `~/.cache/miucb/running`; the same entry as `DIR/running.json` in
+the run's output directory (mode 0600, beside `mission.key`). It holds the key file's path,
+never the key. An entry whose launcher pid is gone is ignored (a launcher killed with -9 cannot
+withdraw).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 RUN_DIR_ENV = "MIUCB_RUN_DIR"
+RUN_FILE = "running.json"  # the entry in the run's output directory
 
 
 @dataclass(frozen=True)
@@ -27,6 +31,15 @@ class Running:
     key_file: str | None
     out_dir: str
     pid: int
+    robots: list[str] | None = None  # None: an entry written before robots were recorded
+
+
+class NotRunning(Exception):
+    """`--run DIR` names no running `miucb up`: the message says what was found instead."""
+
+
+class OtherMission(NotRunning):
+    """`--run DIR` names a running `miucb up` of another mission than the one given."""
 
 
 def run_dir() -> Path:
@@ -45,15 +58,9 @@ def _entry(mission: str) -> Path:
     return run_dir() / f"{mission}.json"
 
 
-def announce(mission: str, endpoint: str, key_file: str | Path | None,
-             out_dir: str | Path) -> Path | None:
-    """Record this process as the launcher of `mission`; None if the directory is unusable
-    (then the tools simply fall back to the team file's endpoint)."""
-    data = {"mission": mission, "endpoint": endpoint, "pid": os.getpid(),
-            "key_file": None if key_file is None else str(Path(key_file).resolve()),
-            "out_dir": str(Path(out_dir).resolve())}
+def _write(path: Path, data: dict) -> Path | None:
+    """`data` as JSON at `path`, replaced atomically (mkstemp: mode 0600); None on failure."""
     try:
-        path = _entry(mission)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".run-")
         with os.fdopen(fd, "w") as f:
             json.dump(data, f)
@@ -63,13 +70,28 @@ def announce(mission: str, endpoint: str, key_file: str | Path | None,
         return None
 
 
-def withdraw(path: Path | None) -> None:
-    """Remove our entry (only if it is still ours: a later `up` of the mission may own it)."""
-    if path is None:
-        return
-    with contextlib.suppress(OSError, ValueError):
-        if json.loads(path.read_text()).get("pid") == os.getpid():
-            path.unlink()
+def announce(mission: str, endpoint: str, key_file: str | Path | None,
+             out_dir: str | Path, robots: list[str] | None = None) -> list[Path]:
+    """Record this process as the launcher of `mission`, by name and in `out_dir`; the entries
+    written (none if both places are unusable: then the tools fall back to the team file's
+    endpoint)."""
+    data = {"mission": mission, "endpoint": endpoint, "pid": os.getpid(),
+            "key_file": None if key_file is None else str(Path(key_file).resolve()),
+            "out_dir": str(Path(out_dir).resolve()), "robots": robots}
+    try:
+        by_name = _write(_entry(mission), data)
+    except OSError:  # the private directory cannot be made
+        by_name = None
+    in_run = _write(Path(out_dir) / RUN_FILE, data)
+    return [p for p in (by_name, in_run) if p is not None]
+
+
+def withdraw(paths: list[Path]) -> None:
+    """Remove our entries (only those still ours: a later `up` of the mission may own them)."""
+    for path in paths:
+        with contextlib.suppress(OSError, ValueError):
+            if json.loads(path.read_text()).get("pid") == os.getpid():
+                path.unlink()
 
 
 def pid_alive(pid: int) -> bool:
@@ -87,12 +109,34 @@ def pid_alive(pid: int) -> bool:
         return True  # no /proc (not Linux): the signal said it exists
 
 
+def _read(path: Path) -> Running | None:
+    try:
+        d = json.loads(path.read_text())
+        robots = d.get("robots")
+        return Running(str(d["mission"]), str(d["endpoint"]), d.get("key_file"),
+                       str(d.get("out_dir", "")), int(d["pid"]),
+                       [str(r) for r in robots] if isinstance(robots, list) else None)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+
+
 def find(mission: str) -> Running | None:
     """The running launcher of `mission`, if its process is still there."""
-    try:
-        d = json.loads(_entry(mission).read_text())
-        r = Running(str(d["mission"]), str(d["endpoint"]), d.get("key_file"),
-                    str(d.get("out_dir", "")), int(d["pid"]))
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-    return r if r.mission == mission and pid_alive(r.pid) else None
+    r = _read(_entry(mission))
+    return r if r is not None and r.mission == mission and pid_alive(r.pid) else None
+
+
+def find_run(out_dir: str | Path) -> Running:
+    """The running `miucb up` whose output directory is `out_dir`; NotRunning says why not."""
+    d = Path(out_dir)
+    path = d / RUN_FILE
+    if not d.is_dir():
+        raise NotRunning(f"{d}: no such directory (give the output directory of a running "
+                         "'miucb up', e.g. runs/<scenario>-seed<S>)")
+    r = _read(path)
+    if r is None:
+        raise NotRunning(f"{d}: no running 'miucb up' there (no readable {RUN_FILE}: it is "
+                         "written while the mission runs)")
+    if not pid_alive(r.pid):
+        raise NotRunning(f"{d}: its 'miucb up' (pid {r.pid}) is no longer running")
+    return r

@@ -82,11 +82,12 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
                  f"output in {plan.out_dir}/, services {', '.join(plan.services)}")
     launcher.say(f"team traffic signed with the mission key {plan.key_file}" if plan.key_file
                  else "INSECURE: team traffic is neither signed nor verified")
-    entry = announce(plan.scenario, plan.endpoint, plan.key_file, plan.out_dir)
+    entries = announce(plan.scenario, plan.endpoint, plan.key_file, plan.out_dir,
+                       list(plan.robots))
     try:
         outcome = supervise(launcher)
     finally:
-        withdraw(entry)
+        withdraw(entries)
     if outcome.results is not None:
         print(format_metrics(outcome.results, plan.grid_nx), file=out, flush=True)
         print(f"results {plan.results_path}, ledger {plan.ledger_path}", file=out, flush=True)

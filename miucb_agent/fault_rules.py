@@ -2,7 +2,7 @@
 
 The models: :class:`FaultRule` (an item of the team file's ``faults:`` list), :class:`FaultSpec`
 (the list), :class:`FaultCommand` (``control/faults``: change them live) and :class:`FaultAck`
-(``robot/<id>/fault_ack``: a robot applied one).
+(``robot/<id>/fault_ack``: a robot applied one, or refused it and why).
 
 Faults: ``drop`` probability, ``delay_ms`` + uniform ``jitter_ms``, ``duplicate`` probability,
 ``reorder`` probability (the message is held and released right after the next one on the same
@@ -239,12 +239,16 @@ class FaultCommand(Message):
 
 
 class FaultAck(Message):
-    """`robot/<id>/fault_ack`: this robot applied fault command `id` (published on its own bus,
-    so signed like everything it says): how `miucb fault` learns who obeyed."""
+    """`robot/<id>/fault_ack`: this robot applied fault command `id`, or (`applied` false)
+    refused it and `reason` says why (an unsigned or forged command, an unknown robot id).
+    Published on the robot's own bus, so signed like everything it says: how `miucb fault`
+    learns who obeyed, and why the others did not."""
 
     robot: str = Field(max_length=32)
     id: str = Field(max_length=64)
     op: Literal["set", "clear"]
+    applied: bool = True
+    reason: str = Field("", max_length=200)
 
 
 ACK_TOPIC = "fault_ack"

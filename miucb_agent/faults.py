@@ -25,8 +25,10 @@ of due deliveries and later calls the inner handler (which only enqueues).
 
 Live control: the injector subscribes to ``miucb/<mission>/control/faults``; a
 :class:`FaultCommand` (``op: set`` replaces the addressed robots' rules, ``op: clear`` removes
-them) is applied on the timer thread; an invalid one is counted and ignored. ``miucb fault``
-sends one (``deploy/faults_cli.py``).
+them) is applied on the timer thread and acknowledged (a :class:`FaultAck`); an invalid one is
+counted and ignored. A command the robot will not obey (its signature does not verify, or it
+names a robot the team does not have) is answered with a FaultAck ``applied: false`` and the
+reason, so the sender learns why (``miucb fault``, ``deploy/faults_cli.py``).
 
 Counters (``fault_counters()``, put in ``StateMsg.faults``): ``inbound``/``outbound`` (messages
 the injector considered), ``dropped``, ``delayed`` (deliveries), ``duplicated``, ``reordered``
@@ -50,6 +52,7 @@ from typing import Any
 from miucb_world.kernel.bus import Bus, BusClosedError, Declaration
 from miucb_world.kernel.checks import decode_strict
 from miucb_world.kernel.keys import WORLD
+from miucb_world.kernel.security import SignedBus
 from miucb_world.kernel.wire import Clock, Keys, ProtocolError, encode
 
 from .fault_rules import (
@@ -67,11 +70,13 @@ from .fault_rules import (
 )
 from .fault_timer import Scheduler
 
-__all__ = ["COUNTERS", "HOLD_MAX", "FaultyBus"]
+__all__ = ["COUNTERS", "HOLD_MAX", "REFUSALS_PER_ID", "REFUSALS_PER_S", "FaultyBus"]
 
 log = logging.getLogger("miucb.faults")
 
 HOLD_MAX = 0.5  # seconds a message held for reordering waits for a successor at most
+REFUSALS_PER_ID = 4  # answers to one refused command id (`miucb fault` repeats it 4 times)
+REFUSALS_PER_S = 16  # refusal answers a second at most, whatever arrives on the control key
 COUNTERS = ("inbound", "outbound", "dropped", "delayed", "duplicated", "reordered",
             "partitioned", "out_of_range", "commands", "invalid_commands")
 
@@ -126,7 +131,13 @@ class FaultyBus:
         self._install([(r, r.duration) for r in (spec.rules if spec else [])], now)
         if self._rules:
             log.info("fault injection at %s: %s", robot, self.describe())
-        self._control = inner.subscribe(keys.faults, self._on_control)
+        self._refusals: deque[str] = deque(maxlen=256)  # command ids answered "refused"
+        self._refused_at: deque[float] = deque()  # times of the last refusals (rate limit)
+        if isinstance(inner, SignedBus):  # a command that fails its signature gets an answer
+            self._control = inner.subscribe(keys.faults, self._on_control,
+                                            refused=self._on_refused)
+        else:
+            self._control = inner.subscribe(keys.faults, self._on_control)
 
     # ---- rules ---------------------------------------------------------------------------------
     def _install(self, rules: list[tuple[FaultRule, float | None]], now: float) -> None:
@@ -405,9 +416,42 @@ class FaultyBus:
         # a Zenoh thread: hand over to the timer thread
         self._sched.at(self.clock(), lambda: self.apply_command(payload))
 
+    def _on_refused(self, key: str, payload: bytes, error: ProtocolError) -> None:
+        # a Zenoh thread: the signing bus refused a command (already counted there)
+        self._sched.at(self.clock(), lambda: self.refuse(payload, error))
+
+    def refuse(self, payload: bytes | None, error: ProtocolError) -> bool:
+        """Tell the sender of a command this robot will not obey why (a FaultAck with
+        `applied` false, signed like all it says), so `miucb fault` can say it instead of
+        guessing. Only for a command that decodes, has an id and addresses this robot; at most
+        `REFUSALS_PER_ID` answers per id and `REFUSALS_PER_S` a second, so junk on the control
+        key cannot make robots talk much. True if it answered."""
+        try:
+            cmd = decode_strict(FaultCommand, payload)
+        except ProtocolError:
+            return False
+        if not cmd.id or (cmd.robots is not None and self.robot not in cmd.robots):
+            return False
+        now = self.clock()
+        with self._lock:
+            while self._refused_at and now - self._refused_at[0] >= 1.0:
+                self._refused_at.popleft()
+            if (self._refusals.count(cmd.id) >= REFUSALS_PER_ID
+                    or len(self._refused_at) >= REFUSALS_PER_S):
+                return False
+            self._refusals.append(cmd.id)
+            self._refused_at.append(now)
+        reason = f"{error.kind}: {error.reason}"[:200]
+        with contextlib.suppress(Exception):
+            self.inner.publish(self.keys.robot(self.robot, ACK_TOPIC),
+                               encode(FaultAck(robot=self.robot, id=cmd.id, op=cmd.op,
+                                               applied=False, reason=reason)))
+        return True
+
     def apply_command(self, payload: bytes | None) -> bool:
         """Apply a msgpack FaultCommand (as received on the control key); False if it was
-        invalid (counted), a repeat, or not addressed to this robot."""
+        invalid (counted; one naming a robot the team does not have is answered as refused),
+        a repeat, or not addressed to this robot."""
         try:
             cmd = decode_strict(FaultCommand, payload)  # no coercion, like every inbound message
             bad = cmd.unknown(self.team)
@@ -420,6 +464,7 @@ class FaultyBus:
                 self._warned_invalid = True
                 log.warning("ignored an invalid fault command (%s); further ones are only "
                             "counted", e)
+            self.refuse(payload, e)
             return False
         with self._lock:
             if cmd.id:

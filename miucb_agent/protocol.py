@@ -220,9 +220,10 @@ class StateMsg(Message):
     msgs_out: int
     rejected: dict[str, int] = {}
     faults: dict[str, int] = {}
-    confirmed: int = 0
+    confirmed: int = 0  # targets its belief holds as confirmed (by anyone)
     wait_timeouts: int = 0
     belief_digest: str = ""
+    credited: int = 0  # targets the world credited to this robot since its process started
 
 
 class BeliefMsg(Message):

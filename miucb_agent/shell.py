@@ -80,6 +80,7 @@ class AgentShell:
         self.reconciler = Reconciler(self.teammates, self.keys, self.ctx, self._ask,
                                      self._fuse_late, self.rejected.add)
         self.msgs_in = self.msgs_out = 0
+        self.credited = 0  # targets the world credited to this robot (its own confirmations)
         self.bytes_in = self.bytes_out = 0  # payload bytes, for `miucb bench --scale`
         self.rate = 0.0
         self.last_plan = time.monotonic()
@@ -242,7 +243,8 @@ class AgentShell:
                      msgs_out=self.msgs_out, rejected=self.rejected.counts(),
                      faults=getattr(self.bus, "fault_counters", dict)(),
                      confirmed=int(c.belief.confirmed.sum()),
-                     wait_timeouts=self.gatherer.timeouts, belief_digest=c.belief.digest())
+                     wait_timeouts=self.gatherer.timeouts, belief_digest=c.belief.digest(),
+                     credited=self.credited)
         self.bus.publish(self.keys.robot(self.robot, "state"), encode(s), reliable=False)
 
     # ---- acting ---------------------------------------------------------------------------------
@@ -272,6 +274,7 @@ class AgentShell:
         # stale buffers from steps we will never wait for again
         for old in [k for k in self.plans if k[0] < self.core.step - 1]:
             del self.plans[old]
+        self.credited += len(result.new_confirmations)
         self.publish_reading(reading, result.new_confirmations)
         return reading
 

@@ -341,6 +341,90 @@ def test_signed_commands_pass_the_signing_layer_unsigned_ones_do_not():
     assert got == [b"1"] and fb.fault_counters()["commands"] == 1
 
 
+def test_a_refused_command_is_answered_signed_with_the_reason_and_not_too_often():
+    """A robot tells the sender of a command it will not obey why, on its own signed key: an
+    unsigned one ("auth:unsigned"), one naming a robot the team does not have; never for a
+    command addressed to others, and a few answers per id at most."""
+    from miucb_agent.fault_rules import ACK_TOPIC, FaultAck
+    from miucb_agent.faults import REFUSALS_PER_ID
+    from miucb_world.kernel.keys import Keyring, new_master_key
+    from miucb_world.kernel.security import SignedBus, monitor_verifier
+
+    master = new_master_key()
+    ring = Keyring(master, "m", ["red", "green"])
+    hub = MemoryHub()
+    fb = FaultyBus(SignedBus(MemoryBus(hub), "robot:red", ring), "red", FaultSpec(), 1, KEYS,
+                   team=["red", "green"], clock=FakeClock(), threaded=False)
+    answers: list[tuple[FaultAck, str | None]] = []
+    verify = monitor_verifier(master, "m", ["red", "green"])
+    MemoryBus(hub).subscribe(KEYS.robots(ACK_TOPIC), lambda k, p, a: answers.append(
+        (decode(FaultAck, p), verify(k, p, a))))
+    unsigned, control = MemoryBus(hub), SignedBus(MemoryBus(hub), "control", ring)
+    cmd = FaultCommand(op="set", id="u1", rules=[FaultRule(drop=1.0)])
+    for _ in range(REFUSALS_PER_ID + 2):  # `miucb fault` repeats a command
+        unsigned.publish(KEYS.faults, encode(cmd))
+        fb.run_due()
+    assert len(answers) == REFUSALS_PER_ID and not fb.rules()
+    ack, why = answers[0]
+    assert (ack.robot, ack.id, ack.op, ack.applied) == ("red", "u1", "set", False)
+    assert ack.reason.startswith("auth:unsigned: ") and why is None  # signed by red itself
+    answers.clear()
+    unsigned.publish(KEYS.faults, encode(cmd.model_copy(update={"id": "u2",
+                                                               "robots": ["green"]})))
+    unsigned.publish(KEYS.faults, b"\xc1 junk")
+    fb.run_due()
+    assert answers == []  # not addressed to red; not a command at all
+    control.publish(KEYS.faults, encode(FaultCommand(op="clear", id="s1",
+                                                     robots=["red", "blue"])))
+    fb.run_due()
+    assert [(a.id, a.applied, a.reason) for a, _ in answers] == [
+        ("s1", False, "FaultCommand: unknown robot 'blue'")]
+    answers.clear()
+    control.publish(KEYS.faults, encode(FaultCommand(op="clear", id="s2")))
+    fb.run_due()
+    assert [(a.id, a.applied, a.reason) for a, _ in answers] == [("s2", True, "")]
+
+
+def test_fault_reports_who_applied_refused_or_did_not_answer():
+    """`miucb fault`'s verdict from the answers: exit 0 only if every addressed robot applied
+    the command; a refusal says why and what to do; an answer that does not verify with the
+    key, and silence, are said too."""
+    from deploy.faults_cli import Answers
+    from miucb_agent.fault_rules import FaultAck
+
+    def ack(robot, applied=True, reason="", cmd_id="c"):
+        return encode(FaultAck(robot=robot, id=cmd_id, op="set", applied=applied,
+                               reason=reason))
+
+    key = KEYS.robot
+    a = Answers("c")
+    a.take(key("red", "fault_ack"), ack("red"), None)
+    a.take(key("green", "fault_ack"), ack("green"), None)
+    a.take(key("blue", "fault_ack"), ack("blue", cmd_id="other"), None)  # another command
+    assert a.complete({"red", "green"}) and not a.complete(set())
+    assert a.report({"red", "green"}, 3.0) == (["applied by green, red"], [], 0)
+    assert a.report({"red", "green", "blue"}, 3.0)[2] == 1  # blue never answered
+
+    why = "auth:unsigned: no valid signature on miucb/m/control/faults"
+    a = Answers("c")
+    for r in ("red", "green"):
+        a.take(key(r, "fault_ack"), ack(r, applied=False, reason=why), None)
+    out, err, code = a.report({"red", "green"}, 3.0)
+    assert code == 1 and out == []
+    assert err[0] == f"miucb fault: refused by green, red: {why}"
+    assert "unsigned and this mission is signed" in err[1] and "--key-file" in err[1]
+
+    a = Answers("c", verify=lambda k, p, att: "auth:forged: bad signature")
+    a.take(key("red", "fault_ack"), ack("red"), None)
+    out, err, code = a.report({"red"}, 3.0)
+    assert code == 1 and out == [] and "do not verify with this key" in err[0]
+
+    out, err, code = Answers("c").report({"red"}, 2.0)
+    assert code == 1 and err == ["miucb fault: no answer from red within 2 s (not running, or "
+                                 "not reachable from this endpoint)"]
+    assert "no robot answered" in Answers("c").report(set(), 2.0)[1][0]
+
+
 def test_cli_builds_the_command():
     def cmd(*argv):
         return command_from_args(build_parser().parse_args(["fault", *argv]))
@@ -521,10 +605,10 @@ def test_live_partition_then_clear_then_drop(tmp_path):
             wait_for(lambda: all(states.faults(r)["inbound"] > heard[r] + 3
                                  for r in ("red", "green")), 15, "traffic after the heal")
             assert {r: states.faults(r)["partitioned"] for r in ("red", "green")} == cut
-            # no key: green rejects it, so no acknowledgement, and `fault` says so (exit 1)
+            # no key: green refuses it, says why, and `fault` says so (exit 1)
             unsigned = fault(t, "set", "--drop", "0.9", "--robots", "green", code=1)
             assert "goes out unsigned" in unsigned.stderr
-            assert "no acknowledgement from green" in unsigned.stderr
+            assert "refused by green: auth:unsigned: " in unsigned.stderr
             assert "applied by" not in unsigned.stdout
             assert "applied by red" in fault(t, "set", "--drop", "0.5", "--robots", "red",
                                              key=key).stdout

@@ -115,15 +115,29 @@ def test_monitor_and_record_a_running_mission(tmp_path):
     assert n == sum(summary.statistics.channel_message_counts.values()) > len(objs) / 2
 
 
+# a short mission in which green confirms two targets and red none (targets next to their
+# starts): each robot's own confirmations differ from the team's total
+SHORT = dict(mission={"steps": 8}, planner={"iterations": 300, "rounds": 2},
+             targets={"count": None, "cells": [[1, 1], [4, 2], [18, 18]]})
+
+
+def last_table(out: str) -> list[str]:
+    """The last table `monitor --table` printed (it prints one a second, and one at the end)."""
+    lines = out.splitlines()
+    start = max(i for i, line in enumerate(lines) if line.startswith("mission "))
+    return [line for line in lines[start:] if line.strip()]
+
+
 @pytest.mark.processes
 def test_monitor_and_record_stop_by_themselves_when_the_mission_is_over(tmp_path):
-    """No --duration: both end on their own (exit 0, the recording finished) once the world's
-    clock says the mission is done."""
+    """No --duration: both end on their own (exit 0, saying so, the recording finished) once
+    the world's clock says the mission is done; the table's last word fits 120 columns, shows
+    both robots done and each one's own confirmations (the world's credit, not the team's)."""
     from mcap.reader import make_reader
 
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 8},
-                      planner={"iterations": 300, "rounds": 2})
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **SHORT)
     mon_base, rec_base, mcap = tmp_path / "monitor", tmp_path / "record", tmp_path / "m.mcap"
+    tab_base = tmp_path / "table"
     procs: list[subprocess.Popen] = []
     try:
         with Team(team, tmp_path, 1, ROBOTS) as t:
@@ -131,23 +145,93 @@ def test_monitor_and_record_stop_by_themselves_when_the_mission_is_over(tmp_path
                             t.endpoint), rec_base)
             mon = spawn(cli("monitor", "--json", "--mission", MISSION, "--connect",
                             t.endpoint), mon_base)
-            procs += [rec, mon]
+            tab = spawn(cli("monitor", "--table", "--team", str(team), "--connect",
+                            t.endpoint), tab_base)
+            procs += [rec, mon, tab]
             t.start_world()
             for r in ROBOTS:
                 t.start_agent(r)
             codes = t.wait_all(timeout=180)  # a bound against a hang, not a speed test
             assert all(c == 0 for c in codes.values()), (codes, t.log("world"))
+            results = json.loads(t.results.read_text())
             # a bound against a hang: they stop a moment after the end, not at 60 s
-            assert mon.wait(timeout=60) == 0, text(mon_base.with_suffix(".err"))
-            assert rec.wait(timeout=60) == 0, text(rec_base.with_suffix(".err"))
+            for p, base in ((mon, mon_base), (rec, rec_base), (tab, tab_base)):
+                assert p.wait(timeout=60) == 0, text(base.with_suffix(".err"))
     finally:
         stop_all(procs)
-    for base in (mon_base, rec_base):
-        assert "the mission is over" in text(base.with_suffix(".err"))
+    said = (f"the mission is over: step {results['steps']}/8, {results['confirmed']}/3 "
+            "targets confirmed")
+    for base in (mon_base, rec_base, tab_base):
+        assert said in text(base.with_suffix(".err")), text(base.with_suffix(".err"))
     objs = [json.loads(line) for line in text(mon_base.with_suffix(".out")).splitlines()]
     assert any(o["kind"] == "Clock" and o["msg"]["state"] == "done" for o in objs)
     with open(mcap, "rb") as f:
         assert make_reader(f).get_summary() is not None  # finished, not cut off
+
+    out = text(tab_base.with_suffix(".out"))
+    assert max(len(line) for line in out.splitlines()) <= 120
+    head, cols, *rows = last_table(out)
+    assert "mission over" in head and "alive" not in head, head
+    own = {r: sum(c["robot"] == r for c in results["confirmations"]) for r in ROBOTS}
+    assert own == {"red": 0, "green": 2}, results["confirmations"]  # as SHORT's targets lie
+    by_robot = {row.split()[0]: row.split() for row in rows}
+    assert set(by_robot) == set(ROBOTS), rows
+    for r in ROBOTS:
+        assert by_robot[r][2] == "done", rows  # left the mission with its end, not "up"
+        assert by_robot[r][-2] == str(own[r]), (r, rows)  # its own, not the team's 2
+
+
+@pytest.mark.processes
+def test_follow_waits_for_the_next_mission_and_records_each_in_its_own_file(tmp_path):
+    """--follow: at the end of a mission monitor and record say so and wait; a second mission
+    on the same endpoint is watched too, and recorded to FILE-2; Ctrl-C then stops both (0)."""
+    from mcap.reader import make_reader
+
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 4},
+                      planner={"iterations": 200, "rounds": 2})
+    mon_base, rec_base, mcap = tmp_path / "monitor", tmp_path / "record", tmp_path / "m.mcap"
+    procs: list[subprocess.Popen] = []
+
+    def errs() -> tuple[str, str]:
+        return text(mon_base.with_suffix(".err")), text(rec_base.with_suffix(".err"))
+
+    try:
+        with Team(team, tmp_path, 1, ROBOTS) as t:
+            mon = spawn(cli("monitor", "--json", "--follow", "--mission", MISSION, "--connect",
+                            t.endpoint), mon_base)
+            rec = spawn(cli("record", "-o", str(mcap), "--follow", "--team", str(team),
+                            "--connect", t.endpoint), rec_base)
+            procs += [mon, rec]
+            for n in (1, 2):  # two missions, one after the other, on the same endpoint
+                t.start_world()
+                for r in ROBOTS:
+                    t.start_agent(r)
+                codes = t.wait_all(timeout=180)  # a bound against a hang
+                assert all(c == 0 for c in codes.values()), (codes, t.log("world"))
+                wait_for(lambda n=n: all(e.count("waiting for the next mission") == n
+                                         for e in errs()), 60, f"the end of mission {n}")
+                assert mon.poll() is None and rec.poll() is None, errs()  # still following
+            for p in (mon, rec):
+                p.send_signal(signal.SIGINT)
+            assert mon.wait(timeout=20) == 0 and rec.wait(timeout=20) == 0, errs()
+    finally:
+        stop_all(procs)
+    mon_err, rec_err = errs()
+    assert mon_err.count("the mission is over") == 2 and "the next mission begins" in mon_err
+    assert f"recording the next mission to {tmp_path / 'm-2.mcap'}" in rec_err, rec_err
+    states = [o["msg"]["state"] for o in map(json.loads, text(mon_base.with_suffix(".out"))
+                                             .splitlines()) if o["kind"] == "Clock"]
+    # done, then a new mission's clock, then done again
+    first_done = states.index("done")
+    again = next(i for i in range(first_done, len(states)) if states[i] != "done")
+    assert "done" in states[again:], states
+    for path in (mcap, tmp_path / "m-2.mcap"):
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            assert reader.get_summary() is not None, path  # each file finished
+            clocks = [json.loads(m.data)["state"] for _, ch, m in reader.iter_messages()
+                      if ch.topic.endswith("/world/clock")]
+        assert clocks[0] != "done" and clocks[-1] == "done", (path, clocks)  # one mission
 
 
 @pytest.mark.processes
@@ -239,9 +323,14 @@ def test_record_with_the_key_keeps_only_what_verifies(tmp_path):
     left = re.search(r"(\d+) unverified left out", err)
     assert left and int(left[1]) >= 5, err
     with open(mcap, "rb") as f:
-        steps = [json.loads(m.data)["step"] for _, ch, m in make_reader(f).iter_messages()
-                 if ch.topic == key]
+        got = [(ch.topic, json.loads(m.data)) for _, ch, m in make_reader(f).iter_messages()]
+    steps = [d["step"] for topic, d in got if topic == key]
     assert steps and set(steps) == {1}, steps
+    # what was left out is noted, as the monitor flags it: key and why, never the content
+    notes = [d for topic, d in got if topic == "_miucb/rejected"]
+    assert len(notes) == int(left[1]), (len(notes), err)
+    assert all(n["key"] == key and n["kind"] == "StateMsg" and
+               n["reason"].startswith("unverified: auth:unsigned") for n in notes), notes[:2]
 
 
 def test_decoding_in_process():
@@ -294,41 +383,118 @@ def test_recorder_writes_decoded_models_and_never_a_secret(tmp_path):
     assert len(got) == 2 and "junk" not in json.dumps(got)  # rejected: key and reason only
 
 
+def _sample(key: str, msg) -> object:
+    return decode_sample(0.0, key, msgpack.packb(msg.model_dump(mode="python")))
+
+
 def test_table_rows_from_state_and_status():
     from deploy.monitor import Table
+    from miucb_agent.protocol import ConfirmationMsg
     from miucb_world.kernel.wire import Clock, Status
 
     root = f"miucb/{MISSION}"
     m = StateMsg(robot="red", roles=["scout", "task"], step=3, pose=(1.0, 2.0), distance=5.0,
                  iterations_per_s=912.0, plan_age_s=0.3, msgs_in=40, msgs_out=12,
-                 faults={"drop": 2, "dup": 1}, confirmed=1)
-    st = Status(step=3, steps=6, confirmed=1, targets=3, alive=["green", "red"], acted=["red"])
+                 faults={"drop": 2, "dup": 1}, confirmed=2, credited=1)
+    st = Status(step=3, steps=6, confirmed=2, targets=3, alive=["green", "red"], acted=["red"])
     table = Table(["red", "green"])
     for key, msg in ((f"{root}/robot/red/state", m), (f"{root}/world/status", st)):
-        table.add(decode_sample(0.0, key, msgpack.packb(msg.model_dump(mode="python"))))
+        table.add(_sample(key, msg))
     table.add(decode_sample(0.0, f"{root}/robot/red/plan", b"junk"))
-    text_ = table.render()
-    head, cols, red, green = text_.splitlines()
-    assert "step 3/6" in head and "targets confirmed 1/3" in head and "1 undecodable" in head
-    assert cols.split() == ["robot", "roles", "pose", "step", "it/s", "plan", "age", "in", "out",
-                            "faults", "team", "conf", "heard"]
-    for cell in ("red", "scout+task", "(1.0, 2.0)", "912", "0.3s", "40", "12", "drop 2 dup 1",
-                 "ago"):
+    head, cols, red, green = table.render().splitlines()
+    assert "step 3/6" in head and "targets confirmed 2/3" in head and "1 undecodable" in head
+    assert cols.split() == ["robot", "roles", "state", "pose", "step", "it/s", "plan", "age",
+                            "in", "out", "faults", "confirmed", "heard"]
+    for cell in ("red", "scout+task", "up", "(1.0, 2.0)", "912", "0.3s", "40", "12",
+                 "drop 2 dup 1", "0.0s"):
         assert cell in red, (cell, red)
-    assert green.split() == ["green", "never"]
+    # its own confirmations (1), not its belief's count of the team's (2)
+    assert red.split()[-2] == "1", red
+    assert green.split() == ["green", "up", "never"]
     assert "alive 2" in head
-    # the injector's full counters: only the faults that happened, short
+    # the injector's full counters: only the faults that happened, short; rejections counted
     full = dict.fromkeys(["inbound", "outbound", "dropped", "delayed", "duplicated", "reordered",
                           "partitioned", "commands", "invalid_commands"], 0)
-    m2 = m.model_copy(update={"robot": "green", "roles": ["task"],
-                              "faults": full | {"inbound": 900, "outbound": 80, "dropped": 7}})
-    table.add(decode_sample(0.0, f"{root}/robot/green/state",
-                            msgpack.packb(m2.model_dump(mode="python"))))
+    m2 = m.model_copy(update={"robot": "green", "roles": ["task"], "credited": 0,
+                              "faults": full | {"inbound": 900, "outbound": 80, "dropped": 7},
+                              "rejected": {"auth:unsigned": 4}})
+    table.add(_sample(f"{root}/robot/green/state", m2))
     rows = table.render().splitlines()
-    assert "drop 7" in rows[3] and "inbound" not in rows[3] and "900" not in rows[3]
-    assert max(len(r) for r in rows) <= 120, rows  # no wrapping in a normal terminal
-    # after the mission, nobody is shown alive
+    assert "drop 7 rej 4" in rows[3] and "inbound" not in rows[3] and "900" not in rows[3]
+    # a confirmation heard from green counts for green, even if its state says less
+    table.add(_sample(f"{root}/robot/green/confirmations",
+                      ConfirmationMsg(robot="green", step=3, cells=[44])))
+    assert table.render().splitlines()[3].split()[-2] == "1"
+    # red leaves: the world no longer lists it
+    table.add(_sample(f"{root}/world/status", st.model_copy(update={"alive": ["green"]})))
+    head, _, red, green = table.render().splitlines()
+    assert red.split()[2] == "left" and green.split()[2] == "up"
+    assert "alive 1" in head and "left 1" in head
+    # after the mission, nobody is shown alive: who was there at the end is done
     done = Clock(step=6, state="done", clock="lockstep")
-    table.add(decode_sample(0.0, f"{root}/world/clock", msgpack.packb(done.model_dump())))
-    head = table.render().splitlines()[0]
+    table.add(_sample(f"{root}/world/clock", done))
+    head, _, red, green = table.render().splitlines()
     assert "mission over" in head and "alive" not in head
+    assert red.split()[2] == "left" and green.split()[2] == "done"
+
+
+def test_table_fits_120_columns_for_a_big_team_with_every_fault():
+    """Eight robots with long ids, every fault counter and rejections, a long mission name:
+    no line over 120 characters (the faults column gives way first, cut with "…")."""
+    from deploy.monitor import WIDTH, Table
+    from miucb_world.kernel.wire import Clock, Status
+
+    name = "a-rather-long-mission-name-for-a-scale-test"
+    robots = [f"scout-and-task-{i:02d}" for i in range(8)]
+    table = Table(robots)
+    faults = {"inbound": 123456, "outbound": 65432, "dropped": 12345, "delayed": 2345,
+              "duplicated": 345, "reordered": 45, "partitioned": 6789, "out_of_range": 321,
+              "commands": 3, "invalid_commands": 1}
+    for r in robots:
+        table.add(_sample(f"miucb/{name}/robot/{r}/state", StateMsg(
+            robot=r, roles=["scout", "task"], step=123, pose=(100.25, 100.75), distance=5.0,
+            iterations_per_s=123456.0, plan_age_s=12.3, msgs_in=1234567, msgs_out=123456,
+            faults=faults, rejected={"auth:forged": 99}, confirmed=12, credited=3)))
+    table.add(_sample(f"miucb/{name}/world/status", Status(
+        step=123, steps=1000, confirmed=24, targets=40, alive=robots[:6], acted=[])))
+    table.add(_sample(f"miucb/{name}/world/clock", Clock(step=123, state="running",
+                                                         clock="lockstep")))
+    lines = table.render().splitlines()
+    assert len(lines) == 2 + len(robots)
+    assert max(len(line) for line in lines) <= WIDTH, "\n".join(lines)
+    assert "…" in lines[2]  # the faults summary was cut to fit, not wrapped
+    assert [line.split()[2] for line in lines[2:]] == ["up"] * 6 + ["left"] * 2
+    assert f"mission {name}" in lines[0] and "step 123/1000" in lines[0]
+
+
+def test_mission_end_then_the_next_mission():
+    """The watching tools' end of a mission: "over" at the world's first done clock, finished
+    AFTER_END seconds later (once), and with --follow the next mission at its first clock that
+    is not done; a repeated done changes nothing."""
+    from deploy import watch
+    from miucb_world.kernel.wire import Clock, Status
+
+    end = watch.MissionEnd()
+    running = Clock(step=3, state="running", clock="lockstep")
+    done = Clock(step=8, state="done", clock="lockstep")
+    assert end.see(running) is None and not end.passed()
+    end.see(Status(step=8, steps=8, confirmed=2, targets=3, alive=["red"], acted=[]))
+    assert end.see(done) == "over" and end.see(done) is None
+    end.at -= watch.AFTER_END  # as if that long had passed
+    assert end.passed() and not end.passed() and end.finished
+    assert end.said() == "the mission is over: step 8/8, 2/3 targets confirmed"
+    assert end.see(done) is None  # the old world's last repeats
+    assert end.see(Clock(step=0, state="waiting", clock="lockstep")) == "next"
+    assert not end.finished and end.at is None and end.said() == "the mission is over"
+
+
+def test_fault_commands_and_answers_decode_and_read():
+    from deploy.monitor import summary
+    from miucb_agent.fault_rules import FaultAck, FaultCommand, FaultRule
+
+    cmd = FaultCommand(op="set", rules=[FaultRule(drop=0.3)], robots=["red"], id="c1")
+    s = _sample(f"miucb/{MISSION}/control/faults", cmd)
+    assert s.msg == cmd and s.info.mission == MISSION and s.info.topic == "faults"
+    assert summary(cmd) == "fault command c1: set drop 0.3 at red"
+    no = FaultAck(robot="red", id="c1", op="set", applied=False, reason="auth:unsigned: x")
+    assert summary(no) == "fault_ack red: refused fault command set c1: auth:unsigned: x"

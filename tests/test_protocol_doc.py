@@ -15,7 +15,7 @@ from .conftest import ROOT
 DOC = (ROOT / "docs" / "protocol.md").read_text()
 MODELS = [wire.StepRequest, wire.StepReply, wire.Clock, wire.Status, protocol.PlanMsg,
           protocol.ReadingMsg, protocol.ConfirmationMsg, protocol.StateMsg, protocol.BeliefMsg,
-          fault_rules.FaultCommand, progress.Progress]
+          fault_rules.FaultCommand, fault_rules.FaultAck, progress.Progress]
 
 
 @pytest.mark.parametrize("model", MODELS, ids=lambda m: m.__name__)

@@ -178,6 +178,7 @@ class ReplayWindow:
 
 
 RejectHandler = Callable[[ProtocolError], None]
+RefusedHandler = Callable[[str, bytes, ProtocolError], None]
 
 
 class Verifier:
@@ -314,7 +315,12 @@ class SignedBus:
         _, att = self._sign(_PUB, key, payload)
         self.inner.publish(key, payload, reliable=reliable, attachment=att)
 
-    def subscribe(self, keyexpr: str, handler: SubscribeHandler) -> Declaration:
+    def subscribe(self, keyexpr: str, handler: SubscribeHandler, *,
+                  refused: RefusedHandler | None = None) -> Declaration:
+        """`refused(key, payload, error)`, if given, also sees each sample rejected here (after
+        it is counted), so a receiver can answer a sender it must not obey (a robot telling
+        `miucb fault` why it ignored an unsigned command); it runs on the bus's thread and
+        must only hand over."""
         window = self.verifier.window()
 
         def verified(key: str, payload: bytes, att: bytes | None) -> None:
@@ -322,6 +328,8 @@ class SignedBus:
                 self.verifier.check(_PUB, key, payload, att, window, max_bytes=self.max_payload)
             except ProtocolError as e:
                 self._reject(e)
+                if refused is not None:
+                    refused(key, payload, e)
                 return
             handler(key, payload, None)
 
