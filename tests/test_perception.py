@@ -515,9 +515,19 @@ REPORTS_LOST = dict(
 def test_unreported_confirmation_is_reconfirmed_by_another_robot_over_processes(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **REPORTS_LOST)
     sc = load_scenario(team)
-    seed = 14  # one where the scripted loss happens (PLANNER_VERSION 5; 8 on version 3)
-    sim = json.loads(json.dumps(simulate(sc, seed).to_json()))
     lost = cell(2, 6)  # the paper map is 20 x 20 cells too
+
+    def reconfirmed(r: dict) -> bool:
+        """Red's look at the target went unreported and green confirmed it later."""
+        red = [u for u in r["unreported"] if u["robot"] == "red" and u["cell"] == lost]
+        credit = {c["cell"]: c for c in r["confirmations"]}
+        return bool(red) and lost in credit and credit[lost]["robot"] == "green" \
+            and credit[lost]["step"] > red[0]["step"] and r["confirmed"] == 2 and r["completed"]
+
+    # the first seed where that happens in process (which one depends on the planner's
+    # every choice: found, not pinned); the processes must then do exactly the same
+    runs = ((s, json.loads(json.dumps(simulate(sc, s).to_json()))) for s in range(1, 80))
+    seed, sim = next((s, r) for s, r in runs if reconfirmed(r))
     with Team(team, tmp_path, seed, [r.id for r in sc.robots]) as t:
         t.start_world()
         for r in t.robots:
