@@ -22,6 +22,7 @@ import time
 from dataclasses import dataclass, field
 from typing import IO
 
+from miucb_agent.reconcile import SETTLE
 from miucb_world.progress import ProgressTail
 from miucb_world.supervisor import SUPERVISOR_ENV
 
@@ -77,7 +78,7 @@ class Launcher:
 
     def __init__(self, plan: Plan, *, command_for: CommandFor = default_command,
                  out: IO[str] | None = None, restart_limit: int = RESTART_LIMIT,
-                 backoff: float = 0.5, linger: float = 3.0, grace: float = 3.0,
+                 backoff: float = 0.5, linger: float = SETTLE + 1.0, grace: float = 3.0,
                  timeout: float | None = None, start_gap: float = 0.3,
                  orphan_wait: float = 10.0, poll: float = 0.05, world_wait: float = 30.0):
         self.plan = plan

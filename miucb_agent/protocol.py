@@ -278,6 +278,8 @@ def check_clock(clock: Clock, ctx: TeamContext, config: str) -> None:
         if robot not in ctx.robots:
             raise ProtocolError("Clock", f"a pose for {robot!r}, not in the team")
         check_pose("Clock", pose, ctx.grid, f"{robot}'s pose", start=ctx.start(robot))
+    if len(set(clock.acted)) != len(clock.acted) or not set(clock.acted) <= set(ctx.robots):
+        raise ProtocolError("Clock", "acted must name robots of the team, each once")
 
 
 def check_step_reply(reply: StepReply, ctx: TeamContext, robot: str, step: int) -> None:

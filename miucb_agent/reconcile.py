@@ -11,11 +11,12 @@ ask a teammate's outbox and how to fuse what comes back.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Mapping
 
 from miucb_world.kernel.checks import decode_strict
 from miucb_world.kernel.wire import Keys, ProtocolError
 
+from .gather import END_GRACE
 from .outbox import read_relay
 from .protocol import ReadingMsg, TeamContext
 
@@ -23,7 +24,11 @@ log = logging.getLogger("miucb.agent")
 
 PULL_TRIES = 3  # outbox requests for one missed reading before it counts as never sent
 MAX_PULLS = 64  # outbox requests per reconciliation pass (one pass per step)
-SETTLE = 2.0  # seconds of reconciliation after the last step, for what only relays can bring
+SETTLE = 5.0  # seconds at most of reconciliation after the last step (ends once nothing is missing)
+# seconds a settled robot that saw faults stays for its teammates after it has everything, and
+# after their last request to its outbox: as long as a teammate may still be in its last
+# lockstep wait before it asks
+QUIET = END_GRACE
 
 # a teammate's outbox answer to a request (None: no answer, out of reach for now)
 Ask = Callable[[str, list], bytes | None]
@@ -48,13 +53,17 @@ class Reconciler:
         self.reconciled = 0  # readings fused late by reconciliation
 
     def reconcile(self, upto: int, seen: set[tuple[str, int]], present: set[str],
-                  joining: set[str], acted_upto: dict[str, int]) -> None:
-        """One pass: each present teammate's readings up to step `upto` not in `seen` (the
-        belief's fused keys), from its outbox; task hits in those readings carry the
-        confirmations the world credited. A reading the sender's outbox says it does not have
-        (an empty answer) after PULL_TRIES requests (it did not act then, or kept it no longer)
-        is given up on; no answer at all (out of reach for now) is no try. `present` and
-        `joining` are the shell's own sets: a teammate that answers moves from one to the
+                  joining: set[str], acted_upto: Mapping[str, int],
+                  exists: Collection[tuple[str, int]] = ()) -> None:
+        """One pass: each present teammate's readings up to step `upto` (and up to the last
+        step it is known to have acted in, `acted_upto`) not in `seen` (the belief's fused
+        keys), from its outbox; task hits in those readings carry the confirmations the world
+        credited. A reading the sender's outbox says it does not have (an empty answer) after
+        PULL_TRIES requests (it did not act then, or kept it no longer) is given up on, unless
+        it is in `exists` (the world says it was made: the sender has not stored it yet); no
+        answer at all (out of reach for now) is no try. A teammate out of reach whose
+        readings up to `upto` are not all here is asked for through those in reach. `present`
+        and `joining` are the shell's own sets: a teammate that answers moves from one to the
         other during the pass. Without anything missing (every fault-free step) this sends
         nothing."""
         pulls, before = 0, self.reconciled
@@ -74,7 +83,7 @@ class Reconciler:
                             break
                         if got:
                             self.reconciled += 1
-                        else:
+                        elif key not in exists:
                             self.pull_tries[key] = tries + 1
                 resolved = key in seen or self.pull_tries.get(key, 0) >= PULL_TRIES
                 if resolved and mark == seq - 1:
@@ -82,7 +91,7 @@ class Reconciler:
                     self.pull_tries.pop(key, None)
             self.synced[r] = mark
         for r in self.teammates:  # out of reach: what reachable teammates heard of it
-            if r not in present:
+            if r not in present and self.synced.get(r, -1) < upto:
                 for via in self.teammates:
                     if (via in present or via in joining) and self._relayed(r, via, seen):
                         break
@@ -130,7 +139,19 @@ class Reconciler:
         self._fuse([(m, raw)])  # new: the pass asks only for readings not in `seen`
         return True
 
-    def never_fused(self, seen: set[tuple[str, int]], acted_upto: dict[str, int]) -> str:
+    def missing(self, seen: set[tuple[str, int]], last: Mapping[str, int]
+                ) -> dict[str, list[int]]:
+        """Per teammate, the steps up to `last[r]` whose reading is neither fused here
+        (`seen`) nor given up on (only teammates with some)."""
+        out = {}
+        for r in self.teammates:
+            gaps = [q for q in range(self.synced.get(r, -1) + 1, last.get(r, -1) + 1)
+                    if (r, q) not in seen and self.pull_tries.get((r, q), 0) < PULL_TRIES]
+            if gaps:
+                out[r] = gaps
+        return out
+
+    def never_fused(self, seen: set[tuple[str, int]], acted_upto: Mapping[str, int]) -> str:
         """The teammates' readings, up to the last step each is known to have acted in, that
         were never fused here, for the log ("" if none)."""
         gaps = {r: [q for q in range(acted_upto.get(r, -1) + 1) if (r, q) not in seen]
@@ -138,3 +159,25 @@ class Reconciler:
         return "; ".join(
             f"{r} steps {','.join(map(str, g[:8]))}{' ...' if len(g) > 8 else ''}"
             for r, g in gaps.items() if g)
+
+
+def expected_last(teammates: list[str], final: int, acted: Collection[str] | None,
+                  acted_upto: Mapping[str, int]) -> dict[str, int]:
+    """The last step of each teammate's readings a robot should hold once the mission is over
+    at step `final`. The world's last clock names the robots that acted in that step
+    (`acted`): their readings reach `final`; one that did not act in it (down at the end)
+    reached only as far as its own messages or relayed readings showed (`acted_upto`).
+    Without the world's word (`acted` None) every teammate is expected to `final`: looked for
+    until the settle deadline rather than given up on too soon."""
+    return {r: final if acted is None or r in acted else min(final, acted_upto.get(r, -1))
+            for r in teammates}
+
+
+def keep_serving(now: float, deadline: float, settled_at: float, last_asked: float,
+                 saw_faults: bool) -> bool:
+    """Whether a robot that has every reading it can learn of (since `settled_at`) stays for
+    its teammates: until QUIET seconds pass without a request to its outbox (`last_asked`), and
+    for QUIET seconds at least if it saw faults (a teammate that only now came back in reach
+    may not have asked yet); never past the settle `deadline`."""
+    since = max(last_asked, settled_at if saw_faults else float("-inf"))
+    return now < deadline and now - since < QUIET

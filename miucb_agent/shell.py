@@ -31,7 +31,7 @@ from .gather import Gatherer
 from .inbox import Inbox, check_from, kind_of
 from .outbox import Outbox, belief_snapshot, read_belief
 from .protocol import BeliefMsg, ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg, TeamContext
-from .reconcile import SETTLE, Reconciler
+from .reconcile import SETTLE, Reconciler, expected_last, keep_serving
 from .world_link import Behind, MissionOver, WorldGone, WorldLink
 
 log = logging.getLogger("miucb.agent")
@@ -58,6 +58,7 @@ class AgentShell:
         # back by liveliness token only: present once a message of theirs verified (a token is
         # unsigned, so alone it can mark a departure but never an arrival)
         self.joining: set[str] = set()
+        self.disturbed = False  # a teammate left while the mission ran (out of reach, down)
         self.inbox = Inbox()
         self.plans: dict[tuple[int, int], dict[str, PlanMsg]] = {}
         self.readings: dict[int, dict[str, ReadingMsg]] = {}
@@ -80,9 +81,11 @@ class AgentShell:
         self.msgs_in = self.msgs_out = 0
         self.rate = 0.0
         self.last_plan = time.monotonic()
+        self.last_asked = float("-inf")  # when a teammate last asked our outbox (Zenoh thread)
 
     # ---- queryables: answered on Zenoh threads ---------------------------------------------------
     def _on_outbox(self, key: str, payload: bytes | None) -> bytes | None:
+        self.last_asked = time.monotonic()
         try:
             return self.outbox.answer(payload)
         except ProtocolError as e:
@@ -156,6 +159,7 @@ class AgentShell:
                 clock.state == "done" or clock.step >= self.scenario.mission.steps)
             (log.info if ending else log.warning)("teammate %s is gone: planning without it",
                                                   who)
+            self.disturbed = self.disturbed or not ending
             self.present.discard(who)
             self.planning.discard(who)
             self.core.planner.forget(who)
@@ -348,24 +352,54 @@ class AgentShell:
         self.reconciler.reconcile(upto, self.core.belief.seen, self.present, self.joining,
                                   self.acted_upto)
 
+    def _final(self) -> tuple[int, set[str] | None]:
+        """The mission's last step, and the robots that acted in it (their readings of it
+        exist) as the world's last clock names them; None if that clock has not come."""
+        clock = self.world.clock
+        if clock is not None and clock.state == "done":
+            return clock.step, set(clock.acted)
+        return max(self.core.step, clock.step if clock else 0), None
+
     def _settle(self) -> None:
-        """After the last step, if this robot ever had to reconcile: a few more passes for
-        SETTLE seconds, while every teammate does the same, so that the last step's readings
-        also reach robots that only a relay can reach. A fault-free mission skips it."""
-        if not self.reconciler.reconciled:
-            return
+        """After the last step, reconciliation passes until every teammate's readings up to
+        the last step it acted in (the world's last clock says who acted in the last step) are
+        fused here or given up on, for SETTLE seconds at most. Then it stays for its teammates,
+        within the same deadline: until QUIET seconds pass without a request to its outbox
+        (they lack readings it has or relays), and, if it saw faults (a teammate gone, a
+        reading fused late), for at least QUIET seconds, as a teammate that has only just come
+        back in reach may not have asked yet. A fault-free mission has nothing missing and
+        nobody asking, so it ends at once."""
         end = time.monotonic() + SETTLE
-        while time.monotonic() < end:
-            self.pump(timeout=0.25)
-            self._reconcile(self.core.step)
-            self.core.refresh()
+        try:
+            while True:
+                self.pump()
+                final, acted = self._final()
+                for r in acted or ():
+                    self._moved_to(r, final)  # the world's word: it acted in the last step
+                last = expected_last(self.teammates, final, acted, self.acted_upto)
+                exists = {(r, final) for r in acted or ()}
+                seen = self.core.belief.seen
+                if self.reconciler.missing(seen, last):
+                    self.reconciler.reconcile(final, seen, self.present, self.joining, last,
+                                              exists)
+                    self.core.refresh()
+                if not self.reconciler.missing(seen, last) or time.monotonic() >= end:
+                    break
+                self.pump(timeout=0.1)
+            faults, settled = self.disturbed or self.reconciler.reconciled > 0, time.monotonic()
+            while keep_serving(time.monotonic(), end, settled, self.last_asked, faults):
+                self.pump(timeout=0.1)  # the queryables answer on Zenoh threads meanwhile
+        except WorldGone:
+            pass  # the mission is over; the world need not be there
 
     def _fuse_late(self, msgs: list[tuple[ReadingMsg, bytes]]) -> int:
         """Fuse readings reconciliation fetched, keeping each new one to relay; how many were
-        new. The caller refreshes the core's values once, after a pass."""
+        new. A reading of step s shows that its sender acted in s. The caller refreshes the
+        core's values once, after a pass."""
         fresh = 0
         with self._belief_lock:
             for m, raw in msgs:
+                self._moved_to(m.robot, m.seq)
                 if self.core.on_reading(m.to_core()):
                     fresh += 1
                     self.outbox.keep_heard(m, raw)

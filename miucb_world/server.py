@@ -210,7 +210,8 @@ class WorldServer:
         with self.lock:
             clock = Clock(step=self.step, state=self.state, clock=rt.clock, period=rt.period,
                           config=self.config,
-                          poses={r: st.pose for r, st in self.world.robots.items()})
+                          poses={r: st.pose for r, st in self.world.robots.items()},
+                          acted=sorted(self.actions.get(self.step, {})))
             status = Status(step=self.step, steps=self.scenario.mission.steps,
                             confirmed=len(self.world.confirmed), targets=len(self.world.targets),
                             alive=sorted(self.alive), acted=sorted(self.actions.get(self.step, {})))

@@ -9,10 +9,15 @@ import json
 import math
 import re
 import subprocess
+import threading
 import time
+import uuid
 
 import pytest
 import yaml
+
+from miucb_agent.fault_rules import FaultCommand
+from miucb_world.kernel.wire import Clock, Keys, decode, encode
 
 from .conftest import TEAMS
 from .procs import BeliefDigests, Team, cli, wait_for
@@ -117,6 +122,47 @@ def test_range_limited_links_flap_and_the_team_ends_agreeing(tmp_path):
         if len(groups) == 1:
             assert {int(final[r][1]) for r in g} == {res["confirmed"]}, (final, res)
     print(f"radio groups at the end: {groups}; beliefs {final}")
+
+
+def test_a_teammate_out_of_reach_until_after_the_last_step_is_reconciled_at_the_end(tmp_path):
+    # r3 is cut off from the rest for the whole mission (the team file's partition) and back in
+    # reach only once the world has ended: nobody has any of its readings, nor it any of
+    # theirs, and nobody heard it act. Each robot learns from the world's last clock that every
+    # teammate acted in the last step, so it does not stop settling until it holds their
+    # readings; when the partition is cleared, they are fetched and all four beliefs agree.
+    robots = [r["id"] for r in TEAM["robots"]]
+    cut_off = {**TEAM, "faults": [{"partition": [["r1", "r2", "r4"], ["r3"]]}]}
+    keys = Keys(TEAM["name"])
+    done = threading.Event()
+
+    def on_clock(key, payload, attachment):
+        if decode(Clock, payload).state == "done":
+            done.set()
+
+    with _mission(tmp_path, cut_off) as (t, states):
+        states.bus.subscribe(keys.clock, on_clock)
+        assert done.wait(timeout=180), "the mission never ended"
+        # the robots settle for up to SETTLE s (5) after the end: clear the partition now,
+        # while the world (this client's link to the team) is still there; an injector
+        # applies one command id once
+        clear = encode(FaultCommand(op="clear", id=uuid.uuid4().hex))
+        while t.procs["world"].poll() is None:
+            states.bus.publish(keys.faults, clear, reliable=True)
+            time.sleep(0.05)
+        codes = t.wait_all(timeout=60)
+        logs = {n: t.log(n) for n in t.procs}
+    assert all(c == 0 for c in codes.values()), (codes, logs)
+    res = json.loads(t.results.read_text())
+    assert res["steps"] == TEAM["mission"]["steps"], res
+    assert "teammate r3 is gone" in logs["r1"] and "teammate r1 is gone" in logs["r3"], logs
+    final = {r: re.findall(r"belief (\w+), (\d+) confirmed$", logs[r], re.M)[-1]
+             for r in robots}
+    tails = {r: logs[r].splitlines()[-8:] for r in robots}
+    assert len({final[r][0] for r in robots}) == 1, (final, tails)
+    assert {int(final[r][1]) for r in robots} == {res["confirmed"]}, (final, res)
+    # r3's 41 readings were fetched by each of the others, and theirs by r3, all at the end
+    assert all("reconciled: fused" in logs[r] for r in robots), tails
+    assert not any("readings never fused" in logs[r] for r in robots), tails
 
 
 def _groups(poses: dict[str, list[float]], reach: float) -> list[set[str]]:

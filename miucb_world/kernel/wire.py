@@ -107,6 +107,9 @@ class Clock(Message):
     # every robot's position now: only a simulated radio's range reads it (fault injection,
     # `range_m`); planners know teammates only from what those say
     poses: dict[str, Pose2] = {}
+    # the robots that have acted in the open step so far; at `done`, those that acted in the
+    # last step (a robot reconciling at the end knows which teammates' last readings exist)
+    acted: list[str] = []
 
 
 class Status(Message):
