@@ -23,6 +23,7 @@ import math
 import random
 import time
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -260,6 +261,7 @@ class DecMCTS:
         # what the q update needs to score a sequence again: its cells (compiled) or footprint
         self._own_cache: dict[tuple[int, ...], list[int] | PlanFootprint] = {}
         self._field_cache: dict[tuple, TeamField] = {}
+        self._dense_rows: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
         self._eval_cache: dict[tuple, float] = {}
         self._cond: dict[tuple[int, ...], float] = {}  # E_q[f | x] per x, see _update_distribution
         self._cond_for: tuple | None = None  # (teammate samples, reward range) it holds for
@@ -361,14 +363,48 @@ class DecMCTS:
             if self._field_bytes > FIELD_CACHE_BYTES:
                 self._field_cache.clear()
                 self._field_bytes = 0
-            fps = [localize(self.teammates[r].footprints[i], self.g2l) for r, _, i in combo]
-            f = TeamField(self._local_values, fps)
             if self.compiled:
-                f.packed = packed(f)
-                f.nbytes += f.packed.nbytes
+                f = self._packed_field(combo)
+            else:
+                fps = [localize(self.teammates[r].footprints[i], self.g2l) for r, _, i in combo]
+                f = TeamField(self._local_values, fps)
             self._field_cache[combo] = f
             self._field_bytes += f.nbytes
         return f
+
+    def _packed_field(self, combo: tuple) -> SimpleNamespace:
+        """The compiled path's TeamField: only its packed rows (w_scout, z, base), built from
+        each teammate plan's dense window log-miss (kept per epoch), in the same order of
+        additions as TeamField, so the same values. With many teammates most sampled combos are
+        new, and building them sparsely was half a step's time."""
+        v = self._local_values
+        ls, lt = np.zeros(len(self.window)), np.zeros(len(self.window))
+        for r, version, i in combo:
+            rows = self._dense_rows.get((r, version))
+            if rows is None:
+                rows = self._dense_rows[(r, version)] = self._dense_plans(self.teammates[r])
+            ls += rows[0][i]
+            lt += rows[1][i]
+        out = np.empty((3, len(self.window)))
+        miss_s, miss_t = np.exp(ls), np.exp(lt)
+        np.multiply(miss_s, v.info, out=out[0])
+        if v.kind in ("expectimax", "info"):
+            np.multiply(miss_t, v.open_p, out=out[1])
+            out[2] = 0.0
+        else:
+            np.multiply(miss_t, v.a, out=out[1])
+            np.log1p(v.a - out[1], out=out[2])
+        return SimpleNamespace(packed=out, nbytes=out.nbytes)
+
+    def _dense_plans(self, tm: _Teammate) -> tuple[np.ndarray, np.ndarray]:
+        """Each of a teammate's plans as dense (scout, task) log-miss over the window."""
+        n = len(self.window)
+        ds, dt = np.zeros((len(tm.footprints), n)), np.zeros((len(tm.footprints), n))
+        for k, f in enumerate(tm.footprints):
+            lf = localize(f, self.g2l)
+            ds[k, lf.scout_cells] = lf.scout_logmiss
+            dt[k, lf.task_cells] = lf.task_logmiss
+        return ds, dt
 
     # ---- rollout policy -------------------------------------------------------------------------
     def _potential(self, miss_s: np.ndarray, miss_t: np.ndarray) -> np.ndarray:

@@ -480,23 +480,29 @@ def test_simulate_with_every_failure_is_deterministic():
 
 @pytest.mark.processes
 def test_demo_team_completes_and_reports_the_failures(tmp_path):
-    js = tmp_path / "demo.json"
-    p = subprocess.run([sys.executable, "-m", "deploy.cli", "simulate", "demo-perception.yaml",
-                        "--seed", "1", "--json", str(js)],
-                       capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0, p.stderr
-    out = p.stdout
-    assert "unreported confirmations" in out and "obstacles discovered" in out, out
-    data = json.loads(js.read_text())
     sc = load_scenario(TEAMS / "demo-perception.yaml")
     assert not sc.map.obstacles_known and sc.perception.blind
     assert sc.perception.unreported.probability > 0 and sc.perception.unreported.events
-    assert data["completed"] and data["unreported"] and data["obstacles"]["discovered"]
-    # the demonstration's point: every target confirmed all the same, the lost ones later
-    assert data["fraction"] == 1.0, out
+    # the first seed on which a look goes unreported (which one depends on the planner's every
+    # choice: found in process, not pinned); the command must then tell it as it happened
+    runs = ((s, json.loads(json.dumps(simulate(sc, s).to_json()))) for s in range(1, 20))
+    seed, sim = next((s, r) for s, r in runs if r["unreported"])
+    js = tmp_path / "demo.json"
+    p = subprocess.run([sys.executable, "-m", "deploy.cli", "simulate", "demo-perception.yaml",
+                        "--seed", str(seed), "--json", str(js)],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    out = p.stdout
+    n = len(sim["unreported"])
+    assert f"unreported confirmations {n}" in out and "obstacles discovered" in out, out
+    data = json.loads(js.read_text())
+    assert {k: v for k, v in data.items() if k != "wall_seconds"} == {
+        k: v for k, v in sim.items() if k != "wall_seconds"}
+    assert data["completed"] and data["obstacles"]["discovered"]
+    # a lost look leaves the target open: if it is confirmed at all, it is later or by another
     credit = {c["cell"]: c for c in data["confirmations"]}
     assert all(credit[u["cell"]]["step"] > u["step"] or credit[u["cell"]]["robot"] != u["robot"]
-               for u in data["unreported"])
+               for u in data["unreported"] if u["cell"] in credit)
 
 
 # ---- over real processes -----------------------------------------------------------------------

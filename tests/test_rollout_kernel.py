@@ -105,3 +105,23 @@ def test_compiled_planner_is_deterministic_and_its_values_are_the_pure_ones():
             assert math.isclose(p._mean_field.difference(own), value, rel_tol=1e-12,
                                 abs_tol=1e-15)
     assert plans[0] == plans[1]  # same seed, same plan
+
+
+def test_compiled_planners_teammate_fields_are_the_pure_ones_bit_for_bit():
+    # the compiled path builds a sampled teammate field from dense per-plan rows; the pure path
+    # builds a TeamField from sparse footprints: the same additions in the same order
+    from deploy.bench import scaling_scenario, warmed
+
+    sc = scaling_scenario(40, 4, 8)
+    agents, _ = warmed(sc)
+    pl = agents[0].planner
+    assert pl.compiled
+    checked = 0
+    for _ in range(20):
+        combo = pl._sample_combo()
+        fast = pl._packed_field(combo).packed
+        fps = [ob.localize(pl.teammates[r].footprints[i], pl.g2l) for r, _, i in combo]
+        pure = packed(ob.TeamField(pl._local_values, fps))
+        assert np.array_equal(fast, pure)
+        checked += int(np.any(fast[0] != pl._local_values.info))  # a teammate changes it
+    assert checked >= 10

@@ -11,7 +11,8 @@
 #      later) confirms it.
 #   3. red's scout sensor goes blind for steps 3-12: it returns nothing then (its task sensor
 #      still works).
-# `miucb simulate demo-perception --seed 1` lists the lost confirmations and the obstacles found.
+# `miucb simulate demo-perception --seed 2` lists the lost confirmations and the obstacles found
+# (seed 1 loses none on today's planner: docs/faults-and-chaos.md, "Perception failures").
 name: demo-perception
 description: paper-two-robots team, unknown buildings, lost confirmations, a blind scout
 
