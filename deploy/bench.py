@@ -110,7 +110,9 @@ def _objective_ratio(agent: AgentCore, seconds: float) -> tuple[float, float, fl
         return (dense_team_objective(v, [(cells, pl.scout, pl.task)] + others)
                 - dense_team_objective(v, others))
 
-    def fast(cells, combo):
+    def fast(cells, combo):  # the planner's own way: the compiled kernel, or numpy's
+        if pl.compiled:
+            return pl._scorer.differences(cells, pl._field(combo).packed, pl._mean_packed)[0]
         return pl._field(combo).difference(pl._own(cells))
 
     err = max(abs(fast(c, k) - dense(c, k)) for c, k in pairs)

@@ -1,0 +1,22 @@
+"""`miucb bench`'s rows run on the planner as it is (figures are not asserted: only that each
+row is measured and its fast evaluation agrees with the dense one)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from deploy.bench import bench_row, format_row, scaling_scenario
+
+
+@pytest.mark.slow
+def test_a_bench_row_measures_both_paths_and_the_evaluations_agree():
+    sc = scaling_scenario(40, 2, 4).with_overrides(planner={"iterations": 200})
+    r = bench_row("scale-40-2-4", sc, 0.05)
+    assert r["max_abs_err"] < 1e-9  # the compiled kernel against the dense objective
+    for k in ("iter_per_s", "fast_eval_per_s", "dense_eval_per_s", "step_iter_per_s",
+              "pure_iter_per_s"):
+        assert math.isfinite(r[k]) and r[k] > 0, k
+    assert r["legacy_iter_per_s"] is None
+    assert format_row(r).startswith("scale-40-2-4")
