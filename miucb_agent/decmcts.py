@@ -43,7 +43,8 @@ from .objectives import (
 from .rollout_kernel import RolloutScorer, packed
 
 PLANNER_VERSION = 5  # raise on any change that changes plans: experiment results key on it
-# (5: version 3 with rollouts scored by the compiled kernel, equal to rounding; 4 was a trial)
+# (5: version 3 with rollouts and q updates scored by the compiled kernel, equal to rounding;
+# 4 was a trial)
 FIELD_CACHE_BYTES = 32 << 20  # teammate fields kept per planner epoch
 KEEP_WEIGHT = 0.5  # weight of a kept subtree's statistics after the robot moves
 GOALS = 8  # hotspots a goal-directed rollout heads for
@@ -260,7 +261,7 @@ class DecMCTS:
         self._updates = 0
         # what the q update needs to score a sequence again: its cells (compiled) or footprint
         self._own_cache: dict[tuple[int, ...], list[int] | PlanFootprint] = {}
-        self._field_cache: dict[tuple, TeamField] = {}
+        self._field_cache: dict[tuple, TeamField | SimpleNamespace] = {}
         self._dense_rows: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
         self._eval_cache: dict[tuple, float] = {}
         self._cond: dict[tuple[int, ...], float] = {}  # E_q[f | x] per x, see _update_distribution
@@ -357,7 +358,9 @@ class DecMCTS:
         return tuple((tm.robot, tm.version, bisect.bisect_right(tm.cum, rnd()))
                      for tm in self.teammates.values())
 
-    def _field(self, combo: tuple) -> TeamField:
+    def _field(self, combo: tuple) -> TeamField | SimpleNamespace:
+        """The teammates' field for one sampled combo: a TeamField (numpy path) or its packed
+        rows only (compiled path), cached per epoch."""
         f = self._field_cache.get(combo)
         if f is None:
             if self._field_bytes > FIELD_CACHE_BYTES:
