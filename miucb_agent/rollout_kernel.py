@@ -64,21 +64,15 @@ def _compile():
                 ns = nt
         ra = 0.0
         rb = 0.0
-        if mode == 0 and ns > 0:  # a scout valuing information only
-            for t in range(nt):
-                j = touched[t]
-                if j < n:
-                    e = math.expm1(acc[j])
-                    ra -= fa[0, j] * e
-                    rb -= fb[0, j] * e
-        elif mode <= 1:  # expectimax, or 'info' for a task-only robot: sum z (1 - m)
+        if mode == 1 or (mode == 0 and ns == 0):  # expectimax, or 'info' for a task-only robot
             for t in range(nt):
                 j = touched[t]
                 if j >= n:
                     e = math.expm1(acc[j])
                     ra -= fa[1, j - n] * e
                     rb -= fb[1, j - n] * e
-        else:  # MI-UCB: information plus delta x the CGF's gain
+        else:  # MI-UCB: information plus delta x the CGF's gain; a scout under 'info' summed
+            # no task looks, so its CGF part is 0 and this is its information alone
             sa = 0.0
             sb = 0.0
             ga = 0.0
