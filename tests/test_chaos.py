@@ -30,9 +30,12 @@ from .conftest import TEAMS
 from .procs import BeliefDigests, alive, write_team
 
 ROBOTS = ["red", "green"]
-# Slow enough steps (about 0.3 s each on a 2-core machine) that a restarted robot has steps
-# left to rejoin.
+# Enough planning per step that a kill or start lands between steps, with a one-second lease.
 LONG = dict(planner={"iterations": 600, "rounds": 2}, runtime={"lease_ms": 1000})
+# For pauses measured in seconds: the world paces its steps (runtime.min_step_seconds), so a
+# robot paused for N seconds comes back while the mission still has steps left, however fast
+# the planner (on the compiled planner an unpaced team closes a step in about 0.05 s).
+PACED = dict(planner=LONG["planner"], runtime={**LONG["runtime"], "min_step_seconds": 0.4})
 
 
 def ran_to_the_end(results: dict, steps: int) -> bool:
@@ -417,7 +420,8 @@ def test_robot_killed_at_step_n_and_started_at_m_rejoins_with_the_team_belief(tm
 
 @pytest.mark.processes
 def test_robot_paused_longer_than_the_lease_leaves_and_comes_back(tmp_path):
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 30}, **LONG,
+    # 26 steps after the pause last at least 10.4 s: red is back with steps to go
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 30}, **PACED,
                       services=chaos(red=[{"at_step": 4, "action": "pause", "seconds": 3}]))
     assert yaml.safe_load(team.read_text())["runtime"]["lease_ms"] == 1000  # < 3 s
     with Up(tmp_path, team) as up:
@@ -446,7 +450,8 @@ def test_robot_rejoining_while_a_teammate_is_paused_does_not_wait_for_skipped_st
     red missed, nor for the plans red never made (before the fix it waited `wait_timeout` for
     each of them)."""
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 16},
-                      planner=LONG["planner"], runtime={"lease_ms": 1000, "wait_timeout": 10},
+                      planner=PACED["planner"],  # 8 steps after the pause last >= 3.2 s
+                      runtime={**PACED["runtime"], "wait_timeout": 10},
                       services=chaos(
                           green={"restart": "on-failure", "chaos": [
                               {"at_step": 3, "action": "kill"}, {"at_step": 8, "action": "start"}]},
