@@ -40,13 +40,12 @@ the Eclipse project's ``z_sub`` is an example program, not an installable comman
 source with zenoh-python (``examples/z_sub.py -m client -e tcp/127.0.0.1:7447 -k 'miucb/**'``;
 not tried here, and it prints payloads as text, which msgpack is not) or with the Rust and C
 sources. What does install is the third-party ``zenoh-cli`` (``pip install zenoh-cli``, 0.7.0,
-Apache-2.0, a ``zenoh`` command on top of eclipse-zenoh). Its codecs are text, base64 and
-JSON, so it shows our msgpack payloads as base64, not decoded; it also lists the liveliness
-tokens (which robots are up), which a subscriber cannot see. Both checked here against a
-running mission::
+Apache-2.0, a ``zenoh`` command on top of eclipse-zenoh; a dev dependency here). Its own codecs
+are text, base64 and JSON; this package adds a ``miucb`` decoder to it
+(``deploy/zenoh_cli_decoder.py``), which prints each message as the JSON object of ``--json``.
+It also lists the liveliness tokens (which robots are up), which a subscriber cannot see::
 
-    zenoh --mode client --connect tcp/127.0.0.1:7447 subscribe -k 'miucb/**' \
-          --decoder base64 --line '{key} {value}'
+    zenoh --mode client --connect tcp/127.0.0.1:7447 subscribe -k 'miucb/**' --decoder miucb
     zenoh --mode client --connect tcp/127.0.0.1:7447 liveliness get -k 'miucb/**'
 """
 

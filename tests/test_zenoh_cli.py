@@ -1,0 +1,210 @@
+"""The ``miucb`` decoder of zenoh-cli (`deploy/zenoh_cli_decoder.py`): every message type as
+JSON, a reading's long cell lists as counts, junk as an error line; and the `zenoh` command
+itself, run as a subprocess against a live signed mission, printing decoded plans and
+detections. Every process started here is ended by its PID."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tomllib
+from importlib.metadata import EntryPoint
+from pathlib import Path
+
+import msgpack
+import pytest
+import zenoh
+
+from deploy.samples import MODELS
+from deploy.zenoh_cli_decoder import decode
+from miucb_agent.fault_rules import FaultAck, FaultCommand, FaultRule
+from miucb_agent.protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
+from miucb_world.kernel.keys import write_key_file
+from miucb_world.kernel.wire import Clock, Message, Status, encode
+
+from .conftest import ROOT, TEAMS
+from .procs import Team, stop_all, wait_for, write_team
+
+GROUP = "zenoh_cli.codecs.decoders"
+MISSION = "paper-two-robots"
+ROBOTS = ["red", "green"]
+ROOT_KEY = f"miucb/{MISSION}"
+
+# one message of every type the watching tools decode, on its key
+EXAMPLES: list[tuple[str, Message]] = [
+    ("world/clock", Clock(step=3, state="running", clock="lockstep", config="9b49cd9ccd844b3b",
+                          poses={"red": (1.5, 2.5)}, acted=["red"])),
+    ("world/status", Status(step=3, steps=40, confirmed=1, targets=3, alive=["green", "red"],
+                            acted=["red"])),
+    ("robot/red/plan", PlanMsg(robot="red", step=2, round=1, pose=(1.5, 2.5),
+                               sequences=[[0, 1, 2], [1, 1, 0]], q=[0.75, 0.25])),
+    ("robot/red/detections", ReadingMsg(robot="red", seq=3, pose=(1.5, 2.5),
+                                        scout_cells=[4, 5, 6], scout_y=[True, False, False],
+                                        task_empty=[7], task_hits=[8], obstacle_cells=[9])),
+    ("robot/green/confirmations", ConfirmationMsg(robot="green", step=7, cells=[200])),
+    ("robot/green/state", StateMsg(robot="green", roles=["task"], step=7, pose=(3.0, 20.0),
+                                   distance=22.5, iterations_per_s=5400.0, plan_age_s=0.01,
+                                   msgs_in=75, msgs_out=47, rejected={"auth:unsigned": 2},
+                                   faults={"dropped": 3}, confirmed=1, credited=1)),
+    ("robot/red/fault_ack", FaultAck(robot="red", id="3f2a", op="set", applied=False,
+                                     reason="auth:unsigned: no valid signature")),
+    ("control/faults", FaultCommand(op="set", rules=[FaultRule(drop=0.3)], robots=["red"],
+                                    id="3f2a")),
+]
+
+
+def decoded(key: str, payload: bytes) -> dict:
+    """What zenoh-cli prints for a sample: it calls the decoder with the sample's KeyExpr."""
+    line = decode(zenoh.KeyExpr(key), payload)
+    assert "\n" not in line
+    return json.loads(line)
+
+
+def test_every_message_type_has_an_example():
+    assert {type(m) for _, m in EXAMPLES} == set(MODELS)
+
+
+@pytest.mark.parametrize(("topic", "msg"), EXAMPLES, ids=[type(m).__name__ for _, m in EXAMPLES])
+def test_every_message_type_decodes_to_json(topic, msg):
+    key = f"{ROOT_KEY}/{topic}"
+    out = decoded(key, encode(msg))
+    assert out["key"] == key and out["kind"] == type(msg).__name__ and out["mission"] == MISSION
+    assert "error" not in out
+    assert out.get("robot") == (topic.split("/")[1] if topic.startswith("robot/") else None)
+    if isinstance(msg, ReadingMsg):  # the cell lists as counts; the short ones as they are
+        assert out["msg"] == {"v": 1, "robot": "red", "seq": 3, "pose": [1.5, 2.5],
+                              "task_hits": [8], "obstacle_cells": [9], "n_scout_cells": 3,
+                              "n_scout_hits": 1, "n_task_empty": 1}
+    else:
+        assert out["msg"] == msg.model_dump(mode="json")
+        assert type(msg).model_validate(out["msg"]) == msg  # nothing lost
+
+
+def test_a_long_reading_becomes_counts():
+    """A 200x200 map's scout look: tens of kilobytes on the wire, a short line on screen."""
+    n = 20_000
+    msg = ReadingMsg(robot="red", seq=12, pose=(100.5, 100.5), scout_cells=list(range(n)),
+                     scout_y=[i % 100 == 0 for i in range(n)], task_empty=list(range(n, n + 50)),
+                     task_hits=[n + 60])
+    payload = encode(msg)
+    line = decode(zenoh.KeyExpr(f"{ROOT_KEY}/robot/red/detections"), payload)
+    assert len(payload) > 40_000 and len(line) < 400, (len(payload), line)
+    m = json.loads(line)["msg"]
+    assert (m["n_scout_cells"], m["n_scout_hits"], m["n_task_empty"]) == (n, n // 100, 50)
+    assert not {"scout_cells", "scout_y", "task_empty"} & set(m)
+    assert m["task_hits"] == [n + 60]  # a confirmation is kept in full
+
+
+def test_junk_becomes_an_error_line_never_an_exception():
+    junk = b"\xc1 not msgpack"
+    plan = decoded(f"{ROOT_KEY}/robot/red/plan", junk)
+    assert plan["kind"] == "PlanMsg" and plan["error"] == "PlanMsg: not msgpack (FormatError)"
+    assert plan["bytes"] == len(junk) and "msg" not in plan
+    old = decoded(f"{ROOT_KEY}/world/status", msgpack.packb({"v": 9}))
+    assert old["error"] == "Status: schema version 9, this build speaks 1"
+    other = decoded(f"{ROOT_KEY}/something/else", b"hello")
+    assert other["kind"] is None and other["error"] == "no schema for this key"
+    # a robot's message on another robot's key
+    state = next(m for t, m in EXAMPLES if t == "robot/green/state")
+    wrong = decoded(f"{ROOT_KEY}/robot/red/state", encode(state))
+    assert wrong["error"] == "StateMsg: robot 'green' on the key of 'red'"
+
+
+def declared_decoders() -> dict[str, str]:
+    """pyproject.toml's entry points in zenoh-cli's decoder group."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    return project["entry-points"][GROUP]
+
+
+def test_pyproject_declares_the_decoder():
+    assert declared_decoders() == {"miucb": "deploy.zenoh_cli_decoder:decode"}
+    assert EntryPoint("miucb", declared_decoders()["miucb"], GROUP).load() is decode
+
+
+def entry_points_dir(tmp_path: Path) -> Path:
+    """A directory that, on PYTHONPATH, makes pyproject.toml's decoder entry points visible as an
+    installed distribution's: the way CI's `pip install -e .[dev]` makes them visible, without
+    touching the environment's own install (whose metadata may predate the entry point)."""
+    top = tmp_path / "entry_points"
+    info = top / "miucb_zenoh_cli_decoder-0.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: miucb-zenoh-cli-decoder\n"
+                                   "Version: 0\n")
+    lines = [f"{name} = {value}" for name, value in declared_decoders().items()]
+    (info / "entry_points.txt").write_text("\n".join([f"[{GROUP}]", *lines, ""]))
+    return top
+
+
+def test_zenoh_cli_finds_the_decoder(tmp_path, monkeypatch):
+    """zenoh-cli's own plugin gathering, as its `main` runs it, loads our function."""
+    import zenoh_cli
+
+    monkeypatch.syspath_prepend(str(entry_points_dir(tmp_path)))
+    _, decoders = zenoh_cli.gather_plugins()
+    assert decoders["miucb"].load() is decode
+
+
+def text(path: Path) -> str:
+    return path.read_text() if path.exists() else ""
+
+
+@pytest.mark.processes
+def test_zenoh_cli_prints_a_live_missions_plans_and_detections(tmp_path):
+    """`zenoh --mode client --connect ENDPOINT subscribe -k 'miucb/**' --decoder miucb` against
+    a signed mission of processes (as `miucb up` makes): one JSON object per line, plans and
+    detections of both robots among them, decoded with the protocol's models."""
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 8},
+                      planner={"iterations": 300, "rounds": 2})
+    key = write_key_file(tmp_path / "mission.key")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(entry_points_dir(tmp_path)), str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    out, err = tmp_path / "zenoh.out", tmp_path / "zenoh.err"
+    procs: list[subprocess.Popen] = []
+
+    def lines() -> list[dict]:
+        return [json.loads(line) for line in text(out).splitlines()]
+
+    def seen() -> set[tuple[str, str]]:
+        return {(o.get("robot"), o["kind"]) for o in lines()}
+
+    try:
+        with Team(team, tmp_path, 1, ROBOTS, env={"MIUCB_KEY_FILE": str(key)}) as t:
+            t.start_world()
+            wait_for(lambda: "world up" in t.log("world"), 30, "the world to listen")
+            # the `zenoh` command's own main (zenoh_cli.main), on this interpreter
+            with open(out, "wb") as o, open(err, "wb") as e:
+                zc = subprocess.Popen(
+                    [sys.executable, "-m", "zenoh_cli", "--mode", "client", "--connect",
+                     t.endpoint, "subscribe", "-k", "miucb/**", "--decoder", "miucb"],
+                    stdout=o, stderr=e, env=env, start_new_session=True)
+            procs.append(zc)
+            # the world repeats its waiting clock: once one is printed, zenoh-cli is subscribed
+            wait_for(lambda: (None, "Clock") in seen(), 30, "zenoh-cli to print the clock")
+            for r in ROBOTS:
+                t.start_agent(r)
+            wanted = {(r, k) for r in ROBOTS for k in ("PlanMsg", "ReadingMsg")}
+            wait_for(lambda: wanted <= seen() or zc.poll() is not None, 120,
+                     "plans and detections of both robots")
+            zc.send_signal(signal.SIGINT)  # Ctrl-C: zenoh-cli exits 0, its session closed
+            assert zc.wait(timeout=20) == 0, text(err)
+            codes = t.wait_all(timeout=180)  # a bound against a hang, not a speed test
+            assert all(c == 0 for c in codes.values()), (codes, t.log("world"))
+    finally:
+        stop_all(procs)
+    assert wanted <= seen(), (sorted(seen(), key=str), text(err))
+    assert "Traceback" not in text(err) and "failed" not in text(err).lower(), text(err)
+    objs = lines()
+    assert not [o for o in objs if "error" in o], [o for o in objs if "error" in o][:3]
+    assert all(o["key"].startswith(f"{ROOT_KEY}/") and o["mission"] == MISSION for o in objs)
+    by_kind = {o["kind"]: o for o in objs}
+    plan = PlanMsg.model_validate(by_kind["PlanMsg"]["msg"])  # the fields, as sent
+    assert plan.sequences and abs(sum(plan.q) - 1) < 1e-6
+    readings = [o for o in objs if o["kind"] == "ReadingMsg"]
+    assert all(o["msg"]["robot"] == o["robot"] and "scout_cells" not in o["msg"]
+               for o in readings)
+    # red, the scout, reports its looks as counts; green has no scout sensor
+    assert any(o["msg"]["n_scout_cells"] > 0 for o in readings if o["robot"] == "red")
+    assert all(o["msg"]["n_scout_cells"] == 0 for o in readings if o["robot"] == "green")
