@@ -53,6 +53,17 @@ def budgets(text: str) -> tuple[int, ...]:
     return out
 
 
+def walls(text: str) -> tuple[float, ...]:
+    """Planning times S,S,... in seconds: sorted, without repeats, each > 0."""
+    try:
+        out = tuple(sorted({float(x) for x in text.split(",")}))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"want seconds like 0.1,0.5: {text!r}") from None
+    if out[0] <= 0 or not all(math.isfinite(x) for x in out):
+        raise argparse.ArgumentTypeError(f"planning times must be > 0 seconds: {text!r}")
+    return out
+
+
 def planner_setting(text: str) -> tuple[str, float]:
     """KEY=VALUE for a planner setting, checked as the team file's `planner` section is."""
     import pydantic

@@ -15,6 +15,7 @@ from deploy.argtypes import port as _port
 from deploy.argtypes import positive_int as _positive_int
 from deploy.argtypes import seconds as _seconds
 from deploy.argtypes import security_arguments as _security_arguments
+from deploy.argtypes import walls as _walls
 from miucb_world.kernel.scenario import MissionSpec
 
 from .process_commands import cmd_agent, cmd_world, signed
@@ -80,6 +81,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from .scale_bench import run_scale
 
         return run_scale(sizes=args.scale, steps=args.steps)
+    if args.wall and not args.quality:
+        print("miucb bench: --wall goes with --quality", file=sys.stderr)
+        return 2
+    if args.quality and args.wall:
+        from .quality import run_equal_time
+
+        run_equal_time(seeds=args.seeds, walls=args.wall)
+        return 0
     if args.quality:
         from .quality import run_quality
 
@@ -373,6 +382,10 @@ def _add_bench(sub: _Commands) -> None:
     b.add_argument("--budgets", type=_budgets, default=(100, 300, 1000, 3000, 10000),
                    metavar="N,N,...", help="with --quality: rollout counts at which plans are "
                    "scored (default 100,300,1000,3000,10000; the team file's budget is added)")
+    b.add_argument("--wall", type=_walls, metavar="S,S,...",
+                   help="with --quality: instead of the anytime curves, plan for these "
+                   "seconds of CPU time (e.g. 0.1,0.5) with the compiled planner and with its "
+                   "pure numpy path from the same seeds, and compare the chosen plans' values")
     b.add_argument("--legacy", action="store_true",
                    help="also time the planner as it was before the plan-quality work, on "
                    "every row of the speed table, and print the ratio; with --quality, "

@@ -69,3 +69,18 @@ def test_stored_probe_states_round_trip_and_plan_alike(tmp_path):
     other = sc.with_overrides(mission={"steps": 13})
     with pytest.raises(ValueError, match="another scenario"):
         load_states(tmp_path / "s.npz", other)
+
+
+def test_equal_time_compares_the_two_paths_from_the_same_seeds():
+    sc = small_scenario(mission={"steps": 12}, planner={"horizon": 3, "iterations": 60})
+    st = probe_states(sc)[1]
+    r = quality.equal_time(sc, st, seeds=2, walls=(0.02, 0.06))
+    assert [x["seconds"] for x in r["rows"]] == [0.02, 0.06]
+    first, second = r["rows"]
+    for x in r["rows"]:
+        assert x["compiled_worst"] <= x["compiled_mean"] and x["pure_worst"] <= x["pure_mean"]
+        assert math.isclose(x["diff"], x["compiled_mean"] - x["pure_mean"], abs_tol=1e-12)
+        assert x["no_lower"] == (x["diff"] + x["diff_sem"] >= 0)
+    # anytime: the time is cumulative, so each path has done at least as many rollouts later
+    assert second["compiled_rollouts"] >= first["compiled_rollouts"] >= 10
+    assert second["pure_rollouts"] >= first["pure_rollouts"] >= 10
