@@ -4,8 +4,10 @@ its results JSON.
 What is drawn, at one step: the map (obstacles black); the team's belief over target occupancy
 (P(target) per cell, colormap); the targets (yellow circles; confirmed ones as yellow stars,
 with the step and robot of their confirmation); each robot's trajectory so far and, at its
-current pose, a marker and its task sensor's radius (scout-and-task robots in reds, task-only
-in greens, scout-only in white, as in the paper).
+current pose, a marker (its role's shape) and its task sensor's radius. Every robot has a
+colour of its own; the first scout-and-task robot is red, the first task-only one green and
+the first scout-only one white, as in the paper. The key is a panel below the map, never over
+it.
 
 The belief is not stored anywhere: it is rebuilt exactly by replaying the mission against the
 world's model. `World(scenario, seed)` places the same targets, and `World.sense(robot, step)`
@@ -34,13 +36,21 @@ from miucb_agent.core import reading_from, team_belief
 from miucb_world.kernel.scenario import Scenario, TaskSensor
 from miucb_world.world import World
 
-FIGSIZE = (7.0, 6.0)  # inches
-DPI = 100  # so the PNG and every GIF frame are 700 x 600 pixels
+WIDTH = 7.0  # inches; the height grows with the rows of the key (`figure_inches`)
+DPI = 100  # so the PNG and every GIF frame are 700 pixels wide
 GIF_FPS = 4
+KEY_COLUMNS = 4  # a key of up to 5 entries (a team of two) goes in one row
 
-REDS = ["#e8372c", "#ff8c1a", "#ff5fa2", "#b8412c", "#ff3b6b", "#d9771e"]
-GREENS = ["#3cdc4a", "#00b37a", "#a8e05f", "#1f9e3a", "#66f0b0", "#7fbf3f"]
-WHITES = ["#ffffff", "#d9d9d9", "#f0f0c0", "#c8e0ff"]
+# Colours that stay apart: their hues at least 30 degrees from each other (CIELAB), or, for
+# white and grey, their lightness; clear of the dark belief and of the yellow targets. Each
+# role class takes its own first (the paper's red, green, white), then the next free one.
+RED, GREEN, WHITE = "#e8372c", "#3cdc4a", "#ffffff"
+ORANGE, CYAN, MAGENTA, VIOLET, MINT, GREY = ("#ff9f1c", "#22d3ee", "#ff4fd8", "#a78bfa",
+                                             "#3ef0c8", "#9e9e9e")
+PALETTE = (RED, GREEN, WHITE, ORANGE, CYAN, MAGENTA, VIOLET, MINT, GREY)
+ROLE_COLOURS = {"both": (RED, ORANGE, MAGENTA), "task": (GREEN, CYAN, VIOLET, MINT),
+                "scout": (WHITE, GREY)}
+ROLE_MARKERS = {"both": "o", "task": "s", "scout": "^"}
 
 
 class PlotError(Exception):
@@ -188,15 +198,41 @@ def replay(scenario: Scenario, run: Run) -> tuple[list[Frame], Belief, World]:
 
 # ---- drawing -----------------------------------------------------------------------------------
 
+def role_class(robot) -> str:
+    """"both" (scout and task), "task" or "scout": what picks a robot's marker and colours."""
+    return "both" if robot.is_scout and robot.is_task else ("task" if robot.is_task else "scout")
+
+
 def robot_colors(scenario: Scenario) -> dict[str, str]:
-    """Scout-and-task reds, task-only greens, scout-only whites (shades cycle per robot)."""
-    out, k = {}, {"both": 0, "task": 0, "scout": 0}
-    for r in scenario.robots:
-        cls = "both" if r.is_scout and r.is_task else ("task" if r.is_task else "scout")
-        palette = {"both": REDS, "task": GREENS, "scout": WHITES}[cls]
-        out[r.id] = palette[k[cls] % len(palette)]
-        k[cls] += 1
+    """A colour per robot, none shared while the palette lasts (a team of more than
+    len(PALETTE) robots repeats them): its role class's first free colour, else the palette's."""
+    out: dict[str, str] = {}
+    for k, r in enumerate(scenario.robots):
+        used = set(out.values())
+        free = [c for c in (*ROLE_COLOURS[role_class(r)], *PALETTE) if c not in used]
+        out[r.id] = free[0] if free else PALETTE[k % len(PALETTE)]
     return out
+
+
+def key_columns(scenario: Scenario) -> int:
+    """Columns of the key: its entries are target, confirmed, a robot each, and the task
+    radius if any robot has a task sensor."""
+    entries = 2 + len(scenario.robots) + any(r.is_task for r in scenario.robots)
+    return entries if entries <= KEY_COLUMNS + 1 else KEY_COLUMNS
+
+
+def key_rows(scenario: Scenario) -> int:
+    entries = 2 + len(scenario.robots) + any(r.is_task for r in scenario.robots)
+    return -(-entries // key_columns(scenario))
+
+
+def figure_inches(scenario: Scenario) -> tuple[float, float]:
+    """(width, height): the map, its colour bar, and the key's rows below."""
+    return WIDTH, _MAP_TOP + _MAP_H + _MAP_BELOW + _KEY_ROW * key_rows(scenario) + _KEY_PAD
+
+
+# the layout in inches, from the top: title, the map (square, 5 in), its x axis, the key
+_MAP_TOP, _MAP_H, _MAP_BELOW, _KEY_ROW, _KEY_PAD = 0.45, 5.05, 0.5, 0.22, 0.12
 
 
 class Figure:
@@ -213,9 +249,14 @@ class Figure:
         self.scenario, self.world, self.run, self.frames = scenario, world, run, frames
         grid = world.grid
         self.grid = grid
-        self.fig = fig = plt.figure(figsize=FIGSIZE, dpi=DPI)
-        self.ax = ax = fig.add_axes((0.09, 0.08, 0.71, 0.84))
-        cax = fig.add_axes((0.86, 0.08, 0.03, 0.84))
+        from matplotlib import patheffects
+        from matplotlib.lines import Line2D
+
+        w, h = figure_inches(scenario)
+        self.fig = fig = plt.figure(figsize=(w, h), dpi=DPI)
+        bottom = (h - _MAP_TOP - _MAP_H) / h
+        self.ax = ax = fig.add_axes((0.09, bottom, 0.71, _MAP_H / h))
+        cax = fig.add_axes((0.86, bottom, 0.03, _MAP_H / h))
         ext = (0, grid.nx * grid.cell, 0, grid.ny * grid.cell)
         cmap = LinearSegmentedColormap.from_list("belief", ["#0b1a3a", "#2a5a9e", "#7fb3e6",
                                                             "#e6f2ff"])
@@ -243,22 +284,30 @@ class Figure:
                                 linewidths=0.9, zorder=10, label="confirmed")
         self.target_cells = cells
         self.labels = []
+        self.outline = [patheffects.withStroke(linewidth=2, foreground="black")]  # on any cell
         # robots
         self.colors = robot_colors(scenario)
         self.tracks, self.heads, self.circles = {}, {}, {}
+        key = [self.targets, self.stars]
         for r in scenario.robots:
-            col = self.colors[r.id]
-            roles = "+".join(r.roles)
-            (self.tracks[r.id],) = ax.plot([], [], "-", color=col, lw=1.8, zorder=7,
-                                           label=f"{r.id} ({roles})")
-            (self.heads[r.id],) = ax.plot([], [], "o", color=col, ms=7, mec="black", mew=0.8,
-                                          zorder=8)
+            col, marker = self.colors[r.id], ROLE_MARKERS[role_class(r)]
+            (self.tracks[r.id],) = ax.plot([], [], "-", color=col, lw=1.8, zorder=7)
+            (self.heads[r.id],) = ax.plot([], [], marker, color=col, ms=7, mec="black",
+                                          mew=0.8, zorder=8)
+            key.append(Line2D([], [], color=col, lw=1.8, marker=marker, ms=7, mec="black",
+                              mew=0.8, label=f"{r.id} ({'+'.join(r.roles)})"))
             s = scenario.sensor_of(r, "task")
             if r.is_task and isinstance(s, TaskSensor):
                 circ = Circle((0, 0), s.radius, fill=False, ec=col, lw=1.5, ls="--", zorder=7)
                 ax.add_patch(circ)
                 self.circles[r.id] = circ
-        ax.legend(loc="upper left", fontsize=7, framealpha=0.75, facecolor="#dddddd")
+        if any(r.is_task for r in scenario.robots):
+            key.append(Line2D([], [], color="#555555", lw=1.5, ls="--",
+                              label="task sensor radius"))
+        # the key in a panel below the map and its x axis, never over the data
+        self.legend = fig.legend(handles=key, loc="lower center",
+                                 bbox_to_anchor=(0.5, _KEY_PAD / 2 / h), ncol=key_columns(scenario),
+                                 fontsize=8, frameon=False, borderaxespad=0)
         self.title = ax.set_title("")
 
     def _grid_of(self, p: np.ndarray) -> np.ndarray:
@@ -283,7 +332,7 @@ class Figure:
         self.labels = [self.ax.annotate(f"{f.confirmed[c][0]}@{f.confirmed[c][1]}",
                                         self.grid.centres[c], xytext=(6, 6),
                                         textcoords="offset points", fontsize=7, color="yellow",
-                                        zorder=11) for c in conf]
+                                        zorder=11, path_effects=self.outline) for c in conf]
         last = self.frames[-1].step
         self.title.set_text(f"{self.scenario.name}, seed {self.run.seed}: step {f.step}/{last}, "
                             f"{len(f.confirmed)}/{len(self.target_cells)} targets confirmed")
@@ -367,7 +416,9 @@ def side_by_side(path: str | Path, panels: list[tuple[str, Scenario, Run]]) -> P
             finally:
                 fig.close()
             images.append(plt.imread(png))
-    fig, axes = plt.subplots(1, len(images), figsize=(FIGSIZE[0] * len(images), FIGSIZE[1]))
+    h = max(img.shape[0] for img in images) / DPI  # panels of one team: one height
+    fig, axes = plt.subplots(1, len(images), figsize=(sum(img.shape[1] for img in images) / DPI,
+                                                      h))
     for ax, img in zip(np.atleast_1d(axes), images, strict=True):
         ax.imshow(img)
         ax.axis("off")

@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 import deploy.simulate as sim_mod
-from deploy.plot import DPI, FIGSIZE, load_run, replay
+from deploy.plot import DPI, figure_inches, load_run, replay
 from miucb_agent.core import AgentCore
 from miucb_world.kernel.scenario import load_scenario
 
@@ -21,7 +21,12 @@ from .procs import Team, cli, write_team
 pytestmark = pytest.mark.processes  # every test here starts processes
 
 TINY = dict(mission={"steps": 6}, planner={"iterations": 200, "rounds": 2})
-SIZE = (int(FIGSIZE[0] * DPI), int(FIGSIZE[1] * DPI))
+
+
+def size_of(team) -> tuple[int, int]:
+    """The PNG's and every GIF frame's pixels: the figure's inches (its key's rows) at DPI."""
+    w, h = figure_inches(load_scenario(team))
+    return round(w * DPI), round(h * DPI)
 
 
 def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
@@ -48,12 +53,12 @@ def simulate_capturing(scenario, seed):
     return res, agents, per_step
 
 
-def check_png(path, size=SIZE):
+def check_png(path, size):
     with Image.open(path) as im:
         assert im.format == "PNG" and im.size == size
 
 
-def check_gif(path, frames, size=SIZE):
+def check_gif(path, frames, size):
     with Image.open(path) as im:
         assert im.format == "GIF" and im.size == size
         assert im.n_frames == frames
@@ -70,8 +75,8 @@ def test_plot_results_json_and_replay_equals_the_planners_belief(tmp_path):
     run = load_run(results)
     steps = len(run.steps)  # the start look and every step of the history
     assert steps == 1 + len(json.loads(results.read_text())["history"])
-    check_png(png)
-    check_gif(gif, steps)
+    check_png(png, size_of(team))
+    check_gif(gif, steps, size_of(team))
     assert f"wrote {png} (step {steps - 1} of {steps - 1})" in p.stdout
 
     # the belief rebuilt from the world equals every planner's, after every step and at the end
@@ -95,7 +100,7 @@ def test_plot_results_json_and_replay_equals_the_planners_belief(tmp_path):
     p = run_cli("plot", str(results), "--team", str(team), "-o", str(tmp_path / "s2.png"),
                 "--step", "2")
     assert p.returncode == 0 and "(step 2 of" in p.stdout, p.stderr
-    check_png(tmp_path / "s2.png")
+    check_png(tmp_path / "s2.png", size_of(team))
     p = run_cli("plot", str(results), "--team", str(team), "--step", "99")
     assert p.returncode == 2 and "step 99 is not in the run" in p.stderr
     assert "Traceback" not in p.stderr
@@ -115,8 +120,8 @@ def test_plot_ledger_of_a_world_run(tmp_path):
     scenario = load_scenario(team)
     ledger_run, results_run = load_run(t.ledger), load_run(t.results)
     assert ledger_run.source == "ledger" and ledger_run.seed == 3
-    check_png(png)
-    check_gif(gif, len(ledger_run.steps))
+    check_png(png, size_of(team))
+    check_gif(gif, len(ledger_run.steps), size_of(team))
     # ledger and results JSON of the same run replay to the same belief, equal to simulate's
     _, from_ledger, _ = replay(scenario, ledger_run)
     _, from_results, _ = replay(scenario, results_run)
