@@ -26,6 +26,7 @@ TEAMFILE_HELP = ("team file (YAML), e.g. deploy/teams/paper-two-robots.yaml, or 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from miucb_world.kernel.geometry import GridMap
+    from miucb_world.kernel.places import cell_place, metres
 
     from .simulate import format_metrics, simulate
 
@@ -41,14 +42,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     def progress(rec, world):
         if args.quiet:
             return
-        poses = "  ".join(f"{r}@({p[0]:.1f},{p[1]:.1f})" for r, p in rec.poses.items())
-        new = "".join(f"  +confirmed ({grid.ij(c)[0]},{grid.ij(c)[1]}) by {r}"
+        poses = "  ".join(f"{r} {metres(p)}" for r, p in rec.poses.items())
+        new = "".join(f"  +confirmed {cell_place(c, grid.nx, grid.cell)} by {r}"
                       for c, r in rec.confirmed)
         print(f"step {rec.step:3d}/{total}  confirmed {len(world.confirmed)}/"
               f"{len(world.targets)}  {poses}{new}", flush=True)
 
     res = simulate(scenario, args.seed, progress)
-    print(format_metrics(res, grid.nx))
+    print(format_metrics(res, grid.nx, grid.cell))
     if args.json:
         res.dump(args.json)
         print(f"wrote {args.json}")
@@ -168,7 +169,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     return run_monitor(args.keyexpr or mission_keyexpr(target.mission), target.endpoints,
                        mode=mode, full=args.full, duration=args.duration, robots=target.robots,
                        verify=verify, follow=args.follow,
-                       relocate=_relocate(args, target.mission))
+                       relocate=_relocate(args, target.mission), grid=target.grid)
 
 
 def cmd_record(args: argparse.Namespace) -> int:

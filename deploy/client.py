@@ -74,6 +74,7 @@ class Target:
     mission: str | None
     robots: list[str] | None
     key_file: str | None = None  # the running `up`'s mission key, when it was found
+    grid: tuple[int, float] | None = None  # the team file's map: width in cells, cell size (m)
 
 
 def attach_target(team: str | None, connect: list[str] | None, mission: str | None,
@@ -90,11 +91,13 @@ def attach_target(team: str | None, connect: list[str] | None, mission: str | No
     robots = None
     endpoints = list(connect or [])
     team_endpoint = None
+    grid = None
     if team:
         scenario, deploy, _ = load_team(team)
         mission = mission or scenario.name
         robots = [r.id for r in scenario.robots]
         team_endpoint = world_endpoint(deploy)
+        grid = (scenario.map.size[0], scenario.map.cell)
     up: Running | None = None
     if run:
         up = find_run(run)
@@ -111,7 +114,7 @@ def attach_target(team: str | None, connect: list[str] | None, mission: str | No
         endpoints = endpoints or [up.endpoint]
     if not endpoints and team_endpoint:
         endpoints = [team_endpoint]
-    return Target(endpoints or [DEFAULT_ENDPOINT], mission, robots, key_file)
+    return Target(endpoints or [DEFAULT_ENDPOINT], mission, robots, key_file, grid)
 
 
 def mission_keyexpr(mission: str | None) -> str:

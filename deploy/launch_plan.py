@@ -58,7 +58,8 @@ class Plan:
     teamfile: str
     scenario: str
     robots: tuple[str, ...]
-    grid_nx: int
+    grid_nx: int  # the grid's width in cells and its cell size (m): to write cells as places
+    grid_cell: float
     seed: int
     endpoint: str
     out_dir: Path
@@ -100,8 +101,8 @@ def make_plan(teamfile: str | Path, seed: int = 1, port: int | None = None,
     dep = parse_deploy(sections, robots, teamfile, scenario.mission.steps, runtime.clock)
     endpoint = dep.world_endpoint if port is None else with_port(dep.world_endpoint, port)
     out = Path(out_dir) if out_dir is not None else Path("runs") / f"{scenario.name}-seed{seed}"
-    return Plan(teamfile, scenario.name, robots, scenario.map.size[0], seed, endpoint, out,
-                dep.services)
+    return Plan(teamfile, scenario.name, robots, scenario.map.size[0], scenario.map.cell, seed,
+                endpoint, out, dep.services)
 
 
 CommandFor = Callable[[Plan, str, bool], list[str]]

@@ -61,6 +61,7 @@ from typing import TextIO
 
 from miucb_agent.fault_rules import FaultAck, FaultCommand
 from miucb_agent.protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
+from miucb_world.kernel.places import cell_place, metres
 from miucb_world.kernel.wire import Clock, Message, Status
 
 from .samples import MODELS, KeyInfo, Sample, classify, decode_sample
@@ -75,7 +76,19 @@ WIDTH = 120  # columns the live table fits in (a normal terminal): nothing wraps
 # ---- one line per message ------------------------------------------------------------------------
 
 def _pose(p) -> str:
+    """A pose in the table's "pose (m)" column: the numbers without the unit."""
     return f"({p[0]:.1f}, {p[1]:.1f})"
+
+
+Grid = tuple[int, float]  # the map's width in cells and its cell size (m), when a team file says
+
+
+def _cells(cells: list[int], grid: Grid | None) -> str:
+    """Target cells where they are (`(1.0, 21.0) m [cell (0, 10)]`), or as flat indices
+    without the map."""
+    if grid is None:
+        return f"cells {cells}"
+    return ", ".join(cell_place(c, *grid) for c in cells)
 
 
 def _counts(d: dict[str, int]) -> str:
@@ -120,8 +133,8 @@ def _command(cmd: FaultCommand) -> str:
     return f"set {rules} at {who}"
 
 
-def summary(msg: Message) -> str:
-    """A short human summary of a decoded message."""
+def summary(msg: Message, grid: Grid | None = None) -> str:
+    """A short human summary of a decoded message (`grid`: to write cells as places)."""
     if isinstance(msg, PlanMsg):
         if not msg.q:
             return f"plan {msg.robot} step {msg.step} round {msg.round}: no sequences"
@@ -133,8 +146,8 @@ def summary(msg: Message) -> str:
         return (f"detections {msg.robot} seq {msg.seq}: {cells} cells, {sum(msg.scout_y)} hits, "
                 f"{len(msg.task_hits)} confirmed")
     if isinstance(msg, ConfirmationMsg):
-        return (f"confirmations {msg.robot} step {msg.step}: {len(msg.cells)} target(s) at cells "
-                f"{msg.cells}")
+        return (f"confirmations {msg.robot} step {msg.step}: {len(msg.cells)} target(s) at "
+                f"{_cells(list(msg.cells), grid)}")
     if isinstance(msg, StateMsg):
         extra = ""
         if msg.faults:
@@ -143,7 +156,7 @@ def summary(msg: Message) -> str:
             extra += f", rejected {_counts(msg.rejected)}"
         if msg.wait_timeouts:
             extra += f", waits given up {msg.wait_timeouts}"
-        return (f"state {msg.robot} step {msg.step} at {_pose(msg.pose)}: "
+        return (f"state {msg.robot} step {msg.step} at {metres(msg.pose)}: "
                 f"{msg.iterations_per_s:.0f} it/s, plan age {msg.plan_age_s:.1f} s, "
                 f"in {msg.msgs_in} out {msg.msgs_out}, confirmed {msg.credited} itself "
                 f"({msg.confirmed} in its belief){extra}")
@@ -167,13 +180,13 @@ def clock_time(t: float) -> str:
     return time.strftime("%H:%M:%S", lt) + f".{int((t % 1) * 1000):03d}"
 
 
-def format_line(s: Sample) -> str:
+def format_line(s: Sample, grid: Grid | None = None) -> str:
     flag = f" UNVERIFIED ({s.unverified})" if s.unverified else ""
     if s.msg is None:
         kind = f" as {s.kind}" if s.kind else ""
         return (f"{clock_time(s.t)} {s.key} UNDECODABLE{kind} ({s.size} bytes): "
                 f"{s.error}{flag}")
-    return f"{clock_time(s.t)} {s.key} {summary(s.msg)}{flag}"
+    return f"{clock_time(s.t)} {s.key} {summary(s.msg, grid)}{flag}"
 
 
 def json_fields(msg: Message, full: bool = False) -> dict:
@@ -213,10 +226,10 @@ class RobotRow:
     credited: set[int] = field(default_factory=set)  # cells of its ConfirmationMsgs heard
 
 
-COLUMNS = ("robot", "roles", "state", "pose", "step", "it/s", "plan age", "in", "out", "faults",
+COLUMNS = ("robot", "roles", "state", "pose (m)", "step", "it/s", "plan age", "in", "out", "faults",
            "confirmed", "heard")  # heard: seconds since its last state
 # when the rows are too wide: the columns that give way first, down to how many characters
-_SHRINK = (("faults", 12), ("robot", 10), ("roles", 5), ("pose", 7))
+_SHRINK = (("faults", 12), ("robot", 10), ("roles", 5), ("pose (m)", 8))
 
 
 def _cut(text: str, width: int, middle: bool = False) -> str:
@@ -366,8 +379,9 @@ class _Show:
     """The monitor's side of the watching loop (`deploy/watch.py`): print, or draw the table."""
 
     def __init__(self, mode: str, full: bool, robots: list[str] | None, out: TextIO,
-                 log: Callable[[str], None]):
+                 log: Callable[[str], None], grid: Grid | None = None):
         self.mode, self.full, self.robots, self.out, self.log = mode, full, robots, out, log
+        self.grid = grid
         self.table = Table(robots)
         tty = out.isatty() if hasattr(out, "isatty") else False
         self.tty = tty
@@ -387,7 +401,7 @@ class _Show:
         elif self.mode == "json":
             print(format_json(s, self.full), file=self.out, flush=True)
         else:
-            print(format_line(s), file=self.out, flush=True)
+            print(format_line(s, self.grid), file=self.out, flush=True)
 
     def idle(self) -> None:
         if self.mode == "table" and time.monotonic() >= self.next_draw:
@@ -410,13 +424,15 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
                 duration: float | None = None, robots: list[str] | None = None,
                 out: TextIO | None = None, err: TextIO | None = None,
                 verify: Verify | None = None, follow: bool = False,
-                relocate: Callable[[], list[str] | None] | None = None) -> int:
+                relocate: Callable[[], list[str] | None] | None = None,
+                grid: Grid | None = None) -> int:
     """Subscribe to `keyexpr` and print what arrives until the mission is over (with `follow`:
     until `duration` passes or a signal).
 
     `mode`: "lines" (one line per message), "json" (one JSON object per line) or "table".
     `verify(key, payload, attachment)`: with a mission key, None for a genuine signed message,
     else why not; such samples are still decoded and shown, flagged UNVERIFIED.
+    `grid` (the team file's map: width in cells, cell size): lines write target cells as places.
     Returns the exit status (0; 1 if the session never opened).
     """
     out = out or sys.stdout
@@ -426,7 +442,7 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
         print(f"miucb monitor: {text}", file=err, flush=True)
 
     t_start = time.monotonic()
-    show = _Show(mode, full, robots, out, log)
+    show = _Show(mode, full, robots, out, log, grid)
     code = watch(keyexpr, endpoints, show, duration=duration, follow=follow,
                  verify=verify, relocate=relocate, log=log)
     if code != 0:

@@ -89,7 +89,7 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
     finally:
         withdraw(entries)
     if outcome.results is not None:
-        print(format_metrics(outcome.results, plan.grid_nx), file=out, flush=True)
+        print(format_metrics(outcome.results, plan.grid_nx, plan.grid_cell), file=out, flush=True)
         print(f"results {plan.results_path}, ledger {plan.ledger_path}", file=out, flush=True)
     if outcome.code != 0:
         print(f"miucb: {outcome.reason}", file=err, flush=True)

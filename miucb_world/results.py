@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 
+from .kernel.places import cell_place
 from .world import World
 
 
@@ -110,8 +111,9 @@ class MissionResult:
             json.dump(self.to_json(), f, indent=1)
 
 
-def format_metrics(res: MissionResult | dict, nx: int) -> str:
-    """The results table every runner prints (`nx`: grid width, to show cells as (i,j))."""
+def format_metrics(res: MissionResult | dict, nx: int, cell: float) -> str:
+    """The results table every runner prints (`nx`, `cell`: the grid's width in cells and its
+    cell size in metres, to show cells where they are: `(1.0, 21.0) m [cell (0, 10)]`)."""
     m = res.metrics() if isinstance(res, MissionResult) else res
     done = "" if m.get("completed", True) else ", NOT completed"
     lines = [f"mission {m['scenario']} seed {m['seed']} objective {m.get('objective', '?')}: "
@@ -119,8 +121,8 @@ def format_metrics(res: MissionResult | dict, nx: int) -> str:
              f"  targets confirmed  {m['confirmed']}/{m['targets']} "
              f"(fraction {m['fraction']:.3f})"]
     for c in m["confirmations"]:
-        lines.append(f"    cell ({c['cell'] % nx},{c['cell'] // nx}) by {c['robot']} "
-                     f"at step {c['step']}")
+        lines.append(f"    {cell_place(c['cell'], nx, cell)} by {c['robot']} at step "
+                     f"{c['step']}")
     if m.get("unreported") is not None:
         lost = m["unreported"]
         lines.append(f"  unreported confirmations {len(lost)} (seen by a task sensor, not "
@@ -130,8 +132,8 @@ def format_metrics(res: MissionResult | dict, nx: int) -> str:
             c = credit.get(u["cell"])
             later = (f"; confirmed by {c['robot']} at step {c['step']}" if c is not None
                      else "; never confirmed")
-            lines.append(f"    cell ({u['cell'] % nx},{u['cell'] // nx}) by {u['robot']} at "
-                         f"step {u['step']}{later}")
+            lines.append(f"    {cell_place(u['cell'], nx, cell)} by {u['robot']} at step "
+                         f"{u['step']}{later}")
     if m.get("obstacles") is not None:
         o = m["obstacles"]
         lines.append(f"  obstacles discovered {len(o['discovered'])}/{o['cells']} cells "

@@ -263,9 +263,9 @@ def test_verdict_and_results_table():
     assert verdict(0, None, Path("r.json"))[1] == "the world wrote no readable results to r.json"
     assert verdict(0, {"completed": False}, Path("r.json"), ["robot red failed 4 times"]) == (
         1, "mission not completed; robot red failed 4 times")
-    table = format_metrics(RESULTS, nx=40)
+    table = format_metrics(RESULTS, nx=40, cell=1.0)
     assert "targets confirmed  1/3 (fraction 0.333)" in table
-    assert "cell (5,2) by red at step 4" in table
+    assert "(5.5, 2.5) m [cell (5, 2)] by red at step 4" in table  # cell 85, 40 cells wide
     assert "distance green         100.0 m" in table and "reward per distance 0.00506" in table
 
 

@@ -15,7 +15,7 @@ import msgpack
 import pytest
 
 from deploy.monitor import classify, decode_sample, format_json, format_line
-from miucb_agent.protocol import StateMsg
+from miucb_agent.protocol import ConfirmationMsg, StateMsg
 from miucb_world.kernel.zenoh_bus import ZenohBus, free_port, zenoh_config
 
 from .conftest import TEAMS
@@ -340,7 +340,16 @@ def test_decoding_in_process():
                  faults={"drop": 2}, confirmed=1)
     s = decode_sample(0.0, key, msgpack.packb(m.model_dump(mode="python")))
     assert s.msg == m and s.info.robot == "red" and s.info.mission == MISSION
-    assert "state red step 3 at (1.0, 2.0)" in format_line(s) and "faults drop 2" in format_line(s)
+    line = format_line(s)
+    assert "state red step 3 at (1.0, 2.0) m:" in line and "faults drop 2" in line
+    # a confirmation's cells as places in metres with the team file's map (nx 20, 2 m cells),
+    # else as the flat indices it carries
+    c = _sample(f"miucb/{MISSION}/robot/red/confirmations",
+                ConfirmationMsg(robot="red", step=7, cells=[200, 47]))
+    assert format_line(c, (20, 2.0)).endswith(
+        "confirmations red step 7: 2 target(s) at (1.0, 21.0) m [cell (0, 10)], "
+        "(15.0, 5.0) m [cell (7, 2)]")
+    assert format_line(c).endswith("2 target(s) at cells [200, 47]")
     # a message claiming another robot than its key's is refused
     other = decode_sample(0.0, f"miucb/{MISSION}/robot/green/state",
                           msgpack.packb(m.model_dump(mode="python")))
@@ -403,7 +412,7 @@ def test_table_rows_from_state_and_status():
     table.add(decode_sample(0.0, f"{root}/robot/red/plan", b"junk"))
     head, cols, red, green = table.render().splitlines()
     assert "step 3/6" in head and "targets confirmed 2/3" in head and "1 undecodable" in head
-    assert cols.split() == ["robot", "roles", "state", "pose", "step", "it/s", "plan", "age",
+    assert cols.split() == ["robot", "roles", "state", "pose", "(m)", "step", "it/s", "plan", "age",
                             "in", "out", "faults", "confirmed", "heard"]
     for cell in ("red", "scout+task", "up", "(1.0, 2.0)", "912", "0.3s", "40", "12",
                  "drop 2 dup 1", "0.0s"):
