@@ -173,3 +173,24 @@ def test_fraction_over_time_is_a_panel_per_method_with_one_band_each():
             assert len(own) == 1 and list(own[0].get_ydata()) == over["two-robots"][m]["median"]
     finally:
         plt.close(fig)
+
+
+def test_redraw_draws_a_stored_experiment_again_running_nothing(tmp_path, capsys):
+    import shutil
+
+    from deploy.experiment.redraw import main
+
+    from .conftest import ROOT
+
+    out = tmp_path / "sweep-delta"
+    shutil.copytree(ROOT / "docs" / "results" / "sweep-delta", out)
+    for f in out.glob("fig_*.png"):
+        f.unlink()
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert main([str(out)]) == 0
+    assert sorted(p.name for p in out.glob("fig_*.png")) == ["fig_box.png", "fig_vs_value.png"]
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.suffix != ".png"} == before
+    assert capsys.readouterr().out.count("wrote ") == 2
+    (out / "runs.jsonl").unlink()
+    assert main([str(out)]) == 2
+    assert capsys.readouterr().err.strip().endswith("runs.jsonl: no such file")
