@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from .teamfile import DEFAULT_ENDPOINT, load_team, world_endpoint
+from .teamfile import DEFAULT_ENDPOINT, find_team_file, load_team, world_endpoint
 
 if TYPE_CHECKING:
     from miucb_world.kernel.zenoh_bus import ZenohBus
@@ -74,6 +74,7 @@ class Target:
     mission: str | None
     robots: list[str] | None
     key_file: str | None = None  # the running `up`'s mission key, when it was found
+    team_file: str | None = None  # the team file given, else the one the running `up` runs
 
 
 def attach_target(team: str | None, connect: list[str] | None, mission: str | None,
@@ -87,11 +88,12 @@ def attach_target(team: str | None, connect: list[str] | None, mission: str | No
     another mission than the one given OtherMission."""
     from .running import OtherMission, Running, find, find_run
 
-    robots = None
+    robots = team_file = None
     endpoints = list(connect or [])
     team_endpoint = None
     if team:
-        scenario, deploy, _ = load_team(team)
+        scenario, deploy, _ = load_team(team)  # a bad one exits 2
+        team_file = find_team_file(team)
         mission = mission or scenario.name
         robots = [r.id for r in scenario.robots]
         team_endpoint = world_endpoint(deploy)
@@ -109,9 +111,10 @@ def attach_target(team: str | None, connect: list[str] | None, mission: str | No
     if up is not None:
         key_file = up.key_file
         endpoints = endpoints or [up.endpoint]
+        team_file = team_file or up.team_file
     if not endpoints and team_endpoint:
         endpoints = [team_endpoint]
-    return Target(endpoints or [DEFAULT_ENDPOINT], mission, robots, key_file)
+    return Target(endpoints or [DEFAULT_ENDPOINT], mission, robots, key_file, team_file)
 
 
 def mission_keyexpr(mission: str | None) -> str:

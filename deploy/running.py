@@ -1,13 +1,14 @@
 """Where a running `miucb up` can be found, by mission name or by its output directory: its
-world endpoint, its mission key file and its robots. `up` announces itself and withdraws at
-exit, so that `miucb fault TEAMFILE`, `monitor --team` and `record --team` reach a mission
-started with `--port P` (or `--port 0`) and sign with its key, without `--connect` or
-`--key-file`; and `--run DIR` reaches the `up` whose output directory is DIR, from any shell.
+world endpoint, its mission key file, its robots and its team file. `up` announces itself and
+withdraws at exit, so that `miucb fault TEAMFILE`, `monitor --team` and `record --team` reach
+a mission started with `--port P` (or `--port 0`) and sign with its key, without `--connect`
+or `--key-file`; and `--run DIR` reaches the `up` whose output directory is DIR, from any shell.
 
 One small JSON file per mission in a private directory (mode 0700): `$MIUCB_RUN_DIR`, else
 `$XDG_RUNTIME_DIR/miucb`, else `~/.cache/miucb/running`; the same entry as `DIR/running.json` in
 the run's output directory (mode 0600, beside `mission.key`). It holds the key file's path,
-never the key. An entry whose launcher pid is gone is ignored (a launcher killed with -9 cannot
+never the key, and the team file's path (what `record` and `monitor --foxglove` draw the
+mission with). An entry whose launcher pid is gone is ignored (a launcher killed with -9 cannot
 withdraw).
 """
 
@@ -32,6 +33,7 @@ class Running:
     out_dir: str
     pid: int
     robots: list[str] | None = None  # None: an entry written before robots were recorded
+    team_file: str | None = None  # the team file it runs (None: an entry written before)
 
 
 class NotRunning(Exception):
@@ -71,13 +73,15 @@ def _write(path: Path, data: dict) -> Path | None:
 
 
 def announce(mission: str, endpoint: str, key_file: str | Path | None,
-             out_dir: str | Path, robots: list[str] | None = None) -> list[Path]:
+             out_dir: str | Path, robots: list[str] | None = None,
+             team_file: str | Path | None = None) -> list[Path]:
     """Record this process as the launcher of `mission`, by name and in `out_dir`; the entries
     written (none if both places are unusable: then the tools fall back to the team file's
     endpoint)."""
     data = {"mission": mission, "endpoint": endpoint, "pid": os.getpid(),
             "key_file": None if key_file is None else str(Path(key_file).resolve()),
-            "out_dir": str(Path(out_dir).resolve()), "robots": robots}
+            "out_dir": str(Path(out_dir).resolve()), "robots": robots,
+            "team_file": None if team_file is None else str(Path(team_file).resolve())}
     try:
         by_name = _write(_entry(mission), data)
     except OSError:  # the private directory cannot be made
@@ -112,10 +116,11 @@ def pid_alive(pid: int) -> bool:
 def _read(path: Path) -> Running | None:
     try:
         d = json.loads(path.read_text())
-        robots = d.get("robots")
+        robots, team = d.get("robots"), d.get("team_file")
         return Running(str(d["mission"]), str(d["endpoint"]), d.get("key_file"),
                        str(d.get("out_dir", "")), int(d["pid"]),
-                       [str(r) for r in robots] if isinstance(robots, list) else None)
+                       [str(r) for r in robots] if isinstance(robots, list) else None,
+                       team if isinstance(team, str) else None)
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
 

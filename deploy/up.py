@@ -83,7 +83,7 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
     launcher.say(f"team traffic signed with the mission key {plan.key_file}" if plan.key_file
                  else "INSECURE: team traffic is neither signed nor verified")
     entries = announce(plan.scenario, plan.endpoint, plan.key_file, plan.out_dir,
-                       list(plan.robots))
+                       list(plan.robots), plan.teamfile)
     try:
         outcome = supervise(launcher)
     finally:
