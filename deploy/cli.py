@@ -131,7 +131,7 @@ def _target(args: argparse.Namespace, who: str, wait: bool = False):
         print(f"miucb {who}: waiting for a 'miucb up' in {args.run} (none is running there "
               "yet)", file=sys.stderr, flush=True)
         there = attach_target(team, None, args.mission)
-        return Target([], there.mission, there.robots)
+        return Target([], there.mission, there.robots, team_file=there.team_file)
 
 
 def _relocate(args: argparse.Namespace, mission: str | None):
@@ -154,10 +154,28 @@ def _relocate(args: argparse.Namespace, mission: str | None):
     return where
 
 
+def _scenario(target, who: str):
+    """The mission's scenario for the Foxglove channels: the team file given (checked when the
+    target was found), else the one the running `miucb up` announced; None if neither (or the
+    announced one no longer loads: said why)."""
+    if target.team_file is None:
+        return None
+    from miucb_world.kernel.scenario import ScenarioError, load_team_file
+
+    try:
+        return load_team_file(target.team_file)[0]
+    except ScenarioError as e:
+        print(f"miucb {who}: the running mission's team file: {e}", file=sys.stderr)
+        return None
+
+
 def cmd_monitor(args: argparse.Namespace) -> int:
     from .client import mission_keyexpr
     from .monitor import run_monitor
 
+    if not args.foxglove and (args.port is not None or args.host is not None):
+        print("miucb monitor: --port and --host go with --foxglove", file=sys.stderr)
+        return 2
     target = _target(args, "monitor", wait=True)
     if target is None:
         return 1
@@ -165,6 +183,20 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     verify = _verifier(args.key_file, target, "monitor")
     if verify is False:
         return 2
+    if args.foxglove:
+        from .foxglove_live import DEFAULT_HOST, DEFAULT_PORT, run_foxglove
+
+        scenario = _scenario(target, "monitor")
+        if scenario is None:
+            print("miucb monitor: --foxglove draws the mission with its team file: give --team "
+                  "FILE (or --run DIR, or the mission's name, of a running 'miucb up')",
+                  file=sys.stderr)
+            return 2
+        return run_foxglove(args.keyexpr or mission_keyexpr(target.mission), target.endpoints,
+                            scenario, host=args.host or DEFAULT_HOST,
+                            port=DEFAULT_PORT if args.port is None else args.port,
+                            duration=args.duration, verify=verify, follow=args.follow,
+                            relocate=_relocate(args, target.mission))
     return run_monitor(args.keyexpr or mission_keyexpr(target.mission), target.endpoints,
                        mode=mode, full=args.full, duration=args.duration, robots=target.robots,
                        verify=verify, follow=args.follow,
@@ -183,7 +215,8 @@ def cmd_record(args: argparse.Namespace) -> int:
         return 2
     return run_record(args.output, target.endpoints, mission_keyexpr(target.mission),
                       mission=target.mission, duration=args.duration, verify=verify,
-                      follow=args.follow, relocate=_relocate(args, target.mission))
+                      follow=args.follow, relocate=_relocate(args, target.mission),
+                      scenario=_scenario(target, "record"))
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
@@ -450,7 +483,8 @@ def _add_monitor(sub: _Commands) -> None:
     mo.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
                     help="Zenoh endpoint to connect to, repeatable")
     mo.add_argument("--team", metavar="FILE",
-                    help="team file: its zenoh.world_endpoint, scenario name and robots")
+                    help="team file: its zenoh.world_endpoint, scenario name and robots (and, "
+                    "with --foxglove, the mission's map and sensors)")
     mo.add_argument("--mission", help="mission name (default: the team's scenario, else all)")
     mo.add_argument("--run", metavar="DIR", help=_RUN_HELP)
     how = mo.add_mutually_exclusive_group()
@@ -459,8 +493,18 @@ def _add_monitor(sub: _Commands) -> None:
     how.add_argument("--table", action="store_true",
                      help="a live table of the robots (redrawn at most 4 times/s on a terminal, "
                      "printed once per second otherwise)")
+    how.add_argument("--foxglove", action="store_true",
+                     help="serve the mission live to Foxglove (the Foxglove WebSocket protocol, "
+                     "the foxglove-sdk server): the belief grid, robots, sensors, "
+                     "trajectories, plans, obstacles and confirmed targets, as 'record' writes "
+                     "them; needs the team file (--team, or a running 'miucb up')")
     mo.add_argument("--full", action="store_true",
                     help="with --json: keep the long cell lists (default: counts)")
+    mo.add_argument("--port", type=_port, metavar="P",
+                    help="with --foxglove: the WebSocket port (default 8765; 0: any free port)")
+    mo.add_argument("--host", metavar="ADDR",
+                    help="with --foxglove: the address to serve on (default 127.0.0.1, this "
+                    "machine only; the server has no authentication)")
     mo.add_argument("--duration", type=_seconds, metavar="S",
                     help="stop after S seconds (else: once the mission is over, or Ctrl-C)")
     mo.add_argument("--follow", action="store_true", help=_FOLLOW_HELP)
@@ -491,13 +535,17 @@ def _add_record(sub: _Commands) -> None:
                         "per key, JSON messages (the decoded model) with a JSON schema per "
                         "channel from the protocol's models, log time = receive time. "
                         "Undecodable samples are logged, without content, on _miucb/rejected. "
-                        + _ATTACH)
+                        "With the team file (--team, or the one a running 'miucb up' runs), "
+                        "also the mission in Foxglove's schemas (/miucb/...: the belief grid, "
+                        "robots, sensors, trajectories, plans, obstacles, confirmed targets, a "
+                        "log), drawn by Foxglove's 3D panel with no set-up. " + _ATTACH)
     rc.add_argument("-o", "--output", required=True, metavar="FILE.mcap", type=_output_file,
                     help="MCAP file to write")
     rc.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
                     help="Zenoh endpoint to connect to, repeatable")
     rc.add_argument("--team", metavar="FILE",
-                    help="team file: its zenoh.world_endpoint and scenario name")
+                    help="team file: its zenoh.world_endpoint and scenario name, and the "
+                    "mission's map and robots for the Foxglove channels")
     rc.add_argument("--mission", help="mission name (default: the team's scenario, else all)")
     rc.add_argument("--run", metavar="DIR", help=_RUN_HELP)
     rc.add_argument("--duration", type=_seconds, metavar="S",

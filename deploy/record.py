@@ -12,7 +12,13 @@ endpoint by default; it keeps trying until the endpoint is up), subscribes to
   its number on its channel;
 * samples that do not decode, or whose key has no schema, on one extra channel
   ``_miucb/rejected`` (schema ``miucb.Rejected``): key, expected model, reason, size. Their
-  content is never written.
+  content is never written;
+* with the mission's scenario (its team file: ``--team``, or the one the running `miucb up`
+  announced), the mission again in Foxglove's well-known schemas, so that Foxglove's 3D panel
+  draws it with no set-up: the channels of `deploy/foxglove_channels.py` (``/miucb/belief``, a
+  ``foxglove.Grid``; robots, sensors, trajectories, plans, obstacles and confirmed targets as
+  ``foxglove.SceneUpdate``; ``/miucb/log``, ``foxglove.Log``), message encoding ``protobuf``
+  with the SDK's schemas, at the receive time of the bus message they came from.
 
 It stops by itself once the world says the mission is over (``deploy/watch.py``, the loop it
 shares with `miucb monitor`), on SIGINT, SIGTERM or after ``--duration`` seconds, between two
@@ -39,7 +45,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 from pydantic import BaseModel
 
@@ -47,6 +53,11 @@ from miucb_world.kernel.wire import SCHEMA_VERSION
 
 from .samples import MODELS, Sample
 from .watch import Verify, watch
+
+if TYPE_CHECKING:
+    from miucb_world.kernel.scenario import Scenario
+
+    from .foxglove_channels import Out
 
 REJECTED_TOPIC = "_miucb/rejected"
 PROFILE = ""  # no standard MCAP profile fits; readers go by the json/jsonschema encodings
@@ -105,6 +116,7 @@ class McapRecorder:
         self.sequence: dict[int, int] = {}
         self.messages = 0
         self.rejected = 0
+        self.foxglove = 0  # messages on the Foxglove channels
         self._finished = False
 
     def _schema(self, model: type[BaseModel]) -> int:
@@ -123,6 +135,29 @@ class McapRecorder:
                                                schema_id=self._schema(model), metadata=meta)
             self.channels[topic] = cid
         return cid
+
+    def _foxglove_channel(self, topic: str, sdk_class: type) -> int:
+        """A channel of the SDK's protobuf schema for `sdk_class` (``foxglove.Grid``, ...)."""
+        cid = self.channels.get(topic)
+        if cid is None:
+            schema = sdk_class.get_schema()
+            sid = self.schemas.get(schema.name)
+            if sid is None:
+                sid = self.writer.register_schema(name=schema.name, encoding=schema.encoding,
+                                                  data=bytes(schema.data))
+                self.schemas[schema.name] = sid
+            cid = self.writer.register_channel(topic=topic, message_encoding=schema.encoding,
+                                               schema_id=sid)
+            self.channels[topic] = cid
+        return cid
+
+    def add_foxglove(self, out: Out) -> None:
+        """One message of `deploy/foxglove_channels.py`, encoded by the SDK."""
+        from .foxglove_channels import SCHEMAS
+
+        self.foxglove += 1
+        self._write(self._foxglove_channel(out.topic, SCHEMAS[out.topic]), out.t_ns,
+                    out.msg.encode())  # type: ignore[attr-defined]
 
     def _write(self, cid: int, t_ns: int, data: bytes) -> None:
         seq = self.sequence.get(cid, 0)
@@ -165,10 +200,12 @@ class _Write:
     """The recorder's side of the watching loop: each mission's samples to its MCAP file."""
 
     def __init__(self, path: str, meta: dict[str, str], verifying: bool,
-                 log: Callable[[str], None]):
+                 log: Callable[[str], None], scenario: Scenario | None = None):
         self.path, self.meta, self.verifying, self.log = path, meta, verifying, log
+        self.scenario = scenario
         self.n_files = 0
         self.rec: McapRecorder | None = None
+        self.view = None  # the mission's Foxglove picture (with a scenario)
         self.t_open = 0.0
         self.unverified = 0
         self.between = 0  # samples after one mission ended and before the next began
@@ -179,6 +216,10 @@ class _Write:
         self.rec = McapRecorder(path, {**self.meta,
                                        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
         self.t_open, self.unverified = time.monotonic(), 0
+        if self.scenario is not None:
+            from .foxglove_channels import FoxgloveView
+
+            self.view = FoxgloveView(self.scenario)
         if self.n_files > 1:
             self.log(f"recording the next mission to {path}")
 
@@ -188,13 +229,18 @@ class _Write:
             return
         rec.finish()
         left_out = f", {self.unverified} unverified left out" if self.verifying else ""
-        self.log(f"wrote {rec.path}: {rec.messages} messages on {len(rec.channels)} channels "
-                 f"({rec.rejected} rejected{left_out}) in {time.monotonic() - self.t_open:.1f} s")
+        fox = f", {rec.foxglove} of them on Foxglove channels" if self.view is not None else ""
+        self.log(f"wrote {rec.path}: {rec.messages + rec.foxglove} messages on "
+                 f"{len(rec.channels)} channels ({rec.rejected} rejected{left_out}{fox}) in "
+                 f"{time.monotonic() - self.t_open:.1f} s")
 
     def subscribed(self, keyexpr: str, endpoints: list[str]) -> None:
         if self.n_files == 0:  # the first file, once there is something to record
             self.open()
             self.log(f"recording {keyexpr} from {', '.join(endpoints)} to {self.path}")
+            if self.scenario is None:
+                self.log("no team file (--team FILE, or a running 'miucb up' found by --run "
+                         "or the mission's name): the Foxglove channels are left out")
 
     def sample(self, s: Sample) -> None:
         if self.rec is None:
@@ -204,6 +250,9 @@ class _Write:
             self.unverified += 1
             s = Sample(s.t, s.key, s.size, s.info, error=f"unverified: {s.unverified}")
         self.rec.add(s)
+        if self.view is not None:
+            for out in self.view.add(s):
+                self.rec.add_foxglove(out)
 
     def idle(self) -> None:
         pass
@@ -218,11 +267,13 @@ class _Write:
 def run_record(path: str, endpoints: list[str], keyexpr: str, *, mission: str | None = None,
                duration: float | None = None, err: TextIO | None = None,
                verify: Verify | None = None, follow: bool = False,
-               relocate: Callable[[], list[str] | None] | None = None) -> int:
+               relocate: Callable[[], list[str] | None] | None = None,
+               scenario: Scenario | None = None) -> int:
     """Record until the mission is over (with `follow`: each mission in its own file until
     `duration` passes or a signal), `duration` passes, or a signal; returns the exit status.
     `verify(key, payload, attachment)` (with a mission key): None for a genuine signed
-    message; any other is left out of the recording, counted, and noted on _miucb/rejected."""
+    message; any other is left out of the recording, counted, and noted on _miucb/rejected.
+    With the mission's `scenario`, the Foxglove channels are written too."""
     err = err or sys.stderr
 
     def log(text: str) -> None:
@@ -230,7 +281,7 @@ def run_record(path: str, endpoints: list[str], keyexpr: str, *, mission: str | 
 
     meta = {"keyexpr": keyexpr, "mission": mission or "", "endpoints": ",".join(endpoints),
             "schema_version": SCHEMA_VERSION, "models": ",".join(m.__name__ for m in MODELS)}
-    writer = _Write(path, meta, verify is not None, log)
+    writer = _Write(path, meta, verify is not None, log, scenario)
     try:
         code = watch(keyexpr, endpoints, writer, duration=duration, follow=follow,
                      verify=verify, relocate=relocate, log=log)

@@ -94,9 +94,11 @@ def test_monitor_and_record_a_running_mission(tmp_path):
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary is not None  # the file was finished (summary section written)
-        topics = {ch.topic: ch for ch in summary.channels.values()}
+        # the bus's keys; the Foxglove channels (tests/test_foxglove.py reads them) beside
+        topics = {ch.topic: ch for ch in summary.channels.values()
+                  if not ch.topic.startswith("/miucb/")}
         n = 0
-        for schema, channel, message in reader.iter_messages():
+        for schema, channel, message in reader.iter_messages(topics=list(topics)):
             assert channel.message_encoding == "json"
             assert schema is not None and schema.encoding == "jsonschema"
             data = json.loads(message.data)
@@ -112,7 +114,8 @@ def test_monitor_and_record_a_running_mission(tmp_path):
         props = json.loads(sch.data)["properties"]
         assert set(props) == set(model.model_fields), key
     assert "_miucb/rejected" not in topics
-    assert n == sum(summary.statistics.channel_message_counts.values()) > len(objs) / 2
+    counts = summary.statistics.channel_message_counts
+    assert n == sum(counts[ch.id] for ch in topics.values()) > len(objs) / 2
 
 
 # a short mission in which green confirms two targets and red none (targets next to their
