@@ -190,12 +190,13 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from .plot import PlotError, plot
 
     png = args.output
-    if png is None and args.gif is None:
+    if png is None and args.gif is None and args.terms is None:
         png = str(Path(args.run).with_suffix(".png"))
     if args.team:
         load_team(args.team)  # a bad team file: one clear error, exit 2, as everywhere
     try:
-        out = plot(args.run, team=args.team, png=png, gif=args.gif, step=args.step)
+        out = plot(args.run, team=args.team, png=png, gif=args.gif, step=args.step,
+                   terms=args.terms)
     except PlotError as e:
         print(f"miucb plot: {e}", file=sys.stderr)
         return 2
@@ -203,7 +204,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
         print(f"miucb plot: cannot write {e.filename or png}: {e.strerror or e}", file=sys.stderr)
         return 1
     last = out["frames"][-1].step
-    for what, path in ((f"step {out['step']} of {last}", png), ("all steps", args.gif)):
+    for what, path in ((f"step {out['step']} of {last}", png), ("all steps", args.gif),
+                       ("the chosen plans' MI and delta x CGF parts", args.terms)):
         if path:
             print(f"wrote {path} ({what})")
     return 0
@@ -524,11 +526,15 @@ def _add_plot(sub: _Commands) -> None:
     pl.add_argument("--team", metavar="FILE",
                     help="the run's team file (default: the shipped team of its scenario name)")
     pl.add_argument("-o", "--output", metavar="OUT.png", type=_output_file,
-                    help="PNG to write (default: the input's name with .png, unless --gif)")
+                    help="PNG to write (default: the input's name with .png, unless --gif or "
+                    "--terms)")
     pl.add_argument("--gif", metavar="OUT.gif", type=_output_file,
                     help="also write an animated GIF of every step")
     pl.add_argument("--step", type=_seed, metavar="N",
                     help="the step to draw in the PNG (default: the last)")
+    pl.add_argument("--terms", metavar="OUT.png", type=_output_file,
+                    help="also write a PNG of each robot's chosen plan over the steps: its MI "
+                    "part and its delta x CGF part")
     pl.set_defaults(func=cmd_plot)
 
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +33,8 @@ from miucb_agent.belief import Belief
 from miucb_agent.core import reading_from, team_belief
 from miucb_world.kernel.scenario import Scenario, TaskSensor
 from miucb_world.world import World
+
+from .plot_terms import draw_terms, history_terms
 
 FIGSIZE = (7.0, 6.0)  # inches
 DPI = 100  # so the PNG and every GIF frame are 700 x 600 pixels
@@ -59,6 +61,8 @@ class Run:
     targets: list[int] | None  # the results JSON has them; the ledger only their number
     n_targets: int | None = None
     robots: list[str] | None = None
+    # (step, robot -> (MI part, delta x CGF part)) of the chosen plans, where recorded
+    terms: list[tuple[int, dict[str, tuple[float, float]]]] = field(default_factory=list)
 
 
 @dataclass
@@ -97,7 +101,8 @@ def _load_results(p: Path, d: object) -> Run:
         return Run("results", str(d["scenario"]), int(d["seed"]), steps,
                    list(d.get("confirmations", [])),
                    [int(c) for c in d["target_cells"]] if "target_cells" in d else None,
-                   len(d["target_cells"]) if "target_cells" in d else None)
+                   len(d["target_cells"]) if "target_cells" in d else None,
+                   terms=history_terms(d["history"]))
     except (KeyError, TypeError, ValueError) as e:
         raise PlotError(f"{p}: malformed history ({type(e).__name__}: {e})") from None
 
@@ -107,7 +112,10 @@ def _load_ledger(p: Path) -> Run:
         db = sqlite3.connect(f"file:{p}?mode=ro", uri=True)
         try:
             meta = {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM meta")}
-            rows = db.execute("SELECT step, robot, x, y FROM steps ORDER BY step").fetchall()
+            cols = {r[1] for r in db.execute("PRAGMA table_info(steps)")}
+            terms = ", mi, cgf" if {"mi", "cgf"} <= cols else ", NULL, NULL"  # older ledgers
+            rows = db.execute(f"SELECT step, robot, x, y{terms} FROM steps "
+                              "ORDER BY step").fetchall()
             conf = db.execute("SELECT cell, robot, step FROM confirmations "
                               "ORDER BY step, cell").fetchall()
         finally:
@@ -117,13 +125,18 @@ def _load_ledger(p: Path) -> Run:
     if "scenario" not in meta or "seed" not in meta:
         raise PlotError(f"{p}: the ledger's meta table has no scenario name or seed")
     by_step: dict[int, dict[str, tuple[float, float]]] = {}
-    for step, robot, x, y in rows:
+    chosen: dict[int, dict[str, tuple[float, float]]] = {}
+    for step, robot, x, y, mi, cgf in rows:
         by_step.setdefault(int(step), {})[str(robot)] = (float(x), float(y))
+        if int(step) > 0:
+            t = chosen.setdefault(int(step), {})
+            if mi is not None and cgf is not None:
+                t[str(robot)] = (float(mi), float(cgf))
     if not by_step:
         raise PlotError(f"{p}: the ledger holds no step yet")
     return Run("ledger", str(meta["scenario"]), int(meta["seed"]), sorted(by_step.items()),
                [{"cell": c, "robot": r, "step": s} for c, r, s in conf], None,
-               meta.get("targets"), meta.get("robots"))
+               meta.get("targets"), meta.get("robots"), terms=sorted(chosen.items()))
 
 
 def find_scenario(run: Run, team: str | None) -> Scenario:
@@ -317,12 +330,19 @@ def frame_index(frames: list[Frame], step: int | None) -> int:
 
 
 def plot(path: str, team: str | None = None, png: str | None = None, gif: str | None = None,
-         step: int | None = None) -> dict:
-    """Read, replay, draw. Returns what was written and the final belief (for callers/tests)."""
+         step: int | None = None, terms: str | None = None) -> dict:
+    """Read, replay, draw (`terms`: also the chosen plans' two MI-UCB terms over the mission,
+    deploy/plot_terms.py). Returns what was written and the final belief (for callers/tests)."""
     run = load_run(path)
     scenario = find_scenario(run, team)
     frames, belief, world = replay(scenario, run)
     k = frame_index(frames, step)
+    if terms:
+        if not any(t for _, t in run.terms):
+            raise PlotError(f"{path}: the run recorded no plan terms (a run of robots that do "
+                            "not plan, or made before the terms were recorded)")
+        draw_terms(terms, [(f"{scenario.name}, seed {run.seed}: the chosen plans' terms",
+                            scenario, run.terms)])
     fig = Figure(scenario, world, run, frames)
     try:
         if png:
@@ -332,7 +352,7 @@ def plot(path: str, team: str | None = None, png: str | None = None, gif: str | 
     finally:
         fig.close()
     return {"run": run, "frames": frames, "belief": belief, "step": frames[k].step,
-            "png": png, "gif": gif}
+            "png": png, "gif": gif, "terms": terms}
 
 
 def run_of_record(scenario: Scenario, seed: int, result: dict) -> Run:
@@ -340,7 +360,8 @@ def run_of_record(scenario: Scenario, seed: int, result: dict) -> Run:
     steps = [(0, {})] + [(int(h["step"]), {r: (float(x), float(y))
                                            for r, (x, y) in h["poses"].items()})
                          for h in result["history"]]
-    return Run("results", scenario.name, seed, steps, list(result["confirmations"]), None)
+    return Run("results", scenario.name, seed, steps, list(result["confirmations"]), None,
+               terms=history_terms(result["history"]))
 
 
 def side_by_side(path: str | Path, panels: list[tuple[str, Scenario, Run]]) -> Path:

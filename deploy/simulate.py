@@ -50,9 +50,10 @@ def lockstep(scenario: Scenario, seed: int, drop: float = 0.0
                     if p.robot != a.robot and (drop <= 0 or lossy.random() >= drop):
                         a.on_plan(p)
         actions = {r: agents[r].decide() for r in ids}
+        terms = {r: t for r in ids if (t := agents[r].plan_terms()) is not None}
         readings = [agents[r].observe(world.step(r, step, actions[r]), actions[r]) for r in ids]
         exchange_readings(readings)
-        yield step_record(world, step, actions), world, agents
+        yield step_record(world, step, actions, terms), world, agents
 
 
 def simulate(scenario: Scenario, seed: int,

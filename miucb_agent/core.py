@@ -95,6 +95,11 @@ class AgentCore:
             self._chosen = (self.step, self.policy.action(self.pose, self.step))
         return self._chosen[1]
 
+    def plan_terms(self) -> tuple[float, float] | None:
+        """The MI part and delta x CGF part of the plan `decide` acts on (call it right after
+        `decide`, before `observe`); None for a robot that does not plan (a policy)."""
+        return None if self.policy is not None else self.planner.chosen_terms()
+
     def observe(self, result: StepResult, action: int | None = None) -> Reading:
         """Take the world's reply to our step (or start look): move, fuse our own reading, and
         return it for the team. Call `refresh` once teammates' readings are fused too."""

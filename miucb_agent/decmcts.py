@@ -39,6 +39,7 @@ from .objectives import (
     differences,
     localize,
     plan_footprint,
+    plan_terms,
 )
 from .rollout_kernel import RolloutScorer, packed
 
@@ -810,6 +811,19 @@ class DecMCTS:
         if not self.X:
             return ()
         return self.X[max(range(len(self.X)), key=lambda i: (self.q[i], -i))]
+
+    def chosen_terms(self) -> tuple[float, float] | None:
+        """The MI-UCB terms (MI part, delta x CGF part) of the chosen sequence's difference
+        reward against the teammates' mean field as it stands now (what X is ranked by, with
+        the teammates' latest plans); None if there is no chosen sequence. Reads the planner's
+        state only: no random number is drawn, nothing the search uses changes."""
+        if not self.X or self._local_values is None:
+            return None
+        seq = self.X[max(range(len(self.X)), key=lambda i: (self.q[i], -i))]
+        cells = [self.grid.cell_of(p) for p in self.motion.rollout_poses(self.root_pose, seq)]
+        if not cells:
+            return None
+        return plan_terms(self._local_values, *self._mean_miss(), self._own(cells))
 
     def best_action(self) -> int:
         """First primitive of the chosen sequence; HOLD if no primitive is legal or nothing

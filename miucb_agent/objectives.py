@@ -236,6 +236,27 @@ def differences(a: TeamField, b: TeamField, own: PlanFootprint) -> tuple[float, 
     return fa, fb
 
 
+def plan_terms(values: CellValues, miss_scout: np.ndarray, miss_task: np.ndarray,
+               own: PlanFootprint) -> tuple[float, float]:
+    """MI-UCB's two terms of a robot's difference reward for its plan `own`, given its
+    teammates' joint (scout, task) miss probabilities per cell: the information part
+    `I(own, others) - I(others)` and `delta (CGF(own, others) - CGF(others))`, whatever
+    objective chose the plan (so that methods can be compared on how they trade the two).
+    Under mi_ucb their sum is `TeamField(values, (), (miss_scout, miss_task)).difference(own)`,
+    the same operations in the same order."""
+    sc, tc = own.scout_cells, own.task_cells
+    mi = 0.0
+    if len(sc):
+        mi = float(-np.dot(miss_scout[sc] * values.info[sc], np.expm1(own.scout_logmiss)))
+    cgf_part = 0.0
+    if len(tc):
+        a = values.a[tc]
+        z = miss_task[tc] * a
+        cgf_part = values.delta * float(
+            (np.log1p(a - z * np.exp(own.task_logmiss)) - np.log1p(a - z)).sum())
+    return mi, cgf_part
+
+
 def dense_team_objective(values: CellValues, plans: Sequence[tuple[Sequence[int],
                          Footprints | None, Footprints | None]]) -> float:
     """g over a joint plan, the plain way: a dense visibility map per pose. The reference the

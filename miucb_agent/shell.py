@@ -268,8 +268,8 @@ class AgentShell:
             return None
         return m
 
-    def _step(self, step: int, action: int):
-        reply = self.world.act(step, action, self._idle)
+    def _step(self, step: int, action: int, terms: tuple[float, float] | None = None):
+        reply = self.world.act(step, action, self._idle, terms)
         result = reply_to_result(reply)
         with self._belief_lock:
             reading = self.core.observe(result, action if step > 0 else None)
@@ -456,7 +456,7 @@ class AgentShell:
                         if r in have:
                             self.core.on_plan(have[r].to_core())
                     self.plans.pop((at, rnd), None)
-                self._step(step, self.core.decide())
+                self._step(step, self.core.decide(), self.core.plan_terms())
             except Behind as e:  # the team went on without us: hold in the open step
                 log.warning("behind: step %d is closed, the world is at %d", step, e.open_step)
                 step = e.open_step
@@ -475,7 +475,7 @@ class AgentShell:
             if self.world.clock.step > done_step:
                 done_step = self.world.clock.step
                 try:
-                    self._step(done_step, self.core.decide())
+                    self._step(done_step, self.core.decide(), self.core.plan_terms())
                     self._reconcile(done_step - 1)
                     self.core.refresh()
                 except Behind as e:  # too late for that step: the next one is open

@@ -86,11 +86,14 @@ class WorldLink:
         if self.clock is not None and self.clock.state == "done":
             raise MissionOver
 
-    def act(self, step: int, action: int, idle: Callable[[], None]) -> StepReply:
-        """Ask the world to execute our step; retry with backoff, calling `idle` meanwhile
-        (it drains the inbox and, in real time, plans). Raises Behind if the world has moved
-        past `step`."""
-        req = encode(StepRequest(robot=self.robot, step=step, action=action))
+    def act(self, step: int, action: int, idle: Callable[[], None],
+            terms: tuple[float, float] | None = None) -> StepReply:
+        """Ask the world to execute our step (`terms`: the MI-UCB terms of the plan the action
+        comes from, for the world's record); retry with backoff, calling `idle` meanwhile (it
+        drains the inbox and, in real time, plans). Raises Behind if the world has moved past
+        `step`."""
+        mi, cgf = terms if terms is not None else (None, None)
+        req = encode(StepRequest(robot=self.robot, step=step, action=action, mi=mi, cgf=cgf))
         backoff = 0.05
         while True:
             raw = self.bus.query(self.keys.step(self.robot), req, timeout=2.0)

@@ -11,8 +11,9 @@ main thread only keeps time, watches liveliness and publishes the clock.
 A world that crashed is restarted with `resume`: the open step, poses, distances, confirmations
 and history come back from the ledger, and the replies of the open step are regenerated (sensing
 is seeded per robot and step), so a robot retrying its step gets the very reply it missed. The
-perception failures' records (lost confirmations, obstacles discovered) are re-derived the same
-way, by replaying every recorded look.
+perception failures' records (lost confirmations, obstacles discovered) and the mechanism
+metrics' (each target's readings, the scouts' coverage) are re-derived the same way, by replaying
+every recorded look.
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ class WorldServer:
         self.step = 0
         self.state = "waiting"
         self.actions: dict[int, dict[str, int]] = {}
+        self.terms: dict[int, dict[str, tuple[float, float]]] = {}  # robots' plan terms
         self.replies: dict[str, tuple[int, bytes]] = {}  # robot -> its latest (step, reply)
         self.history: list[StepRecord] = []
         self.rejected = Rejections(bus, log)
@@ -99,14 +101,15 @@ class WorldServer:
         self.step = int(meta.get("open_step", 0))
         for c in ledger.confirmations():  # first: what a replayed look lost depends on them
             w.confirmed[c["cell"]] = Confirmation(c["cell"], c["robot"], c["step"])
-        perception = w.perception.active or not w.obstacles_known
         for row in ledger.steps():  # in step order, so each robot ends at its latest pose
             st = w.robots[row["robot"]]
             pose = (row["x"], row["y"])
             self.actions.setdefault(row["step"], {})[row["robot"]] = row["action"]
-            if perception or row["step"] == self.step:
-                obs = w.replay_look(row["robot"], row["step"], pose, row["action"],
-                                    bool(row["ok"]))
+            if row["mi"] is not None and row["cgf"] is not None:
+                self.terms.setdefault(row["step"], {})[row["robot"]] = (row["mi"], row["cgf"])
+            # every look again: the mechanism metrics (and perception failures) are noted
+            # from the looks, as the world made them
+            obs = w.replay_look(row["robot"], row["step"], pose, row["action"], bool(row["ok"]))
             st.pose, st.distance, st.step = pose, row["distance"], row["step"]
             if row["step"] == self.step:  # the reply it may not have received: regenerate it
                 res = StepResult(bool(row["ok"]), row["reason"], obs, ())
@@ -117,7 +120,7 @@ class WorldServer:
         for t in range(1, self.step):
             for row in (r for r in rows if r["step"] == t):
                 poses[row["robot"]] = (row["x"], row["y"])
-            rec = step_record(w, t, self.actions.get(t, {}))
+            rec = step_record(w, t, self.actions.get(t, {}), self.terms.get(t))
             rec.poses = {r: poses[r] for r in rec.actions if r in poses}
             self.history.append(rec)
         # wait only for the robots still in the mission when the world went down (those that
@@ -183,15 +186,20 @@ class WorldServer:
                else self.world.step(req.robot, req.step, req.action))
         action = req.action if req.step else HOLD
         self.actions.setdefault(req.step, {})[req.robot] = action
+        terms = (req.mi, req.cgf) if req.step and req.mi is not None and req.cgf is not None \
+            else None
+        if terms is not None:
+            self.terms.setdefault(req.step, {})[req.robot] = terms
         reply = encode(_reply(req.robot, res, st.distance, self.step))
         self.replies[req.robot] = (req.step, reply)
         if self.ledger is not None:
             o = res.observation
             self.ledger.record_step(req.step, req.robot, action, res.ok, res.reason, o.pose,
                                     st.distance, len(o.scout_cells), int(o.scout_y.sum()),
-                                    len(o.task_cells), list(res.new_confirmations))
+                                    len(o.task_cells), list(res.new_confirmations), terms)
             for c in res.new_confirmations:
-                self.ledger.record_confirmation(c, req.robot, req.step)
+                self.ledger.record_confirmation(
+                    self.world.mechanism.credit(c, req.robot, req.step))
         self.events.put(("acted", req.robot))
         return reply
 
@@ -223,7 +231,8 @@ class WorldServer:
         record it, then open the next step or end the mission. Called under the lock."""
         t = self.step
         if t > 0:
-            self.history.append(step_record(self.world, t, self.actions.get(t, {})))
+            self.history.append(step_record(self.world, t, self.actions.get(t, {}),
+                                            self.terms.get(t)))
             log.info("step %d/%d done: %d/%d targets confirmed", t, self.scenario.mission.steps,
                      len(self.world.confirmed), len(self.world.targets))
             self.tell("step")
@@ -304,8 +313,11 @@ class WorldServer:
                         ", ".join(f"{k} {n}" for k, n in sorted(rejected.items())))
         else:
             log.info("rejected messages: none")
-        return MissionResult.from_world(self.world, self.step, self.history,
-                                        time.monotonic() - self.t0)
+        result = MissionResult.from_world(self.world, self.step, self.history,
+                                          time.monotonic() - self.t0)
+        if self.ledger is not None:
+            self.ledger.set_meta(mechanism=result.mechanism)
+        return result
 
 
 def _reply(robot: str, res: StepResult, distance: float, open_step: int) -> StepReply:

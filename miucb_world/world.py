@@ -17,6 +17,7 @@ import numpy as np
 from .kernel.geometry import Footprints, GridMap, MotionModel, Pose
 from .kernel.scenario import RobotSpec, Scenario, ScenarioError, ScoutSensor, TaskSensor
 from .kernel.sensing import HOLD, Observation, StepResult
+from .mechanism import MechanismTracker
 
 UNREPORTED_SALT = 0x0B5C0DE  # the lost-confirmation draws' own stream
 
@@ -114,6 +115,7 @@ class World:
         self.discovered: dict[int, Discovery] = {}
         self.bumps: dict[tuple[str, int], int] = {}  # (robot, step) -> obstacle it ran into
         self.robots: dict[str, RobotState] = {}
+        self.mechanism = MechanismTracker(scenario, self.grid, self.truth)
         self._motion: dict[float, MotionModel] = {}
         for k, spec in enumerate(scenario.robots):
             st = RobotState(spec=spec, index=k, pose=(float(spec.start[0]), float(spec.start[1])))
@@ -236,9 +238,13 @@ class World:
 
     def _record_perception(self, obs: Observation, lost: np.ndarray, bumped: int = -1) -> None:
         """Note lost confirmations (of targets not confirmed in an earlier step: re-seeing a
-        known target loses nothing) and first sightings of obstacles; both are sets keyed
-        so that the order in which robots ask does not matter."""
+        known target loses nothing), first sightings of obstacles, and the look for the
+        mechanism metrics; all are sets keyed so that the order in which robots ask does not
+        matter."""
         robot, step = obs.robot, obs.step
+        self.mechanism.look(robot, step, obs.scout_cells, obs.scout_y,
+                            np.concatenate([obs.task_cells, lost]) if len(lost)
+                            else obs.task_cells)
         if bumped >= 0:
             self.bumps[(robot, step)] = bumped
         for c in lost.tolist():

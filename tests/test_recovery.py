@@ -91,5 +91,10 @@ def test_world_killed_and_resumed_loses_and_doubles_nothing(tmp_path):
     after = db.execute("SELECT cell, robot, step FROM confirmations ORDER BY step, cell").fetchall()
     rows = db.execute("SELECT step, robot FROM steps").fetchall()
     assert sorted(final, key=lambda c: (c[2], c[0])) == after
+    # the mechanism metrics re-derived by the resumed world agree with its ledger
+    credit = db.execute("SELECT cell, robot, step, cue_step, delegated FROM confirmations "
+                        "ORDER BY step, cell").fetchall()
+    assert credit == [(c["cell"], c["robot"], c["step"], c["cue_step"], int(c["delegated"]))
+                      for c in results["mechanism"]["confirmations"]]
     assert len(rows) == len(set(rows)) >= steps_before  # each (step, robot) once
     assert results["completed"] and len(results["history"]) == results["steps"]

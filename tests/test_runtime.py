@@ -51,6 +51,18 @@ def test_processes_reproduce_simulate_and_ledger_agrees(tmp_path):
             assert (h["step"], robot, action) in rows
     conf = db.execute("SELECT cell, robot, step FROM confirmations ORDER BY step, cell").fetchall()
     assert [tuple(c.values()) for c in results["confirmations"]] == conf
+    # the mechanism metrics: the same in the results, the simulation and the ledger
+    assert results["mechanism"] == sim["mechanism"]
+    terms = {(s, r): [mi, cgf] for s, r, mi, cgf in db.execute(
+        "SELECT step, robot, mi, cgf FROM steps WHERE step > 0")}
+    assert terms == {(h["step"], r): t for h in results["history"] for r, t in h["terms"].items()}
+    credit = db.execute("SELECT cell, robot, step, task_only, first_look, cue_step, delegated "
+                        "FROM confirmations ORDER BY step, cell").fetchall()
+    assert credit == [(c["cell"], c["robot"], c["step"], int(c["task_only"]), c["first_look"],
+                       c["cue_step"], int(c["delegated"]))
+                      for c in results["mechanism"]["confirmations"]]
+    meta = dict(db.execute("SELECT key, value FROM meta").fetchall())
+    assert json.loads(meta["mechanism"]) == results["mechanism"]
     assert "Traceback" not in "".join(logs.values())
 
 

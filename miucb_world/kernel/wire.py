@@ -73,6 +73,10 @@ class StepRequest(Message):
     robot: str = Field(max_length=32)
     step: int = Field(ge=0, le=1_000_000)
     action: int = Field(ge=-1, le=63)
+    # the MI-UCB terms of the plan the action comes from, for the world's record (None: the
+    # robot does not plan, or this is the start look)
+    mi: float | None = None
+    cgf: float | None = None
 
 
 class StepReply(Message):
