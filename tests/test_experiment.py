@@ -81,8 +81,14 @@ def test_outputs_resume_extend_refuse_and_processes(tiny, tmp_path, capsys):
                               "rel_improvement_median", "rel_improvement_mean", "wins"} <= set(cmp)
     assert summary["configs"]["d-0.25"]["methods"]["mi_ucb"]["n"] == 2
     assert len(summary["fraction_over_time"]["d-0.5"]["mi_ucb"]["median"]) == 5
+    mech = summary["configs"]["d-0.5"]["methods"]["mi_ucb"]["mechanism"]
+    assert mech["runs"] == 2 and mech["term_steps"] == 2 * 2 * 4  # runs x robots x steps
+    assert mech["confirmations"] == sum(
+        x["metrics"]["confirmed"] for x in recs if (x["config"], x["method"]) == ("d-0.5",
+                                                                                "mi_ucb"))
+    assert "mechanism per method" in stdout
     for fig in ("fig_box.png", "fig_over_time.png", "fig_vs_value.png", "fig_improvement.png",
-                "fig_example.png"):  # the example is replayed and checked against the run
+                "fig_example.png", "fig_terms.png"):  # the example is replayed and checked
         assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", fig
     assert "mi_ucb minus each other method" in stdout and "8/8 runs" in err
 

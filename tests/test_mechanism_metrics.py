@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
+from deploy.experiment import mechanism as pooled
 from deploy.plot import replay, run_of_record
 from deploy.simulate import lockstep, simulate, split_budget
 from miucb_world.kernel.bus import MemoryBus
@@ -331,7 +332,30 @@ def test_dithering_counts_a_pose_just_beyond_a_step_as_moving_on():
     assert dithering(poses, starts, {"a": 2.5}, [])["dithering"] == 1
 
 
-# ---- the ledger, read back ---------------------------------------------------------------
+# ---- per method, pooled ------------------------------------------------------------------------
+
+def test_pooling_sums_counts_and_shares_over_runs():
+    def run(deleg, conf, task_only, cov, steps, dith, terms):
+        return {"confirmations": [{}] * conf, "delegations": deleg,
+                "task_only_confirmations": task_only, "scout_coverage": cov,
+                "dithering": {"robot_steps": steps, "dithering": dith},
+                "terms": {"all": {"n": terms[0], "mi_sum": terms[1], "cgf_sum": terms[2]},
+                          "scouts": {"n": 0, "mi_sum": 0.0, "cgf_sum": 0.0}}}
+
+    got = pooled.pool([run(1, 2, 1, 0.5, 10, 2, (4, 8.0, 1.0)), None,
+                       run(0, 0, 0, 0.25, 30, 3, (6, 2.0, 2.0))])
+    assert got["runs"] == 2 and got["delegations"] == 1 and got["delegations_per_run"] == 0.5
+    assert got["task_only_share"] == 0.5 and got["scout_coverage"] == 0.375
+    assert got["dithering_share"] == 5 / 40
+    assert (got["mi_mean"], got["cgf_mean"]) == (1.0, 0.3) and got["scout_mi_mean"] is None
+    assert pooled.pool([None]) is None
+    summary = {"configs": {"two": {"methods": {"mi_ucb": {"mechanism": got},
+                                               "lawnmower": {"mechanism": None}}}}}
+    rows = pooled.table(summary)
+    assert rows[-1].split() == ["two", "mi_ucb", "2", "1", "0.500", "0.375", "0.125", "1.000",
+                                "0.300", "-", "-"]
+    assert len(rows) == 4  # a blank line, the legend, the header, one method
+
 
 def test_ledger_of_a_simulated_style_record_reads_back_in_plot(tmp_path):
     """The terms the world stores in its ledger come back from it as the plot reads them."""

@@ -1,6 +1,7 @@
 """The figures (matplotlib, off-screen): a box plot per configuration, the fraction confirmed over
-time, the metric against the swept value, the improvement over the baseline, and one mission per
-method side by side. Kept apart so that only drawing needs matplotlib."""
+time, the metric against the swept value, the improvement over the baseline, one mission per
+method side by side, and the same missions' chosen-plan terms (MI part, delta x CGF part) over
+the steps. Kept apart so that only drawing needs matplotlib."""
 
 from __future__ import annotations
 
@@ -165,4 +166,11 @@ def write_figures(out: Path, exp: Experiment, cells: Sequence[Cell], summary: di
                    run_of_record(c.scenario, seed, records[(first, c.method.name, seed)]["result"]))
                   for c in shown]
         written.append(side_by_side(out / "fig_example.png", panels))
+        # the same missions' chosen-plan terms, per robot over the steps
+        from ..plot_terms import draw_terms
+
+        terms = [(f"{c.method.name} ({first}), seed {seed}", c.scenario, run.terms)
+                 for c, (_, _, run) in zip(shown, panels, strict=True)]
+        if any(t for _, _, ts in terms for _, t in ts):
+            written.append(draw_terms(out / "fig_terms.png", terms))
     return written

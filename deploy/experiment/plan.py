@@ -75,7 +75,7 @@ def confirmed_over_time(result: dict, steps: int) -> list[int]:
 
 
 COMPARED_KEYS = ("confirmations", "distance", "fraction", "reward_per_distance", "steps",
-                 "history")
+                 "history", "mechanism")
 METRIC_KEYS = ("fraction", "confirmed", "targets", "reward_per_distance", "total_distance",
                "steps", "completed")
 
@@ -90,7 +90,7 @@ def run_record(experiment: str, cell_key: tuple[str, str], value: float | None, 
         "metrics": {k: result[k] for k in METRIC_KEYS},
         "confirmed_over_time": confirmed_over_time(result, mission_steps),
         "wall_seconds": round(wall, 3),
-        "result": {k: result[k] for k in COMPARED_KEYS},
+        "result": {k: result[k] for k in COMPARED_KEYS},  # mechanism: the summary reads it
     }
 
 

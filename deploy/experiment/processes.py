@@ -21,9 +21,15 @@ from .store import read_jsonl
 
 
 def compare_results(process: dict, inproc: dict) -> list[str]:
-    """The keys of COMPARED_KEYS on which a results.json and an in-process run differ."""
-    a = json.loads(json.dumps({k: process.get(k) for k in COMPARED_KEYS}))
-    return [k for k in COMPARED_KEYS if a[k] != inproc.get(k)]
+    """The keys of COMPARED_KEYS on which a results.json and an in-process run differ. A key
+    the in-process record does not hold (a record made before the key was added, on the same
+    planner) is not compared, nor is such a key of its history's steps."""
+    a = json.loads(json.dumps({k: process.get(k) for k in COMPARED_KEYS if k in inproc}))
+    old = inproc.get("history")
+    if isinstance(a.get("history"), list) and old and isinstance(old[0], dict):
+        keys = set(old[0])
+        a["history"] = [{k: v for k, v in h.items() if k in keys} for h in a["history"]]
+    return [k for k in COMPARED_KEYS if k in inproc and a[k] != inproc[k]]
 
 
 def write_team_yaml(path: Path, scenario: Scenario, deploy_sections: dict) -> None:

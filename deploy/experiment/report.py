@@ -1,6 +1,6 @@
-"""The report, pure given the records: summary.json (each method's statistics, the paired
-comparisons by seed, the fraction confirmed over time) and the table of statistics the command
-prints."""
+"""The report, pure given the records: summary.json (each method's statistics and mechanism
+metrics, the paired comparisons by seed, the fraction confirmed over time) and the table of
+statistics the command prints."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from . import mechanism
 from .plan import Cell, run_metric
 from .registry import TUNING_SEEDS, Experiment
 
@@ -42,7 +43,9 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
                 **stats.describe(vals),
                 "mean_ci": list(stats.bootstrap_ci(vals, seed=COMPARE_SEED)) if vals else None,
                 "wall_seconds_mean": stats.mean([runs[s]["wall_seconds"] for s in runs])
-                if runs else None}
+                if runs else None,
+                "mechanism": mechanism.pool([runs[s]["result"].get("mechanism")
+                                             for s in sorted(runs)])}
             entry["scenario_hash"][cell.method.name] = cell.hash
         a_key = (conf.name, exp.compare)
         if a_key in by_cell:
@@ -78,6 +81,10 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
             "wilcoxon": "normal approximation with tie correction, zeros dropped (Wilcoxon's "
                         "zero method), no continuity correction",
             "relative_improvement": "(a - b) / |b|; null when b is 0",
+            "mechanism": "per method, pooled over its runs: delegations, task-only share of "
+                         "confirmations, scouts' coverage, dithering, the chosen plans' mean MI "
+                         "and delta x CGF parts; defined in docs/results.md, 'The mechanism "
+                         "metrics'",
             "implementation": stats.IMPLEMENTATION,
         },
     }
@@ -126,7 +133,7 @@ def _p(x: float | None) -> str:
 
 def format_table(summary: dict) -> str:
     """The summary as the text the command prints: a line per (configuration, method), then the
-    paired comparisons and the multi-process verdict."""
+    paired comparisons, the mechanism metrics and the multi-process verdict."""
     lines = [f"{summary['experiment']}: {summary['metric']}, seeds "
              f"{summary['seeds'][0]}..{summary['seeds'][1]}" if summary["seeds"] else
              summary["experiment"]]
@@ -164,6 +171,7 @@ def format_table(summary: dict) -> str:
         lines += ["", f"{compare} minus each other method, paired by seed (p: two-sided "
                   "sign-flip and Wilcoxon; rel.: improvement of the median / mean; W/L/T: "
                   f"seeds where {compare} is above / below / equal):", head, *rows]
+    lines += mechanism.table(summary)
     if summary.get("processes"):
         ok = summary["processes_agree"]
         lines.append("")
