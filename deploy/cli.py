@@ -533,8 +533,8 @@ def _add_plot(sub: _Commands) -> None:
     pl.add_argument("--step", type=_seed, metavar="N",
                     help="the step to draw in the PNG (default: the last)")
     pl.add_argument("--terms", metavar="OUT.png", type=_output_file,
-                    help="also write a PNG of each robot's chosen plan over the steps: its MI "
-                    "part and its delta x CGF part")
+                    help="also write a PNG of the MI part and the delta x CGF part of each "
+                    "robot's chosen plan, over the steps")
     pl.set_defaults(func=cmd_plot)
 
 
