@@ -32,12 +32,15 @@ from miucb_world.kernel.scenario import PlannerParams, Scenario
 from miucb_world.kernel.sensing import HOLD
 
 from .objectives import (
+    EXACT,
     CellValues,
     PlanFootprint,
     TeamField,
     WindowFootprints,
     differences,
+    joint_counts,
     localize,
+    mean_counts,
     plan_footprint,
 )
 from .rollout_kernel import RolloutScorer, packed
@@ -157,6 +160,9 @@ class DecMCTS:
         self.scout, self.task = self._footprints(spec)
         self._scorer = RolloutScorer(self.grid.n, self.scout, self.task) if self.compiled \
             else None
+        # mi_ucb_exact: footprints carry the scout looks' seen-count pmf (set_values keeps it
+        # in step with the objective planned for)
+        self._counts = scenario.mission.objective == EXACT
         self.teammates: dict[str, _Teammate] = {}
         for r in scenario.robots:
             if r.id != robot:
@@ -263,6 +269,7 @@ class DecMCTS:
         self._own_cache: dict[tuple[int, ...], list[int] | PlanFootprint] = {}
         self._field_cache: dict[tuple, TeamField | SimpleNamespace] = {}
         self._dense_rows: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._local_plans: dict[tuple[str, int], list[PlanFootprint]] = {}  # mi_ucb_exact
         self._eval_cache: dict[tuple, float] = {}
         self._cond: dict[tuple[int, ...], float] = {}  # E_q[f | x] per x, see _update_distribution
         self._cond_for: tuple | None = None  # (teammate samples, reward range) it holds for
@@ -280,6 +287,10 @@ class DecMCTS:
 
     def set_values(self, values: CellValues) -> None:
         """New belief: new cell values. Tree statistics stay and fade by discounting."""
+        if values.exact != self._counts:  # another objective than the scenario's
+            self._counts = values.exact
+            for tm in self.teammates.values():
+                self._refresh_teammate(tm)
         self.values = values
         self._local_values = values.restrict(self.window)
         self._field_cache.clear()
@@ -343,10 +354,10 @@ class DecMCTS:
                         continue
                 poses = tm.motion.rollout_poses(tm.pose, seq[skip:])
                 cells = [self.grid.cell_of(p) for p in poses] or [here]
-                fps.append(plan_footprint(cells, tm.scout, tm.task, n))
+                fps.append(plan_footprint(cells, tm.scout, tm.task, n, self._counts))
                 probs.append(qx)
         if not fps:  # not heard from: assume it stays where it was last seen
-            fps, probs = [plan_footprint([here], tm.scout, tm.task, n)], [1.0]
+            fps, probs = [plan_footprint([here], tm.scout, tm.task, n, self._counts)], [1.0]
         z = sum(probs)
         tm.footprints = fps
         tm.probs = [p / z for p in probs]
@@ -381,6 +392,8 @@ class DecMCTS:
         additions as TeamField, so the same values. With many teammates most sampled combos are
         new, and building them sparsely was half a step's time."""
         v = self._local_values
+        if v.exact:
+            return self._packed_exact(combo)
         ls, lt = np.zeros(len(self.window)), np.zeros(len(self.window))
         for r, version, i in combo:
             rows = self._dense_rows.get((r, version))
@@ -399,6 +412,20 @@ class DecMCTS:
             np.log1p(v.a - out[1], out=out[2])
         return SimpleNamespace(packed=out, nbytes=out.nbytes)
 
+    def _packed_exact(self, combo: tuple) -> SimpleNamespace:
+        """`_packed_field` under mi_ucb_exact: a TeamField of the combo's window footprints
+        (kept per teammate version), packed for a plan of up to `horizon` poses. Built as the
+        pure path builds it, so the same values."""
+        fps = []
+        for r, version, i in combo:
+            local = self._local_plans.get((r, version))
+            if local is None:
+                local = self._local_plans[(r, version)] = [
+                    localize(f, self.g2l) for f in self.teammates[r].footprints]
+            fps.append(local[i])
+        out = packed(TeamField(self._local_values, fps), self.params.horizon)
+        return SimpleNamespace(packed=out, nbytes=out.nbytes)
+
     def _dense_plans(self, tm: _Teammate) -> tuple[np.ndarray, np.ndarray]:
         """Each of a teammate's plans as dense (scout, task) log-miss over the window."""
         n = len(self.window)
@@ -410,17 +437,18 @@ class DecMCTS:
         return ds, dt
 
     # ---- rollout policy -------------------------------------------------------------------------
-    def _potential(self, miss_s: np.ndarray, miss_t: np.ndarray) -> np.ndarray:
+    def _potential(self, scout_worth: np.ndarray, miss_t: np.ndarray) -> np.ndarray:
         """The rollout heuristic over the window: what a look from near each cell is worth to
-        this robot. The cell values, scaled by the teammates' mean miss probabilities, spread
-        by each own sensor's visibility kernel, then blurred over a few primitives so that
-        value some steps away still pulls. It ignores the overlap of the robot's own looks (a
-        rollout keeps away from where it has been instead) and only orders moves: every plan
-        is still scored exactly. Cost: two or three FFTs of the window per belief or teammate
-        change."""
+        this robot. The cell values, scaled by the teammates' mean miss probabilities (a
+        scout look's worth is the mean field's `w_scout`; under mi_ucb_exact what one more look
+        that sees the cell adds to theirs), spread by each own sensor's visibility kernel,
+        then blurred over a few primitives so that value some steps away still pulls. It
+        ignores the overlap of the robot's own looks (a rollout keeps away from where it has
+        been instead) and only orders moves: every plan is still scored exactly. Cost: two
+        or three FFTs of the window per belief or teammate change."""
         v, g = self._local_values, self.grid
-        scout_worth = v.info * miss_s
-        task_worth = (v.delta * np.log1p(v.a) if v.kind == "mi_ucb" else v.open_p) * miss_t
+        task_worth = (v.delta * np.log1p(v.a) if v.kind in ("mi_ucb", EXACT) else v.open_p
+                      ) * miss_t
         terms = []
         if self.scout is not None and v.kind != "expectimax":
             s = self.scout.sensor
@@ -468,16 +496,30 @@ class DecMCTS:
             mt *= 1.0 - et
         return ms, mt
 
+    def _mean_seen(self) -> np.ndarray | None:
+        """mi_ucb_exact: the teammates' joint seen-count pmf per window cell over their plan
+        distributions (each teammate's mean pmf, convolved: exact, as their choices are
+        independent and the information is linear in the pmf); None for other objectives."""
+        if not self._local_values.exact:
+            return None
+        n = len(self.window)
+        parts = []
+        for tm in self.teammates.values():
+            local = [localize(f, self.g2l) for f in tm.footprints]
+            parts.append(mean_counts([(f.scout_cells, f.scout_seen) for f in local],
+                                     tm.probs, n))
+        return joint_counts(parts, n)
+
     def _teammate_epoch(self) -> None:
         """What depends on the teammates' distributions as a whole, rebuilt on first use
         after any of them changed: the potential and the mean-field team."""
         miss = self._mean_miss()
         self._ranked = {}
         self._goal_moves: dict[tuple[Pose, int], tuple | None] = {}
-        self._h = self._potential(*miss)
-        self._mean_field = TeamField(self._local_values, (), miss)
+        self._mean_field = TeamField(self._local_values, (), miss, self._mean_seen())
+        self._h = self._potential(self._mean_field.w_scout, miss[1])
         if self.compiled:
-            self._mean_packed = packed(self._mean_field)
+            self._mean_packed = packed(self._mean_field, self.params.horizon)
             self._scorer.set_values(self._local_values)
 
     def _ring(self, c: int) -> tuple[int, ...]:
@@ -516,7 +558,8 @@ class DecMCTS:
     # ---- search -------------------------------------------------------------------------------
     def _own(self, cells: list[int]) -> PlanFootprint:
         """The own plan's footprint, in window indices."""
-        return plan_footprint(cells, self._scout_w, self._task_w, len(self.window))
+        return plan_footprint(cells, self._scout_w, self._task_w, len(self.window),
+                              self._counts)
 
     def _expand(self, node: int) -> int:
         """Create one untried child of `node` (an unvisited child's D-UCT score is infinite, so

@@ -21,8 +21,10 @@ from miucb_world.kernel.geometry import Footprints
 
 from .objectives import CellValues, TeamField
 
-_MODES = {"info": 0, "expectimax": 1, "mi_ucb": 2}
+_MODES = {"info": 0, "expectimax": 1, "mi_ucb": 2, "mi_ucb_exact": 3}
+EXACT_MODE = 3
 _kernel = None
+_kernel_exact = None
 
 
 def _compile():
@@ -95,12 +97,80 @@ def _compile():
             acc[touched[t]] = 0.0
         return ra, rb, -1
 
-    return score
+    @numba.njit(cache=True, nogil=True)
+    def score_exact(cells, table, idx, lm, pv, g2l, fa, fb, av, acc, touched, cnt, pmf,
+                    delta):
+        """`score` under mi_ucb_exact: the information term from the own scout looks'
+        seen-count pmf per cell (built look by look in pose order, as
+        `objectives.plan_footprint(counts=True)` does) against the fields' gain rows: fa/fb
+        rows 0..A-1 the gain of a = 1..A own looks that see the cell, then z and base. pv: each
+        footprint entry's P(visible). cnt/pmf: scratch per window cell (looks so far, the pmf),
+        left zeroed; the caller keeps len(cells) <= A."""
+        for c in cells:
+            if table[c, 0] < 0:
+                return 0.0, 0.0, c
+        zr = fa.shape[0] - 2
+        ns = 0
+        for c in cells:
+            start, length = table[c, 0], table[c, 1]
+            for k in range(start, start + length):
+                j = g2l[idx[k]]
+                if j < 0:
+                    continue
+                m = cnt[j]
+                if m == 0:
+                    touched[ns] = j
+                    ns += 1
+                    pmf[j, 0] = 1.0
+                v = pv[k]
+                w = 1.0 - v
+                for a in range(m + 1, 0, -1):
+                    pmf[j, a] = pmf[j, a] * w + pmf[j, a - 1] * v
+                pmf[j, 0] = pmf[j, 0] * w
+                cnt[j] = m + 1
+        sa = 0.0
+        sb = 0.0
+        for t in range(ns):
+            j = touched[t]
+            for a in range(1, cnt[j] + 1):
+                x = pmf[j, a]
+                sa += x * fa[a - 1, j]
+                sb += x * fb[a - 1, j]
+                pmf[j, a] = 0.0
+            pmf[j, 0] = 0.0
+            cnt[j] = 0
+        nt = 0
+        for c in cells:  # the task looks: the CGF's gain, as under mi_ucb
+            start, length = table[c, 2], table[c, 3]
+            for k in range(start, start + length):
+                j = g2l[idx[k]]
+                if j < 0:
+                    continue
+                if acc[j] == 0.0:
+                    touched[nt] = j
+                    nt += 1
+                acc[j] += lm[k]
+        ga = 0.0
+        gb = 0.0
+        for t in range(nt):
+            u = touched[t]
+            m = math.exp(acc[u])
+            w = av[u]
+            ga += math.log1p(w - fa[zr, u] * m) - fa[zr + 1, u]
+            gb += math.log1p(w - fb[zr, u] * m) - fb[zr + 1, u]
+            acc[u] = 0.0
+        return sa + delta * ga, sb + delta * gb, -1
+
+    return score, score_exact
 
 
-def packed(field: TeamField) -> np.ndarray:
-    """A field's per-cell arrays as the kernel reads them: rows w_scout, z, base (0 if none)."""
+def packed(field: TeamField, looks: int = 1) -> np.ndarray:
+    """A field's per-cell arrays as the kernel reads them: rows w_scout, z, base (0 if none);
+    under mi_ucb_exact rows gain_1..gain_looks (`TeamField.gains`), z, base, where `looks`
+    bounds the own plan's poses."""
     base = np.zeros_like(field.z) if field.base is None else field.base
+    if field.seen is not None:
+        return np.ascontiguousarray(np.vstack([field.gains(looks), field.z, base]))
     return np.ascontiguousarray(np.stack([field.w_scout, field.z, base]))
 
 
@@ -110,13 +180,14 @@ class RolloutScorer:
     map only), and per window (one root) the scratch the kernel sums in."""
 
     def __init__(self, n: int, scout: Footprints | None, task: Footprints | None):
-        global _kernel
+        global _kernel, _kernel_exact
         if _kernel is None:
-            _kernel = _compile()
+            _kernel, _kernel_exact = _compile()
         self.scout, self.task = scout, task
         self.table = np.full((n, 4), -1, dtype=np.int64)
         self.idx = np.zeros(4096, dtype=np.int64)
         self.lm = np.zeros(4096)
+        self.pv = np.zeros(4096)
         self.used = 0
         self.set_window(np.zeros(0, dtype=np.int64), np.full(n, -1, dtype=np.int64))
 
@@ -126,6 +197,8 @@ class RolloutScorer:
         self.g2l = g2l
         self.acc = np.zeros(2 * n)
         self.touched = np.zeros(2 * n, dtype=np.int64)
+        self.cnt = np.zeros(n, dtype=np.int64)  # mi_ucb_exact's scratch
+        self.pmf = np.zeros((n, 1))
 
     def set_values(self, values: CellValues) -> None:
         """The window's cell values (a new belief or a new window)."""
@@ -141,11 +214,13 @@ class RolloutScorer:
             size = max(2 * len(self.idx), self.used + need)
             self.idx = np.concatenate([self.idx, np.zeros(size - len(self.idx), np.int64)])
             self.lm = np.concatenate([self.lm, np.zeros(size - len(self.lm))])
+            self.pv = np.concatenate([self.pv, np.zeros(size - len(self.pv))])
         for s, p in enumerate(parts):
             k = len(p[0]) if p is not None else 0
             self.table[cell, 2 * s], self.table[cell, 2 * s + 1] = self.used, k
             if k:
                 self.idx[self.used:self.used + k] = p[0]
+                self.pv[self.used:self.used + k] = p[1]
                 self.lm[self.used:self.used + k] = p[2]
                 self.used += k
 
@@ -154,9 +229,27 @@ class RolloutScorer:
         """(f_a, f_b) of the own plan through grid cells `cells`, for the packed fields fa and
         fb: `objectives.differences(a, b, plan_footprint(cells, ...))` in window indices."""
         cells = np.array(cells, dtype=np.int64)
+        if self.mode == EXACT_MODE:
+            return self._differences_exact(cells, fa, fb)
         while True:
             ra, rb, missing = _kernel(cells, self.table, self.idx, self.lm, self.g2l, fa, fb,
                                       self.av, self.acc, self.touched, self.mode, self.delta)
+            if missing < 0:
+                return ra, rb
+            self._fill(int(missing))
+
+    def _differences_exact(self, cells: np.ndarray, fa: np.ndarray, fb: np.ndarray
+                           ) -> tuple[float, float]:
+        looks = fa.shape[0] - 2
+        if len(cells) > looks or fb.shape[0] != fa.shape[0]:
+            raise ValueError(f"a plan of {len(cells)} poses against fields packed for "
+                             f"{looks} and {fb.shape[0] - 2} looks")
+        if self.pmf.shape[1] < looks + 1:
+            self.pmf = np.zeros((len(self.cnt), looks + 1))
+        while True:
+            ra, rb, missing = _kernel_exact(cells, self.table, self.idx, self.lm, self.pv,
+                                            self.g2l, fa, fb, self.av, self.acc, self.touched,
+                                            self.cnt, self.pmf, self.delta)
             if missing < 0:
                 return ra, rb
             self._fill(int(missing))

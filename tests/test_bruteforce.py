@@ -472,7 +472,7 @@ def random_obstacle_grid(rng, size=12, frac=0.15) -> GridMap:
 
 
 @pytest.mark.parametrize("which", ["3x3", "12x12"])
-@pytest.mark.parametrize("kind", ["mi_ucb", "expectimax"])
+@pytest.mark.parametrize("kind", ["mi_ucb", "expectimax", "mi_ucb_exact"])
 def test_fast_difference_reward_equals_dense(which, kind):
     rng = np.random.default_rng(11 if which == "3x3" else 12)
     if which == "3x3":
@@ -499,12 +499,14 @@ def test_fast_difference_reward_equals_dense(which, kind):
         for _ in range(int(rng.integers(0, 4))):
             s, t = kinds[int(rng.integers(len(kinds)))]
             others.append((rng.choice(free, int(rng.integers(1, max_len + 1))).tolist(), s, t))
-        field = ob.TeamField(values, [ob.plan_footprint(c, s, t, n) for c, s, t in others])
+        counts = kind == "mi_ucb_exact"  # footprints with their seen-count pmf
+        field = ob.TeamField(values, [ob.plan_footprint(c, s, t, n, counts)
+                                      for c, s, t in others])
         for s, t in kinds[:3]:  # own robot: scout only, task only, both
             cells = rng.choice(free, int(rng.integers(1, max_len + 1))).tolist()
             if trial % 5 == 0:
                 cells = cells + cells[:1]  # a repeated pose
-            own = ob.plan_footprint(cells, s, t, n)
+            own = ob.plan_footprint(cells, s, t, n, counts)
             fast = field.difference(own)
             dense = (ob.dense_team_objective(values, [(cells, s, t)] + others)
                      - ob.dense_team_objective(values, others))
@@ -533,7 +535,7 @@ def test_fast_difference_with_no_teammates_is_own_objective():
         assert ob.TeamField(values, []).difference(empty) == 0.0
 
 
-@pytest.mark.parametrize("kind", ["mi_ucb", "expectimax", "info"])
+@pytest.mark.parametrize("kind", ["mi_ucb", "expectimax", "info", "mi_ucb_exact"])
 def test_expected_difference_enumerates_teammates_distributions(kind):
     """E_q[f_r] over independent teammates' plan distributions equals the weighted sum of the
     dense difference reward over every joint choice (the plan-quality bench's judge)."""
@@ -545,6 +547,7 @@ def test_expected_difference_enumerates_teammates_distributions(kind):
     sfp, tfp = Footprints(g, ss), Footprints(g, ts)
     free = np.flatnonzero(~g.blocked_flat)
     n = g.n
+    counts = kind == "mi_ucb_exact"  # footprints with their seen-count pmf
     for trial in range(8):
         values = ob.CellValues.from_belief(random_belief(g, rng), kind, 0.6)
         teammates = []  # (plans as (cells, scout, task), probabilities)
@@ -554,7 +557,7 @@ def test_expected_difference_enumerates_teammates_distributions(kind):
                      for _ in range(int(rng.integers(1, 4)))]
             teammates.append((plans, rng.dirichlet(np.ones(len(plans)))))
         exact = ob.ExpectedDifference(values, [
-            ([ob.plan_footprint(*p, n) for p in plans], w) for plans, w in teammates])
+            ([ob.plan_footprint(*p, n, counts) for p in plans], w) for plans, w in teammates])
         for s, t in [(sfp, tfp), (None, tfp), (sfp, None)]:
             cells = rng.choice(free, int(rng.integers(1, 6))).tolist()
             own = (cells, s, t)
@@ -568,5 +571,5 @@ def test_expected_difference_enumerates_teammates_distributions(kind):
                     continue
                 want += w * (ob.dense_team_objective(values, [own] + others)
                              - ob.dense_team_objective(values, others))
-            got = exact.value(ob.plan_footprint(*own, n))
+            got = exact.value(ob.plan_footprint(*own, n, counts))
             assert math.isclose(got, want, rel_tol=1e-9, abs_tol=1e-12), (trial, kind)

@@ -32,9 +32,12 @@ def _window(g: GridMap, rng) -> tuple[np.ndarray, np.ndarray]:
     return window, g2l
 
 
-@pytest.mark.parametrize("kind", ["mi_ucb", "expectimax", "info"])
+@pytest.mark.parametrize("kind", ["mi_ucb", "expectimax", "info", "mi_ucb_exact"])
 def test_compiled_scorer_equals_the_pure_path_and_the_dense_objective(kind):
-    rng = np.random.default_rng({"mi_ucb": 1, "expectimax": 2, "info": 3}[kind])
+    rng = np.random.default_rng({"mi_ucb": 1, "expectimax": 2, "info": 3,
+                                 "mi_ucb_exact": 4}[kind])
+    counts = kind == "mi_ucb_exact"  # footprints with the scout looks' seen-count pmf
+    looks = 10  # the longest own plan below: fields are packed for it
     g = random_obstacle_grid(rng, size=14)
     ss = ScoutSensor(kind="scout", range=4.0, visibility=[(0, 0.95), (2, 0.6), (4, 0.2)],
                      line_of_sight=True, p_detect=0.8, p_false=0.1)
@@ -49,7 +52,7 @@ def test_compiled_scorer_equals_the_pure_path_and_the_dense_objective(kind):
         values = ob.CellValues.from_belief(b, kind, float(rng.uniform(0.05, 1.0))).restrict(
             window)
         others = [ob.plan_footprint(rng.choice(free, int(rng.integers(1, 9))).tolist(),
-                                    *kinds[int(rng.integers(3))], g.n)
+                                    *kinds[int(rng.integers(3))], g.n, counts)
                   for _ in range(int(rng.integers(0, 4)))]
         local = [ob.localize(f, g2l) for f in others]
         a = ob.TeamField(values, local)
@@ -63,10 +66,11 @@ def test_compiled_scorer_equals_the_pure_path_and_the_dense_objective(kind):
                 cells += cells[:2]  # poses visited twice
             sw = None if s is None else ob.WindowFootprints(s, g2l)
             tw = None if t is None else ob.WindowFootprints(t, g2l)
-            own = ob.plan_footprint(cells, sw, tw, len(window))
+            own = ob.plan_footprint(cells, sw, tw, len(window), counts)
             pure = ob.differences(a, mean, own)
-            fast = scorer.differences(cells, packed(a), packed(mean))
-            again = scorer.differences(cells, packed(a), packed(mean))  # footprints now held
+            fa, fm = packed(a, looks), packed(mean, looks)
+            fast = scorer.differences(cells, fa, fm)
+            again = scorer.differences(cells, fa, fm)  # footprints now held
             assert fast == again
             for x, y in zip(fast, pure, strict=True):
                 assert math.isclose(x, y, rel_tol=1e-12, abs_tol=1e-15), (trial, s, t, fast,
@@ -75,22 +79,24 @@ def test_compiled_scorer_equals_the_pure_path_and_the_dense_objective(kind):
                 plans = [(cells, s, t)]
                 dense = (ob.dense_team_objective(values, plans)
                          - ob.dense_team_objective(values, []))
-                alone = scorer.differences(cells, packed(ob.TeamField(values, [])),
-                                           packed(mean))[0]
+                alone = scorer.differences(cells, packed(ob.TeamField(values, []), looks),
+                                           fm)[0]
                 assert math.isclose(alone, dense, rel_tol=1e-9, abs_tol=1e-12)
             checked += 1
             nonzero += abs(pure[0]) > 1e-6
     assert checked == 120 and nonzero > 60  # the comparison is not between zeros
 
 
-def test_compiled_planner_is_deterministic_and_its_values_are_the_pure_ones():
-    sc = load_scenario(TEAMS / "paper-two-robots.yaml")
+@pytest.mark.parametrize("kind", ["mi_ucb", "mi_ucb_exact"])
+def test_compiled_planner_is_deterministic_and_its_values_are_the_pure_ones(kind):
+    sc = load_scenario(TEAMS / "paper-two-robots.yaml").with_overrides(
+        mission={"objective": kind})
     plans = []
     for _ in range(2):
         p = DecMCTS(sc, sc.robots[0].id, seed=3)
         assert p.compiled and not PureDecMCTS.compiled
         b = random_belief(p.grid, np.random.default_rng(0), p_detect=0.9, p_false=0.03)
-        p.set_values(ob.CellValues.from_belief(b, "mi_ucb", 1.0))
+        p.set_values(ob.CellValues.from_belief(b, kind, 1.0))
         p.iterate(300)
         a = p.best_action()
         p.advance(a, p.motion.apply(p.root_pose, a), 1)

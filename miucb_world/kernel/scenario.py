@@ -191,9 +191,12 @@ class PlannerParams(_Strict):
 
 class MissionSpec(_Strict):
     steps: int = Field(ge=1, le=100_000)
-    objective: Literal["mi_ucb", "expectimax", "info", "lawnmower", "random"] = Field(
-        "mi_ucb", description="mi_ucb or expectimax (the paper); baselines: info (scouts "
-        "maximise information only, task-only robots expected reward), lawnmower, random")
+    objective: Literal["mi_ucb", "mi_ucb_exact", "expectimax", "info", "lawnmower",
+                       "random"] = Field(
+        "mi_ucb", description="mi_ucb or expectimax (the paper); mi_ucb_exact: MI-UCB with "
+        "the scouts' information computed exactly over repeated looks at a cell; baselines: "
+        "info (scouts maximise information only, task-only robots expected reward), "
+        "lawnmower, random")
     delta: float = Field(0.5, gt=0, le=1, description="MI-UCB weight on the CGF")
     headings: int = Field(8, ge=3, le=64, description="motion primitives per step")
     task_reports_empty: bool = Field(
