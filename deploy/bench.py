@@ -266,8 +266,8 @@ def run_bench(quick: bool = False, seconds: float = 0.8, legacy: bool = False,
     rows: list[tuple[str, Scenario]] = []
     two = load_scenario(shipped_team("paper-two-robots"))
     rows.append(("paper-two-robots", two))
-    for obj in ("expectimax",):
-        rows.append((f"paper-two-robots/{obj[:6]}", two.with_overrides(mission={"objective": obj})))
+    for obj, short in (("expectimax", "expect"), ("mi_ucb_exact", "exact")):
+        rows.append((f"paper-two-robots/{short}", two.with_overrides(mission={"objective": obj})))
     rows.append(("paper-composition", load_scenario(shipped_team("paper-composition"))))
     sizes, teams, horizons = ([40, 100], [2, 4], [4, 8]) if quick else (
         [40, 100, 200], [2, 4, 8], [4, 8, 12])
@@ -290,7 +290,10 @@ def run_bench(quick: bool = False, seconds: float = 0.8, legacy: bool = False,
     print(HEADER + (f"{'legacy/s':>9}{'new/old':>9}" if legacy else ""), flush=True)
     t0 = time.perf_counter()
     for label, sc in rows:
-        print(format_row(bench_row(label, sc, 0.3 if quick else seconds, legacy)), flush=True)
+        # the legacy planner predates mi_ucb_exact: that row has no legacy column
+        with_legacy = legacy and sc.mission.objective != "mi_ucb_exact"
+        print(format_row(bench_row(label, sc, 0.3 if quick else seconds, with_legacy)),
+              flush=True)
     rate, steps, wall = mission_rate(two.with_overrides(mission={"steps": 10 if quick else 40}))
     print(f"\nwhole mission, paper-two-robots seed 1 ({steps} steps, {len(two.robots)} agents "
           f"in one process, {wall:.1f} s wall):\n  {rate:.0f} rollouts/s per agent, counting "

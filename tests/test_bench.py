@@ -20,3 +20,15 @@ def test_a_bench_row_measures_both_paths_and_the_evaluations_agree():
         assert math.isfinite(r[k]) and r[k] > 0, k
     assert r["legacy_iter_per_s"] is None
     assert format_row(r).startswith("scale-40-2-4")
+
+
+@pytest.mark.slow
+def test_the_exact_mi_row_runs_and_its_fast_evaluation_is_the_dense_one():
+    from deploy.teamfile import shipped_team
+    from miucb_world.kernel.scenario import load_scenario
+
+    sc = load_scenario(shipped_team("paper-two-robots")).with_overrides(
+        mission={"objective": "mi_ucb_exact"}, planner={"iterations": 200})
+    r = bench_row("paper-two-robots/exact", sc, 0.05)
+    assert r["max_abs_err"] < 1e-9  # the compiled kernel against the dense exact objective
+    assert math.isfinite(r["step_iter_per_s"]) and r["pure_iter_per_s"] > 0

@@ -10,8 +10,8 @@ from pathlib import Path
 from .plan import Cell, run_metric
 from .registry import Experiment
 
-_COLOURS = {"mi_ucb": "#d62728", "expectimax": "#1f77b4", "info": "#2ca02c",
-            "lawnmower": "#9467bd", "random": "#7f7f7f"}
+_COLOURS = {"mi_ucb": "#d62728", "mi_ucb_exact": "#ff7f0e", "expectimax": "#1f77b4",
+            "info": "#2ca02c", "lawnmower": "#9467bd", "random": "#7f7f7f"}
 _METRIC_LABEL = {"fraction": "fraction of targets confirmed",
                  "reward_per_distance": "reward per unit distance (targets / m)"}
 

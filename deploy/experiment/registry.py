@@ -44,6 +44,7 @@ def _objective(name: str, description: str) -> Method:
 # One line per method. Those the core does not accept yet are skipped (see `methods()`).
 ALL_METHODS: tuple[Method, ...] = (
     _objective("mi_ucb", "MI-UCB: information gain + delta * CGF of confirmations"),
+    _objective("mi_ucb_exact", "MI-UCB with the information of repeated looks computed exactly"),
     _objective("expectimax", "expected number of confirmations"),
     _objective("info", "greedy information gain"),
     _objective("lawnmower", "boustrophedon sweep, no planning"),
