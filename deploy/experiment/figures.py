@@ -16,8 +16,8 @@ from pathlib import Path
 from .plan import Cell, run_metric
 from .registry import Experiment
 
-_COLOURS = {"mi_ucb": "#d62728", "expectimax": "#1f77b4", "info": "#2ca02c",
-            "lawnmower": "#9467bd", "random": "#8c564b"}  # no grey: see _OTHERS
+_COLOURS = {"mi_ucb": "#d62728", "mi_ucb_exact": "#ff7f0e", "expectimax": "#1f77b4",
+            "info": "#2ca02c", "lawnmower": "#9467bd", "random": "#8c564b"}  # no grey: see _OTHERS
 _METRIC_LABEL = {"fraction": "fraction of targets confirmed",
                  "reward_per_distance": "reward per unit distance (targets / m)"}
 _OTHERS = "#bdbdbd"  # the other methods' medians in a method's panel over time
