@@ -35,6 +35,7 @@ MAX_TEAM_FILE_BYTES = 1 << 20
 MAX_DEPTH = 32  # nesting of YAML mappings and lists
 MAX_VALUES = 200_000  # scalars, lists and mappings, aliases counted each time they are used
 MAX_ROBOTS = 256
+MAX_MAP_CELLS = 4_000_000  # a map's cells, however given (size, ascii, image)
 MAX_ITERATIONS = 1_000_000  # rollouts per robot per step
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's when there: 5x faster
 
@@ -63,8 +64,9 @@ class MapSpec(_Strict):
     @field_validator("size")
     @classmethod
     def _size(cls, v: tuple[int, int]) -> tuple[int, int]:
-        if v[0] < 1 or v[1] < 1 or v[0] * v[1] > 4_000_000:
-            raise ValueError("each side must be >= 1 and the grid at most 4,000,000 cells")
+        if v[0] < 1 or v[1] < 1 or v[0] * v[1] > MAX_MAP_CELLS:
+            raise ValueError(f"each side must be >= 1 and the grid at most {MAX_MAP_CELLS:,} "
+                             "cells")
         return v
 
     @model_validator(mode="after")
@@ -93,10 +95,8 @@ class MapSpec(_Strict):
             blocked[y0:y1, x0:x1] = True
         if self.ascii is not None:
             rows = [row for row in self.ascii.splitlines() if row.strip()]
-            for r, row in enumerate(rows):
-                for i, ch in enumerate(row):
-                    if ch == "#":
-                        blocked[ny - 1 - r, i] = True
+            chars = np.frombuffer("".join(rows).encode("utf-32-le"), dtype=np.uint32)
+            blocked |= (chars == ord("#")).reshape(ny, nx)[::-1]
         return blocked
 
 
