@@ -63,6 +63,37 @@ def test_minimal_team_file_runs(tmp_path, capsys):
     assert "mission minimal seed 1 objective mi_ucb: 2 steps" in capsys.readouterr().out
 
 
+def test_map_image_example_loads(tmp_path, capsys, monkeypatch):
+    """docs/team-files.md's map_server example (a free yard) makes the grid it says, and a
+    missing key gives the error it shows."""
+    import numpy as np
+    import yaml
+    from PIL import Image
+
+    from miucb_world.kernel.scenario import load_scenario
+
+    doc = (ROOT / "docs" / "team-files.md").read_text()
+    section = doc.split("## Maps from images", 1)[1].split("\n## ", 1)[0]
+    map_yaml, team_part = _code_blocks(section, "yaml")[:2]
+    (tmp_path / "maps").mkdir()
+    (tmp_path / "maps" / "yard.yaml").write_text(map_yaml)
+    Image.fromarray(np.full((300, 400), 254, np.uint8)).save(tmp_path / "maps" / "yard.pgm")
+    minimal = yaml.safe_load(_code_blocks(doc, "yaml")[0])
+    team = {**minimal, **yaml.safe_load(team_part)}
+    team["robots"][1]["start"] = [17.0, 12.0]  # inside the yard's 20 m x 15 m
+    (tmp_path / "team.yaml").write_text(yaml.safe_dump(team))
+    sc = load_scenario(tmp_path / "team.yaml")
+    assert "40 x 30 grid" in team_part and sc.map.size == (40, 30)
+    assert sc.map.blocked_mask().sum() == 8  # the yard is free: only the rectangle [0, 0, 4, 2]
+    shown = re.search(r"^```\n(miucb: .*)\n```", section, re.M)[1]
+    (tmp_path / "maps" / "yard.yaml").write_text(map_yaml.replace("resolution: 0.05", ""))
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", "team.yaml"])
+    assert e.value.code == 2
+    assert capsys.readouterr().err.strip() == shown
+
+
 def _slug(heading: str) -> str:
     """GitHub's anchor for a heading."""
     s = heading.strip().lower().replace("`", "")

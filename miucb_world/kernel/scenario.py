@@ -24,6 +24,8 @@ from pydantic import (
     model_validator,
 )
 
+from .map_image import MapImageError, ascii_rows, read_map
+
 
 class ScenarioError(ValueError):
     """A team file that cannot be used; the message names the file, the field and the reason."""
@@ -46,7 +48,10 @@ class _Strict(BaseModel):
 
 class MapSpec(_Strict):
     """A grid of `size[0] x size[1]` cells of `cell` metres. The world always enforces the
-    obstacles; `obstacles_known` says whether the robots also know them from the start."""
+    obstacles; `obstacles_known` says whether the robots also know them from the start. A team
+    file's `image` (a map_server map) is read by `load_team_file` and arrives here as the
+    `size` and `ascii` grid it makes, so whatever holds or hashes a scenario holds the map's
+    content, not a path."""
 
     size: tuple[int, int] = Field(description="cells along x and y")
     cell: float = Field(1.0, gt=0, description="cell edge in metres")
@@ -494,9 +499,41 @@ def load_team_file(path: str | Path) -> tuple[Scenario, dict]:
     except RecursionError:
         raise ScenarioError(f"{p}: nested deeper than {MAX_DEPTH} levels") from None
     _check_shape(data, str(p))
+    if isinstance(data, dict) and isinstance(data.get("map"), dict) and "image" in data["map"]:
+        data = {**data, "map": _map_from_image(data["map"], p)}
     scenario = parse_scenario(data, str(p))
     deploy = {k: data[k] for k in _DEPLOY_SECTIONS if k in data}
     return scenario, deploy
+
+
+def _map_from_image(section: dict, team: Path) -> dict:
+    """The `map` section with its `image` read (a map_server YAML, relative to the team file)
+    and turned into the `size` and `ascii` grid it makes at `map.cell`
+    (`miucb_world/kernel/map_image.py` says how); `obstacles` still add to it. An explicit
+    `size` must be the image's. Every problem is one line naming the team file and the map's."""
+    given = section["image"]
+    if not isinstance(given, str) or not given:
+        raise ScenarioError(f"{team}: map.image: {given!r}: expected the path of a map_server "
+                            "YAML file, relative to the team file")
+    if "ascii" in section:
+        raise ScenarioError(f"{team}: map: give either 'image' or 'ascii', not both")
+    cell = section.get("cell", MapSpec.model_fields["cell"].default)
+    if isinstance(cell, bool) or not isinstance(cell, int | float) or not (
+            math.isfinite(cell) and cell > 0):
+        raise ScenarioError(f"{team}: map.cell: {cell!r}: a map from an image needs a cell "
+                            "size in metres > 0")
+    try:
+        grid = read_map(team.parent / given, float(cell), MAX_MAP_CELLS)
+    except MapImageError as e:
+        raise ScenarioError(f"{team}: map.image: {e}") from None
+    ny, nx = grid.shape
+    size = section.get("size")
+    if size is not None and size != [nx, ny]:
+        raise ScenarioError(f"{team}: map.size: {size!r}, but the image {given} makes "
+                            f"[{nx}, {ny}] cells of {float(cell):g} m (leave size out, or give "
+                            "that)")
+    rest = {k: v for k, v in section.items() if k != "image"}
+    return {**rest, "size": [nx, ny], "ascii": ascii_rows(grid)}
 
 
 def load_scenario(path: str | Path) -> Scenario:
