@@ -42,15 +42,18 @@ from .objectives import (
 )
 from .rollout_kernel import RolloutScorer, packed
 
-PLANNER_VERSION = 5  # raise on any change that changes plans: experiment results key on it
+PLANNER_VERSION = 6  # raise on any change that changes plans: experiment results key on it
 # (5: version 3 with rollouts and q updates scored by the compiled kernel, equal to rounding;
-# 4 was a trial)
+# 6: version 5 with task-only rollouts greedy on the exact look gain; 4 was a trial)
 FIELD_CACHE_BYTES = 32 << 20  # teammate fields kept per planner epoch
 KEEP_WEIGHT = 0.5  # weight of a kept subtree's statistics after the robot moves
 GOALS = 8  # hotspots a goal-directed rollout heads for
 FOLLOW = 0.2  # share of rollouts that vary the incumbent: the parent's best continuation
 GOAL_SHARE = 0.5  # share of rollouts that head for a hotspot before turning greedy
 MOMENTUM = 0.03  # a rollout keeps its heading if that cell's potential is within 3% of the best
+# a task-only robot's greedy rollout move: the exact gain of its camera's next look (on the
+# teammates' mean field, less what the path has already seen) plus this times the potential
+GAIN_POTENTIAL = 0.1
 
 
 @dataclass(frozen=True)
@@ -136,6 +139,62 @@ def _convolve(a: np.ndarray, k: np.ndarray) -> np.ndarray:
     shape = (a.shape[0] + k.shape[0] - 1, a.shape[1] + k.shape[1] - 1)
     out = np.fft.irfft2(np.fft.rfft2(a, shape) * np.fft.rfft2(k, shape), shape)
     return out[ry:ry + a.shape[0], rx:rx + a.shape[1]]
+
+
+class _LookGain:
+    """A task-only robot's rollout heuristic: what the camera's look from a cell adds to its
+    difference reward on the teammates' mean field, given its own miss probability so far per
+    cell (the path's earlier looks). Exact for the objective's task term (the CGF of MI-UCB, or
+    the expected reward), cell by cell; a task-only robot's footprint is a few cells, so this
+    costs a few multiplications per candidate move."""
+
+    def __init__(self, field: TeamField, fps: WindowFootprints):
+        self.cgf = field.base is not None
+        self.delta = field.values.delta if self.cgf else 1.0
+        self.a = field.values.a.tolist()
+        self.z = field.z.tolist()  # teammates' miss x the cell's weight
+        self.fps = fps
+        self._cells: dict[int, tuple[list[int], list[float]]] = {}
+
+    def footprint(self, c: int) -> tuple[list[int], list[float]]:
+        v = self._cells.get(c)
+        if v is None:
+            idx, p, _ = self.fps.get(c)
+            v = self._cells[c] = (idx.tolist(), p.tolist())
+        return v
+
+    def see(self, seen: dict[int, float], c: int) -> None:
+        """The path looks from cell c: its own miss probabilities there fall."""
+        for j, pj in zip(*self.footprint(c), strict=True):
+            seen[j] = seen.get(j, 1.0) * (1.0 - pj)
+
+    def value(self, seen: dict[int, float], c: int) -> float:
+        a, z, log1p = self.a, self.z, math.log1p
+        g = 0.0
+        for j, pj in zip(*self.footprint(c), strict=True):
+            zj = z[j] * seen.get(j, 1.0)
+            if zj > 0.0:
+                g += (log1p(a[j] - zj * (1.0 - pj)) - log1p(a[j] - zj)) if self.cgf else zj * pj
+        return self.delta * g
+
+    def pick(self, mv: list, by_heading: dict, prev: int, near: set[int],
+             seen: dict[int, float], h: np.ndarray, g2l: np.ndarray) -> tuple:
+        """The greedy move: the best look gain plus GAIN_POTENTIAL x the potential (which
+        still pulls across ground with nothing to see), away from where the path has been;
+        straight on when that is nearly as good."""
+        best, best_v, vals = None, -math.inf, {}
+        for m in mv:
+            if m[2] in near:
+                continue
+            v = self.value(seen, m[2]) + GAIN_POTENTIAL * float(h[g2l[m[2]]])
+            vals[m[0]] = v
+            if v > best_v:
+                best, best_v = m, v
+        if best is None:  # every move goes back near the path: the best potential
+            return mv[0]
+        if best[0] != prev and vals.get(prev, -math.inf) >= best_v - MOMENTUM * abs(best_v):
+            best = by_heading[prev]
+        return best
 
 
 class DecMCTS:
@@ -273,6 +332,7 @@ class DecMCTS:
         self._top: list[tuple[float, int, tuple[int, ...]]] = []
         self._in_top: set[tuple[int, ...]] = set()
         self._ranked: dict[Pose, tuple[list, dict]] | None = None  # see _ranked_moves
+        self._gain: _LookGain | None = None  # see _teammate_epoch
 
     @property
     def max_depth(self) -> int:
@@ -479,6 +539,8 @@ class DecMCTS:
         if self.compiled:
             self._mean_packed = packed(self._mean_field)
             self._scorer.set_values(self._local_values)
+        self._gain = (_LookGain(self._mean_field, self._task_w)
+                      if self.task is not None and self.scout is None else None)
 
     def _ring(self, c: int) -> tuple[int, ...]:
         """Cells within one primitive's length (less a little) of cell c's centre."""
@@ -581,6 +643,14 @@ class DecMCTS:
             near.update(rings.get(here) or ring(here))
             here = c
         prev = acts[-1] if acts else -1
+        # a task-only robot tracks what its camera has seen on the path (its own miss per
+        # cell), so that its greedy moves are scored on what a look would still add
+        gain = self._gain
+        seen: dict[int, float] | None = None
+        if gain is not None:
+            seen = {}
+            for c in cells:
+                gain.see(seen, c)
         # Three kinds of rollout: the best continuation known after the parent, tried after
         # this node's move instead (a local variation of the incumbent); heading for one of
         # the potential's hotspots, then greedy; greedy from the start
@@ -610,6 +680,8 @@ class DecMCTS:
             if m is None:
                 if rnd() < eps:
                     m = mv[int(rnd() * len(mv))]
+                elif seen is not None:
+                    m = gain.pick(mv, entry[1], prev, near, seen, self._h, self.g2l)
                 else:  # greedy on the potential; straight on when that is nearly as good
                     m = mv[0]
                     if m[2] in near:
@@ -621,6 +693,8 @@ class DecMCTS:
                             m = m2
             a, pose, c = m[0], m[1], m[2]
             prev = a
+            if seen is not None:
+                gain.see(seen, c)
             near.update(rings.get(here) or ring(here))
             here = c
             acts.append(a)

@@ -291,3 +291,22 @@ def test_values_required_before_planning(small):
         raise AssertionError("planning without values must fail")
     pl.set_values(CellValues.from_belief(AgentCore(small, "red", 1).belief, "mi_ucb", 0.5))
     pl.iterate(10)
+
+
+@pytest.mark.parametrize("kind", ["mi_ucb", "expectimax"])
+def test_task_only_look_gain_is_the_exact_increment_of_the_difference_reward(kind):
+    # a task-only robot's greedy rollout scores a move by what its look adds: summed over a
+    # path, the increments are the mean-field difference reward of the whole path
+    pl = planner(small_scenario(mission={"steps": 6, "objective": kind}), robot="green")
+    pl.iterate(20)
+    gain, field = pl._gain, pl._mean_field
+    assert gain is not None and planner(small_scenario(), robot="red")._gain is None
+    cells = [pl.grid.cell_of(p) for p in pl.motion.rollout_poses(pl.root_pose, (0, 0, 1, 1))]
+    seen: dict[int, float] = {}
+    total = 0.0
+    for i, c in enumerate(cells):
+        total += gain.value(seen, c)
+        gain.see(seen, c)
+        assert math.isclose(total, field.difference(pl._own(cells[:i + 1])), rel_tol=1e-9,
+                            abs_tol=1e-12)
+    assert total > 0.0
