@@ -146,47 +146,85 @@ class _LookGain:
     difference reward on the teammates' mean field, given its own miss probability so far per
     cell (the path's earlier looks). Exact for the objective's task term (the CGF of MI-UCB, or
     the expected reward), cell by cell; a task-only robot's footprint is a few cells, so this
-    costs a few multiplications per candidate move."""
+    costs a few multiplications per candidate move. Built per teammate epoch (with the
+    potential `h`), so a cell's first-look terms and its potential are cached for the epoch:
+    the same arithmetic in the same order as computing them afresh, so the same bits."""
 
-    def __init__(self, field: TeamField, fps: WindowFootprints):
+    def __init__(self, field: TeamField, fps: WindowFootprints, h: np.ndarray,
+                 g2l: np.ndarray):
         self.cgf = field.base is not None
         self.delta = field.values.delta if self.cgf else 1.0
         self.a = field.values.a.tolist()
         self.z = field.z.tolist()  # teammates' miss x the cell's weight
         self.fps = fps
-        self._cells: dict[int, tuple[list[int], list[float]]] = {}
+        self.h, self.g2l = h, g2l
+        # per cell: its footprint (cells, probabilities), each cell's gain when the path has
+        # not seen it (None where there is nothing to gain), the look's whole gain on unseen
+        # ground, and GAIN_POTENTIAL x the potential
+        self._cells: dict[int, tuple[list[int], list[float], list, float, float]] = {}
 
-    def footprint(self, c: int) -> tuple[list[int], list[float]]:
+    def _cell(self, c: int) -> tuple[list[int], list[float], list, float, float]:
         v = self._cells.get(c)
         if v is None:
             idx, p, _ = self.fps.get(c)
-            v = self._cells[c] = (idx.tolist(), p.tolist())
+            idx, p = idx.tolist(), p.tolist()
+            a, z, log1p = self.a, self.z, math.log1p
+            terms, g = [], 0.0
+            for j, pj in zip(idx, p, strict=True):
+                zj = z[j] * 1.0
+                t = None
+                if zj > 0.0:
+                    t = (log1p(a[j] - zj * (1.0 - pj)) - log1p(a[j] - zj)) if self.cgf \
+                        else zj * pj
+                    g += t
+                terms.append(t)
+            v = self._cells[c] = (idx, p, terms, self.delta * g,
+                                  GAIN_POTENTIAL * float(self.h[self.g2l[c]]))
         return v
 
     def see(self, seen: dict[int, float], c: int) -> None:
         """The path looks from cell c: its own miss probabilities there fall."""
-        for j, pj in zip(*self.footprint(c), strict=True):
+        idx, p = self._cell(c)[:2]
+        for j, pj in zip(idx, p, strict=True):
             seen[j] = seen.get(j, 1.0) * (1.0 - pj)
 
     def value(self, seen: dict[int, float], c: int) -> float:
+        idx, p, terms, unseen, _ = self._cell(c)
+        if seen.keys().isdisjoint(idx):
+            return unseen
+        return self._seen_value(seen, idx, p, terms)
+
+    def _seen_value(self, seen: dict[int, float], idx: list[int], p: list[float],
+                    terms: list) -> float:
+        """The look's gain where the path has seen some of its cells."""
         a, z, log1p = self.a, self.z, math.log1p
         g = 0.0
-        for j, pj in zip(*self.footprint(c), strict=True):
-            zj = z[j] * seen.get(j, 1.0)
+        for j, pj, t in zip(idx, p, terms, strict=True):
+            s = seen.get(j)
+            if s is None:
+                if t is not None:
+                    g += t
+                continue
+            zj = z[j] * s
             if zj > 0.0:
                 g += (log1p(a[j] - zj * (1.0 - pj)) - log1p(a[j] - zj)) if self.cgf else zj * pj
         return self.delta * g
 
     def pick(self, mv: list, by_heading: dict, prev: int, near: set[int],
-             seen: dict[int, float], h: np.ndarray, g2l: np.ndarray) -> tuple:
+             seen: dict[int, float]) -> tuple:
         """The greedy move: the best look gain plus GAIN_POTENTIAL x the potential (which
         still pulls across ground with nothing to see), away from where the path has been;
         straight on when that is nearly as good."""
         best, best_v, vals = None, -math.inf, {}
+        cached, keys = self._cells, seen.keys()
         for m in mv:
-            if m[2] in near:
+            c = m[2]
+            if c in near:
                 continue
-            v = self.value(seen, m[2]) + GAIN_POTENTIAL * float(h[g2l[m[2]]])
+            idx, p, terms, v, pot = cached.get(c) or self._cell(c)
+            if not keys.isdisjoint(idx):
+                v = self._seen_value(seen, idx, p, terms)
+            v += pot
             vals[m[0]] = v
             if v > best_v:
                 best, best_v = m, v
@@ -539,7 +577,7 @@ class DecMCTS:
         if self.compiled:
             self._mean_packed = packed(self._mean_field)
             self._scorer.set_values(self._local_values)
-        self._gain = (_LookGain(self._mean_field, self._task_w)
+        self._gain = (_LookGain(self._mean_field, self._task_w, self._h, self.g2l)
                       if self.task is not None and self.scout is None else None)
 
     def _ring(self, c: int) -> tuple[int, ...]:
@@ -645,12 +683,13 @@ class DecMCTS:
         prev = acts[-1] if acts else -1
         # a task-only robot tracks what its camera has seen on the path (its own miss per
         # cell), so that its greedy moves are scored on what a look would still add
+        # (lazily: the cells since the last greedy pick are looked from only before the next
+        # one, in path order, so the same products; the path's last looks never are)
         gain = self._gain
         seen: dict[int, float] | None = None
+        unseen_from = 0  # cells[:unseen_from] have been looked from, into `seen`
         if gain is not None:
             seen = {}
-            for c in cells:
-                gain.see(seen, c)
         # Three kinds of rollout: the best continuation known after the parent, tried after
         # this node's move instead (a local variation of the incumbent); heading for one of
         # the potential's hotspots, then greedy; greedy from the start
@@ -681,7 +720,10 @@ class DecMCTS:
                 if rnd() < eps:
                     m = mv[int(rnd() * len(mv))]
                 elif seen is not None:
-                    m = gain.pick(mv, entry[1], prev, near, seen, self._h, self.g2l)
+                    for c in cells[unseen_from:]:
+                        gain.see(seen, c)
+                    unseen_from = len(cells)
+                    m = gain.pick(mv, entry[1], prev, near, seen)
                 else:  # greedy on the potential; straight on when that is nearly as good
                     m = mv[0]
                     if m[2] in near:
@@ -693,8 +735,6 @@ class DecMCTS:
                             m = m2
             a, pose, c = m[0], m[1], m[2]
             prev = a
-            if seen is not None:
-                gain.see(seen, c)
             near.update(rings.get(here) or ring(here))
             here = c
             acts.append(a)
