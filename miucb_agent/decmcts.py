@@ -162,56 +162,66 @@ class _LookGain:
         self.z = field.z.tolist()  # teammates' miss x the cell's weight
         self.fps = fps
         self.h, self.g2l = h, g2l
-        # per cell: its footprint (cells, probabilities), each cell's gain when the path has
-        # not seen it (None where there is nothing to gain), the look's whole gain on unseen
-        # ground, and GAIN_POTENTIAL x the potential
-        self._cells: dict[int, tuple[list[int], list[float], list, float, float]] = {}
+        # per cell: its footprint's cells; per footprint cell (j, 1 - p, p, a_j, z_j, its gain
+        # when the path has not seen it, None where there is nothing to gain); the look's
+        # whole gain on unseen ground; GAIN_POTENTIAL x the potential
+        self._cells: dict[int, tuple[list[int], list[tuple], float, float]] = {}
 
-    def _cell(self, c: int) -> tuple[list[int], list[float], list, float, float]:
+    def _cell(self, c: int) -> tuple[list[int], list[tuple], float, float]:
         v = self._cells.get(c)
         if v is None:
             idx, p, _ = self.fps.get(c)
             idx, p = idx.tolist(), p.tolist()
-            a, z, log1p = self.a, self.z, math.log1p
-            terms, g = [], 0.0
+            log1p = math.log1p
+            rows, g = [], 0.0
             for j, pj in zip(idx, p, strict=True):
-                zj = z[j] * 1.0
+                aj, zj, q = self.a[j], self.z[j], 1.0 - pj
                 t = None
                 if zj > 0.0:
-                    t = (log1p(a[j] - zj * (1.0 - pj)) - log1p(a[j] - zj)) if self.cgf \
-                        else zj * pj
+                    t = (log1p(aj - zj * q) - log1p(aj - zj)) if self.cgf else zj * pj
                     g += t
-                terms.append(t)
-            v = self._cells[c] = (idx, p, terms, self.delta * g,
+                rows.append((j, q, pj, aj, zj, t))
+            v = self._cells[c] = (idx, rows, self.delta * g,
                                   GAIN_POTENTIAL * float(self.h[self.g2l[c]]))
         return v
 
     def see(self, seen: dict[int, float], c: int) -> None:
         """The path looks from cell c: its own miss probabilities there fall."""
-        idx, p = self._cell(c)[:2]
-        for j, pj in zip(idx, p, strict=True):
-            seen[j] = seen.get(j, 1.0) * (1.0 - pj)
+        get = seen.get
+        for row in self._cell(c)[1]:
+            j = row[0]
+            seen[j] = get(j, 1.0) * row[1]
 
     def value(self, seen: dict[int, float], c: int) -> float:
-        idx, p, terms, unseen, _ = self._cell(c)
+        idx, rows, unseen, _ = self._cell(c)
         if seen.keys().isdisjoint(idx):
             return unseen
-        return self._seen_value(seen, idx, p, terms)
+        return self._seen_value(seen, rows)
 
-    def _seen_value(self, seen: dict[int, float], idx: list[int], p: list[float],
-                    terms: list) -> float:
-        """The look's gain where the path has seen some of its cells."""
-        a, z, log1p = self.a, self.z, math.log1p
-        g = 0.0
-        for j, pj, t in zip(idx, p, terms, strict=True):
-            s = seen.get(j)
-            if s is None:
-                if t is not None:
-                    g += t
-                continue
-            zj = z[j] * s
-            if zj > 0.0:
-                g += (log1p(a[j] - zj * (1.0 - pj)) - log1p(a[j] - zj)) if self.cgf else zj * pj
+    def _seen_value(self, seen: dict[int, float], rows: list[tuple]) -> float:
+        """The look's gain where the path has seen some of its cells (the same arithmetic,
+        in the same order, as on unseen ground, with the path's miss s in z_j s)."""
+        get, log1p, g = seen.get, math.log1p, 0.0
+        if self.cgf:
+            for j, q, _, aj, z0, t in rows:
+                s = get(j)
+                if s is None:
+                    if t is not None:
+                        g += t
+                    continue
+                zj = z0 * s
+                if zj > 0.0:
+                    g += log1p(aj - zj * q) - log1p(aj - zj)
+        else:
+            for j, _, pj, _, z0, t in rows:
+                s = get(j)
+                if s is None:
+                    if t is not None:
+                        g += t
+                    continue
+                zj = z0 * s
+                if zj > 0.0:
+                    g += zj * pj
         return self.delta * g
 
     def pick(self, mv: list, by_heading: dict, prev: int, near: set[int],
@@ -225,9 +235,9 @@ class _LookGain:
             c = m[2]
             if c in near:
                 continue
-            idx, p, terms, v, pot = cached.get(c) or self._cell(c)
+            idx, rows, v, pot = cached.get(c) or self._cell(c)
             if not keys.isdisjoint(idx):
-                v = self._seen_value(seen, idx, p, terms)
+                v = self._seen_value(seen, rows)
             v += pot
             vals[m[0]] = v
             if v > best_v:
