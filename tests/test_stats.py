@@ -334,7 +334,12 @@ def test_committed_summaries_are_reproduced(name):
     cells = ex.plan_cells(exp, base, committed["methods"])
     seeds = list(range(committed["seeds"][0], committed["seeds"][1] + 1))
     new = json.loads(json.dumps(report._finite(report.summarize(exp, cells, records, seeds))))
-    assert new["notes"].pop("implementation").startswith("scipy ")  # a note added since
+    # notes added since some summaries were written (the statistics' implementation, the
+    # mechanism metrics); a summary written since has them too
+    assert new["notes"].pop("implementation").startswith("scipy ")
+    assert new["notes"].pop("mechanism").startswith("per method")
+    for added in ("implementation", "mechanism"):
+        committed["notes"].pop(added, None)
     assert new["notes"] == committed["notes"]  # the same definitions
     assert new.get("fraction_over_time") == committed.get("fraction_over_time")
     checked = 0
@@ -342,8 +347,9 @@ def test_committed_summaries_are_reproduced(name):
         got = new["configs"][cfg]
         for m, old in entry["methods"].items():
             g = got["methods"][m]
-            assert {k: v for k, v in g.items() if k != "mean_ci"} == {
-                k: v for k, v in old.items() if k != "mean_ci"}, (cfg, m)
+            skip = {"mean_ci"} | ({"mechanism"} - old.keys())  # added since, as the note
+            assert {k: v for k, v in g.items() if k not in skip} == {
+                k: v for k, v in old.items() if k not in skip}, (cfg, m)
             assert all(_close(x, y, 1e-12) for x, y in zip(g["mean_ci"], old["mean_ci"],
                                                            strict=True)), (cfg, m)
         assert set(got["comparisons"]) == set(entry["comparisons"])

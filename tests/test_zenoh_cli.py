@@ -188,10 +188,14 @@ def test_zenoh_cli_prints_a_live_missions_plans_and_detections(tmp_path):
             wanted = {(r, k) for r in ROBOTS for k in ("PlanMsg", "ReadingMsg")}
             wait_for(lambda: wanted <= seen() or zc.poll() is not None, 120,
                      "plans and detections of both robots")
-            zc.send_signal(signal.SIGINT)  # Ctrl-C: zenoh-cli exits 0, its session closed
-            assert zc.wait(timeout=20) == 0, text(err)
             codes = t.wait_all(timeout=180)  # a bound against a hang, not a speed test
             assert all(c == 0 for c in codes.values()), (codes, t.log("world"))
+        # Ctrl-C once the mission is over: zenoh-cli exits 0, its session closed. (Sent while
+        # samples still arrived, it once did not exit within 20 s in CI; the likely cause is
+        # zenoh-cli closing its session from the main thread while its listener runs on a
+        # Zenoh thread: zenoh-cli's, not this decoder's. Not chased further.)
+        zc.send_signal(signal.SIGINT)
+        assert zc.wait(timeout=20) == 0, text(err)
     finally:
         stop_all(procs)
     assert wanted <= seen(), (sorted(seen(), key=str), text(err))
