@@ -128,7 +128,8 @@ def new_agent(clock: str = "lockstep") -> AgentShell:
     # some genuine history, so there is state to lose: green's and blue's first readings
     shell._handle("sample", KEYS.robot("green", "detections"), msgpack.packb(GOOD_READING_GREEN))
     shell._handle("sample", KEYS.robot("blue", "detections"), msgpack.packb(GOOD_READING_BLUE))
-    shell._fuse_step(0)
+    if clock == "lockstep":  # in real time they were fused as they came: no step to gather
+        shell._fuse_step(0)  # (gathering would wait out runtime.wait_timeout for nothing)
     shell._handle("sample", KEYS.robot("green", "plan"), msgpack.packb(GOOD_PLAN))
     assert sum(shell.rejected.counts().values()) == 0, shell.rejected.counts()
     return shell
