@@ -535,7 +535,10 @@ def team_file(tmp_path, **sections):
 
 @pytest.mark.processes
 def test_mission_with_drops_and_delays_completes_and_confirms(tmp_path):
-    team = team_file(tmp_path, faults=[{"drop": 0.3, "delay_ms": 200}], planner={"rounds": 1})
+    # 8 steps: green confirms a target at step 3; a step whose plans or readings were dropped
+    # waits a second for the pull from the sender's outbox
+    team = team_file(tmp_path, faults=[{"drop": 0.3, "delay_ms": 200}], planner={"rounds": 1},
+                     mission={"steps": 8})
     with Team(team, tmp_path, 1, ["red", "green"]) as t:
         t.start_world()
         t.start_agent("red")
@@ -567,8 +570,11 @@ def test_mission_with_drops_and_delays_completes_and_confirms(tmp_path):
 def fault(t: Team, *argv: str, key: Path | None = None, code: int = 0
           ) -> subprocess.CompletedProcess:
     signed = ["--key-file", str(key)] if key else []
-    r = subprocess.run(cli("fault", "--mission", "faults-two", *argv, *signed,
-                           "--connect", t.endpoint), capture_output=True, text=True, timeout=30)
+    # addressed to all: by the team file, which names the robots (`fault` ends once both have
+    # answered); to --robots: by --mission alone (no robot list, the name is enough)
+    where = ["--mission", "faults-two"] if "--robots" in argv else [str(t.team)]
+    r = subprocess.run(cli("fault", *where, *argv, *signed, "--connect", t.endpoint),
+                       capture_output=True, text=True, timeout=30)
     assert r.returncode == code, r.stdout + r.stderr
     return r
 
