@@ -55,7 +55,9 @@ def _mission(tmp_path, data: dict):
 
 
 def fault(t: Team, *argv: str) -> str:
-    r = subprocess.run(cli("fault", "--mission", TEAM["name"], *argv, "--connect", t.endpoint),
+    # the team file names the robots: `fault` ends once all four have answered, instead of
+    # waiting out its --ack-wait as with a bare --mission
+    r = subprocess.run(cli("fault", str(t.team), *argv, "--connect", t.endpoint),
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 0, r.stdout + r.stderr
     return r.stdout
@@ -140,7 +142,10 @@ def test_a_teammate_out_of_reach_until_after_the_last_step_is_reconciled_at_the_
     # teammate acted in the last step, so it does not stop settling until it holds their
     # readings; when the partition is cleared, they are fetched and all four beliefs agree.
     robots = [r["id"] for r in TEAM["robots"]]
-    cut_off = {**TEAM, "faults": [{"partition": [["r1", "r2", "r4"], ["r3"]]}]}
+    # unpaced: nothing here acts on the mission while it runs (the partition is the team
+    # file's, from the start; it is cleared once the world has ended)
+    cut_off = {**TEAM, "faults": [{"partition": [["r1", "r2", "r4"], ["r3"]]}],
+               "runtime": {k: v for k, v in TEAM["runtime"].items() if k != "min_step_seconds"}}
     keys = Keys(TEAM["name"])
     done = threading.Event()
 
