@@ -507,13 +507,16 @@ def test_demo_team_completes_and_reports_the_failures(tmp_path):
 
 # ---- over real processes -----------------------------------------------------------------------
 
-# Red is blind for steps 3-5 and its looks at the target in cell (2, 6) are never reported;
+# Red is blind for steps 3-5 and its looks at the target in cell (1, 2) are never reported;
 # green confirms it later. Obstacles are unknown, so the processes also exchange learnt cells.
+# The target lies within red's task radius of its start, out of green's: red's first look
+# (step 0) is lost on most seeds, so the scan below stops early (a target red had to come
+# upon took a dozen in-process missions to find a seed).
 REPORTS_LOST = dict(
-    targets={"count": None, "cells": [[2, 6], [4, 11]]},
+    targets={"count": None, "cells": [[1, 2], [4, 11]]},
     mission={"steps": 25}, planner={"iterations": 120, "rounds": 2},
     map={"obstacles_known": False},
-    perception={"unreported": {"events": [{"robot": "red", "cell": [2, 6]}]},
+    perception={"unreported": {"events": [{"robot": "red", "cell": [1, 2]}]},
                 "blind": [{"robot": "red", "from_step": 3, "to_step": 5}]})
 
 
@@ -521,7 +524,7 @@ REPORTS_LOST = dict(
 def test_unreported_confirmation_is_reconfirmed_by_another_robot_over_processes(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **REPORTS_LOST)
     sc = load_scenario(team)
-    lost = cell(2, 6)  # the paper map is 20 x 20 cells too
+    lost = cell(1, 2)  # the paper map is 20 x 20 cells too
 
     def reconfirmed(r: dict) -> bool:
         """Red's look at the target went unreported and green confirmed it later."""
