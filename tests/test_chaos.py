@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import yaml
@@ -474,15 +475,29 @@ def test_robot_rejoining_while_a_teammate_is_paused_does_not_wait_for_skipped_st
     assert ran_to_the_end(results, 16)
 
 
-@pytest.mark.processes
-def test_world_killed_by_chaos_resumes_from_its_ledger(tmp_path):
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 25}, **LONG,
+@pytest.fixture(scope="module")
+def world_restarted(tmp_path_factory) -> SimpleNamespace:
+    """One `miucb up` whose world chaos kills at step 6 and the launcher restarts resuming from
+    its ledger (green paused at step 14), for the two tests that check one side of it each:
+    the launcher's and the world's output, and the events file it followed. Run once (a
+    mission of processes costs seconds); a run that failed fails both, with its output."""
+    tmp = tmp_path_factory.mktemp("world-restarted")
+    team = write_team(tmp, TEAMS / "paper-two-robots.yaml", mission={"steps": 25}, **LONG,
                       services=chaos(world={"restart": "on-failure", "chaos": [
                           {"at_step": 6, "action": "kill"}]},
                           green=[{"at_step": 14, "action": "pause", "seconds": 0.3}]))
-    with Up(tmp_path, team) as up:
-        code = up.wait(timeout=120)
+    with Up(tmp, team) as up:
+        try:
+            code = up.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            code = None  # each test says so, with the output
         text, err = up.text(), up.stderr.read_text()
+    return SimpleNamespace(code=code, text=text, err=err, out_dir=up.out_dir)
+
+
+@pytest.mark.processes
+def test_world_killed_by_chaos_resumes_from_its_ledger(world_restarted):
+    code, text, err = world_restarted.code, world_restarted.text, world_restarted.err
     assert code == 0, text + err
     assert re.search(r"^miucb: chaos: killed world \(pid \d+\) at step 6", text, re.M), text
     assert "miucb: chaos: restarting the world in 0.5 s with --resume (restart: on-failure)" in text
@@ -491,27 +506,23 @@ def test_world_killed_by_chaos_resumes_from_its_ledger(tmp_path):
     assert any("resuming mission at step" in ln for ln in service_lines(text, "world"))
     # the resumed world's steps drive the rest of the script
     assert re.search(r"^miucb: chaos: paused green \(pid \d+\) for 0.3 s at step 14", text, re.M)
-    results = json.loads((up.out_dir / "results.json").read_text())
+    results = json.loads((world_restarted.out_dir / "results.json").read_text())
     assert results["completed"] and len(results["history"]) == results["steps"]
     cells = [c["cell"] for c in results["confirmations"]]
     assert len(cells) == len(set(cells))
 
 
 @pytest.mark.processes
-def test_the_events_file_follows_the_mission_across_a_world_restart(tmp_path):
+def test_the_events_file_follows_the_mission_across_a_world_restart(world_restarted):
     """DIR/events.jsonl, what the launcher follows: the first world's `up` and steps, the
     second's `resumed` and `up` at the step it took up, its steps, `over` with the results."""
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 8}, **LONG,
-                      services=chaos(world={"restart": "on-failure", "chaos": [
-                          {"at_step": 3, "action": "kill"}]}))
-    with Up(tmp_path, team) as up:
-        code = up.wait(timeout=120)
-        text, err = up.text(), up.stderr.read_text()
+    code, text, err = world_restarted.code, world_restarted.text, world_restarted.err
     assert code == 0, text + err
+    out_dir = world_restarted.out_dir
     events = [Progress.model_validate_json(ln)
-              for ln in (up.out_dir / EVENTS_FILE).read_text().splitlines()]
+              for ln in (out_dir / EVENTS_FILE).read_text().splitlines()]
     first, second = (int(p) for p in re.findall(r"started world \(pid (\d+)\)", text))
-    assert {(e.steps, e.targets) for e in events} == {(8, 3)}
+    assert {(e.steps, e.targets) for e in events} == {(25, 3)}
     kinds = [(e.event, e.pid) for e in events]
     at = kinds.index(("resumed", second))
     before, after = events[:at], events[at + 2:]
@@ -521,7 +532,7 @@ def test_the_events_file_follows_the_mission_across_a_world_restart(tmp_path):
     resumed = events[at].step  # the step open in the ledger: the last one done, or the next
     assert resumed in (len(before) - 1, len(before)) and kinds[at + 1] == ("up", second)
     assert events[at + 1].step == resumed
-    results = json.loads((up.out_dir / "results.json").read_text())
+    results = json.loads((out_dir / "results.json").read_text())
     assert [e.step for e in after] == [*range(resumed, results["steps"] + 1), results["steps"]]
     assert [(e.event, e.pid) for e in after] == [("step", second)] * (len(after) - 1) + [
         ("over", second)]
