@@ -22,6 +22,15 @@ def _private_run_dir(tmp_path_factory):
         yield
 
 
+@pytest.fixture(scope="session")
+def watched_mission(tmp_path_factory):
+    """One short mission of processes with its watchers, for the tests that check one side of
+    it each (tests/shared_mission.py): run at the first of them, once."""
+    from .shared_mission import run_watched_mission
+
+    return run_watched_mission(tmp_path_factory.mktemp("watched-mission"))
+
+
 def small_scenario(**over) -> Scenario:
     """A 20x20 map, a scout-and-task robot and a task-only robot, a short mission."""
     data = {

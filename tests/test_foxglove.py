@@ -43,9 +43,6 @@ from .procs import Team, cli, stop_all, wait_for, write_team
 
 MISSION = "paper-two-robots"
 ROBOT_IDS = ["red", "green"]
-# green confirms two targets next to its start, red none (as in tests/test_monitor.py)
-SHORT = dict(mission={"steps": 8}, planner={"iterations": 300, "rounds": 2},
-             targets={"count": None, "cells": [[1, 1], [4, 2], [18, 18]]})
 
 
 def decoder(name: str, encoding: str, data: bytes):
@@ -184,31 +181,19 @@ def test_monitor_foxglove_arguments_are_one_line_exit_2(argv, expected, capsys):
 # ---- record: an MCAP file of a real mission ---------------------------------------------------
 
 @pytest.mark.processes
-def test_record_writes_every_foxglove_channel_of_a_real_mission(tmp_path):
+def test_record_writes_every_foxglove_channel_of_a_real_mission(watched_mission):
+    """The session's watched mission (tests/shared_mission.py): its recorder subscribed before
+    the robots started, so it saw the whole mission; green confirms two targets, red none."""
     from mcap.reader import make_reader
 
     from deploy.plot import load_run, replay
 
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **SHORT)
-    scenario, _, _ = load_team(str(team))
-    base, mcap = tmp_path / "record", tmp_path / "m.mcap"
-    procs: list[subprocess.Popen] = []
-    try:
-        with Team(team, tmp_path, 1, ROBOT_IDS) as t:
-            rec = spawn(cli("record", "-o", str(mcap), "--team", str(team), "--connect",
-                            t.endpoint), base)
-            procs.append(rec)
-            t.start_world()  # it waits for the robots: the recorder sees the whole mission
-            wait_for(lambda: "recording" in text(base.with_suffix(".err")), 30, "the recorder")
-            for r in ROBOT_IDS:
-                t.start_agent(r)
-            codes = t.wait_all(timeout=180)  # a bound against a hang, not a speed test
-            assert all(c == 0 for c in codes.values()), (codes, t.log("world"))
-            assert rec.wait(timeout=60) == 0, text(base.with_suffix(".err"))  # by itself
-            results = json.loads(t.results.read_text())
-    finally:
-        stop_all(procs)
-    err = text(base.with_suffix(".err"))
+    m = watched_mission
+    m.check()
+    assert m.watchers["record"] == 0, m.err("record")  # it ended by itself, with the mission
+    scenario, _, _ = load_team(str(m.team))
+    results, mcap = m.results, m.mcap
+    err = m.err("record")
     assert re.search(r"\d+ of them on Foxglove channels", err), err
 
     with open(mcap, "rb") as f:
@@ -236,7 +221,7 @@ def test_record_writes_every_foxglove_channel_of_a_real_mission(tmp_path):
     nx, ny = scenario.map.size
     last = grids[-1]
     assert last.column_count == nx and len(last.data) == 4 * nx * ny
-    _, final, _ = replay(scenario, load_run(t.results))
+    _, final, _ = replay(scenario, load_run(m.team_run.results))
     np.testing.assert_allclose(grid_values(last), final.p.astype("<f4"), atol=1e-7)
 
     # robots, where the mission left them; each its sensors, trajectory and a plan
@@ -262,7 +247,7 @@ def test_record_writes_every_foxglove_channel_of_a_real_mission(tmp_path):
 
     # the confirmed targets, and only those: as many as the world credited, where it did
     confirmed = {c["cell"]: c for c in results["confirmations"]}
-    assert len(confirmed) == results["confirmed"] == 2  # SHORT places two by green
+    assert len(confirmed) == results["confirmed"] == 2  # the targets place two by green
     targets = by_topic[TARGETS][-1].entities
     assert sorted(e.id for e in targets) == sorted(f"target/{c}" for c in confirmed)
     for e in targets:

@@ -118,12 +118,6 @@ def test_monitor_and_record_a_running_mission(tmp_path):
     assert n == sum(counts[ch.id] for ch in topics.values()) > len(objs) / 2
 
 
-# a short mission in which green confirms two targets and red none (targets next to their
-# starts): each robot's own confirmations differ from the team's total
-SHORT = dict(mission={"steps": 8}, planner={"iterations": 300, "rounds": 2},
-             targets={"count": None, "cells": [[1, 1], [4, 2], [18, 18]]})
-
-
 def last_table(out: str) -> list[str]:
     """The last table `monitor --table` printed (it prints one a second, and one at the end)."""
     lines = out.splitlines()
@@ -132,51 +126,35 @@ def last_table(out: str) -> list[str]:
 
 
 @pytest.mark.processes
-def test_monitor_and_record_stop_by_themselves_when_the_mission_is_over(tmp_path):
+def test_monitor_and_record_stop_by_themselves_when_the_mission_is_over(watched_mission):
     """No --duration: both end on their own (exit 0, saying so, the recording finished) once
     the world's clock says the mission is done; the table's last word fits 120 columns, shows
-    both robots done and each one's own confirmations (the world's credit, not the team's)."""
+    both robots done and each one's own confirmations (the world's credit, not the team's).
+    The session's watched mission (tests/shared_mission.py): a recorder, a `monitor --json`
+    and a `monitor --table` started before its world, a short mission in which green confirms
+    two targets next to its start and red none."""
     from mcap.reader import make_reader
 
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **SHORT)
-    mon_base, rec_base, mcap = tmp_path / "monitor", tmp_path / "record", tmp_path / "m.mcap"
-    tab_base = tmp_path / "table"
-    procs: list[subprocess.Popen] = []
-    try:
-        with Team(team, tmp_path, 1, ROBOTS) as t:
-            rec = spawn(cli("record", "-o", str(mcap), "--team", str(team), "--connect",
-                            t.endpoint), rec_base)
-            mon = spawn(cli("monitor", "--json", "--mission", MISSION, "--connect",
-                            t.endpoint), mon_base)
-            tab = spawn(cli("monitor", "--table", "--team", str(team), "--connect",
-                            t.endpoint), tab_base)
-            procs += [rec, mon, tab]
-            t.start_world()
-            for r in ROBOTS:
-                t.start_agent(r)
-            codes = t.wait_all(timeout=180)  # a bound against a hang, not a speed test
-            assert all(c == 0 for c in codes.values()), (codes, t.log("world"))
-            results = json.loads(t.results.read_text())
-            # a bound against a hang: they stop a moment after the end, not at 60 s
-            for p, base in ((mon, mon_base), (rec, rec_base), (tab, tab_base)):
-                assert p.wait(timeout=60) == 0, text(base.with_suffix(".err"))
-    finally:
-        stop_all(procs)
+    m = watched_mission
+    m.check()
+    results = m.results
+    for name in ("monitor", "record", "table"):  # each ended by itself, within 60 s of the end
+        assert m.watchers[name] == 0, (m.watchers, m.err(name))
     said = (f"the mission is over: step {results['steps']}/8, {results['confirmed']}/3 "
             "targets confirmed")
-    for base in (mon_base, rec_base, tab_base):
-        assert said in text(base.with_suffix(".err")), text(base.with_suffix(".err"))
-    objs = [json.loads(line) for line in text(mon_base.with_suffix(".out")).splitlines()]
+    for name in ("monitor", "record", "table"):
+        assert said in m.err(name), m.err(name)
+    objs = [json.loads(line) for line in m.out("monitor").splitlines()]
     assert any(o["kind"] == "Clock" and o["msg"]["state"] == "done" for o in objs)
-    with open(mcap, "rb") as f:
+    with open(m.mcap, "rb") as f:
         assert make_reader(f).get_summary() is not None  # finished, not cut off
 
-    out = text(tab_base.with_suffix(".out"))
+    out = m.out("table")
     assert max(len(line) for line in out.splitlines()) <= 120
     head, cols, *rows = last_table(out)
     assert "mission over" in head and "alive" not in head, head
     own = {r: sum(c["robot"] == r for c in results["confirmations"]) for r in ROBOTS}
-    assert own == {"red": 0, "green": 2}, results["confirmations"]  # as SHORT's targets lie
+    assert own == {"red": 0, "green": 2}, results["confirmations"]  # as the targets lie
     by_robot = {row.split()[0]: row.split() for row in rows}
     assert set(by_robot) == set(ROBOTS), rows
     for r in ROBOTS:

@@ -17,9 +17,6 @@ from .procs import Team, alive, wait_for, write_team
 
 pytestmark = pytest.mark.processes  # every test here starts processes
 
-SHORT = dict(mission={"steps": 8}, planner={"iterations": 300, "rounds": 2})
-
-
 def run_team(tmp_path, team, seed=3):
     sc = load_scenario(team)
     with Team(team, tmp_path, seed, [r.id for r in sc.robots]) as t:
@@ -32,11 +29,14 @@ def run_team(tmp_path, team, seed=3):
     return json.loads(t.results.read_text()), t.ledger, logs
 
 
-def test_processes_reproduce_simulate_and_ledger_agrees(tmp_path):
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **SHORT)
-    results, ledger, logs = run_team(tmp_path, team)
+def test_processes_reproduce_simulate_and_ledger_agrees(watched_mission):
+    # the session's short mission of processes (tests/shared_mission.py; its watchers change
+    # nothing)
+    m = watched_mission
+    m.check()
+    results, ledger, logs = m.results, m.team_run.ledger, m.logs()
     # same team file and seed, in one process: the same actions, confirmations and metrics
-    sim = json.loads(json.dumps(simulate(load_scenario(team), 3).to_json()))
+    sim = json.loads(json.dumps(simulate(load_scenario(m.team), m.seed).to_json()))
     assert results["history"] == sim["history"]
     assert results["confirmations"] == sim["confirmations"]
     for k in ("steps", "confirmed", "fraction", "distance", "reward_per_distance", "targets"):

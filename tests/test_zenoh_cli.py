@@ -1,18 +1,12 @@
 """The ``miucb`` decoder of zenoh-cli (`deploy/zenoh_cli_decoder.py`): every message type as
 JSON, a reading's long cell lists as counts, junk as an error line; and the `zenoh` command
-itself, run as a subprocess against a live signed mission, printing decoded plans and
-detections. Every process started here is ended by its PID."""
+itself, run as a subprocess against a live signed mission (the session's watched mission,
+tests/shared_mission.py), printing decoded plans and detections."""
 
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import tomllib
 from importlib.metadata import EntryPoint
-from pathlib import Path
 
 import msgpack
 import pytest
@@ -22,13 +16,10 @@ from deploy.samples import MODELS
 from deploy.zenoh_cli_decoder import decode
 from miucb_agent.fault_rules import FaultAck, FaultCommand, FaultRule
 from miucb_agent.protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
-from miucb_world.kernel.keys import write_key_file
 from miucb_world.kernel.wire import Clock, Message, Status, encode
 
-from .conftest import ROOT, TEAMS
-from .procs import Team, stop_all, wait_for, write_team
+from .shared_mission import GROUP, declared_decoders, entry_points_dir
 
-GROUP = "zenoh_cli.codecs.decoders"
 MISSION = "paper-two-robots"
 ROBOTS = ["red", "green"]
 ROOT_KEY = f"miucb/{MISSION}"
@@ -113,29 +104,9 @@ def test_junk_becomes_an_error_line_never_an_exception():
     assert wrong["error"] == "StateMsg: robot 'green' on the key of 'red'"
 
 
-def declared_decoders() -> dict[str, str]:
-    """pyproject.toml's entry points in zenoh-cli's decoder group."""
-    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    return project["entry-points"][GROUP]
-
-
 def test_pyproject_declares_the_decoder():
     assert declared_decoders() == {"miucb": "deploy.zenoh_cli_decoder:decode"}
     assert EntryPoint("miucb", declared_decoders()["miucb"], GROUP).load() is decode
-
-
-def entry_points_dir(tmp_path: Path) -> Path:
-    """A directory that, on PYTHONPATH, makes pyproject.toml's decoder entry points visible as an
-    installed distribution's: the way CI's `pip install -e .[dev]` makes them visible, without
-    touching the environment's own install (whose metadata may predate the entry point)."""
-    top = tmp_path / "entry_points"
-    info = top / "miucb_zenoh_cli_decoder-0.dist-info"
-    info.mkdir(parents=True)
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: miucb-zenoh-cli-decoder\n"
-                                   "Version: 0\n")
-    lines = [f"{name} = {value}" for name, value in declared_decoders().items()]
-    (info / "entry_points.txt").write_text("\n".join([f"[{GROUP}]", *lines, ""]))
-    return top
 
 
 def test_zenoh_cli_finds_the_decoder(tmp_path, monkeypatch):
@@ -147,56 +118,22 @@ def test_zenoh_cli_finds_the_decoder(tmp_path, monkeypatch):
     assert decoders["miucb"].load() is decode
 
 
-def text(path: Path) -> str:
-    return path.read_text() if path.exists() else ""
-
-
 @pytest.mark.processes
-def test_zenoh_cli_prints_a_live_missions_plans_and_detections(tmp_path):
+def test_zenoh_cli_prints_a_live_missions_plans_and_detections(watched_mission):
     """`zenoh --mode client --connect ENDPOINT subscribe -k 'miucb/**' --decoder miucb` against
     a signed mission of processes (as `miucb up` makes): one JSON object per line, plans and
-    detections of both robots among them, decoded with the protocol's models."""
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 8},
-                      planner={"iterations": 300, "rounds": 2})
-    key = write_key_file(tmp_path / "mission.key")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        [str(entry_points_dir(tmp_path)), str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    out, err = tmp_path / "zenoh.out", tmp_path / "zenoh.err"
-    procs: list[subprocess.Popen] = []
-
-    def lines() -> list[dict]:
-        return [json.loads(line) for line in text(out).splitlines()]
-
-    def seen() -> set[tuple[str, str]]:
-        return {(o.get("robot"), o["kind"]) for o in lines()}
-
-    try:
-        with Team(team, tmp_path, 1, ROBOTS, env={"MIUCB_KEY_FILE": str(key)}) as t:
-            t.start_world()
-            wait_for(lambda: "world up" in t.log("world"), 30, "the world to listen")
-            # the `zenoh` command's own main (zenoh_cli.main), on this interpreter
-            with open(out, "wb") as o, open(err, "wb") as e:
-                zc = subprocess.Popen(
-                    [sys.executable, "-m", "zenoh_cli", "--mode", "client", "--connect",
-                     t.endpoint, "subscribe", "-k", "miucb/**", "--decoder", "miucb"],
-                    stdout=o, stderr=e, env=env, start_new_session=True)
-            procs.append(zc)
-            # the world repeats its waiting clock: once one is printed, zenoh-cli is subscribed
-            wait_for(lambda: (None, "Clock") in seen(), 30, "zenoh-cli to print the clock")
-            for r in ROBOTS:
-                t.start_agent(r)
-            wanted = {(r, k) for r in ROBOTS for k in ("PlanMsg", "ReadingMsg")}
-            wait_for(lambda: wanted <= seen() or zc.poll() is not None, 120,
-                     "plans and detections of both robots")
-            zc.send_signal(signal.SIGINT)  # Ctrl-C: zenoh-cli exits 0, its session closed
-            assert zc.wait(timeout=20) == 0, text(err)
-            codes = t.wait_all(timeout=180)  # a bound against a hang, not a speed test
-            assert all(c == 0 for c in codes.values()), (codes, t.log("world"))
-    finally:
-        stop_all(procs)
-    assert wanted <= seen(), (sorted(seen(), key=str), text(err))
-    assert "Traceback" not in text(err) and "failed" not in text(err).lower(), text(err)
-    objs = lines()
+    detections of both robots among them, decoded with the protocol's models. The session's
+    watched mission (tests/shared_mission.py): zenoh-cli subscribed before the robots started,
+    and was stopped with a Ctrl-C once the mission was over."""
+    m = watched_mission
+    m.check()
+    out, err = m.out("zenoh"), m.err("zenoh")
+    assert m.watchers["zenoh"] == 0, err  # Ctrl-C: zenoh-cli exits 0, its session closed
+    objs = [json.loads(line) for line in out.splitlines()]
+    seen = {(o.get("robot"), o["kind"]) for o in objs}
+    wanted = {(r, k) for r in ROBOTS for k in ("PlanMsg", "ReadingMsg")}
+    assert wanted <= seen, (sorted(seen, key=str), err)
+    assert "Traceback" not in err and "failed" not in err.lower(), err
     assert not [o for o in objs if "error" in o], [o for o in objs if "error" in o][:3]
     assert all(o["key"].startswith(f"{ROOT_KEY}/") and o["mission"] == MISSION for o in objs)
     by_kind = {o["kind"]: o for o in objs}
