@@ -30,9 +30,13 @@ HALVES = (("r1", "r2"), ("r3", "r4"))
 # less per step so that the test is short
 TEAM = yaml.safe_load((TEAMS / "demo-partition.yaml").read_text())
 TEAM["planner"]["iterations"] = 400
-# steps last at least 0.4 s: the test acts on the mission while it runs (a partition, a heal),
-# which a fast planner would otherwise outrun
-TEAM.setdefault("runtime", {})["min_step_seconds"] = 0.4
+# steps last at least 0.4 s, for the test that acts on the mission while it runs (a partition,
+# a heal), which a fast planner would otherwise outrun; the others run unpaced (range faults
+# follow the positions, step by step; a partition from the team file is cleared at the end).
+# 30 steps: the heal comes at about step 13 (later on a loaded machine), and the rest of the
+# mission shows the beliefs agreeing again
+PACED = {**TEAM, "mission": {**TEAM["mission"], "steps": 30},
+         "runtime": {**TEAM.get("runtime", {}), "min_step_seconds": 0.4}}
 
 
 RANGE = 14.0  # metres, on a 24 m map: links come and go, and the team rarely ends apart
@@ -65,7 +69,7 @@ def fault(t: Team, *argv: str) -> str:
 
 def test_halves_reconcile_after_a_partition_heals(tmp_path):
     robots = [r["id"] for r in TEAM["robots"]]
-    with _mission(tmp_path, TEAM) as (t, states):
+    with _mission(tmp_path, PACED) as (t, states):
         wait_for(lambda: states.step() >= 3, 60, "step 3")
         out = fault(t, "set", "--partition", "/".join(",".join(h) for h in HALVES))
         assert "applied by r1, r2, r3, r4" in out, out
@@ -80,7 +84,7 @@ def test_halves_reconcile_after_a_partition_heals(tmp_path):
         logs = {n: t.log(n) for n in t.procs}
     assert all(c == 0 for c in codes.values()), (codes, logs)
     res = json.loads(t.results.read_text())
-    assert res["steps"] == TEAM["mission"]["steps"], res
+    assert res["steps"] == PACED["mission"]["steps"], res
     # the world paced the steps (runtime.min_step_seconds): none closed sooner after the last
     done = [_clock(m) for m in re.findall(r"^(\S+) world INFO step \d+/\d+ done", logs["world"],
                                           re.M)]
@@ -142,10 +146,7 @@ def test_a_teammate_out_of_reach_until_after_the_last_step_is_reconciled_at_the_
     # teammate acted in the last step, so it does not stop settling until it holds their
     # readings; when the partition is cleared, they are fetched and all four beliefs agree.
     robots = [r["id"] for r in TEAM["robots"]]
-    # unpaced: nothing here acts on the mission while it runs (the partition is the team
-    # file's, from the start; it is cleared once the world has ended)
-    cut_off = {**TEAM, "faults": [{"partition": [["r1", "r2", "r4"], ["r3"]]}],
-               "runtime": {k: v for k, v in TEAM["runtime"].items() if k != "min_step_seconds"}}
+    cut_off = {**TEAM, "faults": [{"partition": [["r1", "r2", "r4"], ["r3"]]}]}
     keys = Keys(TEAM["name"])
     done = threading.Event()
 
