@@ -16,7 +16,7 @@ import pytest
 import yaml
 
 from deploy.experiment import scenario_hash
-from deploy.simulate import simulate
+from deploy.simulate import lockstep, simulate
 from miucb_agent.core import AgentCore
 from miucb_agent.decmcts import PLANNER_VERSION
 from miucb_agent.protocol import BeliefMsg, ReadingMsg, TeamContext, check_step_reply
@@ -478,6 +478,18 @@ def test_simulate_with_every_failure_is_deterministic():
     assert a.obstacles["discovered"]
 
 
+def loses_a_look(sc, seed: int, within: int) -> bool:
+    """A look goes unreported in the first `within` steps of the mission (the lockstep mission
+    `simulate` runs, stopped there: what it does up to that step is the full mission's). A scan
+    of seeds pays a few steps for a seed that would lose nothing, not its whole mission."""
+    for rec, world, _ in lockstep(sc, seed):
+        if world.unreported:
+            return True
+        if rec is not None and rec.step >= within:
+            return False
+    return False
+
+
 @pytest.mark.processes
 def test_demo_team_completes_and_reports_the_failures(tmp_path):
     sc = load_scenario(TEAMS / "demo-perception.yaml")
@@ -485,8 +497,9 @@ def test_demo_team_completes_and_reports_the_failures(tmp_path):
     assert sc.perception.unreported.probability > 0 and sc.perception.unreported.events
     # the first seed on which a look goes unreported (which one depends on the planner's every
     # choice: found in process, not pinned); the command must then tell it as it happened
-    runs = ((s, json.loads(json.dumps(simulate(sc, s).to_json()))) for s in range(1, 20))
-    seed, sim = next((s, r) for s, r in runs if r["unreported"])
+    seed = next(s for s in range(1, 20) if loses_a_look(sc, s, within=10))
+    sim = json.loads(json.dumps(simulate(sc, seed).to_json()))
+    assert sim["unreported"]
     js = tmp_path / "demo.json"
     p = subprocess.run([sys.executable, "-m", "deploy.cli", "simulate", "demo-perception.yaml",
                         "--seed", str(seed), "--json", str(js)],
