@@ -29,9 +29,10 @@ def closed(t: Team) -> int:
 
 def test_an_outsiders_token_for_a_killed_robot_stalls_nothing(tmp_path):
     team = tmp_path / "team.yaml"
-    team.write_text(yaml.safe_dump({**BASE, "mission": {"steps": 60, "headings": 8},
+    # paced, so that it outlives the checks (over by about step 10 of its 40)
+    team.write_text(yaml.safe_dump({**BASE, "mission": {"steps": 40, "headings": 8},
                                     "planner": {**BASE["planner"], "iterations": 300},
-                                    "runtime": {"min_step_seconds": 0.2}}))  # outlives the test
+                                    "runtime": {"min_step_seconds": 0.2}}))
     key = write_key_file(tmp_path / "mission.key")
     with Team(team, tmp_path, 1, ["red", "green"], env={"MIUCB_KEY_FILE": str(key)}) as t:
         t.start_world()
@@ -56,7 +57,7 @@ def test_an_outsiders_token_for_a_killed_robot_stalls_nothing(tmp_path):
         logs = {n: t.log(n) for n in t.procs}
     assert codes == {"world": 0, "red": 0}, (codes, logs)
     res = json.loads(t.results.read_text())
-    assert res["steps"] == 60 or res["confirmed"] == len(BASE["targets"]["cells"]) - 1, res
+    assert res["steps"] == 40 or res["confirmed"] == len(BASE["targets"]["cells"]) - 1, res
     assert before >= 4
     assert "teammate green is back" not in logs["red"]  # red never took the token for green
     assert "Traceback" not in "".join(logs.values())
