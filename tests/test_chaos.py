@@ -421,8 +421,9 @@ def test_robot_killed_at_step_n_and_started_at_m_rejoins_with_the_team_belief(tm
 
 @pytest.mark.processes
 def test_robot_paused_longer_than_the_lease_leaves_and_comes_back(tmp_path):
-    # 26 steps after the pause last at least 10.4 s: red is back with steps to go
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 30}, **PACED,
+    # 16 steps after the pause last at least 6.4 s: red is back (half a second after the 3 s
+    # pause) with steps to go
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 20}, **PACED,
                       services=chaos(red=[{"at_step": 4, "action": "pause", "seconds": 3}]))
     assert yaml.safe_load(team.read_text())["runtime"]["lease_ms"] == 1000  # < 3 s
     with Up(tmp_path, team) as up:
@@ -440,7 +441,7 @@ def test_robot_paused_longer_than_the_lease_leaves_and_comes_back(tmp_path):
     assert order[0] == paused[0] and order[-1] == "teammate red is back", order
     assert at[resumed[0]] > max(at["world WARNING robot red left"], at["teammate red is gone"])
     results = json.loads((up.out_dir / "results.json").read_text())
-    assert ran_to_the_end(results, 30)
+    assert ran_to_the_end(results, 20)
 
 
 @pytest.mark.processes
