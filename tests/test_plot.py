@@ -11,6 +11,7 @@ import pytest
 from PIL import Image
 
 import deploy.simulate as sim_mod
+from deploy.cli import main as cli_main
 from deploy.plot import DPI, figure_inches, load_run, replay
 from miucb_agent.core import AgentCore
 from miucb_world.kernel.scenario import load_scenario
@@ -31,6 +32,15 @@ def size_of(team) -> tuple[int, int]:
 
 def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     return subprocess.run(cli(*args), capture_output=True, text=True, timeout=timeout)
+
+
+def refused(capsys, *args: str) -> str:
+    """`miucb plot ARGS` in this process, which must refuse with exit status 2 (a subprocess
+    would pay the command's start-up to say one line); what it said on stderr."""
+    code = cli_main(["plot", *args])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    return err
 
 
 def simulate_capturing(scenario, seed):
@@ -65,7 +75,7 @@ def check_gif(path, frames, size):
         assert im.is_animated
 
 
-def test_plot_results_json_and_replay_equals_the_planners_belief(tmp_path):
+def test_plot_results_json_and_replay_equals_the_planners_belief(tmp_path, capsys):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **TINY)
     results, png, gif = tmp_path / "r.json", tmp_path / "r.png", tmp_path / "r.gif"
     p = run_cli("simulate", str(team), "--seed", "2", "--quiet", "--json", str(results))
@@ -101,12 +111,11 @@ def test_plot_results_json_and_replay_equals_the_planners_belief(tmp_path):
                 "--step", "2")
     assert p.returncode == 0 and "(step 2 of" in p.stdout, p.stderr
     check_png(tmp_path / "s2.png", size_of(team))
-    p = run_cli("plot", str(results), "--team", str(team), "--step", "99")
-    assert p.returncode == 2 and "step 99 is not in the run" in p.stderr
-    assert "Traceback" not in p.stderr
+    assert "step 99 is not in the run" in refused(capsys, str(results), "--team", str(team),
+                                                   "--step", "99")
 
 
-def test_plot_ledger_of_a_world_run(tmp_path):
+def test_plot_ledger_of_a_world_run(tmp_path, capsys):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **TINY)
     with Team(team, tmp_path, 3, ["red", "green"]) as t:
         t.start_world()
@@ -136,11 +145,11 @@ def test_plot_ledger_of_a_world_run(tmp_path):
     # a team file that is not the run's is refused, with the reason
     (tmp_path / "other").mkdir()
     other = write_team(tmp_path / "other", TEAMS / "paper-two-robots.yaml", targets={"count": 4})
-    p = run_cli("plot", str(t.ledger), "--team", str(other), "-o", str(tmp_path / "x.png"))
-    assert p.returncode == 2 and "the run had 3 targets" in p.stderr, p.stderr
+    err = refused(capsys, str(t.ledger), "--team", str(other), "-o", str(tmp_path / "x.png"))
+    assert "the run had 3 targets" in err, err
     assert not (tmp_path / "x.png").exists()
-    p = run_cli("plot", str(team))  # a YAML file is neither a ledger nor a results JSON
-    assert p.returncode == 2 and "neither an SQLite ledger nor a results JSON" in p.stderr
+    # a YAML file is neither a ledger nor a results JSON
+    assert "neither an SQLite ledger nor a results JSON" in refused(capsys, str(team))
 
 
 def test_partition_digest_figure_draws_agreement(tmp_path):
