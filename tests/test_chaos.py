@@ -28,7 +28,7 @@ from miucb_world.kernel.zenoh_bus import free_port
 from miucb_world.progress import EVENTS_FILE, Progress
 
 from .conftest import TEAMS
-from .procs import BeliefDigests, alive, write_team
+from .procs import BeliefDigests, alive, wait_for, write_team
 
 ROBOTS = ["red", "green"]
 # Enough planning per step that a kill or start lands between steps, with a one-second lease.
@@ -585,8 +585,13 @@ def test_sigterm_while_children_are_paused_leaves_no_process(tmp_path):
     with Up(tmp_path, team) as up:
         world = int(up.wait_for(r"chaos: paused world \(pid (\d+)\)", 60)[1])
         red = int(up.wait_for(r"chaos: paused red \(pid (\d+)\)", 10)[1])
-        for pid in (world, red):  # stopped (T), by us
-            assert Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "T"
+
+        def state(pid: int) -> str:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+
+        # stopped (T), by us: a SIGSTOP takes effect a moment after it is sent (the launcher
+        # says "paused" once it has sent it; a process running on the other core still shows R)
+        wait_for(lambda: state(world) == state(red) == "T", 5, "world and red stopped")
         pids = up.child_pids()
         assert len(pids) == 3
         t0 = time.monotonic()
