@@ -146,7 +146,11 @@ def run_watched_mission(tmp: Path) -> WatchedMission:
                     run.watchers[name] = procs[name].wait(timeout=60)
                 except subprocess.TimeoutExpired:
                     run.watchers[name] = None
-            procs["zenoh"].send_signal(signal.SIGINT)  # Ctrl-C: it exits 0, its session closed
+            # Ctrl-C once the mission is over: zenoh-cli exits 0, its session closed. (Sent
+            # while samples still arrived, it once did not exit within 20 s in CI: zenoh-cli
+            # closes its session from the main thread while its listener runs on a Zenoh
+            # thread, likely; zenoh-cli's, not the decoder's.)
+            procs["zenoh"].send_signal(signal.SIGINT)
             try:
                 run.watchers["zenoh"] = procs["zenoh"].wait(timeout=20)
             except subprocess.TimeoutExpired:
