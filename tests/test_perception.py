@@ -16,7 +16,7 @@ import pytest
 import yaml
 
 from deploy.experiment import scenario_hash
-from deploy.simulate import simulate
+from deploy.simulate import lockstep, simulate
 from miucb_agent.core import AgentCore
 from miucb_agent.decmcts import PLANNER_VERSION
 from miucb_agent.protocol import BeliefMsg, ReadingMsg, TeamContext, check_step_reply
@@ -478,6 +478,18 @@ def test_simulate_with_every_failure_is_deterministic():
     assert a.obstacles["discovered"]
 
 
+def loses_a_look(sc, seed: int, within: int) -> bool:
+    """A look goes unreported in the first `within` steps of the mission (the lockstep mission
+    `simulate` runs, stopped there: what it does up to that step is the full mission's). A scan
+    of seeds pays a few steps for a seed that would lose nothing, not its whole mission."""
+    for rec, world, _ in lockstep(sc, seed):
+        if world.unreported:
+            return True
+        if rec is not None and rec.step >= within:
+            return False
+    return False
+
+
 @pytest.mark.processes
 def test_demo_team_completes_and_reports_the_failures(tmp_path):
     sc = load_scenario(TEAMS / "demo-perception.yaml")
@@ -485,8 +497,9 @@ def test_demo_team_completes_and_reports_the_failures(tmp_path):
     assert sc.perception.unreported.probability > 0 and sc.perception.unreported.events
     # the first seed on which a look goes unreported (which one depends on the planner's every
     # choice: found in process, not pinned); the command must then tell it as it happened
-    runs = ((s, json.loads(json.dumps(simulate(sc, s).to_json()))) for s in range(1, 20))
-    seed, sim = next((s, r) for s, r in runs if r["unreported"])
+    seed = next(s for s in range(1, 20) if loses_a_look(sc, s, within=10))
+    sim = json.loads(json.dumps(simulate(sc, seed).to_json()))
+    assert sim["unreported"]
     js = tmp_path / "demo.json"
     p = subprocess.run([sys.executable, "-m", "deploy.cli", "simulate", "demo-perception.yaml",
                         "--seed", str(seed), "--json", str(js)],
@@ -507,13 +520,16 @@ def test_demo_team_completes_and_reports_the_failures(tmp_path):
 
 # ---- over real processes -----------------------------------------------------------------------
 
-# Red is blind for steps 3-5 and its looks at the target in cell (2, 6) are never reported;
+# Red is blind for steps 3-5 and its looks at the target in cell (1, 2) are never reported;
 # green confirms it later. Obstacles are unknown, so the processes also exchange learnt cells.
+# The target lies within red's task radius of its start, out of green's: red's first look
+# (step 0) is lost on most seeds, so the scan below stops early (a target red had to come
+# upon took a dozen in-process missions to find a seed).
 REPORTS_LOST = dict(
-    targets={"count": None, "cells": [[2, 6], [4, 11]]},
+    targets={"count": None, "cells": [[1, 2], [4, 11]]},
     mission={"steps": 25}, planner={"iterations": 120, "rounds": 2},
     map={"obstacles_known": False},
-    perception={"unreported": {"events": [{"robot": "red", "cell": [2, 6]}]},
+    perception={"unreported": {"events": [{"robot": "red", "cell": [1, 2]}]},
                 "blind": [{"robot": "red", "from_step": 3, "to_step": 5}]})
 
 
@@ -521,7 +537,7 @@ REPORTS_LOST = dict(
 def test_unreported_confirmation_is_reconfirmed_by_another_robot_over_processes(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **REPORTS_LOST)
     sc = load_scenario(team)
-    lost = cell(2, 6)  # the paper map is 20 x 20 cells too
+    lost = cell(1, 2)  # the paper map is 20 x 20 cells too
 
     def reconfirmed(r: dict) -> bool:
         """Red's look at the target went unreported and green confirmed it later."""

@@ -30,9 +30,13 @@ HALVES = (("r1", "r2"), ("r3", "r4"))
 # less per step so that the test is short
 TEAM = yaml.safe_load((TEAMS / "demo-partition.yaml").read_text())
 TEAM["planner"]["iterations"] = 400
-# steps last at least 0.4 s: the test acts on the mission while it runs (a partition, a heal),
-# which a fast planner would otherwise outrun
-TEAM.setdefault("runtime", {})["min_step_seconds"] = 0.4
+# steps last at least 0.4 s, for the test that acts on the mission while it runs (a partition,
+# a heal), which a fast planner would otherwise outrun; the others run unpaced (range faults
+# follow the positions, step by step; a partition from the team file is cleared at the end).
+# 30 steps: the heal comes at about step 13 (later on a loaded machine), and the rest of the
+# mission shows the beliefs agreeing again
+PACED = {**TEAM, "mission": {**TEAM["mission"], "steps": 30},
+         "runtime": {**TEAM.get("runtime", {}), "min_step_seconds": 0.4}}
 
 
 RANGE = 14.0  # metres, on a 24 m map: links come and go, and the team rarely ends apart
@@ -55,7 +59,9 @@ def _mission(tmp_path, data: dict):
 
 
 def fault(t: Team, *argv: str) -> str:
-    r = subprocess.run(cli("fault", "--mission", TEAM["name"], *argv, "--connect", t.endpoint),
+    # the team file names the robots: `fault` ends once all four have answered, instead of
+    # waiting out its --ack-wait as with a bare --mission
+    r = subprocess.run(cli("fault", str(t.team), *argv, "--connect", t.endpoint),
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 0, r.stdout + r.stderr
     return r.stdout
@@ -63,7 +69,7 @@ def fault(t: Team, *argv: str) -> str:
 
 def test_halves_reconcile_after_a_partition_heals(tmp_path):
     robots = [r["id"] for r in TEAM["robots"]]
-    with _mission(tmp_path, TEAM) as (t, states):
+    with _mission(tmp_path, PACED) as (t, states):
         wait_for(lambda: states.step() >= 3, 60, "step 3")
         out = fault(t, "set", "--partition", "/".join(",".join(h) for h in HALVES))
         assert "applied by r1, r2, r3, r4" in out, out
@@ -78,7 +84,7 @@ def test_halves_reconcile_after_a_partition_heals(tmp_path):
         logs = {n: t.log(n) for n in t.procs}
     assert all(c == 0 for c in codes.values()), (codes, logs)
     res = json.loads(t.results.read_text())
-    assert res["steps"] == TEAM["mission"]["steps"], res
+    assert res["steps"] == PACED["mission"]["steps"], res
     # the world paced the steps (runtime.min_step_seconds): none closed sooner after the last
     done = [_clock(m) for m in re.findall(r"^(\S+) world INFO step \d+/\d+ done", logs["world"],
                                           re.M)]
