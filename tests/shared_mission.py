@@ -146,10 +146,11 @@ def run_watched_mission(tmp: Path) -> WatchedMission:
                     run.watchers[name] = procs[name].wait(timeout=60)
                 except subprocess.TimeoutExpired:
                     run.watchers[name] = None
-            # Ctrl-C once the mission is over: zenoh-cli exits 0, its session closed. (Sent
-            # while samples still arrived, it once did not exit within 20 s in CI: zenoh-cli
-            # closes its session from the main thread while its listener runs on a Zenoh
-            # thread, likely; zenoh-cli's, not the decoder's.)
+            # Ctrl-C once the mission is over. zenoh-cli then usually exits 0, but in two
+            # fresh-clone CI runs it did not exit within 20 s (once with samples still
+            # arriving, once after the mission): it hangs in closing its session, which is
+            # zenoh-cli's own shutdown, not the decoder's, so the tests do not assert it; a
+            # hang is recorded as None and ended by stop_all.
             procs["zenoh"].send_signal(signal.SIGINT)
             try:
                 run.watchers["zenoh"] = procs["zenoh"].wait(timeout=20)
