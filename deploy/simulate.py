@@ -39,7 +39,7 @@ def lockstep(scenario: Scenario, seed: int, drop: float = 0.0
     budget = split_budget(scenario.planner.iterations, scenario.planner.rounds)
     lossy = random.Random(f"drop:{seed}")
     for step in range(1, scenario.mission.steps + 1):
-        if world.all_confirmed:
+        if world.ends_early:
             return
         for n in budget:
             for a in agents.values():
@@ -59,7 +59,8 @@ def lockstep(scenario: Scenario, seed: int, drop: float = 0.0
 def simulate(scenario: Scenario, seed: int,
              progress: Callable[[StepRecord, World], None] | None = None,
              drop: float = 0.0) -> MissionResult:
-    """Run one lockstep mission to the end (all steps, or every target confirmed).
+    """Run one lockstep mission to the end (all steps, or every target confirmed unless
+    `mission.end_when_all_confirmed` is false).
 
     `drop`: probability that a plan message is lost on its way to each teammate (seeded), to
     measure the planner's robustness to communication loss as Best et al. did. Readings are

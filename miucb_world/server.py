@@ -2,7 +2,8 @@
 mission clock, and writes the ledger and the results.
 
 Lockstep: step t is open until every live robot has acted in it; then the world opens t + 1, or
-ends the mission (all steps done, or every target confirmed). Real time: a step every `period`
+ends the mission (all steps done, or every target confirmed unless
+`mission.end_when_all_confirmed` is false). Real time: a step every `period`
 seconds; a robot that did not act in a step simply held still.
 
 The query handler runs on a Zenoh thread and does the (short) world update under a lock; the
@@ -236,7 +237,7 @@ class WorldServer:
             log.info("step %d/%d done: %d/%d targets confirmed", t, self.scenario.mission.steps,
                      len(self.world.confirmed), len(self.world.targets))
             self.tell("step")
-        if self.world.all_confirmed or t >= self.scenario.mission.steps:
+        if self.world.ends_early or t >= self.scenario.mission.steps:
             self.state = "done"
         else:
             self.step = t + 1

@@ -284,3 +284,8 @@ class World:
     @property
     def all_confirmed(self) -> bool:
         return len(self.confirmed) == len(self.targets)
+
+    @property
+    def ends_early(self) -> bool:
+        """Every target is confirmed and the mission ends on that (`end_when_all_confirmed`)."""
+        return self.all_confirmed and self.scenario.mission.end_when_all_confirmed

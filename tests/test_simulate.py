@@ -41,6 +41,20 @@ def test_mission_ends_when_every_target_is_confirmed():
     assert res.confirmed == 1 and res.steps < 30
 
 
+def test_a_fixed_length_mission_runs_every_step():
+    """end_when_all_confirmed false: the same mission, on past its last confirmation, so every
+    method's confirmations and distance are counted over the same steps."""
+    one = {"count": None, "cells": [[4, 2]]}
+    early = simulate(small_scenario(targets=one, mission={"steps": 12}), 1)
+    fixed = simulate(small_scenario(targets=one, mission={
+        "steps": 12, "end_when_all_confirmed": False}), 1)
+    assert early.confirmed == fixed.confirmed == 1 and early.steps < 12
+    assert fixed.steps == 12 and len(fixed.history) == 12
+    assert ([h.actions for h in fixed.history[:early.steps]]
+            == [h.actions for h in early.history])
+    assert fixed.distance["red"] > early.distance["red"]
+
+
 @pytest.mark.slow
 def test_same_seed_same_mission(small):
     a, b = simulate(small, 9), simulate(small, 9)

@@ -207,6 +207,10 @@ class MissionSpec(_Strict):
     task_reports_empty: bool = Field(
         True, description="a task sensor's look at an empty cell is shared as 'empty'"
     )
+    end_when_all_confirmed: bool = Field(
+        True, description="the mission ends once every target is confirmed; false: it runs "
+        "all its steps (a fixed length, so confirmations and distance are counted over the same "
+        "steps for every method)")
 
 
 class UnreportedEvent(_Strict):
