@@ -131,6 +131,12 @@ register(Experiment(
     (Configuration("two-robots"),), metric="fraction", runs=20,
     figures=("box", "over_time")))
 register(Experiment(
+    "paper-two-robots-faithful", "paper-two-robots-faithful.yaml",
+    "paper fig. 3 set up as the paper describes it: a fixed mission length, task looks as "
+    "evidence, a task robot's reach covering the map; fraction confirmed at the end and over time",
+    (Configuration("two-robots"),), metric="fraction", runs=20,
+    figures=("box", "over_time")))
+register(Experiment(
     "paper-composition", "paper-composition.yaml",
     "paper fig. 4: four task robots, the first k of them also scouts (k = 1..4), five targets; "
     "reward per unit distance travelled and MI-UCB's improvement over expectimax per k",
