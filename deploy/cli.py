@@ -604,10 +604,13 @@ def _add_experiment(sub: _Commands) -> None:
     """`miucb experiment`: a registered experiment's runs, summary and figures."""
     from .experiment import add_arguments as experiment_arguments
 
-    ex = sub.add_parser("experiment", help="run a paper experiment or a sweep: many seeds, "
-                        "in-process, resumable; summary, statistics and figures",
+    ex = sub.add_parser("experiment", help="run a paper experiment, a sweep or the "
+                        "composition study of a team file: many seeds, in-process, resumable; "
+                        "summary, statistics and figures",
                         description="Run every (configuration, method, seed) of a registered "
-                        "experiment with the in-process engine in worker processes (or on a "
+                        "experiment, or of the composition study of a team file (composition "
+                        "--team FILE: which mix of scout-and-task and task-only robots is best), "
+                        "with the in-process engine in worker processes (or on a "
                         "dask cluster, --cluster), append each run to DIR/runs.jsonl (runs "
                         "already there are not redone), then write runs.csv, summary.json "
                         "(medians, means, IQRs; scipy.stats' paired bootstrap CIs, sign-flip and "

@@ -263,8 +263,42 @@ def paired_comparison(a: ArrayLike, b: ArrayLike, *, seed: int = 0,
     return out
 
 
+# -- which of several paired samples is best (numpy; scipy has no such test)
+
+
+def best_share(values: np.ndarray | Sequence[Sequence[float]], *,
+               resamples: int = BOOTSTRAP_SAMPLES, seed: int = 0) -> dict:
+    """Which row of VALUES (one row per configuration, one column per seed, paired) has the
+    highest mean, the runner-up, and how sure that choice is: the share of bootstrap resamples
+    of the columns (seeds drawn with replacement by `numpy.random.default_rng(seed)`, the same
+    draw for every row) in which each row has the highest mean. A resample in which t rows tie
+    for the highest counts 1/t for each; a tie of the means themselves goes to the earlier row.
+    """
+    v = np.asarray(values, dtype=float)
+    if v.ndim != 2 or v.shape[0] < 2 or v.shape[1] < 1:
+        raise ValueError(f"expected at least 2 rows of at least 1 paired value, got {v.shape}")
+    k, n = v.shape
+
+    def highest(m: np.ndarray, axis: int = 0) -> np.ndarray:  # equal sums in another order tie
+        top = m.max(axis=axis, keepdims=True)
+        return m >= top - 1e-12 * np.maximum(1.0, np.abs(top))
+
+    means = v.mean(axis=1)
+    best = int(np.argmax(highest(means)))
+    runner_up = int(np.argmax(highest(np.where(np.arange(k) == best, -np.inf, means))))
+    rng = np.random.default_rng(seed)
+    wins = np.zeros(k)
+    chunk = max(1, 2_000_000 // (k * n))  # resamples at a time: bounded memory for any n
+    for start in range(0, resamples, chunk):
+        idx = rng.integers(0, n, size=(min(chunk, resamples - start), n))
+        tied = highest(v[:, idx].mean(axis=2))  # rows x resamples
+        wins += (tied / tied.sum(axis=0)).sum(axis=1)
+    return {"best": best, "runner_up": runner_up, "means": means.tolist(),
+            "shares": (wins / resamples).tolist(), "resamples": resamples, "seed": seed}
+
+
 __all__ = [
     "IMPLEMENTATION", "median", "mean", "quartiles", "iqr", "describe", "relative_improvement",
     "paired_bootstrap", "paired_bootstrap_ci", "bootstrap_ci", "sign_flip_test", "sign_flip_p",
-    "wilcoxon", "wilcoxon_p", "paired_comparison",
+    "wilcoxon", "wilcoxon_p", "paired_comparison", "best_share",
 ]

@@ -9,6 +9,11 @@ as they finish; a run already there (same configuration, method, seed and scenar
 redone, so an interrupted experiment resumes and a larger `--runs` extends one. At the end come
 DIR/runs.csv, DIR/summary.json, a table and figures.
 
+`composition --team FILE` is not in the registry: its Experiment is made from the team file when
+the command runs (composition.py), the first k of the file's task robots also scouts, and it
+reports, besides the usual, which composition is best per method and how sure that is (an
+experiment's `choose` metrics: report.py, `stats.best_share`).
+
 Seeds. Evaluation uses seeds `seed_base + 0 .. runs-1` with `seed_base` 10,000 by default. Seeds
 1000-9999 are reserved for tuning (choosing delta, budgets, ...): results on them must not be
 reported. The same seed gives every method the same targets, so comparisons are paired by seed.
@@ -17,11 +22,12 @@ Adding a method: one line in `ALL_METHODS`, name + scenario overrides. A method 
 `mission.objective` the core does not accept yet (not in `MissionSpec`'s `objective` Literal) is
 left out silently and appears once the core accepts it.
 
-The modules: registry (the experiments and methods), plan (cells, scenario hashes, the run
-record), store (runs.jsonl, the DIR lock, runs.csv), runner (the worker processes), cluster
-(`--cluster`: the same runs on dask), processes (`--processes K` through `miucb up`), report
-(summary.json, the table), figures (matplotlib) and command (the arguments and
-`run_experiment`). This package re-exports what the rest of deploy and the tests use.
+The modules: registry (the experiments and methods), composition (the study of any team
+file), plan (cells, scenario hashes, the run record), store (runs.jsonl, the DIR lock,
+runs.csv), runner (the worker processes), cluster (`--cluster`: the same runs on dask),
+processes (`--processes K` through `miucb up`), report (summary.json, the table), figures
+(matplotlib) and command (the arguments and `run_experiment`). This package re-exports what
+the rest of deploy and the tests use.
 """
 
 from __future__ import annotations

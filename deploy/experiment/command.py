@@ -12,8 +12,10 @@ from pathlib import Path
 from typing import IO
 
 from deploy.argtypes import nonnegative_int, positive_int
+from deploy.teamfile import find_team_file
 from miucb_world.kernel.scenario import ScenarioError, load_team_file
 
+from . import composition
 from .cluster import (
     INSTALL_HINT,
     ClusterError,
@@ -60,10 +62,11 @@ class _LinesFormatter(argparse.HelpFormatter):
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of `miucb experiment`, and the epilog listing experiments, seeds and outputs."""
     p.formatter_class = _LinesFormatter
-    p.epilog = (registry_text() + f"\n\nseeds: evaluation uses seed-base + 0..runs-1 (default "
-                f"seed-base {EVAL_SEED_BASE}); seeds 1000-9999 are reserved for tuning and must "
-                "not be used for reported results.\noutputs in DIR: runs.jsonl (one line per "
-                "run, appended as runs finish; resumable), runs.csv, summary.json, fig_*.png"
+    p.epilog = (registry_text(composition.HELP) + "\n\nseeds: evaluation uses seed-base + "
+                f"0..runs-1 (default seed-base {EVAL_SEED_BASE}); seeds 1000-9999 are "
+                "reserved for tuning and must not be used for reported results."
+                "\noutputs in DIR: runs.jsonl (one line per run, appended as runs finish; "
+                "resumable), runs.csv, summary.json, fig_*.png"
                 "\nexit status: 0 done, 1 a run failed or a multi-process run disagreed, 2 bad "
                 "input, a refused DIR, or a --cluster without dask or whose scheduler cannot "
                 "be reached, 130 interrupted (what is done is kept)")
@@ -78,7 +81,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "tcp://HOST:8786) and its workers instead of the local pool: the same runs "
                    f"and store (needs the cluster extra: {INSTALL_HINT})")
     p.add_argument("--out", metavar="DIR",
-                   help="output directory (default runs/experiment-NAME)")
+                   help="output directory (default runs/experiment-NAME; for "
+                   f"{composition.NAME}, runs/{composition.NAME}-SCENARIO)")
     p.add_argument("--seed-base", type=nonnegative_int, default=EVAL_SEED_BASE, metavar="B",
                    help=f"first seed (default {EVAL_SEED_BASE}; 1000-9999 are for tuning only)")
     p.add_argument("--processes", type=nonnegative_int, default=0, metavar="K",
@@ -87,6 +91,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "in-process runs")
     p.add_argument("--methods", metavar="M1,M2",
                    help="only these methods (comma-separated; default: the experiment's)")
+    p.add_argument("--team", metavar="FILE",
+                   help=f"{composition.NAME} only, and needed there: the team file (a path or "
+                   "a shipped team's name) whose compositions are run; SCENARIO in the default "
+                   "--out is its scenario name")
 
 
 def default_jobs() -> int:
@@ -127,9 +135,26 @@ def run_experiment(args: argparse.Namespace, out_stream: IO[str] | None = None,
         print(f"miucb experiment: {msg}", file=err, flush=True)
         return code
 
-    exp = EXPERIMENTS.get(args.name)
-    if exp is None:
-        return fail(f"no experiment '{args.name}'; experiments are {', '.join(EXPERIMENTS)}")
+    team = getattr(args, "team", None)
+    base = None
+    if args.name == composition.NAME:
+        if team is None:
+            return fail(f"{composition.NAME} needs --team FILE: the team file whose "
+                        "compositions it runs")
+        try:
+            path = find_team_file(team)
+            base, deploy_sections = load_team_file(path)
+            exp = composition.composition_experiment(path, base)
+        except ScenarioError as e:
+            return fail(str(e))
+    elif team is not None:
+        return fail(f"--team is for the {composition.NAME} experiment only ('{args.name}' "
+                    "has its own team file)")
+    else:
+        exp = EXPERIMENTS.get(args.name)
+        if exp is None:
+            return fail(f"no experiment '{args.name}'; experiments are "
+                        f"{', '.join([*EXPERIMENTS, composition.NAME])}")
     missing = missing_simulate_keywords(exp)
     if missing:
         return fail(f"'{exp.name}' is not available yet: deploy.simulate.simulate() takes no "
@@ -166,7 +191,8 @@ def run_experiment(args: argparse.Namespace, out_stream: IO[str] | None = None,
         print("miucb experiment: WARNING: seeds 1000-9999 are reserved for tuning; results on "
               "them must not be reported", file=err, flush=True)
     try:
-        base, deploy_sections = load_team_file(team_path(exp.team))
+        if base is None:
+            base, deploy_sections = load_team_file(team_path(exp.team))
         cells = plan_cells(exp, base, names)
     except ScenarioError as e:
         return fail(str(e))
@@ -176,7 +202,8 @@ def run_experiment(args: argparse.Namespace, out_stream: IO[str] | None = None,
     if args.processes and any(first_cfg.simulate.values()):
         return fail(f"--processes: the first configuration ({first_cfg.name}) uses simulate() "
                     f"options {first_cfg.simulate} that the multi-process runtime does not have")
-    out = Path(args.out) if args.out else Path("runs") / f"experiment-{exp.name}"
+    out = Path(args.out or (composition.default_out(base) if exp.name == composition.NAME
+                            else f"runs/experiment-{exp.name}"))
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:

@@ -1,7 +1,9 @@
 """The figures (matplotlib, off-screen): a box plot per configuration, the fraction confirmed over
 time, the metric against the swept value, the improvement over the baseline, one mission per
 method side by side, and the same missions' chosen-plan terms (MI part, delta x CGF part) over
-the steps. Kept apart so that only drawing needs matplotlib.
+the steps; for each metric an experiment also chooses its best configuration by (`choose`, other
+than its own metric), the box and vs-value figures of that metric too (fig_box_METRIC.png,
+fig_vs_value_METRIC.png). Kept apart so that only drawing needs matplotlib.
 
 Every key (legend) sits outside the axes, to their right, so that it never hides a box, a point
 or a band; the fraction over time is one small panel per method instead of a key.
@@ -11,6 +13,7 @@ Drawing them again from a finished experiment's directory: redraw.py.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 from .plan import Cell, run_metric
@@ -210,6 +213,19 @@ def write_figures(out: Path, exp: Experiment, cells: Sequence[Cell], summary: di
         save(vs_value_figure(exp, summary), "fig_vs_value.png")
     if "improvement" in exp.figures and summary.get("improvement_vs_value"):
         save(improvement_figure(exp, summary["improvement_vs_value"]), "fig_improvement.png")
+    for metric, ch in (summary.get("choice") or {}).items():  # the other metrics, the same way
+        if metric == exp.metric:
+            continue
+        other = replace(exp, metric=metric)
+        part = {**summary, "configs": ch["configs"]}
+
+        def by_metric(cfg: str, m: str, metric: str = metric) -> list[float]:
+            return [run_metric(r, metric) for (c, mm, s), r in sorted(records.items())
+                    if c == cfg and mm == m and s in seedset]
+
+        save(box_figure(other, part, by_metric), f"fig_box_{metric}.png")
+        if "vs_value" in exp.figures:
+            save(vs_value_figure(other, part), f"fig_vs_value_{metric}.png")
 
     # one mission per method, side by side (paper figs. 3c, 3d): the first configuration at
     # the first evaluation seed, whatever its outcome (not a chosen example)

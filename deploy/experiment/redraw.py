@@ -19,14 +19,19 @@ def redraw(out: Path) -> list[Path]:
     which must still reproduce them)."""
     from miucb_world.kernel.scenario import load_team_file
 
+    from . import composition
     from .plan import plan_cells
     from .registry import EXPERIMENTS, team_path
 
     summary = json.loads((out / "summary.json").read_text())
-    exp = EXPERIMENTS[summary["experiment"]]
     lo, hi = summary["seeds"]
     seeds = list(range(lo, hi + 1))
-    base, _ = load_team_file(team_path(exp.team))
+    if summary["experiment"] == composition.NAME:  # made from its team file, named in summary
+        base, _ = load_team_file(summary["team"])
+        exp = composition.composition_experiment(summary["team"], base)
+    else:
+        exp = EXPERIMENTS[summary["experiment"]]
+        base, _ = load_team_file(team_path(exp.team))
     cells = plan_cells(exp, base, summary["methods"])
     records: dict[tuple[str, str, int], dict] = {}
     for line in (out / "runs.jsonl").read_text().splitlines():
@@ -51,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         written = redraw(out)
-    except (PlotError, KeyError, ValueError) as e:
+    except (PlotError, KeyError, ValueError) as e:  # ScenarioError is a ValueError
         print(f"deploy.experiment.redraw: {out}: {type(e).__name__}: {e}", file=sys.stderr)
         return 2
     for path in written:

@@ -92,6 +92,7 @@ class Experiment:
     requires: tuple[str, ...] = ()  # keywords simulate() must accept
     compare: str = "mi_ucb"  # compared, paired by seed, with every other method
     baseline: str = "expectimax"  # the comparison the figures and the table lead with
+    choose: tuple[str, ...] = ()  # metrics by which the best configuration per method is chosen
 
     def method_names(self) -> list[str]:
         avail = methods()
@@ -181,8 +182,9 @@ def team_path(team: str) -> Path:
     return Path(str(shipped))
 
 
-def registry_text() -> str:
-    """Every experiment and method, for the epilog of `miucb experiment -h`."""
+def registry_text(built: str = "") -> str:
+    """Every experiment and method, for the epilog of `miucb experiment -h`; BUILT: the lines
+    of the experiments made from a file at run time."""
     avail = methods()
     lines = ["experiments:"]
     for e in EXPERIMENTS.values():
@@ -190,6 +192,8 @@ def registry_text() -> str:
         lines += [f"  {e.name}: {e.team}, metric {e.metric}, default --runs {e.runs}",
                   f"      configurations: {', '.join(c.name for c in e.configurations)}",
                   f"      methods: {ms}"]
+    if built:
+        lines.append(built)
     lines.append("methods: " + ", ".join(avail) + (
         "" if len(avail) == len(ALL_METHODS) else "  (not accepted by the core yet: "
         + ", ".join(m.name for m in ALL_METHODS if m.name not in avail) + ")"))

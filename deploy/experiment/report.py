@@ -1,6 +1,7 @@
 """The report, pure given the records: summary.json (each method's statistics and mechanism
-metrics, the paired comparisons by seed, the fraction confirmed over time) and the table of
-statistics the command prints."""
+metrics, the paired comparisons by seed, the fraction confirmed over time, and for an experiment
+with `choose` metrics each method's best configuration by each, with how sure that choice is)
+and the table of statistics the command prints."""
 
 from __future__ import annotations
 
@@ -24,11 +25,7 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
     method paired by seed, and what the figures draw; only the requested seeds count."""
     from .. import stats
 
-    seedset = set(seeds)
-    by_cell: dict[tuple[str, str], dict[int, dict]] = {c.key: {} for c in cells}
-    for (cfg, m, s), r in records.items():
-        if (cfg, m) in by_cell and s in seedset:
-            by_cell[(cfg, m)][s] = r
+    by_cell = _by_cell(cells, records, seeds)
     method_names = list(dict.fromkeys(c.method.name for c in cells))
     configs: dict[str, dict] = {}
     for conf in exp.configurations:
@@ -38,32 +35,14 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
             if cell.config.name != conf.name:
                 continue
             runs = by_cell[cell.key]
-            vals = [run_metric(runs[s], exp.metric) for s in sorted(runs)]
             entry["methods"][cell.method.name] = {
-                **stats.describe(vals),
-                "mean_ci": list(stats.bootstrap_ci(vals, seed=COMPARE_SEED)) if vals else None,
+                **_describe(runs, exp.metric),
                 "wall_seconds_mean": stats.mean([runs[s]["wall_seconds"] for s in runs])
                 if runs else None,
                 "mechanism": mechanism.pool([runs[s]["result"].get("mechanism")
                                              for s in sorted(runs)])}
             entry["scenario_hash"][cell.method.name] = cell.hash
-        a_key = (conf.name, exp.compare)
-        if a_key in by_cell:
-            for other in method_names:
-                if other == exp.compare:
-                    continue
-                b_key = (conf.name, other)
-                if b_key not in by_cell and exp.reference_config:
-                    b_key = (exp.reference_config, other)
-                if b_key not in by_cell:
-                    continue
-                a_runs, b_runs = by_cell[a_key], by_cell[b_key]
-                paired = sorted(set(a_runs) & set(b_runs))
-                cmp = stats.paired_comparison(
-                    [run_metric(a_runs[s], exp.metric) for s in paired],
-                    [run_metric(b_runs[s], exp.metric) for s in paired], seed=COMPARE_SEED)
-                cmp["baseline_config"] = b_key[0]
-                entry["comparisons"][f"{exp.compare}_vs_{other}"] = cmp
+        entry["comparisons"] = _comparisons(exp, conf.name, by_cell, method_names, exp.metric)
         configs[conf.name] = entry
     summary: dict = {
         "experiment": exp.name, "description": exp.description, "team": exp.team,
@@ -114,7 +93,101 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
             over.setdefault(cell.config.name, {})[cell.method.name] = {
                 "median": med.tolist(), "q25": q25.tolist(), "q75": q75.tolist()}
         summary["fraction_over_time"] = over
+    if exp.choose:
+        summary["choice"] = {m: _choice(exp, cells, by_cell, method_names, m)
+                             for m in exp.choose}
+        summary["notes"]["choice"] = (
+            "per metric: each configuration's statistics and comparisons as above; per method "
+            "the configuration with the highest mean (a tie to the earlier one), the runner-up, "
+            "share_best: the share of bootstrap resamples of the seeds (the seeds every "
+            f"configuration ran, {stats.BOOTSTRAP_SAMPLES} resamples, seed {COMPARE_SEED}) in "
+            "which each configuration has the highest mean (t tied count 1/t each), and best "
+            "minus runner-up paired by seed")
     return summary
+
+
+def _by_cell(cells: Sequence[Cell], records: dict[tuple[str, str, int], dict],
+             seeds: Sequence[int]) -> dict[tuple[str, str], dict[int, dict]]:
+    """The records of each (configuration, method), by seed; only the requested seeds."""
+    seedset = set(seeds)
+    by_cell: dict[tuple[str, str], dict[int, dict]] = {c.key: {} for c in cells}
+    for (cfg, m, s), r in records.items():
+        if (cfg, m) in by_cell and s in seedset:
+            by_cell[(cfg, m)][s] = r
+    return by_cell
+
+
+def _describe(runs: dict[int, dict], metric: str) -> dict:
+    """A cell's runs' statistics of METRIC, with the bootstrap CI of the mean."""
+    from .. import stats
+
+    vals = [run_metric(runs[s], metric) for s in sorted(runs)]
+    return {**stats.describe(vals),
+            "mean_ci": list(stats.bootstrap_ci(vals, seed=COMPARE_SEED)) if vals else None}
+
+
+def _comparisons(exp: Experiment, config: str, by_cell: dict, method_names: Sequence[str],
+                 metric: str) -> dict:
+    """`exp.compare` minus every other method in CONFIG (or the reference configuration),
+    paired by seed, by METRIC."""
+    from .. import stats
+
+    out: dict = {}
+    a_key = (config, exp.compare)
+    if a_key not in by_cell:
+        return out
+    for other in method_names:
+        if other == exp.compare:
+            continue
+        b_key = (config, other)
+        if b_key not in by_cell and exp.reference_config:
+            b_key = (exp.reference_config, other)
+        if b_key not in by_cell:
+            continue
+        a_runs, b_runs = by_cell[a_key], by_cell[b_key]
+        paired = sorted(set(a_runs) & set(b_runs))
+        cmp = stats.paired_comparison([run_metric(a_runs[s], metric) for s in paired],
+                                      [run_metric(b_runs[s], metric) for s in paired],
+                                      seed=COMPARE_SEED)
+        cmp["baseline_config"] = b_key[0]
+        out[f"{exp.compare}_vs_{other}"] = cmp
+    return out
+
+
+def best_configuration(exp: Experiment, by_cell: dict, method: str, metric: str) -> dict | None:
+    """METHOD's configuration with the highest mean METRIC over the seeds every configuration
+    ran, how often a bootstrap over those seeds picks each, and best minus runner-up paired by
+    seed; None with fewer than two configurations or no seed in common."""
+    from .. import stats
+
+    names = [c.name for c in exp.configurations if (c.name, method) in by_cell]
+    if len(names) < 2:
+        return None
+    seeds = sorted(set.intersection(*(set(by_cell[(c, method)]) for c in names)))
+    if not seeds:
+        return None
+    v = [[run_metric(by_cell[(c, method)][s], metric) for s in seeds] for c in names]
+    r = stats.best_share(v, seed=COMPARE_SEED)
+    b, u = r["best"], r["runner_up"]
+    return {"n": len(seeds), "best": names[b], "runner_up": names[u],
+            "mean": dict(zip(names, r["means"], strict=True)),
+            "share_best": dict(zip(names, r["shares"], strict=True)),
+            "best_minus_runner_up": stats.paired_comparison(v[b], v[u], seed=COMPARE_SEED)}
+
+
+def _choice(exp: Experiment, cells: Sequence[Cell], by_cell: dict,
+            method_names: Sequence[str], metric: str) -> dict:
+    """summary.json's `choice` of one metric: each configuration's statistics and paired
+    comparisons by that metric, and each method's best configuration."""
+    configs = {}
+    for conf in exp.configurations:
+        configs[conf.name] = {
+            "value": conf.value,
+            "methods": {c.method.name: _describe(by_cell[c.key], metric) for c in cells
+                        if c.config.name == conf.name},
+            "comparisons": _comparisons(exp, conf.name, by_cell, method_names, metric)}
+    best = {m: best_configuration(exp, by_cell, m, metric) for m in method_names}
+    return {"configs": configs, "best": {m: b for m, b in best.items() if b is not None}}
 
 
 def _f(x: float | None, digits: int = 4) -> str:
@@ -171,6 +244,7 @@ def format_table(summary: dict) -> str:
         lines += ["", f"{compare} minus each other method, paired by seed (p: two-sided "
                   "sign-flip and Wilcoxon; rel.: improvement of the median / mean; W/L/T: "
                   f"seeds where {compare} is above / below / equal):", head, *rows]
+    lines += choice_table(summary)
     lines += mechanism.table(summary)
     if summary.get("processes"):
         ok = summary["processes_agree"]
@@ -182,6 +256,49 @@ def format_table(summary: dict) -> str:
                 lines.append(f"  {p['config']}/{p['method']}/seed {p['seed']}: "
                              f"{p.get('error') or 'differ in ' + ', '.join(p['differences'])}")
     return "\n".join(lines)
+
+
+def _ci(ci: Sequence[float] | None) -> str:
+    return "-" if not ci else f"[{_f(ci[0], 3)}, {_f(ci[1], 3)}]"
+
+
+def choice_table(summary: dict) -> list[str]:
+    """The lines of the choice of configuration, per metric: each configuration's mean, CI and
+    share of resamples it is best in, per method; the paired comparison; and the best."""
+    out: list[str] = []
+    for metric, ch in (summary.get("choice") or {}).items():
+        ms = [m for m in summary["methods"] if any(m in e["methods"]
+                                                   for e in ch["configs"].values())]
+        cmps = list(dict.fromkeys(n for e in ch["configs"].values() for n in e["comparisons"]))
+        out += ["", f"{metric} per configuration: mean, its 95% CI and the share of bootstrap "
+                "resamples of the seeds in which it is the method's best; then each paired "
+                "comparison's mean difference, 95% CI and sign-flip p:",
+                f"{'config':<14}" + "".join(f" {m[:11] + ' mean':>16} {'95% CI':>19} {'best':>5}"
+                                            for m in ms)
+                + "".join(f" {n.replace('_vs_', ' - ')[:24]:>24} {'95% CI':>19} {'p flip':>7}"
+                          for n in cmps)]
+        for cfg, e in ch["configs"].items():
+            row = f"{cfg:<14}"
+            for m in ms:
+                d, b = e["methods"].get(m), ch["best"].get(m)
+                share = b["share_best"].get(cfg) if b else None
+                row += (f" {_f(d['mean'] if d else None):>16} "
+                        f"{_ci(d['mean_ci'] if d else None):>19} "
+                        f"{'-' if share is None else f'{100 * share:.0f}%':>5}")
+            for n in cmps:
+                c = e["comparisons"].get(n)
+                ok = c is not None and c["n"]
+                row += (f" {_f(c['mean_diff'], 3) if ok else '-':>24} "
+                        f"{_ci(c['mean_diff_ci']) if ok else '-':>19} "
+                        f"{_p(c['sign_flip_p']) if ok else '-':>7}")
+            out.append(row)
+        for m, b in ch["best"].items():
+            c = b["best_minus_runner_up"]
+            out.append(f"best by {metric}, {m}: {b['best']} (mean {_f(b['mean'][b['best']])}, "
+                       f"best in {100 * b['share_best'][b['best']]:.0f}% of resamples); "
+                       f"minus the runner-up {b['runner_up']}: {_f(c['mean_diff'], 3)} "
+                       f"{_ci(c['mean_diff_ci'])}, p flip {_p(c['sign_flip_p'])}, n {b['n']}")
+    return out
 
 
 def _finite(obj: Any) -> Any:
