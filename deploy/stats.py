@@ -27,6 +27,13 @@ differences are `d = a - b`, so a positive difference means `a` scored higher.
   ranking; `"pratt"` ranks them with the others and then drops their ranks (Pratt 1959), the
   mean and variance adjusted accordingly. p = 1 when every difference is 0 (scipy gives NaN).
 - Relative improvement: `(s(a) - s(b)) / |s(b)|`, None when `s(b) == 0`.
+- The paper's statistic, a median over a few runs (`subsample_medians`): `k` of the `n` paired
+  seeds drawn without replacement (each draw a uniformly random k-subset: the first k of a
+  random permutation, `numpy.random.default_rng(seed)`), each method's median of its k runs
+  and their difference, over `draws` draws; reported as the percentile ranges of the three
+  and the share of draws whose relative improvement of the median is >= +50%. Drawn from the
+  n runs themselves, so it understates a fresh k-run experiment's spread when n is not much
+  larger than k (each draw shares k of n runs with the next).
 - Fewer than two pairs: scipy's resampling functions refuse them; the bootstrap interval of one
   pair is its own difference (every resample is that pair) and the sign-flip p is 1 (both sign
   vectors give the same |d|).
@@ -223,6 +230,55 @@ def wilcoxon_p(a: ArrayLike, b: ArrayLike, zero_method: ZeroMethod = "wilcox",
     return 1.0 if res is None else float(res.pvalue)
 
 
+# -- the paper's statistic: what a median over k runs can move by
+
+
+PAPER_RUNS = 10  # the paper reports medians over 10 runs
+SUBSAMPLE_DRAWS = 10_000
+
+
+def subsample_indices(n: int, k: int, *, draws: int = SUBSAMPLE_DRAWS,
+                      seed: int = 0) -> np.ndarray:
+    """`draws` uniformly random k-subsets of range(n), one a row (shape (draws, k)): the first
+    k of a random permutation each, drawn by default_rng(seed)."""
+    if not 1 <= k <= n:
+        raise ValueError(f"k must be in 1..{n} (the number of pairs), got {k}")
+    rng = np.random.default_rng(seed)
+    return np.argsort(rng.random((draws, n)), axis=1)[:, :k]
+
+
+def subsample_medians(a: ArrayLike, b: ArrayLike, k: int = PAPER_RUNS, *,
+                      draws: int = SUBSAMPLE_DRAWS,
+                      seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """median(a[S]) and median(b[S]) for the random k-subsets S of `subsample_indices` (the
+    same S for both: paired by seed)."""
+    a, b = _pair(a, b)
+    idx = subsample_indices(a.size, k, draws=draws, seed=seed)
+    return np.median(a[idx], axis=1), np.median(b[idx], axis=1)
+
+
+def _range(x: np.ndarray, level: float) -> list[float]:
+    lo, hi = np.quantile(x, [(1 - level) / 2, (1 + level) / 2])
+    return [float(lo), float(hi)]
+
+
+def k_run_medians(a: ArrayLike, b: ArrayLike, k: int = PAPER_RUNS, *,
+                  draws: int = SUBSAMPLE_DRAWS, seed: int = 0, level: float = 0.95,
+                  gain: float = 0.5) -> dict:
+    """What a k-run median of a, of b and their difference can move by, given these n paired
+    runs (`subsample_medians`): the `level` percentile range of each over the draws, and the
+    share of draws where the k-run median of a is at least `gain` above b's, relative (as
+    `relative_improvement`; a draw where b's median is 0 never counts, and its share is
+    given). Compared to within 1e-9, for rounding: a median of 2/3 against 1 is +50%."""
+    ma, mb = subsample_medians(a, b, k, draws=draws, seed=seed)
+    zero = mb == 0
+    rel = np.where(zero, -np.inf, (ma - mb) / np.where(zero, 1.0, np.abs(mb)))
+    return {"median_a_range": _range(ma, level), "median_b_range": _range(mb, level),
+            "median_diff_range": _range(ma - mb, level),
+            "gain_share": float(np.mean(rel >= gain - 1e-9)),
+            "baseline_zero_share": float(np.mean(zero))}
+
+
 # -- everything for one paired comparison
 
 
@@ -266,5 +322,6 @@ def paired_comparison(a: ArrayLike, b: ArrayLike, *, seed: int = 0,
 __all__ = [
     "IMPLEMENTATION", "median", "mean", "quartiles", "iqr", "describe", "relative_improvement",
     "paired_bootstrap", "paired_bootstrap_ci", "bootstrap_ci", "sign_flip_test", "sign_flip_p",
-    "wilcoxon", "wilcoxon_p", "paired_comparison",
+    "wilcoxon", "wilcoxon_p", "paired_comparison", "PAPER_RUNS", "subsample_indices",
+    "subsample_medians", "k_run_medians",
 ]

@@ -295,6 +295,87 @@ def test_paired_comparison():
     assert stats.paired_comparison([], [])["sign_flip_p"] is None
 
 
+# -- the paper's statistic: medians of 10 of the n runs
+
+
+def all_k_subsets(n: int, k: int) -> np.ndarray:
+    return np.array(list(itertools.combinations(range(n), k)))
+
+
+def test_subsample_indices_are_uniform_k_subsets():
+    """Every row is k distinct indices, and over 10,000 draws each of the C(12, 10) = 66
+    subsets comes up as often as a uniform choice would (chi-square, seeded: deterministic)."""
+    from scipy.stats import chisquare
+
+    idx = stats.subsample_indices(12, 10, seed=2)
+    assert idx.shape == (stats.SUBSAMPLE_DRAWS, 10)
+    rows = np.sort(idx, axis=1)
+    assert np.all(np.diff(rows, axis=1) > 0) and rows.min() >= 0 and rows.max() <= 11
+    counts = {tuple(c): 0 for c in all_k_subsets(12, 10)}
+    for r in rows:
+        counts[tuple(r)] += 1
+    assert len(counts) == 66 and min(counts.values()) > 0
+    assert chisquare(list(counts.values())).pvalue > 1e-3
+    assert np.array_equal(idx, stats.subsample_indices(12, 10, seed=2))  # seeded
+    assert not np.array_equal(idx, stats.subsample_indices(12, 10, seed=3))
+    for bad in (0, 13):
+        with pytest.raises(ValueError):
+            stats.subsample_indices(12, bad)
+
+
+def brute_k_run_medians(a, b, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """median(a[S]) and median(b[S]) over every k-subset S (each equally likely)."""
+    s = all_k_subsets(len(a), k)
+    return np.median(np.asarray(a)[s], axis=1), np.median(np.asarray(b)[s], axis=1)
+
+
+@pytest.mark.parametrize("ties", [True, False])
+@pytest.mark.parametrize("seed", range(3))
+def test_k_run_medians_match_the_enumeration_of_every_subset(ties, seed):
+    """10-of-14 draws: each range's ends are the 2.5% and 97.5% points of the exact
+    distribution over all C(14, 10) = 1001 subsets, and the share of draws at >= +50% is the
+    exact share, both to Monte Carlo accuracy (10,000 draws: 4 sd of a share is < 0.01)."""
+    rng = np.random.default_rng(50 + seed)
+    if ties:  # fractions of three targets, as the paper team's: medians tie, and +50% happens
+        a, b = rng.integers(0, 4, 14) / 3, rng.integers(1, 4, 14) / 3
+    else:
+        a, b = rng.normal(1.2, 0.4, 14), rng.normal(1.0, 0.4, 14)
+    got = stats.k_run_medians(a, b, 10, seed=seed)
+    ma, mb = brute_k_run_medians(a, b, 10)
+    for key, exact in (("median_a_range", ma), ("median_b_range", mb),
+                       ("median_diff_range", ma - mb)):
+        exact = np.sort(exact)
+        for end, q in zip(got[key], (0.025, 0.975), strict=True):
+            below = np.searchsorted(exact, end - 1e-12, side="left") / exact.size
+            upto = np.searchsorted(exact, end + 1e-12, side="right") / exact.size
+            assert below <= q + 0.01 and upto >= q - 0.01, (key, end, q, below, upto)
+    share = np.mean((mb != 0) & (ma - mb >= 0.5 * np.abs(mb) - 1e-9))
+    assert abs(got["gain_share"] - share) < 0.01
+    assert got["baseline_zero_share"] == pytest.approx(np.mean(mb == 0), abs=0.01)
+    # the draws themselves: each pair of medians is that of one 10-subset of the 14
+    da, db = stats.subsample_medians(a, b, 10, seed=seed)
+    support = set(zip(ma.round(12), mb.round(12), strict=True))
+    assert set(zip(da.round(12), db.round(12), strict=True)) <= support
+
+
+def test_k_run_medians_exact_properties():
+    a, b = samples(12, 9, ties=False)
+    # k = n: every draw is the whole sample
+    got = stats.k_run_medians(a, b, 12)
+    assert got["median_a_range"] == [stats.median(a)] * 2
+    assert got["median_diff_range"] == [stats.median(a) - stats.median(b)] * 2
+    # k = 1: a draw is one pair, so its difference is one seed's own, a[i] - b[i] (paired)
+    da, db = stats.subsample_medians(a, b, 1)
+    assert set((da - db).round(12)) == set((a - b).round(12))
+    # a 2/3 against 1/3 (or 1 against 2/3) is +50%, rounding aside; b = 0 never counts
+    assert stats.k_run_medians([1.0] * 11, [2 / 3] * 11)["gain_share"] == 1.0
+    assert stats.k_run_medians([2 / 3] * 11, [1 / 3] * 11)["gain_share"] == 1.0
+    assert stats.k_run_medians([0.99] * 11, [2 / 3] * 11)["gain_share"] == 0.0
+    z = stats.k_run_medians([1.0] * 11, [0.0] * 11)
+    assert (z["gain_share"], z["baseline_zero_share"]) == (0.0, 1.0)
+    assert stats.k_run_medians(a, b, seed=4) == stats.k_run_medians(a, b, seed=4)
+
+
 # -- the committed experiments: the figures of the hand-written statistics, made again
 
 
@@ -338,7 +419,8 @@ def test_committed_summaries_are_reproduced(name):
     # mechanism metrics); a summary written since has them too
     assert new["notes"].pop("implementation").startswith("scipy ")
     assert new["notes"].pop("mechanism").startswith("per method")
-    for added in ("implementation", "mechanism"):
+    assert new["notes"].pop("paper_median").startswith("the paper's statistic")
+    for added in ("implementation", "mechanism", "paper_median"):
         committed["notes"].pop(added, None)
     assert new["notes"] == committed["notes"]  # the same definitions
     assert new.get("fraction_over_time") == committed.get("fraction_over_time")
@@ -366,3 +448,15 @@ def test_committed_summaries_are_reproduced(name):
                                     old["sign_flip_exact"]), (cfg, c, g, old)
             checked += 1
     assert checked > 0
+    # added since: the paper's statistic, whose medians are the committed comparison's
+    paper = new["paper_median"]
+    assert (paper["a"], paper["b"]) == (exp.compare, exp.baseline)
+    assert set(paper["configs"]) == {c for c, e in committed["configs"].items()
+                                     if f"{exp.compare}_vs_{exp.baseline}" in e["comparisons"]}
+    for cfg, x in paper["configs"].items():
+        old = committed["configs"][cfg]["comparisons"][f"{exp.compare}_vs_{exp.baseline}"]
+        assert (x["n"], x["median_a"], x["median_b"], x["median_diff"]) == (
+            old["n"], old["median_a"], old["median_b"], old["median_diff"])
+        assert x["n"] > stats.PAPER_RUNS  # every committed experiment has 20 or 100 runs
+        lo, hi = x["median_diff_range"]
+        assert lo <= hi and 0 <= x["gain_share"] <= 1

@@ -15,7 +15,8 @@ from . import mechanism
 from .plan import Cell, run_metric
 from .registry import TUNING_SEEDS, Experiment
 
-COMPARE_SEED = 0  # seed of the bootstrap and of the random sign flips in the summary
+COMPARE_SEED = 0  # seed of the bootstrap, the random sign flips and the 10-run draws
+PAPER_GAIN = 0.5  # the paper's "+50%": the share of 10-run draws with at least this gain
 
 
 def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, str, int], dict],
@@ -31,6 +32,7 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
             by_cell[(cfg, m)][s] = r
     method_names = list(dict.fromkeys(c.method.name for c in cells))
     configs: dict[str, dict] = {}
+    paper: dict[str, dict] = {}
     for conf in exp.configurations:
         entry: dict = {"value": conf.value, "methods": {}, "scenario_hash": {},
                        "comparisons": {}}
@@ -59,11 +61,13 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
                     continue
                 a_runs, b_runs = by_cell[a_key], by_cell[b_key]
                 paired = sorted(set(a_runs) & set(b_runs))
-                cmp = stats.paired_comparison(
-                    [run_metric(a_runs[s], exp.metric) for s in paired],
-                    [run_metric(b_runs[s], exp.metric) for s in paired], seed=COMPARE_SEED)
+                a_vals = [run_metric(a_runs[s], exp.metric) for s in paired]
+                b_vals = [run_metric(b_runs[s], exp.metric) for s in paired]
+                cmp = stats.paired_comparison(a_vals, b_vals, seed=COMPARE_SEED)
                 cmp["baseline_config"] = b_key[0]
                 entry["comparisons"][f"{exp.compare}_vs_{other}"] = cmp
+                if other == exp.baseline:
+                    paper[conf.name] = paper_median(a_vals, b_vals, b_key[0])
         configs[conf.name] = entry
     summary: dict = {
         "experiment": exp.name, "description": exp.description, "team": exp.team,
@@ -71,6 +75,9 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
         "runs_requested": len(seeds),
         "tuning_seeds_used": any(s in TUNING_SEEDS for s in seeds),
         "methods": method_names, "configs": configs,
+        "paper_median": {"a": exp.compare, "b": exp.baseline, "runs": stats.PAPER_RUNS,
+                         "draws": stats.SUBSAMPLE_DRAWS, "seed": COMPARE_SEED,
+                         "level": 0.95, "gain": PAPER_GAIN, "configs": paper},
         "notes": {
             "comparison": f"{exp.compare} minus the other method, paired by seed; CIs are "
                           f"percentile bootstrap over seeds ({stats.BOOTSTRAP_SAMPLES} resamples, "
@@ -86,6 +93,15 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
                          "and delta x CGF parts; defined in docs/results.md, 'The mechanism "
                          "metrics'",
             "implementation": stats.IMPLEMENTATION,
+            "paper_median": f"the paper's statistic, {exp.compare} against {exp.baseline} "
+                            f"paired by seed: each method's median and their difference over "
+                            f"the n runs, and over {stats.SUBSAMPLE_DRAWS} draws of "
+                            f"{stats.PAPER_RUNS} of the n seeds without replacement (seed "
+                            f"{COMPARE_SEED}) the 2.5-97.5 percentile range of each "
+                            f"{stats.PAPER_RUNS}-run median and of their difference, and the "
+                            f"share of draws whose relative improvement of the median is >= "
+                            f"+{100 * PAPER_GAIN:.0f}%; ranges null unless n > "
+                            f"{stats.PAPER_RUNS}; defined in docs/results.md",
         },
     }
     if "improvement" in exp.figures or exp.x_label:
@@ -115,6 +131,22 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
                 "median": med.tolist(), "q25": q25.tolist(), "q75": q75.tolist()}
         summary["fraction_over_time"] = over
     return summary
+
+
+def paper_median(a: Sequence[float], b: Sequence[float], baseline_config: str) -> dict:
+    """The paper's statistic for one configuration: both medians and their difference, and
+    what a median of PAPER_RUNS of these runs can move by (null unless there are more runs)."""
+    from .. import stats
+
+    n = len(a)
+    out: dict = {"n": n, "baseline_config": baseline_config,
+                 "median_a": stats.median(a) if n else None,
+                 "median_b": stats.median(b) if n else None,
+                 "median_diff": stats.median(a) - stats.median(b) if n else None}
+    if n > stats.PAPER_RUNS:
+        return {**out, **stats.k_run_medians(a, b, seed=COMPARE_SEED, gain=PAPER_GAIN)}
+    return {**out, "median_a_range": None, "median_b_range": None, "median_diff_range": None,
+            "gain_share": None, "baseline_zero_share": None}
 
 
 def _f(x: float | None, digits: int = 4) -> str:
@@ -171,6 +203,7 @@ def format_table(summary: dict) -> str:
         lines += ["", f"{compare} minus each other method, paired by seed (p: two-sided "
                   "sign-flip and Wilcoxon; rel.: improvement of the median / mean; W/L/T: "
                   f"seeds where {compare} is above / below / equal):", head, *rows]
+    lines += paper_table(summary)
     lines += mechanism.table(summary)
     if summary.get("processes"):
         ok = summary["processes_agree"]
@@ -182,6 +215,34 @@ def format_table(summary: dict) -> str:
                 lines.append(f"  {p['config']}/{p['method']}/seed {p['seed']}: "
                              f"{p.get('error') or 'differ in ' + ', '.join(p['differences'])}")
     return "\n".join(lines)
+
+
+def _range(r: Sequence[float] | None) -> str:
+    return "-" if r is None else f"[{_f(r[0], 3)}, {_f(r[1], 3)}]"
+
+
+def paper_table(summary: dict) -> list[str]:
+    """The paper's statistic, a line per configuration: both medians, their difference, and
+    the 95% ranges of 10-run medians drawn from the runs, with the share at >= +50%."""
+    pm = summary.get("paper_median")
+    if not pm or not pm["configs"]:
+        return []
+    a, b, k = pm["a"], pm["b"], pm["runs"]
+    gain = f">=+{100 * pm['gain']:.0f}%"
+    out = ["", f"the paper's statistic, the median of {k} runs: each method's median over the n "
+           f"runs and their difference; then, over {pm['draws']} draws of {k} of the n seeds "
+           f"(without replacement), the {100 * pm['level']:.0f}% range of each {k}-run median "
+           f"and of their difference, and the share of draws where {a}'s {k}-run median is "
+           f">= {1 + pm['gain']:g} x {b}'s:",
+           f"{'config':<14} {'n':>4} {'median ' + a:>16} {'median ' + b:>18} {'diff':>8} "
+           f"{f'{k}-run ' + a:>19} {f'{k}-run ' + b:>19} {f'{k}-run diff':>20} {gain:>7}"]
+    for cfg, x in pm["configs"].items():
+        share = "-" if x["gain_share"] is None else f"{100 * x['gain_share']:.1f}%"
+        out.append(f"{cfg:<14} {x['n']:>4} {_f(x['median_a'], 3):>16} "
+                   f"{_f(x['median_b'], 3):>18} {_f(x['median_diff'], 3):>8} "
+                   f"{_range(x['median_a_range']):>19} {_range(x['median_b_range']):>19} "
+                   f"{_range(x['median_diff_range']):>20} {share:>7}")
+    return out
 
 
 def _finite(obj: Any) -> Any:
