@@ -348,6 +348,7 @@ def test_pooling_sums_counts_and_shares_over_runs():
     assert got["task_only_share"] == 0.5 and got["scout_coverage"] == 0.375
     assert got["dithering_share"] == 5 / 40
     assert (got["mi_mean"], got["cgf_mean"]) == (1.0, 0.3) and got["scout_mi_mean"] is None
+    assert got["scout_mi_cgf_ratio"] is None  # no scout robot-steps: nothing to divide
     assert pooled.pool([None]) is None
     summary = {"configs": {"two": {"methods": {"mi_ucb": {"mechanism": got},
                                                "lawnmower": {"mechanism": None}}}}}
@@ -355,6 +356,9 @@ def test_pooling_sums_counts_and_shares_over_runs():
     assert rows[-1].split() == ["two", "mi_ucb", "2", "1", "0.500", "0.375", "0.125", "1.000",
                                 "0.300", "-", "-"]
     assert len(rows) == 4  # a blank line, the legend, the header, one method
+    none = {"configs": {"two": {"methods": {"mi_ucb": {"mechanism": None}}}}}
+    assert pooled.table(none) == ["", "no mechanism metrics: these runs were made before they "
+                                      "were recorded"]
 
 
 def test_ledger_of_a_simulated_style_record_reads_back_in_plot(tmp_path):

@@ -10,7 +10,9 @@ from collections.abc import Sequence
 def pool(runs: Sequence[dict]) -> dict | None:
     """A method's runs (their `mechanism` sections) pooled: counts summed, shares over the
     pooled confirmations and robot-steps, coverage averaged over runs, the terms averaged over
-    every robot-step that planned. None if no run has the section (made before it existed)."""
+    every robot-step that planned, and the scouts' MI / delta x CGF ratio as the ratio of the
+    sums over every scout robot-step (None without a delta x CGF part). None if no run has the
+    section (made before it existed)."""
     ms = [m for m in runs if m is not None]
     if not ms:
         return None
@@ -23,6 +25,9 @@ def pool(runs: Sequence[dict]) -> dict | None:
         n = sum(m["terms"][part]["n"] for m in ms)
         return sum(m["terms"][part][key] for m in ms) / n if n else None
 
+    scout_mi = sum(m["terms"]["scouts"]["mi_sum"] for m in ms)
+    scout_cgf = sum(m["terms"]["scouts"]["cgf_sum"] for m in ms)
+
     return {
         "runs": len(ms), "delegations": sum(m["delegations"] for m in ms),
         "delegations_per_run": sum(m["delegations"] for m in ms) / len(ms),
@@ -34,6 +39,8 @@ def pool(runs: Sequence[dict]) -> dict | None:
         "term_steps": sum(m["terms"]["all"]["n"] for m in ms),
         "mi_mean": mean("all", "mi_sum"), "cgf_mean": mean("all", "cgf_sum"),
         "scout_mi_mean": mean("scouts", "mi_sum"), "scout_cgf_mean": mean("scouts", "cgf_sum"),
+        # pooled, not a median of per-run ratios: a run with few scout steps weighs little
+        "scout_mi_cgf_ratio": scout_mi / scout_cgf if scout_cgf > 0 else None,
     }
 
 
@@ -46,7 +53,7 @@ def table(summary: dict) -> list[str]:
     rows = [(cfg, m, d["mechanism"]) for cfg, e in summary["configs"].items()
             for m, d in e["methods"].items() if d.get("mechanism")]
     if not rows:
-        return []
+        return ["", "no mechanism metrics: these runs were made before they were recorded"]
     out = ["", "mechanism per method (docs/results.md, \"The mechanism metrics\"): delegations "
            "(task-only robot confirms a target the team belief put above P 0.2 before it "
            "looked), task-only share of confirmations, scouts' coverage, dithering share; mean "

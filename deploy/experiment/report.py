@@ -171,13 +171,19 @@ def format_table(summary: dict) -> str:
              summary["experiment"]]
     if summary.get("tuning_seeds_used"):
         lines.append("  WARNING: seeds 1000-9999 are reserved for tuning; do not report these")
+    sweep = "improvement_vs_value" in summary  # configurations along a value: the ratio too
     lines.append(f"{'config':<14} {'method':<12} {'n':>4} {'median':>9} {'mean':>9} "
-                 f"{'IQR':>9} {'wall s':>7}")
+                 f"{'IQR':>9} {'wall s':>7}" + (f" {'MI/dCGF':>8}" if sweep else ""))
     for cfg, entry in summary["configs"].items():
         for m, d in entry["methods"].items():
+            ratio = (d.get("mechanism") or {}).get("scout_mi_cgf_ratio")
             lines.append(f"{cfg:<14} {m:<12} {d['n']:>4} {_f(d['median']):>9} "
                          f"{_f(d['mean']):>9} {_f(d['iqr']):>9} "
-                         f"{_f(d['wall_seconds_mean'], 3):>7}")
+                         f"{_f(d['wall_seconds_mean'], 3):>7}"
+                         + (f" {_f(ratio, 3):>8}" if sweep else ""))
+    if sweep:
+        lines.append("  (MI/dCGF: the scouts' chosen plans, sum of MI parts / sum of delta x CGF "
+                     "parts over every scout robot-step of the runs; - without terms)")
     compare = next((n.split("_vs_")[0] for e in summary["configs"].values()
                     for n in e["comparisons"]), None)
     head = (f"{'config':<14} {'vs':<11} {'n':>3} {'mean diff':>9} {'95% CI':>19} "
