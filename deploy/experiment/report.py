@@ -16,7 +16,8 @@ from . import mechanism
 from .plan import Cell, run_metric
 from .registry import TUNING_SEEDS, Experiment
 
-COMPARE_SEED = 0  # seed of the bootstrap and of the random sign flips in the summary
+COMPARE_SEED = 0  # seed of the bootstrap, the random sign flips and the 10-run draws
+PAPER_GAIN = 0.5  # the paper's "+50%": the share of 10-run draws with at least this gain
 
 
 def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, str, int], dict],
@@ -28,6 +29,7 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
     by_cell = _by_cell(cells, records, seeds)
     method_names = list(dict.fromkeys(c.method.name for c in cells))
     configs: dict[str, dict] = {}
+    paper: dict[str, dict] = {}
     for conf in exp.configurations:
         entry: dict = {"value": conf.value, "methods": {}, "scenario_hash": {},
                        "comparisons": {}}
@@ -43,6 +45,9 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
                                              for s in sorted(runs)])}
             entry["scenario_hash"][cell.method.name] = cell.hash
         entry["comparisons"] = _comparisons(exp, conf.name, by_cell, method_names, exp.metric)
+        pair = _paired(exp, conf.name, by_cell, exp.baseline, exp.metric)
+        if pair is not None:
+            paper[conf.name] = paper_median(*pair)
         configs[conf.name] = entry
     summary: dict = {
         "experiment": exp.name, "description": exp.description, "team": exp.team,
@@ -50,6 +55,9 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
         "runs_requested": len(seeds),
         "tuning_seeds_used": any(s in TUNING_SEEDS for s in seeds),
         "methods": method_names, "configs": configs,
+        "paper_median": {"a": exp.compare, "b": exp.baseline, "runs": stats.PAPER_RUNS,
+                         "draws": stats.SUBSAMPLE_DRAWS, "seed": COMPARE_SEED,
+                         "level": 0.95, "gain": PAPER_GAIN, "configs": paper},
         "notes": {
             "comparison": f"{exp.compare} minus the other method, paired by seed; CIs are "
                           f"percentile bootstrap over seeds ({stats.BOOTSTRAP_SAMPLES} resamples, "
@@ -65,6 +73,15 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
                          "and delta x CGF parts; defined in docs/results.md, 'The mechanism "
                          "metrics'",
             "implementation": stats.IMPLEMENTATION,
+            "paper_median": f"the paper's statistic, {exp.compare} against {exp.baseline} "
+                            f"paired by seed: each method's median and their difference over "
+                            f"the n runs, and over {stats.SUBSAMPLE_DRAWS} draws of "
+                            f"{stats.PAPER_RUNS} of the n seeds without replacement (seed "
+                            f"{COMPARE_SEED}) the 2.5-97.5 percentile range of each "
+                            f"{stats.PAPER_RUNS}-run median and of their difference, and the "
+                            f"share of draws whose relative improvement of the median is >= "
+                            f"+{100 * PAPER_GAIN:.0f}%; ranges null unless n > "
+                            f"{stats.PAPER_RUNS}; defined in docs/results.md",
         },
     }
     if "improvement" in exp.figures or exp.x_label:
@@ -126,6 +143,22 @@ def _describe(runs: dict[int, dict], metric: str) -> dict:
             "mean_ci": list(stats.bootstrap_ci(vals, seed=COMPARE_SEED)) if vals else None}
 
 
+def _paired(exp: Experiment, config: str, by_cell: dict, other: str, metric: str
+            ) -> tuple[list[float], list[float], str] | None:
+    """`exp.compare`'s and OTHER's values of METRIC in CONFIG (OTHER's from the reference
+    configuration if it did not run in CONFIG), paired by seed, and OTHER's configuration;
+    None if either did not run."""
+    a_key, b_key = (config, exp.compare), (config, other)
+    if b_key not in by_cell and exp.reference_config:
+        b_key = (exp.reference_config, other)
+    if a_key not in by_cell or b_key not in by_cell:
+        return None
+    a_runs, b_runs = by_cell[a_key], by_cell[b_key]
+    paired = sorted(set(a_runs) & set(b_runs))
+    return ([run_metric(a_runs[s], metric) for s in paired],
+            [run_metric(b_runs[s], metric) for s in paired], b_key[0])
+
+
 def _comparisons(exp: Experiment, config: str, by_cell: dict, method_names: Sequence[str],
                  metric: str) -> dict:
     """`exp.compare` minus every other method in CONFIG (or the reference configuration),
@@ -133,23 +166,12 @@ def _comparisons(exp: Experiment, config: str, by_cell: dict, method_names: Sequ
     from .. import stats
 
     out: dict = {}
-    a_key = (config, exp.compare)
-    if a_key not in by_cell:
-        return out
     for other in method_names:
-        if other == exp.compare:
+        pair = None if other == exp.compare else _paired(exp, config, by_cell, other, metric)
+        if pair is None:
             continue
-        b_key = (config, other)
-        if b_key not in by_cell and exp.reference_config:
-            b_key = (exp.reference_config, other)
-        if b_key not in by_cell:
-            continue
-        a_runs, b_runs = by_cell[a_key], by_cell[b_key]
-        paired = sorted(set(a_runs) & set(b_runs))
-        cmp = stats.paired_comparison([run_metric(a_runs[s], metric) for s in paired],
-                                      [run_metric(b_runs[s], metric) for s in paired],
-                                      seed=COMPARE_SEED)
-        cmp["baseline_config"] = b_key[0]
+        cmp = stats.paired_comparison(pair[0], pair[1], seed=COMPARE_SEED)
+        cmp["baseline_config"] = pair[2]
         out[f"{exp.compare}_vs_{other}"] = cmp
     return out
 
@@ -190,6 +212,22 @@ def _choice(exp: Experiment, cells: Sequence[Cell], by_cell: dict,
     return {"configs": configs, "best": {m: b for m, b in best.items() if b is not None}}
 
 
+def paper_median(a: Sequence[float], b: Sequence[float], baseline_config: str) -> dict:
+    """The paper's statistic for one configuration: both medians and their difference, and
+    what a median of PAPER_RUNS of these runs can move by (null unless there are more runs)."""
+    from .. import stats
+
+    n = len(a)
+    out: dict = {"n": n, "baseline_config": baseline_config,
+                 "median_a": stats.median(a) if n else None,
+                 "median_b": stats.median(b) if n else None,
+                 "median_diff": stats.median(a) - stats.median(b) if n else None}
+    if n > stats.PAPER_RUNS:
+        return {**out, **stats.k_run_medians(a, b, seed=COMPARE_SEED, gain=PAPER_GAIN)}
+    return {**out, "median_a_range": None, "median_b_range": None, "median_diff_range": None,
+            "gain_share": None, "baseline_zero_share": None}
+
+
 def _f(x: float | None, digits: int = 4) -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "-"
@@ -212,13 +250,19 @@ def format_table(summary: dict) -> str:
              summary["experiment"]]
     if summary.get("tuning_seeds_used"):
         lines.append("  WARNING: seeds 1000-9999 are reserved for tuning; do not report these")
+    sweep = "improvement_vs_value" in summary  # configurations along a value: the ratio too
     lines.append(f"{'config':<14} {'method':<12} {'n':>4} {'median':>9} {'mean':>9} "
-                 f"{'IQR':>9} {'wall s':>7}")
+                 f"{'IQR':>9} {'wall s':>7}" + (f" {'MI/dCGF':>8}" if sweep else ""))
     for cfg, entry in summary["configs"].items():
         for m, d in entry["methods"].items():
+            ratio = (d.get("mechanism") or {}).get("scout_mi_cgf_ratio")
             lines.append(f"{cfg:<14} {m:<12} {d['n']:>4} {_f(d['median']):>9} "
                          f"{_f(d['mean']):>9} {_f(d['iqr']):>9} "
-                         f"{_f(d['wall_seconds_mean'], 3):>7}")
+                         f"{_f(d['wall_seconds_mean'], 3):>7}"
+                         + (f" {_f(ratio, 3):>8}" if sweep else ""))
+    if sweep:
+        lines.append("  (MI/dCGF: the scouts' chosen plans, sum of MI parts / sum of delta x CGF "
+                     "parts over every scout robot-step of the runs; - without terms)")
     compare = next((n.split("_vs_")[0] for e in summary["configs"].values()
                     for n in e["comparisons"]), None)
     head = (f"{'config':<14} {'vs':<11} {'n':>3} {'mean diff':>9} {'95% CI':>19} "
@@ -245,6 +289,7 @@ def format_table(summary: dict) -> str:
                   "sign-flip and Wilcoxon; rel.: improvement of the median / mean; W/L/T: "
                   f"seeds where {compare} is above / below / equal):", head, *rows]
     lines += choice_table(summary)
+    lines += paper_table(summary)
     lines += mechanism.table(summary)
     if summary.get("processes"):
         ok = summary["processes_agree"]
@@ -298,6 +343,34 @@ def choice_table(summary: dict) -> list[str]:
                        f"best in {100 * b['share_best'][b['best']]:.0f}% of resamples); "
                        f"minus the runner-up {b['runner_up']}: {_f(c['mean_diff'], 3)} "
                        f"{_ci(c['mean_diff_ci'])}, p flip {_p(c['sign_flip_p'])}, n {b['n']}")
+    return out
+
+
+def _range(r: Sequence[float] | None) -> str:
+    return "-" if r is None else f"[{_f(r[0], 3)}, {_f(r[1], 3)}]"
+
+
+def paper_table(summary: dict) -> list[str]:
+    """The paper's statistic, a line per configuration: both medians, their difference, and
+    the 95% ranges of 10-run medians drawn from the runs, with the share at >= +50%."""
+    pm = summary.get("paper_median")
+    if not pm or not pm["configs"]:
+        return []
+    a, b, k = pm["a"], pm["b"], pm["runs"]
+    gain = f">=+{100 * pm['gain']:.0f}%"
+    out = ["", f"the paper's statistic, the median of {k} runs: each method's median over the n "
+           f"runs and their difference; then, over {pm['draws']} draws of {k} of the n seeds "
+           f"(without replacement), the {100 * pm['level']:.0f}% range of each {k}-run median "
+           f"and of their difference, and the share of draws where {a}'s {k}-run median is "
+           f">= {1 + pm['gain']:g} x {b}'s:",
+           f"{'config':<14} {'n':>4} {'median ' + a:>16} {'median ' + b:>18} {'diff':>8} "
+           f"{f'{k}-run ' + a:>19} {f'{k}-run ' + b:>19} {f'{k}-run diff':>20} {gain:>7}"]
+    for cfg, x in pm["configs"].items():
+        share = "-" if x["gain_share"] is None else f"{100 * x['gain_share']:.1f}%"
+        out.append(f"{cfg:<14} {x['n']:>4} {_f(x['median_a'], 3):>16} "
+                   f"{_f(x['median_b'], 3):>18} {_f(x['median_diff'], 3):>8} "
+                   f"{_range(x['median_a_range']):>19} {_range(x['median_b_range']):>19} "
+                   f"{_range(x['median_diff_range']):>20} {share:>7}")
     return out
 
 
