@@ -25,7 +25,8 @@ map:
 targets:
   count: 3                # placed by the seed on free cells away from the starts
 
-prior: 0.015              # uniform P(target) per free cell: 3 targets expected on ~200 free cells
+prior: 0.05               # uniform P(target) per free cell; chosen on tuning seeds over 0.015 (3 targets
+                          # expected on the 201 free cells): docs/results.md, "The faithful configuration"
 
 sensors:
   longrange:              # red's low-resolution, long-range sensor
@@ -52,7 +53,7 @@ robots:
     step: 2.5
 
 mission:
-  steps: 20               # expectimax's median fraction on tuning seeds is 2/3 here
+  steps: 16               # expectimax's median fraction on tuning seeds is 2/3 here (mean 0.667)
   objective: mi_ucb       # or expectimax
   delta: 1.0
   headings: 8
