@@ -66,6 +66,23 @@ def test_processes_reproduce_simulate_and_ledger_agrees(watched_mission):
     assert "Traceback" not in "".join(logs.values())
 
 
+def test_a_fixed_length_mission_of_processes_runs_every_step(tmp_path):
+    # one target next to the starts: found in a few steps, after which the world would end an
+    # ordinary mission; with end_when_all_confirmed false it opens every step to the last
+    over = {"targets": {"count": None, "cells": [[4, 2]]}, "planner": {"iterations": 60}}
+    early = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 8}, **over)
+    ended = simulate(load_scenario(early), 2)
+    assert ended.confirmed == 1 and ended.steps < 8
+    (tmp_path / "fixed").mkdir()
+    team = write_team(tmp_path / "fixed", TEAMS / "paper-two-robots.yaml",
+                      mission={"steps": 8, "end_when_all_confirmed": False}, **over)
+    results, _, logs = run_team(tmp_path / "fixed", team, seed=2)
+    assert results["steps"] == 8 and len(results["history"]) == 8, logs["world"]
+    sim = json.loads(json.dumps(simulate(load_scenario(team), 2).to_json()))
+    assert results["history"] == sim["history"]
+    assert results["confirmed"] == 1 and results["completed"] is True
+
+
 def test_realtime_mission_completes(tmp_path):
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 6},
                       runtime={"clock": "realtime", "period": 0.4})
