@@ -123,16 +123,22 @@ def test_fault_without_the_key_is_refused_and_says_why_and_run_dir_finds_the_mis
         rec = subprocess.Popen([sys.executable, "-m", "deploy.cli", "record", "--run", str(run),
                                 "-o", str(mcap)], stdout=subprocess.DEVNULL, stderr=e,
                                env=tool_env, start_new_session=True)
-    with open(up_out, "wb") as o:
-        up = subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", str(team), "--port",
-                               "0", "--out", str(run)], stdout=o, stderr=subprocess.STDOUT,
-                              stdin=subprocess.DEVNULL, env=up_env, start_new_session=True)
+    up = None
 
     def fault(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-m", "deploy.cli", "fault", "--run", str(run),
                                *args], capture_output=True, text=True, timeout=60, env=tool_env)
 
     try:
+        end = time.monotonic() + 60  # "started before": the recorder waits before `up` starts
+        while "waiting for a 'miucb up'" not in rec_err.read_text(errors="replace"):
+            assert rec.poll() is None and time.monotonic() < end, rec_err.read_text()
+            time.sleep(0.1)
+        with open(up_out, "wb") as o:
+            up = subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", str(team),
+                                   "--port", "0", "--out", str(run)], stdout=o,
+                                  stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                  env=up_env, start_new_session=True)
         end = time.monotonic() + 60
         while "step 2/60 done" not in up_out.read_text(errors="replace"):
             assert up.poll() is None and time.monotonic() < end, up_out.read_text()
@@ -160,7 +166,7 @@ def test_fault_without_the_key_is_refused_and_says_why_and_run_dir_finds_the_mis
         assert rec.wait(timeout=60) == 0, rec_err.read_text()
     finally:
         for proc in (up, mon, rec):
-            if proc.poll() is None:
+            if proc is not None and proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGTERM)
                 proc.wait(timeout=15)
     err = mon_err.read_text()
