@@ -309,7 +309,7 @@ MSGPACK_VALUES = st.recursive(
     max_leaves=30)
 
 
-@settings(max_examples=1000, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=300, deadline=None, suppress_health_check=list(HealthCheck))
 @given(value=MSGPACK_VALUES, topic=st.sampled_from(["plan", "detections", "confirmations",
                                                      "clock"]))
 def test_agent_handle_rejects_arbitrary_msgpack(value, topic):

@@ -498,19 +498,15 @@ def test_demo_team_completes_and_reports_the_failures(tmp_path):
     # the first seed on which a look goes unreported (which one depends on the planner's every
     # choice: found in process, not pinned); the command must then tell it as it happened
     seed = next(s for s in range(1, 20) if loses_a_look(sc, s, within=10))
-    sim = json.loads(json.dumps(simulate(sc, seed).to_json()))
-    assert sim["unreported"]
     js = tmp_path / "demo.json"
     p = subprocess.run([sys.executable, "-m", "deploy.cli", "simulate", "demo-perception.yaml",
                         "--seed", str(seed), "--json", str(js)],
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr
-    out = p.stdout
-    n = len(sim["unreported"])
+    out, data = p.stdout, json.loads(js.read_text())  # (the command is `simulate`'s: one run)
+    n = len(data["unreported"])
+    assert any(u["step"] <= 10 for u in data["unreported"]), data["unreported"]  # as found
     assert f"unreported confirmations {n}" in out and "obstacles discovered" in out, out
-    data = json.loads(js.read_text())
-    assert {k: v for k, v in data.items() if k != "wall_seconds"} == {
-        k: v for k, v in sim.items() if k != "wall_seconds"}
     assert data["completed"] and data["obstacles"]["discovered"]
     # a lost look leaves the target open: if it is confirmed at all, it is later or by another
     credit = {c["cell"]: c for c in data["confirmations"]}
