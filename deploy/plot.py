@@ -53,6 +53,8 @@ PALETTE = (RED, GREEN, WHITE, ORANGE, CYAN, MAGENTA, VIOLET, MINT, GREY)
 ROLE_COLOURS = {"both": (RED, ORANGE, MAGENTA), "task": (GREEN, CYAN, VIOLET, MINT),
                 "scout": (WHITE, GREY)}
 ROLE_MARKERS = {"both": "o", "task": "s", "scout": "^"}
+NAMED = {"red": RED, "green": GREEN, "white": WHITE, "orange": ORANGE, "cyan": CYAN,
+         "magenta": MAGENTA, "violet": VIOLET, "mint": MINT, "grey": GREY}
 
 
 class PlotError(Exception):
@@ -218,13 +220,18 @@ def role_class(robot) -> str:
 
 def robot_colors(scenario: Scenario) -> dict[str, str]:
     """A colour per robot, none shared while the palette lasts (a team of more than
-    len(PALETTE) robots repeats them): its role class's first free colour, else the palette's."""
-    out: dict[str, str] = {}
+    len(PALETTE) robots repeats them). A robot named after a palette colour has it (teams
+    name robots by colour, and a key reading "orange" beside a green line misleads, as when a
+    composition study makes orange task-only); the others take their role class's first free
+    colour, else the palette's."""
+    out = {r.id: NAMED[r.id] for r in scenario.robots if r.id in NAMED}
     for k, r in enumerate(scenario.robots):
+        if r.id in out:
+            continue
         used = set(out.values())
         free = [c for c in (*ROLE_COLOURS[role_class(r)], *PALETTE) if c not in used]
         out[r.id] = free[0] if free else PALETTE[k % len(PALETTE)]
-    return out
+    return {r.id: out[r.id] for r in scenario.robots}
 
 
 def key_columns(scenario: Scenario) -> int:

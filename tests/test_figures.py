@@ -80,6 +80,22 @@ def test_same_role_robots_differ_and_the_paper_colours_come_first():
     assert len(set(robot_colors(team([task] * (len(PALETTE) + 2))).values())) == len(PALETTE)
 
 
+def test_a_robot_named_after_a_colour_has_it_whatever_its_role():
+    """demo-station's drones are red, orange, green and cyan; the composition study makes
+    orange task-only, whose role class would give it green."""
+    base = load_scenario(TEAMS / "demo-station.yaml")
+    robots = [r.model_dump(mode="json") for r in base.robots]
+    robots[1]["roles"], robots[1]["scout_sensor"] = ["task"], None  # orange task-only
+    sc = base.with_overrides(robots=robots)
+    assert [r.id for r in sc.robots if not r.is_scout] == ["orange", "green", "cyan"]
+    assert robot_colors(sc) == {"red": "#e8372c", "orange": "#ff9f1c", "green": "#3cdc4a",
+                                "cyan": "#22d3ee"}
+    # a robot not named after one takes its role's first colour the named ones left free:
+    # task-only's first, green, is the robot green's, so cyan
+    robots[3]["id"] = "r4"
+    assert robot_colors(base.with_overrides(robots=robots))["r4"] == "#22d3ee"
+
+
 def _extent(artist, renderer):
     return artist.get_window_extent(renderer)
 
