@@ -17,6 +17,7 @@ def redraw(out: Path) -> list[Path]:
     """The figures of the experiment in OUT drawn again from its summary.json and runs.jsonl
     (the runs of its summary's seeds; the example missions replayed on today's team file,
     which must still reproduce them)."""
+    from deploy.teamfile import find_team_file
     from miucb_world.kernel.scenario import load_team_file
 
     from . import composition
@@ -27,7 +28,7 @@ def redraw(out: Path) -> list[Path]:
     lo, hi = summary["seeds"]
     seeds = list(range(lo, hi + 1))
     if summary["experiment"] == composition.NAME:  # made from its team file, named in summary
-        base, _ = load_team_file(summary["team"])
+        base, _ = load_team_file(find_team_file(summary["team"]))
         exp = composition.composition_experiment(summary["team"], base)
     else:
         exp = EXPERIMENTS[summary["experiment"]]
