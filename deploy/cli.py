@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import sys
 from pathlib import Path
 
@@ -646,16 +648,31 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# Commands that plan load numba, whose teardown at interpreter exit takes about half a second
+# and frees nothing the OS would not: run as the process's own command (no argv given), they
+# end by os._exit once their output is flushed. Everything they opened is closed by then.
+QUICK_EXIT = ("agent", "simulate")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        code = args.func(args)
     except KeyboardInterrupt:
         print("miucb: interrupted", file=sys.stderr)
-        return 130
+        code = 130
     except BrokenPipeError:  # output piped into e.g. `head`, which has gone
         sys.stderr.close()
         return 0
+    if argv is None and args.command in QUICK_EXIT:
+        logging.shutdown()
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        except (BrokenPipeError, ValueError):
+            pass
+        os._exit(code)
+    return code
 
 
 if __name__ == "__main__":

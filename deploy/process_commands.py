@@ -143,6 +143,14 @@ def cmd_world(args: argparse.Namespace) -> int:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
+    import threading
+
+    from miucb_agent.rollout_kernel import warm_up
+
+    # the planner's compiled kernels load while this process starts and its robot waits for
+    # the world and its teammates, not in the first step
+    threading.Thread(target=warm_up, name="kernel-warm-up", daemon=True).start()
+
     import zenoh
 
     from miucb_agent.fault_rules import FaultSpec

@@ -14,6 +14,7 @@ machine pays the compile, later ones load it (docs/planner.md, "The compiled hot
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 
@@ -25,6 +26,7 @@ _MODES = {"info": 0, "expectimax": 1, "mi_ucb": 2, "mi_ucb_exact": 3}
 EXACT_MODE = 3
 _kernel = None
 _kernel_exact = None
+_compiling = threading.Lock()
 
 
 def _compile():
@@ -164,6 +166,28 @@ def _compile():
     return score, score_exact
 
 
+def _kernels() -> None:
+    """Compile the kernels once per process, whichever thread asks first."""
+    global _kernel, _kernel_exact
+    with _compiling:
+        if _kernel is None:
+            _kernel, _kernel_exact = _compile()
+
+
+def warm_up() -> None:
+    """Import numba and load both kernels (from its cache, or by compiling them) by scoring an
+    empty rollout with the argument types the planner passes. An agent process runs this in a
+    thread from its start, so the wait for the world and its teammates pays the load instead of
+    the first step. Loads code only: no planner state, no result changes."""
+    _kernels()
+    i1, f1 = np.zeros(1, np.int64), np.zeros(1)
+    table, fields = np.full((1, 4), -1, np.int64), np.zeros((3, 1))
+    none = np.zeros(0, np.int64)
+    _kernel(none, table, i1, f1, i1, fields, fields, f1, f1, i1, 2, 1.0)
+    _kernel_exact(none, table, i1, f1, f1, i1, fields, fields, f1, f1, i1, i1,
+                  np.zeros((1, 1)), 1.0)
+
+
 def packed(field: TeamField, looks: int = 1) -> np.ndarray:
     """A field's per-cell arrays as the kernel reads them: rows w_scout, z, base (0 if none);
     under mi_ucb_exact rows gain_1..gain_looks (`TeamField.gains`), z, base, where `looks`
@@ -180,9 +204,7 @@ class RolloutScorer:
     map only), and per window (one root) the scratch the kernel sums in."""
 
     def __init__(self, n: int, scout: Footprints | None, task: Footprints | None):
-        global _kernel, _kernel_exact
-        if _kernel is None:
-            _kernel, _kernel_exact = _compile()
+        _kernels()
         self.scout, self.task = scout, task
         self.table = np.full((n, 4), -1, dtype=np.int64)
         self.idx = np.zeros(4096, dtype=np.int64)

@@ -214,6 +214,19 @@ class WorldServer:
         self.events.put(("leave", self.keys.who(key)))
 
     # ---- main thread ---------------------------------------------------------------------------
+    def _await_leaving(self, seconds: float) -> bool:
+        """Take in robots leaving for up to `seconds`; False at once when none is left."""
+        end = time.monotonic() + seconds
+        while self.alive and (left := end - time.monotonic()) > 0:
+            try:
+                kind, who = self.events.get(timeout=left)
+            except queue.Empty:
+                break
+            if kind == "leave":
+                with self.lock:
+                    self.alive.discard(who)
+        return bool(self.alive)
+
     def publish_clock(self) -> None:
         rt = self.runtime
         with self.lock:
@@ -305,9 +318,10 @@ class WorldServer:
                         step_started, last_beat = time.monotonic(), 0.0
                 if self.state == "done":
                     break
-        for _ in range(5):  # make sure everyone hears it
+        for _ in range(5):  # make sure everyone hears it (until every robot has left)
             self.publish_clock()
-            time.sleep(HEARTBEAT / 2)
+            if not self._await_leaving(HEARTBEAT / 2):
+                break
         rejected = self.rejections()
         if rejected:
             log.warning("rejected messages: %d (%s)", sum(rejected.values()),

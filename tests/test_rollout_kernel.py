@@ -131,3 +131,19 @@ def test_compiled_planners_teammate_fields_are_the_pure_ones_bit_for_bit():
         assert np.array_equal(fast, pure)
         checked += int(np.any(fast[0] != pl._local_values.info))  # a teammate changes it
     assert checked >= 10
+
+
+def test_the_warm_up_loads_the_kernels_the_planner_then_calls():
+    """An agent process loads the kernels in a thread at its start (rollout_kernel.warm_up):
+    only worth it if its arguments have the types the planner's calls have, so that the
+    first step finds the kernel it needs loaded, not a second one to compile."""
+    import miucb_agent.rollout_kernel as rk
+
+    rk.warm_up()
+    sc = load_scenario(TEAMS / "paper-two-robots.yaml")
+    for kind in ("mi_ucb", "mi_ucb_exact"):
+        p = DecMCTS(sc.with_overrides(mission={"objective": kind}), sc.robots[0].id, seed=1)
+        b = random_belief(p.grid, np.random.default_rng(0), p_detect=0.9, p_false=0.03)
+        p.set_values(ob.CellValues.from_belief(b, kind, 1.0))
+        p.iterate(50)
+    assert len(rk._kernel.signatures) == 1 and len(rk._kernel_exact.signatures) == 1
