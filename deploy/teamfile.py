@@ -309,6 +309,14 @@ def find_team_file(teamfile: str | Path) -> str:
     raise ScenarioError(f"{given}: no such file, nor a shipped team ({', '.join(names)})")
 
 
+def team_label(teamfile: str | Path) -> str:
+    """How a record names the team `teamfile` (as given to `find_team_file`): a shipped team
+    found by its name keeps the name, which `find_team_file` resolves on any machine, not the
+    path of this installation's copy; any other team file keeps the path given."""
+    given = str(teamfile)
+    return given if find_team_file(given) == given else given.removesuffix(".yaml")
+
+
 def shipped_team(name: str) -> str:
     """The path of the team shipped in the `deploy` package as `name` (without .yaml)."""
     return str(resources.files("deploy") / "teams" / f"{name}.yaml")

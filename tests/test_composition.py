@@ -16,6 +16,8 @@ from deploy import experiment as ex
 from deploy.experiment import composition, report
 from miucb_world.kernel.scenario import load_team_file
 
+from .conftest import TEAMS
+
 TRIO = {
     "name": "trio",
     "map": {"size": [12, 12], "cell": 1.0, "obstacles": [[5, 5, 7, 7]]},
@@ -267,3 +269,19 @@ def test_bad_input_exits_2_naming_the_file(tmp_path, capsys):
     assert cli.main(["experiment", "paper-composition", "--team", str(solo),
                      "--out", str(out)]) == 2
     assert "--team is for the composition experiment only" in capsys.readouterr().err
+
+
+def test_a_shipped_team_is_recorded_by_its_name_and_any_other_by_its_path(tmp_path,
+                                                                        monkeypatch):
+    """summary.json's `team`: a shipped team given by name is named so (redraw finds it from
+    any directory), not by this machine's path to it; a team file given as a path keeps it."""
+    from deploy.teamfile import find_team_file, shipped_team, team_label
+
+    monkeypatch.chdir(tmp_path)
+    for given in ("demo-station", "demo-station.yaml"):
+        assert team_label(given) == "demo-station"
+    assert find_team_file(team_label("demo-station")) == shipped_team("demo-station")
+    mine = tmp_path / "demo-station.yaml"  # a file of that name here is the user's own
+    mine.write_text((TEAMS / "demo-station.yaml").read_text())
+    assert team_label("demo-station.yaml") == "demo-station.yaml"
+    assert team_label(str(mine)) == str(mine)

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import IO
 
 from deploy.argtypes import nonnegative_int, positive_int
-from deploy.teamfile import find_team_file
+from deploy.teamfile import find_team_file, team_label
 from miucb_world.kernel.scenario import ScenarioError, load_team_file
 
 from . import composition
@@ -144,10 +144,7 @@ def run_experiment(args: argparse.Namespace, out_stream: IO[str] | None = None,
         try:
             path = find_team_file(team)
             base, deploy_sections = load_team_file(path)
-            # a shipped team found by its name keeps the name (summary.json's `team`, which
-            # redraw finds anywhere), not the path of this machine's copy
-            name = str(team).removesuffix(".yaml") if path != str(team) else path
-            exp = composition.composition_experiment(name, base)
+            exp = composition.composition_experiment(team_label(team), base)
         except ScenarioError as e:
             return fail(str(e))
     elif team is not None:
