@@ -145,16 +145,12 @@ def cmd_world(args: argparse.Namespace) -> int:
 def cmd_agent(args: argparse.Namespace) -> int:
     import threading
 
-    from miucb_agent.rollout_kernel import warm_up
-
-    # the planner's compiled kernels load while this process starts and its robot waits for
-    # the world and its teammates, not in the first step
-    threading.Thread(target=warm_up, name="kernel-warm-up", daemon=True).start()
-
     import zenoh
 
     from miucb_agent.fault_rules import FaultSpec
     from miucb_agent.faults import FaultyBus
+    from miucb_agent.policies import POLICIES
+    from miucb_agent.rollout_kernel import warm_up
     from miucb_agent.shell import AgentShell, WorldGone
     from miucb_world.kernel.wire import Keys
     from miucb_world.kernel.zenoh_bus import ZenohBus, exit_on_sigterm, zenoh_config
@@ -166,6 +162,9 @@ def cmd_agent(args: argparse.Namespace) -> int:
     except KeyError as e:
         print(f"miucb: {e.args[0]}", file=sys.stderr)
         return 2
+    if scenario.mission.objective not in POLICIES:  # a robot that plans: its compiled kernels
+        # load while the process starts and waits for its world and teammates, not in step 1
+        threading.Thread(target=warm_up, name="kernel-warm-up", daemon=True).start()
     _logging(args.robot)
     keyring, unsigned = _keyring(args, runtime, scenario, "agent")
     identity = f"robot:{args.robot}"
