@@ -164,7 +164,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
         return 2
     if scenario.mission.objective not in POLICIES:  # a robot that plans: its compiled kernels
         # load while the process starts and waits for its world and teammates, not in step 1
-        threading.Thread(target=warm_up, name="kernel-warm-up", daemon=True).start()
+        threading.Thread(target=warm_up, args=(scenario.mission.objective,),
+                         name="kernel-warm-up", daemon=True).start()
     _logging(args.robot)
     keyring, unsigned = _keyring(args, runtime, scenario, "agent")
     identity = f"robot:{args.robot}"

@@ -174,18 +174,21 @@ def _kernels() -> None:
             _kernel, _kernel_exact = _compile()
 
 
-def warm_up() -> None:
-    """Import numba and load both kernels (from its cache, or by compiling them) by scoring an
-    empty rollout with the argument types the planner passes. An agent process runs this in a
-    thread from its start, so the wait for the world and its teammates pays the load instead of
-    the first step. Loads code only: no planner state, no result changes."""
+def warm_up(objective: str) -> None:
+    """Import numba and load the kernel `objective` scores rollouts with (from numba's cache,
+    or by compiling it) by scoring an empty rollout with the argument types the planner
+    passes. An agent process runs this in a thread from its start, so its own start and the
+    wait for the world and its teammates pay the load instead of the first step. Loads code
+    only: no planner state, no result changes."""
     _kernels()
     i1, f1 = np.zeros(1, np.int64), np.zeros(1)
     table, fields = np.full((1, 4), -1, np.int64), np.zeros((3, 1))
     none = np.zeros(0, np.int64)
-    _kernel(none, table, i1, f1, i1, fields, fields, f1, f1, i1, 2, 1.0)
-    _kernel_exact(none, table, i1, f1, f1, i1, fields, fields, f1, f1, i1, i1,
-                  np.zeros((1, 1)), 1.0)
+    if _MODES[objective] == EXACT_MODE:
+        _kernel_exact(none, table, i1, f1, f1, i1, fields, fields, f1, f1, i1, i1,
+                      np.zeros((1, 1)), 1.0)
+    else:
+        _kernel(none, table, i1, f1, i1, fields, fields, f1, f1, i1, _MODES[objective], 1.0)
 
 
 def packed(field: TeamField, looks: int = 1) -> np.ndarray:

@@ -215,16 +215,19 @@ class WorldServer:
 
     # ---- main thread ---------------------------------------------------------------------------
     def _await_leaving(self, seconds: float) -> bool:
-        """Take in robots leaving for up to `seconds`; False at once when none is left."""
+        """Take in robots leaving (and coming back) for up to `seconds`; False at once when
+        none is left."""
         end = time.monotonic() + seconds
         while self.alive and (left := end - time.monotonic()) > 0:
             try:
                 kind, who = self.events.get(timeout=left)
             except queue.Empty:
                 break
-            if kind == "leave":
-                with self.lock:
+            with self.lock:
+                if kind == "leave":
                     self.alive.discard(who)
+                elif kind == "join" and who in self.robots:  # a robot that reconnected
+                    self.alive.add(who)
         return bool(self.alive)
 
     def publish_clock(self) -> None:

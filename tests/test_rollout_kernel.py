@@ -133,17 +133,40 @@ def test_compiled_planners_teammate_fields_are_the_pure_ones_bit_for_bit():
     assert checked >= 10
 
 
-def test_the_warm_up_loads_the_kernels_the_planner_then_calls():
-    """An agent process loads the kernels in a thread at its start (rollout_kernel.warm_up):
-    only worth it if its arguments have the types the planner's calls have, so that the
-    first step finds the kernel it needs loaded, not a second one to compile."""
-    import miucb_agent.rollout_kernel as rk
+WARMED = """
+import numpy as np
+import miucb_agent.rollout_kernel as rk
+from miucb_agent import objectives as ob
+from miucb_agent.decmcts import DecMCTS
+from miucb_world.kernel.scenario import load_scenario
+from tests.test_bruteforce import random_belief
 
-    rk.warm_up()
-    sc = load_scenario(TEAMS / "paper-two-robots.yaml")
-    for kind in ("mi_ucb", "mi_ucb_exact"):
-        p = DecMCTS(sc.with_overrides(mission={"objective": kind}), sc.robots[0].id, seed=1)
-        b = random_belief(p.grid, np.random.default_rng(0), p_detect=0.9, p_false=0.03)
-        p.set_values(ob.CellValues.from_belief(b, kind, 1.0))
-        p.iterate(50)
-    assert len(rk._kernel.signatures) == 1 and len(rk._kernel_exact.signatures) == 1
+kind = {kind!r}
+rk.warm_up(kind)
+kernel = rk._kernel_exact if kind == "mi_ucb_exact" else rk._kernel
+other = rk._kernel if kind == "mi_ucb_exact" else rk._kernel_exact
+warmed = list(kernel.signatures)
+sc = load_scenario({team!r}).with_overrides(mission={{"objective": kind}})
+p = DecMCTS(sc, sc.robots[0].id, seed=1)
+b = random_belief(p.grid, np.random.default_rng(0), p_detect=0.9, p_false=0.03)
+p.set_values(ob.CellValues.from_belief(b, kind, 1.0))
+p.iterate(50)
+print(len(warmed), kernel.signatures == warmed, len(other.signatures))
+"""
+
+
+@pytest.mark.parametrize("kind", ["mi_ucb", "expectimax", "mi_ucb_exact"])
+def test_the_warm_up_loads_the_kernel_the_planner_then_calls(kind):
+    """An agent process loads its objective's kernel in a thread at its start
+    (rollout_kernel.warm_up): only worth it if its arguments have the types the planner's calls
+    have, so that the first step finds that kernel loaded, not another one to compile. In a
+    fresh process (this one's kernels hold whatever other tests loaded)."""
+    import subprocess
+    import sys
+
+    code = WARMED.format(kind=kind, team=str(TEAMS / "paper-two-robots.yaml"))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, cwd=TEAMS.parents[1])
+    assert out.returncode == 0, out.stderr
+    # one signature loaded by the warm-up, the same after planning; the other kernel untouched
+    assert out.stdout.split() == ["1", "True", "0"], out.stdout
