@@ -88,9 +88,12 @@ def test_scout_only_robots_stay_so_and_blindness_follows_the_scouts(tmp_path):
 
 
 def test_paper_composition_is_unchanged():
-    """The registered experiment keeps its file, its four configurations and its early end."""
+    """The registered experiment keeps its file, its four configurations and its early end,
+    and reports the fraction confirmed beside reward per distance (which the end makes partly
+    a measure of speed)."""
     e = ex.EXPERIMENTS["paper-composition"]
-    assert e.team == "paper-composition.yaml" and e.choose == ()
+    assert e.team == "paper-composition.yaml"
+    assert e.choose == ("reward_per_distance", "fraction")
     cells = ex.plan_cells(e, load_team_file(ex.team_path(e.team))[0], ["mi_ucb"])
     assert [c.config.name for c in cells] == ["1-scout", "2-scouts", "3-scouts", "4-scouts"]
     assert all(c.scenario.mission.end_when_all_confirmed for c in cells)

@@ -144,7 +144,10 @@ register(Experiment(
     tuple(Configuration(f"{k}-scout" + ("s" if k > 1 else ""), scouts(k), value=k)
           for k in range(1, 5)),
     metric="reward_per_distance", runs=10, figures=("box", "vs_value", "improvement"),
-    x_label="number of scouts"))
+    x_label="number of scouts",
+    # reward per distance counts speed too (a mission ends once every target is confirmed):
+    # the fraction confirmed, compared and chosen by as well, tells the two apart
+    choose=("reward_per_distance", "fraction")))
 register(Experiment(
     "sweep-delta", TWO,
     "MI-UCB's delta (weight of the CGF) on the two-robot team; expectimax (which ignores "

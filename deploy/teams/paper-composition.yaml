@@ -1,6 +1,7 @@
 # The paper's second experiment (Lee et al., section VI-A, fig. 4): four robots, all task robots,
 # one to four of them also scouts (this file has two; `miucb experiment paper-composition` varies
-# it); a fixed number of steps; five random targets. Metric: reward per unit distance travelled.
+# it); at most 30 steps (the mission ends once every target is confirmed, which the paper's
+# fixed number of steps does not); five random targets. Metric: reward per unit distance.
 # Grid, sensors, delta and planner budget are ours (the paper gives none); they match the
 # two-robot file so the two experiments differ only in the team.
 name: paper-composition
