@@ -117,8 +117,8 @@ def run_scale(sizes: tuple[int, ...] = SIZES, steps: int = 30, iterations: int =
           "per step, through `miucb up` (signed traffic, Zenoh peers on loopback)\n"
           "s/step: median wall time per step; msgs in/step: messages every agent received, per"
           " step; KiB in/step: their payload; RSS: peak per agent process; start: an agent's "
-          "start-up (process start to\n'agent up', kernel included); timeouts: lockstep waits "
-          "that gave up", flush=True)
+          "start-up (process start to\n'agent up': imports, numba, Zenoh session; the kernel may "
+          "still be loading in its thread); timeouts: lockstep waits that gave up", flush=True)
     head = (f"{'robots':>6}{'exit':>5}{'steps':>6}{'s/step':>8}{'wall s':>8}{'msgs in/step':>13}"
             f"{'sent/step':>10}{'KiB in/step':>12}{'RSS MiB med/max':>16}{'start s med/max':>16}"
             f"{'timeouts':>9}")

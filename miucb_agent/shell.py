@@ -489,7 +489,8 @@ class AgentShell:
 
 def process_age() -> float | None:
     """Seconds since this process started (Linux /proc; None elsewhere): an agent's start-up
-    time, imports, Zenoh session and the planner's compiled kernel included."""
+    time: imports (numba's too), Zenoh session, planner; its compiled kernel may still be loading
+    in the warm-up thread."""
     try:
         with open("/proc/self/stat") as f:
             start = int(f.read().rsplit(")", 1)[1].split()[19])
