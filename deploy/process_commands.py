@@ -162,7 +162,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     except KeyError as e:
         print(f"miucb: {e.args[0]}", file=sys.stderr)
         return 2
-    if scenario.mission.objective not in POLICIES:  # a robot that plans: its compiled kernels
+    if scenario.mission.objective not in POLICIES:  # a robot that plans: its compiled kernel
         # load while the process starts and waits for its world and teammates, not in step 1
         threading.Thread(target=warm_up, args=(scenario.mission.objective,),
                          name="kernel-warm-up", daemon=True).start()

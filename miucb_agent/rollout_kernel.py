@@ -177,7 +177,7 @@ def _kernels() -> None:
 def warm_up(objective: str) -> None:
     """Import numba and load the kernel `objective` scores rollouts with (from numba's cache,
     or by compiling it) by scoring an empty rollout with the argument types the planner
-    passes. An agent process runs this in a thread from its start, so its own start and the
+    passes. An agent process runs this in a thread once its team file is read, so its start and the
     wait for the world and its teammates pay the load instead of the first step. Loads code
     only: no planner state, no result changes."""
     _kernels()
