@@ -403,7 +403,7 @@ def test_committed_summaries_are_reproduced(name):
     the bootstrap intervals (scipy draws the same resampled seeds) and the Wilcoxon p-values (the
     same formula) are equal to 1e-12 relative (they differ in the last bits at most); the
     sign-flip p-values are equal where exact (n <= 16) and, where Monte Carlo (every committed
-    experiment: n = 20 or 100), within its noise (5 sd); 5e-5, the floor 1 / 20,001, stays."""
+    experiment: n = 20, 50 or 100), within its noise (5 sd); 5e-5, the floor 1 / 20,001, stays."""
     d = ROOT / "docs" / "results" / name
     committed = json.loads((d / "summary.json").read_text())
     records: dict[tuple[str, str, int], dict] = {}
@@ -457,6 +457,6 @@ def test_committed_summaries_are_reproduced(name):
         old = committed["configs"][cfg]["comparisons"][f"{exp.compare}_vs_{exp.baseline}"]
         assert (x["n"], x["median_a"], x["median_b"], x["median_diff"]) == (
             old["n"], old["median_a"], old["median_b"], old["median_diff"])
-        assert x["n"] > stats.PAPER_RUNS  # every committed experiment has 20 or 100 runs
+        assert x["n"] > stats.PAPER_RUNS  # every committed experiment has 20, 50 or 100 runs
         lo, hi = x["median_diff_range"]
         assert lo <= hi and 0 <= x["gain_share"] <= 1
