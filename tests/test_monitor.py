@@ -215,6 +215,37 @@ def test_follow_waits_for_the_next_mission_and_records_each_in_its_own_file(tmp_
         assert clocks[0] != "done" and clocks[-1] == "done", (path, clocks)  # one mission
 
 
+def test_a_watching_tool_is_back_within_half_a_second_when_its_endpoint_returns():
+    """--follow between missions: the endpoint goes away (the world exits), and returns 3.2 s
+    later (the next mission's world). Zenoh's default back-off would try again only about 7 s
+    after the loss, missing a short mission; the watching tools' client hears the new session's
+    first samples within half a second of its listening."""
+    from deploy.client import open_client
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+
+    def world() -> ZenohBus:
+        return ZenohBus(zenoh_config(listen=[endpoint]))
+
+    got: list[float] = []
+    first = world()
+    try:
+        with open_client([endpoint], deadline=time.monotonic() + 10) as watcher:
+            watcher.subscribe("t/follow/**", lambda k, p, a: got.append(time.monotonic()))
+            first.close()
+            time.sleep(3.2)  # the default back-off's tries: 1, 3, 7 s after the loss
+            with world() as second:
+                listening = time.monotonic()
+                while not got and time.monotonic() - listening < 5.0:
+                    second.publish("t/follow/clock", b"1")
+                    time.sleep(0.02)
+            assert got, "the watcher never came back"
+            assert got[0] - listening < 0.5, f"back after {got[0] - listening:.2f} s"
+    finally:
+        first.close()
+
+
 @pytest.mark.processes
 def test_monitor_reports_garbage_and_stops_on_sigint_and_sigterm(tmp_path):
     ep = f"tcp/127.0.0.1:{free_port()}"
