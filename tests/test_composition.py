@@ -99,6 +99,30 @@ def test_paper_composition_is_unchanged():
     assert all(c.scenario.mission.end_when_all_confirmed for c in cells)
 
 
+@pytest.mark.parametrize("name", ["paper-two-robots-faithful", "paper-composition-faithful"])
+def test_faithful_experiments_are_set_up_as_the_paper_describes(name):
+    """Issue 10's setup in every cell: a fixed length, task looks as evidence, the paper's
+    2.5 m per step, a uniform prior, and a task robot's reach (horizon x step + camera radius)
+    at least the map's side, so it can reach any cue a scout raises."""
+    e = ex.EXPERIMENTS[name]
+    cells = ex.plan_cells(e, load_team_file(ex.team_path(e.team))[0], e.method_names())
+    assert cells
+    for c in cells:
+        sc = c.scenario
+        assert not sc.mission.end_when_all_confirmed and sc.mission.task_reports_empty
+        assert isinstance(sc.prior, float)
+        side = max(sc.map.size) * sc.map.cell
+        for r in sc.robots:
+            assert r.step == 2.5
+            if r.is_task:
+                radius = max(s.radius for s in sc.sensors.values() if s.kind == "task")
+                assert sc.planner.horizon * r.step + radius >= side, (c.config.name, r.id)
+    if name == "paper-composition-faithful":
+        scouts = {c.config.name: sum(r.is_scout for r in c.scenario.robots) for c in cells}
+        assert scouts == {"1-scout": 1, "2-scouts": 2, "3-scouts": 3, "4-scouts": 4}
+        assert all(all(r.is_task for r in c.scenario.robots) for c in cells)
+
+
 # -- the best composition
 
 

@@ -149,6 +149,15 @@ register(Experiment(
     # the fraction confirmed, compared and chosen by as well, tells the two apart
     choose=("reward_per_distance", "fraction")))
 register(Experiment(
+    "paper-composition-faithful", "paper-composition-faithful.yaml",
+    "paper fig. 4 set up as the paper describes it: a fixed mission length, task looks as "
+    "evidence, a task robot's reach covering the map; reward per unit distance and the "
+    "fraction confirmed per k",
+    tuple(Configuration(f"{k}-scout" + ("s" if k > 1 else ""), scouts(k), value=k)
+          for k in range(1, 5)),
+    metric="reward_per_distance", runs=10, figures=("box", "vs_value", "improvement"),
+    x_label="number of scouts", choose=("reward_per_distance", "fraction")))
+register(Experiment(
     "sweep-delta", TWO,
     "MI-UCB's delta (weight of the CGF) on the two-robot team; expectimax (which ignores "
     "delta) once, as the reference",
