@@ -209,6 +209,17 @@ def sign_flip_p(a: ArrayLike, b: ArrayLike, *, seed: int = 0,
 # -- Wilcoxon signed-rank, normal approximation (scipy.stats.wilcoxon)
 
 
+TIE_TOLERANCE = 1e-9  # relative to the largest |value|: far below any metric's resolution
+
+
+def _snap_ties(d: np.ndarray, scale: float) -> np.ndarray:
+    """Differences rounded to a grid of TIE_TOLERANCE x scale, so that differences equal in
+    exact arithmetic are equal here: 2/3 - 1/3 and 1/3 - 0 (or 0.04 - 0.03 and 0.03 - 0.02)
+    differ in their last bits, and signed ranks would otherwise break ties that are real."""
+    step = TIE_TOLERANCE * scale
+    return d if step == 0 else np.round(d / step) * step
+
+
 def wilcoxon(a: ArrayLike, b: ArrayLike, zero_method: ZeroMethod = "wilcox",
              continuity: bool = False) -> Any | None:
     """scipy's two-sided signed-rank test of a - b by the normal approximation (its
@@ -216,7 +227,7 @@ def wilcoxon(a: ArrayLike, b: ArrayLike, zero_method: ZeroMethod = "wilcox",
     if zero_method not in ("wilcox", "pratt"):
         raise ValueError(f"zero_method must be 'wilcox' or 'pratt', got {zero_method!r}")
     a, b = _pair(a, b)
-    d = a - b
+    d = _snap_ties(a - b, max(np.max(np.abs(a), initial=0.0), np.max(np.abs(b), initial=0.0)))
     if not np.any(d):
         return None
     return sps.wilcoxon(d, zero_method=zero_method, correction=continuity,

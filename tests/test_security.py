@@ -525,7 +525,10 @@ def test_outsider_without_the_key_changes_nothing(tmp_path):
     for k in ("steps", "confirmed", "fraction", "distance", "reward_per_distance", "targets"):
         assert results[k] == sim[k], k
     sent = json.loads(counts_file.read_text())
-    assert sent["published"] >= 60 and sent["replayed"] >= 20 and sent["queries"] >= 20, sent
+    # floors that show the attack ran: how many genuine messages it captured to replay depends
+    # on when its session joined (14 in a suite beside an experiment on both cores); every one
+    # of them is accounted for exactly below
+    assert sent["published"] >= 60 and sent["replayed"] >= 8 and sent["queries"] >= 20, sent
     for robot in ("red", "green"):
         m = REJECTED.search(logs[robot])
         assert m, logs[robot]

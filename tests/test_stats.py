@@ -266,6 +266,25 @@ def test_wilcoxon_known_values():
         math.erfc(3.0 / math.sqrt(7.375) / math.sqrt(2)), rel=1e-12)
 
 
+def test_wilcoxon_ties_that_are_exact_stay_tied_in_floating_point():
+    """Fractions of 3 or 5 targets and targets per metre are counts divided by a constant; the
+    signed-rank test of their differences is that of the integer counts' (where ties are
+    exact), equal to the brute-force moments of the counts: 2/3 - 1/3 != 1/3 - 0 in floating
+    point, and without the snapping the two would rank apart (the p-values differed by up to
+    2x on the committed experiments)."""
+    rng = np.random.default_rng(7)
+    for targets, per in ((3, 1.0), (5, 1.0), (5, 100.0)):
+        ca, cb = rng.integers(0, targets + 1, 40), rng.integers(0, targets + 1, 40)
+        a, b = ca / targets / per, cb / targets / per
+        if per == 1.0:  # the bits: more distinct |differences| than the counts have
+            assert len(set(np.abs(a - b)[a != b])) > len(set(np.abs(ca - cb)[ca != cb]))
+        t_obs, mu, var = brute_signed_rank_moments((ca - cb).astype(float)[:14], "wilcox")
+        z = (t_obs - mu) / math.sqrt(var)
+        assert stats.wilcoxon_p(a[:14], b[:14]) == pytest.approx(
+            math.erfc(abs(z) / math.sqrt(2)), rel=1e-12)
+        assert stats.wilcoxon_p(a, b) == stats.wilcoxon_p(ca, cb)
+
+
 def test_wilcoxon_degenerate():
     assert stats.wilcoxon_p([1, 2, 3], [1, 2, 3]) == 1.0
     assert stats.wilcoxon_p([1, 2, 3], [1, 2, 3], "pratt") == 1.0
@@ -395,8 +414,9 @@ def _sign_flip_close(new: float, old: float, exact: bool) -> bool:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["paper-two-robots", "paper-composition", "sweep-delta",
-                                  "sweep-budget", "sweep-drops"])
+@pytest.mark.parametrize("name", ["paper-two-robots", "paper-two-robots-faithful",
+                                  "paper-composition", "sweep-delta", "sweep-budget",
+                                  "sweep-drops"])
 def test_committed_summaries_are_reproduced(name):
     """Each docs/results/NAME/summary.json was written by the hand-written statistics this
     module replaced. Summarised again from its runs.jsonl: every descriptive figure is equal;

@@ -155,7 +155,8 @@ register(Experiment(
     "fraction confirmed per k",
     tuple(Configuration(f"{k}-scout" + ("s" if k > 1 else ""), scouts(k), value=k)
           for k in range(1, 5)),
-    metric="reward_per_distance", runs=10, figures=("box", "vs_value", "improvement"),
+    metric="reward_per_distance", runs=10,
+    figures=("box", "vs_value", "improvement", "over_time"),  # fixed length: a curve per k
     x_label="number of scouts", choose=("reward_per_distance", "fraction")))
 register(Experiment(
     "sweep-delta", TWO,
