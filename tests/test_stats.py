@@ -415,8 +415,8 @@ def _sign_flip_close(new: float, old: float, exact: bool) -> bool:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper-two-robots", "paper-two-robots-faithful",
-                                  "paper-composition", "sweep-delta", "sweep-budget",
-                                  "sweep-drops"])
+                                  "paper-composition", "paper-composition-faithful",
+                                  "sweep-delta", "sweep-budget", "sweep-drops"])
 def test_committed_summaries_are_reproduced(name):
     """Each docs/results/NAME/summary.json was written by the hand-written statistics this
     module replaced. Summarised again from its runs.jsonl: every descriptive figure is equal;
