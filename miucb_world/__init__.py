@@ -20,17 +20,19 @@ import sys
 AVX512 = ("X86_V4", "AVX512F", "AVX512CD", "AVX512_KNL", "AVX512_KNM", "AVX512_SKX",
           "AVX512_CLX", "AVX512_CNL", "AVX512_ICL", "AVX512_SPR")
 NUMPY_ENV = "NPY_DISABLE_CPU_FEATURES"
-
-
 OPENBLAS_ENV = "OPENBLAS_CORETYPE"  # numpy's BLAS (np.dot, @) picks its kernels by CPU too
 
 
-def _has_avx2() -> bool:
+def openblas_core() -> str | None:
+    """The OpenBLAS core miucb asks for: Haswell (its AVX2 kernels) on an x86-64 CPU with AVX2;
+    None elsewhere, where there is no such core to ask for."""
+    if platform.machine() not in ("x86_64", "AMD64"):
+        return None
     try:
         with open("/proc/cpuinfo") as f:
-            return " avx2" in f.read(1 << 16)
+            return "Haswell" if " avx2" in f.read(1 << 16) else None
     except OSError:
-        return False
+        return None
 
 
 def pin_numpy_simd() -> bool:
@@ -40,8 +42,9 @@ def pin_numpy_simd() -> bool:
     have = [f for f in os.environ.get(NUMPY_ENV, "").replace(",", " ").split() if f]
     pinned = "numpy" not in sys.modules or not avx512_in_use()
     os.environ[NUMPY_ENV] = ",".join(dict.fromkeys([*have, *AVX512]))
-    if platform.machine() in ("x86_64", "AMD64") and _has_avx2():  # else no such core
-        os.environ.setdefault(OPENBLAS_ENV, "Haswell")  # OpenBLAS's AVX2 kernels
+    core = openblas_core()
+    if core:
+        os.environ.setdefault(OPENBLAS_ENV, core)
     return pinned
 
 

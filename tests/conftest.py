@@ -16,9 +16,10 @@ TEAMS = ROOT / "deploy" / "teams"
 @pytest.fixture(autouse=True, scope="session")
 def _shared_numerics():
     """The tests compare in-process missions with missions of processes, whose numpy loads
-    without its AVX-512 kernels (miucb_world/__init__.py); so must this process's. The suite's
-    workers (`-n 2`) start with that setting; a run in one process (`-n 0`) on an AVX-512
-    machine needs it in the environment, and is stopped here rather than failing at random."""
+    without its AVX-512 kernels (miucb_world/__init__.py); so must this process's. It does when
+    this conftest (which imports miucb) runs before numpy loads, as it does under `-n 2` and
+    `-n 0` here; a process whose numpy a plugin loaded first is stopped rather than failing at
+    random."""
     from miucb_world import AVX512, NUMPY_ENV, avx512_in_use
 
     on = avx512_in_use()

@@ -6,18 +6,16 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import subprocess
 import sys
 
 import pytest
 
-from miucb_world import AVX512, NUMPY_ENV, OPENBLAS_ENV, _has_avx2
+from miucb_world import AVX512, NUMPY_ENV, OPENBLAS_ENV, openblas_core
 
 FEATURES = ("import json, os, miucb_world; "
             "print(json.dumps([miucb_world.avx512_in_use(), os.environ.get(E, ''), "
             "os.environ.get('OPENBLAS_CORETYPE')]))")
-X86_AVX2 = platform.machine() in ("x86_64", "AMD64") and _has_avx2()
 
 
 def _child(code: str, env: dict[str, str]) -> tuple[list[str], str, str | None]:
@@ -32,7 +30,7 @@ def test_a_miucb_process_loads_numpy_without_avx512_and_keeps_the_users_setting(
     env = {k: v for k, v in os.environ.items() if k not in (NUMPY_ENV, OPENBLAS_ENV)}
     on, value, blas = _child("import deploy; import numpy; " + FEATURES, env)
     assert on == [] and value.split(",") == list(AVX512)
-    assert blas == ("Haswell" if X86_AVX2 else None)
+    assert blas == openblas_core()
     on, value, blas = _child("import miucb_agent; " + FEATURES,
                              {**env, NUMPY_ENV: "AVX512_SPR", OPENBLAS_ENV: "Zen"})
     assert on == [] and value.split(",")[0] == "AVX512_SPR" and set(AVX512) <= set(
@@ -54,7 +52,7 @@ def test_numpy_loaded_first_is_left_alone_but_the_processes_it_starts_are_pinned
                          env=env, timeout=60, check=True).stdout
     on, value, blas = json.loads(out.strip().splitlines()[-1])
     assert on == [] and set(AVX512) <= set(value.split(","))
-    assert blas == ("Haswell" if X86_AVX2 else None)
+    assert blas == openblas_core()
 
 
 @pytest.mark.slow
