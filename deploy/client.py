@@ -11,7 +11,6 @@ Where to attach (`attach_target`) is the same for every such tool too.
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -24,10 +23,6 @@ if TYPE_CHECKING:
     from miucb_world.kernel.zenoh_bus import ZenohBus
 
 RETRY = 0.5  # seconds between two tries to open the session
-# Once open, a client whose endpoint goes away (one mission's world exits, the next starts) is
-# reconnected by Zenoh itself; its default back-off grows to 4 s, long enough to miss the whole
-# of a short mission under `--follow`. On loopback a try costs nothing: every 0.1-0.25 s.
-RECONNECT = {"period_init_ms": 100, "period_max_ms": 250, "period_increase_factor": 1.5}
 
 Verify = Callable[[str, bytes, "bytes | None"], "str | None"]
 """verify(key, payload, attachment) with a mission key: None for a genuine signed message, else
@@ -49,14 +44,14 @@ def open_client(endpoints: Sequence[str], *, deadline: float | None = None,
     """A client-mode ZenohBus connected to one of `endpoints`, tried every `retry` seconds
     until it opens, the `time.monotonic()` `deadline` passes (None: no deadline) or `stop` is
     set; then Unreachable. `waiting(error)` is called once, at the first refusal. Once open,
-    the session reconnects by itself within `RECONNECT`'s period when its endpoint returns."""
+    the session reconnects by itself within `zenoh_bus.RECONNECT`'s period when its endpoint
+    returns."""
     import zenoh
 
     from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
 
     while True:
         config = zenoh_config(mode="client", listen=[], connect=list(endpoints))
-        config.insert_json5("connect/retry", json.dumps(RECONNECT))
         try:
             return ZenohBus(config)
         except zenoh.ZError as e:

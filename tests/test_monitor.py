@@ -215,11 +215,13 @@ def test_follow_waits_for_the_next_mission_and_records_each_in_its_own_file(tmp_
         assert clocks[0] != "done" and clocks[-1] == "done", (path, clocks)  # one mission
 
 
-def test_a_watching_tool_is_back_within_half_a_second_when_its_endpoint_returns():
-    """--follow between missions: the endpoint goes away (the world exits), and returns 3.2 s
-    later (the next mission's world). Zenoh's default back-off would try again only about 7 s
-    after the loss, missing a short mission; the watching tools' client hears the new session's
-    first samples within half a second of its listening."""
+@pytest.mark.parametrize("who", ["watching tool", "agent"])
+def test_a_session_is_back_within_half_a_second_when_its_endpoint_returns(who):
+    """The endpoint goes away (the world exits, or is restarted by `on_failure`), and returns
+    3.2 s later. Zenoh's default back-off would try again only about 7 s after the loss (measured:
+    3.8 s after the return), missing a short mission under --follow and stalling a resumed one;
+    a watching tool's client (`open_client`) and an agent's peer session (configured as the
+    agent process configures it) hear the new session's first samples within half a second."""
     from deploy.client import open_client
 
     port = free_port()
@@ -228,10 +230,16 @@ def test_a_watching_tool_is_back_within_half_a_second_when_its_endpoint_returns(
     def world() -> ZenohBus:
         return ZenohBus(zenoh_config(listen=[endpoint]))
 
+    def session() -> ZenohBus:
+        if who == "agent":
+            return ZenohBus(zenoh_config(mode="peer", listen=["tcp/127.0.0.1:0"],
+                                         connect=[endpoint]))
+        return open_client([endpoint], deadline=time.monotonic() + 10)
+
     got: list[float] = []
     first = world()
     try:
-        with open_client([endpoint], deadline=time.monotonic() + 10) as watcher:
+        with session() as watcher:
             watcher.subscribe("t/follow/**", lambda k, p, a: got.append(time.monotonic()))
             first.close()
             time.sleep(3.2)  # the default back-off's tries: 1, 3, 7 s after the loss
@@ -240,7 +248,7 @@ def test_a_watching_tool_is_back_within_half_a_second_when_its_endpoint_returns(
                 while not got and time.monotonic() - listening < 5.0:
                     second.publish("t/follow/clock", b"1")
                     time.sleep(0.02)
-            assert got, "the watcher never came back"
+            assert got, "the session never came back"
             assert got[0] - listening < 0.5, f"back after {got[0] - listening:.2f} s"
     finally:
         first.close()

@@ -153,6 +153,8 @@ def test_config_is_explicit_and_loopback_by_default() -> None:
     assert get(cfg, "connect/endpoints") == ["tcp/127.0.0.1:7447"]
     assert get(cfg, "scouting/gossip/enabled") is False
     assert get(cfg, "transport/link/tx/lease") == 1500
+    retry = get(cfg, "connect/retry")  # a lost endpoint is tried again every 0.1-0.25 s
+    assert retry["period_init_ms"] == 100 and retry["period_max_ms"] == 250
 
     with pytest.raises(ValueError):
         zenoh_config(mode="bogus")

@@ -73,6 +73,13 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
+# A session whose connect endpoint goes away (a world exits or is restarted, one mission ends and
+# the next starts) is reconnected by Zenoh itself, by default after 1, 2, then 4 s (measured: a
+# peer or client is back 3.8 s after its endpoint returns). On loopback a try costs nothing, so
+# every session that connects somewhere tries every 0.1-0.25 s.
+RECONNECT = {"period_init_ms": 100, "period_max_ms": 250, "period_increase_factor": 1.5}
+
+
 def zenoh_config(
     mode: str = "peer",
     listen: Sequence[str] | None = ("tcp/127.0.0.1:0",),
@@ -89,7 +96,8 @@ def zenoh_config(
             (Zenoh's own defaults listen on every interface, hence the explicit value). An empty
             sequence listens nowhere. ``None`` is taken as the default, not as Zenoh's default.
         connect: endpoints to connect to (for instance the world server's ``tcp/127.0.0.1:PORT``).
-            A peer whose endpoint is not up yet keeps retrying in the background.
+            A peer whose endpoint is not up yet keeps retrying in the background, and one whose
+            endpoint went away reconnects within `RECONNECT`'s period once it returns.
         gossip: gossip scouting, so that peers learn of each other through the peers they are
             connected to and mesh directly (``to_peer: "greater-zid"`` avoids duplicate links).
         multicast: multicast scouting (finds nothing on this machine's loopback; off by default).
@@ -118,6 +126,8 @@ def zenoh_config(
     put("mode", mode)
     put("listen/endpoints", listen_eps)
     put("connect/endpoints", connect_eps)
+    if connect_eps:
+        put("connect/retry", RECONNECT)
     put("scouting/multicast/enabled", bool(multicast))
     put("scouting/multicast/listen", bool(multicast))
     put("scouting/gossip/enabled", bool(gossip))
