@@ -143,7 +143,8 @@ register(Experiment(
     "reward per unit distance travelled and MI-UCB's improvement over expectimax per k",
     tuple(Configuration(f"{k}-scout" + ("s" if k > 1 else ""), scouts(k), value=k)
           for k in range(1, 5)),
-    metric="reward_per_distance", runs=10, figures=("box", "vs_value", "improvement"),
+    metric="reward_per_distance", runs=10,
+    figures=("box", "vs_value", "improvement", "over_time"),  # flat after a mission's end
     x_label="number of scouts",
     # reward per distance counts speed too (a mission ends once every target is confirmed):
     # the fraction confirmed, compared and chosen by as well, tells the two apart
