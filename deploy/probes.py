@@ -6,7 +6,8 @@ mission on a tuning seed with the planner of the day, then stored (deploy/probe_
 so that every later planner is measured on the same states: otherwise a planner change moves
 the states too, and two planners' figures cannot be compared. `miucb bench --quality
 --remake-states` makes them again (do it when a quality row's team file changes: a stored state
-names the scenario it was made on and is refused for another).
+names the scenario it was made on and is refused for another; a field added to the team-file
+schema since, at its default, does not make it another).
 """
 
 from __future__ import annotations
@@ -111,10 +112,44 @@ def probe_states(scenario: Scenario, seed: int = PROBE_SEED) -> list[ProbeState]
             at("late", lambda step, agents: ids[0] if step >= late_step else None)]
 
 
-def scenario_digest(scenario: Scenario) -> str:
+def scenario_digest(scenario: Scenario | dict) -> str:
     """What a stored state was made on (the planner's version left out on purpose)."""
-    text = json.dumps(scenario.model_dump(mode="json"), sort_keys=True)
+    data = scenario if isinstance(scenario, dict) else scenario.model_dump(mode="json")
+    text = json.dumps(data, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def scenario_differences(stored: dict, scenario: Scenario) -> list[str]:
+    """Where `scenario` means something else than the `stored` dump of the one a state was made
+    on: every field whose value differs, or that the stored dump has and the scenario has not.
+    A field missing from the stored dump is no difference when the scenario holds it at its
+    default: the schema grew since, and a new field's default keeps what the old schema meant
+    (`mission.end_when_all_confirmed`, added after the states were made, is one)."""
+    out: list[str] = []
+
+    def walk(old, new, changed, path: str) -> None:
+        if isinstance(old, dict) and isinstance(new, dict):
+            changed = changed if isinstance(changed, dict) else {}
+            for k in old.keys() | new.keys():
+                where = f"{path}.{k}" if path else k
+                if k not in new:
+                    out.append(f"{where} (no longer in the schema)")
+                elif k not in old:
+                    if k in changed:
+                        out.append(f"{where} = {new[k]!r} (new since, not at its default)")
+                else:
+                    walk(old[k], new[k], changed.get(k), where)
+        elif (isinstance(old, list) and isinstance(new, list) and len(old) == len(new)
+              and any(isinstance(x, dict) for x in old)):
+            changed = changed if isinstance(changed, list) else [None] * len(new)
+            for i, (a, b, c) in enumerate(zip(old, new, changed, strict=True)):
+                walk(a, b, c, f"{path}[{i}]")
+        elif old != new:
+            out.append(f"{path}: {old!r} then, {new!r} now")
+
+    walk(stored, scenario.model_dump(mode="json"),
+         scenario.model_dump(mode="json", exclude_defaults=True), "")
+    return sorted(out)
 
 
 def stored_path(row: str) -> Path:
@@ -135,7 +170,9 @@ def save_states(path: Path, scenario: Scenario, states: list[ProbeState]) -> Non
                        "sequences": [list(x) for x in p.sequences], "q": list(p.q)}
                       for p in st.plans],
             "moved": [[r, k, list(pose)] for r, k, pose in st.moved]})
-    head = {"scenario": scenario_digest(scenario), "seed": PROBE_SEED, "states": meta}
+    dump = scenario.model_dump(mode="json")
+    head = {"scenario": scenario_digest(dump), "scenario_dump": dump, "seed": PROBE_SEED,
+            "states": meta}
     arrays["meta"] = np.frombuffer(json.dumps(head).encode(), dtype=np.uint8)
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as f:
@@ -143,12 +180,19 @@ def save_states(path: Path, scenario: Scenario, states: list[ProbeState]) -> Non
 
 
 def load_states(path: Path, scenario: Scenario) -> list[ProbeState]:
-    """The states stored at `path`; ValueError if they were made on another scenario."""
+    """The states stored at `path`; ValueError, saying where, if they were made on another
+    scenario (`scenario_differences`)."""
     with np.load(path) as z:
         head = json.loads(z["meta"].tobytes().decode())
         if head["scenario"] != scenario_digest(scenario):
-            raise ValueError(f"{path} was made on another scenario than this row's; remake "
-                             "the probe states (`miucb bench --quality --remake-states`)")
+            stored = head.get("scenario_dump")
+            diff = (["(the file names its scenario by digest only)"] if stored is None
+                    else scenario_differences(stored, scenario))
+            if diff:
+                raise ValueError(
+                    f"{path} was made on another scenario than this row's ("
+                    + "; ".join(diff[:3]) + (f"; {len(diff) - 3} more" if len(diff) > 3 else "")
+                    + "); remake the probe states (`miucb bench --quality --remake-states`)")
         out = []
         for m in head["states"]:
             lab = m["label"]

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
 
+import numpy as np
 import pytest
 
 from deploy import quality
-from deploy.probes import load_states, probe_states, save_states
+from deploy.probes import load_states, probe_states, save_states, scenario_digest, stored_path
 from deploy.quality import Scorer, fresh_planner, probe, reference
 
 from .conftest import small_scenario
@@ -69,6 +71,46 @@ def test_stored_probe_states_round_trip_and_plan_alike(tmp_path):
     other = sc.with_overrides(mission={"steps": 13})
     with pytest.raises(ValueError, match="another scenario"):
         load_states(tmp_path / "s.npz", other)
+
+
+def test_the_shipped_probe_states_load_for_their_rows():
+    """`miucb bench` and `--quality` read these; a schema change that made them "another
+    scenario" broke both (mission.end_when_all_confirmed, whose default is what they were made
+    with)."""
+    for row, sc in quality.quality_rows():
+        states = load_states(stored_path(row), sc)
+        assert [s.label for s in states] == ["start", "mid", "late"]
+
+
+def _stored_as_of_an_older_schema(path, drop: tuple[str, str]) -> None:
+    """Rewrite the file's header as a file made before field `drop` existed would have it."""
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    head = json.loads(arrays["meta"].tobytes().decode())
+    del head["scenario_dump"][drop[0]][drop[1]]
+    head["scenario"] = scenario_digest(head["scenario_dump"])
+    arrays["meta"] = np.frombuffer(json.dumps(head).encode(), dtype=np.uint8)
+    with open(path, "wb") as f:
+        np.savez_compressed(f, **arrays)
+
+
+def test_a_field_added_since_at_its_default_is_not_another_scenario(tmp_path):
+    sc = small_scenario(mission={"steps": 12}, planner={"horizon": 3, "iterations": 60})
+    states = probe_states(sc)
+    path = tmp_path / "s.npz"
+    save_states(path, sc, states)
+    _stored_as_of_an_older_schema(path, ("mission", "end_when_all_confirmed"))
+    back = load_states(path, sc)  # the field is at its default: the same scenario
+    assert [s.pose for s in back] == [s.pose for s in states]
+    fixed = sc.with_overrides(mission={"end_when_all_confirmed": False})
+    with pytest.raises(ValueError, match=r"mission\.end_when_all_confirmed = False"):
+        load_states(path, fixed)
+    with pytest.raises(ValueError, match=r"mission\.steps: 12 then, 13 now"):
+        load_states(path, sc.with_overrides(mission={"steps": 13}))
+    robots = [r.model_dump(mode="json") for r in sc.robots]
+    robots[0]["step"] = 2.0
+    with pytest.raises(ValueError, match=r"robots\[0\]\.step"):
+        load_states(path, sc.with_overrides(robots=robots))
 
 
 def test_equal_time_compares_the_two_paths_from_the_same_seeds():
