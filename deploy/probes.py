@@ -124,8 +124,14 @@ def scenario_differences(stored: dict, scenario: Scenario) -> list[str]:
     on: every field whose value differs, or that the stored dump has and the scenario has not.
     A field missing from the stored dump is no difference when the scenario holds it at its
     default: the schema grew since, and a new field's default keeps what the old schema meant
-    (`mission.end_when_all_confirmed`, added after the states were made, is one)."""
+    (`mission.end_when_all_confirmed`, added after the states were made, is one). A field
+    added with a default that does not mean what the old schema did would pass unseen: give
+    such a field no default, or remake the states."""
     out: list[str] = []
+
+    def short(value) -> str:  # a changed map or robot list would print whole otherwise
+        text = repr(value)
+        return text if len(text) <= 60 else text[:57] + "..."
 
     def walk(old, new, changed, path: str) -> None:
         if isinstance(old, dict) and isinstance(new, dict):
@@ -133,10 +139,11 @@ def scenario_differences(stored: dict, scenario: Scenario) -> list[str]:
             for k in old.keys() | new.keys():
                 where = f"{path}.{k}" if path else k
                 if k not in new:
-                    out.append(f"{where} (no longer in the schema)")
+                    out.append(f"{where} (in the stored scenario, not in this one)")
                 elif k not in old:
                     if k in changed:
-                        out.append(f"{where} = {new[k]!r} (new since, not at its default)")
+                        out.append(f"{where} = {short(new[k])} (not in the stored scenario, "
+                                   "and not at its default)")
                 else:
                     walk(old[k], new[k], changed.get(k), where)
         elif (isinstance(old, list) and isinstance(new, list) and len(old) == len(new)
@@ -145,7 +152,7 @@ def scenario_differences(stored: dict, scenario: Scenario) -> list[str]:
             for i, (a, b, c) in enumerate(zip(old, new, changed, strict=True)):
                 walk(a, b, c, f"{path}[{i}]")
         elif old != new:
-            out.append(f"{path}: {old!r} then, {new!r} now")
+            out.append(f"{path}: {short(old)} then, {short(new)} now")
 
     walk(stored, scenario.model_dump(mode="json"),
          scenario.model_dump(mode="json", exclude_defaults=True), "")
@@ -186,7 +193,7 @@ def load_states(path: Path, scenario: Scenario) -> list[ProbeState]:
         head = json.loads(z["meta"].tobytes().decode())
         if head["scenario"] != scenario_digest(scenario):
             stored = head.get("scenario_dump")
-            diff = (["(the file names its scenario by digest only)"] if stored is None
+            diff = (["the file names its scenario by digest only"] if stored is None
                     else scenario_differences(stored, scenario))
             if diff:
                 raise ValueError(

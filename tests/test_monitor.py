@@ -216,12 +216,13 @@ def test_follow_waits_for_the_next_mission_and_records_each_in_its_own_file(tmp_
 
 
 @pytest.mark.parametrize("who", ["watching tool", "agent"])
-def test_a_session_is_back_within_half_a_second_when_its_endpoint_returns(who):
+def test_a_session_is_back_soon_when_its_endpoint_returns(who):
     """The endpoint goes away (the world exits, or is restarted by `on_failure`), and returns
     3.2 s later. Zenoh's default back-off would try again only about 7 s after the loss (measured:
     3.8 s after the return), missing a short mission under --follow and stalling a resumed one;
     a watching tool's client (`open_client`) and an agent's peer session (configured as the
-    agent process configures it) hear the new session's first samples within half a second."""
+    agent process configures it) hear the new session's first samples within 1.5 s (measured:
+    0.06 s; a retry every 0.1-0.25 s, with room for a loaded machine)."""
     from deploy.client import open_client
 
     port = free_port()
@@ -249,7 +250,7 @@ def test_a_session_is_back_within_half_a_second_when_its_endpoint_returns(who):
                     second.publish("t/follow/clock", b"1")
                     time.sleep(0.02)
             assert got, "the session never came back"
-            assert got[0] - listening < 0.5, f"back after {got[0] - listening:.2f} s"
+            assert got[0] - listening < 1.5, f"back after {got[0] - listening:.2f} s"
     finally:
         first.close()
 

@@ -103,7 +103,7 @@ def test_a_field_added_since_at_its_default_is_not_another_scenario(tmp_path):
     back = load_states(path, sc)  # the field is at its default: the same scenario
     assert [s.pose for s in back] == [s.pose for s in states]
     fixed = sc.with_overrides(mission={"end_when_all_confirmed": False})
-    with pytest.raises(ValueError, match=r"mission\.end_when_all_confirmed = False"):
+    with pytest.raises(ValueError, match=r"mission\.end_when_all_confirmed = False \(not in"):
         load_states(path, fixed)
     with pytest.raises(ValueError, match=r"mission\.steps: 12 then, 13 now"):
         load_states(path, sc.with_overrides(mission={"steps": 13}))
@@ -111,6 +111,47 @@ def test_a_field_added_since_at_its_default_is_not_another_scenario(tmp_path):
     robots[0]["step"] = 2.0
     with pytest.raises(ValueError, match=r"robots\[0\]\.step"):
         load_states(path, sc.with_overrides(robots=robots))
+
+
+def test_probe_states_name_what_differs_in_lists_and_removed_fields(tmp_path):
+    """A field missing from one robot's stored entry counts only at its default; a field the
+    stored scenario has and this one has not, and a file with a digest only, are refused."""
+    sc = small_scenario(mission={"steps": 12}, planner={"horizon": 3, "iterations": 60})
+    states = probe_states(sc)
+    path = tmp_path / "s.npz"
+    save_states(path, sc, states)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    head = json.loads(arrays["meta"].tobytes().decode())
+
+    def store(dump: dict | None) -> None:
+        h = dict(head)
+        if dump is None:
+            h.pop("scenario_dump")
+            h["scenario"] = "0" * 16
+        else:
+            h["scenario_dump"], h["scenario"] = dump, scenario_digest(dump)
+        arrays["meta"] = np.frombuffer(json.dumps(h).encode(), dtype=np.uint8)
+        with open(path, "wb") as f:
+            np.savez_compressed(f, **arrays)
+
+    assert "step" not in sc.robots[0].model_dump(exclude_defaults=True)  # at its default
+    older = json.loads(json.dumps(head["scenario_dump"]))
+    del older["robots"][0]["step"]  # robot 0's entry as before `step` existed
+    store(older)
+    assert len(load_states(path, sc)) == 3  # ... at its default: the same scenario
+    robots = [r.model_dump(mode="json") for r in sc.robots]
+    robots[0]["step"] = 2.0
+    with pytest.raises(ValueError, match=r"robots\[0\]\.step = 2\.0 \(not in the stored"):
+        load_states(path, sc.with_overrides(robots=robots))
+    gone = json.loads(json.dumps(head["scenario_dump"]))
+    gone["mission"]["retired_field"] = 1
+    store(gone)
+    with pytest.raises(ValueError, match=r"mission\.retired_field \(in the stored scenario, not"):
+        load_states(path, sc)
+    store(None)
+    with pytest.raises(ValueError, match=r"scenario than this row's \(the file names its"):
+        load_states(path, sc)
 
 
 def test_equal_time_compares_the_two_paths_from_the_same_seeds():
