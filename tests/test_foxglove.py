@@ -343,11 +343,14 @@ def test_monitor_serves_a_running_mission_to_a_foxglove_websocket_client(tmp_pat
                     assert (ch["schemaName"], ch["encoding"]) == (want.name, "protobuf")
                     assert base64.b64decode(ch["schema"]) == bytes(want.data)
                 client.subscribe_all()
-                # the current picture at once (the monitor repeats it on subscribing), then
-                # the belief of the next steps, the readings since it attached fused
+                # the current picture at once (the monitor repeats it on subscribing; the
+                # SDK reports each channel's subscription on its own, so some may come one
+                # idle tick later), then the belief of the next steps, the readings since it
+                # attached fused
                 end = time.monotonic() + 30  # a bound against a hang
-                while ROBOTS not in got or not any((grid_values(g) != prior).any()
-                                                   for g in got.get(BELIEF, [])):
+                drawn = (ROBOTS, OBSTACLES, SENSORS, TRAJECTORIES)
+                while not all(t in got for t in drawn) or not any(
+                        (grid_values(g) != prior).any() for g in got.get(BELIEF, [])):
                     assert time.monotonic() < end, {k: len(v) for k, v in got.items()}
                     m = client.read(timeout=10)
                     if isinstance(m, tuple):
