@@ -82,13 +82,23 @@ def test_the_shipped_probe_states_load_for_their_rows():
         assert [s.label for s in states] == ["start", "mid", "late"]
 
 
-def _stored_as_of_an_older_schema(path, drop: tuple[str, str]) -> None:
-    """Rewrite the file's header as a file made before field `drop` existed would have it."""
+def _stored_dump(path) -> dict:
+    """The scenario dump a stored-states file holds."""
+    with np.load(path) as z:
+        return json.loads(z["meta"].tobytes().decode())["scenario_dump"]
+
+
+def _store_dump(path, dump: dict | None) -> None:
+    """Rewrite the file's header as a file made on scenario `dump` would have it (None: as a
+    file that names its scenario by a digest only, one no scenario has)."""
     with np.load(path) as z:
         arrays = {k: z[k] for k in z.files}
     head = json.loads(arrays["meta"].tobytes().decode())
-    del head["scenario_dump"][drop[0]][drop[1]]
-    head["scenario"] = scenario_digest(head["scenario_dump"])
+    if dump is None:
+        head.pop("scenario_dump")
+        head["scenario"] = "0" * 16
+    else:
+        head["scenario_dump"], head["scenario"] = dump, scenario_digest(dump)
     arrays["meta"] = np.frombuffer(json.dumps(head).encode(), dtype=np.uint8)
     with open(path, "wb") as f:
         np.savez_compressed(f, **arrays)
@@ -99,7 +109,9 @@ def test_a_field_added_since_at_its_default_is_not_another_scenario(tmp_path):
     states = probe_states(sc)
     path = tmp_path / "s.npz"
     save_states(path, sc, states)
-    _stored_as_of_an_older_schema(path, ("mission", "end_when_all_confirmed"))
+    older = _stored_dump(path)
+    del older["mission"]["end_when_all_confirmed"]  # as made before the field existed
+    _store_dump(path, older)
     back = load_states(path, sc)  # the field is at its default: the same scenario
     assert [s.pose for s in back] == [s.pose for s in states]
     fixed = sc.with_overrides(mission={"end_when_all_confirmed": False})
@@ -120,36 +132,21 @@ def test_probe_states_name_what_differs_in_lists_and_removed_fields(tmp_path):
     states = probe_states(sc)
     path = tmp_path / "s.npz"
     save_states(path, sc, states)
-    with np.load(path) as z:
-        arrays = {k: z[k] for k in z.files}
-    head = json.loads(arrays["meta"].tobytes().decode())
-
-    def store(dump: dict | None) -> None:
-        h = dict(head)
-        if dump is None:
-            h.pop("scenario_dump")
-            h["scenario"] = "0" * 16
-        else:
-            h["scenario_dump"], h["scenario"] = dump, scenario_digest(dump)
-        arrays["meta"] = np.frombuffer(json.dumps(h).encode(), dtype=np.uint8)
-        with open(path, "wb") as f:
-            np.savez_compressed(f, **arrays)
-
     assert "step" not in sc.robots[0].model_dump(exclude_defaults=True)  # at its default
-    older = json.loads(json.dumps(head["scenario_dump"]))
+    older = _stored_dump(path)
     del older["robots"][0]["step"]  # robot 0's entry as before `step` existed
-    store(older)
+    _store_dump(path, older)
     assert len(load_states(path, sc)) == 3  # ... at its default: the same scenario
     robots = [r.model_dump(mode="json") for r in sc.robots]
     robots[0]["step"] = 2.0
     with pytest.raises(ValueError, match=r"robots\[0\]\.step = 2\.0 \(not in the stored"):
         load_states(path, sc.with_overrides(robots=robots))
-    gone = json.loads(json.dumps(head["scenario_dump"]))
+    gone = _stored_dump(path)
     gone["mission"]["retired_field"] = 1
-    store(gone)
+    _store_dump(path, gone)
     with pytest.raises(ValueError, match=r"mission\.retired_field \(in the stored scenario, not"):
         load_states(path, sc)
-    store(None)
+    _store_dump(path, None)
     with pytest.raises(ValueError, match=r"scenario than this row's \(the file names its"):
         load_states(path, sc)
 
