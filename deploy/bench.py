@@ -11,13 +11,11 @@ import random
 import statistics
 import time
 import tracemalloc
-from contextlib import contextmanager
 
 import numpy as np
 
-from miucb_agent import core
 from miucb_agent.core import AgentCore
-from miucb_agent.decmcts import PureDecMCTS
+from miucb_agent.decmcts import DecMCTS, PureDecMCTS
 from miucb_agent.decmcts_legacy import DecMCTS as LegacyDecMCTS
 from miucb_agent.objectives import dense_team_objective
 from miucb_world.kernel.geometry import GridMap
@@ -57,11 +55,13 @@ def scaling_scenario(size: int, robots: int, horizon: int) -> Scenario:
     return Scenario.model_validate(data) if obstacles else sc
 
 
-def _team(scenario: Scenario, seed: int = 1) -> tuple[list[AgentCore], list]:
-    """A team that has fused everyone's start readings (returned too)."""
+def _team(scenario: Scenario, seed: int = 1, cls: type | None = None
+          ) -> tuple[list[AgentCore], list]:
+    """A team (planners of class `cls`, else each robot's own) that has fused everyone's
+    start readings (returned too)."""
     world = World(scenario, seed)
     grid = GridMap(scenario.map)
-    agents = [AgentCore(scenario, r.id, seed, grid) for r in scenario.robots]
+    agents = [AgentCore(scenario, r.id, seed, grid, cls) for r in scenario.robots]
     readings = [a.observe(world.start(a.robot)) for a in agents]
     for a in agents:
         for r in readings:
@@ -127,25 +127,10 @@ def _objective_ratio(agent: AgentCore, seconds: float) -> tuple[float, float, fl
     return rates[0], rates[1], err
 
 
-@contextmanager
-def planner_class(cls: type | None):
-    """Agents built inside use `cls` as their planner (the legacy one, for a comparison)."""
-    if cls is None:
-        yield
-        return
-    saved = core.DecMCTS
-    core.DecMCTS = cls
-    try:
-        yield
-    finally:
-        core.DecMCTS = saved
-
-
 def warmed(scenario: Scenario, cls: type | None = None) -> tuple[list[AgentCore], list]:
     """A warmed team whose robot 0 has planned one step's budget (its per-cell caches full)."""
-    with planner_class(cls):
-        agents, readings = _team(scenario)
-        _warm(agents, 200)
+    agents, readings = _team(scenario, cls=cls)
+    _warm(agents, 200)
     agents[0].think(scenario.planner.iterations)
     return agents, readings
 
@@ -171,8 +156,7 @@ def _robot0(scenario: Scenario, readings: list, plans: list, cls: type | None = 
             ) -> AgentCore:
     """Robot 0 built afresh (with planner class `cls`) on a team's state: every reading fused,
     every teammate's plan received."""
-    with planner_class(cls):
-        a = AgentCore(scenario, scenario.robots[0].id, 1, GridMap(scenario.map))
+    a = AgentCore(scenario, scenario.robots[0].id, 1, GridMap(scenario.map), cls)
     for r in readings:
         a.on_reading(r)
     a.refresh()
@@ -194,10 +178,11 @@ def _step_seconds(agent: AgentCore, budget: int) -> float:
 
 
 def step_rates(scenario: Scenario, readings: list, plans: list, baselines: list[type]
-               ) -> list[float]:
-    """Rollouts/s over one step's budget of this planner and of each of `baselines`, all as
-    robot 0 on the same team state, timed in turn (median of STEP_REPEATS each) so that a
-    shared machine's slow spells fall on all alike."""
+               ) -> tuple[list[float], bool]:
+    """Rollouts/s over one step's budget of the robot's own planner and of each of
+    `baselines`, all as robot 0 on the same team state, timed in turn (median of STEP_REPEATS
+    each) so that a shared machine's slow spells fall on all alike; and whether the first
+    baseline (the same planner with its tree walk in Python) made the very same plan."""
     budget = scenario.planner.iterations
     team = [_robot0(scenario, readings, plans)] + [
         _robot0(scenario, readings, plans, cls) for cls in baselines]
@@ -207,7 +192,10 @@ def step_rates(scenario: Scenario, readings: list, plans: list, baselines: list[
     for _ in range(STEP_REPEATS):
         for a, t in zip(team, times, strict=True):
             t.append(_step_seconds(a, budget))
-    return [budget / statistics.median(t) for t in times]
+    own, walk = team[0].planner, team[1].planner
+    same = (own.X, own.q, own.tree_size, own.evaluations) == (
+        walk.X, walk.q, walk.tree_size, walk.evaluations)
+    return [budget / statistics.median(t) for t in times], same
 
 
 def bench_row(label: str, scenario: Scenario, seconds: float, legacy: bool = False) -> dict:
@@ -215,8 +203,8 @@ def bench_row(label: str, scenario: Scenario, seconds: float, legacy: bool = Fal
     a = agents[0]
     fast, dense, err = _objective_ratio(a, seconds / 4)
     plans = [b.plan() for b in agents[1:]]  # what robot 0's teammates said
-    rates = step_rates(scenario, readings, plans,
-                       [PureDecMCTS] + ([LegacyDecMCTS] if legacy else []))
+    rates, same = step_rates(scenario, readings, plans,
+                             [DecMCTS, PureDecMCTS] + ([LegacyDecMCTS] if legacy else []))
     # peak memory of one planner: a fresh agent for robot 0, given what its teammates said,
     # built and run for one step's budget under tracemalloc
     del agents, a
@@ -230,19 +218,21 @@ def bench_row(label: str, scenario: Scenario, seconds: float, legacy: bool = Fal
             "iter_per_s": its, "eval_per_s": evs, "fast_eval_per_s": fast,
             "dense_eval_per_s": dense, "ratio": fast / dense, "max_abs_err": err,
             "peak_mib": peak / 2**20, "step_iter_per_s": rates[0],
-            "pure_iter_per_s": rates[1], "legacy_iter_per_s": rates[2] if legacy else None}
+            "walk_iter_per_s": rates[1], "same_plan": same, "pure_iter_per_s": rates[2],
+            "legacy_iter_per_s": rates[3] if legacy else None}
 
 
 HEADER = (f"{'row':<22}{'grid':>9}{'robots':>7}{'H':>4}{'iter/s':>9}{'eval/s':>9}"
           f"{'fast/s':>9}{'dense/s':>9}{'ratio':>8}{'|err|':>9}{'peak MiB':>9}"
-          f"{'step/s':>9}{'pure/s':>9}{'x pure':>8}")
+          f"{'step/s':>9}{'walk/s':>9}{'same':>5}{'pure/s':>9}{'x pure':>8}")
 
 
 def format_row(r: dict) -> str:
     line = (f"{r['row']:<22}{r['grid']:>9}{r['robots']:>7}{r['horizon']:>4}"
             f"{r['iter_per_s']:>9.0f}{r['eval_per_s']:>9.0f}{r['fast_eval_per_s']:>9.0f}"
             f"{r['dense_eval_per_s']:>9.0f}{r['ratio']:>7.1f}x{r['max_abs_err']:>9.1e}"
-            f"{r['peak_mib']:>9.2f}{r['step_iter_per_s']:>9.0f}{r['pure_iter_per_s']:>9.0f}"
+            f"{r['peak_mib']:>9.2f}{r['step_iter_per_s']:>9.0f}{r['walk_iter_per_s']:>9.0f}"
+            f"{'yes' if r['same_plan'] else 'NO':>5}{r['pure_iter_per_s']:>9.0f}"
             f"{r['step_iter_per_s'] / r['pure_iter_per_s']:>7.2f}x")
     if r.get("legacy_iter_per_s"):
         line += (f"{r['legacy_iter_per_s']:>9.0f}"
@@ -280,10 +270,12 @@ def run_bench(quick: bool = False, seconds: float = 0.8, legacy: bool = False,
           "evaluations per second\ninside planning. fast/s, dense/s: the same difference-reward "
           "evaluations done the fast way\nand the plain dense way; ratio = fast/dense; |err|: "
           "largest disagreement. peak MiB: one\nplanner over one step's budget.\n"
-          "step/s, pure/s: rollouts per second over one step's budget from an empty tree, of "
-          "this planner\n(rollouts scored by the compiled kernel) and of the same planner on the"
-          " pure numpy path,\nboth as robot 0 on the same team state, timed in turn (CPU time, "
-          f"median of {STEP_REPEATS} steps\neach); x pure: the ratio.", flush=True)
+          "step/s, walk/s, pure/s: rollouts per second over one step's budget from an empty "
+          "tree, of the\nrobot's planner (tree walk and scoring compiled), of the same planner "
+          "with its tree walk in\nPython (scoring compiled), and on the pure numpy path, all as"
+          " robot 0 on the same team state,\ntimed in turn (CPU time, median of "
+          f"{STEP_REPEATS} steps each); same: the first two made the same plan\n(X, q, tree "
+          "and evaluations); x pure: step/s over pure/s.", flush=True)
     if legacy:
         print("legacy/s: the same for the planner before the plan-quality work (miucb_agent/"
               "decmcts_legacy.py);\nnew/old: step/s over legacy/s.", flush=True)

@@ -147,10 +147,10 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     import zenoh
 
+    from miucb_agent.core import warm_up
     from miucb_agent.fault_rules import FaultSpec
     from miucb_agent.faults import FaultyBus
     from miucb_agent.policies import POLICIES
-    from miucb_agent.rollout_kernel import warm_up
     from miucb_agent.shell import AgentShell, WorldGone
     from miucb_world.kernel.wire import Keys
     from miucb_world.kernel.zenoh_bus import ZenohBus, exit_on_sigterm, zenoh_config
@@ -164,7 +164,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
         return 2
     if scenario.mission.objective not in POLICIES:  # a robot that plans: its compiled kernel
         # load while the process starts and waits for its world and teammates, not in step 1
-        threading.Thread(target=warm_up, args=(scenario.mission.objective,),
+        threading.Thread(target=warm_up, args=(scenario, args.robot),
                          name="kernel-warm-up", daemon=True).start()
     _logging(args.robot)
     keyring, unsigned = _keyring(args, runtime, scenario, "agent")

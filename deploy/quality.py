@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from miucb_agent.decmcts import DecMCTS, PureDecMCTS
+from miucb_agent.decmcts_compiled import CompiledDecMCTS
 from miucb_agent.objectives import ExpectedDifference, localize
 from miucb_world.kernel.geometry import Pose
 from miucb_world.kernel.scenario import Scenario
@@ -34,7 +35,7 @@ WALLS = (0.1, 0.5)  # seconds of planning at which the compiled and the pure pat
 
 
 def fresh_planner(scenario: Scenario, state: ProbeState, seed: int,
-                  cls: type = DecMCTS) -> DecMCTS:
+                  cls: type = CompiledDecMCTS) -> DecMCTS:
     """The probed robot's planner rebuilt from scratch on `state`."""
     pl = cls(scenario, state.robot, seed, state.grid)
     pl.reset(state.pose, state.step)
@@ -134,7 +135,7 @@ def agreement(moves: list[int]) -> float:
 
 
 def probe(scenario: Scenario, state: ProbeState, seeds: int, budgets: tuple[int, ...],
-          cls: type = DecMCTS) -> dict:
+          cls: type = CompiledDecMCTS) -> dict:
     traces, score = [], None
     t0 = time.perf_counter()
     for s in range(seeds):
@@ -223,7 +224,7 @@ def run_quality(seeds: int = 8, budgets: tuple[int, ...] = BUDGETS, cls: type | 
     """The plan-quality section, on the stored probe states (deploy/probes.py; `remake`
     makes them again with today's planner). `cls` and `planner` (setting overrides) change
     the planner that is probed, never the states, so variants compare on the same states."""
-    cls = cls or DecMCTS
+    cls = cls or CompiledDecMCTS
     print(f"Stored probe states from seed {PROBE_SEED} (a tuning seed); {seeds} planner seeds "
           f"each; "
           f"values are exact expected\ndifference rewards of the sequence each planner would "
@@ -266,7 +267,7 @@ def equal_time(scenario: Scenario, state: ProbeState, seeds: int,
                walls: tuple[float, ...] = WALLS) -> dict:
     """The compiled planner against its pure numpy path at equal planning time, seed by seed
     (the same seed on both; the order alternates so drift in the machine's speed is shared)."""
-    paths = {"compiled": DecMCTS, "pure": PureDecMCTS}
+    paths = {"compiled": CompiledDecMCTS, "pure": PureDecMCTS}
     score = Scorer(fresh_planner(scenario, state, 0))
     for cls in paths.values():  # compile the kernel and fill the caches before any timing
         fresh_planner(scenario, state, 0, cls).iterate(20)

@@ -16,15 +16,16 @@ from miucb_world.results import MissionResult, StepRecord, format_metrics, step_
 from miucb_world.world import World
 
 
-def lockstep(scenario: Scenario, seed: int, drop: float = 0.0
+def lockstep(scenario: Scenario, seed: int, drop: float = 0.0, planner: type | None = None
              ) -> Iterator[tuple[StepRecord | None, World, dict[str, AgentCore]]]:
     """The lockstep mission as a generator: yields once the start readings are fused (record
     None) and after every step, so a caller can stop anywhere and look at the world and every
     robot's core (the plan-quality bench builds its probe states this way). `simulate` runs it
-    to the end."""
+    to the end. `planner`: one planner class for every robot (tests play two against each
+    other); by default each robot's own."""
     world = World(scenario, seed)
     grid = planning_map(scenario.map)  # what the robots know of the map; shared, never written
-    agents = {r.id: AgentCore(scenario, r.id, seed, grid) for r in scenario.robots}
+    agents = {r.id: AgentCore(scenario, r.id, seed, grid, planner) for r in scenario.robots}
     ids = list(agents)
 
     def exchange_readings(readings):

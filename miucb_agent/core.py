@@ -18,7 +18,8 @@ from miucb_world.kernel.scenario import Scenario
 from miucb_world.kernel.sensing import HOLD, Observation, StepResult
 
 from .belief import Belief, Reading
-from .decmcts import DecMCTS, PlanDistribution
+from .decmcts import PlanDistribution
+from .decmcts_compiled import planner_class
 from .objectives import CellValues
 from .policies import POLICIES
 
@@ -31,14 +32,17 @@ def team_belief(scenario: Scenario, grid: GridMap) -> Belief:
 
 
 class AgentCore:
-    def __init__(self, scenario: Scenario, robot: str, seed: int, grid: GridMap | None = None):
+    def __init__(self, scenario: Scenario, robot: str, seed: int, grid: GridMap | None = None,
+                 planner: type | None = None):
+        """`planner`: the planner class (benchmarks compare them); by default the robot's
+        (`decmcts_compiled.planner_class`)."""
         self.scenario = scenario
         self.robot = robot
         self.spec = scenario.robot(robot)
         self.grid = grid or planning_map(scenario.map)
         self.belief = team_belief(scenario, self.grid)
         self._learnt = self.belief.obstacles_learnt  # obstacles the planning map holds
-        self.planner = DecMCTS(scenario, robot, seed, self.grid)
+        self.planner = (planner or planner_class(self.spec))(scenario, robot, seed, self.grid)
         kind = scenario.mission.objective
         self.policy = (POLICIES[kind](scenario, robot, seed, self.planner.motion)
                        if kind in POLICIES else None)
@@ -132,3 +136,12 @@ def reading_from(obs: Observation, share_empty: bool) -> Reading:
     empty = np.setdiff1d(obs.task_cells, obs.task_hits) if share_empty else obs.task_cells[:0]
     return Reading(obs.robot, obs.step, obs.scout_cells, obs.scout_y, empty, obs.task_hits,
                    (float(obs.pose[0]), float(obs.pose[1])), obs.obstacle_cells)
+
+
+def warm_up(scenario: Scenario, robot: str) -> None:
+    """Load the compiled kernels `robot`'s planner runs (from numba's cache, or by compiling
+    them) by planning a few rollouts and q updates on a throwaway core. An agent process runs
+    this in a thread once its team file is read, so that its start and its wait for the world
+    and its teammates pay the load instead of step 1. Loads code only: no state is shared
+    with the robot's own core, no result changes."""
+    AgentCore(scenario, robot, 0).think(3 * scenario.planner.rollouts_per_update)

@@ -383,10 +383,7 @@ class DecMCTS:
         self._cond_for: tuple | None = None  # (teammate samples, reward range) it holds for
         self._pc_key: tuple = ()
         self._pc_combos: list[tuple[tuple, float]] = []
-        self.best = [-math.inf] * len(self.n)  # best rollout value through each node
-        # the top-N of those bests (distinct sequences, by value): a min-heap and its members
-        self._top: list[tuple[float, int, tuple[int, ...]]] = []
-        self._in_top: set[tuple[int, ...]] = set()
+        self._forget_bests()
         self._ranked: dict[Pose, tuple[list, dict]] | None = None  # see _ranked_moves
         self._gain: _LookGain | None = None  # see _teammate_epoch
 
@@ -407,9 +404,19 @@ class DecMCTS:
         self._eval_cache.clear()
         self._cond_for = None
         self.fmin, self.fmax = math.inf, -math.inf
-        self.best = [-math.inf] * len(self.n)  # scored on the old belief
-        self._top, self._in_top = [], set()
+        self._forget_bests()  # scored on the old belief
         self._ranked = None
+
+    def _forget_bests(self) -> None:
+        """No node has a best completion yet, and the top-N of them is empty."""
+        self.best = [-math.inf] * len(self.n)  # best rollout value through each node
+        # the top-N of those bests (distinct sequences, by value): a min-heap and its members
+        self._top: list[tuple[float, int, tuple[int, ...]]] = []
+        self._in_top: set[tuple[int, ...]] = set()
+
+    def _top_sequences(self) -> list[tuple[int, ...]]:
+        """The top-N's sequences, best first (earlier finds first among equal values)."""
+        return [seq for _, _, seq in sorted(self._top, reverse=True)]
 
     # ---- teammates ----------------------------------------------------------------------------
     def receive(self, plan: PlanDistribution) -> None:
@@ -857,9 +864,9 @@ class DecMCTS:
         their value against the teammates' mean field (earlier finds first among equals; kept
         up to date as they are found, see `_offer`). Compared with the old X as a set: a
         sequence that stays keeps its q, so q can concentrate."""
-        if len(self.best) <= 1:
+        if self.tree_size <= 1:
             return
-        out = [seq for _, _, seq in sorted(self._top, reverse=True)]
+        out = self._top_sequences()
         self.resamples += 1
         if set(out) != set(self.X):
             self.x_changes += 1
@@ -905,16 +912,19 @@ class DecMCTS:
                 if not self.compiled:
                     own = self._own(own)
                 self._own_cache[seq] = own
-            field = self._field(combo)
-            if self.compiled:
-                v = self._scorer.differences(own, field.packed, field.packed)[0]
-            else:
-                v = field.difference(own)
+            v = self._plan_value(own, combo)
             self.evaluations += 1
             if len(self._eval_cache) > 50_000:
                 self._eval_cache.clear()
             self._eval_cache[key] = v
         return v
+
+    def _plan_value(self, own: list[int] | PlanFootprint, combo: tuple) -> float:
+        """The own plan's difference reward against teammate plans `combo`."""
+        field = self._field(combo)
+        if self.compiled:
+            return self._scorer.differences(own, field.packed, field.packed)[0]
+        return field.difference(own)
 
     def _update_distribution(self) -> None:
         if len(self.X) < 2:

@@ -7,14 +7,13 @@ footprint: the own looks' log-miss is accumulated per cell in the order `np.binc
 (so the per-cell sums are the same bits), then folded with the fields in one pass. The totals
 may differ from the pure path's in the last bits (numpy's `dot` and `sum` add in other orders).
 
-Compiled by numba on first use and cached on disk (`cache=True`): the first agent process on a
-machine pays the compile, later ones load it (docs/planner.md, "The compiled hot path").
+The kernels themselves are in kernels.py (`score`, `score_exact`, and `score_lazy`, which the
+compiled walk calls: f_a made only where the rollout looks), compiled by numba on first use and
+cached on disk: the first agent process on a machine pays the compile, later ones load it
+(docs/planner.md, "The compiled hot path").
 """
 
 from __future__ import annotations
-
-import math
-import threading
 
 import numpy as np
 
@@ -24,171 +23,19 @@ from .objectives import CellValues, TeamField
 
 _MODES = {"info": 0, "expectimax": 1, "mi_ucb": 2, "mi_ucb_exact": 3}
 EXACT_MODE = 3
-_kernel = None
+_kernel = None  # kernels.score, .score_exact, .score_lazy once loaded
 _kernel_exact = None
-_compiling = threading.Lock()
-
-
-def _compile():
-    """numba is imported here, not at module import: `miucb` commands that never plan (monitor,
-    fault, the world) do not pay its import."""
-    import numba
-
-    @numba.njit(cache=True, nogil=True)
-    def score(cells, table, idx, lm, g2l, fa, fb, av, acc, touched, mode, delta):
-        """(f_a, f_b, -1) for the rollout through grid cells `cells`, or (0, 0, c) if cell c's
-        footprints are not in `table` yet. table[c] = (scout start, scout length, task start,
-        task length) into idx/lm (grid cells seen, their log-miss), start -1 if not filled;
-        g2l maps a grid cell to its window index (-1 outside). fa/fb rows: w_scout, z, base of
-        each field, per window cell; av: the window cells' CGF weight a. acc/touched:
-        scratch of 2 x window cells, left zeroed."""
-        for c in cells:
-            if table[c, 0] < 0:
-                return 0.0, 0.0, c
-        n = av.shape[0]
-        nt = 0
-        ns = 0
-        for s in range(2):  # 0: scout looks, 1: task looks (cell j + s*n)
-            if s == 0 and mode == 1:  # expectimax values confirmations only
-                continue
-            if s == 1 and mode == 0 and ns > 0:  # a scout under 'info': information only
-                continue
-            for c in cells:
-                start, length = table[c, 2 * s], table[c, 2 * s + 1]
-                for k in range(start, start + length):
-                    j = g2l[idx[k]]
-                    if j < 0:
-                        continue
-                    j += s * n
-                    if acc[j] == 0.0:  # first look at j (a log-miss is < 0)
-                        touched[nt] = j
-                        nt += 1
-                    acc[j] += lm[k]
-            if s == 0:
-                ns = nt
-        ra = 0.0
-        rb = 0.0
-        if mode == 1 or (mode == 0 and ns == 0):  # expectimax, or 'info' for a task-only robot
-            for t in range(nt):
-                j = touched[t]
-                if j >= n:
-                    e = math.expm1(acc[j])
-                    ra -= fa[1, j - n] * e
-                    rb -= fb[1, j - n] * e
-        else:  # MI-UCB: information plus delta x the CGF's gain; a scout under 'info' summed
-            # no task looks, so its CGF part is 0 and this is its information alone
-            sa = 0.0
-            sb = 0.0
-            ga = 0.0
-            gb = 0.0
-            for t in range(nt):
-                j = touched[t]
-                if j < n:
-                    e = math.expm1(acc[j])
-                    sa -= fa[0, j] * e
-                    sb -= fb[0, j] * e
-                else:
-                    u = j - n
-                    m = math.exp(acc[j])
-                    w = av[u]
-                    ga += math.log1p(w - fa[1, u] * m) - fa[2, u]
-                    gb += math.log1p(w - fb[1, u] * m) - fb[2, u]
-            ra = sa + delta * ga
-            rb = sb + delta * gb
-        for t in range(nt):
-            acc[touched[t]] = 0.0
-        return ra, rb, -1
-
-    @numba.njit(cache=True, nogil=True)
-    def score_exact(cells, table, idx, lm, pv, g2l, fa, fb, av, acc, touched, cnt, pmf,
-                    delta):
-        """`score` under mi_ucb_exact: the information term from the own scout looks'
-        seen-count pmf per cell (built look by look in pose order, as
-        `objectives.plan_footprint(counts=True)` does) against the fields' gain rows: fa/fb
-        rows 0..A-1 the gain of a = 1..A own looks that see the cell, then z and base. pv: each
-        footprint entry's P(visible). cnt/pmf: scratch per window cell (looks so far, the pmf),
-        left zeroed; the caller keeps len(cells) <= A."""
-        for c in cells:
-            if table[c, 0] < 0:
-                return 0.0, 0.0, c
-        zr = fa.shape[0] - 2
-        ns = 0
-        for c in cells:
-            start, length = table[c, 0], table[c, 1]
-            for k in range(start, start + length):
-                j = g2l[idx[k]]
-                if j < 0:
-                    continue
-                m = cnt[j]
-                if m == 0:
-                    touched[ns] = j
-                    ns += 1
-                    pmf[j, 0] = 1.0
-                v = pv[k]
-                w = 1.0 - v
-                for a in range(m + 1, 0, -1):
-                    pmf[j, a] = pmf[j, a] * w + pmf[j, a - 1] * v
-                pmf[j, 0] = pmf[j, 0] * w
-                cnt[j] = m + 1
-        sa = 0.0
-        sb = 0.0
-        for t in range(ns):
-            j = touched[t]
-            for a in range(1, cnt[j] + 1):
-                x = pmf[j, a]
-                sa += x * fa[a - 1, j]
-                sb += x * fb[a - 1, j]
-                pmf[j, a] = 0.0
-            pmf[j, 0] = 0.0
-            cnt[j] = 0
-        nt = 0
-        for c in cells:  # the task looks: the CGF's gain, as under mi_ucb
-            start, length = table[c, 2], table[c, 3]
-            for k in range(start, start + length):
-                j = g2l[idx[k]]
-                if j < 0:
-                    continue
-                if acc[j] == 0.0:
-                    touched[nt] = j
-                    nt += 1
-                acc[j] += lm[k]
-        ga = 0.0
-        gb = 0.0
-        for t in range(nt):
-            u = touched[t]
-            m = math.exp(acc[u])
-            w = av[u]
-            ga += math.log1p(w - fa[zr, u] * m) - fa[zr + 1, u]
-            gb += math.log1p(w - fb[zr, u] * m) - fb[zr + 1, u]
-            acc[u] = 0.0
-        return sa + delta * ga, sb + delta * gb, -1
-
-    return score, score_exact
+_kernel_lazy = None
 
 
 def _kernels() -> None:
-    """Compile the kernels once per process, whichever thread asks first."""
-    global _kernel, _kernel_exact
-    with _compiling:
-        if _kernel is None:
-            _kernel, _kernel_exact = _compile()
+    """Import the compiled scorers (and numba with them) on first use."""
+    global _kernel, _kernel_exact, _kernel_lazy
+    if _kernel is None:
+        from . import kernels
 
-
-def warm_up(objective: str) -> None:
-    """Import numba and load the kernel `objective` scores rollouts with (from numba's cache,
-    or by compiling it) by scoring an empty rollout with the argument types the planner
-    passes. An agent process runs this in a thread once its team file is read, so its start and the
-    wait for the world and its teammates pay the load instead of the first step. Loads code
-    only: no planner state, no result changes."""
-    _kernels()
-    i1, f1 = np.zeros(1, np.int64), np.zeros(1)
-    table, fields = np.full((1, 4), -1, np.int64), np.zeros((3, 1))
-    none = np.zeros(0, np.int64)
-    if _MODES[objective] == EXACT_MODE:
-        _kernel_exact(none, table, i1, f1, f1, i1, fields, fields, f1, f1, i1, i1,
-                      np.zeros((1, 1)), 1.0)
-    else:
-        _kernel(none, table, i1, f1, i1, fields, fields, f1, f1, i1, _MODES[objective], 1.0)
+        _kernel, _kernel_exact, _kernel_lazy = (kernels.score, kernels.score_exact,
+                                                kernels.score_lazy)
 
 
 def packed(field: TeamField, looks: int = 1) -> np.ndarray:

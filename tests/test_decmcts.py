@@ -23,7 +23,9 @@ from .conftest import small_scenario
 
 
 def planner(scenario, robot="red", seed=3) -> DecMCTS:
-    core = AgentCore(scenario, robot, seed)
+    """The Python walk, whose tree these tests read (tests/test_walk_kernel.py holds the
+    compiled walk to it)."""
+    core = AgentCore(scenario, robot, seed, planner=DecMCTS)
     core.observe(World(scenario, seed).start(robot))
     core.refresh()
     return core.planner

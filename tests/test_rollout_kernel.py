@@ -134,39 +134,34 @@ def test_compiled_planners_teammate_fields_are_the_pure_ones_bit_for_bit():
 
 
 WARMED = """
-import numpy as np
-import miucb_agent.rollout_kernel as rk
-from miucb_agent import objectives as ob
-from miucb_agent.decmcts import DecMCTS
+from miucb_agent import core, rollout_kernel as rk, walk_kernel as wk
 from miucb_world.kernel.scenario import load_scenario
-from tests.test_bruteforce import random_belief
 
-kind = {kind!r}
-rk.warm_up(kind)
-kernel = rk._kernel_exact if kind == "mi_ucb_exact" else rk._kernel
-other = rk._kernel if kind == "mi_ucb_exact" else rk._kernel_exact
-warmed = list(kernel.signatures)
-sc = load_scenario({team!r}).with_overrides(mission={{"objective": kind}})
-p = DecMCTS(sc, sc.robots[0].id, seed=1)
-b = random_belief(p.grid, np.random.default_rng(0), p_detect=0.9, p_false=0.03)
-p.set_values(ob.CellValues.from_belief(b, kind, 1.0))
-p.iterate(50)
-print(len(warmed), kernel.signatures == warmed, len(other.signatures))
+sc = load_scenario({team!r}).with_overrides(mission={{"objective": {kind!r}}})
+core.warm_up(sc, {robot!r})
+q_update = rk._kernel_exact if {kind!r} == "mi_ucb_exact" else rk._kernel_lazy
+kernels = (wk.kernels()[0], q_update, rk._kernel_lazy, rk._kernel_exact, rk._kernel)
+warmed = [list(k.signatures) for k in kernels]
+core.AgentCore(sc, {robot!r}, 1).think(300)
+print(len(warmed[0]), len(warmed[1]), len(warmed[-1]),
+      all(k.signatures == w for k, w in zip(kernels, warmed)))
 """
 
 
-@pytest.mark.parametrize("kind", ["mi_ucb", "expectimax", "mi_ucb_exact"])
-def test_the_warm_up_loads_the_kernel_the_planner_then_calls(kind):
-    """An agent process loads its objective's kernel in a thread at its start
-    (rollout_kernel.warm_up): only worth it if its arguments have the types the planner's calls
-    have, so that the first step finds that kernel loaded, not another one to compile. In a
-    fresh process (this one's kernels hold whatever other tests loaded)."""
+@pytest.mark.parametrize("kind, robot", [("mi_ucb", "red"), ("mi_ucb", "green"),
+                                         ("expectimax", "red"), ("mi_ucb_exact", "red")])
+def test_the_warm_up_loads_the_kernels_the_planner_then_calls(kind, robot):
+    """An agent process loads its planner's kernels in a thread at its start (core.warm_up):
+    only worth it if their arguments have the types the planner's calls have, so that the
+    first step finds them loaded, not others to compile. In a fresh process (this one's
+    kernels hold whatever other tests loaded): the walk and the scorer the q update calls are
+    loaded once (the dense one, which only the Python walk calls, not at all), and planning a
+    step after loads nothing more."""
     import subprocess
     import sys
 
-    code = WARMED.format(kind=kind, team=str(TEAMS / "paper-two-robots.yaml"))
+    code = WARMED.format(kind=kind, robot=robot, team=str(TEAMS / "paper-two-robots.yaml"))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120, cwd=TEAMS.parents[1])
     assert out.returncode == 0, out.stderr
-    # one signature loaded by the warm-up, the same after planning; the other kernel untouched
-    assert out.stdout.split() == ["1", "True", "0"], out.stdout
+    assert out.stdout.split() == ["1", "1", "0", "True"], out.stdout
