@@ -25,7 +25,7 @@ from miucb_world.world import World
 from .simulate import split_budget
 from .teamfile import shipped_team
 
-STEP_REPEATS = 5  # alternating timed steps per planner when two planners are compared
+STEP_REPEATS = 3  # alternating timed steps per planner when planners are compared
 
 
 def scaling_scenario(size: int, robots: int, horizon: int) -> Scenario:
@@ -152,11 +152,12 @@ def rollout_rate(scenario: Scenario, seconds: float) -> tuple[float, float, list
     return its / dt, evs / dt, agents, readings
 
 
-def _robot0(scenario: Scenario, readings: list, plans: list, cls: type | None = None
-            ) -> AgentCore:
+def _robot0(scenario: Scenario, readings: list, plans: list, cls: type | None = None,
+            grid: GridMap | None = None) -> AgentCore:
     """Robot 0 built afresh (with planner class `cls`) on a team's state: every reading fused,
-    every teammate's plan received."""
-    a = AgentCore(scenario, scenario.robots[0].id, 1, GridMap(scenario.map), cls)
+    every teammate's plan received. On a new map unless `grid` is given (planners on one map
+    share its geometry caches)."""
+    a = AgentCore(scenario, scenario.robots[0].id, 1, grid or GridMap(scenario.map), cls)
     for r in readings:
         a.on_reading(r)
     a.refresh()
@@ -177,15 +178,17 @@ def _step_seconds(agent: AgentCore, budget: int) -> float:
     return time.process_time() - t0
 
 
-def step_rates(scenario: Scenario, readings: list, plans: list, baselines: list[type]
-               ) -> tuple[list[float], bool]:
+def step_rates(scenario: Scenario, readings: list, plans: list, baselines: list[type],
+               grid: GridMap | None = None) -> tuple[list[float], bool]:
     """Rollouts/s over one step's budget of the robot's own planner and of each of
     `baselines`, all as robot 0 on the same team state, timed in turn (median of STEP_REPEATS
     each) so that a shared machine's slow spells fall on all alike; and whether the first
-    baseline (the same planner with its tree walk in Python) made the very same plan."""
+    baseline (the same planner with its tree walk in Python) made the very same plan. All on
+    one map (`grid`, else a new one), so they share its geometry caches."""
     budget = scenario.planner.iterations
-    team = [_robot0(scenario, readings, plans)] + [
-        _robot0(scenario, readings, plans, cls) for cls in baselines]
+    grid = grid or GridMap(scenario.map)
+    team = [_robot0(scenario, readings, plans, None, grid)] + [
+        _robot0(scenario, readings, plans, cls, grid) for cls in baselines]
     for a in team:  # fill the per-cell caches every planner shares the cost of
         _step_seconds(a, budget)
     times: list[list[float]] = [[] for _ in team]
@@ -204,7 +207,8 @@ def bench_row(label: str, scenario: Scenario, seconds: float, legacy: bool = Fal
     fast, dense, err = _objective_ratio(a, seconds / 4)
     plans = [b.plan() for b in agents[1:]]  # what robot 0's teammates said
     rates, same = step_rates(scenario, readings, plans,
-                             [DecMCTS, PureDecMCTS] + ([LegacyDecMCTS] if legacy else []))
+                             [DecMCTS, PureDecMCTS] + ([LegacyDecMCTS] if legacy else []),
+                             a.grid)
     # peak memory of one planner: a fresh agent for robot 0, given what its teammates said,
     # built and run for one step's budget under tracemalloc
     del agents, a
@@ -251,7 +255,7 @@ def mission_rate(scenario: Scenario, seed: int = 1) -> tuple[float, int, float]:
     return rollouts / res.wall_seconds, res.steps, res.wall_seconds
 
 
-def run_bench(quick: bool = False, seconds: float = 0.8, legacy: bool = False,
+def run_bench(quick: bool = False, seconds: float = 0.5, legacy: bool = False,
               quality: bool = True) -> int:
     rows: list[tuple[str, Scenario]] = []
     two = load_scenario(shipped_team("paper-two-robots"))

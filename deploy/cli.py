@@ -404,14 +404,16 @@ def _add_bench(sub: _Commands) -> None:
     b = sub.add_parser("bench", help="planner speed, memory and plan quality",
                        description="Dec-MCTS iterations/s per agent, objective evaluations/s and "
                        "peak memory of one planner, on the paper scenarios and a scaling table; "
-                       "each row also times a plain dense evaluation of the same objective in "
-                       "the same run and prints the speed ratio. Then plan quality: at fixed "
+                       "each row also times a plain dense evaluation of the same objective, the "
+                       "same planner with its tree walk in Python (and checks it made the same "
+                       "plan) and on the pure numpy path, in the same run, and prints the "
+                       "ratios. Then plan quality: at fixed "
                        "states of the paper teams and the 40x40 four-robot row, the exact value "
                        "of the sequence the planner would act on after 100 to 1,000 rollouts "
                        "(8 seeds), against a much stronger reference search.")
     b.add_argument("--quick", action="store_true", help="a small table (for smoke tests)")
-    b.add_argument("--seconds", type=_seconds, default=0.8, metavar="T",
-                   help="timed planning per row, > 0 (default 0.8)")
+    b.add_argument("--seconds", type=_seconds, default=0.5, metavar="T",
+                   help="timed planning per row for iter/s, > 0 (default 0.5)")
     b.add_argument("--quality", action="store_true",
                    help="only the plan-quality section, in full: anytime curves to 10,000 "
                    "rollouts (several minutes)")

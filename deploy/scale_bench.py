@@ -87,13 +87,13 @@ def run_team(robots: int, steps: int, iterations: int, out: Path) -> dict:
 
 
 def kernel_start() -> tuple[float, float]:
-    """Seconds to the first compiled rollout score in a new process: with an empty numba cache
-    (the first run on a machine) and then with the cache that run left (every later start)."""
-    code = ("import time; t = time.perf_counter(); import numpy as np; "
-            "from miucb_agent.rollout_kernel import RolloutScorer; "
-            "s = RolloutScorer(4, None, None); s.set_window(np.arange(4), np.arange(4)); "
-            "s.mode, s.delta, s.av = 2, 1.0, np.zeros(4); s.table[:] = 0; "
-            "s.differences([0], np.zeros((3, 4)), np.zeros((3, 4))); "
+    """Seconds to an agent's compiled planner loaded in a new process (`core.warm_up`, what an
+    agent runs in a thread at its start: imports, numba, the tree walk and scorers, a few
+    rollouts): with an empty numba cache (the first run on a machine) and then with the cache
+    that run left (every later start)."""
+    code = ("import time; t = time.perf_counter(); from miucb_agent import core; "
+            "from miucb_world.kernel.scenario import load_scenario; "
+            f"core.warm_up(load_scenario({str(shipped_team('paper-two-robots'))!r}), 'red'); "
             "print(time.perf_counter() - t)")
     with tempfile.TemporaryDirectory() as cache:
         env = {**os.environ, "NUMBA_CACHE_DIR": cache}
@@ -111,8 +111,8 @@ def _fit(xs: list[float], ys: list[float]) -> float:
 def run_scale(sizes: tuple[int, ...] = SIZES, steps: int = 30, iterations: int = 500) -> int:
     """Print the growth table; exit status 1 if any team's mission failed."""
     first, warm = kernel_start()
-    print(f"planner kernel start-up in a new process: {first:.2f} s with an empty numba cache "
-          f"(first run on a machine), {warm:.2f} s from the cache", flush=True)
+    print(f"planner start-up in a new process (core.warm_up): {first:.2f} s with an empty "
+          f"numba cache (first run on a machine), {warm:.2f} s from the cache", flush=True)
     print(f"lockstep teams on a 100 x 100 grid, {steps} steps, {iterations} rollouts per robot "
           "per step, through `miucb up` (signed traffic, Zenoh peers on loopback)\n"
           "s/step: median wall time per step; msgs in/step: messages every agent received, per"

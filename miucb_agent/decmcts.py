@@ -27,7 +27,15 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from miucb_world.kernel.geometry import Footprints, GridMap, MotionModel, Pose, visibility_curve
+from miucb_world.kernel.geometry import (
+    Footprints,
+    GridMap,
+    MotionModel,
+    Pose,
+    shared_footprints,
+    shared_motion,
+    visibility_curve,
+)
 from miucb_world.kernel.scenario import PlannerParams, Scenario
 from miucb_world.kernel.sensing import HOLD
 
@@ -290,7 +298,7 @@ class DecMCTS:
     # ---- set-up -------------------------------------------------------------------------------
     def _motion(self, step: float) -> MotionModel:
         if step not in self._motions:
-            self._motions[step] = MotionModel(self.grid, step, self.scenario.mission.headings)
+            self._motions[step] = shared_motion(self.grid, step, self.scenario.mission.headings)
         return self._motions[step]
 
     def _footprints(self, spec) -> tuple[Footprints | None, Footprints | None]:
@@ -298,8 +306,9 @@ class DecMCTS:
             if role not in spec.roles:
                 return None
             sensor = self.scenario.sensor_of(spec, role)
-            if id(sensor) not in self._sensor_fps:  # one cache per sensor, shared by robots
-                self._sensor_fps[id(sensor)] = Footprints(self.grid, sensor)
+            if id(sensor) not in self._sensor_fps:  # one cache per sensor and map, shared by
+                # every robot with that sensor, and every planner on that map in this process
+                self._sensor_fps[id(sensor)] = shared_footprints(self.grid, sensor)
             return self._sensor_fps[id(sensor)]
 
         return fp("scout"), fp("task")

@@ -57,7 +57,7 @@ class CompiledDecMCTS(DecMCTS):
         self._raw_for = None
         from . import kernels  # numba, on the first planner built
 
-        self._score_lazy = kernels.score_lazy
+        self._score_lazy, self._score_many = kernels.score_lazy, kernels.score_lazy_many
         self._meta = np.zeros(wk.META, dtype=np.int64)
         self._fm = np.zeros(2)
         self._tables_for = None  # the motion model the pose and ring tables were made with
@@ -322,13 +322,61 @@ class CompiledDecMCTS(DecMCTS):
         for t, tm in enumerate(tms):
             if versions[t] == tm.version:
                 continue
-            rows = self._dense_rows.get((tm.robot, tm.version))
-            if rows is None:
-                rows = self._dense_rows[(tm.robot, tm.version)] = self._dense_plans(tm)
+            rows = self._dense_rows.get((tm.robot, tm.version)) or self._dense_plans(tm)
             k = len(rows[0])
             self._ds[t, :k], self._dt[t, :k] = rows
             self._ds[t, k:], self._dt[t, k:] = 0.0, 0.0
             versions[t] = tm.version
+
+    def _evaluate_all(self, seq: tuple[int, ...], combos: list[tuple]) -> list[float]:
+        """`[self._evaluate(seq, c) for c in combos]`, the ones the cache misses scored in one
+        kernel call (the own plan's looks accumulated once, f_a alone folded per combo); the
+        cache and the count of evaluations then go as the calls one by one would have."""
+        if self._local_values.exact or any(
+                [(r, v) for r, v, _ in c] != self._tm_ids for c in combos):
+            return [self._evaluate(seq, c) for c in combos]
+        cache = self._eval_cache
+        need = list(dict.fromkeys(c for c in combos if (seq, c) not in cache))
+        fresh: dict[tuple, float] = {}
+        if need:
+            fresh = dict(zip(need, self._values_against(self._own_cells(seq), need),
+                             strict=True))
+        out = []
+        for c in combos:
+            key = (seq, c)
+            v = cache.get(key)
+            if v is None:
+                v = fresh.get(c)
+                if v is None:  # the cache was emptied since (it holds at most 50,000)
+                    v = self._plan_value(self._own_cells(seq), c)
+                self.evaluations += 1
+                if len(cache) > 50_000:
+                    cache.clear()
+                cache[key] = v
+            out.append(v)
+        return out
+
+    def _own_cells(self, seq: tuple[int, ...]) -> list[int]:
+        own = self._own_cache.get(seq)
+        if own is None:
+            poses = self.motion.rollout_poses(self.root_pose, seq)
+            own = self._own_cache[seq] = [self.grid.cell_of(x) for x in poses]
+        return own
+
+    def _values_against(self, own: list[int], combos: list[tuple]) -> list[float]:
+        """f_a of the own plan through cells `own` against each teammate combo."""
+        sc = self._scorer
+        cells = np.array(own, dtype=np.int64)
+        idx = np.array([[i for _, _, i in c] for c in combos], dtype=np.int64).reshape(
+            len(combos), len(self._tm_ids))
+        out = np.empty(len(combos))
+        while True:
+            missing = self._score_many(
+                cells, sc.table, sc.idx, sc.lm, self.g2l, self._ds, self._dt, idx, self._info,
+                self._zw, self._mean_packed, sc.av, sc.acc, sc.touched, sc.mode, sc.delta, out)
+            if missing < 0:
+                return out.tolist()
+            sc._fill(int(missing))
 
     def _plan_value(self, own: list[int], combo: tuple) -> float:
         """`DecMCTS._plan_value` by the lazy-field kernel (the exact MI keeps the pool)."""
@@ -388,7 +436,7 @@ class CompiledDecMCTS(DecMCTS):
             if v is None:
                 r = raw.get(x)
                 if r is None:
-                    r = raw[x] = [self._evaluate(x, c) for c, _ in combos]
+                    r = raw[x] = self._evaluate_all(x, [c for c, _ in combos])
                 v = known[x] = sum([w * (f - lo) * inv
                                     for f, (_, w) in zip(r, combos, strict=True)])
             cond.append(v)

@@ -73,17 +73,16 @@ from .walk_kernel import N as NV
 # ---- rollout scorers ----------------------------------------------------------------------
 
 @numba.njit(cache=True, nogil=True)
-def score(cells, table, idx, lm, g2l, fa, fb, av, acc, touched, mode, delta):
-    """(f_a, f_b, -1) for the rollout through grid cells `cells`, or (0, 0, c) if cell c's
-    footprints are not in `table` yet. table[c] = (scout start, scout length, task start,
-    task length) into idx/lm (grid cells seen, their log-miss), start -1 if not filled;
-    g2l maps a grid cell to its window index (-1 outside). fa/fb rows: w_scout, z, base of
-    each field, per window cell; av: the window cells' CGF weight a. acc/touched:
-    scratch of 2 x window cells, left zeroed."""
+def accumulate(cells, table, idx, lm, g2l, acc, touched, mode, n):
+    """The own looks' log-miss per window cell, into acc (scout looks at j, task looks at
+    j + n), added in the order `np.bincount` adds them, so the same per-cell sums; touched
+    lists the cells in acc. Returns (cells in acc, of which scout cells), or (-1, c) if cell
+    c's footprints are not in `table` yet. table[c] = (scout start, scout length, task start,
+    task length) into idx/lm (grid cells seen, their log-miss), start -1 if not filled; g2l
+    maps a grid cell to its window index (-1 outside)."""
     for c in cells:
         if table[c, 0] < 0:
-            return 0.0, 0.0, c
-    n = av.shape[0]
+            return -1, c
     nt = 0
     ns = 0
     for s in range(2):  # 0: scout looks, 1: task looks (cell j + s*n)
@@ -104,6 +103,19 @@ def score(cells, table, idx, lm, g2l, fa, fb, av, acc, touched, mode, delta):
                 acc[j] += lm[k]
         if s == 0:
             ns = nt
+    return nt, ns
+
+
+@numba.njit(cache=True, nogil=True)
+def score(cells, table, idx, lm, g2l, fa, fb, av, acc, touched, mode, delta):
+    """(f_a, f_b, -1) for the rollout through grid cells `cells`, or (0, 0, c) if cell c's
+    footprints are not in `table` yet (see `accumulate`). fa/fb rows: w_scout, z, base of each
+    field, per window cell; av: the window cells' CGF weight a. acc/touched: scratch of
+    2 x window cells, left zeroed."""
+    n = av.shape[0]
+    nt, ns = accumulate(cells, table, idx, lm, g2l, acc, touched, mode, n)
+    if nt < 0:
+        return 0.0, 0.0, ns
     ra = 0.0
     rb = 0.0
     if mode == 1 or (mode == 0 and ns == 0):  # expectimax, or 'info' for a task-only robot
@@ -204,37 +216,14 @@ def score_exact(cells, table, idx, lm, pv, g2l, fa, fb, av, acc, touched, cnt, p
 
 
 @numba.njit(cache=True, nogil=True)
-def score_lazy(cells, table, idx, lm, g2l, ds, dt, combo, info, zw, fb, av, acc, touched,
-               mode, delta):
-    """`score` with the sampled field f_a made only where the rollout looks: from the
-    teammates' dense window log-miss rows, ds[t, combo[t]] (scout) and dt (task), added
+def fold_lazy(acc, touched, nt, ns, n, ds, dt, combo, info, zw, fb, av, mode, delta, both):
+    """`score`'s fold of the accumulated own looks with f_a made only where they look: from
+    the teammates' dense window log-miss rows, ds[t, combo[t]] (scout) and dt (task), added
     in teammate order, then exp (the ops and order of `DecMCTS._packed_field`; libm's exp
-    and log1p are numpy's under the package's AVX2 pin). zw: the z row's cell weight
-    (open_p under expectimax and info, a under MI-UCB); info: the scout row's."""
-    for c in cells:
-        if table[c, 0] < 0:
-            return 0.0, 0.0, c
-    n = av.shape[0]
-    nt = 0
-    ns = 0
-    for s in range(2):
-        if s == 0 and mode == 1:
-            continue
-        if s == 1 and mode == 0 and ns > 0:
-            continue
-        for c in cells:
-            start, length = table[c, 2 * s], table[c, 2 * s + 1]
-            for k in range(start, start + length):
-                j = g2l[idx[k]]
-                if j < 0:
-                    continue
-                j += s * n
-                if acc[j] == 0.0:
-                    touched[nt] = j
-                    nt += 1
-                acc[j] += lm[k]
-        if s == 0:
-            ns = nt
+    and log1p are numpy's under the package's AVX2 pin; exp(0) is 1 exactly, so a cell no
+    teammate looks at skips it). zw: the z row's cell weight (open_p under expectimax and
+    info, a under MI-UCB); info: the scout row's. (f_a, f_b against the packed field fb),
+    f_b only if `both` (else 0)."""
     team = combo.shape[0]
     ra = 0.0
     rb = 0.0
@@ -247,8 +236,9 @@ def score_lazy(cells, table, idx, lm, g2l, ds, dt, combo, info, zw, fb, av, acc,
                 for r in range(team):
                     lt += dt[r, combo[r], u]
                 e = math.expm1(acc[j])
-                ra -= math.exp(lt) * zw[u] * e
-                rb -= fb[1, u] * e
+                ra -= (math.exp(lt) if lt != 0.0 else 1.0) * zw[u] * e
+                if both:
+                    rb -= fb[1, u] * e
     else:
         sa = 0.0
         sb = 0.0
@@ -261,23 +251,55 @@ def score_lazy(cells, table, idx, lm, g2l, ds, dt, combo, info, zw, fb, av, acc,
                 for r in range(team):
                     ls += ds[r, combo[r], j]
                 e = math.expm1(acc[j])
-                sa -= math.exp(ls) * info[j] * e
-                sb -= fb[0, j] * e
+                sa -= (math.exp(ls) if ls != 0.0 else 1.0) * info[j] * e
+                if both:
+                    sb -= fb[0, j] * e
             else:
                 u = j - n
                 lt = 0.0
                 for r in range(team):
                     lt += dt[r, combo[r], u]
-                z = math.exp(lt) * zw[u]
+                z = (math.exp(lt) if lt != 0.0 else 1.0) * zw[u]
                 m = math.exp(acc[j])
                 w = av[u]
                 ga += math.log1p(w - z * m) - math.log1p(w - z)
-                gb += math.log1p(w - fb[1, u] * m) - fb[2, u]
+                if both:
+                    gb += math.log1p(w - fb[1, u] * m) - fb[2, u]
         ra = sa + delta * ga
         rb = sb + delta * gb
+    return ra, rb
+
+
+@numba.njit(cache=True, nogil=True)
+def score_lazy(cells, table, idx, lm, g2l, ds, dt, combo, info, zw, fb, av, acc, touched,
+               mode, delta):
+    """`score` against a sampled field made only where the rollout looks (`fold_lazy`)."""
+    n = av.shape[0]
+    nt, ns = accumulate(cells, table, idx, lm, g2l, acc, touched, mode, n)
+    if nt < 0:
+        return 0.0, 0.0, ns
+    ra, rb = fold_lazy(acc, touched, nt, ns, n, ds, dt, combo, info, zw, fb, av, mode, delta,
+                       True)
     for t in range(nt):
         acc[touched[t]] = 0.0
     return ra, rb, -1
+
+
+@numba.njit(cache=True, nogil=True)
+def score_lazy_many(cells, table, idx, lm, g2l, ds, dt, combos, info, zw, fb, av, acc,
+                    touched, mode, delta, out):
+    """f_a of one own plan against each teammate combo (a row of `combos`), into out: the
+    own looks accumulated once. -1, or a cell whose footprints are missing."""
+    n = av.shape[0]
+    nt, ns = accumulate(cells, table, idx, lm, g2l, acc, touched, mode, n)
+    if nt < 0:
+        return ns
+    for k in range(combos.shape[0]):
+        out[k] = fold_lazy(acc, touched, nt, ns, n, ds, dt, combos[k], info, zw, fb, av, mode,
+                           delta, False)[0]
+    for t in range(nt):
+        acc[touched[t]] = 0.0
+    return -1
 
 
 # ---- Python's Mersenne Twister ------------------------------------------------------------

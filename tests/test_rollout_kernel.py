@@ -134,13 +134,13 @@ def test_compiled_planners_teammate_fields_are_the_pure_ones_bit_for_bit():
 
 
 WARMED = """
-from miucb_agent import core, rollout_kernel as rk, walk_kernel as wk
+from miucb_agent import core, kernels, rollout_kernel as rk, walk_kernel as wk
 from miucb_world.kernel.scenario import load_scenario
 
 sc = load_scenario({team!r}).with_overrides(mission={{"objective": {kind!r}}})
 core.warm_up(sc, {robot!r})
-q_update = rk._kernel_exact if {kind!r} == "mi_ucb_exact" else rk._kernel_lazy
-kernels = (wk.kernels()[0], q_update, rk._kernel_lazy, rk._kernel_exact, rk._kernel)
+q_update = kernels.score_exact if {kind!r} == "mi_ucb_exact" else kernels.score_lazy_many
+kernels = (wk.kernels()[0], q_update, kernels.score_lazy, kernels.score_exact, kernels.score)
 warmed = [list(k.signatures) for k in kernels]
 core.AgentCore(sc, {robot!r}, 1).think(300)
 print(len(warmed[0]), len(warmed[1]), len(warmed[-1]),

@@ -9,6 +9,7 @@ from the cell a robot stands in, so a footprint is a property of a cell and is c
 from __future__ import annotations
 
 import math
+import weakref
 
 import numpy as np
 
@@ -289,3 +290,30 @@ class Footprints:
         idx, p, _ = self.get(c)
         out[idx] = p
         return out
+
+
+_SHARED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # grid -> {key: object}
+
+
+def _shared(grid: GridMap, key: tuple, make):
+    per_grid = _SHARED.get(grid)
+    if per_grid is None:
+        per_grid = _SHARED[grid] = {}
+    v = per_grid.get(key)
+    if v is None:
+        v = per_grid[key] = make()
+    return v[-1]
+
+
+def shared_footprints(grid: GridMap, sensor: ScoutSensor | TaskSensor) -> Footprints:
+    """The process's one `Footprints` of `sensor` on `grid` (the same object): the planners of
+    a team run in one process (`miucb simulate`, experiments, the bench) compute each cell's
+    footprint once, not once per robot. Held while the grid lives (with the sensor, so that
+    its id, the key, is not reused)."""
+    return _shared(grid, ("fp", id(sensor)), lambda: (sensor, Footprints(grid, sensor)))
+
+
+def shared_motion(grid: GridMap, step: float, headings: int) -> MotionModel:
+    """The process's one `MotionModel` of (step, headings) on `grid`, as `shared_footprints`."""
+    return _shared(grid, ("motion", step, headings),
+                   lambda: (MotionModel(grid, step, headings),))
