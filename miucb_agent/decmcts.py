@@ -965,15 +965,21 @@ class DecMCTS:
         if self.max_depth == 0:
             return
         p = self.params
-        for _ in range(count):
-            self._grow()
-            self.iterations += 1
-            self._rollouts += 1
+        while count > 0:  # the rollouts up to the next q update, then that update
+            k = min(count, p.rollouts_per_update - self._rollouts % p.rollouts_per_update)
+            self._grow_many(k)
+            self.iterations += k
+            self._rollouts += k
+            count -= k
             if self._rollouts % p.rollouts_per_update == 0:
                 if not self.X or self._updates % p.updates_per_resample == 0:
                     self._resample()
                 self._update_distribution()
                 self._updates += 1
+
+    def _grow_many(self, count: int) -> None:
+        for _ in range(count):
+            self._grow()
 
     def run_for(self, seconds: float, chunk: int = 50) -> int:
         """Plan for about `seconds` of wall time; returns the rollouts done."""

@@ -490,26 +490,10 @@ class CompiledDecMCTS(DecMCTS):
         self.evaluations = int(meta[wk.M_EVALS])
         self.fmin, self.fmax = float(fm[0]), float(fm[1])
 
-    def iterate(self, count: int) -> None:
-        """Run `count` rollouts, with q updates and X resamples on their schedule."""
-        if self.values is None:
-            raise RuntimeError("set_values(belief values) before planning")
-        if self.max_depth == 0:
-            return
-        p = self.params
-        while count > 0:
-            if self._ranked is None:
-                self._teammate_epoch()
-            k = min(count, p.rollouts_per_update - self._rollouts % p.rollouts_per_update)
-            self._walk(k)
-            self.iterations += k
-            self._rollouts += k
-            count -= k
-            if self._rollouts % p.rollouts_per_update == 0:
-                if not self.X or self._updates % p.updates_per_resample == 0:
-                    self._resample()
-                self._update_distribution()
-                self._updates += 1
+    def _grow_many(self, count: int) -> None:
+        if self._ranked is None:
+            self._teammate_epoch()
+        self._walk(count)
 
 
 def planner_class(spec: RobotSpec) -> type[DecMCTS]:

@@ -116,35 +116,9 @@ def score(cells, table, idx, lm, g2l, fa, fb, av, acc, touched, mode, delta):
     nt, ns = accumulate(cells, table, idx, lm, g2l, acc, touched, mode, n)
     if nt < 0:
         return 0.0, 0.0, ns
-    ra = 0.0
-    rb = 0.0
-    if mode == 1 or (mode == 0 and ns == 0):  # expectimax, or 'info' for a task-only robot
-        for t in range(nt):
-            j = touched[t]
-            if j >= n:
-                e = math.expm1(acc[j])
-                ra -= fa[1, j - n] * e
-                rb -= fb[1, j - n] * e
-    else:  # MI-UCB: information plus delta x the CGF's gain; a scout under 'info' summed
-        # no task looks, so its CGF part is 0 and this is its information alone
-        sa = 0.0
-        sb = 0.0
-        ga = 0.0
-        gb = 0.0
-        for t in range(nt):
-            j = touched[t]
-            if j < n:
-                e = math.expm1(acc[j])
-                sa -= fa[0, j] * e
-                sb -= fb[0, j] * e
-            else:
-                u = j - n
-                m = math.exp(acc[j])
-                w = av[u]
-                ga += math.log1p(w - fa[1, u] * m) - fa[2, u]
-                gb += math.log1p(w - fb[1, u] * m) - fb[2, u]
-        ra = sa + delta * ga
-        rb = sb + delta * gb
+    none = np.zeros((0, 1, 1))
+    ra, rb = fold(acc, touched, nt, ns, n, fa, none, none, touched[:0], av, av, fb, av, mode,
+                  delta, False, True)
     for t in range(nt):
         acc[touched[t]] = 0.0
     return ra, rb, -1
@@ -216,30 +190,41 @@ def score_exact(cells, table, idx, lm, pv, g2l, fa, fb, av, acc, touched, cnt, p
 
 
 @numba.njit(cache=True, nogil=True)
-def fold_lazy(acc, touched, nt, ns, n, ds, dt, combo, info, zw, fb, av, mode, delta, both):
-    """`score`'s fold of the accumulated own looks with f_a made only where they look: from
-    the teammates' dense window log-miss rows, ds[t, combo[t]] (scout) and dt (task), added
-    in teammate order, then exp (the ops and order of `DecMCTS._packed_field`; libm's exp
-    and log1p are numpy's under the package's AVX2 pin; exp(0) is 1 exactly, so a cell no
-    teammate looks at skips it). zw: the z row's cell weight (open_p under expectimax and
-    info, a under MI-UCB); info: the scout row's. (f_a, f_b against the packed field fb),
-    f_b only if `both` (else 0)."""
-    team = combo.shape[0]
+def team_logmiss(rows, combo, j):
+    """The teammates' joint log-miss at window cell j: their rows added in teammate order."""
+    total = 0.0
+    for r in range(combo.shape[0]):
+        total += rows[r, combo[r], j]
+    return total
+
+
+@numba.njit(cache=True, nogil=True)
+def fold(acc, touched, nt, ns, n, fa, ds, dt, combo, info, zw, fb, av, mode, delta, lazy,
+         both):
+    """The accumulated own looks folded with two teammate fields: (f_a, f_b), f_b only if
+    `both` (else 0). fb is packed (rows w_scout, z, base); so is fa, unless `lazy`: then f_a's
+    field is made only where the rollout looks, from the teammates' dense window log-miss rows,
+    ds[t, combo[t]] (scout) and dt (task), added in teammate order, then exp (the ops and order
+    of `DecMCTS._packed_field`; libm's exp and log1p are numpy's under the package's AVX2 pin;
+    exp(0) is 1 exactly, so a cell no teammate looks at skips it). zw: the z row's cell weight
+    (open_p under expectimax and info, a under MI-UCB); info: the scout row's."""
     ra = 0.0
     rb = 0.0
-    if mode == 1 or (mode == 0 and ns == 0):
+    if mode == 1 or (mode == 0 and ns == 0):  # expectimax, or 'info' for a task-only robot
         for t in range(nt):
             j = touched[t]
             if j >= n:
                 u = j - n
-                lt = 0.0
-                for r in range(team):
-                    lt += dt[r, combo[r], u]
                 e = math.expm1(acc[j])
-                ra -= (math.exp(lt) if lt != 0.0 else 1.0) * zw[u] * e
+                if lazy:
+                    lt = team_logmiss(dt, combo, u)
+                    ra -= (math.exp(lt) if lt != 0.0 else 1.0) * zw[u] * e
+                else:
+                    ra -= fa[1, u] * e
                 if both:
                     rb -= fb[1, u] * e
-    else:
+    else:  # MI-UCB: information plus delta x the CGF's gain; a scout under 'info' summed
+        # no task looks, so its CGF part is 0 and this is its information alone
         sa = 0.0
         sb = 0.0
         ga = 0.0
@@ -247,22 +232,24 @@ def fold_lazy(acc, touched, nt, ns, n, ds, dt, combo, info, zw, fb, av, mode, de
         for t in range(nt):
             j = touched[t]
             if j < n:
-                ls = 0.0
-                for r in range(team):
-                    ls += ds[r, combo[r], j]
                 e = math.expm1(acc[j])
-                sa -= (math.exp(ls) if ls != 0.0 else 1.0) * info[j] * e
+                if lazy:
+                    ls = team_logmiss(ds, combo, j)
+                    sa -= (math.exp(ls) if ls != 0.0 else 1.0) * info[j] * e
+                else:
+                    sa -= fa[0, j] * e
                 if both:
                     sb -= fb[0, j] * e
             else:
                 u = j - n
-                lt = 0.0
-                for r in range(team):
-                    lt += dt[r, combo[r], u]
-                z = (math.exp(lt) if lt != 0.0 else 1.0) * zw[u]
                 m = math.exp(acc[j])
                 w = av[u]
-                ga += math.log1p(w - z * m) - math.log1p(w - z)
+                if lazy:
+                    lt = team_logmiss(dt, combo, u)
+                    z = (math.exp(lt) if lt != 0.0 else 1.0) * zw[u]
+                    ga += math.log1p(w - z * m) - math.log1p(w - z)
+                else:
+                    ga += math.log1p(w - fa[1, u] * m) - fa[2, u]
                 if both:
                     gb += math.log1p(w - fb[1, u] * m) - fb[2, u]
         ra = sa + delta * ga
@@ -273,13 +260,13 @@ def fold_lazy(acc, touched, nt, ns, n, ds, dt, combo, info, zw, fb, av, mode, de
 @numba.njit(cache=True, nogil=True)
 def score_lazy(cells, table, idx, lm, g2l, ds, dt, combo, info, zw, fb, av, acc, touched,
                mode, delta):
-    """`score` against a sampled field made only where the rollout looks (`fold_lazy`)."""
+    """`score` against a sampled field made only where the rollout looks (`fold`, lazy)."""
     n = av.shape[0]
     nt, ns = accumulate(cells, table, idx, lm, g2l, acc, touched, mode, n)
     if nt < 0:
         return 0.0, 0.0, ns
-    ra, rb = fold_lazy(acc, touched, nt, ns, n, ds, dt, combo, info, zw, fb, av, mode, delta,
-                       True)
+    ra, rb = fold(acc, touched, nt, ns, n, fb, ds, dt, combo, info, zw, fb, av, mode, delta,
+                  True, True)
     for t in range(nt):
         acc[touched[t]] = 0.0
     return ra, rb, -1
@@ -295,8 +282,8 @@ def score_lazy_many(cells, table, idx, lm, g2l, ds, dt, combos, info, zw, fb, av
     if nt < 0:
         return ns
     for k in range(combos.shape[0]):
-        out[k] = fold_lazy(acc, touched, nt, ns, n, ds, dt, combos[k], info, zw, fb, av, mode,
-                           delta, False)[0]
+        out[k] = fold(acc, touched, nt, ns, n, fb, ds, dt, combos[k], info, zw, fb, av, mode,
+                      delta, True, False)[0]
     for t in range(nt):
         acc[touched[t]] = 0.0
     return -1
