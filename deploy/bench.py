@@ -298,8 +298,7 @@ def run_bench(quick: bool = False, seconds: float = 0.5, legacy: bool = False,
         from .quality import run_quality
 
         print("\nPlan quality (the section `miucb bench --quality` prints in full, to 10k "
-              "rollouts):", flush=True)
-        run_quality(seeds=4 if quick else 8, budgets=(100, 300) if quick else (100, 300, 1000),
-                    rows=None)
+              "rollouts and on 8 seeds):", flush=True)
+        run_quality(seeds=4, budgets=(100, 300) if quick else (100, 300, 1000), rows=None)
     print(f"bench took {time.perf_counter() - t0:.0f} s")
     return 0

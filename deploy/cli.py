@@ -410,7 +410,8 @@ def _add_bench(sub: _Commands) -> None:
                        "ratios. Then plan quality: at fixed "
                        "states of the paper teams and the 40x40 four-robot row, the exact value "
                        "of the sequence the planner would act on after 100 to 1,000 rollouts "
-                       "(8 seeds), against a much stronger reference search.")
+                       "(4 seeds; --quality: 8, to 10,000), against a much stronger reference "
+                       "search.")
     b.add_argument("--quick", action="store_true", help="a small table (for smoke tests)")
     b.add_argument("--seconds", type=_seconds, default=0.5, metavar="T",
                    help="timed planning per row for iter/s, > 0 (default 0.5)")

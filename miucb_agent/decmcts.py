@@ -467,7 +467,6 @@ class DecMCTS:
     def _refresh_teammate(self, tm: _Teammate) -> None:
         tm.version += 1
         self._ranked = None
-        n = self.grid.n
         here = self.grid.cell_of(tm.pose)
         fps, probs = [], []
         if tm.plan is not None:
@@ -479,20 +478,27 @@ class DecMCTS:
                         continue
                 poses = tm.motion.rollout_poses(tm.pose, seq[skip:])
                 cells = [self.grid.cell_of(p) for p in poses] or [here]
-                fps.append(plan_footprint(cells, tm.scout, tm.task, n, self._counts))
+                fps.append(self._teammate_footprint(cells, tm))
                 probs.append(qx)
         if not fps:  # not heard from: assume it stays where it was last seen
-            fps, probs = [plan_footprint([here], tm.scout, tm.task, n, self._counts)], [1.0]
+            fps, probs = [self._teammate_footprint([here], tm)], [1.0]
         z = sum(probs)
         tm.footprints = fps
         tm.probs = [p / z for p in probs]
         tm.cum = list(np.cumsum(tm.probs))
         tm.cum[-1] = 1.0
 
+    def _teammate_footprint(self, cells: list[int], tm: _Teammate) -> PlanFootprint:
+        """The footprint of teammate `tm` standing in grid cells `cells` in turn."""
+        return plan_footprint(cells, tm.scout, tm.task, self.grid.n, self._counts)
+
     def _sample_combo(self) -> tuple:
         rnd = self.rng.random
         return tuple((tm.robot, tm.version, bisect.bisect_right(tm.cum, rnd()))
                      for tm in self.teammates.values())
+
+    def _sample_combos(self, k: int) -> list[tuple]:
+        return [self._sample_combo() for _ in range(k)]
 
     def _field(self, combo: tuple) -> TeamField | SimpleNamespace:
         """The teammates' field for one sampled combo: a TeamField (numpy path) or its packed
@@ -906,7 +912,7 @@ class DecMCTS:
                 combos = [(c + ((tm.robot, tm.version, i),), w * pi)
                           for c, w in combos for i, pi in enumerate(tm.probs)]
         else:
-            combos = [(self._sample_combo(), 1.0 / k) for _ in range(k)]
+            combos = [(c, 1.0 / k) for c in self._sample_combos(k)]
         self._pc_key, self._pc_combos = key, combos
         return combos
 

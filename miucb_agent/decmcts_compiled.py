@@ -33,8 +33,10 @@ from .decmcts import (
     pc_update,
 )
 from .mersenne import SharedRandom
+from .objectives import PlanFootprint
 
 POOL_BYTES = 16 << 20  # teammate fields the kernel keeps per teammate epoch
+_NO_CELLS, _NO_LOGMISS = np.zeros(0, dtype=np.int64), np.zeros(0)
 
 
 def _grown(a: np.ndarray, size: int, axis: int, fill) -> np.ndarray:
@@ -58,6 +60,7 @@ class CompiledDecMCTS(DecMCTS):
         from . import kernels  # numba, on the first planner built
 
         self._score_lazy, self._score_many = kernels.score_lazy, kernels.score_lazy_many
+        self._draw_combos = kernels.draw_combos
         self._meta = np.zeros(wk.META, dtype=np.int64)
         self._fm = np.zeros(2)
         self._tables_for = None  # the motion model the pose and ring tables were made with
@@ -288,6 +291,7 @@ class CompiledDecMCTS(DecMCTS):
         for t, tm in enumerate(tms):
             self._tm_cum[t, :len(tm.cum)] = tm.cum
         self._tm_ids = [(tm.robot, tm.version) for tm in tms]
+        self._tm_key = tuple(self._tm_ids)  # `_combos`' key for these teammates
         v, (rows, w) = self._local_values, self._mean_packed.shape
         if v.exact:  # fields built by Python (`_packed_exact`), kept in a pool
             slots = int(max(8, min(4096, POOL_BYTES // (rows * w * 8))))
@@ -332,8 +336,7 @@ class CompiledDecMCTS(DecMCTS):
         """`[self._evaluate(seq, c) for c in combos]`, the ones the cache misses scored in one
         kernel call (the own plan's looks accumulated once, f_a alone folded per combo); the
         cache and the count of evaluations then go as the calls one by one would have."""
-        if self._local_values.exact or any(
-                [(r, v) for r, v, _ in c] != self._tm_ids for c in combos):
+        if self._local_values.exact or self._pc_key != self._tm_key:  # not this epoch's
             return [self._evaluate(seq, c) for c in combos]
         cache = self._eval_cache
         need = list(dict.fromkeys(c for c in combos if (seq, c) not in cache))
@@ -393,6 +396,43 @@ class CompiledDecMCTS(DecMCTS):
             if missing < 0:
                 return ra
             sc._fill(int(missing))
+
+    def _teammate_footprint(self, cells: list[int], tm) -> PlanFootprint:
+        """`DecMCTS._teammate_footprint` with each union summed by the kernel (`kernels.union`:
+        the same sums, in the same order, without a pass over the whole grid)."""
+        if self._counts:
+            return super()._teammate_footprint(cells, tm)
+        from . import kernels
+
+        if getattr(self, "_union_acc", None) is None or len(self._union_acc) != self.grid.n:
+            n = self.grid.n
+            self._union_acc, self._union_seen = np.zeros(n), np.zeros(n, dtype=np.int8)
+        parts = []
+        for fp in (tm.scout, tm.task):
+            if fp is None or not cells:
+                parts += [_NO_CELLS, _NO_LOGMISS]
+                continue
+            looks = [fp.get(c) for c in cells]
+            if len(looks) == 1:
+                parts += [looks[0][0], looks[0][2]]
+                continue
+            idx = np.concatenate([x[0] for x in looks])
+            w = np.concatenate([x[2] for x in looks])
+            out_i, out_w = np.empty(len(idx), dtype=np.int64), np.empty(len(idx))
+            k = kernels.union(idx, w, self._union_acc, self._union_seen,
+                              np.empty(len(idx), dtype=np.int64), out_i, out_w)
+            parts += [out_i[:k], out_w[:k]]
+        return PlanFootprint(*parts, None)
+
+    def _sample_combos(self, k: int) -> list[tuple]:
+        """`DecMCTS._sample_combos` drawn by the kernel (the same numbers, in the same order)."""
+        if self._ranked is None or tuple(
+                (tm.robot, tm.version) for tm in self.teammates.values()) != self._tm_key:
+            return super()._sample_combos(k)
+        out = np.zeros((k, len(self._tm_ids)), dtype=np.int64)
+        self._draw_combos(self._rng.state, self._tm_cum, self._tm_np, out)
+        return [tuple((r, v, i) for (r, v), i in zip(self._tm_ids, row, strict=True))
+                for row in out.tolist()]
 
     def _fill_field(self, combo: np.ndarray) -> np.ndarray:
         """Build the field of teammate plans `combo` into the pool; returns it."""

@@ -289,6 +289,32 @@ def score_lazy_many(cells, table, idx, lm, g2l, ds, dt, combos, info, zw, fb, av
     return -1
 
 
+@numba.njit(cache=True, nogil=True)
+def union(idx, w, acc, seen, touched, out_i, out_w):
+    """`objectives._union`'s bincount and flatnonzero without the full-grid passes: the
+    weights w added per cell of idx in input order (as `np.bincount` adds them, so the same
+    sums), the cells with a nonzero sum into out_i ascending, their sums into out_w. acc, seen
+    (per grid cell) and touched are scratch, left zeroed. Returns how many were written."""
+    m = 0
+    for k in range(len(idx)):
+        c = idx[k]
+        if not seen[c]:
+            seen[c] = 1
+            touched[m] = c
+            m += 1
+        acc[c] += w[k]
+    cells = np.sort(touched[:m])
+    out = 0
+    for c in cells:
+        if acc[c] != 0.0:
+            out_i[out] = c
+            out_w[out] = acc[c]
+            out += 1
+        acc[c] = 0.0
+        seen[c] = 0
+    return out
+
+
 # ---- Python's Mersenne Twister ------------------------------------------------------------
 
 @numba.njit(cache=True, nogil=True)
@@ -348,6 +374,33 @@ def shuffle(st, x, length):
 
 
 # ---- the tree walk ------------------------------------------------------------------------
+
+@numba.njit(cache=True, nogil=True)
+def bisect_right(cum, n, r):
+    """`bisect.bisect_right(cum[:n], r)`."""
+    lo, hi = 0, n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if r < cum[mid]:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+@numba.njit(cache=True, nogil=True)
+def draw_combo(st, tm_cum, tm_np, combo):
+    """`DecMCTS._sample_combo`: one plan per teammate, in teammate order, from their CDFs."""
+    for t in range(len(tm_np)):
+        combo[t] = bisect_right(tm_cum[t], tm_np[t], rand(st))
+
+
+@numba.njit(cache=True, nogil=True)
+def draw_combos(st, tm_cum, tm_np, out):
+    """`draw_combo` for each row of out, in order (the q update's teammate samples)."""
+    for k in range(out.shape[0]):
+        draw_combo(st, tm_cum, tm_np, out[k])
+
 
 @numba.njit(cache=True, nogil=True)
 def ranked(p, epoch, pm_n, pm_c, hcell, rk_epoch, rk):
@@ -680,15 +733,7 @@ def select_and_roll(st, snap, ti, tf, untried, seq, meta, fm,
         fol_at = node_depth
         fol_len = max(0, ti[SEQLEN, fol_node] - node_depth)
     if fol_len == 0 and ngoals > 0 and rand(st) < prm[P_GOAL]:
-        r = rand(st)
-        lo, hi = 0, ngoals
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if r < goal_cum[mid]:
-                hi = mid
-            else:
-                lo = mid + 1
-        goal = lo
+        goal = bisect_right(goal_cum, ngoals, rand(st))
     fi = 0
     unseen_from = 0  # cells[:unseen_from] have been looked from, into `seen`
     for _ in range(dmax - node_depth):
@@ -764,16 +809,7 @@ def select_and_roll(st, snap, ti, tf, untried, seq, meta, fm,
         nc += 1
     meta[M_NC] = nc
     if nc > 0:  # one plan per teammate (`DecMCTS._sample_combo`)
-        for t in range(nt):
-            r = rand(st)
-            lo, hi = 0, tm_np[t]
-            while lo < hi:
-                mid = (lo + hi) // 2
-                if r < tm_cum[t, mid]:
-                    hi = mid
-                else:
-                    lo = mid + 1
-            combo[t] = lo
+        draw_combo(st, tm_cum, tm_np, combo)
     return DONE
 
 
