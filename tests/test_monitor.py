@@ -23,10 +23,13 @@ from .procs import Team, cli, stop_all, wait_for, write_team
 
 MISSION = "paper-two-robots"
 ROBOTS = ["red", "green"]
-# long enough (about 30 s on a 2-core machine; 40 steps of 600 iterations on the 20x20 map
-# ended before the monitor did under load) that the mission is still running while the
-# monitor, started after step 1, attaches, watches for 2.5 s and stops
-MEDIUM = dict(mission={"steps": 40}, planner={"iterations": 1500, "rounds": 2})
+# long enough that the mission is still running while the monitor, started after step 1,
+# attaches, watches for 2.5 s and stops: the world paces its steps (at least 10 s for the 40,
+# which all run), so this holds however fast the planner (the compiled walk ran 40 unpaced
+# steps of 1,500 rollouts before the monitor was done)
+MEDIUM = dict(mission={"steps": 40, "end_when_all_confirmed": False},
+              planner={"iterations": 600, "rounds": 2},
+              runtime={"min_step_seconds": 0.25})
 
 
 def spawn(args: list[str], out: Path) -> subprocess.Popen:
