@@ -19,7 +19,6 @@ from miucb_world.kernel.sensing import HOLD, Observation, StepResult
 
 from .belief import Belief, Reading
 from .decmcts import PlanDistribution
-from .decmcts_compiled import planner_class
 from .objectives import CellValues
 from .policies import POLICIES
 
@@ -42,7 +41,11 @@ class AgentCore:
         self.grid = grid or planning_map(scenario.map)
         self.belief = team_belief(scenario, self.grid)
         self._learnt = self.belief.obstacles_learnt  # obstacles the planning map holds
-        self.planner = (planner or planner_class(self.spec))(scenario, robot, seed, self.grid)
+        if planner is None:  # numba is imported with it: only a core that plans pays that
+            from .decmcts_compiled import planner_class
+
+            planner = planner_class(self.spec)
+        self.planner = planner(scenario, robot, seed, self.grid)
         kind = scenario.mission.objective
         self.policy = (POLICIES[kind](scenario, robot, seed, self.planner.motion)
                        if kind in POLICIES else None)
@@ -144,4 +147,7 @@ def warm_up(scenario: Scenario, robot: str) -> None:
     this in a thread once its team file is read, so that its start and its wait for the world
     and its teammates pay the load instead of step 1. Loads code only: no state is shared
     with the robot's own core, no result changes."""
+    from .decmcts_compiled import load_kernels
+
     AgentCore(scenario, robot, 0).think(3 * scenario.planner.rollouts_per_update)
+    load_kernels()

@@ -11,8 +11,9 @@ what the belief still offers (docs/planner.md says what each of these choices bo
 Pure and deterministic given the seed: no clocks, threads or I/O here; `run_for` only reads a
 clock to stop.
 
-The tree is stored as parallel lists indexed by node id (root is 0): cheap to walk in Python, and
-the top-N selection becomes one numpy argsort over the nodes' best values.
+The tree is stored as parallel lists indexed by node id (root is 0): cheap to walk in Python.
+This is the reference walk; agents run the same planner with its walk compiled
+(decmcts_compiled.py), which makes the same plans bit for bit.
 """
 
 from __future__ import annotations
@@ -58,6 +59,7 @@ PLANNER_VERSION = 6  # raise on any change that changes plans: experiment result
 # (5: version 3 with rollouts and q updates scored by the compiled kernel, equal to rounding;
 # 6: version 5 with task-only rollouts greedy on the exact look gain; 4 was a trial)
 FIELD_CACHE_BYTES = 32 << 20  # teammate fields kept per planner epoch
+EVAL_CACHE_MAX = 50_000  # (sequence, teammate plans) evaluations kept
 KEEP_WEIGHT = 0.5  # weight of a kept subtree's statistics after the robot moves
 GOALS = 8  # hotspots a goal-directed rollout heads for
 FOLLOW = 0.2  # share of rollouts that vary the incumbent: the parent's best continuation
@@ -410,7 +412,7 @@ class DecMCTS:
         self._local_values = values.restrict(self.window)
         self._field_cache.clear()
         self._field_bytes = 0
-        self._eval_cache.clear()
+        self._forget_evaluations()
         self._cond_for = None
         self.fmin, self.fmax = math.inf, -math.inf
         self._forget_bests()  # scored on the old belief
@@ -451,7 +453,7 @@ class DecMCTS:
         if self.teammates.pop(robot, None) is not None:
             self._ranked = None
             self._field_cache.clear()
-            self._eval_cache.clear()
+            self._forget_evaluations()
             self._cond_for = None
 
     def rejoin(self, robot: str) -> None:
@@ -929,10 +931,14 @@ class DecMCTS:
                 self._own_cache[seq] = own
             v = self._plan_value(own, combo)
             self.evaluations += 1
-            if len(self._eval_cache) > 50_000:
-                self._eval_cache.clear()
+            if len(self._eval_cache) > EVAL_CACHE_MAX:
+                self._forget_evaluations()
             self._eval_cache[key] = v
         return v
+
+    def _forget_evaluations(self) -> None:
+        """Empty the cache of (sequence, teammate plans) evaluations."""
+        self._eval_cache.clear()
 
     def _plan_value(self, own: list[int] | PlanFootprint, combo: tuple) -> float:
         """The own plan's difference reward against teammate plans `combo`."""

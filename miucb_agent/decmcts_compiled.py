@@ -1,4 +1,4 @@
-"""Dec-MCTS with its tree walk compiled (walk_kernel.py, kernels.py): the planner every agent
+"""Dec-MCTS with its tree walk compiled (kernels.py, numba): the planner every agent
 runs. It makes the same plans as `DecMCTS`, bit for bit (tests/test_walk_kernel.py plays the two
 through whole missions), from a tree held in numpy arrays instead of Python lists.
 
@@ -21,8 +21,9 @@ from miucb_world.kernel.geometry import Pose
 from miucb_world.kernel.scenario import RobotSpec
 from miucb_world.kernel.sensing import HOLD
 
-from . import walk_kernel as wk
+from . import kernels as kern
 from .decmcts import (
+    EVAL_CACHE_MAX,
     FOLLOW,
     GAIN_POTENTIAL,
     GOAL_SHARE,
@@ -55,13 +56,12 @@ class CompiledDecMCTS(DecMCTS):
     """`DecMCTS` with `_grow` run by the compiled walk, a batch of rollouts per call."""
 
     def __init__(self, *args, **kwargs):
-        self._grow_batch, self._store_field, self._slot_of = wk.kernels()
-        self._raw_for = None
-        from . import kernels  # numba, on the first planner built
-
-        self._score_lazy, self._score_many = kernels.score_lazy, kernels.score_lazy_many
-        self._draw_combos = kernels.draw_combos
-        self._meta = np.zeros(wk.META, dtype=np.int64)
+        self._grow_batch, self._store_field, self._slot_of = kern.grow, kern.store_field, \
+            kern.slot_of
+        self._raw_for, self._raw, self._evals_gen = None, {}, 0
+        self._score_lazy, self._score_many = kern.score_lazy, kern.score_lazy_many
+        self._draw_combos = kern.draw_combos
+        self._meta = np.zeros(kern.META, dtype=np.int64)
         self._fm = np.zeros(2)
         self._tables_for = None  # the motion model the pose and ring tables were made with
         super().__init__(*args, **kwargs)
@@ -153,16 +153,16 @@ class CompiledDecMCTS(DecMCTS):
             self._new_tables()
         self.root_pose, self.root_step = pose, step
         cap, h, k = 1024, self.params.horizon, self.motion.headings
-        ti = np.full((wk.TREE_ROWS, cap), -1, dtype=np.int64)
+        ti = np.full((kern.TREE_ROWS, cap), -1, dtype=np.int64)
         ti[:, 0] = -1
-        ti[wk.ACTION, 0] = HOLD
-        ti[wk.POSE, 0] = self._pid(pose)
-        ti[wk.CELL, 0] = self.grid.cell_of(pose)
-        ti[[wk.DEPTH, wk.NCH, wk.TL, wk.PLAYS, wk.SEQLEN], 0] = 0
+        ti[kern.ACTION, 0] = HOLD
+        ti[kern.POSE, 0] = self._pid(pose)
+        ti[kern.CELL, 0] = self.grid.cell_of(pose)
+        ti[[kern.DEPTH, kern.TL, kern.PLAYS, kern.SEQLEN], 0] = 0
         self._ti, self._tf = ti, np.zeros((3, cap))
         self._untried = np.zeros((cap, k), dtype=np.int64)
         self._seq = np.zeros((cap, h), dtype=np.int64)
-        self._meta[wk.M_SIZE] = 1
+        self._meta[kern.M_SIZE] = 1
         self._new_epoch()
 
     def _capacity(self, size: int) -> None:
@@ -174,18 +174,18 @@ class CompiledDecMCTS(DecMCTS):
 
     @property
     def tree_size(self) -> int:
-        return int(self._meta[wk.M_SIZE])
+        return int(self._meta[kern.M_SIZE])
 
     def _children(self, node: int) -> list[int]:
-        out, j = [], int(self._ti[wk.FIRST, node])
+        out, j = [], int(self._ti[kern.FIRST, node])
         while j >= 0:
             out.append(j)
-            j = int(self._ti[wk.NEXT, j])
+            j = int(self._ti[kern.NEXT, j])
         return out
 
     def _forget_bests(self) -> None:
-        self._tf[wk.BEST, :self.tree_size] = -math.inf
-        self._meta[wk.M_TOP] = 0
+        self._tf[kern.BEST, :self.tree_size] = -math.inf
+        self._meta[kern.M_TOP] = 0
         self._top_val = np.zeros(self.params.top_n)
         self._top_ev = np.zeros(self.params.top_n, dtype=np.int64)
         self._top_seq = np.zeros((self.params.top_n, self.params.horizon), dtype=np.int64)
@@ -194,7 +194,7 @@ class CompiledDecMCTS(DecMCTS):
     def _top_sequences(self) -> list[tuple[int, ...]]:
         entries = [(float(self._top_val[t]), -int(self._top_ev[t]),
                     tuple(self._top_seq[t, :self._top_len[t]].tolist()))
-                   for t in range(int(self._meta[wk.M_TOP]))]
+                   for t in range(int(self._meta[kern.M_TOP]))]
         return [seq for _, _, seq in sorted(entries, reverse=True)]
 
     def best_action(self) -> int:
@@ -203,15 +203,15 @@ class CompiledDecMCTS(DecMCTS):
             return seq[0]
         kids = self._children(0)
         if kids:
-            return int(self._ti[wk.ACTION, max(kids, key=lambda k: self._tf[wk.N, k])])
+            return int(self._ti[kern.ACTION, max(kids, key=lambda k: self._tf[kern.NV, k])])
         moves = self.motion.moves(self.root_pose)
         return moves[0][0] if moves else HOLD
 
     def advance(self, action: int, pose: Pose, step: int) -> None:
         """`DecMCTS.advance` on the arrays: the chosen child's subtree becomes the tree."""
         ti = self._ti
-        child = next((k for k in self._children(0) if ti[wk.ACTION, k] == action), None)
-        if child is None or self._poses[ti[wk.POSE, child]] != pose:
+        child = next((k for k in self._children(0) if ti[kern.ACTION, k] == action), None)
+        if child is None or self._poses[ti[kern.POSE, child]] != pose:
             self.reset(pose, step)
             return
         keep = [child]
@@ -221,13 +221,13 @@ class CompiledDecMCTS(DecMCTS):
         new_id = np.full(self.tree_size, -1, dtype=np.int64)
         new_id[keep] = np.arange(len(keep))
         t = ti[:, keep]
-        for row in (wk.PARENT, wk.FIRST, wk.LAST, wk.NEXT):
+        for row in (kern.PARENT, kern.FIRST, kern.LAST, kern.NEXT):
             t[row] = np.where(t[row] >= 0, new_id[t[row]], -1)
-        t[wk.DEPTH] -= t[wk.DEPTH, 0]
+        t[kern.DEPTH] -= t[kern.DEPTH, 0]
         f = self._tf[:, keep]
-        f[wk.N] *= KEEP_WEIGHT
-        f[wk.S] *= KEEP_WEIGHT
-        self._meta[wk.M_SIZE] = len(keep)
+        f[kern.NV] *= KEEP_WEIGHT
+        f[kern.S] *= KEEP_WEIGHT
+        self._meta[kern.M_SIZE] = len(keep)
         cap = max(1024, 2 * len(keep))
         self._ti = _grown(t, cap, 1, -1)
         self._tf = _grown(f, cap, 1, 0.0)
@@ -276,11 +276,11 @@ class CompiledDecMCTS(DecMCTS):
         if self._task_only:  # `_LookGain`'s values: the mean field's z and the objective's
             field = self._mean_field
             self._cgf = field.base is not None
-            self._prm[wk.P_GAIN_DELTA] = field.values.delta if self._cgf else 1.0
+            self._prm[kern.P_GAIN_DELTA] = field.values.delta if self._cgf else 1.0
             self._az, self._zz = field.values.a, field.z
         else:
             self._cgf = False
-        self._meta[wk.M_EPOCH] += 1
+        self._meta[kern.M_EPOCH] += 1
         self._hcell = np.ascontiguousarray(self._h[self.g2l])
         pts, cum = self._goals
         self._goal_xy = np.array(pts, dtype=float).reshape(-1, 2)
@@ -332,6 +332,13 @@ class CompiledDecMCTS(DecMCTS):
             self._ds[t, k:], self._dt[t, k:] = 0.0, 0.0
             versions[t] = tm.version
 
+    def _forget_evaluations(self) -> None:
+        """Also the per-x lists of them (`_update_distribution`), which only stand for what the
+        cache holds."""
+        super()._forget_evaluations()
+        self._raw = {}
+        self._evals_gen += 1
+
     def _evaluate_all(self, seq: tuple[int, ...], combos: list[tuple]) -> list[float]:
         """`[self._evaluate(seq, c) for c in combos]`, the ones the cache misses scored in one
         kernel call (the own plan's looks accumulated once, f_a alone folded per combo); the
@@ -353,8 +360,8 @@ class CompiledDecMCTS(DecMCTS):
                 if v is None:  # the cache was emptied since (it holds at most 50,000)
                     v = self._plan_value(self._own_cells(seq), c)
                 self.evaluations += 1
-                if len(cache) > 50_000:
-                    cache.clear()
+                if len(cache) > EVAL_CACHE_MAX:
+                    self._forget_evaluations()
                 cache[key] = v
             out.append(v)
         return out
@@ -373,13 +380,10 @@ class CompiledDecMCTS(DecMCTS):
         idx = np.array([[i for _, _, i in c] for c in combos], dtype=np.int64).reshape(
             len(combos), len(self._tm_ids))
         out = np.empty(len(combos))
-        while True:
-            missing = self._score_many(
-                cells, sc.table, sc.idx, sc.lm, self.g2l, self._ds, self._dt, idx, self._info,
-                self._zw, self._mean_packed, sc.av, sc.acc, sc.touched, sc.mode, sc.delta, out)
-            if missing < 0:
-                return out.tolist()
-            sc._fill(int(missing))
+        sc.until_filled(lambda: self._score_many(
+            cells, sc.table, sc.idx, sc.lm, self.g2l, self._ds, self._dt, idx, self._info,
+            self._zw, self._mean_packed, sc.av, sc.acc, sc.touched, sc.mode, sc.delta, out))
+        return out.tolist()
 
     def _plan_value(self, own: list[int], combo: tuple) -> float:
         """`DecMCTS._plan_value` by the lazy-field kernel (the exact MI keeps the pool)."""
@@ -388,22 +392,15 @@ class CompiledDecMCTS(DecMCTS):
         sc = self._scorer
         cells = np.array(own, dtype=np.int64)
         idx = np.array([i for _, _, i in combo], dtype=np.int64)
-        while True:
-            ra, _, missing = self._score_lazy(
-                cells, sc.table, sc.idx, sc.lm, self.g2l, self._ds, self._dt, idx,
-                self._info, self._zw, self._mean_packed, sc.av, sc.acc, sc.touched, sc.mode,
-                sc.delta)
-            if missing < 0:
-                return ra
-            sc._fill(int(missing))
+        return sc.until_filled(lambda: self._score_lazy(
+            cells, sc.table, sc.idx, sc.lm, self.g2l, self._ds, self._dt, idx, self._info,
+            self._zw, self._mean_packed, sc.av, sc.acc, sc.touched, sc.mode, sc.delta))[0]
 
     def _teammate_footprint(self, cells: list[int], tm) -> PlanFootprint:
         """`DecMCTS._teammate_footprint` with each union summed by the kernel (`kernels.union`:
         the same sums, in the same order, without a pass over the whole grid)."""
         if self._counts:
             return super()._teammate_footprint(cells, tm)
-        from . import kernels
-
         if getattr(self, "_union_acc", None) is None or len(self._union_acc) != self.grid.n:
             n = self.grid.n
             self._union_acc, self._union_seen = np.zeros(n), np.zeros(n, dtype=np.int8)
@@ -419,7 +416,7 @@ class CompiledDecMCTS(DecMCTS):
             idx = np.concatenate([x[0] for x in looks])
             w = np.concatenate([x[2] for x in looks])
             out_i, out_w = np.empty(len(idx), dtype=np.int64), np.empty(len(idx))
-            k = kernels.union(idx, w, self._union_acc, self._union_seen,
+            k = kern.union(idx, w, self._union_acc, self._union_seen,
                               np.empty(len(idx), dtype=np.int64), out_i, out_w)
             parts += [out_i[:k], out_w[:k]]
         return PlanFootprint(*parts, None)
@@ -469,14 +466,17 @@ class CompiledDecMCTS(DecMCTS):
         held = self._cond_for
         if held is None or held[0] is not combos or held[1] != (lo, inv):
             self._cond, self._cond_for = {}, (combos, (lo, inv))
-        known, raw = self._cond, self._raw
+        known = self._cond
         cond = []
         for x in self.X:
             v = known.get(x)
             if v is None:
-                r = raw.get(x)
+                r = self._raw.get(x)
                 if r is None:
-                    r = raw[x] = self._evaluate_all(x, [c for c, _ in combos])
+                    gen = self._evals_gen
+                    r = self._evaluate_all(x, [c for c, _ in combos])
+                    if gen == self._evals_gen:  # every pair is in the cache: keep the list
+                        self._raw[x] = r
                 v = known[x] = sum([w * (f - lo) * inv
                                     for f, (_, w) in zip(r, combos, strict=True)])
             cond.append(v)
@@ -489,7 +489,7 @@ class CompiledDecMCTS(DecMCTS):
         """`count` rollouts (`DecMCTS._grow` each) by the compiled walk."""
         meta, fm = self._meta, self._fm
         self._capacity(self.tree_size + count)
-        meta[wk.M_EVALS] = self.evaluations
+        meta[kern.M_EVALS] = self.evaluations
         fm[0], fm[1] = self.fmin, self.fmax
         sc = self._scorer
         dmax = self.max_depth
@@ -509,31 +509,41 @@ class CompiledDecMCTS(DecMCTS):
                 self._unt, self._combo, self._task_only, self._lk, self._lj, self._lp,
                 self._lt, self._lhas, self._lepoch, self._lunseen, self._az, self._zz,
                 self._cgf, self._seen_at, self._seen, self._vals, self._ok)
-            count -= int(meta[wk.M_DONE])
-            if status == wk.DONE:
+            count -= int(meta[kern.M_DONE])
+            if status == kern.DONE:
                 break
-            arg0 = int(meta[wk.M_ARG0])
-            resume = status in (wk.NEED_FIELD, wk.NEED_FOOTPRINT)
-            if status == wk.NEED_MOVES:
+            arg0 = int(meta[kern.M_ARG0])
+            resume = status in (kern.NEED_FIELD, kern.NEED_FOOTPRINT)
+            if status == kern.NEED_MOVES:
                 self._fill_moves(arg0)
-            elif status == wk.NEED_RING:
+            elif status == kern.NEED_RING:
                 self._fill_ring(arg0)
-            elif status == wk.NEED_GOAL:
-                self._fill_goal(arg0, int(meta[wk.M_ARG1]))
-            elif status == wk.NEED_LOOK:
+            elif status == kern.NEED_GOAL:
+                self._fill_goal(arg0, int(meta[kern.M_ARG1]))
+            elif status == kern.NEED_LOOK:
                 self._fill_look(arg0)
-            elif status == wk.NEED_FIELD:
+            elif status == kern.NEED_FIELD:
                 self._fill_field(self._combo[:len(self._tm_ids)].copy())
             else:
                 sc._fill(arg0)
                 sc = self._scorer
-        self.evaluations = int(meta[wk.M_EVALS])
+        self.evaluations = int(meta[kern.M_EVALS])
         self.fmin, self.fmax = float(fm[0]), float(fm[1])
 
     def _grow_many(self, count: int) -> None:
         if self._ranked is None:
             self._teammate_epoch()
         self._walk(count)
+
+
+def load_kernels() -> None:
+    """Load (or compile) the kernels a few rollouts may not reach (teammate plan unions, the
+    q update's batch of teammate draws), with the argument types the planner passes."""
+    i, f = np.zeros(2, dtype=np.int64), np.zeros(2)
+    kern.union(i, f, np.zeros(2), np.zeros(2, dtype=np.int8), np.zeros(2, dtype=np.int64),
+               np.zeros(2, dtype=np.int64), np.zeros(2))
+    kern.draw_combos(SharedRandom(random.Random(0)).state, np.ones((1, 1)), np.ones(1, np.int64),
+                     np.zeros((1, 1), dtype=np.int64))
 
 
 def planner_class(spec: RobotSpec) -> type[DecMCTS]:

@@ -1,12 +1,20 @@
 """The planner's compiled code (numba), in one module so that numba's on-disk cache, keyed by
-this file, is made again whenever any of it changes (a cached function holds the code of the
-ones it calls). Importing it imports numba; the planner's modules import it on first use, so
-commands that never plan do not pay numba's import. Every function is compiled on its first
-call and cached beside this file (`cache=True`).
+this file, is made again whenever any of it changes: a cached function holds the code of the
+ones it calls and the constants it reads, so those are defined here too. Importing it imports
+numba; it is imported when the first planner is built, so commands that never plan do not pay
+numba's import. Every function is compiled on its first call and cached beside this file
+(`cache=True`).
 
 - the rollout scorers (what `rollout_kernel.py` wraps);
 - Python's Mersenne Twister (what `mersenne.py` wraps);
-- the tree walk (what `walk_kernel.py` describes and `decmcts_compiled.py` drives).
+- the tree walk (what `decmcts_compiled.py` drives): it makes the very choices
+  `DecMCTS._grow` makes, bit for bit (the same random stream, the same floats: every value it
+  reads was computed by the Python side, or is computed with the same operations in the same
+  order, and the same tie-breaks). What it cannot compute exactly it asks for: a call returns a
+  "missing" code (a pose's legal moves, a cell's ring, a hotspot move too close to call, a task
+  camera's footprint, a teammate field under the exact MI, a cell's footprints) and the caller
+  fills the table and calls again. A miss before scoring undoes nothing, because nothing was
+  written (the random state is put back); a miss in scoring resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -17,58 +25,25 @@ import numba
 import numpy as np
 
 from .mersenne import N
-from .rollout_kernel import EXACT_MODE as EXACT
-from .walk_kernel import (
-    ACTION,
-    BEST,
-    CELL,
-    CLOSE,
-    DEPTH,
-    DONE,
-    FIRST,
-    LAST,
-    M_ARG0,
-    M_ARG1,
-    M_DONE,
-    M_EPOCH,
-    M_EVALS,
-    M_EXP,
-    M_NC,
-    M_PEND,
-    M_PEND_N,
-    M_PLEN,
-    M_SIZE,
-    M_SLOT,
-    M_STAMP,
-    M_TOP,
-    M_XPAR,
-    M_XPOSE,
-    NCH,
-    NEED_FIELD,
-    NEED_FOOTPRINT,
-    NEED_GOAL,
-    NEED_LOOK,
-    NEED_MOVES,
-    NEED_RING,
-    NEXT,
-    P_CP,
-    P_EPS,
-    P_FOLLOW,
-    P_GAIN_DELTA,
-    P_GAIN_POT,
-    P_GAMMA,
-    P_GOAL,
-    P_MOMENTUM,
-    P_STEP,
-    PARENT,
-    PLAYS,
-    POSE,
-    SEQLEN,
-    TL,
-    UNT,
-    S,
-)
-from .walk_kernel import N as NV
+
+# Everything the compiled code reads is defined in this file, so that numba's cache, keyed
+# by it, is made again when any of it changes (decmcts_compiled.py uses the same names).
+MODES = {"info": 0, "expectimax": 1, "mi_ucb": 2, "mi_ucb_exact": 3}  # CellValues.kind
+EXACT = MODES["mi_ucb_exact"]
+# the tree walk's arrays:
+# rows of the tree's int array
+PARENT, ACTION, POSE, CELL, DEPTH, FIRST, LAST, NEXT, UNT, TL, PLAYS, SEQLEN = range(12)
+TREE_ROWS = 12
+NV, S, BEST = range(3)  # rows of the tree's float array (n, s, best)
+# meta: counters shared with the caller, and a rollout's state while it waits for a table
+M_SIZE, M_EVALS, M_EPOCH, M_STAMP, M_TOP, M_ARG0, M_ARG1, M_DONE = range(8)
+M_PLEN, M_NC, M_PEND, M_PEND_N, M_EXP, M_SLOT, M_XPAR, M_XPOSE = range(8, 16)
+META = 16
+# the walk's parameters, as floats
+P_GAMMA, P_CP, P_EPS, P_STEP, P_FOLLOW, P_GOAL, P_MOMENTUM, P_GAIN_POT, P_GAIN_DELTA = range(9)
+# what a call returns
+DONE, NEED_MOVES, NEED_RING, NEED_GOAL, NEED_FIELD, NEED_FOOTPRINT, NEED_LOOK = range(7)
+CLOSE = 1e-12  # relative gap under which a hotspot move is left to Python's math.dist
 
 # ---- rollout scorers ----------------------------------------------------------------------
 
@@ -114,7 +89,7 @@ def score(cells, table, idx, lm, g2l, fa, fb, av, acc, touched, mode, delta):
     2 x window cells, left zeroed."""
     n = av.shape[0]
     nt, ns = accumulate(cells, table, idx, lm, g2l, acc, touched, mode, n)
-    if nt < 0:
+    if nt < 0:  # ns is then the cell whose footprints are missing
         return 0.0, 0.0, ns
     none = np.zeros((0, 1, 1))
     ra, rb = fold(acc, touched, nt, ns, n, fa, none, none, touched[:0], av, av, fb, av, mode,
@@ -263,7 +238,7 @@ def score_lazy(cells, table, idx, lm, g2l, ds, dt, combo, info, zw, fb, av, acc,
     """`score` against a sampled field made only where the rollout looks (`fold`, lazy)."""
     n = av.shape[0]
     nt, ns = accumulate(cells, table, idx, lm, g2l, acc, touched, mode, n)
-    if nt < 0:
+    if nt < 0:  # ns is then the cell whose footprints are missing
         return 0.0, 0.0, ns
     ra, rb = fold(acc, touched, nt, ns, n, fb, ds, dt, combo, info, zw, fb, av, mode, delta,
                   True, True)
@@ -279,7 +254,7 @@ def score_lazy_many(cells, table, idx, lm, g2l, ds, dt, combos, info, zw, fb, av
     own looks accumulated once. -1, or a cell whose footprints are missing."""
     n = av.shape[0]
     nt, ns = accumulate(cells, table, idx, lm, g2l, acc, touched, mode, n)
-    if nt < 0:
+    if nt < 0:  # ns is then the cell whose footprints are missing
         return ns
     for k in range(combos.shape[0]):
         out[k] = fold(acc, touched, nt, ns, n, fb, ds, dt, combos[k], info, zw, fb, av, mode,
@@ -881,7 +856,7 @@ def grow(count, resume, st, snap, ti, tf, untried, seq, meta, fm,
             meta[M_SIZE] = k + 1
             ti[PARENT, k], ti[ACTION, k], ti[POSE, k] = par, acts[plen - 2], meta[M_XPOSE]
             ti[CELL, k], ti[DEPTH, k] = cells[plen - 2], ti[DEPTH, par] + 1
-            ti[FIRST, k], ti[LAST, k], ti[NEXT, k], ti[NCH, k] = -1, -1, -1, 0
+            ti[FIRST, k], ti[LAST, k], ti[NEXT, k] = -1, -1, -1
             ti[UNT, k], ti[TL, k], ti[PLAYS, k], ti[SEQLEN, k] = -1, ti[PLAYS, par], 0, 0
             tf[NV, k], tf[S, k], tf[BEST, k] = 0.0, 0.0, -np.inf
             if ti[LAST, par] < 0:
@@ -889,8 +864,7 @@ def grow(count, resume, st, snap, ti, tf, untried, seq, meta, fm,
             else:
                 ti[NEXT, ti[LAST, par]] = k
             ti[LAST, par] = k
-            ti[NCH, par] += 1
-        # ---- back up
+            # ---- back up
         meta[M_EVALS] += 1
         if f < fm[0]:
             fm[0] = f

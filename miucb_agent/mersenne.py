@@ -17,11 +17,11 @@ import numpy as np
 N = 624  # state words; state[N] is the index of the next word
 
 
-def kernels():
-    """(genrand, rand, below, shuffle), compiled (kernels.py; numba imported on first use)."""
+def _kernels():
+    """(rand, shuffle), compiled (kernels.py; numba imported on first use)."""
     from . import kernels as k
 
-    return k.genrand, k.rand, k.below, k.shuffle
+    return k.rand, k.shuffle
 
 
 def state_of(rng: random.Random) -> np.ndarray:
@@ -38,7 +38,7 @@ class SharedRandom:
 
     def __init__(self, rng: random.Random):
         self.state = state_of(rng)
-        _, self._rand, _, self._shuffle = kernels()
+        self._rand, self._shuffle = _kernels()
 
     def random(self) -> float:
         return self._rand(self.state)

@@ -21,21 +21,17 @@ from miucb_world.kernel.geometry import Footprints
 
 from .objectives import CellValues, TeamField
 
-_MODES = {"info": 0, "expectimax": 1, "mi_ucb": 2, "mi_ucb_exact": 3}
-EXACT_MODE = 3
-_kernel = None  # kernels.score, .score_exact, .score_lazy once loaded
-_kernel_exact = None
-_kernel_lazy = None
+_kernels = None  # the compiled module, once imported
 
 
-def _kernels() -> None:
+def _load():
     """Import the compiled scorers (and numba with them) on first use."""
-    global _kernel, _kernel_exact, _kernel_lazy
-    if _kernel is None:
+    global _kernels
+    if _kernels is None:
         from . import kernels
 
-        _kernel, _kernel_exact, _kernel_lazy = (kernels.score, kernels.score_exact,
-                                                kernels.score_lazy)
+        _kernels = kernels
+    return _kernels
 
 
 def packed(field: TeamField, looks: int = 1) -> np.ndarray:
@@ -54,7 +50,7 @@ class RolloutScorer:
     map only), and per window (one root) the scratch the kernel sums in."""
 
     def __init__(self, n: int, scout: Footprints | None, task: Footprints | None):
-        _kernels()
+        self._k = _load()
         self.scout, self.task = scout, task
         self.table = np.full((n, 4), -1, dtype=np.int64)
         self.idx = np.zeros(4096, dtype=np.int64)
@@ -74,7 +70,7 @@ class RolloutScorer:
 
     def set_values(self, values: CellValues) -> None:
         """The window's cell values (a new belief or a new window)."""
-        self.mode = _MODES[values.kind]
+        self.mode = self._k.MODES[values.kind]
         self.delta = float(values.delta)
         self.av = np.ascontiguousarray(values.a, dtype=float)
 
@@ -101,14 +97,12 @@ class RolloutScorer:
         """(f_a, f_b) of the own plan through grid cells `cells`, for the packed fields fa and
         fb: `objectives.differences(a, b, plan_footprint(cells, ...))` in window indices."""
         cells = np.array(cells, dtype=np.int64)
-        if self.mode == EXACT_MODE:
+        if self.mode == self._k.EXACT:
             return self._differences_exact(cells, fa, fb)
-        while True:
-            ra, rb, missing = _kernel(cells, self.table, self.idx, self.lm, self.g2l, fa, fb,
-                                      self.av, self.acc, self.touched, self.mode, self.delta)
-            if missing < 0:
-                return ra, rb
-            self._fill(int(missing))
+        ra, rb, _ = self.until_filled(lambda: self._k.score(
+            cells, self.table, self.idx, self.lm, self.g2l, fa, fb, self.av, self.acc,
+            self.touched, self.mode, self.delta))
+        return ra, rb
 
     def _differences_exact(self, cells: np.ndarray, fa: np.ndarray, fb: np.ndarray
                            ) -> tuple[float, float]:
@@ -118,10 +112,18 @@ class RolloutScorer:
                              f"{looks} and {fb.shape[0] - 2} looks")
         if self.pmf.shape[1] < looks + 1:
             self.pmf = np.zeros((len(self.cnt), looks + 1))
+        ra, rb, _ = self.until_filled(lambda: self._k.score_exact(
+            cells, self.table, self.idx, self.lm, self.pv, self.g2l, fa, fb, self.av, self.acc,
+            self.touched, self.cnt, self.pmf, self.delta))
+        return ra, rb
+
+    def until_filled(self, call):
+        """`call()`'s result once no footprint it needs is missing: a kernel call returns the
+        cell whose footprints are not in the table yet (last, or alone), -1 if none; the cell
+        is filled and the call made again (it reads the arrays afresh)."""
         while True:
-            ra, rb, missing = _kernel_exact(cells, self.table, self.idx, self.lm, self.pv,
-                                            self.g2l, fa, fb, self.av, self.acc, self.touched,
-                                            self.cnt, self.pmf, self.delta)
+            out = call()
+            missing = out[-1] if isinstance(out, tuple) else out
             if missing < 0:
-                return ra, rb
+                return out
             self._fill(int(missing))

@@ -2,11 +2,19 @@
 
 from __future__ import annotations
 
+import gc
 import math
+import weakref
 
 import numpy as np
 
-from miucb_world.kernel.geometry import Footprints, GridMap, MotionModel
+from miucb_world.kernel.geometry import (
+    Footprints,
+    GridMap,
+    MotionModel,
+    shared_footprints,
+    shared_motion,
+)
 from miucb_world.kernel.scenario import MapSpec, ScoutSensor, TaskSensor
 
 
@@ -64,3 +72,20 @@ def test_task_footprint_certain_look_stays_finite():
     fp = Footprints(g, TaskSensor(kind="task", radius=1.5))
     idx, p, lm = fp.get(g.cell_of((5.5, 5.5)))
     assert len(idx) == 9 and np.isfinite(lm).all() and (p > 0.999).all()
+
+
+def test_planners_on_one_map_share_its_geometry_and_it_goes_with_the_map():
+    g = grid([(5, 5, 7, 7)])
+    sensor, other = (ScoutSensor(kind="scout", range=3.0, visibility=[(0.0, 0.9), (3.0, 0.3)],
+                                 p_detect=0.9, p_false=0.1) for _ in range(2))
+    fp, motion = shared_footprints(g, sensor), shared_motion(g, 2.0, 8)
+    assert shared_footprints(g, sensor) is fp and shared_motion(g, 2.0, 8) is motion
+    assert shared_motion(g, 2.5, 8) is not motion
+    assert shared_footprints(g, other) is not fp  # another sensor object
+    learnt = g.with_obstacles([0])  # a robot's new map: its own geometry, none of the old
+    assert shared_footprints(learnt, sensor) is not fp
+    fp.get(30)
+    alive = weakref.ref(g)
+    del g, fp, motion, learnt
+    gc.collect()
+    assert alive() is None  # the cache does not keep a map alive

@@ -134,16 +134,21 @@ def test_compiled_planners_teammate_fields_are_the_pure_ones_bit_for_bit():
 
 
 WARMED = """
-from miucb_agent import core, kernels, rollout_kernel as rk, walk_kernel as wk
+from miucb_agent import core, kernels
 from miucb_world.kernel.scenario import load_scenario
 
 sc = load_scenario({team!r}).with_overrides(mission={{"objective": {kind!r}}})
 core.warm_up(sc, {robot!r})
 q_update = kernels.score_exact if {kind!r} == "mi_ucb_exact" else kernels.score_lazy_many
-kernels = (wk.kernels()[0], q_update, kernels.score_lazy, kernels.score_exact, kernels.score)
+kernels = (kernels.grow, q_update, kernels.union, kernels.draw_combos, kernels.score_lazy,
+           kernels.score_exact, kernels.score)
 warmed = [list(k.signatures) for k in kernels]
-core.AgentCore(sc, {robot!r}, 1).think(300)
-print(len(warmed[0]), len(warmed[1]), len(warmed[-1]),
+a = core.AgentCore(sc, {robot!r}, 1)
+b = core.AgentCore(sc, "green" if {robot!r} == "red" else "red", 1)
+b.think(100)
+a.on_plan(b.plan())  # a teammate's plan of several poses: its footprint unions
+a.think(300)
+print(len(warmed[0]), len(warmed[1]), len(warmed[2]), len(warmed[3]), len(warmed[-1]),
       all(k.signatures == w for k, w in zip(kernels, warmed)))
 """
 
@@ -164,4 +169,4 @@ def test_the_warm_up_loads_the_kernels_the_planner_then_calls(kind, robot):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120, cwd=TEAMS.parents[1])
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["1", "1", "0", "True"], out.stdout
+    assert out.stdout.split() == ["1", "1", "1", "1", "0", "True"], out.stdout

@@ -1,4 +1,4 @@
-"""The compiled tree walk (walk_kernel.py, decmcts_compiled.py) against the Python walk it
+"""The compiled tree walk (kernels.py, decmcts_compiled.py) against the Python walk it
 replaces (`decmcts.DecMCTS`): Python's random stream draw for draw, and the same plans, trees,
 evaluations and actions through whole missions, for every objective, with lost plans, learnt
 obstacles, teammates that leave and come back, and a robot that moves elsewhere than planned."""
@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import random
 
+import numpy as np
 import pytest
 
 from deploy.bench import scaling_scenario
@@ -16,7 +17,10 @@ from miucb_agent.core import AgentCore
 from miucb_agent.decmcts import DecMCTS
 from miucb_agent.decmcts_compiled import CompiledDecMCTS, planner_class
 from miucb_agent.mersenne import SharedRandom
+from miucb_agent.objectives import CellValues
 from miucb_world.kernel.scenario import load_scenario
+
+from .test_bruteforce import random_belief
 
 
 def test_the_shared_stream_is_pythons_draw_for_draw():
@@ -91,7 +95,9 @@ def _play_events(sc, robot: str) -> None:
     others = [AgentCore(sc, r.id, 5) for r in sc.robots if r.id != robot]
     for a in others:
         a.think(200)
-    events = [("think", 150), ("plans",), ("think", 77), ("forget", others[0].robot),
+    # new beliefs where the next q update comes before the next X resample (an odd one)
+    events = [("think", 150), ("belief", 1), ("think", 77), ("plans",), ("think", 63),
+              ("belief", 2), ("think", 200), ("forget", others[0].robot),
               ("think", 300), ("rejoin", others[0].robot), ("think", 40), ("plans",),
               ("moved",), ("think", 250), ("advance",), ("think", 300), ("elsewhere",),
               ("think", 120)]
@@ -103,6 +109,11 @@ def _play_events(sc, robot: str) -> None:
             elif ev[0] == "plans":
                 for o in others:
                     a.on_plan(o.plan())
+            elif ev[0] == "belief":  # new cell values mid-step, the same teammates' plans
+                b = random_belief(pl.grid, np.random.default_rng(ev[1]), p_detect=0.9,
+                                  p_false=0.05)
+                m = sc.mission
+                pl.set_values(CellValues.from_belief(b, m.objective, m.delta))
             elif ev[0] == "forget":
                 pl.forget(ev[1])
             elif ev[0] == "rejoin":

@@ -9,7 +9,6 @@ from the cell a robot stands in, so a footprint is a property of a cell and is c
 from __future__ import annotations
 
 import math
-import weakref
 
 import numpy as np
 
@@ -40,6 +39,7 @@ class GridMap:
         blocked.ravel()[np.asarray(cells, dtype=np.int64)] = True
         g = GridMap.__new__(GridMap)
         g.__dict__.update(self.__dict__)  # spec, sizes, centres: shared, never written
+        g.__dict__.pop("_shared", None)  # the geometry cached on this map is not the new one's
         g.blocked, g.blocked_flat = blocked, blocked.ravel()
         return g
 
@@ -292,13 +292,10 @@ class Footprints:
         return out
 
 
-_SHARED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # grid -> {key: object}
-
-
 def _shared(grid: GridMap, key: tuple, make):
-    per_grid = _SHARED.get(grid)
-    if per_grid is None:
-        per_grid = _SHARED[grid] = {}
+    """One object per map and key, held by the map itself (so it goes with the map: a cache
+    keyed by the map elsewhere would keep it alive, since what it holds refers to the map)."""
+    per_grid = grid.__dict__.setdefault("_shared", {})
     v = per_grid.get(key)
     if v is None:
         v = per_grid[key] = make()
