@@ -963,11 +963,16 @@ class DecMCTS:
         for x in self.X:
             v = known.get(x)
             if v is None:
-                v = known[x] = sum(w * (self._evaluate(x, c) - lo) * inv for c, w in combos)
+                v = known[x] = self._conditional(x, combos, lo, inv)
             cond.append(v)
         p = self.params
         self.q = pc_update(self.q, cond, p.alpha, self.beta)
         self.beta = max(p.beta_min, self.beta * p.beta_cooling)
+
+    def _conditional(self, x: tuple[int, ...], combos: list[tuple[tuple, float]], lo: float,
+                     inv: float) -> float:
+        """E_q[f | x] over the teammate samples, f normalised to the observed range."""
+        return sum(w * (self._evaluate(x, c) - lo) * inv for c, w in combos)
 
     # ---- anytime API --------------------------------------------------------------------------
     def iterate(self, count: int) -> None:

@@ -31,7 +31,6 @@ from .decmcts import (
     KEEP_WEIGHT,
     MOMENTUM,
     DecMCTS,
-    pc_update,
 )
 from .mersenne import SharedRandom
 from .objectives import PlanFootprint
@@ -452,37 +451,20 @@ class CompiledDecMCTS(DecMCTS):
         slot = self._slot_of(idx, len(idx), self._pool_key, self._ht)
         return SimpleNamespace(packed=self._pool[slot] if slot >= 0 else self._fill_field(idx))
 
-    def _update_distribution(self) -> None:
-        """`DecMCTS._update_distribution`, with each x's evaluations against the current
-        teammate samples kept as a list, so a new reward range re-sums them (the same sum,
-        in the same order) without looking each up again."""
-        if len(self.X) < 2:
-            return
-        combos = self._combos()
-        lo = self.fmin if self.fmin < self.fmax else 0.0
-        inv = 1.0 / (self.fmax - self.fmin) if self.fmin < self.fmax else 1.0
+    def _conditional(self, x: tuple[int, ...], combos: list[tuple[tuple, float]], lo: float,
+                     inv: float) -> float:
+        """`DecMCTS._conditional`, with x's evaluations against the current teammate samples
+        kept as a list, so a new reward range re-sums them (the same sum, in the same order)
+        without looking each up again; kept only while every pair is in the cache."""
         if self._raw_for is not combos:
             self._raw, self._raw_for = {}, combos
-        held = self._cond_for
-        if held is None or held[0] is not combos or held[1] != (lo, inv):
-            self._cond, self._cond_for = {}, (combos, (lo, inv))
-        known = self._cond
-        cond = []
-        for x in self.X:
-            v = known.get(x)
-            if v is None:
-                r = self._raw.get(x)
-                if r is None:
-                    gen = self._evals_gen
-                    r = self._evaluate_all(x, [c for c, _ in combos])
-                    if gen == self._evals_gen:  # every pair is in the cache: keep the list
-                        self._raw[x] = r
-                v = known[x] = sum([w * (f - lo) * inv
-                                    for f, (_, w) in zip(r, combos, strict=True)])
-            cond.append(v)
-        p = self.params
-        self.q = pc_update(self.q, cond, p.alpha, self.beta)
-        self.beta = max(p.beta_min, self.beta * p.beta_cooling)
+        r = self._raw.get(x)
+        if r is None:
+            gen = self._evals_gen
+            r = self._evaluate_all(x, [c for c, _ in combos])
+            if gen == self._evals_gen:
+                self._raw[x] = r
+        return sum([w * (f - lo) * inv for f, (_, w) in zip(r, combos, strict=True)])
 
     # ---- search ---------------------------------------------------------------------------
     def _walk(self, count: int) -> None:
