@@ -70,9 +70,12 @@ def test_mission_survives_a_real_link_partition(tmp_path: Path):
         pytest.skip(why)
     base = tmp_path / "base.yaml"
     base.write_text(yaml.safe_dump(BASE))
+    # paced (at least 9 s for the 30 steps), so the mission outlasts the 2 s cut however fast
+    # the planner: unpaced, the compiled walk's world ran the 27 steps left without green
+    # while it was cut off, and green, back, waited for a world that had ended
     team = write_team(tmp_path, base, mission={"steps": 30},
                       planner={"iterations": 600, "rounds": 2},
-                      runtime={"lease_ms": 1000, "wait_timeout": 10})
+                      runtime={"lease_ms": 1000, "wait_timeout": 10, "min_step_seconds": 0.3})
     ns = {"bridge": f"{PREFIX}br", "world": f"{PREFIX}w", "red": f"{PREFIX}r",
           "green": f"{PREFIX}g"}
     addr = {"world": f"{NET}.1", "red": f"{NET}.2", "green": f"{NET}.3"}
