@@ -379,7 +379,9 @@ def service_lines(text: str, name: str) -> list[str]:
 
 @pytest.mark.processes
 def test_robot_killed_at_step_n_and_started_at_m_rejoins_with_the_team_belief(tmp_path):
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 30}, **LONG,
+    # paced: the world goes on without green while it is down, and unpaced the compiled walk's
+    # team could end the mission before the started green had rejoined
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 30}, **PACED,
                       services=chaos(green={"restart": "on-failure", "chaos": [
                           {"at_step": 4, "action": "kill"}, {"at_step": 8, "action": "start"}]}))
     with Up(tmp_path, team) as up:
