@@ -546,7 +546,9 @@ def test_the_events_file_follows_the_mission_across_a_world_restart(world_restar
 @pytest.mark.processes
 def test_world_resumed_after_a_robot_was_killed_for_good_goes_on_without_it(tmp_path):
     """A resumed world waits only for the robots still in the mission when it went down."""
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 20}, **LONG,
+    # paced, so that the kill at step 3 lands before green acts in step 4 however fast the
+    # planner (unpaced, the compiled walk's green had moved 4 times when it landed)
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 20}, **PACED,
                       services=chaos(world={"restart": "on-failure", "chaos": [
                           {"at_step": 6, "action": "kill"}]},
                           green=[{"at_step": 3, "action": "kill"}]))
