@@ -153,7 +153,6 @@ class CompiledDecMCTS(DecMCTS):
         self.root_pose, self.root_step = pose, step
         cap, h, k = 1024, self.params.horizon, self.motion.headings
         ti = np.full((kern.TREE_ROWS, cap), -1, dtype=np.int64)
-        ti[:, 0] = -1
         ti[kern.ACTION, 0] = HOLD
         ti[kern.POSE, 0] = self._pid(pose)
         ti[kern.CELL, 0] = self.grid.cell_of(pose)
