@@ -18,6 +18,7 @@ from miucb_agent.core import AgentCore
 from miucb_agent.decmcts import DecMCTS, PureDecMCTS
 from miucb_agent.decmcts_legacy import DecMCTS as LegacyDecMCTS
 from miucb_agent.objectives import dense_team_objective
+from miucb_world.kernel import numerics
 from miucb_world.kernel.geometry import GridMap
 from miucb_world.kernel.scenario import Scenario, load_scenario
 from miucb_world.world import World
@@ -255,6 +256,49 @@ def mission_rate(scenario: Scenario, seed: int = 1) -> tuple[float, int, float]:
     return rollouts / res.wall_seconds, res.steps, res.wall_seconds
 
 
+def _per_call(f, repeats: int) -> float:
+    """Median seconds per call of f over `repeats` timed batches."""
+    f()  # compiled or loaded before timing
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for _ in range(20):
+            f()
+        times.append((time.perf_counter() - t) / 20)
+    return statistics.median(times)
+
+
+def numerics_cost(repeats: int = 7) -> list[str]:
+    """What the CPU-independent numerics (miucb_world/kernel/numerics.py) cost against numpy's
+    own kernels on this CPU, on the sizes the planner uses: a footprint (60 cells), a 40 x 40
+    window and a 100 x 100 one; the rollout potential's convolution against the FFT it
+    replaced."""
+    rng = np.random.default_rng(0)
+    lines = []
+    for n in (60, 1600, 10000):
+        x, y = -rng.random(n), rng.random(n)
+        parts = []
+        for name in ("exp", "log1p", "expm1", "dot"):
+            mine, theirs = getattr(numerics, name), getattr(np, name)
+            args = (x, y) if name == "dot" else (x,)
+            a = _per_call(lambda f=mine, args=args: f(*args), repeats)
+            b = _per_call(lambda f=theirs, args=args: f(*args), repeats)
+            parts.append(f"{name} {a * 1e6:.1f}/{b * 1e6:.1f} us ({a / b:.1f}x)")
+        lines.append(f"  n = {n:>5}: " + ", ".join(parts))
+    for side, r in ((40, 10), (100, 15)):
+        a = rng.random((side, side))
+        a[a < 0.5] = 0.0
+        k = rng.random((2 * r + 1, 2 * r + 1))
+        shape = (side + 2 * r, side + 2 * r)
+        mine = _per_call(lambda a=a, k=k: numerics.convolve(a, k), repeats)
+        fft = _per_call(lambda a=a, k=k, shape=shape: np.fft.irfft2(
+            np.fft.rfft2(a, shape) * np.fft.rfft2(k, shape), shape), repeats)
+        lines.append(f"  convolve {side} x {side}, kernel {2 * r + 1} x {2 * r + 1}, half the "
+                     f"cells nonzero: {mine * 1e3:.2f} ms, numpy's FFT {fft * 1e3:.2f} ms "
+                     f"({mine / fft:.1f}x)")
+    return lines
+
+
 def run_bench(quick: bool = False, seconds: float = 0.5, legacy: bool = False,
               quality: bool = True) -> int:
     rows: list[tuple[str, Scenario]] = []
@@ -294,6 +338,9 @@ def run_bench(quick: bool = False, seconds: float = 0.5, legacy: bool = False,
     print(f"\nwhole mission, paper-two-robots seed 1 ({steps} steps, {len(two.robots)} agents "
           f"in one process, {wall:.1f} s wall):\n  {rate:.0f} rollouts/s per agent, counting "
           f"all wall time (world, fusion, cold caches)")
+    print("\nFixed numerics (numerics.py, the same bits on every CPU) against numpy's kernels "
+          "on this CPU,\nper call, median: fixed/numpy (ratio):", flush=True)
+    print("\n".join(numerics_cost(3 if quick else 7)), flush=True)
     if quality:
         from .quality import run_quality
 

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from miucb_world.kernel.numerics import exp
+
 
 @dataclass(frozen=True)
 class Reading:
@@ -86,7 +88,7 @@ class Belief:
         if self._p is None:
             logit = self._logit0 + self.n_pos * self._llr_pos + self.n_neg * self._llr_neg
             with np.errstate(over="ignore"):  # exp overflow is p = 0 exactly, as wanted
-                p = 1.0 / (1.0 + np.exp(-logit))
+                p = 1.0 / (1.0 + exp(-logit))
             p[self.empty | self.blocked] = 0.0
             p[self.confirmed] = 1.0
             self._p = p

@@ -37,6 +37,7 @@ from miucb_world.kernel.geometry import (
     shared_motion,
     visibility_curve,
 )
+from miucb_world.kernel.numerics import convolve, exp, expm1, log1p
 from miucb_world.kernel.scenario import PlannerParams, Scenario
 from miucb_world.kernel.sensing import HOLD
 
@@ -55,9 +56,10 @@ from .objectives import (
 )
 from .rollout_kernel import RolloutScorer, packed
 
-PLANNER_VERSION = 6  # raise on any change that changes plans: experiment results key on it
+PLANNER_VERSION = 7  # raise on any change that changes plans: experiment results key on it
 # (5: version 3 with rollouts and q updates scored by the compiled kernel, equal to rounding;
-# 6: version 5 with task-only rollouts greedy on the exact look gain; 4 was a trial)
+# 6: version 5 with task-only rollouts greedy on the exact look gain; 4 was a trial;
+# 7: version 6 with the rollout goals ranked in a fixed order, not numpy's argpartition's)
 FIELD_CACHE_BYTES = 32 << 20  # teammate fields kept per planner epoch
 EVAL_CACHE_MAX = 50_000  # (sequence, teammate plans) evaluations kept
 KEEP_WEIGHT = 0.5  # weight of a kept subtree's statistics after the robot moves
@@ -145,14 +147,6 @@ def _kernel(cell: float, radius: float, weight) -> np.ndarray:
     r = int(math.ceil(radius / cell))
     d = np.hypot(*np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))) * cell
     return np.where(d <= radius, weight(d), 0.0)
-
-
-def _convolve(a: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """2-D convolution, same size as `a`, zero outside (by FFT)."""
-    ry, rx = k.shape[0] // 2, k.shape[1] // 2
-    shape = (a.shape[0] + k.shape[0] - 1, a.shape[1] + k.shape[1] - 1)
-    out = np.fft.irfft2(np.fft.rfft2(a, shape) * np.fft.rfft2(k, shape), shape)
-    return out[ry:ry + a.shape[0], rx:rx + a.shape[1]]
 
 
 class _LookGain:
@@ -535,14 +529,14 @@ class DecMCTS:
             ls += rows[0][i]
             lt += rows[1][i]
         out = np.empty((3, len(self.window)))
-        miss_s, miss_t = np.exp(ls), np.exp(lt)
+        miss_s, miss_t = exp(ls), exp(lt)
         np.multiply(miss_s, v.info, out=out[0])
         if v.kind in ("expectimax", "info"):
             np.multiply(miss_t, v.open_p, out=out[1])
             out[2] = 0.0
         else:
             np.multiply(miss_t, v.a, out=out[1])
-            np.log1p(v.a - out[1], out=out[2])
+            log1p(v.a - out[1], out=out[2])
         return SimpleNamespace(packed=out, nbytes=out.nbytes)
 
     def _packed_exact(self, combo: tuple) -> SimpleNamespace:
@@ -578,9 +572,9 @@ class DecMCTS:
         then blurred over a few primitives so that value some steps away still pulls. It
         ignores the overlap of the robot's own looks (a rollout keeps away from where it has
         been instead) and only orders moves: every plan is still scored exactly. Cost: two
-        or three FFTs of the window per belief or teammate change."""
+        or three convolutions of the window per belief or teammate change (numerics.convolve)."""
         v, g = self._local_values, self.grid
-        task_worth = (v.delta * np.log1p(v.a) if v.kind in ("mi_ucb", EXACT) else v.open_p
+        task_worth = (v.delta * log1p(v.a) if v.kind in ("mi_ucb", EXACT) else v.open_p
                       ) * miss_t
         terms = []
         if self.scout is not None and v.kind != "expectimax":
@@ -591,13 +585,13 @@ class DecMCTS:
             flat = _kernel(g.cell, t.radius, lambda d: np.full_like(d, t.p_visible))
             terms.append((task_worth, flat))
         step = self.motion.step
-        blur = _kernel(g.cell, 3 * step, lambda d: np.exp(-d / step))
+        blur = _kernel(g.cell, 3 * step, lambda d: exp(-d / step))
         shape = self._window_shape
         h = np.zeros(shape)
         for worth, k in terms:
-            h += _convolve(worth.reshape(shape), k)
+            h += convolve(worth.reshape(shape), k)
         self._goals = self._hotspots(h.ravel())
-        h = _convolve(h, blur).ravel()
+        h = convolve(h, blur).ravel()
         jitter = np.random.default_rng(int(self.rng.random() * 2**32)).random(len(h))
         return h + 1e-9 * (1.0 + np.abs(h).max()) * jitter  # ties broken, the same per seed
 
@@ -605,7 +599,11 @@ class DecMCTS:
         """Goal points for goal-directed rollouts: the window cells with the most worth of a
         look from there (top GOALS), with cumulative weights proportional to that worth."""
         k = min(GOALS, len(worth))
-        top = np.argpartition(-worth, k - 1)[:k]
+        # the k largest, largest first, ties in cell order: one answer on every CPU (numpy's
+        # argpartition orders its output by whichever SIMD kernel the CPU has)
+        kth = np.partition(worth, len(worth) - k)[len(worth) - k]
+        cand = np.flatnonzero(worth >= kth)
+        top = cand[np.argsort(-worth[cand], kind="stable")[:k]]
         top = top[worth[top] > 0]
         if not len(top):
             return [], []
@@ -623,8 +621,8 @@ class DecMCTS:
             es, et = np.zeros(len(self.window)), np.zeros(len(self.window))
             for f, p in zip(tm.footprints, tm.probs, strict=True):
                 lf = localize(f, self.g2l)
-                es[lf.scout_cells] += p * -np.expm1(lf.scout_logmiss)
-                et[lf.task_cells] += p * -np.expm1(lf.task_logmiss)
+                es[lf.scout_cells] += p * -expm1(lf.scout_logmiss)
+                et[lf.task_cells] += p * -expm1(lf.task_logmiss)
             ms *= 1.0 - es
             mt *= 1.0 - et
         return ms, mt

@@ -22,6 +22,7 @@ from typing import Literal
 import numpy as np
 
 from miucb_world.kernel.geometry import Footprints
+from miucb_world.kernel.numerics import dot, exp, expm1, log, log1p, logaddexp, vecmat
 
 E_MINUS_1 = math.e - 1.0
 Objective = Literal["mi_ucb", "mi_ucb_exact", "expectimax", "info"]
@@ -33,7 +34,7 @@ def binary_entropy(p: np.ndarray) -> np.ndarray:
     p = np.asarray(p, dtype=float)
     q = 1.0 - p
     with np.errstate(divide="ignore", invalid="ignore"):
-        h = -(np.where(p > 0, p * np.log(p), 0.0) + np.where(q > 0, q * np.log(q), 0.0))
+        h = -(np.where(p > 0, p * log(p), 0.0) + np.where(q > 0, q * log(q), 0.0))
     return h
 
 
@@ -55,7 +56,7 @@ def union_visibility(p_looks: Sequence[np.ndarray]) -> np.ndarray:
 
 def cgf(p_confirm: np.ndarray) -> float:
     """log E exp R for R a sum of independent Bernoulli(p_confirm): sum log(1 + p (e - 1))."""
-    return float(np.sum(np.log1p(np.asarray(p_confirm) * E_MINUS_1)))
+    return float(np.sum(log1p(np.asarray(p_confirm) * E_MINUS_1)))
 
 
 def expected_reward(p_confirm: np.ndarray) -> float:
@@ -64,7 +65,7 @@ def expected_reward(p_confirm: np.ndarray) -> float:
 
 def mutual_information(p_seen_scout: np.ndarray, info: np.ndarray) -> float:
     """I(E; y^S) = sum_ij P(v_S(ij)) I_ij."""
-    return float(np.dot(p_seen_scout, info))
+    return float(dot(p_seen_scout, info))
 
 
 def information_by_count(p: np.ndarray, p_detect: float, p_false: float,
@@ -80,19 +81,19 @@ def information_by_count(p: np.ndarray, p_detect: float, p_false: float,
     live = (u > 0.0) & (u < 1.0)  # a certain cell carries no information
     pi = u[live][:, None]
     if len(pi) and m_max >= 1:
-        log_pi, log_qi = np.log(pi), np.log1p(-pi)
+        log_pi, log_qi = log(pi), log1p(-pi)
         lp1, lq1 = math.log(p_detect), math.log1p(-p_detect)
         lp0, lq0 = math.log(p_false), math.log1p(-p_false)
-        log_fact = np.concatenate([[0.0], np.cumsum(np.log(np.arange(1, m_max + 1)))])
+        log_fact = np.concatenate([[0.0], np.cumsum(log(np.arange(1, m_max + 1)))])
         rows = np.zeros((len(pi), m_max + 1))
         for m in range(1, m_max + 1):
             j = np.arange(m + 1)
             log_c = log_fact[m] - log_fact[j] - log_fact[m - j]
             l1 = j * lp1 + (m - j) * lq1  # log P(one sequence with j positives | E = 1)
             l0 = j * lp0 + (m - j) * lq0
-            lmix = np.logaddexp(log_pi + l1, log_qi + l0)  # ... marginally
-            kl1 = np.sum(np.exp(log_c + l1) * (l1 - lmix), axis=1)
-            kl0 = np.sum(np.exp(log_c + l0) * (l0 - lmix), axis=1)
+            lmix = logaddexp(log_pi + l1, log_qi + l0)  # ... marginally
+            kl1 = np.sum(exp(log_c + l1) * (l1 - lmix), axis=1)
+            kl0 = np.sum(exp(log_c + l0) * (l0 - lmix), axis=1)
             rows[:, m] = pi[:, 0] * kl1 + (1.0 - pi[:, 0]) * kl0
         out[live] = np.maximum(rows, 0.0)  # >= 0 exactly; rounding alone can dip below
     return out[inv]
@@ -345,7 +346,7 @@ class TeamField:
             for f in others:
                 ls[f.scout_cells] += f.scout_logmiss
                 lt[f.task_cells] += f.task_logmiss
-            miss = (np.exp(ls), np.exp(lt))
+            miss = (exp(ls), exp(lt))
         miss_s, miss_t = miss
         self.values = values
         self.seen = None
@@ -362,7 +363,7 @@ class TeamField:
             self.base = None
         else:
             self.z = miss_t * values.a
-            self.base = np.log1p(values.a - self.z)
+            self.base = log1p(values.a - self.z)
         self.miss_scout = miss_s
         self.miss_task = miss_t
         self.nbytes = sum(x.nbytes for x in (self.w_scout, self.z, miss_s, miss_t)) + (
@@ -388,17 +389,17 @@ class TeamField:
         """f_r = g(own, others) - g(nothing, others), summed over the cells own may see."""
         kind = self.values.kind
         if kind == "info" and len(own.scout_cells):  # a scout: information only
-            return float(-np.dot(self.w_scout[own.scout_cells], np.expm1(own.scout_logmiss)))
+            return float(-dot(self.w_scout[own.scout_cells], expm1(own.scout_logmiss)))
         if self.base is None:  # expectimax: sum_u Mo_T p (1 - m_T)
-            return float(-np.dot(self.z[own.task_cells], np.expm1(own.task_logmiss)))
+            return float(-dot(self.z[own.task_cells], expm1(own.task_logmiss)))
         f = 0.0
         if len(own.scout_cells):
             f = self._exact_scout(own) if self.seen is not None else float(
-                -np.dot(self.w_scout[own.scout_cells], np.expm1(own.scout_logmiss)))
+                -dot(self.w_scout[own.scout_cells], expm1(own.scout_logmiss)))
         if len(own.task_cells):
             u = own.task_cells
             a = self.values.a[u]
-            gain = np.log1p(a - self.z[u] * np.exp(own.task_logmiss)) - self.base[u]
+            gain = log1p(a - self.z[u] * exp(own.task_logmiss)) - self.base[u]
             f += self.values.delta * float(gain.sum())
         return f
 
@@ -410,22 +411,22 @@ def differences(a: TeamField, b: TeamField, own: PlanFootprint) -> tuple[float, 
     v = a.values
     sc, tc = own.scout_cells, own.task_cells
     if v.kind == "info" and len(sc):
-        e = np.expm1(own.scout_logmiss)
-        return float(-np.dot(a.w_scout[sc], e)), float(-np.dot(b.w_scout[sc], e))
+        e = expm1(own.scout_logmiss)
+        return float(-dot(a.w_scout[sc], e)), float(-dot(b.w_scout[sc], e))
     if a.base is None:  # expectimax (or info for a task-only robot)
-        e = np.expm1(own.task_logmiss)
-        return float(-np.dot(a.z[tc], e)), float(-np.dot(b.z[tc], e))
+        e = expm1(own.task_logmiss)
+        return float(-dot(a.z[tc], e)), float(-dot(b.z[tc], e))
     fa = fb = 0.0
     if len(sc) and v.exact:
         fa, fb = a._exact_scout(own), b._exact_scout(own)
     elif len(sc):
-        e = np.expm1(own.scout_logmiss)
-        fa, fb = float(-np.dot(a.w_scout[sc], e)), float(-np.dot(b.w_scout[sc], e))
+        e = expm1(own.scout_logmiss)
+        fa, fb = float(-dot(a.w_scout[sc], e)), float(-dot(b.w_scout[sc], e))
     if len(tc):
-        m = np.exp(own.task_logmiss)
+        m = exp(own.task_logmiss)
         w = v.a[tc]
-        fa += v.delta * float((np.log1p(w - a.z[tc] * m) - a.base[tc]).sum())
-        fb += v.delta * float((np.log1p(w - b.z[tc] * m) - b.base[tc]).sum())
+        fa += v.delta * float((log1p(w - a.z[tc] * m) - a.base[tc]).sum())
+        fb += v.delta * float((log1p(w - b.z[tc] * m) - b.base[tc]).sum())
     return fa, fb
 
 
@@ -440,13 +441,13 @@ def plan_terms(values: CellValues, miss_scout: np.ndarray, miss_task: np.ndarray
     sc, tc = own.scout_cells, own.task_cells
     mi = 0.0
     if len(sc):
-        mi = float(-np.dot(miss_scout[sc] * values.info[sc], np.expm1(own.scout_logmiss)))
+        mi = float(-dot(miss_scout[sc] * values.info[sc], expm1(own.scout_logmiss)))
     cgf_part = 0.0
     if len(tc):
         a = values.a[tc]
         z = miss_task[tc] * a
         cgf_part = values.delta * float(
-            (np.log1p(a - z * np.exp(own.task_logmiss)) - np.log1p(a - z)).sum())
+            (log1p(a - z * exp(own.task_logmiss)) - log1p(a - z)).sum())
     return mi, cgf_part
 
 
@@ -494,10 +495,10 @@ class ExpectedDifference:
             w = np.asarray(probs, dtype=float) / float(np.sum(probs))
             ms, mt = np.ones((len(fps), n)), np.ones((len(fps), n))
             for k, f in enumerate(fps):
-                ms[k, f.scout_cells] = np.exp(f.scout_logmiss)
-                mt[k, f.task_cells] = np.exp(f.task_logmiss)
-            mean_s *= w @ ms
-            mean_t *= w @ mt
+                ms[k, f.scout_cells] = exp(f.scout_logmiss)
+                mt[k, f.task_cells] = exp(f.task_logmiss)
+            mean_s *= vecmat(w, ms)
+            mean_t *= vecmat(w, mt)
             self._task.append((mt, w))
             if values.exact:
                 parts.append(mean_counts([(f.scout_cells, _counts_of(f)) for f in fps], w, n))
@@ -511,11 +512,11 @@ class ExpectedDifference:
         if self._exact is not None:
             scout = self._exact._exact_scout(own) if len(own.scout_cells) else 0.0
         else:
-            scout = float(-np.dot(self.w_scout[own.scout_cells], np.expm1(own.scout_logmiss)))
+            scout = float(-dot(self.w_scout[own.scout_cells], expm1(own.scout_logmiss)))
         if kind == "info" and len(own.scout_cells):
             return scout
         if kind in ("expectimax", "info"):
-            return float(-np.dot(self.z[own.task_cells], np.expm1(own.task_logmiss)))
+            return float(-dot(self.z[own.task_cells], expm1(own.task_logmiss)))
         u = own.task_cells
         if not len(u):
             return scout
@@ -527,5 +528,5 @@ class ExpectedDifference:
             miss = (miss[:, None, :] * part[None, :, :]).reshape(-1, len(u))
             weight = (weight[:, None] * w[None, :]).ravel()
         a = self.values.a[u]
-        gain = np.log1p(a - a * miss * np.exp(own.task_logmiss)) - np.log1p(a - a * miss)
-        return scout + self.values.delta * float(weight @ gain.sum(axis=1))
+        gain = log1p(a - a * miss * exp(own.task_logmiss)) - log1p(a - a * miss)
+        return scout + self.values.delta * dot(weight, gain.sum(axis=1))

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .kernel.geometry import GridMap, Pose
+from .kernel.numerics import exp
 from .kernel.scenario import Scenario
 
 CUE_P = 0.2  # a cell is a cue once the team belief puts it above this (and above the prior)
@@ -90,7 +91,7 @@ class MechanismTracker:
         """The team belief's P(target) of an unconfirmed cell with these scout counts."""
         logit = self._logit0 + np.array([n_pos]) * self._llr[0] + np.array([n_neg]) * self._llr[1]
         with np.errstate(over="ignore"):
-            return float((1.0 / (1.0 + np.exp(-logit)))[0])
+            return float((1.0 / (1.0 + exp(-logit)))[0])
 
     def cue(self, cell: int, before: int) -> tuple[int, tuple[str, ...]] | None:
         """The first step s < `before` after whose readings the team belief (every robot's

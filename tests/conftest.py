@@ -14,23 +14,6 @@ TEAMS = ROOT / "deploy" / "teams"
 
 
 @pytest.fixture(autouse=True, scope="session")
-def _shared_numerics():
-    """The tests compare in-process missions with missions of processes, whose numpy loads
-    without its AVX-512 kernels (miucb_world/__init__.py); so must this process's. It does when
-    this conftest (which imports miucb) runs before numpy loads, as it does under `-n 2` and
-    `-n 0` here; a process whose numpy a plugin loaded first is stopped rather than failing at
-    random."""
-    from miucb_world import AVX512, NUMPY_ENV, avx512_in_use
-
-    on = avx512_in_use()
-    if on:
-        pytest.exit(f"numpy in this process uses {', '.join(on)}, the miucb processes it starts "
-                    f"do not: run under workers (-n 1 or more) or with {NUMPY_ENV}="
-                    f"{','.join(AVX512)} in the environment", returncode=2)
-    yield
-
-
-@pytest.fixture(autouse=True, scope="session")
 def _private_run_dir(tmp_path_factory):
     """Every `miucb up` the tests start announces itself in the session's own directory, not
     in the user's (deploy/running.py); the processes they start inherit it."""

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 
 from miucb_agent.core import AgentCore
@@ -12,7 +11,6 @@ from miucb_agent.decmcts import (
     KEEP_WEIGHT,
     DecMCTS,
     PlanDistribution,
-    _convolve,
     duct_select,
     pc_update,
 )
@@ -206,20 +204,6 @@ def test_new_sequences_enter_x_with_a_fair_share(small):
     for x in kept:
         assert q[x] == pytest.approx(old[x] / z)
     assert q[new[0]] == pytest.approx((1.0 / len(pl.X)) / z)
-
-
-def test_convolve_matches_direct_sum():
-    rng = np.random.default_rng(0)
-    a, k = rng.random((7, 11)), rng.random((5, 3))
-    want = np.zeros_like(a)
-    for i in range(a.shape[0]):
-        for j in range(a.shape[1]):
-            for di in range(k.shape[0]):
-                for dj in range(k.shape[1]):
-                    y, x = i + 2 - di, j + 1 - dj
-                    if 0 <= y < a.shape[0] and 0 <= x < a.shape[1]:
-                        want[i, j] += a[y, x] * k[di, dj]
-    assert np.allclose(_convolve(a, k), want, atol=1e-12)
 
 
 def test_rerooting_keeps_the_chosen_subtree(small):

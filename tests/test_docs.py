@@ -27,8 +27,9 @@ def test_readme_is_short():
 
 def test_setup_commands_and_ci_run_the_readmes_test_command():
     blocks = [b.strip() for b in _code_blocks(README.read_text(), "sh")]
-    assert "python3 -m pip install -e '.[dev]' && miucb up deploy/teams/paper-two-robots.yaml" \
-        in blocks
+    setup = ("python3 -m pip install -e '.[dev]' && "
+             "miucb up deploy/teams/paper-two-robots-faithful.yaml")
+    assert setup in blocks
     assert "python3 -m pytest -q" in blocks
     ci = [line for line in (ROOT / ".ci" / "run").read_text().splitlines()
           if line.strip() and not line.startswith("#")]

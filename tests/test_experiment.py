@@ -259,8 +259,11 @@ def test_a_cluster_gives_the_local_pools_runs(tiny, tmp_path, capsys):
     ended by PID whatever happens."""
     from distributed import Client
 
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    # started as docs/cluster.md starts them, from a clean shell: no numpy or OpenBLAS setting
+    # inherited from this process (dask loads numpy before miucb)
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith(("NPY_", "OPENBLAS_"))},
+           "PYTHONPATH": os.pathsep.join([str(ROOT), *filter(None, [os.environ.get(
+               "PYTHONPATH")])])}
     sched_file = tmp_path / "scheduler.json"
     dask = [sys.executable, "-m", "dask"]
     procs: list[subprocess.Popen] = []
@@ -284,6 +287,9 @@ def test_a_cluster_gives_the_local_pools_runs(tiny, tmp_path, capsys):
                                  "--death-timeout", "60"], log, env))
         with Client(address, timeout=30, set_as_default=False) as client:
             client.wait_for_workers(2, timeout=60)
+            told = client.run(lambda: sorted(k for k in os.environ
+                                             if k.startswith(("NPY_", "OPENBLAS_"))))
+            assert all(v == [] for v in told.values()), told
 
         common = ["--runs", "2", "--methods", "mi_ucb"]
         on_cluster, local = tmp_path / "cluster", tmp_path / "local"
@@ -306,6 +312,17 @@ def test_a_cluster_gives_the_local_pools_runs(tiny, tmp_path, capsys):
                          "--out", str(on_cluster)]) == 0
         assert "4 already in" in capsys.readouterr().err
         assert (on_cluster / "runs.jsonl").read_bytes() == before
+
+        # a shipped experiment as issue 25 found it (its MI-UCB runs took other actions on
+        # workers that had loaded numpy first): the local pool's runs, byte for byte
+        shipped = ["experiment", "paper-two-robots-faithful", "--runs", "2",
+                   "--methods", "mi_ucb,expectimax"]
+        assert cli.main([*shipped, "--cluster", address, "--out", str(tmp_path / "c2")]) == 0
+        assert cli.main([*shipped, "--jobs", "2", "--out", str(tmp_path / "l2")]) == 0
+        capsys.readouterr()
+        assert len(_without_wall_time(tmp_path / "c2" / "runs.jsonl")) == 4
+        assert _without_wall_time(tmp_path / "c2" / "runs.jsonl") == _without_wall_time(
+            tmp_path / "l2" / "runs.jsonl")
     finally:
         stop_all(procs)
     assert all(p.poll() is not None for p in procs)

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from .numerics import log1p
 from .scenario import MapSpec, ScoutSensor, TaskSensor
 
 Pose = tuple[float, float]
@@ -282,7 +283,7 @@ class Footprints:
             p = np.where(self.grid.visible_from(c, idx), p, 0.0)
         keep = p > 0
         idx, p = idx[keep], np.minimum(p[keep], self.P_MAX)
-        return idx, p, np.log1p(-p)
+        return idx, p, log1p(-p)
 
     def dense(self, c: int) -> np.ndarray:
         """P(visible) over the whole grid (reference and baseline only)."""
