@@ -467,7 +467,10 @@ class AgentShell:
     def _run_realtime(self) -> None:
         rt = self.runtime
         done_step = self.world.clock.step if self.rejoin else 0
-        self._step(done_step, HOLD)
+        try:
+            self._step(done_step, HOLD)
+        except Behind as e:  # up later than the world's first period: the next one is open
+            done_step = e.open_step - 1
         self.core.refresh()
         while True:
             self.pump()
