@@ -65,7 +65,7 @@ def expected_reward(p_confirm: np.ndarray) -> float:
 
 def mutual_information(p_seen_scout: np.ndarray, info: np.ndarray) -> float:
     """I(E; y^S) = sum_ij P(v_S(ij)) I_ij."""
-    return float(dot(p_seen_scout, info))
+    return dot(p_seen_scout, info)
 
 
 def information_by_count(p: np.ndarray, p_detect: float, p_false: float,
@@ -389,13 +389,13 @@ class TeamField:
         """f_r = g(own, others) - g(nothing, others), summed over the cells own may see."""
         kind = self.values.kind
         if kind == "info" and len(own.scout_cells):  # a scout: information only
-            return float(-dot(self.w_scout[own.scout_cells], expm1(own.scout_logmiss)))
+            return -dot(self.w_scout[own.scout_cells], expm1(own.scout_logmiss))
         if self.base is None:  # expectimax: sum_u Mo_T p (1 - m_T)
-            return float(-dot(self.z[own.task_cells], expm1(own.task_logmiss)))
+            return -dot(self.z[own.task_cells], expm1(own.task_logmiss))
         f = 0.0
         if len(own.scout_cells):
-            f = self._exact_scout(own) if self.seen is not None else float(
-                -dot(self.w_scout[own.scout_cells], expm1(own.scout_logmiss)))
+            f = self._exact_scout(own) if self.seen is not None else -dot(
+                self.w_scout[own.scout_cells], expm1(own.scout_logmiss))
         if len(own.task_cells):
             u = own.task_cells
             a = self.values.a[u]
@@ -412,16 +412,16 @@ def differences(a: TeamField, b: TeamField, own: PlanFootprint) -> tuple[float, 
     sc, tc = own.scout_cells, own.task_cells
     if v.kind == "info" and len(sc):
         e = expm1(own.scout_logmiss)
-        return float(-dot(a.w_scout[sc], e)), float(-dot(b.w_scout[sc], e))
+        return -dot(a.w_scout[sc], e), -dot(b.w_scout[sc], e)
     if a.base is None:  # expectimax (or info for a task-only robot)
         e = expm1(own.task_logmiss)
-        return float(-dot(a.z[tc], e)), float(-dot(b.z[tc], e))
+        return -dot(a.z[tc], e), -dot(b.z[tc], e)
     fa = fb = 0.0
     if len(sc) and v.exact:
         fa, fb = a._exact_scout(own), b._exact_scout(own)
     elif len(sc):
         e = expm1(own.scout_logmiss)
-        fa, fb = float(-dot(a.w_scout[sc], e)), float(-dot(b.w_scout[sc], e))
+        fa, fb = -dot(a.w_scout[sc], e), -dot(b.w_scout[sc], e)
     if len(tc):
         m = exp(own.task_logmiss)
         w = v.a[tc]
@@ -441,7 +441,7 @@ def plan_terms(values: CellValues, miss_scout: np.ndarray, miss_task: np.ndarray
     sc, tc = own.scout_cells, own.task_cells
     mi = 0.0
     if len(sc):
-        mi = float(-dot(miss_scout[sc] * values.info[sc], expm1(own.scout_logmiss)))
+        mi = -dot(miss_scout[sc] * values.info[sc], expm1(own.scout_logmiss))
     cgf_part = 0.0
     if len(tc):
         a = values.a[tc]
@@ -512,11 +512,11 @@ class ExpectedDifference:
         if self._exact is not None:
             scout = self._exact._exact_scout(own) if len(own.scout_cells) else 0.0
         else:
-            scout = float(-dot(self.w_scout[own.scout_cells], expm1(own.scout_logmiss)))
+            scout = -dot(self.w_scout[own.scout_cells], expm1(own.scout_logmiss))
         if kind == "info" and len(own.scout_cells):
             return scout
         if kind in ("expectimax", "info"):
-            return float(-dot(self.z[own.task_cells], expm1(own.task_logmiss)))
+            return -dot(self.z[own.task_cells], expm1(own.task_logmiss))
         u = own.task_cells
         if not len(u):
             return scout

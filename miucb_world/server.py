@@ -25,6 +25,7 @@ import threading
 import time
 from pathlib import Path
 
+from .kernel import numerics
 from .kernel.bus import Bus
 from .kernel.checks import Rejections, decode_strict
 from .kernel.scenario import RuntimeSpec, Scenario
@@ -264,6 +265,7 @@ class WorldServer:
         keys, rt = self.keys, self.runtime
         self.bus.serve(keys.root + "/world/step/*", self.on_step)
         self.bus.watch(keys.alive_all, self.on_join, self.on_leave)
+        numerics.warm_up()  # before the first step's sensing needs it
         self.bus.declare_token(keys.alive("world"))
         log.info("world up: mission %s, %d robots, %d targets, %s clock", keys.root,
                  len(self.robots), len(self.world.targets), rt.clock)

@@ -107,3 +107,15 @@ def convolve(a, k) -> np.ndarray:
         raise ValueError(f"convolve takes a 2-D array and an odd-sized 2-D kernel, not "
                          f"{a.shape} and {k.shape}")
     return _load().convolve(a, k)
+
+
+def warm_up() -> None:
+    """Load every compiled function now (numba's import and its cache, about 0.7 s here), so
+    that a process pays it at start-up and not in its first step."""
+    x = np.ones(2)
+    for f in (exp, log, log1p, expm1):
+        f(x)
+    logaddexp(x, x)
+    dot(x, x)
+    vecmat(x, np.ones((2, 2)))
+    convolve(np.ones((1, 1)), np.ones((1, 1)))
