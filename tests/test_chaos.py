@@ -546,9 +546,12 @@ def test_the_events_file_follows_the_mission_across_a_world_restart(world_restar
 @pytest.mark.processes
 def test_world_resumed_after_a_robot_was_killed_for_good_goes_on_without_it(tmp_path):
     """A resumed world waits only for the robots still in the mission when it went down."""
-    # paced, so that the kill at step 3 lands before green acts in step 4 however fast the
-    # planner (unpaced, the compiled walk's green had moved 4 times when it landed)
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 20}, **PACED,
+    # paced at 1 s a step, so that the kill at step 3 (fired within the launcher's 0.05 s poll
+    # of the world's "step 3 done") lands before step 4 opens for green however fast the
+    # planner (unpaced, the compiled walk's green had moved 4 times when it landed; paced at
+    # 0.4 s, a step whose planning outlasted the pace opened step 4 at once, and green raced it)
+    paced = {**PACED, "runtime": {**PACED["runtime"], "min_step_seconds": 1.0}}
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 12}, **paced,
                       services=chaos(world={"restart": "on-failure", "chaos": [
                           {"at_step": 6, "action": "kill"}]},
                           green=[{"at_step": 3, "action": "kill"}]))
@@ -558,7 +561,7 @@ def test_world_resumed_after_a_robot_was_killed_for_good_goes_on_without_it(tmp_
     assert code == 0, text + err
     assert "resumed without green" in text and "robots never joined" not in text, text
     results = json.loads((up.out_dir / "results.json").read_text())
-    assert ran_to_the_end(results, 20)
+    assert ran_to_the_end(results, 12)
     assert results["distance"]["green"] <= 3 * 2.5  # it never came back
 
 
