@@ -16,7 +16,6 @@ import numpy as np
 
 from miucb_agent.core import AgentCore
 from miucb_agent.decmcts import DecMCTS, PureDecMCTS
-from miucb_agent.decmcts_legacy import DecMCTS as LegacyDecMCTS
 from miucb_agent.objectives import dense_team_objective
 from miucb_world.kernel import numerics
 from miucb_world.kernel.geometry import GridMap
@@ -202,14 +201,12 @@ def step_rates(scenario: Scenario, readings: list, plans: list, baselines: list[
     return [budget / statistics.median(t) for t in times], same
 
 
-def bench_row(label: str, scenario: Scenario, seconds: float, legacy: bool = False) -> dict:
+def bench_row(label: str, scenario: Scenario, seconds: float) -> dict:
     its, evs, agents, readings = rollout_rate(scenario, seconds)
     a = agents[0]
     fast, dense, err = _objective_ratio(a, seconds / 4)
     plans = [b.plan() for b in agents[1:]]  # what robot 0's teammates said
-    rates, same = step_rates(scenario, readings, plans,
-                             [DecMCTS, PureDecMCTS] + ([LegacyDecMCTS] if legacy else []),
-                             a.grid)
+    rates, same = step_rates(scenario, readings, plans, [DecMCTS, PureDecMCTS], a.grid)
     # peak memory of one planner: a fresh agent for robot 0, given what its teammates said,
     # built and run for one step's budget under tracemalloc
     del agents, a
@@ -223,8 +220,7 @@ def bench_row(label: str, scenario: Scenario, seconds: float, legacy: bool = Fal
             "iter_per_s": its, "eval_per_s": evs, "fast_eval_per_s": fast,
             "dense_eval_per_s": dense, "ratio": fast / dense, "max_abs_err": err,
             "peak_mib": peak / 2**20, "step_iter_per_s": rates[0],
-            "walk_iter_per_s": rates[1], "same_plan": same, "pure_iter_per_s": rates[2],
-            "legacy_iter_per_s": rates[3] if legacy else None}
+            "walk_iter_per_s": rates[1], "same_plan": same, "pure_iter_per_s": rates[2]}
 
 
 HEADER = (f"{'row':<22}{'grid':>9}{'robots':>7}{'H':>4}{'iter/s':>9}{'eval/s':>9}"
@@ -239,9 +235,6 @@ def format_row(r: dict) -> str:
             f"{r['peak_mib']:>9.2f}{r['step_iter_per_s']:>9.0f}{r['walk_iter_per_s']:>9.0f}"
             f"{'yes' if r['same_plan'] else 'NO':>5}{r['pure_iter_per_s']:>9.0f}"
             f"{r['step_iter_per_s'] / r['pure_iter_per_s']:>7.2f}x")
-    if r.get("legacy_iter_per_s"):
-        line += (f"{r['legacy_iter_per_s']:>9.0f}"
-                 f"{r['step_iter_per_s'] / r['legacy_iter_per_s']:>8.2f}x")
     return line
 
 
@@ -299,8 +292,7 @@ def numerics_cost(repeats: int = 7) -> list[str]:
     return lines
 
 
-def run_bench(quick: bool = False, seconds: float = 0.5, legacy: bool = False,
-              quality: bool = True) -> int:
+def run_bench(quick: bool = False, seconds: float = 0.5, quality: bool = True) -> int:
     rows: list[tuple[str, Scenario]] = []
     two = load_scenario(shipped_team("paper-two-robots"))
     rows.append(("paper-two-robots", two))
@@ -324,16 +316,10 @@ def run_bench(quick: bool = False, seconds: float = 0.5, legacy: bool = False,
           " robot 0 on the same team state,\ntimed in turn (CPU time, median of "
           f"{STEP_REPEATS} steps each); same: the first two made the same plan\n(X, q, tree "
           "and evaluations); x pure: step/s over pure/s.", flush=True)
-    if legacy:
-        print("legacy/s: the same for the planner before the plan-quality work (miucb_agent/"
-              "decmcts_legacy.py);\nnew/old: step/s over legacy/s.", flush=True)
-    print(HEADER + (f"{'legacy/s':>9}{'new/old':>9}" if legacy else ""), flush=True)
+    print(HEADER, flush=True)
     t0 = time.perf_counter()
     for label, sc in rows:
-        # the legacy planner predates mi_ucb_exact: that row has no legacy column
-        with_legacy = legacy and sc.mission.objective != "mi_ucb_exact"
-        print(format_row(bench_row(label, sc, 0.3 if quick else seconds, with_legacy)),
-              flush=True)
+        print(format_row(bench_row(label, sc, 0.3 if quick else seconds)), flush=True)
     rate, steps, wall = mission_rate(two.with_overrides(mission={"steps": 10 if quick else 40}))
     print(f"\nwhole mission, paper-two-robots seed 1 ({steps} steps, {len(two.robots)} agents "
           f"in one process, {wall:.1f} s wall):\n  {rate:.0f} rollouts/s per agent, counting "

@@ -97,17 +97,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         if args.planner:
             print(f"planner settings changed on every row: {dict(args.planner)}")
-        cls = None
-        if args.legacy:
-            from miucb_agent.decmcts_legacy import DecMCTS as cls
-
-            print("the planner as it was before the plan-quality work (decmcts_legacy.py)")
-        run_quality(seeds=args.seeds, cls=cls, budgets=args.budgets,
+        run_quality(seeds=args.seeds, budgets=args.budgets,
                     planner=dict(args.planner), remake=args.remake_states)
         return 0
     from .bench import run_bench
 
-    return run_bench(quick=args.quick, seconds=args.seconds, legacy=args.legacy)
+    return run_bench(quick=args.quick, seconds=args.seconds)
 
 
 def _verifier(key_file: str | None, target, who: str):
@@ -427,10 +422,6 @@ def _add_bench(sub: _Commands) -> None:
                    help="with --quality: instead of the anytime curves, plan for these "
                    "seconds of CPU time (e.g. 0.1,0.5) with the compiled planner and with its "
                    "pure numpy path from the same seeds, and compare the chosen plans' values")
-    b.add_argument("--legacy", action="store_true",
-                   help="also time the planner as it was before the plan-quality work, on "
-                   "every row of the speed table, and print the ratio; with --quality, "
-                   "measure that planner's plan quality instead")
     b.add_argument("--planner", type=_planner_setting, action="append", default=[],
                    metavar="KEY=VALUE", help="with --quality: change a planner setting of "
                    "every row (repeatable), e.g. rollout_random=1 for uniform random rollouts")

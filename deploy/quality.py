@@ -218,13 +218,12 @@ def summary(results: list[dict]) -> list[str]:
     return out
 
 
-def run_quality(seeds: int = 8, budgets: tuple[int, ...] = BUDGETS, cls: type | None = None,
+def run_quality(seeds: int = 8, budgets: tuple[int, ...] = BUDGETS,
                 rows: list[tuple[str, Scenario]] | None = None,
                 planner: dict | None = None, remake: bool = False) -> list[dict]:
     """The plan-quality section, on the stored probe states (deploy/probes.py; `remake`
-    makes them again with today's planner). `cls` and `planner` (setting overrides) change
-    the planner that is probed, never the states, so variants compare on the same states."""
-    cls = cls or CompiledDecMCTS
+    makes them again with today's planner). `planner` (setting overrides) changes the
+    planner that is probed, never the states, so variants compare on the same states."""
     print(f"Stored probe states from seed {PROBE_SEED} (a tuning seed); {seeds} planner seeds "
           f"each; "
           f"values are exact expected\ndifference rewards of the sequence each planner would "
@@ -235,7 +234,7 @@ def run_quality(seeds: int = 8, budgets: tuple[int, ...] = BUDGETS, cls: type | 
         bs = tuple(sorted(set(budgets) | {sc.planner.iterations}))
         probed = sc.with_overrides(planner=planner) if planner else sc
         for state in states_for(row, sc, remake):
-            r = probe(probed, state, seeds, bs, cls)
+            r = probe(probed, state, seeds, bs)
             r["row"], r["team_budget"] = row, sc.planner.iterations
             results.append(r)
             print("\n".join(format_probe(row, r, sc.planner.iterations)), flush=True)

@@ -19,7 +19,6 @@ def test_a_bench_row_measures_both_paths_and_the_evaluations_agree():
               "walk_iter_per_s", "pure_iter_per_s"):
         assert math.isfinite(r[k]) and r[k] > 0, k
     assert r["same_plan"]  # the compiled walk and the Python walk planned alike
-    assert r["legacy_iter_per_s"] is None
     assert format_row(r).startswith("scale-40-2-4")
 
 
