@@ -1,5 +1,5 @@
 """Command-line argument types: a bad value becomes an argparse error (one line, exit 2) naming
-what was expected, never a traceback. Shared by `deploy.cli`, `deploy.faults_cli` and
+what was expected, never a traceback. Shared by `deploy.cli`, `deploy.watch.fault` and
 `deploy.experiment`; and the security options every command of a mission's traffic takes."""
 
 from __future__ import annotations

@@ -18,20 +18,18 @@ from deploy.argtypes import positive_int as _positive_int
 from deploy.argtypes import seconds as _seconds
 from deploy.argtypes import security_arguments as _security_arguments
 from deploy.argtypes import walls as _walls
+from deploy.launch.commands import cmd_agent, cmd_world, signed
+from deploy.teamfile import DEFAULT_ENDPOINT, load_team
 from miucb_world.kernel.scenario import MissionSpec
-
-from .process_commands import cmd_agent, cmd_world, signed
-from .teamfile import DEFAULT_ENDPOINT, load_team
 
 TEAMFILE_HELP = ("team file (YAML), e.g. deploy/teams/paper-two-robots.yaml, or the name of a "
                  "shipped team, e.g. paper-two-robots")
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    from deploy.simulate import format_metrics, simulate
     from miucb_world.kernel.geometry import GridMap
     from miucb_world.kernel.places import cell_place, metres
-
-    from .simulate import format_metrics, simulate
 
     scenario, _, _ = load_team(args.teamfile)
     overrides = {}
@@ -73,7 +71,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from .up import run_up
+    from deploy.launch.up import run_up
 
     return run_up(args.teamfile, args.seed, args.port, args.out, args.timeout,
                   key_file=args.key_file, insecure=args.insecure)
@@ -81,26 +79,26 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.scale:
-        from .scale_bench import run_scale
+        from deploy.bench.scale import run_scale
 
         return run_scale(sizes=args.scale, steps=args.steps)
     if args.wall and not args.quality:
         print("miucb bench: --wall goes with --quality", file=sys.stderr)
         return 2
     if args.quality and args.wall:
-        from .quality import run_equal_time
+        from deploy.bench.quality import run_equal_time
 
         run_equal_time(seeds=args.seeds, walls=args.wall)
         return 0
     if args.quality:
-        from .quality import run_quality
+        from deploy.bench.quality import run_quality
 
         if args.planner:
             print(f"planner settings changed on every row: {dict(args.planner)}")
         run_quality(seeds=args.seeds, budgets=args.budgets,
                     planner=dict(args.planner), remake=args.remake_states)
         return 0
-    from .bench import run_bench
+    from deploy.bench.speed import run_bench
 
     return run_bench(quick=args.quick, seconds=args.seconds)
 
@@ -121,12 +119,12 @@ def _verifier(key_file: str | None, target, who: str):
 
 
 def _target(args: argparse.Namespace, who: str, wait: bool = False):
-    """Where `monitor`, `record` or `fault` attaches (deploy/client.py); None after saying why
+    """Where `monitor`, `record` or `fault` attaches (deploy/watch/client.py); None after saying why
     there is nothing running where --run points. `wait` (monitor, record): a --run DIR whose
     `up` has not started yet is waited for (no endpoint yet: the watching loop looks for it),
     so they may be started first."""
-    from .client import Target, attach_target
-    from .running import NotRunning, OtherMission
+    from deploy.running import NotRunning, OtherMission
+    from deploy.watch.client import Target, attach_target
 
     team = getattr(args, "team", None) or getattr(args, "teamfile", None)
     try:
@@ -147,7 +145,7 @@ def _relocate(args: argparse.Namespace, mission: str | None):
     mission with --follow, is found on whatever port it has."""
     if args.connect or not (mission or args.run):
         return None
-    from .running import NotRunning, find, find_run
+    from deploy.running import NotRunning, find, find_run
 
     def where() -> list[str] | None:
         try:
@@ -177,8 +175,8 @@ def _scenario(target, who: str):
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
-    from .client import mission_keyexpr
-    from .monitor import run_monitor
+    from deploy.watch.client import mission_keyexpr
+    from deploy.watch.monitor import run_monitor
 
     if not args.foxglove and (args.port is not None or args.host is not None):
         print("miucb monitor: --port and --host go with --foxglove", file=sys.stderr)
@@ -191,7 +189,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     if verify is False:
         return 2
     if args.foxglove:
-        from .foxglove_live import DEFAULT_HOST, DEFAULT_PORT, run_foxglove
+        from deploy.watch.foxglove_live import DEFAULT_HOST, DEFAULT_PORT, run_foxglove
 
         scenario = _scenario(target, "monitor")
         if scenario is None:
@@ -211,8 +209,8 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from .client import mission_keyexpr
-    from .record import run_record
+    from deploy.watch.client import mission_keyexpr
+    from deploy.watch.record import run_record
 
     target = _target(args, "record", wait=True)
     if target is None:
@@ -227,7 +225,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from .plot import PlotError, plot
+    from deploy.plot.mission import PlotError, plot
 
     png = args.output
     if png is None and args.gif is None and args.terms is None:
@@ -257,7 +255,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def cmd_fault(args: argparse.Namespace) -> int:
-    from .faults_cli import check_command, command_from_args, send_command
+    from deploy.watch.fault import check_command, command_from_args, send_command
 
     target = _target(args, "fault")
     if target is None:
@@ -483,7 +481,7 @@ def _add_up(sub: _Commands) -> None:
 
 def _add_monitor(sub: _Commands) -> None:
     """`miucb monitor`: watch a running mission."""
-    from .monitor import keyexpr_arg
+    from deploy.watch.monitor import keyexpr_arg
 
     mo = sub.add_parser("monitor", help="watch a running mission: one line per message, JSON, "
                         "or a live table",
@@ -617,7 +615,7 @@ def _add_experiment(sub: _Commands) -> None:
 
 def _add_fault(sub: _Commands) -> None:
     """`miucb fault`: faults injected into a running mission."""
-    from .faults_cli import add_arguments as fault_arguments
+    from deploy.watch.fault import add_arguments as fault_arguments
 
     fa = sub.add_parser("fault", help="inject communication faults into a running mission",
                         description="Send a FaultCommand to a running mission's agents "

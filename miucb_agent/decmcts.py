@@ -945,6 +945,27 @@ class DecMCTS:
             return self._scorer.differences(own, field.packed, field.packed)[0]
         return field.difference(own)
 
+    # ---- what the benches measure (deploy/bench), without the planner's private names ------
+    @property
+    def local_values(self) -> CellValues | None:
+        """The cell values over the planning window (indices 0..len(window) - 1)."""
+        return self._local_values
+
+    def footprint(self, cells: list[int]) -> PlanFootprint:
+        """The footprint of this robot standing in grid cells `cells` in turn, in window
+        indices."""
+        return self._own(cells)
+
+    def sample_teammates(self) -> tuple:
+        """One draw of the teammates' plans from their distributions (the planner's own
+        stream), as `plan_value` takes it."""
+        return self._sample_combo()
+
+    def plan_value(self, cells: list[int], combo: tuple) -> float:
+        """The difference reward of this robot standing in `cells` in turn against the
+        teammate plans `combo`, scored as the planner scores its rollouts."""
+        return self._plan_value(cells if self.compiled else self._own(cells), combo)
+
     def _update_distribution(self) -> None:
         if len(self.X) < 2:
             return

@@ -28,7 +28,7 @@ Live control: the injector subscribes to ``miucb/<mission>/control/faults``; a
 them) is applied on the timer thread and acknowledged (a :class:`FaultAck`); an invalid one is
 counted and ignored. A command the robot will not obey (its signature does not verify, or it
 names a robot the team does not have) is answered with a FaultAck ``applied: false`` and the
-reason, so the sender learns why (``miucb fault``, ``deploy/faults_cli.py``).
+reason, so the sender learns why (``miucb fault``, ``deploy/watch/fault.py``).
 
 Counters (``fault_counters()``, put in ``StateMsg.faults``): ``inbound``/``outbound`` (messages
 the injector considered), ``dropped``, ``delayed`` (deliveries), ``duplicated``, ``reordered``

@@ -24,10 +24,9 @@ import math
 import numba
 import numpy as np
 
-from .mersenne import N
-
 # Everything the compiled code reads is defined in this file, so that numba's cache, keyed
 # by it, is made again when any of it changes (decmcts_compiled.py uses the same names).
+N = 624  # Mersenne Twister state words (mersenne.py); state[N] is the next word's index
 MODES = {"info": 0, "expectimax": 1, "mi_ucb": 2, "mi_ucb_exact": 3}  # CellValues.kind
 EXACT = MODES["mi_ucb_exact"]
 # the tree walk's arrays:

@@ -14,20 +14,19 @@ import random
 
 import numpy as np
 
-N = 624  # state words; state[N] is the index of the next word
-
 
 def _kernels():
-    """(rand, shuffle), compiled (kernels.py; numba imported on first use)."""
-    from . import kernels as k
+    """The compiled module (kernels.py: `rand`, `shuffle` and the state size `N`), imported,
+    and numba with it, on first use."""
+    from . import kernels
 
-    return k.rand, k.shuffle
+    return kernels
 
 
 def state_of(rng: random.Random) -> np.ndarray:
     """A Random's state as the array the compiled functions draw from."""
     version, words, _ = rng.getstate()
-    if version != 3 or len(words) != N + 1:
+    if version != 3 or len(words) != _kernels().N + 1:
         raise ValueError(f"not a Mersenne Twister state (version {version}, {len(words)} words)")
     return np.array(words, dtype=np.uint64)
 
@@ -38,7 +37,8 @@ class SharedRandom:
 
     def __init__(self, rng: random.Random):
         self.state = state_of(rng)
-        self._rand, self._shuffle = _kernels()
+        k = _kernels()
+        self._rand, self._shuffle = k.rand, k.shuffle
 
     def random(self) -> float:
         return self._rand(self.state)

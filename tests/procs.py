@@ -13,8 +13,8 @@ from pathlib import Path
 
 import yaml
 
-from deploy.digests import BeliefDigests  # noqa: F401 (the tests' watcher of states)
 from deploy.running import pid_alive
+from deploy.watch.digests import BeliefDigests  # noqa: F401 (the tests' watcher of states)
 from miucb_world.kernel.zenoh_bus import free_port
 
 

@@ -51,6 +51,51 @@ def test_nothing_imports_the_command_line():
     assert graph.find_modules_that_directly_import("deploy.cli") == set()
 
 
+def test_no_import_circles():
+    """No two modules import each other, directly or through others (lazy imports in a
+    function count: grimp reads them too)."""
+    import grimp
+
+    graph = grimp.build_graph("deploy", "miucb_agent", "miucb_world", cache_dir=None)
+    circles = []
+    for m in sorted(graph.modules):
+        for other in graph.find_modules_that_directly_import(m):
+            if graph.chain_exists(importer=m, imported=other):
+                circles.append((m, other))
+    assert circles == []
+
+
+OWN_OR_STDLIB = ("self", "cls", "os", "sys", "argparse")  # os._exit, argparse's action class
+
+
+def test_deploy_uses_no_private_name_of_the_agent_or_the_world():
+    """The tools (benches included) use the planner and the world through their public names:
+    no `from miucb_agent... import _name`, no `obj._name` outside `self`."""
+    import ast
+
+    found = []
+    for path in sorted((ROOT / "deploy").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith(
+                    ("miucb_agent", "miucb_world")):
+                found += [(path.name, a.name) for a in node.names if a.name.startswith("_")]
+            owner = node.value.id if isinstance(node, ast.Attribute) and isinstance(
+                node.value, ast.Name) else None
+            if isinstance(node, ast.Attribute) and node.attr.startswith("_") \
+                    and not node.attr.startswith("__") and owner not in OWN_OR_STDLIB:
+                found.append((path.name, node.attr))
+    assert found == []
+
+
+def test_each_deploy_package_says_what_it_holds():
+    import deploy
+
+    for m in pkgutil.iter_modules(deploy.__path__):
+        if m.ispkg:
+            doc = (ROOT / "deploy" / m.name / "__init__.py").read_text()
+            assert doc.startswith('"""') and len(doc) > 120, m.name
+
+
 _BLOCK_ZENOH = """
 import sys
 

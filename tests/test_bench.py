@@ -7,7 +7,8 @@ import math
 
 import pytest
 
-from deploy.bench import bench_row, format_row, scaling_scenario
+from deploy.bench.scenarios import scaling_scenario
+from deploy.bench.speed import bench_row, format_row
 
 
 @pytest.mark.slow

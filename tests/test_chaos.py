@@ -21,8 +21,8 @@ import pytest
 import yaml
 
 from deploy import cli
-from deploy.launch import Launcher
-from deploy.launch_plan import chaos_schedule, make_plan
+from deploy.launch.plan import chaos_schedule, make_plan
+from deploy.launch.supervisor import Launcher
 from deploy.teamfile import DeployError, parse_deploy
 from miucb_world.kernel.zenoh_bus import free_port
 from miucb_world.progress import EVENTS_FILE, Progress

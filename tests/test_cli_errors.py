@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from deploy import cli
-from deploy.launch_plan import default_command, make_plan
+from deploy.launch.plan import default_command, make_plan
 from deploy.teamfile import find_team_file, load_team
 
 from .conftest import ROOT, TEAMS

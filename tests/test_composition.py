@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import yaml
 
-from deploy import cli, stats
+from deploy import cli
 from deploy import experiment as ex
-from deploy.experiment import composition, report
+from deploy.experiment import composition, report, stats
 from miucb_world.kernel.scenario import load_team_file
 
 from .conftest import TEAMS

@@ -1,6 +1,6 @@
 """Communication-fault injection (miucb_agent/faults.py over the rules of fault_rules.py): exact
 statistics with the in-memory bus and a fake clock, then missions over real processes with faults
-from the team file and live `miucb fault` commands (deploy/faults_cli.py)."""
+from the team file and live `miucb fault` commands (deploy/watch/fault.py)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import yaml
 import zenoh
 
 from deploy.cli import build_parser
-from deploy.faults_cli import command_from_args
+from deploy.watch.fault import command_from_args
 from miucb_agent.fault_rules import FaultCommand, FaultRule, FaultSpec
 from miucb_agent.faults import HOLD_MAX, FaultyBus
 from miucb_agent.protocol import StateMsg
@@ -389,7 +389,7 @@ def test_fault_reports_who_applied_refused_or_did_not_answer():
     """`miucb fault`'s verdict from the answers: exit 0 only if every addressed robot applied
     the command; a refusal says why and what to do; an answer that does not verify with the
     key, and silence, are said too."""
-    from deploy.faults_cli import Answers
+    from deploy.watch.fault import Answers
     from miucb_agent.fault_rules import FaultAck
 
     def ack(robot, applied=True, reason="", cmd_id="c"):

@@ -17,7 +17,8 @@ from deploy.experiment.figures import (
     vs_value_figure,
 )
 from deploy.experiment.registry import Configuration, Experiment
-from deploy.plot import PALETTE, Figure, Run, figure_inches, replay, robot_colors
+from deploy.plot.mission import Figure, Run, figure_inches, replay
+from deploy.plot.style import PALETTE, robot_colors
 from miucb_world.kernel.scenario import load_scenario
 
 from .conftest import TEAMS, small_scenario

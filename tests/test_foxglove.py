@@ -1,4 +1,4 @@
-"""The mission in Foxglove's well-known schemas (`deploy/foxglove_channels.py`): written by
+"""The mission in Foxglove's well-known schemas (`deploy/watch/foxglove_channels.py`): written by
 `miucb record` into its MCAP file from a real mission, and served live by `miucb monitor
 --foxglove` over the SDK's WebSocket server; every message read back is decoded against the
 protobuf schema that came with it (the SDK's), with mcap-protobuf-support's decoder. Every
@@ -20,7 +20,8 @@ from foxglove import messages as fm
 from mcap.records import Schema
 from mcap_protobuf.decoder import DecoderFactory
 
-from deploy.foxglove_channels import (
+from deploy.teamfile import load_team
+from deploy.watch.foxglove_channels import (
     BELIEF,
     LOG,
     OBSTACLES,
@@ -32,8 +33,7 @@ from deploy.foxglove_channels import (
     TRAJECTORIES,
     FoxgloveView,
 )
-from deploy.samples import decode_sample
-from deploy.teamfile import load_team
+from deploy.watch.samples import decode_sample
 from miucb_agent.core import reading_from, team_belief
 from miucb_agent.protocol import ConfirmationMsg, ReadingMsg, StateMsg
 from miucb_world.kernel.wire import Clock, encode
@@ -154,10 +154,10 @@ def test_obstacles_the_robots_must_discover_appear_once_sensed():
 
 
 def test_the_layout_file_is_the_sdks_layout_of_these_channels():
-    from deploy.foxglove_layout import layout_json
+    from deploy.watch.foxglove_layout import layout_json
 
     committed = (ROOT / "docs" / "foxglove-layout.json").read_text()
-    assert committed == layout_json(), "regenerate: python3 -m deploy.foxglove_layout"
+    assert committed == layout_json(), "regenerate: python3 -m deploy.watch.foxglove_layout"
     panels = json.loads(committed)["content"]["items"]
     three_d, log = (p["content"] for p in panels)
     assert three_d["panelType"] == "ThreeDee" and log["panelType"] == "Log"
@@ -186,7 +186,7 @@ def test_record_writes_every_foxglove_channel_of_a_real_mission(watched_mission)
     the robots started, so it saw the whole mission; green confirms two targets, red none."""
     from mcap.reader import make_reader
 
-    from deploy.plot import load_run, replay
+    from deploy.plot.mission import load_run, replay
 
     m = watched_mission
     m.check()
@@ -215,7 +215,7 @@ def test_record_writes_every_foxglove_channel_of_a_real_mission(watched_mission)
         assert len(by_topic[topic]) == counts[ch.id] > 0, topic
 
     # the belief: one grid per step at least, the last one the team's final belief, as
-    # rebuilt by replaying the run against the world (deploy/plot.py)
+    # rebuilt by replaying the run against the world (deploy/plot/mission.py)
     grids = by_topic[BELIEF]
     assert len(grids) >= results["steps"]
     nx, ny = scenario.map.size

@@ -17,10 +17,10 @@ import pytest
 import yaml
 
 from deploy import cli
-from deploy.launch import Launcher
-from deploy.launch_plan import default_command, make_plan, verdict
+from deploy.launch.plan import default_command, make_plan, verdict
+from deploy.launch.supervisor import Launcher
+from deploy.launch.up import run_up
 from deploy.teamfile import WORLD, DeployError, parse_deploy, start_order
-from deploy.up import run_up
 from miucb_world.progress import Progress, ProgressTail, append_event
 from miucb_world.results import format_metrics
 
@@ -64,7 +64,7 @@ sys.exit(cfg.get("exit", 0))
 # `miucb up` as its own process, with the dummy children and the real default timings.
 DRIVER = r'''
 import json, sys
-from deploy.up import run_up
+from deploy.launch.up import run_up
 team, dummy, out, behave = sys.argv[1], sys.argv[2], sys.argv[3], json.loads(sys.argv[4])
 def command_for(plan, name, rejoin):
     return [sys.executable, dummy, json.dumps({**behave[name], "name": name, "rejoin": rejoin})]

@@ -15,7 +15,7 @@ import pytest
 import yaml
 
 from deploy.experiment import mechanism as pooled
-from deploy.plot import replay, run_of_record
+from deploy.plot.mission import replay, run_of_record
 from deploy.simulate import lockstep, simulate, split_budget
 from miucb_world.kernel.bus import MemoryBus
 from miucb_world.kernel.scenario import RuntimeSpec, Scenario
@@ -363,7 +363,7 @@ def test_pooling_sums_counts_and_shares_over_runs():
 
 def test_ledger_of_a_simulated_style_record_reads_back_in_plot(tmp_path):
     """The terms the world stores in its ledger come back from it as the plot reads them."""
-    from deploy.plot import load_run
+    from deploy.plot.mission import load_run
 
     srv = scripted(tmp_path, corridor((6, 5)), WEST, steps=3)
     srv.ledger.close()
@@ -379,8 +379,8 @@ def test_ledger_of_a_simulated_style_record_reads_back_in_plot(tmp_path):
 def test_terms_figure_draws_each_robots_two_terms_over_the_steps(tmp_path):
     import matplotlib.pyplot as plt
 
-    from deploy.plot import plot
-    from deploy.plot_terms import history_terms, terms_figure
+    from deploy.plot.mission import plot
+    from deploy.plot.terms import history_terms, terms_figure
 
     sc = small_scenario(mission={"steps": 4}, planner={"iterations": 40, "horizon": 3})
     res = json.loads(json.dumps(simulate(sc, 1).to_json()))

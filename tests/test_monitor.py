@@ -14,7 +14,7 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from deploy.monitor import classify, decode_sample, format_json, format_line
+from deploy.watch.monitor import classify, decode_sample, format_json, format_line
 from miucb_agent.protocol import ConfirmationMsg, StateMsg
 from miucb_world.kernel.zenoh_bus import ZenohBus, free_port, zenoh_config
 
@@ -226,7 +226,7 @@ def test_a_session_is_back_soon_when_its_endpoint_returns(who):
     a watching tool's client (`open_client`) and an agent's peer session (configured as the
     agent process configures it) hear the new session's first samples within 1.5 s (measured:
     0.06 s; a retry every 0.1-0.25 s, with room for a loaded machine)."""
-    from deploy.client import open_client
+    from deploy.watch.client import open_client
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -386,7 +386,7 @@ def test_recorder_writes_decoded_models_and_never_a_secret(tmp_path):
     from mcap.reader import make_reader
     from pydantic import Field
 
-    from deploy.record import McapRecorder, json_schema, record_json
+    from deploy.watch.record import McapRecorder, json_schema, record_json
     from miucb_world.kernel.wire import Message
 
     class Signed(Message):  # what a future authenticated message might look like
@@ -421,7 +421,7 @@ def _sample(key: str, msg) -> object:
 
 
 def test_table_rows_from_state_and_status():
-    from deploy.monitor import Table
+    from deploy.watch.monitor import Table
     from miucb_agent.protocol import ConfirmationMsg
     from miucb_world.kernel.wire import Clock, Status
 
@@ -474,7 +474,7 @@ def test_table_rows_from_state_and_status():
 def test_table_fits_120_columns_for_a_big_team_with_every_fault():
     """Eight robots with long ids, every fault counter and rejections, a long mission name:
     no line over 120 characters (the faults column gives way first, cut with "…")."""
-    from deploy.monitor import WIDTH, Table
+    from deploy.watch.monitor import WIDTH, Table
     from miucb_world.kernel.wire import Clock, Status
 
     name = "a-rather-long-mission-name-for-a-scale-test"
@@ -504,7 +504,7 @@ def test_mission_end_then_the_next_mission():
     """The watching tools' end of a mission: "over" at the world's first done clock, finished
     AFTER_END seconds later (once), and with --follow the next mission at its first clock that
     is not done; a repeated done changes nothing."""
-    from deploy import watch
+    from deploy.watch import loop as watch
     from miucb_world.kernel.wire import Clock, Status
 
     end = watch.MissionEnd()
@@ -522,7 +522,7 @@ def test_mission_end_then_the_next_mission():
 
 
 def test_fault_commands_and_answers_decode_and_read():
-    from deploy.monitor import summary
+    from deploy.watch.monitor import summary
     from miucb_agent.fault_rules import FaultAck, FaultCommand, FaultRule
 
     cmd = FaultCommand(op="set", rules=[FaultRule(drop=0.3)], robots=["red"], id="c1")

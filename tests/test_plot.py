@@ -12,7 +12,7 @@ from PIL import Image
 
 import deploy.simulate as sim_mod
 from deploy.cli import main as cli_main
-from deploy.plot import DPI, figure_inches, load_run, replay
+from deploy.plot.mission import DPI, figure_inches, load_run, replay
 from miucb_agent.core import AgentCore
 from miucb_world.kernel.scenario import load_scenario
 
@@ -153,8 +153,9 @@ def test_plot_ledger_of_a_world_run(tmp_path, capsys):
 
 
 def test_partition_digest_figure_draws_agreement(tmp_path):
-    # the deploy.digests figure from a made-up run: r1/r2 and r3/r4 split at step 2, agree at 4
-    from deploy.digests import draw
+    # the deploy.watch.digests figure from a made-up run: r1/r2 and r3/r4 split at step 2,
+    # agree at 4
+    from deploy.watch.digests import draw
 
     d = {"r1": {1: "a", 2: "b", 3: "b", 4: "z"}, "r2": {1: "a", 2: "b", 3: "b", 4: "z"},
          "r3": {1: "a", 2: "c", 3: "c", 4: "z"}, "r4": {1: "a", 2: "c", 3: "c", 4: "z"}}

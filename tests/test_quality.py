@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from deploy import quality
-from deploy.probes import load_states, probe_states, save_states, scenario_digest, stored_path
-from deploy.quality import Scorer, fresh_planner, probe, reference
+from deploy.bench import quality
+from deploy.bench.probes import load_states, probe_states, save_states, scenario_digest, stored_path
+from deploy.bench.quality import Scorer, fresh_planner, probe, reference
 
 from .conftest import small_scenario
 

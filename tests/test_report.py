@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 from deploy import experiment as ex
-from deploy import stats
-from deploy.experiment import report
+from deploy.experiment import report, stats
 from miucb_world.kernel.scenario import load_team_file
 from miucb_world.mechanism import terms_summary
 

@@ -116,7 +116,8 @@ def test_compiled_planner_is_deterministic_and_its_values_are_the_pure_ones(kind
 def test_compiled_planners_teammate_fields_are_the_pure_ones_bit_for_bit():
     # the compiled path builds a sampled teammate field from dense per-plan rows; the pure path
     # builds a TeamField from sparse footprints: the same additions in the same order
-    from deploy.bench import scaling_scenario, warmed
+    from deploy.bench.scenarios import scaling_scenario
+    from deploy.bench.speed import warmed
 
     sc = scaling_scenario(40, 4, 8)
     agents, _ = warmed(sc)

@@ -107,7 +107,7 @@ def test_ascii_map(tmp_path):
 @pytest.mark.parametrize("robots", [2, 32])
 def test_scale_bench_teams_are_valid_team_files(robots):
     # `miucb bench --scale` runs these through `miucb up`: every robot starts on a free cell
-    from deploy.scale_bench import scale_team
+    from deploy.bench.scale import scale_team
 
     sc = parse_scenario(scale_team(robots, steps=30, iterations=500), "<scale team>")
     assert len(sc.robots) == robots and sc.mission.steps == 30 and sc.planner.iterations == 500

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import pytest
 
-from deploy.launch import Launcher
-from deploy.launch_plan import make_plan
+from deploy.launch.plan import make_plan
+from deploy.launch.supervisor import Launcher
+from deploy.launch.up import mission_key
 from deploy.simulate import simulate
-from deploy.up import mission_key
 from miucb_world.kernel.bus import MemoryBus, MemoryHub
 from miucb_world.kernel.keys import (
     KeyFileError,
@@ -342,7 +342,7 @@ def _launch(tmp_path, teamfile, key_file=None, insecure=False):
     out = io.StringIO()
 
     def command(plan_, name, rejoin):
-        from deploy.launch_plan import default_command
+        from deploy.launch.plan import default_command
 
         argv = default_command(plan_, name, rejoin)
         return [sys.executable, "-c", SHOW_ENV, *argv[3:]]

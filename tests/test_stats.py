@@ -1,5 +1,5 @@
-"""deploy.stats (scipy.stats underneath) against brute force on small samples, against known
-values, and against the figures the hand-written statistics it replaced left in the committed
+"""deploy.experiment.stats (scipy.stats underneath) against brute force on small samples, against
+known values, and against the figures the hand-written statistics it replaced left in the committed
 docs/results/*/summary.json."""
 
 from __future__ import annotations
@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 from deploy import experiment as ex
-from deploy import stats
-from deploy.experiment import report
+from deploy.experiment import report, stats
 from miucb_world.kernel.scenario import load_team_file
 
 from .conftest import ROOT

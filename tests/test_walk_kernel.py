@@ -10,7 +10,7 @@ import random
 import numpy as np
 import pytest
 
-from deploy.bench import scaling_scenario
+from deploy.bench.scenarios import scaling_scenario
 from deploy.simulate import lockstep
 from deploy.teamfile import shipped_team
 from miucb_agent.core import AgentCore

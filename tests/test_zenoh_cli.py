@@ -1,4 +1,4 @@
-"""The ``miucb`` decoder of zenoh-cli (`deploy/zenoh_cli_decoder.py`): every message type as
+"""The ``miucb`` decoder of zenoh-cli (`deploy/watch/zenoh_cli_decoder.py`): every message type as
 JSON, a reading's long cell lists as counts, junk as an error line; and the `zenoh` command
 itself, run as a subprocess against a live signed mission (the session's watched mission,
 tests/shared_mission.py), printing decoded plans and detections."""
@@ -12,8 +12,8 @@ import msgpack
 import pytest
 import zenoh
 
-from deploy.samples import MODELS
-from deploy.zenoh_cli_decoder import decode
+from deploy.watch.samples import MODELS
+from deploy.watch.zenoh_cli_decoder import decode
 from miucb_agent.fault_rules import FaultAck, FaultCommand, FaultRule
 from miucb_agent.protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
 from miucb_world.kernel.wire import Clock, Message, Status, encode
@@ -105,7 +105,7 @@ def test_junk_becomes_an_error_line_never_an_exception():
 
 
 def test_pyproject_declares_the_decoder():
-    assert declared_decoders() == {"miucb": "deploy.zenoh_cli_decoder:decode"}
+    assert declared_decoders() == {"miucb": "deploy.watch.zenoh_cli_decoder:decode"}
     assert EntryPoint("miucb", declared_decoders()["miucb"], GROUP).load() is decode
 
 

@@ -229,7 +229,7 @@ def write_figures(out: Path, exp: Experiment, cells: Sequence[Cell], summary: di
 
     # one mission per method, side by side (paper figs. 3c, 3d): the first configuration at
     # the first evaluation seed, whatever its outcome (not a chosen example)
-    from ..plot import run_of_record, side_by_side
+    from deploy.plot.mission import run_of_record, side_by_side
 
     first = cells[0].config.name
     shown = [c for c in cells if c.config.name == first
@@ -241,7 +241,7 @@ def write_figures(out: Path, exp: Experiment, cells: Sequence[Cell], summary: di
                   for c in shown]
         written.append(side_by_side(out / "fig_example.png", panels))
         # the same missions' chosen-plan terms, per robot over the steps
-        from ..plot_terms import draw_terms
+        from deploy.plot.terms import draw_terms
 
         terms = [(f"{c.method.name} ({first}), seed {seed}", c.scenario, run.terms)
                  for c, (_, _, run) in zip(shown, panels, strict=True)]

@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         if not (out / need).is_file():
             print(f"deploy.experiment.redraw: {out / need}: no such file", file=sys.stderr)
             return 2
-    from ..plot import PlotError
+    from deploy.plot.mission import PlotError
 
     try:
         written = redraw(out)

@@ -187,7 +187,7 @@ register(Experiment(
 
 def missing_simulate_keywords(exp: Experiment) -> list[str]:
     """The keywords EXP needs that simulate() does not take yet (then it cannot run)."""
-    from ..simulate import simulate
+    from deploy.simulate import simulate
 
     params = inspect.signature(simulate).parameters
     return [k for k in exp.requires if k not in params]

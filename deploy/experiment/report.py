@@ -24,7 +24,7 @@ def summarize(exp: Experiment, cells: Sequence[Cell], records: dict[tuple[str, s
               seeds: Sequence[int]) -> dict:
     """summary.json: each method's statistics per configuration, `compare` against every other
     method paired by seed, and what the figures draw; only the requested seeds count."""
-    from .. import stats
+    from . import stats
 
     by_cell = _by_cell(cells, records, seeds)
     method_names = list(dict.fromkeys(c.method.name for c in cells))
@@ -136,7 +136,7 @@ def _by_cell(cells: Sequence[Cell], records: dict[tuple[str, str, int], dict],
 
 def _describe(runs: dict[int, dict], metric: str) -> dict:
     """A cell's runs' statistics of METRIC, with the bootstrap CI of the mean."""
-    from .. import stats
+    from . import stats
 
     vals = [run_metric(runs[s], metric) for s in sorted(runs)]
     return {**stats.describe(vals),
@@ -163,7 +163,7 @@ def _comparisons(exp: Experiment, config: str, by_cell: dict, method_names: Sequ
                  metric: str) -> dict:
     """`exp.compare` minus every other method in CONFIG (or the reference configuration),
     paired by seed, by METRIC."""
-    from .. import stats
+    from . import stats
 
     out: dict = {}
     for other in method_names:
@@ -180,7 +180,7 @@ def best_configuration(exp: Experiment, by_cell: dict, method: str, metric: str)
     """METHOD's configuration with the highest mean METRIC over the seeds every configuration
     ran, how often a bootstrap over those seeds picks each, and best minus runner-up paired by
     seed; None with fewer than two configurations or no seed in common."""
-    from .. import stats
+    from . import stats
 
     names = [c.name for c in exp.configurations if (c.name, method) in by_cell]
     if len(names) < 2:
@@ -215,7 +215,7 @@ def _choice(exp: Experiment, cells: Sequence[Cell], by_cell: dict,
 def paper_median(a: Sequence[float], b: Sequence[float], baseline_config: str) -> dict:
     """The paper's statistic for one configuration: both medians and their difference, and
     what a median of PAPER_RUNS of these runs can move by (null unless there are more runs)."""
-    from .. import stats
+    from . import stats
 
     n = len(a)
     out: dict = {"n": n, "baseline_config": baseline_config,

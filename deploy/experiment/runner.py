@@ -31,7 +31,7 @@ def run_task(task: dict) -> dict:
     """One run, in a worker (a pool process or a dask worker): simulate, and the record that
     goes into runs.jsonl. Refused where this code would key the run otherwise (a worker on
     another machine with other miucb code would record runs that are not the experiment's)."""
-    from ..simulate import simulate
+    from deploy.simulate import simulate
 
     scenario = Scenario.model_validate(task["scenario"])
     here = scenario_hash(scenario, task["simulate"])

@@ -1,6 +1,7 @@
 """`miucb up`'s functional core: the plan, the command lines, the chaos schedule and the verdict
 are pure functions of the team file (whose `services` / `zenoh` schema and start order are
-`deploy/teamfile.py`'s), the options and what the run left. `deploy/launch.py` carries them out.
+`deploy/teamfile.py`'s), the options and what the run left. `deploy/launch/supervisor.py`
+carries them out.
 """
 
 from __future__ import annotations
@@ -13,11 +14,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from miucb_world.kernel.scenario import ScenarioError, load_team_file, runtime_spec
-from miucb_world.progress import EVENTS_FILE
-from miucb_world.world import check_targets_fit
-
-from .teamfile import (
+from deploy.teamfile import (
     ENDPOINT,
     WORLD,
     ChaosEvent,
@@ -25,6 +22,9 @@ from .teamfile import (
     find_team_file,
     parse_deploy,
 )
+from miucb_world.kernel.scenario import ScenarioError, load_team_file, runtime_spec
+from miucb_world.progress import EVENTS_FILE
+from miucb_world.world import check_targets_fit
 
 
 def with_port(endpoint: str, port: int) -> str:

@@ -31,31 +31,17 @@ from pathlib import Path
 
 import numpy as np
 
+from deploy.plot.style import ROLE_MARKERS, robot_colors, role_class
+from deploy.plot.terms import draw_terms, history_terms
 from miucb_agent.belief import Belief
 from miucb_agent.core import reading_from, team_belief
 from miucb_world.kernel.scenario import Scenario, TaskSensor
 from miucb_world.world import World
 
-from .plot_terms import draw_terms, history_terms
-
 WIDTH = 7.0  # inches; the height grows with the rows of the key (`figure_inches`)
 DPI = 100  # so the PNG and every GIF frame are 700 pixels wide
 GIF_FPS = 4
 KEY_COLUMNS = 4  # a key of up to 5 entries (a team of two) goes in one row
-
-# Colours that stay apart: their hues at least 30 degrees from each other (CIELAB), or, for
-# white and grey, their lightness; clear of the dark belief and of the yellow targets. Each
-# role class takes its own first (the paper's red, green, white), then the next free one.
-RED, GREEN, WHITE = "#e8372c", "#3cdc4a", "#ffffff"
-ORANGE, CYAN, MAGENTA, VIOLET, MINT, GREY = ("#ff9f1c", "#22d3ee", "#ff4fd8", "#a78bfa",
-                                             "#3ef0c8", "#9e9e9e")
-PALETTE = (RED, GREEN, WHITE, ORANGE, CYAN, MAGENTA, VIOLET, MINT, GREY)
-ROLE_COLOURS = {"both": (RED, ORANGE, MAGENTA), "task": (GREEN, CYAN, VIOLET, MINT),
-                "scout": (WHITE, GREY)}
-ROLE_MARKERS = {"both": "o", "task": "s", "scout": "^"}
-NAMED = {"red": RED, "green": GREEN, "white": WHITE, "orange": ORANGE, "cyan": CYAN,
-         "magenta": MAGENTA, "violet": VIOLET, "mint": MINT, "grey": GREY}
-
 
 class PlotError(Exception):
     """The input cannot be plotted (bad file, or a team file/seed that is not the run's)."""
@@ -153,9 +139,8 @@ def _load_ledger(p: Path) -> Run:
 
 def find_scenario(run: Run, team: str | None) -> Scenario:
     """The scenario from `team`, else from the shipped team of the run's scenario name."""
+    from deploy.teamfile import find_team_file
     from miucb_world.kernel.scenario import ScenarioError, load_team_file
-
-    from .teamfile import find_team_file
 
     try:
         path = find_team_file(team or run.scenario)
@@ -212,27 +197,6 @@ def replay(scenario: Scenario, run: Run) -> tuple[list[Frame], Belief, World]:
 
 
 # ---- drawing -----------------------------------------------------------------------------------
-
-def role_class(robot) -> str:
-    """"both" (scout and task), "task" or "scout": what picks a robot's marker and colours."""
-    return "both" if robot.is_scout and robot.is_task else ("task" if robot.is_task else "scout")
-
-
-def robot_colors(scenario: Scenario) -> dict[str, str]:
-    """A colour per robot, none shared while the palette lasts (a team of more than
-    len(PALETTE) robots repeats them). A robot named after a palette colour has it (teams
-    name robots by colour, and a key reading "orange" beside a green line misleads, as when a
-    composition study makes orange task-only); the others take their role class's first free
-    colour, else the palette's."""
-    out = {r.id: NAMED[r.id] for r in scenario.robots if r.id in NAMED}
-    for k, r in enumerate(scenario.robots):
-        if r.id in out:
-            continue
-        used = set(out.values())
-        free = [c for c in (*ROLE_COLOURS[role_class(r)], *PALETTE) if c not in used]
-        out[r.id] = free[0] if free else PALETTE[k % len(PALETTE)]
-    return {r.id: out[r.id] for r in scenario.robots}
-
 
 def key_columns(scenario: Scenario) -> int:
     """Columns of the key: its entries are target, confirmed, a robot each, and the task
@@ -388,7 +352,7 @@ def frame_index(frames: list[Frame], step: int | None) -> int:
 def plot(path: str, team: str | None = None, png: str | None = None, gif: str | None = None,
          step: int | None = None, terms: str | None = None) -> dict:
     """Read, replay, draw (`terms`: also the chosen plans' two MI-UCB terms over the mission,
-    deploy/plot_terms.py). Returns what was written and the final belief (for callers/tests)."""
+    deploy/plot/terms.py). Returns what was written and the final belief (for callers/tests)."""
     run = load_run(path)
     scenario = find_scenario(run, team)
     frames, belief, world = replay(scenario, run)

@@ -5,7 +5,7 @@ of the team's mesh), connects to one endpoint of the mission (by default the wor
 ``tcp/127.0.0.1:7447``), subscribes to a key expression (by default ``miucb/**``, every mission;
 ``--mission NAME`` narrows it to ``miucb/NAME/**``) and decodes every sample with the protocol's
 own schemas (``docs/protocol.md``), choosing the model from the key's last chunks
-(``deploy/samples.py`` has the table).
+(``deploy/watch/samples.py`` has the table).
 
 Output: one line per message (receive time, key, a short summary); ``--json`` one JSON object
 per line instead (long cell lists shortened to counts unless ``--full``); ``--table`` a live
@@ -17,8 +17,8 @@ The monitor may be started after the mission began (the world repeats its clock 
 every robot publishes its state every step). It stops by itself once the world's clock says
 the mission is done, saying so (``--follow``: it waits for the next mission instead);
 ``--duration S``, Ctrl-C or SIGTERM stop it before that (the loop, shared with `miucb record`,
-is ``deploy/watch.py``). If the endpoint is not up yet, the monitor keeps trying to connect
-(every 0.5 s, ``deploy/client.py``) until it is, or until it is stopped.
+is ``deploy/watch/loop.py``). If the endpoint is not up yet, the monitor keeps trying to connect
+(every 0.5 s, ``deploy/watch/client.py``) until it is, or until it is stopped.
 
 Third-party clients
 -------------------
@@ -42,7 +42,7 @@ not tried here, and it prints payloads as text, which msgpack is not) or with th
 sources. What does install is the third-party ``zenoh-cli`` (``pip install zenoh-cli``, 0.7.0,
 Apache-2.0, a ``zenoh`` command on top of eclipse-zenoh; a dev dependency here). Its own codecs
 are text, base64 and JSON; this package adds a ``miucb`` decoder to it
-(``deploy/zenoh_cli_decoder.py``), which prints each message as the JSON object of ``--json``.
+(``deploy/watch/zenoh_cli_decoder.py``), which prints each message as the JSON object of ``--json``.
 It also lists the liveliness tokens (which robots are up), which a subscriber cannot see::
 
     zenoh --mode client --connect tcp/127.0.0.1:7447 subscribe -k 'miucb/**' --decoder miucb
@@ -58,13 +58,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TextIO
 
+from deploy.watch.loop import Verify, watch
+from deploy.watch.samples import MODELS, KeyInfo, Sample, classify, decode_sample
 from miucb_agent.fault_rules import FaultAck, FaultCommand
 from miucb_agent.protocol import ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg
 from miucb_world.kernel.places import cell_place, metres
 from miucb_world.kernel.wire import Clock, Message, Status
-
-from .samples import MODELS, KeyInfo, Sample, classify, decode_sample
-from .watch import Verify, watch
 
 # Cell lists that can hold thousands of entries: shortened to counts in --json unless --full.
 LONG_CELL_FIELDS = ("scout_cells", "scout_y", "task_empty")
@@ -356,7 +355,7 @@ class Table:
         return "\n".join(lines)
 
 
-# ---- command-line helpers (used by deploy/cli.py; where to attach: deploy/client.py) ------------
+# ---- command-line helpers (used by deploy/cli.py; where to attach: deploy/watch/client.py) ---
 
 def keyexpr_arg(text: str) -> str:
     """argparse type: a Zenoh key expression, checked by Zenoh itself."""
@@ -375,7 +374,8 @@ def keyexpr_arg(text: str) -> str:
 # ---- running ---------------------------------------------------------------------------------
 
 class _Show:
-    """The monitor's side of the watching loop (`deploy/watch.py`): print, or draw the table."""
+    """The monitor's side of the watching loop (`deploy/watch/loop.py`): print, or draw the
+    table."""
 
     def __init__(self, mode: str, full: bool, robots: list[str] | None, out: TextIO,
                  log: Callable[[str], None], grid: Grid | None = None):

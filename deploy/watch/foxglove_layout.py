@@ -1,12 +1,12 @@
 """The Foxglove layout of docs/foxglove-layout.json, built with the SDK's typed layouts
 (`foxglove.layouts`), so that its panel and topic settings are the SDK's own: a 3D panel looking
-down on the map (the frame ``map`` of `deploy/foxglove_channels.py`) with every channel shown,
+down on the map (the frame ``map`` of `deploy/watch/foxglove_channels.py`) with every channel shown,
 the belief coloured by P(target), beside the log panel on ``/miucb/log``.
 
 The camera is centred on the paper teams' 40 m x 40 m map; on another map, pan or zoom once.
 Regenerate the file after changing the channels (a test checks that it is current)::
 
-    python3 -m deploy.foxglove_layout > docs/foxglove-layout.json
+    python3 -m deploy.watch.foxglove_layout > docs/foxglove-layout.json
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import json
 
 import foxglove.layouts as fl
 
-from .foxglove_channels import BELIEF, FRAME, LOG, SCHEMAS
+from deploy.watch.foxglove_channels import BELIEF, FRAME, LOG, SCHEMAS
 
 CENTRE = (20.0, 20.0, 0.0)  # metres: the middle of the paper teams' map
 DISTANCE = 60.0  # metres from the camera to the map: the whole 40 m map in view

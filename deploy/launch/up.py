@@ -12,13 +12,12 @@ from dataclasses import replace
 from pathlib import Path
 from typing import IO
 
+from deploy.launch.plan import Plan, make_plan
+from deploy.launch.supervisor import Launcher, Outcome
+from deploy.running import announce, withdraw
 from miucb_world.kernel.keys import KeyFileError, read_key_file, write_key_file
 from miucb_world.kernel.scenario import ScenarioError, load_team_file, runtime_spec
 from miucb_world.results import format_metrics
-
-from .launch import Launcher, Outcome
-from .launch_plan import Plan, make_plan
-from .running import announce, withdraw
 
 
 def supervise(launcher: Launcher) -> Outcome:

@@ -15,12 +15,12 @@ endpoint by default; it keeps trying until the endpoint is up), subscribes to
   content is never written;
 * with the mission's scenario (its team file: ``--team``, or the one the running `miucb up`
   announced), the mission again in Foxglove's well-known schemas, so that Foxglove's 3D panel
-  draws it with no set-up: the channels of `deploy/foxglove_channels.py` (``/miucb/belief``, a
+  draws it with no set-up: the channels of `deploy/watch/foxglove_channels.py` (``/miucb/belief``, a
   ``foxglove.Grid``; robots, sensors, trajectories, plans, obstacles and confirmed targets as
   ``foxglove.SceneUpdate``; ``/miucb/log``, ``foxglove.Log``), message encoding ``protobuf``
   with the SDK's schemas, at the receive time of the bus message they came from.
 
-It stops by itself once the world says the mission is over (``deploy/watch.py``, the loop it
+It stops by itself once the world says the mission is over (``deploy/watch/loop.py``, the loop it
 shares with `miucb monitor`), on SIGINT, SIGTERM or after ``--duration`` seconds, between two
 messages, and always finishes the file (summary and index). With ``--follow`` it records
 mission after mission, each in its own file: the first in FILE, the next ones in FILE with
@@ -49,15 +49,13 @@ from typing import TYPE_CHECKING, TextIO
 
 from pydantic import BaseModel
 
+from deploy.watch.loop import Verify, watch
+from deploy.watch.samples import MODELS, Sample
 from miucb_world.kernel.wire import SCHEMA_VERSION
 
-from .samples import MODELS, Sample
-from .watch import Verify, watch
-
 if TYPE_CHECKING:
+    from deploy.watch.foxglove_channels import Out
     from miucb_world.kernel.scenario import Scenario
-
-    from .foxglove_channels import Out
 
 REJECTED_TOPIC = "_miucb/rejected"
 PROFILE = ""  # no standard MCAP profile fits; readers go by the json/jsonschema encodings
@@ -152,8 +150,8 @@ class McapRecorder:
         return cid
 
     def add_foxglove(self, out: Out) -> None:
-        """One message of `deploy/foxglove_channels.py`, encoded by the SDK."""
-        from .foxglove_channels import SCHEMAS
+        """One message of `deploy/watch/foxglove_channels.py`, encoded by the SDK."""
+        from deploy.watch.foxglove_channels import SCHEMAS
 
         self.foxglove += 1
         self._write(self._foxglove_channel(out.topic, SCHEMAS[out.topic]), out.t_ns,
@@ -217,7 +215,7 @@ class _Write:
                                        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
         self.t_open, self.unverified = time.monotonic(), 0
         if self.scenario is not None:
-            from .foxglove_channels import FoxgloveView
+            from deploy.watch.foxglove_channels import FoxgloveView
 
             self.view = FoxgloveView(self.scenario)
         if self.n_files > 1:

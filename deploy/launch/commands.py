@@ -4,7 +4,7 @@ Each checks the team file, logs to stderr with its name, opens its Zenoh session
 messages larger than the mission needs dropped, links authenticated when the team file asks)
 behind the signing bus when it has the mission key, runs the world server or the agent shell, and
 closes the session whatever happens. The command line's other tools attach as clients instead
-(`deploy/client.py`).
+(`deploy/watch/client.py`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import re
 import sys
 from pathlib import Path
 
-from .teamfile import load_team, world_endpoint
+from deploy.teamfile import load_team, world_endpoint
 
 
 def _zenoh_failed(who: str, endpoint: str, err: Exception) -> int:

@@ -1,7 +1,7 @@
 """`miucb bench --quality`: what the planner's rollouts buy.
 
 Plan quality per unit of compute is the figure that matters (docs/planner.md). At stored
-probe states of a mission (deploy/probes.py: the start; mid-mission with a likely unconfirmed
+probe states of a mission (deploy/bench/probes.py: the start; mid-mission with a likely unconfirmed
 target within the robot's reach; late) a fresh planner per seed searches with the teammates'
 plan distributions frozen, and after each budget the sequence it would act on (and broadcasts
 as its best) is scored exactly: its difference reward averaged over every teammate's
@@ -20,13 +20,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from deploy.bench.probes import PROBE_SEED, ProbeState, states_for
 from miucb_agent.decmcts import DecMCTS, PureDecMCTS
 from miucb_agent.decmcts_compiled import CompiledDecMCTS
 from miucb_agent.objectives import ExpectedDifference, localize
 from miucb_world.kernel.geometry import Pose
 from miucb_world.kernel.scenario import Scenario
-
-from .probes import PROBE_SEED, ProbeState, states_for
 
 BUDGETS = (100, 300, 1000, 3000, 10000)
 EXHAUSTIVE_MAX = 40_000  # sequences; above this the reference is beam search
@@ -54,7 +53,7 @@ class Scorer:
         self.pl = pl
         tms = [([localize(f, pl.g2l) for f in tm.footprints], tm.probs)
                for tm in pl.teammates.values()]
-        self.exact = ExpectedDifference(pl._local_values, tms)
+        self.exact = ExpectedDifference(pl.local_values, tms)
         self._cache: dict[tuple[int, ...], float] = {}
 
     def __call__(self, seq: tuple[int, ...]) -> float:
@@ -62,7 +61,7 @@ class Scorer:
         if v is None:
             pl = self.pl
             poses = pl.motion.rollout_poses(pl.root_pose, seq)
-            v = self.exact.value(pl._own([pl.grid.cell_of(p) for p in poses]))
+            v = self.exact.value(pl.footprint([pl.grid.cell_of(p) for p in poses]))
             self._cache[seq] = v
         return v
 
@@ -173,10 +172,9 @@ def probe(scenario: Scenario, state: ProbeState, seeds: int, budgets: tuple[int,
 
 
 def quality_rows() -> list[tuple[str, Scenario]]:
+    from deploy.bench.scenarios import scaling_scenario
+    from deploy.teamfile import shipped_team
     from miucb_world.kernel.scenario import load_scenario
-
-    from .bench import scaling_scenario
-    from .teamfile import shipped_team
 
     return [("paper-two-robots", load_scenario(shipped_team("paper-two-robots"))),
             ("paper-composition", load_scenario(shipped_team("paper-composition"))),
@@ -221,7 +219,7 @@ def summary(results: list[dict]) -> list[str]:
 def run_quality(seeds: int = 8, budgets: tuple[int, ...] = BUDGETS,
                 rows: list[tuple[str, Scenario]] | None = None,
                 planner: dict | None = None, remake: bool = False) -> list[dict]:
-    """The plan-quality section, on the stored probe states (deploy/probes.py; `remake`
+    """The plan-quality section, on the stored probe states (deploy/bench/probes.py; `remake`
     makes them again with today's planner). `planner` (setting overrides) changes the
     planner that is probed, never the states, so variants compare on the same states."""
     print(f"Stored probe states from seed {PROBE_SEED} (a tuning seed); {seeds} planner seeds "

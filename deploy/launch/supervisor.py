@@ -1,4 +1,4 @@
-"""`miucb up`'s imperative shell: `Launcher` carries out a plan (`deploy/launch_plan.py`).
+"""`miucb up`'s imperative shell: `Launcher` carries out a plan (`deploy/launch/plan.py`).
 
 It starts every service with `subprocess.Popen` in its own session (so a terminal's Ctrl-C
 reaches only the launcher, which decides what the children get), prefixes their output, restarts
@@ -22,11 +22,7 @@ import time
 from dataclasses import dataclass, field
 from typing import IO
 
-from miucb_agent.reconcile import SETTLE
-from miucb_world.progress import ProgressTail
-from miucb_world.supervisor import SUPERVISOR_ENV
-
-from .launch_plan import (
+from deploy.launch.plan import (
     CommandFor,
     Plan,
     chaos_schedule,
@@ -35,7 +31,10 @@ from .launch_plan import (
     read_results,
     verdict,
 )
-from .teamfile import WORLD
+from deploy.teamfile import WORLD
+from miucb_agent.reconcile import SETTLE
+from miucb_world.progress import ProgressTail
+from miucb_world.supervisor import SUPERVISOR_ENV
 
 RESTART_LIMIT = 3
 EXIT_TIMEOUT = 124

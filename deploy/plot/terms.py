@@ -39,7 +39,7 @@ def terms_figure(panels: Sequence[tuple[str, Scenario, Terms]]):
     import matplotlib.pyplot as plt
     from matplotlib.ticker import MaxNLocator
 
-    from .plot import robot_colors
+    from deploy.plot.style import robot_colors
 
     fig, axes = plt.subplots(1, len(panels), figsize=(6.0 * len(panels), 4.0), sharey=True,
                              squeeze=False)

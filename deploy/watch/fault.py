@@ -20,14 +20,13 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from deploy.argtypes import endpoint, metres, millis, probability, seconds, security_arguments
+from deploy.teamfile import DEFAULT_ENDPOINT
+from deploy.watch.client import Unreachable, Verify, open_client
 from miucb_agent.fault_rules import ACK_TOPIC, FaultAck, FaultCommand, FaultRule
 from miucb_world.kernel.bus import Bus
 from miucb_world.kernel.checks import decode_strict
 from miucb_world.kernel.wire import Keys, ProtocolError, encode
-
-from .argtypes import endpoint, metres, millis, probability, seconds, security_arguments
-from .client import Unreachable, Verify, open_client
-from .teamfile import DEFAULT_ENDPOINT
 
 ACK_WAIT = 3.0  # seconds `miucb fault` waits for acknowledgements
 

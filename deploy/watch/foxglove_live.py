@@ -1,8 +1,8 @@
 """`miucb monitor --foxglove`: a running mission served live to Foxglove, over the Foxglove SDK's
 WebSocket server (``foxglove-sdk``; the Foxglove WebSocket protocol), on the channels of
-`deploy/foxglove_channels.py`, the same conversion `miucb record` writes into its MCAP file.
+`deploy/watch/foxglove_channels.py`, the same conversion `miucb record` writes into its MCAP file.
 
-The monitor attaches to the mission as every watching tool does (`deploy/watch.py`: a Zenoh
+The monitor attaches to the mission as every watching tool does (`deploy/watch/loop.py`: a Zenoh
 client, listening nowhere, ending with the mission unless ``--follow``) and serves on
 ``--host`` (default 127.0.0.1: only this machine; the server has no authentication) and
 ``--port`` (default 8765, 0 for any free one). In Foxglove: *Open connection*, *Foxglove
@@ -30,9 +30,9 @@ import foxglove
 import foxglove.channels
 from foxglove.websocket import ServerListener
 
-from .foxglove_channels import SCHEMAS, FoxgloveView
-from .samples import Sample
-from .watch import Verify, watch
+from deploy.watch.foxglove_channels import SCHEMAS, FoxgloveView
+from deploy.watch.loop import Verify, watch
+from deploy.watch.samples import Sample
 
 if TYPE_CHECKING:
     from miucb_world.kernel.scenario import Scenario

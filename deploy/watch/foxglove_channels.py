@@ -73,6 +73,9 @@ from foxglove.messages import (
     Vector3,
 )
 
+from deploy.plot.style import robot_colors
+from deploy.watch.monitor import summary
+from deploy.watch.samples import Sample
 from miucb_agent.belief import Belief
 from miucb_agent.core import team_belief
 from miucb_agent.fault_rules import FaultAck, FaultCommand
@@ -81,10 +84,6 @@ from miucb_world.kernel.checks import check_pose
 from miucb_world.kernel.geometry import MotionModel, planning_map
 from miucb_world.kernel.scenario import Scenario
 from miucb_world.kernel.wire import Clock, Message, ProtocolError, Status
-
-from .monitor import summary
-from .plot import robot_colors
-from .samples import Sample
 
 FRAME = "map"
 BELIEF, ROBOTS, SENSORS, TRAJECTORIES, PLANS, OBSTACLES, TARGETS, LOG = (

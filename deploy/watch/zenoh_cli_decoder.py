@@ -3,7 +3,7 @@
     zenoh --mode client --connect tcp/127.0.0.1:7447 subscribe -k 'miucb/**' --decoder miucb
 
 prints each message of a mission as one JSON object, the same object as `miucb monitor --json`
-prints (`deploy/monitor.py`: the key, the model, the decoded fields with a reading's long cell
+prints (`deploy/watch/monitor.py`: the key, the model, the decoded fields with a reading's long cell
 lists as counts; a sample that does not decode gives ``error`` instead of ``msg``).
 
 zenoh-cli 0.7.0 finds decoders in the entry point group ``zenoh_cli.codecs.decoders``
@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import time
 
-from .monitor import format_json
-from .samples import decode_sample
+from deploy.watch.monitor import format_json
+from deploy.watch.samples import decode_sample
 
 
 def decode(key: object, payload: bytes) -> str:

@@ -21,13 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from deploy.simulate import lockstep, split_budget
 from miucb_agent.core import AgentCore
 from miucb_agent.decmcts import PlanDistribution
 from miucb_agent.objectives import CellValues
 from miucb_world.kernel.geometry import GridMap, Pose
 from miucb_world.kernel.scenario import Scenario
-
-from .simulate import lockstep, split_budget
 
 PROBE_SEED = 1000  # a tuning seed: probe states never come from evaluation seeds
 CUE = 0.2  # P(unconfirmed target) that makes a cell a likely target

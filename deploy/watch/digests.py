@@ -1,7 +1,7 @@
 """The belief digests of a team over a partitioned mission, and a figure of them.
 
-`python3 -m deploy.digests -o FIG.png [--before DIR]` runs `miucb up demo-partition` on loopback,
-splits the team into halves with `miucb fault set --partition` at step SPLIT_AT, heals it
+`python3 -m deploy.watch.digests -o FIG.png [--before DIR]` runs `miucb up demo-partition` on
+loopback, splits the team into halves with `miucb fault set --partition` at step SPLIT_AT, heals it
 HELD steps later, and records every robot's belief digest per step (from its StateMsg). With
 `--before DIR` (a checkout of an older commit) it runs the same with that code too, and draws
 both: one row per robot, one colour per distinct belief at each step, so agreement is one
@@ -19,12 +19,11 @@ import threading
 import time
 from pathlib import Path
 
+from deploy.teamfile import shipped_team
+from deploy.watch.client import open_client
 from miucb_agent.protocol import StateMsg
 from miucb_world.kernel.wire import decode
 from miucb_world.kernel.zenoh_bus import free_port
-
-from .client import open_client
-from .teamfile import shipped_team
 
 TEAM = "demo-partition"
 HALVES = "r1,r2/r3,r4"
@@ -142,7 +141,7 @@ def draw(runs: dict[str, dict], path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python3 -m deploy.digests", description=__doc__.split(
+    p = argparse.ArgumentParser(prog="python3 -m deploy.watch.digests", description=__doc__.split(
         "\n\n")[0])
     p.add_argument("-o", "--out", required=True, type=Path, help="the figure (PNG)")
     p.add_argument("--redraw", action="store_true",

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .teamfile import shipped_team
+from deploy.teamfile import shipped_team
 
 SIZES = (2, 4, 8, 16, 32)
 MISSION = re.compile(r"^(\S+)\s+\| .* mission over at step (\d+): [\d.]+ m travelled, (\d+) "

@@ -1,5 +1,5 @@
 """The loop `miucb monitor` and `miucb record` share: attach to a running mission as a Zenoh
-client (`deploy/client.py`), take its samples on the main thread, and stop by themselves once
+client (`deploy/watch/client.py`), take its samples on the main thread, and stop by themselves once
 the world says the mission is over, so that a script can run them beside `miucb up` and go on
 when they exit. ``--follow`` waits for the next mission instead; ``--duration``, Ctrl-C and
 SIGTERM stop them at any time.
@@ -28,10 +28,9 @@ import time
 from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Protocol
 
+from deploy.watch.client import Unreachable, Verify, open_client
+from deploy.watch.samples import Raw, Sample, decode_sample
 from miucb_world.kernel.wire import Clock, Message, Status
-
-from .client import Unreachable, Verify, open_client
-from .samples import Raw, Sample, decode_sample
 
 if TYPE_CHECKING:
     from miucb_world.kernel.zenoh_bus import ZenohBus
@@ -69,7 +68,7 @@ class Stop:
 
 def attach(endpoints: list[str], stop: Stop, deadline: float | None,
            log: Callable[[str], None], quiet: bool = False) -> ZenohBus | None:
-    """The watching tools' client session (`deploy/client.py`), saying once that it waits for
+    """The watching tools' client session (`deploy/watch/client.py`), saying once that it waits for
     the mission (unless `quiet`); None if the deadline passed or a signal came first."""
     def waiting(e: Exception) -> None:
         reason = str(e).split(" at /")[0].strip()

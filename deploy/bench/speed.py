@@ -14,6 +14,9 @@ import tracemalloc
 
 import numpy as np
 
+from deploy.bench.scenarios import scaling_scenario
+from deploy.simulate import split_budget
+from deploy.teamfile import shipped_team
 from miucb_agent.core import AgentCore
 from miucb_agent.decmcts import DecMCTS, PureDecMCTS
 from miucb_agent.objectives import dense_team_objective
@@ -22,37 +25,7 @@ from miucb_world.kernel.geometry import GridMap
 from miucb_world.kernel.scenario import Scenario, load_scenario
 from miucb_world.world import World
 
-from .simulate import split_budget
-from .teamfile import shipped_team
-
 STEP_REPEATS = 3  # alternating timed steps per planner when planners are compared
-
-
-def scaling_scenario(size: int, robots: int, horizon: int) -> Scenario:
-    """A synthetic square map with a few buildings; half the robots scout-and-task."""
-    base = load_scenario(shipped_team("paper-two-robots"))
-    rng = np.random.default_rng(size * 100 + robots)
-    obstacles = []
-    for _ in range(size * size // 400):
-        x, y = rng.integers(0, size - 6, 2)
-        w, h = rng.integers(2, 6, 2)
-        obstacles.append([int(x), int(y), int(x + w), int(y + h)])
-    spacing = size / (robots + 1)
-    team = []
-    for k in range(robots):
-        x = spacing * (k + 1)
-        team.append({"id": f"r{k}", "roles": ["scout", "task"] if k % 2 == 0 else ["task"],
-                     "start": [x, 1.5], "step": 2.5})
-    data = base.model_dump()
-    data.update(name=f"scale-{size}-{robots}-{horizon}",
-                map={"size": [size, size], "cell": 1.0, "obstacles": []},
-                robots=team, targets={"count": max(3, size // 10)})
-    data["planner"] = {**data["planner"], "horizon": horizon}
-    sc = Scenario.model_validate(data)
-    # keep obstacles off the start row so every start is free
-    obstacles = [o for o in obstacles if o[1] > 3]
-    data["map"]["obstacles"] = obstacles
-    return Scenario.model_validate(data) if obstacles else sc
 
 
 def _team(scenario: Scenario, seed: int = 1, cls: type | None = None
@@ -95,7 +68,7 @@ def _objective_ratio(agent: AgentCore, seconds: float) -> tuple[float, float, fl
                 break
             _, pose, c = mv[int(rng.integers(len(mv)))]
             cells.append(c)
-        pairs.append((cells, pl._sample_combo()))
+        pairs.append((cells, pl.sample_teammates()))
 
     def dense(cells, combo):
         others = []
@@ -111,9 +84,7 @@ def _objective_ratio(agent: AgentCore, seconds: float) -> tuple[float, float, fl
                 - dense_team_objective(v, others))
 
     def fast(cells, combo):  # the planner's own way: the compiled kernel, or numpy's
-        if pl.compiled:
-            return pl._scorer.differences(cells, pl._field(combo).packed, pl._mean_packed)[0]
-        return pl._field(combo).difference(pl._own(cells))
+        return pl.plan_value(cells, combo)
 
     err = max(abs(fast(c, k) - dense(c, k)) for c, k in pairs)
     rates = []
@@ -241,7 +212,7 @@ def format_row(r: dict) -> str:
 def mission_rate(scenario: Scenario, seed: int = 1) -> tuple[float, int, float]:
     """Rollouts per second per agent over a whole in-process mission, wall time including the
     world, fusion and every cold cache: a lower bound on the planner's rate."""
-    from .simulate import simulate
+    from deploy.simulate import simulate
 
     res = simulate(scenario, seed)
     # the agents share one core in turn, so all their rollouts count against the one wall clock
@@ -328,7 +299,7 @@ def run_bench(quick: bool = False, seconds: float = 0.5, quality: bool = True) -
           "on this CPU,\nper call, median: fixed/numpy (ratio):", flush=True)
     print("\n".join(numerics_cost(3 if quick else 7)), flush=True)
     if quality:
-        from .quality import run_quality
+        from deploy.bench.quality import run_quality
 
         print("\nPlan quality (the section `miucb bench --quality` prints in full, to 10k "
               "rollouts and on 8 seeds):", flush=True)

@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from .teamfile import DEFAULT_ENDPOINT, find_team_file, load_team, world_endpoint
+from deploy.teamfile import DEFAULT_ENDPOINT, find_team_file, load_team, world_endpoint
 
 if TYPE_CHECKING:
     from miucb_world.kernel.zenoh_bus import ZenohBus
@@ -90,7 +90,7 @@ def attach_target(team: str | None, connect: list[str] | None, mission: str | No
     else the team's scenario name, else the run's, else none (all missions). A bad team file
     exits 2, as for every command; a `run` with no running `up` raises NotRunning, one of
     another mission than the one given OtherMission."""
-    from .running import OtherMission, Running, find, find_run
+    from deploy.running import OtherMission, Running, find, find_run
 
     robots = team_file = None
     endpoints = list(connect or [])
