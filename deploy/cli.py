@@ -573,14 +573,17 @@ def _add_record(sub: _Commands) -> None:
 def _add_plot(sub: _Commands) -> None:
     """`miucb plot`: a mission drawn as in the paper's fig. 3."""
     pl = sub.add_parser("plot", help="draw a mission as in the paper's fig. 3 (PNG, GIF)",
-                        description="From a world ledger (SQLite) or a results JSON: the map, "
+                        description="From a world ledger (SQLite), a results JSON or the "
+                        "output directory of `miucb up` that holds them: the map, "
                         "the team's belief (rebuilt by replaying every reading against the "
                         "world model), the targets, each robot's trajectory and task-sensor "
                         "radius. A PNG of one step and/or an animated GIF of every step.")
-    pl.add_argument("run", metavar="LEDGER_OR_RESULTS",
-                    help="ledger.sqlite or results.json of a mission")
+    pl.add_argument("run", metavar="RUN_DIR_OR_LEDGER",
+                    help="a mission's ledger.sqlite or results.json, or the `miucb up` output "
+                    "directory that holds them")
     pl.add_argument("--team", metavar="FILE",
-                    help="the run's team file (default: the shipped team of its scenario name)")
+                    help="the run's team file (default: the scenario.json `miucb up` kept "
+                    "beside the run, else the shipped team of its scenario name)")
     pl.add_argument("-o", "--output", metavar="OUT.png", type=_output_file,
                     help="PNG to write (default: the input's name with .png, unless --gif or "
                     "--terms)")

@@ -24,6 +24,8 @@ from pathlib import Path
 RUN_DIR_ENV = "MIUCB_RUN_DIR"
 RUN_FILE = "running.json"  # the entry in the run's output directory
 
+RAN = "scenario.json"  # the scenario a run ran, kept in its output directory by `miucb up`
+
 
 @dataclass(frozen=True)
 class Running:

@@ -12,8 +12,17 @@ Pure and deterministic given the seed: no clocks, threads or I/O here; `run_for`
 clock to stop.
 
 The tree is stored as parallel lists indexed by node id (root is 0): cheap to walk in Python.
-This is the reference walk; agents run the same planner with its walk compiled
-(decmcts_compiled.py), which makes the same plans bit for bit.
+
+Three classes, one algorithm:
+- `CompiledDecMCTS` (decmcts_compiled.py) is the production planner, the one every agent and
+  every experiment runs: this class with its tree walk compiled (kernels.py);
+- `DecMCTS` (here) is the reference: the same walk in Python, read by the algorithm's tests and
+  held to the compiled one bit for bit (tests/test_walk_kernel.py plays both through whole
+  missions); it scores rollouts with the compiled scorer (rollout_kernel.py) so that the two
+  can be equal to the bit;
+- `PureDecMCTS` (end of this file) scores rollouts with numpy's formulas (objectives.py)
+  instead, equal to rounding: the check that the compiled scorer computes the objective
+  (tests/test_rollout_kernel.py) and the baseline `miucb bench` times the others against.
 """
 
 from __future__ import annotations

@@ -162,3 +162,24 @@ def test_partition_digest_figure_draws_agreement(tmp_path):
     out = tmp_path / "fig.png"
     draw({"a run": {"digests": d, "split": 2, "healed": 4}}, out)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 5000
+
+
+@pytest.mark.processes
+def test_plot_draws_a_run_directory_of_an_unshipped_team_alone(tmp_path):
+    """`miucb up` keeps the scenario it ran in its output directory, so `miucb plot DIR` needs
+    no --team even for a team file that is not shipped (and is gone); without it, plot says to
+    pass --team."""
+    team = write_team(tmp_path, TEAMS / "paper-two-robots-faithful.yaml", name="my-own-team",
+                      mission={"steps": 3})
+    out = tmp_path / "run"
+    r = subprocess.run(cli("up", str(team), "--port", "0", "--out", str(out), "--insecure"),
+                       capture_output=True, text=True, timeout=180, cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    team.unlink()
+    png = tmp_path / "run.png"
+    assert cli_main(["plot", str(out), "-o", str(png)]) == 0
+    assert Image.open(png).size[0] == 7 * DPI
+    (out / "scenario.json").unlink()
+    r = subprocess.run(cli("plot", str(out), "-o", str(png)), capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode != 0 and "pass --team" in r.stderr and "my-own-team" in r.stderr

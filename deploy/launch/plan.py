@@ -67,6 +67,7 @@ class Plan:
     key_file: Path | None = None  # the mission key, passed to every child in $MIUCB_KEY_FILE
     insecure: bool = False  # --insecure: children run with --insecure (runtime.insecure: the
     #                         children read it from the team file themselves)
+    ran: str = ""  # the scenario as JSON, kept in out_dir so that the run explains itself
 
     @property
     def results_path(self) -> Path:
@@ -102,7 +103,7 @@ def make_plan(teamfile: str | Path, seed: int = 1, port: int | None = None,
     endpoint = dep.world_endpoint if port is None else with_port(dep.world_endpoint, port)
     out = Path(out_dir) if out_dir is not None else Path("runs") / f"{scenario.name}-seed{seed}"
     return Plan(teamfile, scenario.name, robots, scenario.map.size[0], scenario.map.cell, seed,
-                endpoint, out, dep.services)
+                endpoint, out, dep.services, ran=scenario.model_dump_json(indent=1))
 
 
 CommandFor = Callable[[Plan, str, bool], list[str]]

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import signal
 import sys
-import tempfile
 import threading
 from dataclasses import replace
 from pathlib import Path
@@ -14,7 +13,7 @@ from typing import IO
 
 from deploy.launch.plan import Plan, make_plan
 from deploy.launch.supervisor import Launcher, Outcome
-from deploy.running import announce, withdraw
+from deploy.running import RAN, announce, withdraw
 from miucb_world.kernel.keys import KeyFileError, read_key_file, write_key_file
 from miucb_world.kernel.scenario import ScenarioError, load_team_file, runtime_spec
 from miucb_world.results import format_metrics
@@ -65,8 +64,7 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
         return 2
     try:  # now, not once the children run: a bad --out is bad input
         plan.out_dir.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=plan.out_dir):
-            pass
+        (plan.out_dir / RAN).write_text(plan.ran)  # `miucb plot DIR` needs no --team
     except OSError as e:
         print(f"miucb: output directory {plan.out_dir}: cannot create it or files in it "
               f"({e.strerror or e})", file=err)

@@ -33,6 +33,7 @@ import numpy as np
 
 from deploy.plot.style import ROLE_MARKERS, robot_colors, role_class
 from deploy.plot.terms import draw_terms, history_terms
+from deploy.running import RAN
 from miucb_agent.belief import Belief
 from miucb_agent.core import reading_from, team_belief
 from miucb_world.kernel.scenario import Scenario, TaskSensor
@@ -61,6 +62,7 @@ class Run:
     robots: list[str] | None = None
     # (step, robot -> (MI part, delta x CGF part)) of the chosen plans, where recorded
     terms: list[tuple[int, dict[str, tuple[float, float]]]] = field(default_factory=list)
+    ran: Path | None = None  # the scenario the run was made with (`miucb up` keeps it), if any
 
 
 @dataclass
@@ -74,9 +76,23 @@ class Frame:
 # ---- reading the run ---------------------------------------------------------------------------
 
 def load_run(path: str | Path) -> Run:
+    """A run from its ledger or results JSON, or from the output directory of `miucb up` that
+    holds them (its ledger, else its results), with the scenario kept beside them."""
     p = Path(path)
+    if p.is_dir():
+        found = [p / n for n in ("ledger.sqlite", "results.json") if (p / n).is_file()]
+        if not found:
+            raise PlotError(f"{p}: a directory without ledger.sqlite or results.json")
+        p = found[0]
     if not p.is_file():
         raise PlotError(f"{p}: no such file")
+    run = _load(p)
+    if (p.parent / RAN).is_file():
+        run.ran = p.parent / RAN
+    return run
+
+
+def _load(p: Path) -> Run:
     with open(p, "rb") as f:
         head = f.read(16)
     if head.startswith(b"SQLite format 3"):
@@ -138,10 +154,17 @@ def _load_ledger(p: Path) -> Run:
 
 
 def find_scenario(run: Run, team: str | None) -> Scenario:
-    """The scenario from `team`, else from the shipped team of the run's scenario name."""
+    """The scenario from `team`, else the one the run kept (`miucb up`'s scenario.json), else
+    the shipped team of the run's scenario name."""
     from deploy.teamfile import find_team_file
     from miucb_world.kernel.scenario import ScenarioError, load_team_file
 
+    if team is None and run.ran is not None:
+        try:
+            return Scenario.model_validate_json(run.ran.read_text())
+        except (OSError, ValueError) as e:
+            raise PlotError(f"{run.ran}: not the scenario of a run ({e}); pass --team FILE"
+                            ) from None
     try:
         path = find_team_file(team or run.scenario)
         scenario, _ = load_team_file(path)
