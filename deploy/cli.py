@@ -6,7 +6,6 @@ import argparse
 import logging
 import os
 import sys
-from pathlib import Path
 
 from deploy.argtypes import budgets as _budgets
 from deploy.argtypes import endpoint as _endpoint
@@ -18,283 +17,23 @@ from deploy.argtypes import positive_int as _positive_int
 from deploy.argtypes import seconds as _seconds
 from deploy.argtypes import security_arguments as _security_arguments
 from deploy.argtypes import walls as _walls
-from deploy.launch.commands import cmd_agent, cmd_world, signed
-from deploy.teamfile import DEFAULT_ENDPOINT, load_team
+from deploy.handlers import (
+    cmd_bench,
+    cmd_experiment,
+    cmd_fault,
+    cmd_keys,
+    cmd_monitor,
+    cmd_plot,
+    cmd_record,
+    cmd_simulate,
+    cmd_up,
+)
+from deploy.launch.commands import cmd_agent, cmd_world
+from deploy.teamfile import DEFAULT_ENDPOINT
 from miucb_world.kernel.scenario import MissionSpec
 
 TEAMFILE_HELP = ("team file (YAML), e.g. deploy/teams/paper-two-robots.yaml, or the name of a "
                  "shipped team, e.g. paper-two-robots")
-
-
-def cmd_simulate(args: argparse.Namespace) -> int:
-    from deploy.simulate import format_metrics, simulate
-    from miucb_world.kernel.geometry import GridMap
-    from miucb_world.kernel.places import cell_place, metres
-
-    scenario, _, _ = load_team(args.teamfile)
-    overrides = {}
-    if args.objective:
-        overrides["mission"] = {"objective": args.objective}
-    if overrides:
-        scenario = scenario.with_overrides(**overrides)
-    grid = GridMap(scenario.map)
-    total = scenario.mission.steps
-
-    def progress(rec, world):
-        if args.quiet:
-            return
-        poses = "  ".join(f"{r} {metres(p)}" for r, p in rec.poses.items())
-        new = "".join(f"  +confirmed {cell_place(c, grid.nx, grid.cell)} by {r}"
-                      for c, r in rec.confirmed)
-        print(f"step {rec.step:3d}/{total}  confirmed {len(world.confirmed)}/"
-              f"{len(world.targets)}  {poses}{new}", flush=True)
-
-    res = simulate(scenario, args.seed, progress)
-    print(format_metrics(res, grid.nx, grid.cell))
-    if args.json:
-        res.dump(args.json)
-        print(f"wrote {args.json}")
-    return 0
-
-
-def cmd_keys(args: argparse.Namespace) -> int:
-    from miucb_world.kernel.keys import KeyFileError, write_key_file
-
-    try:
-        path = write_key_file(args.output, overwrite=args.force)
-    except (KeyFileError, OSError) as e:
-        print(f"miucb keys: {e}", file=sys.stderr)
-        return 1
-    print(f"wrote a new mission key to {path} (mode 0600); give it to every process of the "
-          f"mission: --key-file {path} or MIUCB_KEY_FILE={path}")
-    return 0
-
-
-def cmd_up(args: argparse.Namespace) -> int:
-    from deploy.launch.up import run_up
-
-    return run_up(args.teamfile, args.seed, args.port, args.out, args.timeout,
-                  key_file=args.key_file, insecure=args.insecure)
-
-
-def cmd_bench(args: argparse.Namespace) -> int:
-    if args.scale:
-        from deploy.bench.scale import run_scale
-
-        return run_scale(sizes=args.scale, steps=args.steps)
-    if args.wall and not args.quality:
-        print("miucb bench: --wall goes with --quality", file=sys.stderr)
-        return 2
-    if args.quality and args.wall:
-        from deploy.bench.quality import run_equal_time
-
-        run_equal_time(seeds=args.seeds, walls=args.wall)
-        return 0
-    if args.quality:
-        from deploy.bench.quality import run_quality
-
-        if args.planner:
-            print(f"planner settings changed on every row: {dict(args.planner)}")
-        run_quality(seeds=args.seeds, budgets=args.budgets,
-                    planner=dict(args.planner), remake=args.remake_states)
-        return 0
-    from deploy.bench.speed import run_bench
-
-    return run_bench(quick=args.quick, seconds=args.seconds)
-
-
-def _verifier(key_file: str | None, target, who: str):
-    """The signature check for `monitor`/`record --key-file` (None without the option: a key in
-    the environment does not turn checks on); False after printing why the key is bad."""
-    if not key_file:
-        return None
-    from miucb_world.kernel.keys import KeyFileError, read_key_file
-    from miucb_world.kernel.security import monitor_verifier
-
-    try:
-        return monitor_verifier(read_key_file(key_file), target.mission, target.robots)
-    except KeyFileError as e:
-        print(f"miucb {who}: {e}", file=sys.stderr)
-        return False
-
-
-def _target(args: argparse.Namespace, who: str, wait: bool = False):
-    """Where `monitor`, `record` or `fault` attaches (deploy/watch/client.py); None after saying why
-    there is nothing running where --run points. `wait` (monitor, record): a --run DIR whose
-    `up` has not started yet is waited for (no endpoint yet: the watching loop looks for it),
-    so they may be started first."""
-    from deploy.running import NotRunning, OtherMission
-    from deploy.watch.client import Target, attach_target
-
-    team = getattr(args, "team", None) or getattr(args, "teamfile", None)
-    try:
-        return attach_target(team, args.connect, args.mission, args.run)
-    except NotRunning as e:
-        if not (wait and args.run and not args.connect) or isinstance(e, OtherMission):
-            print(f"miucb {who}: {e}", file=sys.stderr)
-            return None
-        print(f"miucb {who}: waiting for a 'miucb up' in {args.run} (none is running there "
-              "yet)", file=sys.stderr, flush=True)
-        there = attach_target(team, None, args.mission)
-        return Target([], there.mission, there.robots, team_file=there.team_file)
-
-
-def _relocate(args: argparse.Namespace, mission: str | None):
-    """Without --connect: where the mission is announced now (by its `up`, in --run DIR or by
-    name; deploy/running.py), so that an `up` started after the tool, or the next `up` of the
-    mission with --follow, is found on whatever port it has."""
-    if args.connect or not (mission or args.run):
-        return None
-    from deploy.running import NotRunning, find, find_run
-
-    def where() -> list[str] | None:
-        try:
-            up = find_run(args.run) if args.run else find(mission)
-        except NotRunning:
-            return None
-        if up is None or (mission and up.mission != mission):
-            return None
-        return [up.endpoint]
-
-    return where
-
-
-def _scenario(target, who: str):
-    """The mission's scenario for the Foxglove channels: the team file given (checked when the
-    target was found), else the one the running `miucb up` announced; None if neither (or the
-    announced one no longer loads: said why)."""
-    if target.team_file is None:
-        return None
-    from miucb_world.kernel.scenario import ScenarioError, load_team_file
-
-    try:
-        return load_team_file(target.team_file)[0]
-    except ScenarioError as e:
-        print(f"miucb {who}: the running mission's team file: {e}", file=sys.stderr)
-        return None
-
-
-def cmd_monitor(args: argparse.Namespace) -> int:
-    from deploy.watch.client import mission_keyexpr
-    from deploy.watch.monitor import run_monitor
-
-    if not args.foxglove and (args.port is not None or args.host is not None):
-        print("miucb monitor: --port and --host go with --foxglove", file=sys.stderr)
-        return 2
-    target = _target(args, "monitor", wait=True)
-    if target is None:
-        return 1
-    mode = "json" if args.json else "table" if args.table else "lines"
-    verify = _verifier(args.key_file, target, "monitor")
-    if verify is False:
-        return 2
-    if args.foxglove:
-        from deploy.watch.foxglove_live import DEFAULT_HOST, DEFAULT_PORT, run_foxglove
-
-        scenario = _scenario(target, "monitor")
-        if scenario is None:
-            print("miucb monitor: --foxglove draws the mission with its team file: give --team "
-                  "FILE (or --run DIR, or the mission's name, of a running 'miucb up')",
-                  file=sys.stderr)
-            return 2
-        return run_foxglove(args.keyexpr or mission_keyexpr(target.mission), target.endpoints,
-                            scenario, host=args.host or DEFAULT_HOST,
-                            port=DEFAULT_PORT if args.port is None else args.port,
-                            duration=args.duration, verify=verify, follow=args.follow,
-                            relocate=_relocate(args, target.mission))
-    return run_monitor(args.keyexpr or mission_keyexpr(target.mission), target.endpoints,
-                       mode=mode, full=args.full, duration=args.duration, robots=target.robots,
-                       verify=verify, follow=args.follow,
-                       relocate=_relocate(args, target.mission), grid=target.grid)
-
-
-def cmd_record(args: argparse.Namespace) -> int:
-    from deploy.watch.client import mission_keyexpr
-    from deploy.watch.record import run_record
-
-    target = _target(args, "record", wait=True)
-    if target is None:
-        return 1
-    verify = _verifier(args.key_file, target, "record")
-    if verify is False:
-        return 2
-    return run_record(args.output, target.endpoints, mission_keyexpr(target.mission),
-                      mission=target.mission, duration=args.duration, verify=verify,
-                      follow=args.follow, relocate=_relocate(args, target.mission),
-                      scenario=_scenario(target, "record"))
-
-
-def cmd_plot(args: argparse.Namespace) -> int:
-    from deploy.plot.mission import PlotError, plot
-
-    png = args.output
-    if png is None and args.gif is None and args.terms is None:
-        png = str(Path(args.run).with_suffix(".png"))
-    if args.team:
-        load_team(args.team)  # a bad team file: one clear error, exit 2, as everywhere
-    try:
-        out = plot(args.run, team=args.team, png=png, gif=args.gif, step=args.step,
-                   terms=args.terms)
-    except PlotError as e:
-        print(f"miucb plot: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:  # the default output next to the input may not be writable
-        print(f"miucb plot: cannot write {e.filename or png}: {e.strerror or e}", file=sys.stderr)
-        return 1
-    last = out["frames"][-1].step
-    for what, path in ((f"step {out['step']} of {last}", png), ("all steps", args.gif),
-                       ("the chosen plans' MI and delta x CGF parts", args.terms)):
-        if path:
-            print(f"wrote {path} ({what})")
-    return 0
-
-def cmd_experiment(args: argparse.Namespace) -> int:
-    from .experiment import run_experiment
-
-    return run_experiment(args)
-
-
-def cmd_fault(args: argparse.Namespace) -> int:
-    from deploy.watch.fault import check_command, command_from_args, send_command
-
-    target = _target(args, "fault")
-    if target is None:
-        return 1
-    if not target.mission:
-        print("miucb fault: give the mission's team file, --run DIR or --mission",
-              file=sys.stderr)
-        return 2
-    try:
-        cmd = command_from_args(args)
-        check_command(cmd, target.robots)
-    except ValueError as e:
-        print(f"miucb fault: {e}", file=sys.stderr)
-        return 2
-    wrap = verify = None
-    if not args.insecure:  # signed as the mission's "control" identity when a key is given
-        from miucb_world.kernel.keys import KeyFileError, Keyring, load_master_key
-        from miucb_world.kernel.security import monitor_verifier
-
-        try:  # --key-file, else --run's, else the environment's, else the running `up`'s own
-            run_key = target.key_file if args.run and not args.key_file else None
-            master = load_master_key(args.key_file or run_key)
-            if master is None and target.key_file:
-                master = load_master_key(target.key_file)
-        except KeyFileError as e:
-            print(f"miucb fault: {e}", file=sys.stderr)
-            return 2
-        if master is not None:
-            keyring = Keyring(master, target.mission, target.robots)
-            wrap = lambda bus: signed(bus, keyring, "control", "")  # noqa: E731
-            verify = monitor_verifier(master, target.mission, target.robots)
-        else:
-            print("miucb fault: no mission key (--key-file, --run DIR, $MIUCB_KEY_FILE or "
-                  "$MIUCB_KEY): the command goes out unsigned, and a signed mission (the "
-                  "default of 'miucb up', key in DIR/mission.key) refuses it", file=sys.stderr)
-    return send_command(cmd, target.endpoints, target.mission, wait=args.wait, wrap=wrap,
-                        verify=verify, out=lambda line: print(line, flush=True),
-                        err=lambda line: print(line, file=sys.stderr, flush=True),
-                        expect=target.robots, ack_wait=args.ack_wait)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -399,8 +138,8 @@ def _add_bench(sub: _Commands) -> None:
                        "peak memory of one planner, on the paper scenarios and a scaling table; "
                        "each row also times a plain dense evaluation of the same objective, the "
                        "same planner with its tree walk in Python (and checks it made the same "
-                       "plan) and on the pure numpy path, in the same run, and prints the "
-                       "ratios. Then plan quality: at fixed "
+                       "plan) and the reference planner (Python walk, numpy scoring), in the "
+                       "same run, and prints the ratios. Then plan quality: at fixed "
                        "states of the paper teams and the 40x40 four-robot row, the exact value "
                        "of the sequence the planner would act on after 100 to 1,000 rollouts "
                        "(4 seeds; --quality: 8, to 10,000), against a much stronger reference "
@@ -418,8 +157,9 @@ def _add_bench(sub: _Commands) -> None:
                    "scored (default 100,300,1000,3000,10000; the team file's budget is added)")
     b.add_argument("--wall", type=_walls, metavar="S,S,...",
                    help="with --quality: instead of the anytime curves, plan for these "
-                   "seconds of CPU time (e.g. 0.1,0.5) with the compiled planner and with its "
-                   "pure numpy path from the same seeds, and compare the chosen plans' values")
+                   "seconds of CPU time (e.g. 0.1,0.5) with the compiled planner and with the "
+                   "numpy reference planner from the same seeds, and compare the chosen plans' "
+                   "values")
     b.add_argument("--planner", type=_planner_setting, action="append", default=[],
                    metavar="KEY=VALUE", help="with --quality: change a planner setting of "
                    "every row (repeatable), e.g. rollout_random=1 for uniform random rollouts")

@@ -15,14 +15,15 @@ The tree is stored as parallel lists indexed by node id (root is 0): cheap to wa
 
 Three classes, one algorithm:
 - `CompiledDecMCTS` (decmcts_compiled.py) is the production planner, the one every agent and
-  every experiment runs: this class with its tree walk compiled (kernels.py);
-- `DecMCTS` (here) is the reference: the same walk in Python, read by the algorithm's tests and
-  held to the compiled one bit for bit (tests/test_walk_kernel.py plays both through whole
-  missions); it scores rollouts with the compiled scorer (rollout_kernel.py) so that the two
-  can be equal to the bit;
-- `PureDecMCTS` (end of this file) scores rollouts with numpy's formulas (objectives.py)
-  instead, equal to rounding: the check that the compiled scorer computes the objective
-  (tests/test_rollout_kernel.py) and the baseline `miucb bench` times the others against.
+  every experiment runs: the tree walk compiled (kernels.py), plans scored by the compiled
+  kernel (rollout_kernel.py);
+- `DecMCTS` (here) is the reference, the algorithm as it reads: the walk in Python, plans
+  scored by numpy's formulas (objectives.py, checked against brute force). The algorithm's
+  tests read its tree; `miucb bench` times the others against it (the `numpy/s` column);
+- `KernelScoredDecMCTS` (decmcts_scored.py) is this walk scoring with the compiled kernel:
+  numpy and the kernel agree only to rounding, so the compiled walk is held to this one bit
+  for bit (tests/test_walk_kernel.py plays both through whole missions), and the kernel to
+  numpy's formulas to 1e-12 (tests/test_rollout_kernel.py).
 """
 
 from __future__ import annotations
@@ -63,7 +64,6 @@ from .objectives import (
     plan_footprint,
     plan_terms,
 )
-from .rollout_kernel import RolloutScorer, packed
 
 PLANNER_VERSION = 7  # raise on any change that changes plans: experiment results key on it
 # (5: version 3 with rollouts and q updates scored by the compiled kernel, equal to rounding;
@@ -263,7 +263,10 @@ class _LookGain:
 
 
 class DecMCTS:
-    compiled = True  # rollouts scored by the compiled kernel (rollout_kernel.py), else by numpy
+    """The reference Dec-MCTS: the tree walk in Python, every rollout and q-update evaluation
+    scored by numpy's formulas (objectives.py). Subclasses change how plans are scored
+    (`_score_rollout`, `_own_plan`, `_plan_value`, `_build_field`) or walked (`_grow`), never
+    what they are worth."""
 
     def __init__(self, scenario: Scenario, robot: str, seed: int, grid: GridMap | None = None,
                  params: PlannerParams | None = None):
@@ -279,8 +282,6 @@ class DecMCTS:
         self._sensor_fps: dict[int, Footprints] = {}
         self.motion = self._motion(spec.step)
         self.scout, self.task = self._footprints(spec)
-        self._scorer = RolloutScorer(self.grid.n, self.scout, self.task) if self.compiled \
-            else None
         # mi_ucb_exact: footprints carry the scout looks' seen-count pmf (set_values keeps it
         # in step with the objective planned for)
         self._counts = scenario.mission.objective == EXACT
@@ -332,8 +333,6 @@ class DecMCTS:
         self.motion = self._motions[self.motion.step]
         self.scout = None if self.scout is None else swap[id(self.scout)]
         self.task = None if self.task is None else swap[id(self.task)]
-        if self.compiled:  # footprints the new obstacles may change: made again as needed
-            self._scorer = RolloutScorer(grid.n, self.scout, self.task)
         for tm in self._absent.values():  # every teammate, present or not
             tm.motion = self._motions[tm.motion.step]
             tm.scout = None if tm.scout is None else swap[id(tm.scout)]
@@ -377,8 +376,6 @@ class DecMCTS:
         self.g2l[self.window] = np.arange(len(self.window))
         self._scout_w = WindowFootprints(self.scout, self.g2l) if self.scout else None
         self._task_w = WindowFootprints(self.task, self.g2l) if self.task else None
-        if self._scorer is not None:
-            self._scorer.set_window(self.window, self.g2l)
         self._local_values = None if self.values is None else self.values.restrict(self.window)
         self._field_bytes = 0
         self.fmin, self.fmax = math.inf, -math.inf
@@ -387,11 +384,9 @@ class DecMCTS:
         self.beta = self.params.beta0
         self._rollouts = 0
         self._updates = 0
-        # what the q update needs to score a sequence again: its cells (compiled) or footprint
+        # what the q update needs to score a sequence again (`_own_plan`)
         self._own_cache: dict[tuple[int, ...], list[int] | PlanFootprint] = {}
         self._field_cache: dict[tuple, TeamField | SimpleNamespace] = {}
-        self._dense_rows: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
-        self._local_plans: dict[tuple[str, int], list[PlanFootprint]] = {}  # mi_ucb_exact
         self._eval_cache: dict[tuple, float] = {}
         self._cond: dict[tuple[int, ...], float] = {}  # E_q[f | x] per x, see _update_distribution
         self._cond_for: tuple | None = None  # (teammate samples, reward range) it holds for
@@ -506,71 +501,20 @@ class DecMCTS:
         return [self._sample_combo() for _ in range(k)]
 
     def _field(self, combo: tuple) -> TeamField | SimpleNamespace:
-        """The teammates' field for one sampled combo: a TeamField (numpy path) or its packed
-        rows only (compiled path), cached per epoch."""
+        """The teammates' field for one sampled combo (`_build_field`), cached per epoch."""
         f = self._field_cache.get(combo)
         if f is None:
             if self._field_bytes > FIELD_CACHE_BYTES:
                 self._field_cache.clear()
                 self._field_bytes = 0
-            if self.compiled:
-                f = self._packed_field(combo)
-            else:
-                fps = [localize(self.teammates[r].footprints[i], self.g2l) for r, _, i in combo]
-                f = TeamField(self._local_values, fps)
-            self._field_cache[combo] = f
+            f = self._field_cache[combo] = self._build_field(combo)
             self._field_bytes += f.nbytes
         return f
 
-    def _packed_field(self, combo: tuple) -> SimpleNamespace:
-        """The compiled path's TeamField: only its packed rows (w_scout, z, base), built from
-        each teammate plan's dense window log-miss (kept per epoch), in the same order of
-        additions as TeamField, so the same values. With many teammates most sampled combos are
-        new, and building them sparsely was half a step's time."""
-        v = self._local_values
-        if v.exact:
-            return self._packed_exact(combo)
-        ls, lt = np.zeros(len(self.window)), np.zeros(len(self.window))
-        for r, version, i in combo:
-            rows = self._dense_rows.get((r, version))
-            if rows is None:
-                rows = self._dense_rows[(r, version)] = self._dense_plans(self.teammates[r])
-            ls += rows[0][i]
-            lt += rows[1][i]
-        out = np.empty((3, len(self.window)))
-        miss_s, miss_t = exp(ls), exp(lt)
-        np.multiply(miss_s, v.info, out=out[0])
-        if v.kind in ("expectimax", "info"):
-            np.multiply(miss_t, v.open_p, out=out[1])
-            out[2] = 0.0
-        else:
-            np.multiply(miss_t, v.a, out=out[1])
-            log1p(v.a - out[1], out=out[2])
-        return SimpleNamespace(packed=out, nbytes=out.nbytes)
-
-    def _packed_exact(self, combo: tuple) -> SimpleNamespace:
-        """`_packed_field` under mi_ucb_exact: a TeamField of the combo's window footprints
-        (kept per teammate version), packed for a plan of up to `horizon` poses. Built as the
-        pure path builds it, so the same values."""
-        fps = []
-        for r, version, i in combo:
-            local = self._local_plans.get((r, version))
-            if local is None:
-                local = self._local_plans[(r, version)] = [
-                    localize(f, self.g2l) for f in self.teammates[r].footprints]
-            fps.append(local[i])
-        out = packed(TeamField(self._local_values, fps), self.params.horizon)
-        return SimpleNamespace(packed=out, nbytes=out.nbytes)
-
-    def _dense_plans(self, tm: _Teammate) -> tuple[np.ndarray, np.ndarray]:
-        """Each of a teammate's plans as dense (scout, task) log-miss over the window."""
-        n = len(self.window)
-        ds, dt = np.zeros((len(tm.footprints), n)), np.zeros((len(tm.footprints), n))
-        for k, f in enumerate(tm.footprints):
-            lf = localize(f, self.g2l)
-            ds[k, lf.scout_cells] = lf.scout_logmiss
-            dt[k, lf.task_cells] = lf.task_logmiss
-        return ds, dt
+    def _build_field(self, combo: tuple) -> TeamField | SimpleNamespace:
+        """The team of the teammate plans `combo` over the window, as `_plan_value` reads it."""
+        fps = [localize(self.teammates[r].footprints[i], self.g2l) for r, _, i in combo]
+        return TeamField(self._local_values, fps)
 
     # ---- rollout policy -------------------------------------------------------------------------
     def _potential(self, scout_worth: np.ndarray, miss_t: np.ndarray) -> np.ndarray:
@@ -658,9 +602,6 @@ class DecMCTS:
         self._goal_moves: dict[tuple[Pose, int], tuple | None] = {}
         self._mean_field = TeamField(self._local_values, (), miss, self._mean_seen())
         self._h = self._potential(self._mean_field.w_scout, miss[1])
-        if self.compiled:
-            self._mean_packed = packed(self._mean_field, self.params.horizon)
-            self._scorer.set_values(self._local_values)
         self._gain = (_LookGain(self._mean_field, self._task_w, self._h, self.g2l)
                       if self.task is not None and self.scout is None else None)
 
@@ -828,13 +769,7 @@ class DecMCTS:
             # the best completion is judged on the teammates' mean field: one sampled plan
             # each is too noisy a judge (a rare plan of theirs that leaves a target open makes
             # a lucky score that no other draw repeats)
-            sampled = self._field(self._sample_combo())
-            if self.compiled:  # the same values, without building the footprint
-                own = None
-                f, fm = self._scorer.differences(cells, sampled.packed, self._mean_packed)
-            else:
-                own = self._own(cells)
-                f, fm = differences(sampled, self._mean_field, own)
+            own, f, fm = self._score_rollout(cells)
         else:
             own, f, fm = None, 0.0, 0.0
         self.evaluations += 1
@@ -862,7 +797,16 @@ class DecMCTS:
                 self.seq[k] = seq
         if seq is not None and cells and self._offer(seq, fm):
             # X may take it: the q update scores it again
-            self._own_cache[seq] = cells if own is None else own
+            self._own_cache[seq] = own
+
+    def _score_rollout(self, cells: list[int]) -> tuple[list[int] | PlanFootprint, float, float]:
+        """A rollout standing in `cells` in turn: what `_plan_value` takes of it (`_own_plan`),
+        its difference reward against one sampled plan per teammate, and against the
+        teammates' mean field."""
+        sampled = self._field(self._sample_combo())
+        own = self._own_plan(cells)
+        f, fm = differences(sampled, self._mean_field, own)
+        return own, f, fm
 
     def _offer(self, seq: tuple[int, ...], value: float) -> bool:
         """A node's new best completion: into the top-N if it ranks there (True if it went
@@ -932,9 +876,7 @@ class DecMCTS:
             own = self._own_cache.get(seq)
             if own is None:
                 poses = self.motion.rollout_poses(self.root_pose, seq)
-                own = [self.grid.cell_of(x) for x in poses]
-                if not self.compiled:
-                    own = self._own(own)
+                own = self._own_plan([self.grid.cell_of(x) for x in poses])
                 self._own_cache[seq] = own
             v = self._plan_value(own, combo)
             self.evaluations += 1
@@ -947,12 +889,13 @@ class DecMCTS:
         """Empty the cache of (sequence, teammate plans) evaluations."""
         self._eval_cache.clear()
 
+    def _own_plan(self, cells: list[int]) -> list[int] | PlanFootprint:
+        """The own plan standing in `cells` in turn, as `_plan_value` takes it: its footprint."""
+        return self._own(cells)
+
     def _plan_value(self, own: list[int] | PlanFootprint, combo: tuple) -> float:
         """The own plan's difference reward against teammate plans `combo`."""
-        field = self._field(combo)
-        if self.compiled:
-            return self._scorer.differences(own, field.packed, field.packed)[0]
-        return field.difference(own)
+        return self._field(combo).difference(own)
 
     # ---- what the benches measure (deploy/bench), without the planner's private names ------
     @property
@@ -973,7 +916,7 @@ class DecMCTS:
     def plan_value(self, cells: list[int], combo: tuple) -> float:
         """The difference reward of this robot standing in `cells` in turn against the
         teammate plans `combo`, scored as the planner scores its rollouts."""
-        return self._plan_value(cells if self.compiled else self._own(cells), combo)
+        return self._plan_value(self._own_plan(cells), combo)
 
     def _update_distribution(self) -> None:
         if len(self.X) < 2:
@@ -1103,10 +1046,3 @@ class DecMCTS:
     @property
     def tree_size(self) -> int:
         return len(self.n)
-
-
-class PureDecMCTS(DecMCTS):
-    """The same planner with rollouts scored by numpy alone: the reference the compiled path is
-    tested and benchmarked against."""
-
-    compiled = False

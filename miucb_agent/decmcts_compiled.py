@@ -1,12 +1,13 @@
 """Dec-MCTS with its tree walk compiled (kernels.py, numba): the planner every agent
-runs. It makes the same plans as `DecMCTS`, bit for bit (tests/test_walk_kernel.py plays the two
-through whole missions), from a tree held in numpy arrays instead of Python lists.
+runs. It makes the same plans as `KernelScoredDecMCTS` (the Python walk scored by the same
+kernel), bit for bit (tests/test_walk_kernel.py plays the two through whole missions), from a
+tree held in numpy arrays instead of Python lists.
 
 The Python side keeps what is rare or needs Python's own floats: the teammate epoch (potential,
 hotspots, mean field), the q update and X resample, and filling the kernel's tables when a call
 reports one missing (a pose's legal moves, a cell's ring, a hotspot move, a task-only robot's
-camera footprint, a teammate field under the exact MI, a cell's footprints). `DecMCTS` stays the
-reference: its tree is the one the algorithm's tests read, and `miucb bench` times both.
+camera footprint, a teammate field under the exact MI, a cell's footprints). `DecMCTS`
+(numpy-scored) stays the reference the algorithm's tests read; `miucb bench` times all three.
 """
 
 from __future__ import annotations
@@ -30,8 +31,8 @@ from .decmcts import (
     GOALS,
     KEEP_WEIGHT,
     MOMENTUM,
-    DecMCTS,
 )
+from .decmcts_scored import KernelScoredDecMCTS
 from .mersenne import SharedRandom
 from .objectives import PlanFootprint
 
@@ -51,8 +52,8 @@ def _grown(a: np.ndarray, size: int, axis: int, fill) -> np.ndarray:
     return out
 
 
-class CompiledDecMCTS(DecMCTS):
-    """`DecMCTS` with `_grow` run by the compiled walk, a batch of rollouts per call."""
+class CompiledDecMCTS(KernelScoredDecMCTS):
+    """`KernelScoredDecMCTS` with `_grow` run by the compiled walk, a batch of rollouts per call."""
 
     def __init__(self, *args, **kwargs):
         self._grow_batch, self._store_field, self._slot_of = kern.grow, kern.store_field, \
@@ -311,8 +312,9 @@ class CompiledDecMCTS(DecMCTS):
             self._zw = v.open_p if v.kind in ("expectimax", "info") else v.a
 
     def _dense_stack(self, tms: list, w: int) -> None:
-        """Every teammate plan's dense window log-miss (`DecMCTS._dense_plans`) stacked as
-        (teammate, plan, cell) arrays; a teammate whose version is unchanged keeps its rows."""
+        """Every teammate plan's dense window log-miss (`KernelScoredDecMCTS._dense_plans`)
+        stacked as (teammate, plan, cell) arrays; a teammate whose version is unchanged keeps
+        its rows."""
         plans = max([len(tm.footprints) for tm in tms], default=1)
         shape = (len(tms), plans, w)
         robots = [tm.robot for tm in tms]
@@ -384,7 +386,8 @@ class CompiledDecMCTS(DecMCTS):
         return out.tolist()
 
     def _plan_value(self, own: list[int], combo: tuple) -> float:
-        """`DecMCTS._plan_value` by the lazy-field kernel (the exact MI keeps the pool)."""
+        """`KernelScoredDecMCTS._plan_value` by the lazy-field kernel (the exact MI keeps the
+        pool)."""
         if self._local_values.exact or [(r, v) for r, v, _ in combo] != self._tm_ids:
             return super()._plan_value(own, combo)
         sc = self._scorer
@@ -443,7 +446,7 @@ class CompiledDecMCTS(DecMCTS):
 
     def _field(self, combo: tuple) -> SimpleNamespace:
         """The teammates' field for one combo, from the pool the walk draws on under the
-        exact MI (the q update and the rollouts share it): `DecMCTS._field`'s values."""
+        exact MI (the q update and the rollouts share it): `KernelScoredDecMCTS._field`'s values."""
         if not self._local_values.exact or [(r, v) for r, v, _ in combo] != self._tm_ids:
             return super()._field(combo)
         idx = np.array([i for _, _, i in combo], dtype=np.int64)
@@ -527,6 +530,6 @@ def load_kernels() -> None:
                      np.zeros((1, 1), dtype=np.int64))
 
 
-def planner_class(spec: RobotSpec) -> type[DecMCTS]:
+def planner_class(spec: RobotSpec) -> type[CompiledDecMCTS]:
     """The planner a robot runs: the compiled walk, whatever its roles."""
     return CompiledDecMCTS

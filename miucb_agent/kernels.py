@@ -179,7 +179,7 @@ def fold(acc, touched, nt, ns, n, fa, ds, dt, combo, info, zw, fb, av, mode, del
     `both` (else 0). fb is packed (rows w_scout, z, base); so is fa, unless `lazy`: then f_a's
     field is made only where the rollout looks, from the teammates' dense window log-miss rows,
     ds[t, combo[t]] (scout) and dt (task), added in teammate order, then exp (the ops and order
-    of `DecMCTS._packed_field`; libm's exp and log1p are numpy's under the package's AVX2 pin;
+    of `KernelScoredDecMCTS._packed_field`; the C library's exp and log1p, as numerics.py's;
     exp(0) is 1 exactly, so a cell no teammate looks at skips it). zw: the z row's cell weight
     (open_p under expectimax and info, a under MI-UCB); info: the scout row's."""
     ra = 0.0

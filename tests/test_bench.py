@@ -17,7 +17,7 @@ def test_a_bench_row_measures_both_paths_and_the_evaluations_agree():
     r = bench_row("scale-40-2-4", sc, 0.05)
     assert r["max_abs_err"] < 1e-9  # the compiled kernel against the dense objective
     for k in ("iter_per_s", "fast_eval_per_s", "dense_eval_per_s", "step_iter_per_s",
-              "walk_iter_per_s", "pure_iter_per_s"):
+              "walk_iter_per_s", "numpy_iter_per_s"):
         assert math.isfinite(r[k]) and r[k] > 0, k
     assert r["same_plan"]  # the compiled walk and the Python walk planned alike
     assert format_row(r).startswith("scale-40-2-4")
@@ -32,5 +32,5 @@ def test_the_exact_mi_row_runs_and_its_fast_evaluation_is_the_dense_one():
         mission={"objective": "mi_ucb_exact"}, planner={"iterations": 200})
     r = bench_row("paper-two-robots/exact", sc, 0.05)
     assert r["max_abs_err"] < 1e-9  # the compiled kernel against the dense exact objective
-    assert math.isfinite(r["step_iter_per_s"]) and r["pure_iter_per_s"] > 0
+    assert math.isfinite(r["step_iter_per_s"]) and r["numpy_iter_per_s"] > 0
     assert r["same_plan"]

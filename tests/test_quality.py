@@ -158,9 +158,9 @@ def test_equal_time_compares_the_two_paths_from_the_same_seeds():
     assert [x["seconds"] for x in r["rows"]] == [0.02, 0.06]
     first, second = r["rows"]
     for x in r["rows"]:
-        assert x["compiled_worst"] <= x["compiled_mean"] and x["pure_worst"] <= x["pure_mean"]
-        assert math.isclose(x["diff"], x["compiled_mean"] - x["pure_mean"], abs_tol=1e-12)
+        assert x["compiled_worst"] <= x["compiled_mean"] and x["numpy_worst"] <= x["numpy_mean"]
+        assert math.isclose(x["diff"], x["compiled_mean"] - x["numpy_mean"], abs_tol=1e-12)
         assert x["no_lower"] == (x["diff"] + x["diff_sem"] >= 0)
     # anytime: the time is cumulative, so each path has done at least as many rollouts later
     assert second["compiled_rollouts"] >= first["compiled_rollouts"] >= 10
-    assert second["pure_rollouts"] >= first["pure_rollouts"] >= 10
+    assert second["numpy_rollouts"] >= first["numpy_rollouts"] >= 10

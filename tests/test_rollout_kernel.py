@@ -1,6 +1,7 @@
-"""The compiled rollout scorer against the pure numpy path it replaces in the planner's hot path
-(and, where a team objective exists, against the dense brute force): the same difference
-rewards for random own plans, teammates, beliefs, windows and objectives."""
+"""The compiled rollout scorer against numpy's formulas (objectives.py, what the reference
+planner `DecMCTS` scores with) in the planner's hot path (and, where a team objective exists,
+against the dense brute force): the same difference rewards for random own plans, teammates,
+beliefs, windows and objectives."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ import numpy as np
 import pytest
 
 from miucb_agent import objectives as ob
-from miucb_agent.decmcts import DecMCTS, PureDecMCTS
+from miucb_agent.decmcts import DecMCTS
+from miucb_agent.decmcts_scored import KernelScoredDecMCTS
 from miucb_agent.rollout_kernel import RolloutScorer, packed
 from miucb_world.kernel.geometry import Footprints, GridMap
 from miucb_world.kernel.scenario import ScoutSensor, TaskSensor, load_scenario
@@ -93,8 +95,7 @@ def test_compiled_planner_is_deterministic_and_its_values_are_the_pure_ones(kind
         mission={"objective": kind})
     plans = []
     for _ in range(2):
-        p = DecMCTS(sc, sc.robots[0].id, seed=3)
-        assert p.compiled and not PureDecMCTS.compiled
+        p = KernelScoredDecMCTS(sc, sc.robots[0].id, seed=3)
         b = random_belief(p.grid, np.random.default_rng(0), p_detect=0.9, p_false=0.03)
         p.set_values(ob.CellValues.from_belief(b, kind, 1.0))
         p.iterate(300)
@@ -110,6 +111,15 @@ def test_compiled_planner_is_deterministic_and_its_values_are_the_pure_ones(kind
             own = p._own([p.grid.cell_of(x) for x in poses])
             assert math.isclose(p._mean_field.difference(own), value, rel_tol=1e-12,
                                 abs_tol=1e-15)
+        # and each of X against sampled teammate plans: what the reference (numpy) planner
+        # gives the same plan against the same draw
+        for x in p.X:
+            cells = [p.grid.cell_of(c) for c in p.motion.rollout_poses(p.root_pose, x)]
+            for _ in range(5):
+                combo = p.sample_teammates()
+                pure = DecMCTS._build_field(p, combo).difference(p.footprint(cells))
+                assert math.isclose(p.plan_value(cells, combo), pure, rel_tol=1e-12,
+                                    abs_tol=1e-15)
     assert plans[0] == plans[1]  # same seed, same plan
 
 
@@ -122,13 +132,12 @@ def test_compiled_planners_teammate_fields_are_the_pure_ones_bit_for_bit():
     sc = scaling_scenario(40, 4, 8)
     agents, _ = warmed(sc)
     pl = agents[0].planner
-    assert pl.compiled
+    assert isinstance(pl, KernelScoredDecMCTS)
     checked = 0
     for _ in range(20):
         combo = pl._sample_combo()
         fast = pl._packed_field(combo).packed
-        fps = [ob.localize(pl.teammates[r].footprints[i], pl.g2l) for r, _, i in combo]
-        pure = packed(ob.TeamField(pl._local_values, fps))
+        pure = packed(DecMCTS._build_field(pl, combo))  # the reference's TeamField
         assert np.array_equal(fast, pure)
         checked += int(np.any(fast[0] != pl._local_values.info))  # a teammate changes it
     assert checked >= 10

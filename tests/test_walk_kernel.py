@@ -1,7 +1,8 @@
-"""The compiled tree walk (kernels.py, decmcts_compiled.py) against the Python walk it
-replaces (`decmcts.DecMCTS`): Python's random stream draw for draw, and the same plans, trees,
-evaluations and actions through whole missions, for every objective, with lost plans, learnt
-obstacles, teammates that leave and come back, and a robot that moves elsewhere than planned."""
+"""The compiled tree walk (kernels.py, decmcts_compiled.py) against the Python walk scored by
+the same kernel (`decmcts_scored.KernelScoredDecMCTS`): Python's random stream draw for draw,
+and the same plans, trees, evaluations and actions through whole missions, for every objective,
+with lost plans, learnt obstacles, teammates that leave and come back, and a robot that moves
+elsewhere than planned."""
 
 from __future__ import annotations
 
@@ -14,8 +15,8 @@ from deploy.bench.scenarios import scaling_scenario
 from deploy.simulate import lockstep
 from deploy.teamfile import shipped_team
 from miucb_agent.core import AgentCore
-from miucb_agent.decmcts import DecMCTS
 from miucb_agent.decmcts_compiled import CompiledDecMCTS, planner_class
+from miucb_agent.decmcts_scored import KernelScoredDecMCTS
 from miucb_agent.mersenne import SharedRandom
 from miucb_agent.objectives import CellValues
 from miucb_world.kernel.scenario import load_scenario
@@ -39,7 +40,7 @@ def test_the_shared_stream_is_pythons_draw_for_draw():
         assert shared.as_random().random() == py.random()
 
 
-def _state(pl: DecMCTS) -> tuple:
+def _state(pl: KernelScoredDecMCTS) -> tuple:
     return (pl.X, pl.q, pl.tree_size, pl.evaluations, pl.fmin, pl.fmax, pl.resamples,
             pl.x_changes, pl.rng.getstate()[1], pl.best_action())
 
@@ -71,12 +72,12 @@ def test_the_compiled_walk_plays_whole_missions_as_the_python_walk(case):
     sc = make()
     robots = [r.id for r in sc.robots]
     compiled = lockstep(sc, 3, drop)
-    python = lockstep(sc, 3, drop, planner=DecMCTS)
+    python = lockstep(sc, 3, drop, planner=KernelScoredDecMCTS)
     steps = 0
     for (rec_c, _, agents_c), (rec_p, _, agents_p) in zip(compiled, python, strict=True):
         for r in robots:
             assert type(agents_c[r].planner) is CompiledDecMCTS
-            assert type(agents_p[r].planner) is DecMCTS
+            assert type(agents_p[r].planner) is KernelScoredDecMCTS
             assert _state(agents_c[r].planner) == _state(agents_p[r].planner), (case, steps, r)
         if rec_c is not None:
             assert rec_c == rec_p
@@ -91,7 +92,7 @@ def test_teammates_that_leave_come_back_and_move_change_both_walks_alike():
 
 
 def _play_events(sc, robot: str) -> None:
-    pair = [AgentCore(sc, robot, 5, planner=cls) for cls in (CompiledDecMCTS, DecMCTS)]
+    pair = [AgentCore(sc, robot, 5, planner=cls) for cls in (CompiledDecMCTS, KernelScoredDecMCTS)]
     others = [AgentCore(sc, r.id, 5) for r in sc.robots if r.id != robot]
     for a in others:
         a.think(200)

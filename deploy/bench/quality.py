@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from deploy.bench.probes import PROBE_SEED, ProbeState, states_for
-from miucb_agent.decmcts import DecMCTS, PureDecMCTS
+from miucb_agent.decmcts import DecMCTS
 from miucb_agent.decmcts_compiled import CompiledDecMCTS
 from miucb_agent.objectives import ExpectedDifference, localize
 from miucb_world.kernel.geometry import Pose
@@ -30,7 +30,7 @@ from miucb_world.kernel.scenario import Scenario
 BUDGETS = (100, 300, 1000, 3000, 10000)
 EXHAUSTIVE_MAX = 40_000  # sequences; above this the reference is beam search
 BEAM_WIDTH = 64
-WALLS = (0.1, 0.5)  # seconds of planning at which the compiled and the pure path are compared
+WALLS = (0.1, 0.5)  # seconds of planning: compiled planner against the numpy reference
 
 
 def fresh_planner(scenario: Scenario, state: ProbeState, seed: int,
@@ -262,9 +262,10 @@ def timed_trace(pl: DecMCTS, score: Scorer, walls: Iterable[float],
 
 def equal_time(scenario: Scenario, state: ProbeState, seeds: int,
                walls: tuple[float, ...] = WALLS) -> dict:
-    """The compiled planner against its pure numpy path at equal planning time, seed by seed
-    (the same seed on both; the order alternates so drift in the machine's speed is shared)."""
-    paths = {"compiled": CompiledDecMCTS, "pure": PureDecMCTS}
+    """The compiled planner against the numpy reference (DecMCTS) at equal planning time, seed
+    by seed (the same seed on both; the order alternates so drift in the machine's speed is
+    shared)."""
+    paths = {"compiled": CompiledDecMCTS, "numpy": DecMCTS}
     score = Scorer(fresh_planner(scenario, state, 0))
     for cls in paths.values():  # compile the kernel and fill the caches before any timing
         fresh_planner(scenario, state, 0, cls).iterate(20)
@@ -276,14 +277,14 @@ def equal_time(scenario: Scenario, state: ProbeState, seeds: int,
     rows = []
     for i, w in enumerate(walls):
         c = [v[i] for v, _ in got["compiled"]]
-        p = [v[i] for v, _ in got["pure"]]
+        p = [v[i] for v, _ in got["numpy"]]
         diff = [a - b for a, b in zip(c, p, strict=True)]
         sem = statistics.stdev(diff) / math.sqrt(len(diff)) if len(diff) > 1 else 0.0
         rows.append({
             "seconds": w, "compiled_mean": statistics.fmean(c), "compiled_worst": min(c),
-            "pure_mean": statistics.fmean(p), "pure_worst": min(p),
+            "numpy_mean": statistics.fmean(p), "numpy_worst": min(p),
             "compiled_rollouts": statistics.fmean(n[i] for _, n in got["compiled"]),
-            "pure_rollouts": statistics.fmean(n[i] for _, n in got["pure"]),
+            "numpy_rollouts": statistics.fmean(n[i] for _, n in got["numpy"]),
             "diff": statistics.fmean(diff), "diff_sem": sem,
             "no_lower": statistics.fmean(diff) + sem >= 0.0})
     return {"state": state.label, "robot": state.robot, "step": state.step, "rows": rows}
@@ -291,15 +292,16 @@ def equal_time(scenario: Scenario, state: ProbeState, seeds: int,
 
 def run_equal_time(seeds: int = 8, walls: tuple[float, ...] = WALLS,
                    rows: list[tuple[str, Scenario]] | None = None) -> list[dict]:
-    """`miucb bench --quality --wall`: chosen-plan value of the compiled path and the pure
-    path at equal planning time, on the stored probe states."""
+    """`miucb bench --quality --wall`: chosen-plan value of the compiled planner and the numpy
+    reference at equal planning time, on the stored probe states."""
     print(f"Stored probe states from seed {PROBE_SEED}; {seeds} planner seeds each; the "
-          f"compiled planner and its pure numpy path\nplan for the same CPU time from the same "
-          f"seed; values are exact expected difference rewards\nof the sequence each would act "
-          f"on; diff = compiled - pure (mean over seeds, +- its standard error).", flush=True)
+          f"compiled planner and the numpy reference (DecMCTS)\nplan for the same CPU time from "
+          f"the same seed; values are exact expected difference rewards\nof the sequence each "
+          f"would act on; diff = compiled - numpy (mean over seeds, +- its standard error).",
+          flush=True)
     t0 = time.perf_counter()
-    header = (f"{'row / state':<28}{'s':>5}{'compiled':>10}{'worst':>8}{'pure':>8}{'worst':>8}"
-              f"{'rollouts c/p':>15}{'diff':>16}  no lower")
+    header = (f"{'row / state':<28}{'s':>5}{'compiled':>10}{'worst':>8}{'numpy':>8}{'worst':>8}"
+              f"{'rollouts c/n':>15}{'diff':>16}  no lower")
     out, results = [header], []
     print(header, flush=True)
     for row, sc in rows or quality_rows():
@@ -310,14 +312,14 @@ def run_equal_time(seeds: int = 8, walls: tuple[float, ...] = WALLS,
             for x in r["rows"]:
                 line = (f"{row + ' / ' + r['state']:<28}{x['seconds']:>5.1f}"
                         f"{x['compiled_mean']:>10.3f}{x['compiled_worst']:>8.3f}"
-                        f"{x['pure_mean']:>8.3f}{x['pure_worst']:>8.3f}"
-                        f"{x['compiled_rollouts']:>8.0f}/{x['pure_rollouts']:<6.0f}"
+                        f"{x['numpy_mean']:>8.3f}{x['numpy_worst']:>8.3f}"
+                        f"{x['compiled_rollouts']:>8.0f}/{x['numpy_rollouts']:<6.0f}"
                         f"{x['diff']:>+9.3f} +-{x['diff_sem']:.3f}  "
                         f"{'yes' if x['no_lower'] else 'NO'}")
                 out.append(line)
                 print(line, flush=True)
     held = sum(x["no_lower"] for r in results for x in r["rows"])
     total = sum(len(r["rows"]) for r in results)
-    print(f"compiled no lower than pure (within one standard error): {held} of {total}; "
+    print(f"compiled no lower than numpy (within one standard error): {held} of {total}; "
           f"took {time.perf_counter() - t0:.0f} s", flush=True)
     return results

@@ -18,7 +18,8 @@ from deploy.bench.scenarios import scaling_scenario
 from deploy.simulate import split_budget
 from deploy.teamfile import shipped_team
 from miucb_agent.core import AgentCore
-from miucb_agent.decmcts import DecMCTS, PureDecMCTS
+from miucb_agent.decmcts import DecMCTS
+from miucb_agent.decmcts_scored import KernelScoredDecMCTS
 from miucb_agent.objectives import dense_team_objective
 from miucb_world.kernel import numerics
 from miucb_world.kernel.geometry import GridMap
@@ -177,7 +178,7 @@ def bench_row(label: str, scenario: Scenario, seconds: float) -> dict:
     a = agents[0]
     fast, dense, err = _objective_ratio(a, seconds / 4)
     plans = [b.plan() for b in agents[1:]]  # what robot 0's teammates said
-    rates, same = step_rates(scenario, readings, plans, [DecMCTS, PureDecMCTS], a.grid)
+    rates, same = step_rates(scenario, readings, plans, [KernelScoredDecMCTS, DecMCTS], a.grid)
     # peak memory of one planner: a fresh agent for robot 0, given what its teammates said,
     # built and run for one step's budget under tracemalloc
     del agents, a
@@ -191,12 +192,12 @@ def bench_row(label: str, scenario: Scenario, seconds: float) -> dict:
             "iter_per_s": its, "eval_per_s": evs, "fast_eval_per_s": fast,
             "dense_eval_per_s": dense, "ratio": fast / dense, "max_abs_err": err,
             "peak_mib": peak / 2**20, "step_iter_per_s": rates[0],
-            "walk_iter_per_s": rates[1], "same_plan": same, "pure_iter_per_s": rates[2]}
+            "walk_iter_per_s": rates[1], "same_plan": same, "numpy_iter_per_s": rates[2]}
 
 
 HEADER = (f"{'row':<22}{'grid':>9}{'robots':>7}{'H':>4}{'iter/s':>9}{'eval/s':>9}"
           f"{'fast/s':>9}{'dense/s':>9}{'ratio':>8}{'|err|':>9}{'peak MiB':>9}"
-          f"{'step/s':>9}{'walk/s':>9}{'same':>5}{'pure/s':>9}{'x pure':>8}")
+          f"{'step/s':>9}{'walk/s':>9}{'same':>5}{'numpy/s':>9}{'x numpy':>8}")
 
 
 def format_row(r: dict) -> str:
@@ -204,8 +205,8 @@ def format_row(r: dict) -> str:
             f"{r['iter_per_s']:>9.0f}{r['eval_per_s']:>9.0f}{r['fast_eval_per_s']:>9.0f}"
             f"{r['dense_eval_per_s']:>9.0f}{r['ratio']:>7.1f}x{r['max_abs_err']:>9.1e}"
             f"{r['peak_mib']:>9.2f}{r['step_iter_per_s']:>9.0f}{r['walk_iter_per_s']:>9.0f}"
-            f"{'yes' if r['same_plan'] else 'NO':>5}{r['pure_iter_per_s']:>9.0f}"
-            f"{r['step_iter_per_s'] / r['pure_iter_per_s']:>7.2f}x")
+            f"{'yes' if r['same_plan'] else 'NO':>5}{r['numpy_iter_per_s']:>9.0f}"
+            f"{r['step_iter_per_s'] / r['numpy_iter_per_s']:>7.2f}x")
     return line
 
 
@@ -281,12 +282,12 @@ def run_bench(quick: bool = False, seconds: float = 0.5, quality: bool = True) -
           "evaluations per second\ninside planning. fast/s, dense/s: the same difference-reward "
           "evaluations done the fast way\nand the plain dense way; ratio = fast/dense; |err|: "
           "largest disagreement. peak MiB: one\nplanner over one step's budget.\n"
-          "step/s, walk/s, pure/s: rollouts per second over one step's budget from an empty "
+          "step/s, walk/s, numpy/s: rollouts per second over one step's budget from an empty "
           "tree, of the\nrobot's planner (tree walk and scoring compiled), of the same planner "
-          "with its tree walk in\nPython (scoring compiled), and on the pure numpy path, all as"
-          " robot 0 on the same team state,\ntimed in turn (CPU time, median of "
-          f"{STEP_REPEATS} steps each); same: the first two made the same plan\n(X, q, tree "
-          "and evaluations); x pure: step/s over pure/s.", flush=True)
+          "with its tree walk in\nPython (scoring compiled), and of the reference (DecMCTS: "
+          "Python walk, numpy scoring),\nall as robot 0 on the same team state, timed in turn "
+          f"(CPU time, median of {STEP_REPEATS} steps each); same: the first two made the same "
+          "plan\n(X, q, tree and evaluations); x numpy: step/s over numpy/s.", flush=True)
     print(HEADER, flush=True)
     t0 = time.perf_counter()
     for label, sc in rows:
