@@ -15,8 +15,13 @@
 # to step 18 (red works the west; the drone that comes to the strip is orange or, cued by it,
 # cyan). The drone does not know: the target stays open, and the team must see it again (a
 # teammate, or the same drone after the window). `miucb simulate demo-airbase` lists the lost
-# looks and who confirmed each target in the end. Settings tuned on seeds 1-10 (docs/
-# environments.md gives the result and how it was chosen).
+# looks and who confirmed each target in the end. A lost look is neither a hit nor an empty look.
+# Settings tuned on seeds 1-10, tuning seeds only: the map, targets, starts and failures first;
+# then (issue 26) task cameras' empty looks fused as evidence (task_reports_empty: true, so no
+# task-only drone circles a cell it has checked), chosen by a rule written down first over the
+# same with delta 0.5 and with 80 steps (80 steps: the same missions on all ten): 10 of 10 tuning
+# seeds confirm every target, 4.4% of robot-steps dithering (72 of 1,640). Results are on
+# evaluation seeds 10000-10009; docs/environments.md gives them and every candidate's figures.
 name: demo-airbase
 description: four drones over an air base's rows of hangars, two confirmations never reported
 
@@ -54,7 +59,7 @@ mission:
   objective: mi_ucb
   delta: 1.0
   headings: 8
-  task_reports_empty: false
+  task_reports_empty: true   # a task look that finds nothing is evidence (issue 26)
 
 planner:
   horizon: 8

@@ -8,8 +8,12 @@
 # scouts' line of sight. Two scout-and-task drones (red, orange) and two task-only drones
 # (green, cyan) start along the street; four targets placed by the seed.
 # Sensors, delta and the planner's settings are the paper team files'; 400 rollouts per robot
-# per step keep a mission under a minute on two cores. Settings tuned on seeds 1-10 (docs/
-# environments.md gives the result and how it was chosen).
+# per step keep a mission under a minute on two cores. Settings tuned on seeds 1-10, tuning seeds
+# only: four targets and 60 steps first; then (issue 26) task cameras' empty looks fused as
+# evidence (task_reports_empty: true, so no task-only drone circles a cell it has checked),
+# chosen by a rule written down first over the same with delta 0.5 and with 70 steps: 10 of 10
+# tuning seeds confirm every target, 1.5% of robot-steps dithering (24 of 1,584). Results are on
+# evaluation seeds 10000-10009; docs/environments.md gives them and every candidate's figures.
 name: demo-station
 description: four drones over an urban block by a railway station (map from a map_server image)
 
@@ -47,7 +51,7 @@ mission:
   objective: mi_ucb
   delta: 1.0
   headings: 8
-  task_reports_empty: false
+  task_reports_empty: true   # a task look that finds nothing is evidence (issue 26)
 
 planner:
   horizon: 8
