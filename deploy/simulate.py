@@ -1,19 +1,92 @@
 """The in-process team runner: world truth plus one AgentCore per robot, in lockstep, with plans
 and readings exchanged through an in-memory bus. The engine for tests and batch experiments; the
 multi-process runtime drives the same AgentCore in the same order.
+
+`lockstep` is put together from the steps below, which the PettingZoo environment
+(`deploy/env`) runs too: `team_cores`, `plan_step` (the planning rounds and each robot's
+decision), `act` (the world executes every robot's action) and `fuse` (each robot takes its own
+reply, then every teammate's reading).
 """
 
 from __future__ import annotations
 
 import random
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
+from typing import Protocol
 
+from miucb_agent.belief import Reading
 from miucb_agent.core import AgentCore, split_budget
-from miucb_world.kernel.geometry import planning_map
+from miucb_world.kernel.geometry import GridMap, planning_map
 from miucb_world.kernel.scenario import Scenario
-from miucb_world.results import MissionResult, StepRecord, format_metrics, step_record
+from miucb_world.kernel.sensing import HOLD, StepResult
+from miucb_world.results import MissionResult, StepRecord, Terms, format_metrics, step_record
 from miucb_world.world import World
+
+
+class Fuser(Protocol):
+    """What `fuse` drives: an `AgentCore`, or anything that keeps a belief the same way."""
+
+    robot: str
+
+    def observe(self, result: StepResult, action: int | None = None) -> Reading: ...
+
+    def on_reading(self, reading: Reading) -> bool: ...
+
+    def refresh(self) -> None: ...
+
+
+def team_cores(scenario: Scenario, seed: int, planner: type | None = None,
+               grid: GridMap | None = None) -> dict[str, AgentCore]:
+    """One AgentCore per robot, in the team file's order, on one shared planning map (what the
+    robots know of the map; never written)."""
+    grid = grid or planning_map(scenario.map)
+    return {r.id: AgentCore(scenario, r.id, seed, grid, planner) for r in scenario.robots}
+
+
+def act(world: World, step: int, actions: Mapping[str, int]) -> dict[str, StepResult]:
+    """The world executes each robot's action of `step` and replies what its sensors report
+    (step 0 with HOLD: the start look, `World.start`)."""
+    return {r: world.step(r, step, a) for r, a in actions.items()}
+
+
+def fuse(agents: Mapping[str, Fuser], results: Mapping[str, StepResult],
+         actions: Mapping[str, int] | None = None) -> list[Reading]:
+    """Each robot takes the world's reply to its own action (None: the start look), then fuses
+    every teammate's reading, then refreshes: the order the agent processes keep."""
+    readings = [agents[r].observe(results[r], None if actions is None else actions[r])
+                for r in agents]
+    for a in agents.values():
+        for r in readings:
+            if r.sender != a.robot:
+                a.on_reading(r)
+        a.refresh()
+    return readings
+
+
+def plan_step(agents: Mapping[str, AgentCore], budget: list[int], drop: float = 0.0,
+              lossy: random.Random | None = None
+              ) -> tuple[dict[str, int], dict[str, Terms]]:
+    """One step's planning: the rounds of rollouts with a plan exchange after each (a plan lost
+    to each teammate with probability `drop`, drawn from `lossy`), then every robot's action
+    and the terms of the plan it acts on."""
+    ids = list(agents)
+    for n in budget:
+        for a in agents.values():
+            a.think(n)
+        plans = [agents[r].plan() for r in ids]
+        for a in agents.values():
+            for p in plans:
+                if p.robot != a.robot and (drop <= 0 or lossy.random() >= drop):
+                    a.on_plan(p)
+    actions = {r: agents[r].decide() for r in ids}
+    terms = {r: t for r in ids if (t := agents[r].plan_terms()) is not None}
+    return actions, terms
+
+
+def lossy_stream(seed: int) -> random.Random:
+    """The random stream that decides which plan messages `drop` loses."""
+    return random.Random(f"drop:{seed}")
 
 
 def lockstep(scenario: Scenario, seed: int, drop: float = 0.0, planner: type | None = None
@@ -24,36 +97,16 @@ def lockstep(scenario: Scenario, seed: int, drop: float = 0.0, planner: type | N
     to the end. `planner`: one planner class for every robot (tests play two against each
     other); by default each robot's own."""
     world = World(scenario, seed)
-    grid = planning_map(scenario.map)  # what the robots know of the map; shared, never written
-    agents = {r.id: AgentCore(scenario, r.id, seed, grid, planner) for r in scenario.robots}
-    ids = list(agents)
-
-    def exchange_readings(readings):
-        for a in agents.values():
-            for r in readings:
-                if r.sender != a.robot:
-                    a.on_reading(r)
-            a.refresh()
-
-    exchange_readings([agents[r].observe(world.start(r)) for r in ids])
+    agents = team_cores(scenario, seed, planner)
+    fuse(agents, act(world, 0, dict.fromkeys(agents, HOLD)))
     yield None, world, agents
     budget = split_budget(scenario.planner.iterations, scenario.planner.rounds)
-    lossy = random.Random(f"drop:{seed}")
+    lossy = lossy_stream(seed)
     for step in range(1, scenario.mission.steps + 1):
         if world.ends_early:
             return
-        for n in budget:
-            for a in agents.values():
-                a.think(n)
-            plans = [agents[r].plan() for r in ids]
-            for a in agents.values():
-                for p in plans:
-                    if p.robot != a.robot and (drop <= 0 or lossy.random() >= drop):
-                        a.on_plan(p)
-        actions = {r: agents[r].decide() for r in ids}
-        terms = {r: t for r in ids if (t := agents[r].plan_terms()) is not None}
-        readings = [agents[r].observe(world.step(r, step, actions[r]), actions[r]) for r in ids]
-        exchange_readings(readings)
+        actions, terms = plan_step(agents, budget, drop, lossy)
+        fuse(agents, act(world, step, actions), actions)
         yield step_record(world, step, actions, terms), world, agents
 
 
@@ -76,4 +129,5 @@ def simulate(scenario: Scenario, seed: int,
     return MissionResult.from_world(world, len(history), history, time.perf_counter() - t0)
 
 
-__all__ = ["simulate", "split_budget", "MissionResult", "StepRecord", "format_metrics"]
+__all__ = ["simulate", "split_budget", "MissionResult", "StepRecord", "format_metrics", "Fuser",
+           "act", "fuse", "lockstep", "lossy_stream", "plan_step", "team_cores"]
