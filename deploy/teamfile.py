@@ -322,21 +322,29 @@ def shipped_team(name: str) -> str:
     return str(resources.files("deploy") / "teams" / f"{name}.yaml")
 
 
+def check_team(path: str) -> tuple[Scenario, dict, RuntimeSpec]:
+    """Load and check a team file, every section; ScenarioError (naming the file and the
+    field) if it is bad. `load_team` is this for a command; a library caller (the PettingZoo
+    environment, `deploy/env`) gets the exception instead of an exit."""
+    from miucb_agent.fault_rules import FaultSpec
+    from miucb_world.world import check_targets_fit
+
+    path = find_team_file(path)
+    scenario, deploy = load_team_file(path)
+    parse_deploy(deploy, [r.id for r in scenario.robots], path)  # services, zenoh
+    runtime = runtime_spec(deploy, path)
+    FaultSpec.from_section(deploy.get("faults"), path, [r.id for r in scenario.robots])
+    check_targets_fit(scenario, path)
+    return scenario, deploy, runtime
+
+
 def load_team(path: str, clock: str | None = None) -> tuple[Scenario, dict, RuntimeSpec]:
     """Load and check a team file, every section, as every command must; exit 2 if it is bad.
 
     Returns (scenario, deploy sections, runtime); `path` may be a shipped team's name.
     """
-    from miucb_agent.fault_rules import FaultSpec
-    from miucb_world.world import check_targets_fit
-
     try:
-        path = find_team_file(path)
-        scenario, deploy = load_team_file(path)
-        parse_deploy(deploy, [r.id for r in scenario.robots], path)  # services, zenoh
-        runtime = runtime_spec(deploy, path)
-        FaultSpec.from_section(deploy.get("faults"), path, [r.id for r in scenario.robots])
-        check_targets_fit(scenario, path)
+        scenario, deploy, runtime = check_team(path)
     except ScenarioError as e:
         print(f"miucb: {e}", file=sys.stderr)
         raise SystemExit(2) from None
@@ -352,6 +360,6 @@ def world_endpoint(deploy: dict) -> str:
 
 __all__ = [
     "DEFAULT_ENDPOINT", "ENDPOINT", "WORLD", "ChaosEvent", "DeployError", "Deployment",
-    "ServiceSpec", "ZenohSpec", "chaos_problems", "find_team_file", "load_team", "parse_deploy",
-    "resolve_services", "shipped_team", "start_order", "world_endpoint",
+    "ServiceSpec", "ZenohSpec", "chaos_problems", "check_team", "find_team_file", "load_team",
+    "parse_deploy", "resolve_services", "shipped_team", "start_order", "world_endpoint",
 ]
