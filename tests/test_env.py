@@ -187,3 +187,31 @@ def test_bad_input_gives_a_clear_error():
         env.step(dict.fromkeys(env.agents, env.hold))
     with pytest.raises(RuntimeError, match="the mission is over"):
         env.step({"red": 0, "green": 0})
+
+
+def _blocks(text: str) -> list[tuple[str, str]]:
+    """The fenced blocks of a page, as (language, text)."""
+    out, lang, lines = [], None, []
+    for line in text.splitlines(keepends=True):
+        if line.startswith("```"):
+            if lang is None:
+                lang, lines = line[3:].strip(), []
+            else:
+                out.append((lang, "".join(lines)))
+                lang = None
+        elif lang is not None:
+            lines.append(line)
+    return out
+
+
+@pytest.mark.slow
+def test_the_docs_example_prints_what_the_docs_say(capsys):
+    """docs/env.md's example (at most 15 lines) runs and prints the output pasted beside it."""
+    from .conftest import ROOT
+
+    text = (ROOT / "docs" / "env.md").read_text()
+    example = next(b for lang, b in _blocks(text) if lang == "python")
+    pasted = next(b for lang, b in _blocks(text) if lang == "" and b.startswith("random "))
+    assert len(example.strip().splitlines()) <= 15
+    exec(compile(example, "docs/env.md", "exec"), {})
+    assert capsys.readouterr().out == pasted
