@@ -215,3 +215,35 @@ def test_the_docs_example_prints_what_the_docs_say(capsys):
     assert len(example.strip().splitlines()) <= 15
     exec(compile(example, "docs/env.md", "exec"), {})
     assert capsys.readouterr().out == pasted
+
+
+_BLOCK_PETTINGZOO = """
+import sys
+
+class NoPettingZoo:
+    def find_spec(self, name, path=None, target=None):
+        if name == "pettingzoo" or name.startswith("pettingzoo."):
+            raise ImportError("pettingzoo is blocked in this test")
+        return None
+
+sys.meta_path.insert(0, NoPettingZoo())
+import deploy.simulate  # the rest of miucb does not need it
+try:
+    import deploy.env
+except ImportError as e:
+    print(e)
+"""
+
+
+@pytest.mark.processes
+def test_without_the_extra_the_import_error_names_it():
+    import subprocess
+    import sys
+
+    from .conftest import ROOT
+
+    r = subprocess.run([sys.executable, "-c", _BLOCK_PETTINGZOO], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == ("deploy.env needs pettingzoo: pip install 'miucb[rl]' "
+                                "(the 'rl' extra)")
