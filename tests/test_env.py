@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("pettingzoo")
 
-from pettingzoo.test import parallel_api_test  # noqa: E402
+from pettingzoo.test import parallel_api_test, parallel_seed_test  # noqa: E402
 
 from deploy.env import MissionEnv, MiUcb  # noqa: E402
 from deploy.simulate import simulate  # noqa: E402
@@ -42,6 +42,12 @@ def test_the_parallel_api_test_passes(team, capsys):
     env = MissionEnv(team)
     parallel_api_test(env, num_cycles=200)
     assert "Passed Parallel API test" in capsys.readouterr().out
+
+
+def test_the_parallel_seed_test_passes():
+    """Two envs reset with one seed give the same observations, rewards and infos, and their
+    seeded action spaces the same actions."""
+    parallel_seed_test(lambda: MissionEnv("paper-two-robots-faithful"), num_cycles=50)
 
 
 def test_a_one_robot_team_has_no_teammates(capsys):

@@ -132,6 +132,9 @@ class MissionEnv(ParallelEnv):
         self.history: list[StepRecord] = []
         self.step_number = 0
         self.started = 0.0
+        # the world's reply to each robot at the last reset or step: what an agent process
+        # receives from the world server (its own sensing); MiUcb feeds these to its cores
+        self.replies: dict[str, StepResult] = {}
 
     # ---- the spaces
 
@@ -174,7 +177,7 @@ class MissionEnv(ParallelEnv):
         self.history, self.step_number = [], 0
         self.started = time.perf_counter()
         start = dict.fromkeys(self.agents, HOLD)
-        results = act(self.world, 0, start)
+        results = self.replies = act(self.world, 0, start)
         fuse(self.views, results)
         return ({r: self._observation(r) for r in self.agents},
                 {r: self._info(r, results[r], []) for r in self.agents})
@@ -187,7 +190,7 @@ class MissionEnv(ParallelEnv):
         headings = self._check(actions)
         self.step_number += 1
         t = self.step_number
-        results = act(self.world, t, headings)
+        results = self.replies = act(self.world, t, headings)
         fuse(self.views, results, headings)
         rec = step_record(self.world, t, headings)
         self.history.append(rec)
@@ -246,7 +249,7 @@ class MissionEnv(ParallelEnv):
         mask[self.hold] = 1
         return {"step": self.step_number, "ok": result.ok, "reason": result.reason,
                 "credited": credited, "team_confirmed": len(self.world.confirmed),
-                "action_mask": mask, "reply": result}
+                "action_mask": mask}
 
     # ---- the results
 
