@@ -160,8 +160,13 @@ def test_reset_seeds_the_world_of_simulate():
     first.reset()
     assert first.mission_seed == 5
     # the action spaces are seeded with the world: a random policy is repeatable
-    a = [run(env, random_policy(env), 4)[0] for _ in range(2)]
-    assert a[0] == a[1] and env.mission_result().metrics() == env.mission_result().metrics()
+    runs = []
+    for _ in range(2):
+        run(env, random_policy(env), 4)
+        runs.append(env.mission_result().to_json())
+    assert runs[0] == runs[1]
+    moves = {a for h in runs[0]["history"] for a in h["actions"].values()}
+    assert len(moves) > 3  # and it is random: many headings
 
 
 def test_bad_input_gives_a_clear_error():
