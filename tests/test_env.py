@@ -258,3 +258,13 @@ def test_without_the_extra_the_import_error_names_it():
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == ("deploy.env needs pettingzoo: pip install 'miucb[rl]' "
                                 "(the 'rl' extra)")
+
+
+def test_a_target_in_a_start_look_is_credited_at_reset_and_rewarded_at_no_step():
+    sc = small_scenario(targets={"count": None, "cells": [[2, 3], [15, 15]]})
+    env = MissionEnv(sc)
+    _, infos = env.reset(seed=1)
+    assert infos["red"]["credited"] == [3 * 20 + 2] and infos["red"]["team_confirmed"] == 1
+    rewards, _ = run(env, random_policy(env), 1)
+    res = env.mission_result()
+    assert rewards["red"] == res.confirmed - 1

@@ -179,8 +179,10 @@ class MissionEnv(ParallelEnv):
         start = dict.fromkeys(self.agents, HOLD)
         results = self.replies = act(self.world, 0, start)
         fuse(self.views, results)
+        first = step_record(self.world, 0, start).confirmed  # a given target in a start look
         return ({r: self._observation(r) for r in self.agents},
-                {r: self._info(r, results[r], []) for r in self.agents})
+                {r: self._info(r, results[r], [c for c, who in first if who == r])
+                 for r in self.agents})
 
     def step(self, actions: Mapping[str, int]):
         if self.world is None:
