@@ -34,6 +34,7 @@ def bounded(cast: type[int] | type[float], ok: Callable[[float], bool],
 nonnegative_int = bounded(int, lambda v: v >= 0, ">= 0")
 positive_int = bounded(int, lambda v: v >= 1, ">= 1")
 port = bounded(int, lambda v: 0 <= v <= 65535, "0..65535")
+ros_domain = bounded(int, lambda v: 0 <= v <= 232, "a ROS 2 domain id 0..232")
 seconds = bounded(float, lambda v: v > 0, "a number of seconds > 0")
 probability = bounded(float, lambda v: 0 <= v <= 1, "a probability 0..1")
 millis = bounded(float, lambda v: 0 <= v <= 60_000, "0..60000 ms")

@@ -14,6 +14,7 @@ from deploy.argtypes import output_file as _output_file
 from deploy.argtypes import planner_setting as _planner_setting
 from deploy.argtypes import port as _port
 from deploy.argtypes import positive_int as _positive_int
+from deploy.argtypes import ros_domain as _ros_domain
 from deploy.argtypes import seconds as _seconds
 from deploy.argtypes import security_arguments as _security_arguments
 from deploy.argtypes import walls as _walls
@@ -25,6 +26,7 @@ from deploy.handlers import (
     cmd_monitor,
     cmd_plot,
     cmd_record,
+    cmd_ros2,
     cmd_simulate,
     cmd_up,
 )
@@ -264,6 +266,34 @@ def _add_monitor(sub: _Commands) -> None:
     mo.set_defaults(func=cmd_monitor)
 
 
+def _add_ros2(sub: _Commands) -> None:
+    """`miucb ros2`: the mission published to ROS 2."""
+    ro = sub.add_parser("ros2", help="publish a running mission to ROS 2 (rclpy): belief, "
+                        "poses, paths, plans, goal poses, markers",
+                        description="One rclpy node, miucb_<mission>, publishing in the map "
+                        "frame: /miucb/belief (nav_msgs/OccupancyGrid), /miucb/<robot>/pose, "
+                        "/miucb/<robot>/path and /miucb/<robot>/plan, /<robot>/goal_pose "
+                        "(Nav2's topic: the end of the move the robot executes next), "
+                        "/miucb/markers (visualization_msgs/MarkerArray), and the mission's "
+                        "events on /rosout; QoS and rates in docs/ros2.md. Needs the team file "
+                        "and the ros2 extra. " + _ATTACH)
+    ro.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
+                    help="Zenoh endpoint to connect to, repeatable")
+    ro.add_argument("--team", metavar="FILE",
+                    help="team file: its zenoh.world_endpoint, scenario name, map and robots")
+    ro.add_argument("--mission", help="mission name (default: the team's scenario)")
+    ro.add_argument("--run", metavar="DIR", help=_RUN_HELP)
+    ro.add_argument("--domain-id", type=_ros_domain, metavar="N",
+                    help="ROS 2 domain id, 0-232 (default: ROS_DOMAIN_ID, else 0)")
+    ro.add_argument("--duration", type=_seconds, metavar="S",
+                    help="stop after S seconds (else: once the mission is over, or Ctrl-C)")
+    ro.add_argument("--follow", action="store_true", help=_FOLLOW_HELP)
+    ro.add_argument("--key-file", metavar="FILE",
+                    help="the mission key: publish only what the messages whose signature "
+                    "verifies draw (the others are logged on /rosout)")
+    ro.set_defaults(func=cmd_ros2)
+
+
 def _add_keys(sub: _Commands) -> None:
     """`miucb keys new`: a mission key."""
     ke = sub.add_parser("keys", help="mission keys: 'keys new -o FILE' makes one",
@@ -289,8 +319,13 @@ def _add_record(sub: _Commands) -> None:
                         "also the mission in Foxglove's schemas (/miucb/...: the belief grid, "
                         "robots, sensors, trajectories, plans, obstacles, confirmed targets, a "
                         "log), drawn by Foxglove's 3D panel with no set-up. " + _ATTACH)
-    rc.add_argument("-o", "--output", required=True, metavar="FILE.mcap", type=_output_file,
+    to = rc.add_mutually_exclusive_group(required=True)
+    to.add_argument("-o", "--output", metavar="FILE.mcap", type=_output_file,
                     help="MCAP file to write")
+    to.add_argument("--ros2", metavar="DIR",
+                    help="instead, a rosbag2 directory (MCAP storage) of the mission's ROS 2 "
+                    "messages, the topics 'miucb ros2' publishes (docs/ros2.md); needs the "
+                    "team file and the ros2 extra")
     rc.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
                     help="Zenoh endpoint to connect to, repeatable")
     rc.add_argument("--team", metavar="FILE",
@@ -302,7 +337,7 @@ def _add_record(sub: _Commands) -> None:
                     help="stop after S seconds (else: once the mission is over, or Ctrl-C)")
     rc.add_argument("--follow", action="store_true",
                     help=_FOLLOW_HELP + "; each mission in its own file: FILE, then FILE-2, "
-                    "FILE-3, ... (the number before the suffix)")
+                    "FILE-3, ... (the number before the suffix; DIR-2, ... with --ros2)")
     rc.add_argument("--key-file", metavar="FILE",
                     help="the mission key: record only messages whose signature verifies "
                     "(the others are counted, left out, and noted without their content on "
@@ -378,7 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="MI-UCB + Dec-MCTS planning for heterogeneous scout/task robot teams.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_simulate, _add_world, _add_agent, _add_bench, _add_up, _add_monitor,
-                _add_keys, _add_record, _add_plot, _add_experiment, _add_fault):
+                _add_ros2, _add_keys, _add_record, _add_plot, _add_experiment, _add_fault):
         add(sub)
     return p
 

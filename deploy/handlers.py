@@ -198,16 +198,62 @@ def cmd_record(args: argparse.Namespace) -> int:
     from deploy.watch.client import mission_keyexpr
     from deploy.watch.record import run_record
 
+    if args.ros2 is not None and not _ros2_ready("record"):
+        return 2
     target = _target(args, "record", wait=True)
     if target is None:
         return 1
     verify = _verifier(args.key_file, target, "record")
     if verify is False:
         return 2
+    if args.ros2 is not None:
+        from deploy.watch.ros2.bag import run_bag
+
+        scenario = _scenario(target, "record")
+        if scenario is None:
+            print("miucb record: --ros2 draws the mission with its team file: give --team FILE "
+                  "(or --run DIR, or the mission's name, of a running 'miucb up')",
+                  file=sys.stderr)
+            return 2
+        return run_bag(args.ros2, target.endpoints, mission_keyexpr(target.mission), scenario,
+                       duration=args.duration, verify=verify, follow=args.follow,
+                       relocate=_relocate(args, target.mission))
     return run_record(args.output, target.endpoints, mission_keyexpr(target.mission),
                       mission=target.mission, duration=args.duration, verify=verify,
                       follow=args.follow, relocate=_relocate(args, target.mission),
                       scenario=_scenario(target, "record"))
+
+
+def _ros2_ready(who: str) -> bool:
+    """Whether the ros2 extra is installed; if not, said in one line."""
+    from deploy.watch.ros2 import missing_extra
+
+    why = missing_extra()
+    if why is not None:
+        print(f"miucb {who}: {why}", file=sys.stderr)
+    return why is None
+
+
+def cmd_ros2(args: argparse.Namespace) -> int:
+    if not _ros2_ready("ros2"):
+        return 2
+    from deploy.watch.client import mission_keyexpr
+    from deploy.watch.ros2.bridge import run_bridge
+
+    target = _target(args, "ros2", wait=True)
+    if target is None:
+        return 1
+    verify = _verifier(args.key_file, target, "ros2")
+    if verify is False:
+        return 2
+    scenario = _scenario(target, "ros2")
+    if scenario is None:
+        print("miucb ros2: the bridge draws the mission with its team file: give --team FILE "
+              "(or --run DIR, or the mission's name, of a running 'miucb up')", file=sys.stderr)
+        return 2
+    return run_bridge(mission_keyexpr(target.mission), target.endpoints, scenario,
+                      domain_id=args.domain_id, duration=args.duration, verify=verify,
+                      follow=args.follow, relocate=_relocate(args, target.mission))
 
 
 def cmd_plot(args: argparse.Namespace) -> int:

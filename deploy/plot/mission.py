@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.plot.style import ROLE_MARKERS, robot_colors, role_class
+from deploy.plot.style import ROLE_MARKERS, belief_colors, robot_colors, role_class
 from deploy.plot.terms import draw_terms, history_terms
 from deploy.running import RAN
 from miucb_agent.belief import Belief
@@ -250,7 +250,7 @@ class Figure:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-        from matplotlib.colors import LinearSegmentedColormap, ListedColormap, PowerNorm
+        from matplotlib.colors import ListedColormap
         from matplotlib.patches import Circle
 
         self.scenario, self.world, self.run, self.frames = scenario, world, run, frames
@@ -265,9 +265,7 @@ class Figure:
         self.ax = ax = fig.add_axes((0.09, bottom, 0.71, _MAP_H / h))
         cax = fig.add_axes((0.86, bottom, 0.03, _MAP_H / h))
         ext = (0, grid.nx * grid.cell, 0, grid.ny * grid.cell)
-        cmap = LinearSegmentedColormap.from_list("belief", ["#0b1a3a", "#2a5a9e", "#7fb3e6",
-                                                            "#e6f2ff"])
-        self.norm = PowerNorm(gamma=0.4, vmin=0.0, vmax=1.0)
+        cmap, self.norm = belief_colors()
         self.image = ax.imshow(self._grid_of(frames[0].p), origin="lower", extent=ext,
                                cmap=cmap, norm=self.norm, interpolation="nearest")
         blocked = np.ma.masked_where(~grid.blocked, np.ones(grid.blocked.shape))

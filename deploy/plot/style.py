@@ -38,3 +38,13 @@ def robot_colors(scenario: Scenario) -> dict[str, str]:
         free = [c for c in (*ROLE_COLOURS[role_class(r)], *PALETTE) if c not in used]
         out[r.id] = free[0] if free else PALETTE[k % len(PALETTE)]
     return {r.id: out[r.id] for r in scenario.robots}
+
+
+def belief_colors():
+    """The belief's colour map and norm (dark: unlikely; a power norm, so that the low
+    probabilities most cells have are told apart): every picture of a belief uses them."""
+    from matplotlib.colors import LinearSegmentedColormap, PowerNorm
+
+    cmap = LinearSegmentedColormap.from_list("belief", ["#0b1a3a", "#2a5a9e", "#7fb3e6",
+                                                        "#e6f2ff"])
+    return cmap, PowerNorm(gamma=0.4, vmin=0.0, vmax=1.0)

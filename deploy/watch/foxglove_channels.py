@@ -177,6 +177,7 @@ class FoxgloveView:
         self.alive: set[str] | None = None
         self.latest: dict[str, Out] = {}
         self.ignored = 0  # messages that drew nothing: undecodable, unverified or not checking
+        self.logged: list[tuple[LogLevel, str, str]] = []  # the last `add`'s log lines
 
     # ---- input ---------------------------------------------------------------------------
 
@@ -184,6 +185,7 @@ class FoxgloveView:
         """The Foxglove messages one received sample changes (possibly none)."""
         t_ns = int(s.t * 1e9)
         out: list[Out] = []
+        self.logged = []
         if not self.latest:  # the first sample: the map as the robots know it, the prior
             out += [self._obstacles(t_ns), self._belief(t_ns)]
         if s.msg is None or s.unverified is not None:
@@ -311,6 +313,7 @@ class FoxgloveView:
         return o
 
     def _log(self, t_ns: int, level: LogLevel, name: str, text: str) -> Out:
+        self.logged.append((level, name, text))
         return self._keep(LOG, Log(timestamp=_stamp(t_ns), level=level, message=text, name=name),
                           t_ns)
 

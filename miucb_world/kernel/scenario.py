@@ -21,10 +21,11 @@ from pydantic import (
     ValidationError,
     ValidationInfo,
     field_validator,
+    model_serializer,
     model_validator,
 )
 
-from .map_image import MapImageError, ascii_rows, read_map
+from .map_image import MapImageError, ascii_rows, read_map, read_map_yaml
 
 
 class ScenarioError(ValueError):
@@ -65,6 +66,25 @@ class MapSpec(_Strict):
         True, description="robots know the obstacles from the start; false: their planning map "
         "starts free and obstacles are discovered by sensing (cells a sensor sees within its "
         "reach, the cell a refused move ran into) and shared in the readings")
+    origin: tuple[float, float] = Field(
+        (0.0, 0.0), description="where the grid's lower-left corner is in the map frame (m): a "
+        "map_server map's `origin`; every position in the team file is from that corner, so a "
+        "position (x, y) is (origin[0] + x, origin[1] + y) in the map frame (what ROS 2 sees)")
+
+    @field_validator("origin")
+    @classmethod
+    def _origin(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not all(math.isfinite(x) for x in v):
+            raise ValueError("two finite numbers [x, y] expected")
+        return v
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        # left out at its default, so a scenario without a map frame hashes as it did before
+        data = handler(self)
+        if tuple(self.origin) == (0.0, 0.0):
+            data.pop("origin", None)
+        return data
 
     @field_validator("size")
     @classmethod
@@ -537,7 +557,12 @@ def _map_from_image(section: dict, team: Path) -> dict:
                             f"[{nx}, {ny}] cells of {float(cell):g} m (leave size out, or give "
                             "that)")
     rest = {k: v for k, v in section.items() if k != "image"}
-    return {**rest, "size": [nx, ny], "ascii": ascii_rows(grid)}
+    if "origin" in rest:
+        raise ScenarioError(f"{team}: map.origin: a map from an image takes the origin of its "
+                            f"map YAML ({given})")
+    origin = read_map_yaml(team.parent / given).origin
+    return {**rest, "size": [nx, ny], "ascii": ascii_rows(grid),
+            "origin": [origin[0], origin[1]]}
 
 
 def load_scenario(path: str | Path) -> Scenario:
