@@ -60,6 +60,17 @@ _FOLLOW_HELP = ("at the end of a mission, wait for the next one instead of stopp
                 "--duration, Ctrl-C or SIGTERM)")
 
 
+def _attach_arguments(p: argparse.ArgumentParser, team_help: str,
+                      mission_help: str = "mission name (default: the team's scenario, else "
+                      "all)") -> None:
+    """Where a watching tool attaches: --connect, --team, --mission, --run."""
+    p.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
+                   help="Zenoh endpoint to connect to, repeatable")
+    p.add_argument("--team", metavar="FILE", help=team_help)
+    p.add_argument("--mission", help=mission_help)
+    p.add_argument("--run", metavar="DIR", help=_RUN_HELP)
+
+
 def _add_simulate(sub: _Commands) -> None:
     """`miucb simulate`: one lockstep mission in this process."""
     s = sub.add_parser("simulate", help="run one whole mission in this process (lockstep)",
@@ -232,13 +243,8 @@ def _add_monitor(sub: _Commands) -> None:
     mo.add_argument("keyexpr", nargs="?", type=keyexpr_arg, metavar="KEYEXPR",
                     help="Zenoh key expression (default miucb/<mission>/** with --mission or "
                     "--team, else miucb/**)")
-    mo.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
-                    help="Zenoh endpoint to connect to, repeatable")
-    mo.add_argument("--team", metavar="FILE",
-                    help="team file: its zenoh.world_endpoint, scenario name and robots (and, "
-                    "with --foxglove, the mission's map and sensors)")
-    mo.add_argument("--mission", help="mission name (default: the team's scenario, else all)")
-    mo.add_argument("--run", metavar="DIR", help=_RUN_HELP)
+    _attach_arguments(mo, "team file: its zenoh.world_endpoint, scenario name and robots "
+                      "(and, with --foxglove, the mission's map and sensors)")
     how = mo.add_mutually_exclusive_group()
     how.add_argument("--json", action="store_true",
                      help="one JSON object per line: t, key, kind, mission, robot, msg (or error)")
@@ -277,12 +283,8 @@ def _add_ros2(sub: _Commands) -> None:
                         "/miucb/markers (visualization_msgs/MarkerArray), and the mission's "
                         "events on /rosout; QoS and rates in docs/ros2.md. Needs the team file "
                         "and the ros2 extra. " + _ATTACH)
-    ro.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
-                    help="Zenoh endpoint to connect to, repeatable")
-    ro.add_argument("--team", metavar="FILE",
-                    help="team file: its zenoh.world_endpoint, scenario name, map and robots")
-    ro.add_argument("--mission", help="mission name (default: the team's scenario)")
-    ro.add_argument("--run", metavar="DIR", help=_RUN_HELP)
+    _attach_arguments(ro, "team file: its zenoh.world_endpoint, scenario name, map and robots",
+                      "mission name (default: the team's scenario)")
     ro.add_argument("--domain-id", type=_ros_domain, metavar="N",
                     help="ROS 2 domain id, 0-232 (default: ROS_DOMAIN_ID, else 0)")
     ro.add_argument("--duration", type=_seconds, metavar="S",
@@ -310,7 +312,8 @@ def _add_keys(sub: _Commands) -> None:
 
 def _add_record(sub: _Commands) -> None:
     """`miucb record`: a running mission's messages to MCAP."""
-    rc = sub.add_parser("record", help="record a running mission's messages to an MCAP file",
+    rc = sub.add_parser("record", help="record a running mission's messages to an MCAP file "
+                        "(or its ROS 2 topics to a rosbag2)",
                         description="Write every message of the mission to MCAP: one channel "
                         "per key, JSON messages (the decoded model) with a JSON schema per "
                         "channel from the protocol's models, log time = receive time. "
@@ -318,7 +321,9 @@ def _add_record(sub: _Commands) -> None:
                         "With the team file (--team, or the one a running 'miucb up' runs), "
                         "also the mission in Foxglove's schemas (/miucb/...: the belief grid, "
                         "robots, sensors, trajectories, plans, obstacles, confirmed targets, a "
-                        "log), drawn by Foxglove's 3D panel with no set-up. " + _ATTACH)
+                        "log), drawn by Foxglove's 3D panel with no set-up. Or, with --ros2 "
+                        "DIR, the ROS 2 topics 'miucb ros2' publishes, to a rosbag2 directory "
+                        "(MCAP storage; docs/ros2.md). " + _ATTACH)
     to = rc.add_mutually_exclusive_group(required=True)
     to.add_argument("-o", "--output", metavar="FILE.mcap", type=_output_file,
                     help="MCAP file to write")
@@ -326,13 +331,8 @@ def _add_record(sub: _Commands) -> None:
                     help="instead, a rosbag2 directory (MCAP storage) of the mission's ROS 2 "
                     "messages, the topics 'miucb ros2' publishes (docs/ros2.md); needs the "
                     "team file and the ros2 extra")
-    rc.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
-                    help="Zenoh endpoint to connect to, repeatable")
-    rc.add_argument("--team", metavar="FILE",
-                    help="team file: its zenoh.world_endpoint and scenario name, and the "
-                    "mission's map and robots for the Foxglove channels")
-    rc.add_argument("--mission", help="mission name (default: the team's scenario, else all)")
-    rc.add_argument("--run", metavar="DIR", help=_RUN_HELP)
+    _attach_arguments(rc, "team file: its zenoh.world_endpoint and scenario name, and the "
+                      "mission's map and robots for the Foxglove channels (and --ros2)")
     rc.add_argument("--duration", type=_seconds, metavar="S",
                     help="stop after S seconds (else: once the mission is over, or Ctrl-C)")
     rc.add_argument("--follow", action="store_true",

@@ -160,6 +160,27 @@ def _scenario(target, who: str):
         return None
 
 
+def _watching(args: argparse.Namespace, who: str):
+    """(target, verify) of a watching tool (`_target`, `_verifier`), or its exit status after
+    saying why it cannot attach."""
+    target = _target(args, who, wait=True)
+    if target is None:
+        return 1
+    verify = _verifier(args.key_file, target, who)
+    if verify is False:
+        return 2
+    return target, verify
+
+
+def _drawn_scenario(target, who: str, what: str):
+    """The scenario a tool that draws the mission needs (`_scenario`); None after saying so."""
+    scenario = _scenario(target, who)
+    if scenario is None:
+        print(f"miucb {who}: {what} draws the mission with its team file: give --team FILE (or "
+              "--run DIR, or the mission's name, of a running 'miucb up')", file=sys.stderr)
+    return scenario
+
+
 def cmd_monitor(args: argparse.Namespace) -> int:
     from deploy.watch.client import mission_keyexpr
     from deploy.watch.monitor import run_monitor
@@ -167,21 +188,16 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     if not args.foxglove and (args.port is not None or args.host is not None):
         print("miucb monitor: --port and --host go with --foxglove", file=sys.stderr)
         return 2
-    target = _target(args, "monitor", wait=True)
-    if target is None:
-        return 1
+    attached = _watching(args, "monitor")
+    if isinstance(attached, int):
+        return attached
+    target, verify = attached
     mode = "json" if args.json else "table" if args.table else "lines"
-    verify = _verifier(args.key_file, target, "monitor")
-    if verify is False:
-        return 2
     if args.foxglove:
         from deploy.watch.foxglove_live import DEFAULT_HOST, DEFAULT_PORT, run_foxglove
 
-        scenario = _scenario(target, "monitor")
+        scenario = _drawn_scenario(target, "monitor", "--foxglove")
         if scenario is None:
-            print("miucb monitor: --foxglove draws the mission with its team file: give --team "
-                  "FILE (or --run DIR, or the mission's name, of a running 'miucb up')",
-                  file=sys.stderr)
             return 2
         return run_foxglove(args.keyexpr or mission_keyexpr(target.mission), target.endpoints,
                             scenario, host=args.host or DEFAULT_HOST,
@@ -200,20 +216,15 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     if args.ros2 is not None and not _ros2_ready("record"):
         return 2
-    target = _target(args, "record", wait=True)
-    if target is None:
-        return 1
-    verify = _verifier(args.key_file, target, "record")
-    if verify is False:
-        return 2
+    attached = _watching(args, "record")
+    if isinstance(attached, int):
+        return attached
+    target, verify = attached
     if args.ros2 is not None:
         from deploy.watch.ros2.bag import run_bag
 
-        scenario = _scenario(target, "record")
+        scenario = _drawn_scenario(target, "record", "--ros2")
         if scenario is None:
-            print("miucb record: --ros2 draws the mission with its team file: give --team FILE "
-                  "(or --run DIR, or the mission's name, of a running 'miucb up')",
-                  file=sys.stderr)
             return 2
         return run_bag(args.ros2, target.endpoints, mission_keyexpr(target.mission), scenario,
                        duration=args.duration, verify=verify, follow=args.follow,
@@ -240,16 +251,12 @@ def cmd_ros2(args: argparse.Namespace) -> int:
     from deploy.watch.client import mission_keyexpr
     from deploy.watch.ros2.bridge import run_bridge
 
-    target = _target(args, "ros2", wait=True)
-    if target is None:
-        return 1
-    verify = _verifier(args.key_file, target, "ros2")
-    if verify is False:
-        return 2
-    scenario = _scenario(target, "ros2")
+    attached = _watching(args, "ros2")
+    if isinstance(attached, int):
+        return attached
+    target, verify = attached
+    scenario = _drawn_scenario(target, "ros2", "the bridge")
     if scenario is None:
-        print("miucb ros2: the bridge draws the mission with its team file: give --team FILE "
-              "(or --run DIR, or the mission's name, of a running 'miucb up')", file=sys.stderr)
         return 2
     return run_bridge(mission_keyexpr(target.mission), target.endpoints, scenario,
                       domain_id=args.domain_id, duration=args.duration, verify=verify,
