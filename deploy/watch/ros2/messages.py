@@ -57,6 +57,7 @@ PATH = "nav_msgs/msg/Path"
 MARKERS, LOG_TYPE = "visualization_msgs/msg/MarkerArray", "rcl_interfaces/msg/Log"
 INFO, WARN = 20, 30  # rcl_interfaces/Log levels
 Z_SENSOR, Z_TARGET = 0.05, 0.3
+_CIRCLE = [(math.cos(a), math.sin(a)) for a in np.linspace(0.0, 2 * math.pi, 49)]
 
 
 @dataclass(frozen=True)
@@ -176,6 +177,7 @@ class RosView:
         self.node = node_name(scenario.name)
         self._sent_pose: dict[str, tuple[float, float]] = {}
         self._sent_plan: dict[str, list[tuple[float, float]]] = {}
+        self._obstacles: tuple[int, list] | None = None  # (obstacles learnt, cube-list points)
 
     @property
     def ignored(self) -> int:
@@ -219,11 +221,13 @@ class RosView:
         return _T[POSE](header=_header(t_ns), pose=_pose(*self._xy(p), yaw=yaw))
 
     def _path(self, t_ns: int, points: list[tuple[float, float]]):
-        poses, yaw = [], 0.0
-        for k, p in enumerate(points):
-            if k:
-                yaw = _heading(points[:k + 1])
+        """Each point facing the way the path last moved to reach it (the first: east)."""
+        poses, yaw, prev = [], 0.0, None
+        for p in points:
+            if prev is not None and p != prev:
+                yaw = math.atan2(p[1] - prev[1], p[0] - prev[0])
             poses.append(self._stamped(t_ns, p, yaw))
+            prev = p
         return _T[PATH](header=_header(t_ns), poses=poses)
 
     def _moved(self, t_ns: int) -> list[RosOut]:
@@ -284,8 +288,7 @@ class RosView:
                 reach = pic.ctx.reach(rid, role)
                 if reach is None:
                     continue
-                ring = [_point(x + reach * math.cos(a), y + reach * math.sin(a), Z_SENSOR)
-                        for a in np.linspace(0.0, 2 * math.pi, 49)]
+                ring = [_point(x + reach * cx, y + reach * cy, Z_SENSOR) for cx, cy in _CIRCLE]
                 ms.append(self._marker(t_ns, f"sensors/{role}", k, M.LINE_STRIP, points=ring,
                                        scale=_vec(0.08 * c * (1 + j), 0, 0),
                                        color=_color(r.color, alpha)))
@@ -296,11 +299,13 @@ class RosView:
                                                                           0.9 * c),
                                    color=_color("#ffd21f"),
                                    text=f"confirmed by {robot} at step {step}"))
-        blocked = np.flatnonzero(pic.belief.blocked)
-        if len(blocked):
+        if self._obstacles is None or self._obstacles[0] != pic.belief.obstacles_learnt:
+            blocked = np.flatnonzero(pic.belief.blocked)  # made again only when it grew
             pts = [_point(*self._xy(tuple(float(v) for v in pic.grid.centres[i])), c / 4)
                    for i in blocked.tolist()]
-            ms.append(self._marker(t_ns, "obstacles", 0, M.CUBE_LIST, points=pts,
+            self._obstacles = (pic.belief.obstacles_learnt, pts)
+        if self._obstacles[1]:
+            ms.append(self._marker(t_ns, "obstacles", 0, M.CUBE_LIST, points=self._obstacles[1],
                                    scale=_vec(c, c, c / 2), color=_color("#202020")))
         return self._ser(MARKERS_TOPIC, MARKERS, _T[MARKERS](markers=ms), t_ns)
 
