@@ -453,14 +453,17 @@ def test_robot_rejoining_while_a_teammate_is_paused_does_not_wait_for_skipped_st
     holds in a later step without planning. Green must not wait for red's reading of the step
     red missed, nor for the plans red never made (before the fix it waited `wait_timeout` for
     each of them)."""
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 16},
-                      planner=PACED["planner"],  # 8 steps after the pause last >= 3.2 s
+    # red's pause (4 s) outlasts its lease (1 s) by 3 s, so the world closes steps without it
+    # even on a loaded machine (2.5 s did not, once); the 16 steps after it last >= 6.4 s, so
+    # red comes back while the mission runs
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 24},
+                      planner=PACED["planner"],
                       runtime={**PACED["runtime"], "wait_timeout": 10},
                       services=chaos(
                           green={"restart": "on-failure", "chaos": [
                               {"at_step": 3, "action": "kill"}, {"at_step": 8, "action": "start"}]},
                           # fires before green's start at the same step: red is stopped first
-                          red=[{"at_step": 8, "action": "pause", "seconds": 2.5}]))
+                          red=[{"at_step": 8, "action": "pause", "seconds": 4.0}]))
     with Up(tmp_path, team) as up:
         code = up.wait(timeout=150)
         text, err = up.text(), up.stderr.read_text()
@@ -475,7 +478,7 @@ def test_robot_rejoining_while_a_teammate_is_paused_does_not_wait_for_skipped_st
         waits[name] = int(re.search(r"(\d+) waits timed out", over[0])[1])
     assert waits == {"red": 0, "green": 0}, text
     results = json.loads((up.out_dir / "results.json").read_text())
-    assert ran_to_the_end(results, 16)
+    assert ran_to_the_end(results, 24)
 
 
 @pytest.fixture(scope="module")
