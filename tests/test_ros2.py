@@ -103,7 +103,11 @@ def bridged(tmp_path_factory) -> SimpleNamespace:
                  "the bridge seeing the end")
         late = listener(team, tmp / "late.json")
         procs.append(late)
-        time.sleep(2.0)
+        latched = {BELIEF_TOPIC, MARKERS_TOPIC, *(path_topic(r) for r in ROBOTS),
+                   *(plan_topic(r) for r in ROBOTS), *(goal_topic(r) for r in ROBOTS)}
+        wait_for(lambda: (tmp / "late.json").exists() and latched <= set(
+            json.loads((tmp / "late.json").read_text())), 60, "the latched messages")
+        time.sleep(1.0)  # and nothing more comes: checked below (one of each)
         got = SimpleNamespace(mid=heard(mid, tmp / "mid.json"),
                               late=heard(late, tmp / "late.json"))
         bridge.send_signal(signal.SIGTERM)
@@ -152,24 +156,25 @@ def test_a_subscriber_joining_mid_mission_gets_every_topic_and_the_team_belief(b
 
 @pytest.mark.processes
 def test_goal_pose_is_the_end_of_the_move_the_robot_makes_next(bridged):
-    """Messages order by stamp (the bridge's receive time): the last goal before each pose a
-    robot moved to is that pose; and every move of the ledger after the listener joined ended
-    on a goal the bridge had published."""
+    """One goal per step (a step's last planning round), and each is where the robot goes:
+    messages order by stamp (the bridge's receive time), and every goal equals the next pose
+    the robot is at after it; the ledger's moves after the listener joined are those goals."""
     got, history = bridged.mid, bridged.results["history"]
     for r in ROBOTS:
         goals = got[goal_topic(r)]["poses"]
         poses = got[pose_topic(r)]["poses"]
         checked = 0
-        for stamp, x, y, _ in poses:
-            before = [g for g in goals if g[0] < stamp]
-            if not before:
-                continue
-            assert before[-1][1:3] == pytest.approx([x, y], abs=1e-9), (r, stamp)
+        for stamp, gx, gy, _ in goals:
+            after = [p for p in poses if p[0] > stamp]
+            if stamp < poses[0][0] or not after:  # latched from before it joined; the last
+                continue  # step's plan, which no move follows
+            assert after[0][1:3] == pytest.approx([gx, gy], abs=1e-9), (r, stamp)
             checked += 1
-        assert checked >= 5, (r, checked)
-        ends = {(round(g[1], 6), round(g[2], 6)) for g in goals}
+        assert checked >= 8, (r, checked)
+        assert len(goals) <= len(poses) + 2, (r, len(goals), len(poses))  # not one per round
+        ends = [(round(g[1], 6), round(g[2], 6)) for g in goals]
         moved = [tuple(round(v, 6) for v in h["poses"][r]) for h in history[-8:]]
-        assert set(moved) <= ends | {moved[0]}, r
+        assert moved == ends[-9:-1] or moved == ends[-8:], (r, moved, ends[-9:])
 
 
 @pytest.mark.processes
@@ -195,9 +200,10 @@ def test_the_rosbag2_directory_reads_back_with_rosbags(bridged):
         conns = {c.topic: c for c in reader.connections}
         assert set(conns) == set(want)
         counts: dict[str, int] = {}
-        grids = []
+        grids, last = [], {}
         for conn, _, raw in reader.messages():
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
+            last[conn.topic] = bytes(raw)
             msg = STORE.deserialize_cdr(raw, conn.msgtype)  # every message decodes
             if conn.topic == BELIEF_TOPIC:
                 grids.append(msg)
@@ -211,6 +217,14 @@ def test_the_rosbag2_directory_reads_back_with_rosbags(bridged):
     assert counts[BELIEF_TOPIC] >= b.results["steps"]
     assert grids[-1].data.tolist() == b.final
     assert counts[pose_topic("red")] >= b.results["steps"] // 2
+    # the last message of each latched topic is what the late subscriber got from the bridge
+    for r in ROBOTS:
+        for topic in (path_topic(r), plan_topic(r)):
+            msg = STORE.deserialize_cdr(last[topic], want[topic][0])
+            pts = [[p.pose.position.x, p.pose.position.y] for p in msg.poses]
+            assert pts == b.late[topic]["points"], topic
+        goal = STORE.deserialize_cdr(last[goal_topic(r)], want[goal_topic(r)][0]).pose.position
+        assert [goal.x, goal.y] == b.late[goal_topic(r)]["poses"][-1][1:3]
 
 
 # ---- without processes ------------------------------------------------------------------------
@@ -259,22 +273,50 @@ def test_a_map_server_maps_messages_carry_its_origin(tmp_path):
 
 
 def test_the_bridge_logs_warnings_and_infos_to_rosout():
-    """A robot leaving (a warning) and joining (info) go through the node's logger, one after
-    the other, as often as they come (rclpy refuses one call site with two severities)."""
-    from deploy.watch.ros2.bridge import _Publish
+    """A robot leaving (a warning), joining (info) and the steps done go through the node's
+    logger to /rosout, one after the other, as often as they come (rclpy refuses one call
+    site with two severities): a subscriber of /rosout gets them with their levels."""
+    import rclpy
+    from rcl_interfaces.msg import Log
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    from deploy.watch.ros2.bridge import _Publish, rclpy_qos
+    from deploy.watch.ros2.messages import ROSOUT_QOS
     from miucb_world.kernel.wire import Status
 
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     scenario = load_team("paper-two-robots")[0]
     said: list[str] = []
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN, signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node("rosout_reader", context=ctx)
+    lines: list[tuple[int, str]] = []
+    node.create_subscription(Log, "/rosout", lambda m: lines.append((m.level, m.msg))
+                             if m.name == node_name(scenario.name) else None,
+                             rclpy_qos(ROSOUT_QOS))
     bridge = _Publish(scenario, DOMAIN, said.append)
     try:
         for k, alive in enumerate([["red", "green"], ["red"], ["red", "green"], ["green"]]):
             bridge.sample(_sample(scenario, "world/status", Status(
-                step=k, steps=40, confirmed=0, targets=3, alive=alive, acted=[]), 1000.0 + k))
+                step=k + 1, steps=40, confirmed=0, targets=3, alive=alive, acted=[]),
+                1000.0 + k))
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        end = time.monotonic() + 20
+        while len(lines) < 6 and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.1)
     finally:
         bridge.stop()
-    assert bridge.n == 4 and bridge.sent >= 4  # three changes logged, and the first picture
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
     assert "publishing 10 topics" in said[0]
+    for line in [(30, "green: green left at step 2"), (20, "green: green joined at step 3"),
+                 (30, "red: red left at step 4"),
+                 (20, "world: step 1/40 done: 0/3 targets confirmed"),
+                 (20, "world: step 3/40 done: 0/3 targets confirmed")]:
+        assert line in lines, (line, lines)
 
 
 def test_the_rviz_config_is_generated_and_shows_every_topic():

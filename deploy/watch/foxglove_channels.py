@@ -154,6 +154,7 @@ class _Robot:
     trail: list[tuple[float, float]] = field(default_factory=list)
     plan: list[tuple[float, float]] = field(default_factory=list)
     plan_step: int = -1
+    plan_round: int = -1
 
 
 class FoxgloveView:
@@ -174,6 +175,7 @@ class FoxgloveView:
         self.targets: dict[int, tuple[str, int]] = {}  # cell -> (robot, step) of its confirmation
         self.clock_step: int | None = None
         self.clock_state: str | None = None
+        self.clock_kind: str | None = None  # lockstep or realtime, from the world's clock
         self.alive: set[str] | None = None
         self.latest: dict[str, Out] = {}
         self.ignored = 0  # messages that drew nothing: undecodable, unverified or not checking
@@ -247,6 +249,7 @@ class FoxgloveView:
         check_pose(kind, pose, self.grid, start=self.ctx.start(robot))
 
     def _clock(self, m: Clock, t_ns: int) -> list[Out]:
+        self.clock_kind = m.clock
         for robot, pose in m.poses.items():
             self._check_pose("Clock", robot, pose)
         out = self._moved(m.poses, t_ns)
@@ -297,7 +300,7 @@ class FoxgloveView:
         path = [pose]
         for a in best:
             path.append(self.motion[m.robot].apply(path[-1], a))
-        r.plan, r.plan_step = path, m.step
+        r.plan, r.plan_step, r.plan_round = path, m.step, m.round
         return [self._plans(t_ns)]
 
     # ---- output ----------------------------------------------------------------------------

@@ -39,11 +39,13 @@ def bag_qos(q: Qos):
         reliability=QosReliability.RELIABLE if q.reliable else QosReliability.BEST_EFFORT,
         durability=QosDurability.TRANSIENT_LOCAL if q.transient_local
         else QosDurability.VOLATILE,
-        deadline=never, lifespan=never, liveliness=QosLiveliness.AUTOMATIC,
+        deadline=never, lifespan=QosTime(sec=q.lifespan_s, nsec=0),
+        liveliness=QosLiveliness.AUTOMATIC,
         liveliness_lease_duration=never, avoid_ros_namespace_conventions=False)
 
 
 def numbered_dir(path: str | Path, n: int) -> Path:
+    """The directory of the `n`-th mission recorded with --follow: DIR, then DIR-2, ..."""
     p = Path(path)
     return p if n == 1 else p.with_name(f"{p.name}-{n}")
 
@@ -77,8 +79,9 @@ class BagWriter:
 class _Bag:
     """The recorder's side of the watching loop: each mission's ROS 2 messages to its bag."""
 
-    def __init__(self, path: str, scenario: Scenario, log: Callable[[str], None]):
-        self.path, self.scenario, self.log = path, scenario, log
+    def __init__(self, path: str, scenario: Scenario, log: Callable[[str], None],
+                 follow: bool):
+        self.path, self.scenario, self.log, self.follow = path, scenario, log, follow
         self.n_bags = 0
         self.bag: BagWriter | None = None
         self.view: RosView | None = None
@@ -87,6 +90,9 @@ class _Bag:
     def open(self) -> None:
         self.n_bags += 1
         path = numbered_dir(self.path, self.n_bags)
+        while path.exists():  # rosbags writes only new directories: the next free number
+            self.n_bags += 1
+            path = numbered_dir(self.path, self.n_bags)
         self.bag, self.view = BagWriter(path, self.scenario), RosView(self.scenario)
         self.t_open = time.monotonic()
         if self.n_bags > 1:
@@ -117,9 +123,11 @@ class _Bag:
         pass
 
     def over(self) -> None:
-        self.close()
+        if self.follow:  # else what came just before the end is still taken: closed at the end
+            self.close()
 
     def next(self) -> None:
+        self.close()
         self.open()
 
 
@@ -138,7 +146,7 @@ def run_bag(path: str, endpoints: list[str], keyexpr: str, scenario: Scenario, *
     if Path(path).exists():
         log(f"{path} exists: a rosbag2 directory is written new (give another --ros2 DIR)")
         return 2
-    writer = _Bag(path, scenario, log)
+    writer = _Bag(path, scenario, log, follow)
     try:
         code = watch(keyexpr, endpoints, writer, duration=duration, follow=follow,
                      verify=verify, relocate=relocate, log=log)

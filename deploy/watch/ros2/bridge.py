@@ -98,15 +98,15 @@ class _Publish:
         self.view = RosView(self.scenario)  # its first markers wipe the last mission's
 
     def flush(self) -> None:
-        """Wait until subscribers acknowledged what was published (reliable topics)."""
+        """Wait until subscribers acknowledged what was published (reliable topics), each
+        publisher its share of FLUSH_SECONDS (one stuck subscriber does not take it all); the
+        logger's /rosout publisher is rcl's own: a moment for it too."""
         from rclpy.duration import Duration
 
-        end = time.monotonic() + FLUSH_SECONDS
+        share = Duration(nanoseconds=int(FLUSH_SECONDS / (len(self.publishers) + 1) * 1e9))
         for pub in self.publishers.values():
-            left = end - time.monotonic()
-            if left <= 0:
-                break
-            pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
+            pub.wait_for_all_acked(share)
+        time.sleep(min(0.2, FLUSH_SECONDS / (len(self.publishers) + 1)))
 
     def stop(self) -> None:
         import rclpy

@@ -10,9 +10,9 @@ process (`listen.py`) attached, then prints:
   Zenoh callback) to the subscriber's receipt of the Path (rclpy callback, the same clock):
   median and 95th percentile over every plan; the Zenoh hop before it (robot to bridge on
   loopback) is not in it (about 0.1 ms, docs/ros2.md);
-- the bridge's CPU time (user + system, from /proc) over the mission, as a share of one core
-  and of the CPU time of all the mission's processes (the world, the agents, the launcher)
-  sampled the same way.
+- the bridge's CPU time (user + system, from /proc) over the mission, its start-up before the
+  mission left out, as a share of one core and of the CPU time of all the mission's processes
+  (the world, the agents, the launcher) sampled the same way.
 
 ROS 2 discovery is kept on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) in a domain
 of its own. Every process it starts is ended by its PID.
@@ -88,6 +88,12 @@ def main(argv: list[str] | None = None) -> int:
             if listener.poll() is not None:
                 raise SystemExit((out / "listen.err").read_text())
             time.sleep(0.1)
+        while "ROS 2 node" not in (out / "bridge.err").read_text(errors="replace"):
+            if bridge.poll() is not None:
+                raise SystemExit((out / "bridge.err").read_text())
+            time.sleep(0.1)
+        time.sleep(1.0)  # its first wait for the mission logged: it is up
+        bridge_start = cpu_seconds(bridge.pid) or 0.0  # its start-up, left out below
         t0 = time.monotonic()
         up = start("up", me + ["deploy.cli", "up", a.team, "--seed", str(a.seed), "--port", "0",
                                "--out", str(run)])
@@ -114,14 +120,15 @@ def main(argv: list[str] | None = None) -> int:
     got = json.loads(heard.read_text())
     lat = [(now - stamp) / 1e6 for r in scenario.robots
            for stamp, now in got.get(f"/miucb/{r.id}/plan", {}).get("received", [])]
-    bridge_cpu = cpu.get(bridge.pid, 0.0)
-    total = sum(cpu.values())
+    bridge_cpu = cpu.get(bridge.pid, 0.0) - bridge_start  # over the mission's wall time only
+    total = sum(cpu.values()) - bridge_start
     print(f"{a.team} seed {a.seed}: {len(scenario.robots)} robots, mission {wall:.1f} s wall "
           f"(up {procs['up'].returncode}, bridge {bridge.returncode})")
     print(f"PlanMsg -> ROS 2 Path: {len(lat)} plans, median {statistics.median(lat):.2f} ms, "
           f"p95 {percentile(lat, 0.95):.2f} ms, max {max(lat):.2f} ms")
-    print(f"bridge CPU {bridge_cpu:.2f} s: {bridge_cpu / wall:.1%} of one core, "
-          f"{bridge_cpu / total:.1%} of the mission's processes' {total:.1f} s")
+    print(f"bridge CPU {bridge_cpu:.2f} s during the mission (start-up {bridge_start:.2f} s "
+          f"before it, left out): {bridge_cpu / wall:.1%} of one core, {bridge_cpu / total:.1%} "
+          f"of the mission's processes' {total:.1f} s")
     counts = {t: g["count"] for t, g in sorted(got.items())}
     print(f"topics heard: {len(counts)}; messages: {sum(counts.values())}")
     return 0

@@ -1,7 +1,8 @@
 """A ROS 2 subscriber of every topic `miucb ros2` publishes for a team (one rclpy node,
 ``miucb_listener``, with the QoS the bridge offers), run as its own process by
 tests/test_ros2.py and the latency script (`latency.py`): on SIGTERM (or SIGINT) it writes what
-it received as JSON to OUT and exits.
+it received as JSON to OUT and exits (OUT is also rewritten every 0.5 s, whole, for a reader that
+polls it).
 
     python3 -m deploy.watch.ros2.listen TEAM_FILE OUT.json [DOMAIN_ID]
 
@@ -71,12 +72,21 @@ def main(team: str, out: str, domain_id: int = 0) -> int:
         subs.append(node.create_subscription(
             message_class(msgtype), topic,
             lambda msg, t=topic, m=msgtype: take(t, m, msg), rclpy_qos(deep)))
+    def dump() -> None:  # whole or not at all: a reader polling the file never sees half
+        tmp = Path(out + ".tmp")
+        tmp.write_text(json.dumps(got))
+        tmp.replace(out)
+
     Path(out + ".ready").write_text("ready\n")
+    next_dump = time.monotonic() + 0.5
     try:
         while not stop:
             rclpy.spin_once(node, timeout_sec=0.05)
+            if time.monotonic() >= next_dump:
+                dump()
+                next_dump = time.monotonic() + 0.5
     finally:
-        Path(out).write_text(json.dumps(got))
+        dump()
         node.destroy_node()
         rclpy.shutdown()
     return 0

@@ -23,15 +23,18 @@ Topics (type; QoS: R reliable, TL transient local, V volatile, depth):
 ``/miucb/<robot>/path``   nav_msgs/Path (R, TL, 1): its trajectory so far
 ``/miucb/<robot>/plan``   nav_msgs/Path (R, TL, 1): its chosen sequence (highest q) from its
                           latest plan message, from the pose it planned at
-``/<robot>/goal_pose``    geometry_msgs/PoseStamped (R, TL, 1): the end of the plan's first
-                          move, the move the robot executes next, facing along it (Nav2's
-                          topic)
+``/<robot>/goal_pose``    geometry_msgs/PoseStamped (R, TL, 1): the end of the first move of
+                          the plan the robot acts on (lockstep: its step's last round; real
+                          time: every plan), facing along it; where it is if its plan is
+                          empty (Nav2's topic)
 ``/miucb/markers``        visualization_msgs/MarkerArray (R, TL, 1): robots, their sensors'
                           reach, confirmed targets, obstacles; each array the whole scene (a
                           DELETEALL first)
-``/rosout``               rcl_interfaces/Log: the mission's events (joins, leaves,
-                          confirmations, faults, clock states, messages left out); live through
-                          the node's logger, in a bag as Log messages
+``/rosout``               rcl_interfaces/Log: the mission's events (each step done, joins,
+                          leaves, confirmations, faults, clock states, messages left out); live
+                          through the node's logger, in a bag as Log messages
+
+A robot id's '-' is '_' in topic names (ROS 2 names have no '-').
 """
 
 from __future__ import annotations
@@ -45,7 +48,9 @@ from rosbags.typesys import Stores, get_typestore
 
 from deploy.watch.foxglove_channels import BELIEF, OBSTACLES, PLANS, ROBOTS, TARGETS, FoxgloveView
 from deploy.watch.samples import Sample
+from miucb_agent.protocol import PlanMsg
 from miucb_world.kernel.scenario import Scenario
+from miucb_world.kernel.wire import Status
 
 STORE = get_typestore(Stores.ROS2_KILTED)
 _T = STORE.types
@@ -68,31 +73,44 @@ class Qos:
     reliable: bool
     transient_local: bool
     depth: int
+    lifespan_s: int = 0  # 0: none
 
 
 LATEST = Qos(True, True, 1)  # the whole current picture: a late subscriber gets the last one
 STREAM = Qos(True, False, 10)
-ROSOUT_QOS = Qos(True, True, 1000)  # rcl's own /rosout publisher
+ROSOUT_QOS = Qos(True, True, 1000, lifespan_s=10)  # what rcl's own /rosout publisher offers
+
+
+def ros_id(robot: str) -> str:
+    """A robot id as a ROS 2 name token: '-' (allowed in team files, not in ROS names) is '_'."""
+    return robot.replace("-", "_")
 
 
 def pose_topic(robot: str) -> str:
-    return f"/miucb/{robot}/pose"
+    return f"/miucb/{ros_id(robot)}/pose"
 
 
 def path_topic(robot: str) -> str:
-    return f"/miucb/{robot}/path"
+    return f"/miucb/{ros_id(robot)}/path"
 
 
 def plan_topic(robot: str) -> str:
-    return f"/miucb/{robot}/plan"
+    return f"/miucb/{ros_id(robot)}/plan"
 
 
 def goal_topic(robot: str) -> str:
-    return f"/{robot}/goal_pose"
+    return f"/{ros_id(robot)}/goal_pose"
 
 
 def topics(scenario: Scenario) -> dict[str, tuple[str, Qos]]:
-    """Every topic of a mission: its type and QoS."""
+    """Every topic of a mission: its type and QoS. ValueError if two robot ids make one ROS 2
+    name (say `a-b` and `a_b`)."""
+    names: dict[str, str] = {}
+    for r in scenario.robots:
+        other = names.setdefault(ros_id(r.id), r.id)
+        if other != r.id:
+            raise ValueError(f"robots {other!r} and {r.id!r} both make the ROS 2 name "
+                             f"{ros_id(r.id)!r} ('-' becomes '_'): rename one in the team file")
     out = {BELIEF_TOPIC: (GRID, LATEST), MARKERS_TOPIC: (MARKERS, LATEST)}
     for r in scenario.robots:
         out[pose_topic(r.id)] = (POSE, STREAM)
@@ -172,6 +190,7 @@ class RosView:
     def __init__(self, scenario: Scenario):
         self.scenario = scenario
         self.picture = FoxgloveView(scenario)
+        self._status_step = 0  # the open step the world's status last said
         self.origin = (float(scenario.map.origin[0]), float(scenario.map.origin[1]))
         self.cell = float(scenario.map.cell)
         self.node = node_name(scenario.name)
@@ -186,6 +205,7 @@ class RosView:
     def add(self, s: Sample) -> list[RosOut]:
         """The ROS 2 messages one received sample changes (possibly none)."""
         t_ns = int(s.t * 1e9)
+        ignored = self.picture.ignored
         changed = {o.topic for o in self.picture.add(s)}
         out: list[RosOut] = []
         if BELIEF in changed:
@@ -198,7 +218,24 @@ class RosView:
             out.append(self._markers(t_ns))
         out += [self._log(t_ns, WARN if int(level) >= 3 else INFO, name, text)  # 3: Warning
                 for level, name, text in self.picture.logged]
+        if self.picture.ignored == ignored:  # the picture took it: it decoded, verified, fits
+            out += self._extra(s.msg, t_ns)
         return out
+
+    def _extra(self, m, t_ns: int) -> list[RosOut]:
+        """What ROS 2 gets beyond the Foxglove picture: a 'step done' line per step, and a
+        robot's hold as its goal when its plan is empty (so no old goal stays latched)."""
+        if isinstance(m, Status) and m.step > self._status_step:
+            done, self._status_step = m.step - 1, m.step
+            if done >= 1:
+                return [self._log(t_ns, INFO, "world", f"step {done}/{m.steps} done: "
+                                  f"{m.confirmed}/{m.targets} targets confirmed")]
+        if isinstance(m, PlanMsg) and not m.q and m.robot in self.picture.robots:
+            r = self.picture.robots[m.robot]
+            if r.pose is not None and m.step >= r.plan_step:
+                return [self._ser(goal_topic(m.robot), POSE,
+                                  self._stamped(t_ns, r.pose, _heading(r.trail)), t_ns)]
+        return []
 
     # ---- the messages ---------------------------------------------------------------------
 
@@ -242,15 +279,21 @@ class RosView:
         return out
 
     def _plans(self, t_ns: int) -> list[RosOut]:
+        """Each new plan's path; and its goal once the robot acts on it: in lockstep the plan
+        of a step's last round (earlier rounds' plans are still changing), in real time every
+        plan (the robot acts on its latest when the step comes)."""
         out = []
+        last_round = self.scenario.planner.rounds - 1
         for rid, r in self.picture.robots.items():
             if not r.plan or self._sent_plan.get(rid) is r.plan:
                 continue
             self._sent_plan[rid] = r.plan
             out.append(self._ser(plan_topic(rid), PATH, self._path(t_ns, r.plan), t_ns))
-            goal = r.plan[1] if len(r.plan) > 1 else r.plan[0]
-            out.append(self._ser(goal_topic(rid), POSE,
-                                 self._stamped(t_ns, goal, _heading(r.plan[:2])), t_ns))
+            if self.picture.clock_kind == "realtime" or r.plan_round >= last_round:
+                goal = r.plan[1] if len(r.plan) > 1 else r.plan[0]
+                yaw = _heading(r.plan[:2]) if goal != r.plan[0] else _heading(r.trail)
+                out.append(self._ser(goal_topic(rid), POSE, self._stamped(t_ns, goal, yaw),
+                                     t_ns))
         return out
 
     def _marker(self, t_ns: int, ns: str, mid: int, kind: int, **fields):

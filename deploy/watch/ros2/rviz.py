@@ -48,10 +48,13 @@ def config(scenario: Scenario) -> dict:
     """The rviz2 configuration (as the YAML document rviz2 reads) for a team's topics."""
     qos = {t: q for t, (_, q) in topics(scenario).items()}
     colors = robot_colors(scenario)
+    w, h = scenario.map.extent
+    ox, oy = scenario.map.origin
     displays: list[dict] = [
         {"Class": "rviz_default_plugins/Grid", "Enabled": True, "Name": "grid",
          "Reference Frame": "<Fixed Frame>", "Cell Size": float(scenario.map.cell) * 5,
-         "Plane Cell Count": max(scenario.map.size) // 5 + 2, "Color": "160; 160; 164"},
+         "Plane Cell Count": max(scenario.map.size) // 5 + 2, "Color": "160; 160; 164",
+         "Offset": {"X": ox + w / 2, "Y": oy + h / 2, "Z": 0.0}},  # centred on the map
         {"Class": "rviz_default_plugins/Map", "Enabled": True, "Name": "belief",
          "Topic": _topic(BELIEF_TOPIC, qos[BELIEF_TOPIC]), "Color Scheme": "map",
          "Alpha": 0.8, "Draw Behind": True},
@@ -74,8 +77,6 @@ def config(scenario: Scenario) -> dict:
     displays.append({"Class": "rviz_default_plugins/MarkerArray", "Enabled": True,
                      "Name": "markers", "Topic": _topic(MARKERS_TOPIC, qos[MARKERS_TOPIC]),
                      "Namespaces": {}})
-    w, h = scenario.map.extent
-    ox, oy = scenario.map.origin
     return {
         "Panels": [{"Class": "rviz_common/Displays", "Name": "Displays"},
                    {"Class": "rviz_common/Views", "Name": "Views"}],
@@ -88,9 +89,7 @@ def config(scenario: Scenario) -> dict:
             "Name": "root",
             "Tools": [{"Class": "rviz_default_plugins/MoveCamera"},
                       {"Class": "rviz_default_plugins/Select"},
-                      {"Class": "rviz_default_plugins/Measure"},
-                      {"Class": "rviz_default_plugins/SetGoal",
-                       "Topic": {"Value": "/goal_pose"}}],
+                      {"Class": "rviz_default_plugins/Measure"}],
             "Views": {"Current": {
                 "Class": "rviz_default_plugins/TopDownOrtho", "Name": "Current View",
                 "X": ox + w / 2, "Y": oy + h / 2, "Angle": 0.0,
