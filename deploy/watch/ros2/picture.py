@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     right.axis("off")
     right.set_title("miucb plot of the same run, last step")
     fig.tight_layout()
-    fig.savefig(a.output, dpi=90)
+    fig.savefig(a.output, dpi=90, bbox_inches="tight")
     Path(side).unlink()
     print(f"wrote {a.output}")
     return 0
