@@ -37,6 +37,9 @@ from .mersenne import SharedRandom
 from .objectives import PlanFootprint
 
 POOL_BYTES = 16 << 20  # teammate fields the kernel keeps per teammate epoch
+# poses the tables may hold before they are made again from the kept tree's (a long mission
+# visits ever new poses: unbounded, the tables grew by ~16 MiB per 100 steps in the soak)
+POSE_TABLE_MAX = 1 << 16
 _NO_CELLS, _NO_LOGMISS = np.zeros(0, dtype=np.int64), np.zeros(0)
 
 
@@ -54,6 +57,8 @@ def _grown(a: np.ndarray, size: int, axis: int, fill) -> np.ndarray:
 
 class CompiledDecMCTS(KernelScoredDecMCTS):
     """`KernelScoredDecMCTS` with `_grow` run by the compiled walk, a batch of rollouts per call."""
+
+    pose_table_max = POSE_TABLE_MAX  # the tables are caches: made again, the plans are the same
 
     def __init__(self, *args, **kwargs):
         self._grow_batch, self._store_field, self._slot_of = kern.grow, kern.store_field, \
@@ -90,6 +95,7 @@ class CompiledDecMCTS(KernelScoredDecMCTS):
     def _new_tables(self) -> None:
         k, n = self.motion.headings, self.grid.n
         self._tables_for = self.motion
+        self.tables_made = getattr(self, "tables_made", 0) + 1
         self._pose_id: dict[Pose, int] = {}
         self._poses: list[Pose] = []
         self._pm_n = np.full(256, -1, dtype=np.int64)
@@ -232,6 +238,13 @@ class CompiledDecMCTS(KernelScoredDecMCTS):
         self._tf = _grown(f, cap, 1, 0.0)
         self._untried = _grown(self._untried[keep], cap, 0, 0)
         self._seq = _grown(self._seq[keep], cap, 0, 0)
+        if len(self._poses) > self.pose_table_max:  # made again, holding the kept nodes' poses
+            old = self._poses
+            self._new_tables()
+            kept = [self._pid(old[q]) for q in self._ti[kern.POSE, :len(keep)].tolist()]
+            self._ti[kern.POSE, :len(keep)] = kept
+            for q in dict.fromkeys(kept):  # the walk expects an expanded node's moves known
+                self._fill_moves(q)
         self.root_pose, self.root_step = pose, step
         self._new_epoch()
 

@@ -223,6 +223,9 @@ class StateMsg(Message):
     confirmed: int = 0  # targets its belief holds as confirmed (by anyone)
     wait_timeouts: int = 0
     belief_digest: str = ""
+    # what the robot's process holds in its queues now (a leak shows as growth): the inbox's
+    # unread items, the outbox's kept messages, the plan rounds waiting to be gathered
+    queues: dict[str, int] = {}
     credited: int = 0  # targets the world credited to this robot since its process started
 
 

@@ -248,8 +248,14 @@ class AgentShell:
                      faults=getattr(self.bus, "fault_counters", dict)(),
                      confirmed=int(c.belief.confirmed.sum()),
                      wait_timeouts=self.gatherer.timeouts, belief_digest=c.belief.digest(),
-                     credited=self.credited)
+                     credited=self.credited, queues=self._queues())
         self.bus.publish(self.keys.robot(self.robot, "state"), encode(s), reliable=False)
+
+    def _queues(self) -> dict[str, int]:
+        o = self.outbox
+        return {"inbox": self.inbox.queue.qsize(),
+                "outbox": len(o.recent) + len(o.kept) + len(o.heard),
+                "plans": sum(len(v) for v in self.plans.values())}
 
     # ---- acting ---------------------------------------------------------------------------------
     def _idle(self) -> None:

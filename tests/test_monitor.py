@@ -86,6 +86,11 @@ def test_monitor_and_record_a_running_mission(tmp_path):
         for kind in ("PlanMsg", "ReadingMsg", "StateMsg"):
             assert (r, kind) in seen, (r, kind, sorted(seen, key=str))
     assert (None, "Clock") in seen and (None, "Status") in seen
+    # each robot's state says what its process holds (deploy/bench/soak.py watches it grow)
+    states = [o["msg"] for o in objs if o["kind"] == "StateMsg"]
+    assert all(set(m["queues"]) == {"inbox", "outbox", "plans"} for m in states), states[:2]
+    assert all(min(m["queues"].values()) >= 0 for m in states)
+    assert max(m["queues"]["outbox"] for m in states) > 0  # it keeps what it published
     assert all(o["key"].startswith(f"miucb/{MISSION}/") for o in objs)
     reading = next(o for o in objs if o["kind"] == "ReadingMsg")
     assert "scout_cells" not in reading["msg"] and "n_scout_cells" in reading["msg"]

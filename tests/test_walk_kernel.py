@@ -85,6 +85,29 @@ def test_the_compiled_walk_plays_whole_missions_as_the_python_walk(case):
     assert steps >= 5
 
 
+class _SmallTables(CompiledDecMCTS):
+    pose_table_max = 40  # made again at almost every step
+
+
+def test_pose_tables_made_again_when_full_change_no_plan():
+    """The compiled walk's pose tables are bounded (a long mission visits ever new poses):
+    made again from the kept tree when full, the same plans as the Python walk's, step for
+    step; and they were made again."""
+    sc = _team("paper-composition", mission={"steps": 10})
+    small = lockstep(sc, 3, 0.0, planner=_SmallTables)
+    python = lockstep(sc, 3, 0.0, planner=KernelScoredDecMCTS)
+    steps = 0
+    for (rec_s, _, agents_s), (rec_p, _, agents_p) in zip(small, python, strict=True):
+        for r in agents_s:
+            assert _state(agents_s[r].planner) == _state(agents_p[r].planner), (steps, r)
+        if rec_s is not None:
+            assert rec_s == rec_p
+            steps += 1
+    assert steps >= 5
+    assert all(a.planner.tables_made >= 4 for a in agents_s.values())
+    assert max(len(a.planner._poses) for a in agents_s.values()) < 40 + 5000  # bounded
+
+
 def test_teammates_that_leave_come_back_and_move_change_both_walks_alike():
     sc = _team("paper-composition")
     for robot in ("r1", "r3"):  # scout-and-task, task-only
