@@ -184,6 +184,12 @@ def _heading(points: list[tuple[float, float]]) -> float:
     return 0.0
 
 
+# a marker's unused texture and mesh: the same empty ones for every marker (built once)
+_NO_TEXTURE = _T["sensor_msgs/msg/CompressedImage"](header=_header(0), format="",
+                                                    data=np.zeros(0, dtype=np.uint8))
+_NO_MESH = _T["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, dtype=np.uint8))
+
+
 class RosView:
     """The mission as ROS 2 messages, fed its bus samples in arrival order (`add`)."""
 
@@ -304,11 +310,8 @@ class RosView:
             color=fields.pop("color"),
             lifetime=_T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0),
             frame_locked=False, points=fields.pop("points", []), colors=[],
-            texture_resource="", texture=_T["sensor_msgs/msg/CompressedImage"](
-                header=_header(0), format="", data=np.zeros(0, dtype=np.uint8)),
-            uv_coordinates=[], text=fields.pop("text", ""), mesh_resource="",
-            mesh_file=_T["visualization_msgs/msg/MeshFile"](filename="",
-                                                           data=np.zeros(0, dtype=np.uint8)),
+            texture_resource="", texture=_NO_TEXTURE, uv_coordinates=[],
+            text=fields.pop("text", ""), mesh_resource="", mesh_file=_NO_MESH,
             mesh_use_embedded_materials=False)
 
     def _markers(self, t_ns: int) -> RosOut:
