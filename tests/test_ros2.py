@@ -77,10 +77,12 @@ def heard(p: subprocess.Popen, out: Path) -> dict:
 def bridged(tmp_path_factory) -> SimpleNamespace:
     """One paced mission of paper-two-robots-faithful through `miucb up`, with `miucb ros2
     --follow` and `miucb record --ros2` attached before it starts, a listener that joins at
-    step 4 and one that joins after the mission is over (the bridge still up)."""
+    step 2 and one that joins after the mission is over (the bridge still up). Paced at 1.5 s a
+    step so that at least ten steps remain after the mid listener's subscriptions are up even when
+    its rclpy start-up is slow (a loaded CI machine left 7 once at 1 s a step from step 4)."""
     tmp = tmp_path_factory.mktemp("ros2")
     team = write_team(tmp, TEAMS / "paper-two-robots-faithful.yaml",
-                      runtime={"min_step_seconds": 1.0})  # 16 s: the mid listener joins early
+                      runtime={"min_step_seconds": 1.5})  # 24 s: the mid listener joins early
     up = Up(tmp, team)
     run = str(up.out_dir)
     procs: list[subprocess.Popen] = []
@@ -92,7 +94,7 @@ def bridged(tmp_path_factory) -> SimpleNamespace:
                          tmp / "record")
         procs += [bridge, recorder]
         with up:
-            up.wait_for(r"step 4/16 done", 120)
+            up.wait_for(r"step 2/16 done", 120)
             mid = listener(team, tmp / "mid.json")
             procs.append(mid)
             code = up.wait(timeout=180)
