@@ -153,7 +153,8 @@ def _add_bench(sub: _Commands) -> None:
                        "same planner with its tree walk in Python (and checks it made the same "
                        "plan) and the reference planner (Python walk, numpy scoring), in the "
                        "same run, and prints the ratios. Then plan quality: at fixed "
-                       "states of the paper teams and the 40x40 four-robot row, the exact value "
+                       "states of the paper teams, the 40x40 four-robot row and the eight-robot "
+                       "100 m team (scale-eight-100), the exact value "
                        "of the sequence the planner would act on after 100 to 1,000 rollouts "
                        "(4 seeds; --quality: 8, to 10,000), against a much stronger reference "
                        "search.")

@@ -65,11 +65,14 @@ from .objectives import (
     plan_terms,
 )
 
-PLANNER_VERSION = 7  # raise on any change that changes plans: experiment results key on it
+PLANNER_VERSION = 8  # raise on any change that changes plans: experiment results key on it
 # (5: version 3 with rollouts and q updates scored by the compiled kernel, equal to rounding;
 # 6: version 5 with task-only rollouts greedy on the exact look gain; 4 was a trial;
-# 7: version 6 with the rollout goals ranked in a fixed order, not numpy's argpartition's)
+# 7: version 6 with the rollout goals ranked in a fixed order, not numpy's argpartition's;
+# 8: version 7 with teammates out of reach neither sampled nor scored, `_in_reach`)
 FIELD_CACHE_BYTES = 32 << 20  # teammate fields kept per planner epoch
+TEAMMATE_MADE_MAX = 256  # rolled-out teammate sequences kept per teammate (then emptied)
+LOCALIZED_MAX = 4096  # window-indexed teammate footprints kept per planner epoch
 EVAL_CACHE_MAX = 50_000  # (sequence, teammate plans) evaluations kept
 KEEP_WEIGHT = 0.5  # weight of a kept subtree's statistics after the robot moves
 GOALS = 8  # hotspots a goal-directed rollout heads for
@@ -103,8 +106,17 @@ class _Teammate:
     version: int = 0
     plan: PlanDistribution | None = None
     footprints: list[PlanFootprint] = field(default_factory=list)
+    boxes: list[tuple[int, int, int, int] | None] = field(default_factory=list)
     cum: list[float] = field(default_factory=list)
     probs: list[float] = field(default_factory=list)
+    # (pose, actions) -> poses, and (pose, actions) -> (footprint, box): a plan's X mostly
+    # persists from round to round, so most of a new plan's sequences were rolled out before
+    rolled: dict = field(default_factory=dict)
+    made: dict = field(default_factory=dict)
+
+    def forget_made(self) -> None:
+        self.rolled.clear()
+        self.made.clear()
 
 
 def duct_select(children: list[int], n: list[float], s: list[float], tl: list[int], plays: int,
@@ -334,6 +346,7 @@ class DecMCTS:
         self.scout = None if self.scout is None else swap[id(self.scout)]
         self.task = None if self.task is None else swap[id(self.task)]
         for tm in self._absent.values():  # every teammate, present or not
+            tm.forget_made()  # rolled out on the old map
             tm.motion = self._motions[tm.motion.step]
             tm.scout = None if tm.scout is None else swap[id(tm.scout)]
             tm.task = None if tm.task is None else swap[id(tm.task)]
@@ -371,6 +384,9 @@ class DecMCTS:
         ii, jj = np.meshgrid(np.arange(max(0, ci - r), min(g.nx, ci + r + 1)),
                              np.arange(max(0, cj - r), min(g.ny, cj + r + 1)))
         self.window = (jj * g.nx + ii).ravel()
+        self._window_box = (max(0, ci - r), min(g.nx - 1, ci + r), max(0, cj - r),
+                            min(g.ny - 1, cj + r))
+        self._localized: dict[int, tuple[PlanFootprint, PlanFootprint]] = {}
         self._window_shape = ii.shape
         self.g2l = np.full(g.n, -1, dtype=np.int64)
         self.g2l[self.window] = np.arange(len(self.window))
@@ -394,6 +410,7 @@ class DecMCTS:
         self._pc_combos: list[tuple[tuple, float]] = []
         self._forget_bests()
         self._ranked: dict[Pose, tuple[list, dict]] | None = None  # see _ranked_moves
+        self._reachable: list[_Teammate] | None = None  # see _in_reach
         self._gain: _LookGain | None = None  # see _teammate_epoch
 
     @property
@@ -404,6 +421,8 @@ class DecMCTS:
         """New belief: new cell values. Tree statistics stay and fade by discounting."""
         if values.exact != self._counts:  # another objective than the scenario's
             self._counts = values.exact
+            for tm in self._absent.values():
+                tm.forget_made()  # footprints with(out) their seen counts
             for tm in self.teammates.values():
                 self._refresh_teammate(tm)
         self.values = values
@@ -449,7 +468,7 @@ class DecMCTS:
     def forget(self, robot: str) -> None:
         """A teammate that is gone (its liveliness token vanished) no longer shares the work."""
         if self.teammates.pop(robot, None) is not None:
-            self._ranked = None
+            self._ranked = self._reachable = None
             self._field_cache.clear()
             self._forget_evaluations()
             self._cond_for = None
@@ -466,36 +485,86 @@ class DecMCTS:
 
     def _refresh_teammate(self, tm: _Teammate) -> None:
         tm.version += 1
-        self._ranked = None
-        here = self.grid.cell_of(tm.pose)
-        fps, probs = [], []
+        self._ranked = self._reachable = None
+        made, probs = [], []
         if tm.plan is not None:
             skip = max(0, tm.step - tm.plan.step)
             for seq, qx in zip(tm.plan.sequences, tm.plan.q, strict=True):
                 if skip:  # a plan from before its last moves: keep it only if it made them
-                    done = tm.motion.rollout_poses(tm.plan.pose, seq[:skip])
+                    done = self._rolled(tm, tm.plan.pose, seq[:skip])
                     if len(done) < skip or done[-1] != tm.pose:
                         continue
-                poses = tm.motion.rollout_poses(tm.pose, seq[skip:])
-                cells = [self.grid.cell_of(p) for p in poses] or [here]
-                fps.append(self._teammate_footprint(cells, tm))
+                made.append(self._made(tm, seq[skip:]))
                 probs.append(qx)
-        if not fps:  # not heard from: assume it stays where it was last seen
-            fps, probs = [self._teammate_footprint([here], tm)], [1.0]
+        if not made:  # not heard from: assume it stays where it was last seen
+            made, probs = [self._made(tm, ())], [1.0]
         z = sum(probs)
-        tm.footprints = fps
+        tm.footprints = [f for f, _ in made]
+        tm.boxes = [b for _, b in made]
         tm.probs = [p / z for p in probs]
         tm.cum = list(np.cumsum(tm.probs))
         tm.cum[-1] = 1.0
+
+    def _rolled(self, tm: _Teammate, pose: Pose, actions: tuple[int, ...]) -> list[Pose]:
+        key = (pose, actions)
+        poses = tm.rolled.get(key)
+        if poses is None:
+            if len(tm.rolled) >= TEAMMATE_MADE_MAX:
+                tm.rolled.clear()
+            poses = tm.rolled[key] = tm.motion.rollout_poses(pose, actions)
+        return poses
+
+    def _made(self, tm: _Teammate, actions: tuple[int, ...]) -> tuple:
+        """The footprint of teammate `tm` following `actions` from its pose (standing still if
+        none is legal), and the bounding box (i0, i1, j0, j1) of its cells (None: no cells)."""
+        key = (tm.pose, actions)
+        got = tm.made.get(key)
+        if got is None:
+            g = self.grid
+            cells = [g.cell_of(p) for p in self._rolled(tm, tm.pose, actions)] or [
+                g.cell_of(tm.pose)]
+            f = self._teammate_footprint(cells, tm)
+            every = np.concatenate([f.scout_cells, f.task_cells])
+            box = None
+            if len(every):
+                i, j = every % g.nx, every // g.nx
+                box = (int(i.min()), int(i.max()), int(j.min()), int(j.max()))
+            if len(tm.made) >= TEAMMATE_MADE_MAX:
+                tm.made.clear()
+            got = tm.made[key] = (f, box)
+        return got
 
     def _teammate_footprint(self, cells: list[int], tm: _Teammate) -> PlanFootprint:
         """The footprint of teammate `tm` standing in grid cells `cells` in turn."""
         return plan_footprint(cells, tm.scout, tm.task, self.grid.n, self._counts)
 
+    def _in_reach(self) -> list[_Teammate]:
+        """The teammates some plan of which can see a window cell, in sampling order. The
+        difference reward and the rollout policy read teammates' plans only over the window
+        (a teammate's footprint elsewhere adds exact zeros to every sum), so the others are
+        neither sampled nor scored: exact pruning. Kept until a teammate or the root changes."""
+        if self._reachable is None:
+            g2l, (i0, i1, j0, j1) = self.g2l, self._window_box
+            self._reachable = [tm for tm in self.teammates.values() if any(
+                b is not None and b[0] <= i1 and b[1] >= i0 and b[2] <= j1 and b[3] >= j0
+                and ((g2l[f.scout_cells] >= 0).any() or (g2l[f.task_cells] >= 0).any())
+                for f, b in zip(tm.footprints, tm.boxes, strict=True))]
+        return self._reachable
+
+    def _local(self, f: PlanFootprint) -> PlanFootprint:
+        """`localize(f, self.g2l)`, kept for this root (a footprint object stands for one
+        teammate plan for as long as the teammate's cache keeps it)."""
+        got = self._localized.get(id(f))
+        if got is None:
+            if len(self._localized) >= LOCALIZED_MAX:
+                self._localized.clear()
+            got = self._localized[id(f)] = (f, localize(f, self.g2l))  # f: keeps its id
+        return got[1]
+
     def _sample_combo(self) -> tuple:
         rnd = self.rng.random
         return tuple((tm.robot, tm.version, bisect.bisect_right(tm.cum, rnd()))
-                     for tm in self.teammates.values())
+                     for tm in self._in_reach())
 
     def _sample_combos(self, k: int) -> list[tuple]:
         return [self._sample_combo() for _ in range(k)]
@@ -513,7 +582,7 @@ class DecMCTS:
 
     def _build_field(self, combo: tuple) -> TeamField | SimpleNamespace:
         """The team of the teammate plans `combo` over the window, as `_plan_value` reads it."""
-        fps = [localize(self.teammates[r].footprints[i], self.g2l) for r, _, i in combo]
+        fps = [self._local(self.teammates[r].footprints[i]) for r, _, i in combo]
         return TeamField(self._local_values, fps)
 
     # ---- rollout policy -------------------------------------------------------------------------
@@ -570,10 +639,10 @@ class DecMCTS:
         """The teammates' joint (scout, task) miss probability per window cell, averaged over
         their plan distributions: exact, since their choices are independent."""
         ms, mt = np.ones(len(self.window)), np.ones(len(self.window))
-        for tm in self.teammates.values():
+        for tm in self._in_reach():
             es, et = np.zeros(len(self.window)), np.zeros(len(self.window))
             for f, p in zip(tm.footprints, tm.probs, strict=True):
-                lf = localize(f, self.g2l)
+                lf = self._local(f)
                 es[lf.scout_cells] += p * -expm1(lf.scout_logmiss)
                 et[lf.task_cells] += p * -expm1(lf.task_logmiss)
             ms *= 1.0 - es
@@ -588,8 +657,8 @@ class DecMCTS:
             return None
         n = len(self.window)
         parts = []
-        for tm in self.teammates.values():
-            local = [localize(f, self.g2l) for f in tm.footprints]
+        for tm in self._in_reach():
+            local = [self._local(f) for f in tm.footprints]
             parts.append(mean_counts([(f.scout_cells, f.scout_seen) for f in local],
                                      tm.probs, n))
         return joint_counts(parts, n)
@@ -853,10 +922,10 @@ class DecMCTS:
         """Teammate plans to average over in the q update: all joint choices when there are at
         most `pc_samples`, else `pc_samples` random ones. Drawn once per X and teammate state
         (common random numbers), so repeated updates reuse cached evaluations."""
-        key = tuple((tm.robot, tm.version) for tm in self.teammates.values())
+        tms = self._in_reach()
+        key = tuple((tm.robot, tm.version) for tm in tms)
         if self._pc_key == key and self._pc_combos:
             return self._pc_combos
-        tms = list(self.teammates.values())
         total = math.prod(len(tm.footprints) for tm in tms)
         k = self.params.pc_samples
         if total <= k:

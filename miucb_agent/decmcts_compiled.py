@@ -297,7 +297,7 @@ class CompiledDecMCTS(KernelScoredDecMCTS):
         pts, cum = self._goals
         self._goal_xy = np.array(pts, dtype=float).reshape(-1, 2)
         self._goal_cum = np.array(cum, dtype=float)
-        tms = list(self.teammates.values())
+        tms = self._in_reach()
         self._tm_np = np.array([len(tm.cum) for tm in tms], dtype=np.int64)
         self._tm_cum = np.zeros((len(tms), max([len(tm.cum) for tm in tms], default=1)))
         for t, tm in enumerate(tms):
@@ -438,7 +438,7 @@ class CompiledDecMCTS(KernelScoredDecMCTS):
     def _sample_combos(self, k: int) -> list[tuple]:
         """`DecMCTS._sample_combos` drawn by the kernel (the same numbers, in the same order)."""
         if self._ranked is None or tuple(
-                (tm.robot, tm.version) for tm in self.teammates.values()) != self._tm_key:
+                (tm.robot, tm.version) for tm in self._in_reach()) != self._tm_key:
             return super()._sample_combos(k)
         out = np.zeros((k, len(self._tm_ids)), dtype=np.int64)
         self._draw_combos(self._rng.state, self._tm_cum, self._tm_np, out)

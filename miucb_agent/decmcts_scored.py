@@ -19,7 +19,7 @@ from miucb_world.kernel.geometry import GridMap
 from miucb_world.kernel.numerics import exp, log1p
 
 from .decmcts import DecMCTS, _Teammate
-from .objectives import PlanFootprint, TeamField, localize
+from .objectives import PlanFootprint, TeamField
 from .rollout_kernel import RolloutScorer, packed
 
 
@@ -95,7 +95,7 @@ class KernelScoredDecMCTS(DecMCTS):
             local = self._local_plans.get((r, version))
             if local is None:
                 local = self._local_plans[(r, version)] = [
-                    localize(f, self.g2l) for f in self.teammates[r].footprints]
+                    self._local(f) for f in self.teammates[r].footprints]
             fps.append(local[i])
         out = packed(TeamField(self._local_values, fps), self.params.horizon)
         return SimpleNamespace(packed=out, nbytes=out.nbytes)
@@ -105,7 +105,7 @@ class KernelScoredDecMCTS(DecMCTS):
         n = len(self.window)
         ds, dt = np.zeros((len(tm.footprints), n)), np.zeros((len(tm.footprints), n))
         for k, f in enumerate(tm.footprints):
-            lf = localize(f, self.g2l)
+            lf = self._local(f)
             ds[k, lf.scout_cells] = lf.scout_logmiss
             dt[k, lf.task_cells] = lf.task_logmiss
         return ds, dt

@@ -178,7 +178,9 @@ def quality_rows() -> list[tuple[str, Scenario]]:
 
     return [("paper-two-robots", load_scenario(shipped_team("paper-two-robots"))),
             ("paper-composition", load_scenario(shipped_team("paper-composition"))),
-            ("scale-40-4-8", scaling_scenario(40, 4, 8))]
+            ("scale-40-4-8", scaling_scenario(40, 4, 8)),
+            # eight robots on 100 m x 100 m: the probed robot has 2-5 teammates out of reach
+            ("scale-eight-100", load_scenario(shipped_team("scale-eight-100")))]
 
 
 def format_probe(row: str, r: dict, team_budget: int) -> list[str]:
