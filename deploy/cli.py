@@ -181,11 +181,15 @@ def _add_bench(sub: _Commands) -> None:
                    help="with --quality: make the stored probe states again, by a mission on "
                    "today's planner, before measuring (they are otherwise fixed, so that "
                    "planner versions compare on the same states)")
-    b.add_argument("--scale", type=_sizes, nargs="?", const=(2, 4, 8, 16, 32), metavar="N,N,...",
-                   help="only the growth table: lockstep teams of 2, 4, 8, 16 and 32 robot "
-                   "processes (or the sizes given) on a 100 x 100 grid, 500 rollouts per robot "
-                   "per step, run through `miucb up`: wall time, messages and bytes per step, "
-                   "RSS and start-up per process (several minutes; exit 1 if a mission failed)")
+    b.add_argument("--scale", type=_sizes, nargs="?", const=(), metavar="N,N,...",
+                   help="only the growth table: lockstep teams of 4, 8, 16, 32 and 64 robot "
+                   "processes (or the sizes given) on a map growing with the team at the paper "
+                   "team's density, 500 rollouts per robot per step, run through `miucb up`: "
+                   "wall time per step against its planning floor, messages and KiB in per "
+                   "agent per step, RSS, CPU and start-up per process, and power-law fits "
+                   "(tens of minutes; exit 1 if a mission failed)")
+    b.add_argument("--fixed-map", action="store_true",
+                   help="with --scale: the older table, 2 to 32 robots on one 100 x 100 grid")
     b.add_argument("--steps", type=_positive_int, default=30, metavar="N",
                    help="with --scale: mission length (default 30)")
     b.set_defaults(func=cmd_bench)

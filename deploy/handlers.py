@@ -64,10 +64,14 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    if args.scale:
-        from deploy.bench.scale import run_scale
+    if args.fixed_map and args.scale is None:
+        print("miucb bench: --fixed-map goes with --scale", file=sys.stderr)
+        return 2
+    if args.scale is not None:
+        from deploy.bench.scale import FIXED_SIZES, SIZES, run_scale
 
-        return run_scale(sizes=args.scale, steps=args.steps)
+        sizes = args.scale or (FIXED_SIZES if args.fixed_map else SIZES)
+        return run_scale(sizes=sizes, steps=args.steps, weak=not args.fixed_map)
     if args.wall and not args.quality:
         print("miucb bench: --wall goes with --quality", file=sys.stderr)
         return 2

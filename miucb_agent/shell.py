@@ -349,8 +349,10 @@ class AgentShell:
                  self.core.distance, self.msgs_in, self.msgs_out, sum(rejected.values()),
                  f" ({kinds})" if kinds else "", self.gatherer.timeouts,
                  self.core.belief.digest(), int(self.core.belief.confirmed.sum()))
-        log.info("traffic: %d payload bytes in, %d out; peak RSS %.1f MiB", self.bytes_in,
-                 self.bytes_out, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+        use = resource.getrusage(resource.RUSAGE_SELF)
+        log.info("traffic: %d payload bytes in, %d out; peak RSS %.1f MiB; CPU %.1f s",
+                 self.bytes_in, self.bytes_out, use.ru_maxrss / 1024,
+                 use.ru_utime + use.ru_stime)
 
     def _fuse_step(self, step: int) -> None:
         have = self.gatherer.gather(self.readings.setdefault(step, {}), self.present,

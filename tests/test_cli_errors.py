@@ -64,11 +64,12 @@ def run_process(args: list[str], cwd: Path = ROOT, timeout: float = 8.0):
 @pytest.mark.processes
 def test_pytest_config_keeps_the_summary_line(tmp_path):
     """The project's addopts plus the README/CI `-q` must still print 'N passed'."""
+    # the timeout only guards against a hang: a loaded machine takes tens of seconds
     (tmp_path / "test_one.py").write_text("def test_one():\n    pass\n")
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-c",
                            str(ROOT / "pyproject.toml"), "-p", "no:cacheprovider",
                            str(tmp_path / "test_one.py")],
-                          capture_output=True, text=True, timeout=9, cwd=tmp_path)
+                          capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "1 passed" in proc.stdout, proc.stdout
 
