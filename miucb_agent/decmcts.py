@@ -33,6 +33,7 @@ import heapq
 import math
 import random
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 
@@ -105,14 +106,32 @@ class _Teammate:
     step: int
     version: int = 0
     plan: PlanDistribution | None = None
-    footprints: list[PlanFootprint] = field(default_factory=list)
-    boxes: list[tuple[int, int, int, int] | None] = field(default_factory=list)
+    kept: list[tuple[int, ...]] = field(default_factory=list)  # its plans from `pose` on
     cum: list[float] = field(default_factory=list)
     probs: list[float] = field(default_factory=list)
+    span: float = 0.0  # metres from `pose` within which every plan's footprint lies
     # (pose, actions) -> poses, and (pose, actions) -> (footprint, box): a plan's X mostly
     # persists from round to round, so most of a new plan's sequences were rolled out before
     rolled: dict = field(default_factory=dict)
     made: dict = field(default_factory=dict)
+    make: Callable | None = None  # (teammate, actions) -> (footprint, box): the planner's
+    _made_now: list | None = None
+
+    @property
+    def footprints(self) -> list[PlanFootprint]:
+        """Each kept plan's footprint, made on first use (a teammate out of reach never needs
+        them)."""
+        return [f for f, _ in self._made_list()]
+
+    @property
+    def boxes(self) -> list[tuple[int, int, int, int] | None]:
+        """Each footprint's bounding box (i0, i1, j0, j1) in cells; None: no cells."""
+        return [b for _, b in self._made_list()]
+
+    def _made_list(self) -> list:
+        if self._made_now is None:
+            self._made_now = [self.make(self, a) for a in self.kept]
+        return self._made_now
 
     def forget_made(self) -> None:
         self.rolled.clear()
@@ -486,7 +505,7 @@ class DecMCTS:
     def _refresh_teammate(self, tm: _Teammate) -> None:
         tm.version += 1
         self._ranked = self._reachable = None
-        made, probs = [], []
+        kept, probs = [], []
         if tm.plan is not None:
             skip = max(0, tm.step - tm.plan.step)
             for seq, qx in zip(tm.plan.sequences, tm.plan.q, strict=True):
@@ -494,13 +513,15 @@ class DecMCTS:
                     done = self._rolled(tm, tm.plan.pose, seq[:skip])
                     if len(done) < skip or done[-1] != tm.pose:
                         continue
-                made.append(self._made(tm, seq[skip:]))
+                kept.append(seq[skip:])
                 probs.append(qx)
-        if not made:  # not heard from: assume it stays where it was last seen
-            made, probs = [self._made(tm, ())], [1.0]
+        if not kept:  # not heard from: assume it stays where it was last seen
+            kept, probs = [()], [1.0]
         z = sum(probs)
-        tm.footprints = [f for f, _ in made]
-        tm.boxes = [b for _, b in made]
+        tm.kept, tm.make, tm._made_now = kept, self._made, None
+        sensors = [f.sensor.range if f.sensor.kind == "scout" else f.sensor.radius
+                   for f in (tm.scout, tm.task) if f is not None]
+        tm.span = max(len(a) for a in kept) * tm.motion.step + max(sensors, default=0.0)
         tm.probs = [p / z for p in probs]
         tm.cum = list(np.cumsum(tm.probs))
         tm.cum[-1] = 1.0
@@ -544,11 +565,20 @@ class DecMCTS:
         (a teammate's footprint elsewhere adds exact zeros to every sum), so the others are
         neither sampled nor scored: exact pruning. Kept until a teammate or the root changes."""
         if self._reachable is None:
-            g2l, (i0, i1, j0, j1) = self.g2l, self._window_box
-            self._reachable = [tm for tm in self.teammates.values() if any(
-                b is not None and b[0] <= i1 and b[1] >= i0 and b[2] <= j1 and b[3] >= j0
-                and ((g2l[f.scout_cells] >= 0).any() or (g2l[f.task_cells] >= 0).any())
-                for f, b in zip(tm.footprints, tm.boxes, strict=True))]
+            g2l, (i0, i1, j0, j1), cell = self.g2l, self._window_box, self.grid.cell
+            near = []
+            for tm in self.teammates.values():
+                (x, y), d = tm.pose, tm.span  # first the bound: no plan of it sees farther
+                if (math.floor((x + d) / cell) + 2 < i0 or math.floor((x - d) / cell) - 2 > i1
+                        or math.floor((y + d) / cell) + 2 < j0
+                        or math.floor((y - d) / cell) - 2 > j1):
+                    continue
+                if any(b is not None and b[0] <= i1 and b[1] >= i0 and b[2] <= j1
+                       and b[3] >= j0 and ((g2l[f.scout_cells] >= 0).any()
+                                           or (g2l[f.task_cells] >= 0).any())
+                       for f, b in tm._made_list()):
+                    near.append(tm)
+            self._reachable = near
         return self._reachable
 
     def _local(self, f: PlanFootprint) -> PlanFootprint:
