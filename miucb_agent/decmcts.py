@@ -72,8 +72,8 @@ PLANNER_VERSION = 8  # raise on any change that changes plans: experiment result
 # 7: version 6 with the rollout goals ranked in a fixed order, not numpy's argpartition's;
 # 8: version 7 with teammates out of reach neither sampled nor scored, `_in_reach`)
 FIELD_CACHE_BYTES = 32 << 20  # teammate fields kept per planner epoch
-TEAMMATE_MADE_MAX = 256  # rolled-out teammate sequences kept per teammate (then emptied)
-LOCALIZED_MAX = 4096  # window-indexed teammate footprints kept per planner epoch
+TEAMMATE_MADE_MAX = 32  # rolled-out teammate sequences kept per teammate: two rounds of X
+LOCALIZED_MAX = 1024  # window-indexed teammate footprints kept per planner epoch
 EVAL_CACHE_MAX = 50_000  # (sequence, teammate plans) evaluations kept
 KEEP_WEIGHT = 0.5  # weight of a kept subtree's statistics after the robot moves
 GOALS = 8  # hotspots a goal-directed rollout heads for
