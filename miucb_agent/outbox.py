@@ -10,6 +10,7 @@ answers on Zenoh threads, so nothing here blocks or waits.
 
 from __future__ import annotations
 
+import heapq
 import threading
 from collections import OrderedDict
 
@@ -31,35 +32,50 @@ MAX_QUERY = 64  # bytes: an outbox request is a short msgpack list; a belief req
 
 class Outbox:
     """The messages a robot keeps to answer outbox queries: its recent ones, its own readings
-    (longer), and the teammates' readings as it heard them."""
+    (longer), and the teammates' readings as it heard them.
+
+    Filled by the main thread and read by the queryables on Zenoh threads: every access is
+    under one lock (a relay iterating a teammate's readings while the main thread adds one
+    would fail, and the teammate would take the lost answer for "out of reach")."""
 
     def __init__(self, scenario: Scenario, robot: str):
         self.robot = robot
         self.team = {r.id for r in scenario.robots}
         self.steps = scenario.mission.steps
         self.rounds = scenario.planner.rounds
+        self._lock = threading.Lock()
         self.recent: OrderedDict[tuple, bytes] = OrderedDict()
         self.kept: OrderedDict[tuple, bytes] = OrderedDict()  # own readings, longer
-        # teammates' readings as received, to relay to a robot out of their reach
-        self.heard: OrderedDict[tuple[str, int], bytes] = OrderedDict()
+        # per teammate, its readings as received (seq -> payload), to relay to a robot out of
+        # its reach; the last KEPT_READINGS of each
+        self.heard: dict[str, OrderedDict[int, bytes]] = {}
 
     def put(self, key: tuple, payload: bytes) -> None:
         """A message this robot publishes, kept among the last OUTBOX."""
-        self.recent[key] = payload
-        while len(self.recent) > OUTBOX:
-            self.recent.popitem(last=False)
+        with self._lock:
+            self.recent[key] = payload
+            while len(self.recent) > OUTBOX:
+                self.recent.popitem(last=False)
 
     def keep(self, seq: int, raw: bytes) -> None:
         """One of this robot's own readings, kept among the last KEPT_READINGS."""
-        self.kept[("reading", seq)] = raw
-        while len(self.kept) > KEPT_READINGS:
-            self.kept.popitem(last=False)
+        with self._lock:
+            self.kept[("reading", seq)] = raw
+            while len(self.kept) > KEPT_READINGS:
+                self.kept.popitem(last=False)
 
     def keep_heard(self, m: ReadingMsg, raw: bytes) -> None:
         """A teammate's reading as it came, to relay to robots that cannot reach its sender."""
-        self.heard[(m.robot, m.seq)] = raw
-        while len(self.heard) > KEPT_READINGS * max(1, len(self.team - {self.robot})):
-            self.heard.popitem(last=False)
+        with self._lock:
+            held = self.heard.setdefault(m.robot, OrderedDict())
+            held[m.seq] = raw
+            while len(held) > KEPT_READINGS:
+                held.popitem(last=False)
+
+    def size(self) -> int:
+        """Messages kept, all kinds (StateMsg.queues' `outbox`)."""
+        with self._lock:
+            return len(self.recent) + len(self.kept) + sum(map(len, self.heard.values()))
 
     def answer(self, payload: bytes | None) -> bytes:
         """The reply to an outbox request; raises ProtocolError for a bad one."""
@@ -67,16 +83,23 @@ class Outbox:
         if want[0] == "relay":
             return self.relay(want[1], want[2])
         # an empty reply: not kept here (no reply at all means the robot is out of reach)
-        return self.recent.get(want) or self.kept.get(want) or b""
+        with self._lock:
+            return self.recent.get(want) or self.kept.get(want) or b""
 
     def relay(self, robot: str, since: int) -> bytes:
-        """Up to RELAY_MAX readings of `robot` from step `since` on that this robot holds (its
-        own, or a teammate's as it heard them), as a msgpack list of their payloads."""
-        if robot == self.robot:
-            out = [raw for (_, seq), raw in self.kept.items() if seq >= since]
-        else:
-            out = [raw for (r, seq), raw in self.heard.items() if r == robot and seq >= since]
-        return msgpack.packb(out[:RELAY_MAX])
+        """The first RELAY_MAX readings of `robot` from step `since` on that this robot holds
+        (its own, or a teammate's as it heard them), in step order, as a msgpack list of their
+        payloads: asked again from the step after the last one, the next ones come. Of its own
+        readings it holds every one it made from `since` on (within KEPT_READINGS), so a step
+        between two it relays has none."""
+        with self._lock:
+            if robot == self.robot:
+                held = [(seq, raw) for (_, seq), raw in self.kept.items() if seq >= since]
+            else:
+                held = [(seq, raw) for seq, raw in self.heard.get(robot, {}).items()
+                        if seq >= since]
+        return msgpack.packb([raw for _, raw in heapq.nsmallest(RELAY_MAX, held,
+                                                                key=lambda x: x[0])])
 
     def request(self, payload: bytes | None) -> tuple:
         """["plan", step, round], ["reading", seq] or ["confirmation", seq], in the mission;

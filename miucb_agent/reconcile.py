@@ -17,7 +17,7 @@ from miucb_world.kernel.checks import decode_strict
 from miucb_world.kernel.wire import Keys, ProtocolError
 
 from .gather import END_GRACE
-from .outbox import read_relay
+from .outbox import RELAY_MAX, read_relay
 from .protocol import ReadingMsg, TeamContext
 
 log = logging.getLogger("miucb.agent")
@@ -50,6 +50,9 @@ class Reconciler:
         # requests made so far for each reading still missing
         self.synced: dict[str, int] = {}
         self.pull_tries: dict[tuple[str, int], int] = {}
+        # per teammate out of reach: the step its next relay request starts from, after a
+        # full answer (`_relayed`)
+        self.relay_next: dict[str, int] = {}
         self.reconciled = 0  # readings fused late by reconciliation
 
     def reconcile(self, upto: int, seen: set[tuple[str, int]], present: set[str],
@@ -72,9 +75,18 @@ class Reconciler:
                 continue  # out of reach now: reconciled once it is back (or via others)
             last = min(upto, acted_upto.get(r, -1))
             mark = self.synced.get(r, -1)
+            gaps = [q for q in range(mark + 1, last + 1) if (r, q) not in seen
+                    and self.pull_tries.get((r, q), 0) < PULL_TRIES]
+            pull_from = mark + 1
+            if gaps and pulls < MAX_PULLS:  # first in bulk, from the sender's own relay
+                pulls += 1
+                told = self._from_sender(r, gaps[0], seen, exists)
+                if told is None:
+                    continue  # no answer: out of reach for now, next pass
+                pull_from = told + 1  # then one by one: those it may not have stored yet
             for seq in range(mark + 1, last + 1):
                 key = (r, seq)
-                if key not in seen and pulls < MAX_PULLS:
+                if seq >= pull_from and key not in seen and pulls < MAX_PULLS:
                     tries = self.pull_tries.get(key, 0)
                     if tries < PULL_TRIES:
                         pulls += 1
@@ -99,10 +111,40 @@ class Reconciler:
             log.info("reconciled: fused %d readings missed earlier (%d in all)",
                      self.reconciled - before, self.reconciled)
 
+    def _from_sender(self, robot: str, since: int, seen: set[tuple[str, int]],
+                     exists: Collection[tuple[str, int]]) -> int | None:
+        """Fuse the readings teammate `robot` itself relays of its own from step `since` on (one
+        request, up to RELAY_MAX of them, in step order) and give up on the steps between them
+        it has none for: it keeps every reading it made (its outbox's `relay`), so a step
+        before the last one it relayed, without one, is a step it did not act in (or acted in
+        before a restart, heard by nobody in its reach: a restarted robot gathers its earlier
+        readings from its teammates first, `AgentShell._recover_own`). The world's word
+        (`exists`) is never given up on. Returns the last step its answer tells of: the last
+        it relayed, after which the pulls one by one ask (for readings it may have stored only
+        since), or, after a full answer, one past the mission (the rest waits for the next
+        pass's request); None without an answer."""
+        raw = self._ask(robot, ["relay", robot, since])
+        if raw is None:
+            return None
+        try:
+            msgs = read_relay(raw, robot, robot, since, self.ctx)
+        except ProtocolError as e:
+            self._reject(e)
+            return since - 1
+        self.reconciled += self._fuse(msgs)
+        held = {m.seq for m, _ in msgs}
+        told = max(held, default=since - 1)
+        for q in range(since, told):
+            if q not in held and (robot, q) not in seen and (robot, q) not in exists:
+                self.pull_tries[(robot, q)] = PULL_TRIES  # the sender has none
+        return 1 << 62 if len(msgs) == RELAY_MAX else told
+
     def _relayed(self, robot: str, via: str, seen: set[tuple[str, int]]) -> bool:
-        """Fuse what teammate `via` relays of `robot`'s readings from our watermark on; whether
-        it relayed any we lacked."""
-        since = self.synced.get(robot, -1) + 1
+        """Fuse what teammate `via` relays of `robot`'s readings from our watermark on (or, if
+        the last answer was a full RELAY_MAX, from the step after it: readings the watermark
+        cannot pass, as `robot` made none in a step, must not hide the later ones); whether it
+        relayed any we lacked."""
+        since = max(self.synced.get(robot, -1) + 1, self.relay_next.get(robot, 0))
         raw = self._ask(via, ["relay", robot, since])
         if raw is None:
             return False
@@ -113,7 +155,11 @@ class Reconciler:
             return False
         fresh = self._fuse(msgs)
         self.reconciled += fresh
-        mark = since - 1
+        if len(msgs) == RELAY_MAX:
+            self.relay_next[robot] = max(m.seq for m, _ in msgs) + 1
+        else:
+            self.relay_next.pop(robot, None)  # next time from the watermark again
+        mark = self.synced.get(robot, -1)
         while (robot, mark + 1) in seen:
             mark += 1
         self.synced[robot] = mark

@@ -31,7 +31,7 @@ from miucb_world.kernel.wire import MAX_PAYLOAD, Keys, ProtocolError, encode, fi
 from .core import AgentCore, split_budget
 from .gather import Gatherer
 from .inbox import Inbox, check_from, kind_of
-from .outbox import Outbox, belief_snapshot, read_belief
+from .outbox import RELAY_MAX, Outbox, belief_snapshot, read_belief, read_relay
 from .protocol import BeliefMsg, ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg, TeamContext
 from .reconcile import SETTLE, Reconciler, expected_last, keep_serving
 from .world_link import Behind, MissionOver, WorldGone, WorldLink
@@ -254,7 +254,7 @@ class AgentShell:
     def _queues(self) -> dict[str, int]:
         o = self.outbox
         return {"inbox": self.inbox.queue.qsize(),
-                "outbox": len(o.recent) + len(o.kept) + len(o.heard),
+                "outbox": o.size(),
                 "plans": sum(len(v) for v in self.plans.values())}
 
     # ---- acting ---------------------------------------------------------------------------------
@@ -307,6 +307,40 @@ class AgentShell:
             return
         log.warning("no teammate could share its belief: starting from the prior")
 
+    def _recover_own(self) -> None:
+        """A restarted robot gathers the readings it made before the restart from what its
+        teammates in reach heard of them (their relays, page by page), fuses those the
+        recovered belief lacks and keeps them all in its outbox again, so that a teammate that
+        missed one still gets it from it: its outbox is served only after this, and a
+        teammate takes a step below the last reading its relay holds without one as a step
+        it did not act in (`Reconciler._from_sender`)."""
+        got: dict[int, tuple[ReadingMsg, bytes]] = {}
+        for r in self.teammates:
+            since = 0
+            for _ in range(self.scenario.mission.steps // RELAY_MAX + 2):
+                raw = self._query_outbox(r, ["relay", self.robot, since])
+                if raw is None:
+                    break
+                try:
+                    msgs = read_relay(raw, r, self.robot, since, self.ctx)
+                except ProtocolError as e:
+                    self.rejected.add(e)
+                    break
+                got.update((m.seq, (m, b)) for m, b in msgs)
+                if len(msgs) < RELAY_MAX:
+                    break
+                since = max(m.seq for m, _ in msgs) + 1
+        fresh = 0
+        with self._belief_lock:
+            for seq in sorted(got):
+                m, raw = got[seq]
+                fresh += self.core.on_reading(m.to_core())
+                self.outbox.keep(seq, raw)
+        if fresh:
+            self.core.refresh()
+        log.info("gathered %d of its own readings from before the restart from its teammates "
+                 "(%d not in the recovered belief)", len(got), fresh)
+
     # ---- the mission ----------------------------------------------------------------------------
     def run(self) -> None:
         k = self.keys
@@ -314,7 +348,8 @@ class AgentShell:
         self.bus.subscribe(k.robots("detections"), self.inbox.on_sample)
         self.bus.subscribe(k.robots("confirmations"), self.inbox.on_sample)  # checked, counted
         self.bus.subscribe(k.clock, self.inbox.on_sample)
-        self.bus.serve(k.robot(self.robot, "outbox"), self._on_outbox)
+        if not self.rejoin:  # a rejoining robot serves its outbox once it holds its own past
+            self.bus.serve(k.robot(self.robot, "outbox"), self._on_outbox)
         self.bus.serve(k.robot(self.robot, "belief"), self._on_belief)
         self.bus.watch(k.alive_all, self.inbox.on_join, self.inbox.on_leave)
         self.bus.declare_token(k.alive(self.robot))
@@ -331,6 +366,8 @@ class AgentShell:
             self.world.check_over()
             if self.rejoin:
                 self._recover_belief()
+                self._recover_own()
+                self.bus.serve(k.robot(self.robot, "outbox"), self._on_outbox)
             if self.runtime.clock == "lockstep":
                 self._run_lockstep()
             else:

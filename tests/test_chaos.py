@@ -422,6 +422,49 @@ def test_robot_killed_at_step_n_and_started_at_m_rejoins_with_the_team_belief(tm
 
 
 @pytest.mark.processes
+def test_readings_a_killed_robot_made_reach_a_teammate_that_missed_them_after_it_rejoins(
+        tmp_path):
+    # r3 is cut off from the others (the team file's partition) while r1 is killed, at step 4,
+    # and started again, at step 5: r2 and r4 heard r1's readings of steps 0..3, r3 none, and
+    # the started r1 (the team's belief in hand) no longer has them in its outbox. The test
+    # heals the partition once r1 is back; r3 then asks r1 for them, and r1, which gathered
+    # its own earlier readings from its teammates when it rejoined, has them: every belief
+    # ends equal. (Before, r1 answered that it had none, r3 gave them up after three tries,
+    # and its belief ended apart.)
+    # 60 steps of at least 0.3 s: r1's start-up (3 s, more on a loaded machine) ends well
+    # before the mission
+    team = write_team(tmp_path, TEAMS / "demo-partition.yaml", planner={"iterations": 300},
+                      mission={"steps": 60},
+                      runtime={"clock": "lockstep", "min_step_seconds": 0.3},
+                      faults=[{"partition": [["r1", "r2", "r4"], ["r3"]]}],
+                      services=chaos(r1=[{"at_step": 4, "action": "kill"},
+                                         {"at_step": 5, "action": "start"}]))
+    with Up(tmp_path, team) as up:
+        up.wait_for(r"r1 \s*\| .*gathered \d+ of its own readings", 120)
+        r = subprocess.run([sys.executable, "-m", "deploy.cli", "fault", "--run",
+                            str(up.out_dir), "clear"], capture_output=True, text=True,
+                           timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        code = up.wait(timeout=120)
+        text, err = up.text(), up.stderr.read_text()
+    assert code == 0, text + err
+    results = json.loads((up.out_dir / "results.json").read_text())
+    assert ran_to_the_end(results, 60), results
+    # the partition was in force until r1 was back: r3 heard it come back
+    assert any("teammate r1 is back" in ln for ln in service_lines(text, "r3")), text
+    final = {}
+    for name in ("r1", "r2", "r3", "r4"):
+        said = re.findall(r"mission over at step \d+: .*; belief (\w+), (\d+) confirmed$",
+                          "\n".join(service_lines(text, name)), re.M)
+        assert said, text
+        final[name] = said[-1]
+    assert len({d for d, _ in final.values()}) == 1, (final, text)
+    assert {int(n) for _, n in final.values()} == {results["confirmed"]}, (final, results)
+    # r1 had them back from r2 and r4: its readings of steps 0..3 at least
+    assert int(re.search(r"gathered (\d+) of its own readings", text)[1]) >= 4, text
+
+
+@pytest.mark.processes
 def test_robot_paused_longer_than_the_lease_leaves_and_comes_back(tmp_path):
     # 16 steps after the pause last at least 6.4 s: red is back (half a second after the 3 s
     # pause) with steps to go

@@ -19,9 +19,9 @@ from miucb_world.kernel.wire import Keys, encode
 from .conftest import small_scenario
 
 ROBOTS = ["r1", "r2", "r3", "r4"]
-STEPS = 40
+STEPS = 40  # the missions here end at step 40, but for the long gaps (up to step 400)
 SC = small_scenario(robots=[{"id": r, "roles": ["task"], "start": [2.5 + 3 * i, 2.5]}
-                            for i, r in enumerate(ROBOTS)], mission={"steps": STEPS})
+                            for i, r in enumerate(ROBOTS)], mission={"steps": 400})
 CTX = TeamContext(SC, planning_map(SC.map))
 
 
@@ -111,7 +111,8 @@ def test_a_teammate_back_only_after_the_last_step_has_its_last_readings_fetched(
     assert rec.missing(seen, last) == {"r3": [36, 37, 38, 39, 40]}
     rec.reconcile(STEPS, seen, present, set(), last)
     assert rec.missing(seen, last) == {} and {("r3", q) for q in range(36, 41)} <= seen
-    assert [w for w, _ in team.asked] == ["r3"] * 5 and rec.reconciled == 5
+    # in one request: r3's relay of its own readings from step 36 on
+    assert team.asked == [("r3", ["relay", "r3", 36])] and rec.reconciled == 5
 
 
 def test_a_last_reading_the_world_vouches_for_is_never_given_up():
@@ -155,6 +156,55 @@ def test_readings_of_a_teammate_out_of_reach_come_through_one_in_reach(holder):
     team.asked.clear()
     rec.reconcile(STEPS, seen, {"r2", "r4"}, set(), last)
     assert team.asked == []
+
+
+def test_steps_a_teammate_did_not_act_in_are_given_up_at_its_first_answer():
+    # in real time a robot on a busy machine misses steps: r2 acted only in the even ones,
+    # and r1 missed all its readings from step 10 on; r2's relay of its own (in step order)
+    # shows which steps it has none for
+    team = Team()
+    team.act("r2", range(0, STEPS + 1, 2))
+    rec, seen = robot(team)
+    seen.update(("r2", q) for q in range(0, 10, 2))
+    seen.update((r, q) for r in ("r3", "r4") for q in range(STEPS + 1))
+    last = {"r2": STEPS, "r3": STEPS, "r4": STEPS}
+    rec.reconcile(STEPS, seen, {"r2", "r3", "r4"}, set(), last)
+    assert rec.missing(seen, last) == {}
+    assert {("r2", q) for q in range(0, STEPS + 1, 2)} <= seen
+    assert not {("r2", q) for q in range(1, STEPS + 1, 2)} & seen
+    assert team.asked == [("r2", ["relay", "r2", 1])]  # one request, not three per odd step
+
+
+def test_a_long_gap_comes_in_full_relays_page_by_page():
+    # 150 readings missing: a relay holds at most RELAY_MAX; the next pass asks from the
+    # step after the last one relayed
+    team = Team()
+    steps = 150
+    team.act("r2", range(steps + 1))
+    rec, seen = robot(team)
+    last = {"r2": steps, "r3": -1, "r4": -1}
+    passes = 0
+    while rec.missing(seen, last):
+        rec.reconcile(steps, seen, {"r2", "r3", "r4"}, set(), last)
+        passes += 1
+    assert {("r2", q) for q in range(steps + 1)} <= seen
+    assert [w[2] for _, w in team.asked] == [0, 64, 128] and passes == 3
+
+
+def test_relays_of_a_teammate_out_of_reach_go_past_steps_it_did_not_act_in():
+    # r3 is out of reach; it made readings only in steps 0, 2, 4, ...; r2 heard them all. The
+    # watermark stops at step 1 (r3 has none), so the relays page on from the last one
+    # relayed, and every one of them comes, not only the first RELAY_MAX
+    team = Team()
+    steps = 300
+    team.reachable = {"r2", "r4"}
+    team.hear("r2", "r3", range(0, steps + 1, 2))
+    rec, seen = robot(team)
+    seen.update((r, q) for r in ("r2", "r4") for q in range(steps + 1))
+    last = {"r2": steps, "r3": steps, "r4": steps}
+    for _ in range(6):
+        rec.reconcile(steps, seen, {"r2", "r4"}, set(), last)
+    assert {("r3", q) for q in range(0, steps + 1, 2)} <= seen
 
 
 def test_nothing_missing_asks_nothing():
