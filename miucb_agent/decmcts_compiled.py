@@ -38,8 +38,13 @@ from .objectives import PlanFootprint
 
 POOL_BYTES = 16 << 20  # teammate fields the kernel keeps per teammate epoch
 # poses the tables may hold before they are made again from the kept tree's (a long mission
-# visits ever new poses: unbounded, the tables grew by ~16 MiB per 100 steps in the soak)
-POSE_TABLE_MAX = 1 << 16
+# visits ever new poses: unbounded, the tables grew by ~16 MiB per 100 steps in the soak).
+# The bound holds many steps' worth of the poses a robot's tree and rollouts reach from its
+# root (the soak's agents met about 100 new ones a step), so the tables are made again every
+# 80 steps or so, at the cost of the kept nodes' moves; with doubling, the tables take up to
+# 16,384 rows of about 370 bytes (6 MiB) whatever the mission's length. 65,536 (the first
+# bound) was reached only after ~700 steps, and the tables grew until then
+POSE_TABLE_MAX = 1 << 13
 _NO_CELLS, _NO_LOGMISS = np.zeros(0, dtype=np.int64), np.zeros(0)
 
 

@@ -127,7 +127,9 @@ class World:
     def motion(self, robot: str) -> MotionModel:
         step = self.robots[robot].spec.step
         if step not in self._motion:
-            self._motion[step] = MotionModel(self.grid, step, self.scenario.mission.headings)
+            # the moves of a step's poses: each robot's (and a resumed world's replayed ones)
+            self._motion[step] = MotionModel(self.grid, step, self.scenario.mission.headings,
+                                             moves_max=8 * len(self.scenario.robots))
         return self._motion[step]
 
     def sense(self, robot: str, step: int, bumped: int = -1) -> Observation:

@@ -8,6 +8,7 @@ from the cell a robot stands in, so a footprint is a property of a cell and is c
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -146,9 +147,25 @@ class GridMap:
 
 class MotionModel:
     """K headings, each a straight primitive of fixed length; illegal ones (off the map, or
-    through an obstacle anywhere along the segment) are not offered."""
+    through an obstacle anywhere along the segment) are not offered.
 
-    def __init__(self, grid: GridMap, step: float, headings: int):
+    The legal moves are cached per pose, at most `moves_max` poses. Poses are points of the
+    plane, not cells: with K headings a long mission visits ever new ones (the soak's planner
+    met about 60 new poses a step, without end, and the world one per robot and step), so an
+    unbounded cache grows with the mission's length. Past the bound the older half of the
+    entries (in the order they were made) is dropped; a pose asked for again is computed again,
+    with the same moves, so nothing but time depends on the bound. What is asked for is near
+    where the robots are now: the world asks for each robot's pose of the step, the planner
+    for the poses of its tree and rollouts, from its root up to `horizon` primitives on (the
+    compiled walk keeps its own tables of them, `CompiledDecMCTS.pose_table_max`). 8,192
+    poses hold a step's worth (the soak's planner asked for a few hundred new ones a step at
+    most), whatever the map, in about 14 MiB (a pose's moves, K tuples, take about 1.7 KiB)."""
+
+    moves_max = 1 << 13
+
+    def __init__(self, grid: GridMap, step: float, headings: int, moves_max: int | None = None):
+        if moves_max is not None:  # the world asks only for the robots' poses of the step
+            self.moves_max = moves_max
         self.grid = grid
         self.step = step
         self.headings = headings
@@ -169,13 +186,16 @@ class MotionModel:
                 nxt = self.apply(pose, k)
                 if self.grid.segment_free(pose, nxt):
                     m.append((k, nxt, self.grid.cell_of(nxt)))
+            if len(self._moves) >= self.moves_max:  # the older half goes (see the class)
+                for old in list(itertools.islice(self._moves, len(self._moves) // 2)):
+                    del self._moves[old]
             self._moves[pose] = m
         return m
 
     def rebased(self, grid: GridMap, new_obstacles: np.ndarray) -> MotionModel:
         """The same primitives on `grid` (this map plus `new_obstacles`), keeping the cached
         moves of every pose no new obstacle can reach within one primitive."""
-        m = MotionModel(grid, self.step, self.headings)
+        m = MotionModel(grid, self.step, self.headings, self.moves_max)
         poses = list(self._moves)
         if poses:
             # a sample of the segment lies within `step` of the pose; its cell's centre within
