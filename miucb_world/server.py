@@ -117,21 +117,26 @@ class WorldServer:
                 res = StepResult(bool(row["ok"]), row["reason"], obs, ())
                 self.replies[row["robot"]] = (row["step"], encode(_reply(
                     row["robot"], res, st.distance, self.step)))
-        poses: dict[str, tuple[float, float]] = {}
-        rows = ledger.steps()
-        for t in range(1, self.step):
-            for row in (r for r in rows if r["step"] == t):
-                poses[row["robot"]] = (row["x"], row["y"])
-            rec = step_record(w, t, self.actions.get(t, {}), self.terms.get(t))
-            rec.poses = {r: poses[r] for r in rec.actions if r in poses}
-            self.history.append(rec)
         # wait only for the robots still in the mission when the world went down (those that
         # acted in the last closed step or the open one): one that was dead then may never come
         last = set(self.actions.get(self.step - 1, {})) | set(self.actions.get(self.step, {}))
         self.expected = last or set(self.robots)
+        for t in [t for t in self.actions if t < self.step - 1]:  # the ledger has them
+            self.actions.pop(t)
+            self.terms.pop(t, None)
         log.info("resuming mission at step %d: %d/%d targets confirmed", self.step,
                  len(w.confirmed), len(w.targets))
         self.tell("resumed")
+
+    def mission_history(self) -> list[StepRecord]:
+        """The closed steps' records (results.json's `history`). With a ledger the world keeps
+        none in memory, since over a long mission they add up (the soak: 2,000 steps of eight
+        robots): they are read back from the ledger's rows, which hold the same actions, poses
+        (after the step) and plan terms as the records made when each step closed."""
+        if self.ledger is None:
+            return self.history
+        closed = self.step if self.state == "done" else self.step - 1
+        return ledger_history(self.world, self.ledger.steps(), closed)
 
     def tell(self, event: Event) -> None:
         """Append a progress event (at `self.step`) to the --events file, if one was named:
@@ -249,8 +254,13 @@ class WorldServer:
         record it, then open the next step or end the mission. Called under the lock."""
         t = self.step
         if t > 0:
-            self.history.append(step_record(self.world, t, self.actions.get(t, {}),
-                                            self.terms.get(t)))
+            if self.ledger is None:  # else the ledger holds the steps (`mission_history`)
+                self.history.append(step_record(self.world, t, self.actions.get(t, {}),
+                                                self.terms.get(t)))
+            # the step before is over for good: the clock names who acted in the open step
+            # (or, at the end, in the last), the ledger holds the rest
+            self.actions.pop(t - 1, None)
+            self.terms.pop(t - 1, None)
             log.info("step %d/%d done: %d/%d targets confirmed", t, self.scenario.mission.steps,
                      len(self.world.confirmed), len(self.world.targets))
             self.tell("step")
@@ -333,11 +343,30 @@ class WorldServer:
                         ", ".join(f"{k} {n}" for k, n in sorted(rejected.items())))
         else:
             log.info("rejected messages: none")
-        result = MissionResult.from_world(self.world, self.step, self.history,
+        result = MissionResult.from_world(self.world, self.step, self.mission_history(),
                                           time.monotonic() - self.t0)
         if self.ledger is not None:
             self.ledger.set_meta(mechanism=result.mechanism)
         return result
+
+
+def ledger_history(world: World, rows: list[dict], upto: int) -> list[StepRecord]:
+    """The records of steps 1..`upto` from the ledger's rows (`Ledger.steps`, in step order):
+    each robot that acted in a step with its action, its pose after it and its plan terms,
+    and the confirmations the world credited in it."""
+    by_step: dict[int, list[dict]] = {}
+    for row in rows:
+        by_step.setdefault(row["step"], []).append(row)
+    out = []
+    for t in range(1, upto + 1):
+        done = by_step.get(t, [])
+        rec = step_record(world, t, {r["robot"]: r["action"] for r in done},
+                          {r["robot"]: (r["mi"], r["cgf"]) for r in done
+                           if r["mi"] is not None and r["cgf"] is not None})
+        at = {r["robot"]: (r["x"], r["y"]) for r in done}
+        rec.poses = {r: at[r] for r in rec.actions}
+        out.append(rec)
+    return out
 
 
 def _reply(robot: str, res: StepResult, distance: float, open_step: int) -> StepReply:

@@ -74,7 +74,8 @@ def play(srv: WorldServer, green: int, steps) -> None:
 
 
 def result_of(srv: WorldServer) -> dict:
-    res = MissionResult.from_world(srv.world, len(srv.history), srv.history, 0.0)
+    history = srv.mission_history()  # from the ledger, when the server has one
+    res = MissionResult.from_world(srv.world, len(history), history, 0.0)
     return json.loads(json.dumps(res.to_json()))
 
 
