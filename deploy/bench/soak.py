@@ -15,7 +15,8 @@ seconds, planning budget in wall time), with, all mission long:
 
 The faults are set live by this script (`miucb fault set`, which replaces a robot's rules) from
 step 10 until 60 steps before the end. That leaves the last steps clean, so every reading can
-reach every robot, which the end's check needs.
+reach every robot, which the end's check needs (the clear is sent again until every robot
+acknowledges it: one lost on a loaded machine would leave the partition or range in force).
 
 Every 100 steps it samples each process's resident memory (VmRSS, /proc) and, from the robots'
 latest state messages (`miucb monitor --json`), their queue lengths (`StateMsg.queues`: the
@@ -120,9 +121,17 @@ def main(argv: list[str] | None = None) -> int:
         faults = None  # what is set now: None, "base", "split", "clear"
 
         def fault(args: list[str]) -> None:
-            r = subprocess.run(me + ["fault", "--run", str(run), *args], capture_output=True,
-                               text=True, timeout=60)
-            print(f"step {step}: fault {' '.join(args)}: exit {r.returncode}", flush=True)
+            # the clear, if not every robot acknowledged it (exit 1: on a loaded machine the
+            # command can come too late), is sent again: a clear that never arrived would
+            # leave a partition in force to the end, and the beliefs apart
+            for attempt in range(1, 6):
+                r = subprocess.run(me + ["fault", "--run", str(run), *args],
+                                   capture_output=True, text=True, timeout=60)
+                print(f"step {step}: fault {' '.join(args)}: exit {r.returncode}"
+                      + ("" if r.returncode == 0 else f" (try {attempt}: "
+                         f"{(r.stderr or r.stdout).strip().splitlines()[-1:]})"), flush=True)
+                if r.returncode == 0 or args != ["clear"] or up.poll() is not None:
+                    break
 
         while up.poll() is None:
             text = (out / "up.out").read_text(errors="replace")
