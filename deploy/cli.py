@@ -30,8 +30,8 @@ from deploy.handlers import (
     cmd_simulate,
     cmd_up,
 )
-from deploy.launch.commands import cmd_agent, cmd_world
-from deploy.teamfile import DEFAULT_ENDPOINT
+from deploy.launch.commands import cmd_agent, cmd_router, cmd_world
+from deploy.teamfile import DEFAULT_ENDPOINT, ROBOTS_PER_ROUTER
 from miucb_world.kernel.scenario import MissionSpec
 
 TEAMFILE_HELP = ("team file (YAML), e.g. deploy/teams/paper-two-robots.yaml, or the name of a "
@@ -102,8 +102,9 @@ def _add_world(sub: _Commands) -> None:
                    f"zenoh.world_endpoint, else {DEFAULT_ENDPOINT})")
     w.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
                    help="also connect to this Zenoh endpoint (a router, say); repeatable")
-    w.add_argument("--mode", choices=["peer", "router", "client"], default="peer",
-                   help="Zenoh mode (default peer; router forwards between other machines)")
+    w.add_argument("--mode", choices=["peer", "router", "client"],
+                   help="Zenoh mode (default: peer, or client of the team file's router with "
+                   "zenoh.topology routed; router forwards between other machines)")
     w.add_argument("--ledger", metavar="FILE", type=_output_file,
                    help="SQLite mission ledger to write")
     w.add_argument("--resume", action="store_true",
@@ -119,6 +120,27 @@ def _add_world(sub: _Commands) -> None:
     w.set_defaults(func=cmd_world)
 
 
+def _add_router(sub: _Commands) -> None:
+    """`miucb router`: one Zenoh router of a routed team."""
+    r = sub.add_parser("router", help="run one Zenoh router of a routed team (one process)",
+                       description="A Zenoh session in router mode, nothing else: with "
+                       "zenoh.topology routed the world and the robots are its clients (and "
+                       "other routers' ), and it forwards their traffic. `miucb up` starts one "
+                       "per zenoh.robots_per_router robots; run it by hand to spread a team "
+                       "over machines (one router per host, linked with --connect).")
+    r.add_argument("teamfile", help=TEAMFILE_HELP)
+    r.add_argument("--listen", metavar="ENDPOINT", type=_endpoint,
+                   help=f"Zenoh endpoint to listen on (default: the team file's "
+                   f"zenoh.world_endpoint, else {DEFAULT_ENDPOINT})")
+    r.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
+                   help="another router to link to; repeatable")
+    r.add_argument("--name", default="router", help="its name in the log (default router)")
+    r.add_argument("--mission", help="mission name, for runtime.zenoh_auth's credentials "
+                   "(default: scenario name)")
+    _security_arguments(r)
+    r.set_defaults(func=cmd_router)
+
+
 def _add_agent(sub: _Commands) -> None:
     """`miucb agent`: one robot's process."""
     a = sub.add_parser("agent", help="run one robot's agent (one process)",
@@ -131,8 +153,8 @@ def _add_agent(sub: _Commands) -> None:
     a.add_argument("--connect", metavar="ENDPOINT", action="append", type=_endpoint,
                    help="Zenoh endpoint to connect to, repeatable (default: the world's, as "
                    "for 'world --listen')")
-    a.add_argument("--mode", choices=["peer", "client"], default="peer",
-                   help="Zenoh mode (default peer)")
+    a.add_argument("--mode", choices=["peer", "client"],
+                   help="Zenoh mode (default: peer, or client with zenoh.topology routed)")
     a.add_argument("--listen", metavar="ENDPOINT", default="tcp/127.0.0.1:0", type=_endpoint,
                    help="own Zenoh endpoint (default tcp/127.0.0.1:0, a free loopback port)")
     a.add_argument("--mission", help="mission name in the key space (default: scenario name)")
@@ -187,7 +209,20 @@ def _add_bench(sub: _Commands) -> None:
                    "RSS and start-up per process (several minutes; exit 1 if a mission failed)")
     b.add_argument("--steps", type=_positive_int, default=30, metavar="N",
                    help="with --scale: mission length (default 30)")
+    b.add_argument("--topology", type=_topologies, default=("mesh",), metavar="T[,T]",
+                   help="with --scale: zenoh.topology of every team, mesh (default), routed, "
+                   "or mesh,routed for a row of each per size")
+    b.add_argument("--robots-per-router", type=_positive_int, default=ROBOTS_PER_ROUTER,
+                   metavar="N", help=f"with --scale and routed: robots per router (default "
+                   f"{ROBOTS_PER_ROUTER})")
     b.set_defaults(func=cmd_bench)
+
+
+def _topologies(text: str) -> tuple[str, ...]:
+    names = tuple(text.split(","))
+    if not names or any(n not in ("mesh", "routed") for n in names):
+        raise argparse.ArgumentTypeError("want mesh, routed or mesh,routed")
+    return names
 
 
 def _sizes(text: str) -> tuple[int, ...]:
@@ -412,8 +447,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="miucb",
         description="MI-UCB + Dec-MCTS planning for heterogeneous scout/task robot teams.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_simulate, _add_world, _add_agent, _add_bench, _add_up, _add_monitor,
-                _add_ros2, _add_keys, _add_record, _add_plot, _add_experiment, _add_fault):
+    for add in (_add_simulate, _add_world, _add_agent, _add_router, _add_bench, _add_up,
+                _add_monitor, _add_ros2, _add_keys, _add_record, _add_plot, _add_experiment,
+                _add_fault):
         add(sub)
     return p
 

@@ -67,7 +67,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.scale:
         from deploy.bench.scale import run_scale
 
-        return run_scale(sizes=args.scale, steps=args.steps)
+        return run_scale(sizes=args.scale, steps=args.steps, topologies=args.topology,
+                         robots_per_router=args.robots_per_router)
     if args.wall and not args.quality:
         print("miucb bench: --wall goes with --quality", file=sys.stderr)
         return 2

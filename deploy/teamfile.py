@@ -40,6 +40,8 @@ from miucb_world.kernel.scenario import (
 )
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # where the world listens unless the team file says
+ROBOTS_PER_ROUTER = 16  # zenoh.robots_per_router's default (docs/architecture.md, "Topology")
+ROUTER = "router"  # routed: the routers' service names are router1, router2, ...
 ENDPOINT = re.compile(r"^tcp/(?P<host>[^\s/]+):(?P<port>\d{1,5})$")  # zenoh.world_endpoint
 
 
@@ -126,9 +128,17 @@ class ServiceSpec(_Strict):
 
 
 class ZenohSpec(_Strict):
-    """Where the world server listens; agents connect there."""
+    """How the mission's processes link. `mesh` (the default): every process is a Zenoh peer,
+    the world listens on `world_endpoint`, the robots connect there and gossip into a full mesh
+    (n (n + 1) / 2 links). `routed`: `miucb up` starts one Zenoh router per `robots_per_router`
+    robots (router1 on `world_endpoint`, the others on free ports, every router linked to
+    every other), and the world and the robots are clients of them (one link each)."""
 
     world_endpoint: str = Field(DEFAULT_ENDPOINT, description="tcp/HOST:PORT")
+    topology: Literal["mesh", "routed"] = Field(
+        "mesh", description="mesh: peers in a full mesh; routed: clients of routers")
+    robots_per_router: StrictInt = Field(
+        ROBOTS_PER_ROUTER, ge=1, description="routed: robots per router (a router per N robots)")
 
     @field_validator("world_endpoint")
     @classmethod
@@ -153,29 +163,51 @@ class _Sections(_Strict):
 
 @dataclass(frozen=True)
 class Deployment:
-    """The resolved deployment: every service (in start order) and the world's endpoint."""
+    """The resolved deployment: every service (in start order), the world's endpoint (routed:
+    router1's), the topology and, routed, the routers' names and each robot's router."""
 
     services: dict[str, ServiceSpec]
     world_endpoint: str
+    topology: str = "mesh"
+    routers: tuple[str, ...] = ()  # routed: router1, router2, ... (in start order)
+    router_of: dict[str, str] | None = None  # routed: robot -> the router it is a client of
+
+
+def router_names(robots: int, per_router: int) -> tuple[str, ...]:
+    """routed: one router per `per_router` robots (at least one), named router1, router2, ..."""
+    return tuple(f"{ROUTER}{k + 1}" for k in range(max(1, -(-robots // per_router))))
+
+
+def router_of(robots: Sequence[str], per_router: int) -> dict[str, str]:
+    """routed: each robot's router, by its place in the team: the first `per_router` robots are
+    router1's clients, the next router2's, ..."""
+    return {r: f"{ROUTER}{i // per_router + 1}" for i, r in enumerate(robots)}
 
 
 def resolve_services(given: Mapping[str, ServiceSpec], robots: Sequence[str],
-                     steps: int | None = None,
-                     clock: str = "lockstep") -> dict[str, ServiceSpec]:
+                     steps: int | None = None, clock: str = "lockstep",
+                     routers: Sequence[str] = ()) -> dict[str, ServiceSpec]:
     """One service per robot plus the world, defaults filled in, chaos scripts checked (see
     `chaos_problems`; `steps` and `clock` are the mission's); ValueError lines name the field.
 
     A robot's default `depends_on` is [world], so the world starts first unless told otherwise.
+    With `routers` (zenoh.topology routed) they come first, restarted on failure: the world
+    depends on them. They are `miucb up`'s and take no settings in `services`.
     """
-    problems = [f"services.{name}: not a service of this team: the services are '{WORLD}' "
+    problems = [f"services.{name}: the routers are started by 'miucb up' (zenoh.topology "
+                "routed) and take no settings" if name in routers else
+                f"services.{name}: not a service of this team: the services are '{WORLD}' "
                 f"and the robots {list(robots)}"
                 for name in given if name != WORLD and name not in robots]
-    services: dict[str, ServiceSpec] = {}
+    problems += [f"robots: '{r}' is the name of one of the team's routers (zenoh.topology "
+                 "routed): rename the robot" for r in robots if r in routers]
+    services: dict[str, ServiceSpec] = {
+        r: ServiceSpec(restart="on-failure", depends_on=[]) for r in routers}
     for name in (WORLD, *robots):
         spec = given.get(name, ServiceSpec())
         deps = spec.depends_on
         if deps is None:
-            deps = [] if name == WORLD else [WORLD]
+            deps = list(routers) if name == WORLD else [WORLD]
         services[name] = spec.model_copy(update={"depends_on": list(deps)})
     for name, spec in services.items():
         for d in spec.depends_on or []:
@@ -280,7 +312,10 @@ def parse_deploy(sections: Mapping[str, object], robots: Sequence[str],
     body = {k: sections[k] for k in ("services", "zenoh") if k in sections}
     try:
         parsed = _Sections.model_validate(body)
-        services = resolve_services(parsed.services, robots, steps, clock)
+        z = parsed.zenoh
+        routers = router_names(len(robots), z.robots_per_router) if z.topology == "routed" \
+            else ()
+        services = resolve_services(parsed.services, robots, steps, clock, routers)
     except ValidationError as err:
         lines = [f"  {'.'.join(str(p) for p in e['loc'])}: "
                  f"{e['msg'].removeprefix('Value error, ')}" for e in err.errors()]
@@ -288,7 +323,8 @@ def parse_deploy(sections: Mapping[str, object], robots: Sequence[str],
     except ValueError as err:
         lines = [f"  {line}" for line in str(err).splitlines()]
         raise DeployError("\n".join([f"{source}: invalid team file", *lines])) from None
-    return Deployment(services, parsed.zenoh.world_endpoint)
+    return Deployment(services, z.world_endpoint, z.topology, routers,
+                      router_of(robots, z.robots_per_router) if routers else None)
 
 # --------------------------------------------------------------------------------------------
 # Finding and loading
@@ -354,12 +390,19 @@ def load_team(path: str, clock: str | None = None) -> tuple[Scenario, dict, Runt
 
 
 def world_endpoint(deploy: dict) -> str:
-    """The team file's `zenoh.world_endpoint`, else the default."""
+    """The team file's `zenoh.world_endpoint`, else the default (routed: router1's endpoint,
+    where the world, the robots and every watching tool connect unless told otherwise)."""
     return (deploy.get("zenoh") or {}).get("world_endpoint", DEFAULT_ENDPOINT)
 
 
+def topology(deploy: dict) -> str:
+    """The team file's `zenoh.topology` (checked by `check_team`), else mesh."""
+    return (deploy.get("zenoh") or {}).get("topology", "mesh")
+
+
 __all__ = [
-    "DEFAULT_ENDPOINT", "ENDPOINT", "WORLD", "ChaosEvent", "DeployError", "Deployment",
-    "ServiceSpec", "ZenohSpec", "chaos_problems", "check_team", "find_team_file", "load_team",
-    "parse_deploy", "resolve_services", "shipped_team", "start_order", "world_endpoint",
+    "DEFAULT_ENDPOINT", "ENDPOINT", "ROBOTS_PER_ROUTER", "ROUTER", "WORLD", "ChaosEvent",
+    "DeployError", "Deployment", "ServiceSpec", "ZenohSpec", "chaos_problems", "check_team",
+    "find_team_file", "load_team", "parse_deploy", "resolve_services", "router_names",
+    "router_of", "shipped_team", "start_order", "topology", "world_endpoint",
 ]

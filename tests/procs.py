@@ -1,5 +1,10 @@
 """Start a mission's processes for a test: the world server and one agent per robot, over Zenoh
-on a free loopback port. Every process is ended by its PID when the block exits, pass or fail."""
+on a free loopback port. Every process is ended by its PID when the block exits, pass or fail.
+
+`topology="routed"`: `routers` Zenoh routers (`miucb router`, each linked to the ones before it)
+start with the world, before it; the world and the agents are their clients (agent i of router
+i mod `routers`, the world of the first) and `endpoint` is the first router's, where the tests'
+watchers and `miucb fault` attach, as they attach to the world of a mesh."""
 
 from __future__ import annotations
 
@@ -32,27 +37,47 @@ def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "deploy.cli", *args]
 
 
+TOPOLOGIES = ("mesh", "routed")  # the tests parametrized on the team's Zenoh topology
+
+
 class Team:
     def __init__(self, team: Path, out: Path, seed: int, robots: list[str], extra=(),
-                 env: dict[str, str] | None = None):
+                 env: dict[str, str] | None = None, topology: str = "mesh", routers: int = 1):
         self.team, self.out, self.seed, self.robots = team, out, seed, robots
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.topology = topology
+        self.routers = ([self.endpoint, *(f"tcp/127.0.0.1:{free_port()}"
+                                          for _ in range(routers - 1))]
+                        if topology == "routed" else [])
         self.results = out / "results.json"
         self.ledger = out / "ledger.sqlite"
         self.extra = list(extra)
         self.env = env  # extra environment for every process (e.g. MIUCB_KEY_FILE)
         self.procs: dict[str, subprocess.Popen] = {}
 
+    def _client_of(self, k: int) -> list[str]:
+        """A routed client's arguments: router k first, the others for failover."""
+        eps = [self.routers[k], *(e for i, e in enumerate(self.routers) if i != k)]
+        return ["--mode", "client", *(a for e in eps for a in ("--connect", e))]
+
     def start_world(self) -> subprocess.Popen:
+        where = ["--listen", self.endpoint]
+        if self.routers:
+            for k, ep in enumerate(self.routers):  # the routers first (the world waits for one)
+                self._spawn(f"router{k + 1}", cli(
+                    "router", str(self.team), "--name", f"router{k + 1}", "--listen", ep,
+                    *(a for e in self.routers[:k] for a in ("--connect", e))))
+            where = self._client_of(0)
         return self._spawn("world", cli("world", str(self.team), "--seed", str(self.seed),
-                                        "--listen", self.endpoint, "--results", str(self.results),
+                                        *where, "--results", str(self.results),
                                         "--ledger", str(self.ledger), *self.extra))
 
     def start_agent(self, robot: str, *more: str) -> subprocess.Popen:
+        where = (self._client_of(self.robots.index(robot) % len(self.routers)) if self.routers
+                 else ["--connect", self.endpoint])
         return self._spawn(robot, cli("agent", str(self.team), "--robot", robot, "--seed",
-                                      str(self.seed), "--connect", self.endpoint,
-                                      *self.extra, *more))
+                                      str(self.seed), *where, *self.extra, *more))
 
     def _spawn(self, name: str, cmd: list[str],
                env: dict[str, str] | None = None) -> subprocess.Popen:
@@ -71,12 +96,17 @@ class Team:
         return self.procs["world"].wait(timeout=timeout)
 
     def wait_all(self, timeout: float) -> dict[str, int]:
+        """Every process's exit status but the routers' (they serve until stopped)."""
         end = time.monotonic() + timeout
         return {n: p.wait(timeout=max(0.1, end - time.monotonic()))
-                for n, p in self.procs.items()}
+                for n, p in self.procs.items() if not n.startswith("router")}
 
     def stop(self) -> None:
-        stop_all(self.procs.values())
+        """Everything still running, the routers last (so the others close their sessions
+        while a router still answers)."""
+        procs = list(self.procs.values())
+        stop_all([p for n, p in self.procs.items() if not n.startswith("router")])
+        stop_all(procs)
 
     def __enter__(self) -> Team:
         return self

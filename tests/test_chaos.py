@@ -28,7 +28,7 @@ from miucb_world.kernel.zenoh_bus import free_port
 from miucb_world.progress import EVENTS_FILE, Progress
 
 from .conftest import TEAMS
-from .procs import BeliefDigests, alive, wait_for, write_team
+from .procs import TOPOLOGIES, BeliefDigests, alive, wait_for, write_team
 
 ROBOTS = ["red", "green"]
 # Enough planning per step that a kill or start lands between steps, with a one-second lease.
@@ -374,14 +374,19 @@ class Up:
 
 
 def service_lines(text: str, name: str) -> list[str]:
-    return [ln for ln in text.splitlines() if ln.startswith(f"{name.ljust(5)}  | ")]
+    return [ln for ln in text.splitlines() if re.match(rf"{re.escape(name)} +\| ", ln)]
 
 
 @pytest.mark.processes
-def test_robot_killed_at_step_n_and_started_at_m_rejoins_with_the_team_belief(tmp_path):
+@pytest.mark.parametrize("topology", TOPOLOGIES)
+def test_robot_killed_at_step_n_and_started_at_m_rejoins_with_the_team_belief(tmp_path,
+                                                                              topology):
+    """On a mesh and routed (a router per robot: green's router forwards to red's and the
+    world's; green's token vanishes through both when it is killed)."""
     # paced: the world goes on without green while it is down, and unpaced the compiled walk's
     # team could end the mission before the started green had rejoined
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 30}, **PACED,
+                      zenoh={"topology": topology, "robots_per_router": 1},
                       services=chaos(green={"restart": "on-failure", "chaos": [
                           {"at_step": 4, "action": "kill"}, {"at_step": 8, "action": "start"}]}))
     with Up(tmp_path, team) as up:

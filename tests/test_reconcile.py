@@ -21,7 +21,7 @@ from miucb_agent.fault_rules import FaultCommand
 from miucb_world.kernel.wire import Clock, Keys, decode, encode
 
 from .conftest import TEAMS
-from .procs import BeliefDigests, Team, cli, wait_for
+from .procs import TOPOLOGIES, BeliefDigests, Team, cli, wait_for
 
 pytestmark = pytest.mark.processes
 
@@ -43,11 +43,17 @@ RANGE = 14.0  # metres, on a 24 m map: links come and go, and the team rarely en
 
 
 @contextlib.contextmanager
-def _mission(tmp_path, data: dict):
-    """The world and an agent per robot of team `data`, and a watcher of their states."""
+def _mission(tmp_path, data: dict, topology: str = "mesh"):
+    """The world and an agent per robot of team `data`, and a watcher of their states; routed:
+    two routers, the robots alternately the clients of each (so each half of `HALVES` has a
+    robot on each router: the partition cuts across the routers' link too)."""
     team = tmp_path / "team.yaml"
+    if topology == "routed":
+        data = {**data, "zenoh": {**data.get("zenoh", {}), "topology": "routed",
+                                  "robots_per_router": 2}}
     team.write_text(yaml.safe_dump(data))
-    with Team(team, tmp_path, 1, [r["id"] for r in data["robots"]]) as t:
+    with Team(team, tmp_path, 1, [r["id"] for r in data["robots"]], topology=topology,
+              routers=2) as t:
         t.start_world()
         for r in data["robots"]:
             t.start_agent(r["id"])
@@ -67,9 +73,10 @@ def fault(t: Team, *argv: str) -> str:
     return r.stdout
 
 
-def test_halves_reconcile_after_a_partition_heals(tmp_path):
+@pytest.mark.parametrize("topology", TOPOLOGIES)
+def test_halves_reconcile_after_a_partition_heals(tmp_path, topology):
     robots = [r["id"] for r in TEAM["robots"]]
-    with _mission(tmp_path, PACED) as (t, states):
+    with _mission(tmp_path, PACED, topology) as (t, states):
         wait_for(lambda: states.step() >= 3, 60, "step 3")
         out = fault(t, "set", "--partition", "/".join(",".join(h) for h in HALVES))
         assert "applied by r1, r2, r3, r4" in out, out

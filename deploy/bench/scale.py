@@ -2,10 +2,15 @@
 
 Lockstep teams of 2 to 32 robot processes plus the world on a 100 x 100 grid, each robot
 planning the same budget per step, run through the real launcher (`miucb up`, signed traffic,
-Zenoh peers on loopback). Per team size: wall time per step (from the world's progress
-events), messages and payload bytes per step (every agent's own count), peak RSS per process,
-agent start-up time, and whether any lockstep wait timed out. Then how per-step time and
-messages grow with the team (a power-law fit). Figures, not assertions: the machine is shared.
+on loopback), with each topology asked for (`zenoh.topology`: `mesh`, Zenoh peers in a full
+mesh, or `routed`, clients of a router per `robots_per_router` robots). Per team size: wall
+time per step (from the world's progress events), messages and payload bytes per step (every
+agent's own count), the TCP links each process holds (sampled from /proc while the mission
+runs: robots' median and max, the world's, the routers' max) and the bytes all the mission's
+processes wrote per step (/proc/PID/io: sockets, and their few log lines), peak RSS per
+process, agent start-up time, and whether any lockstep wait timed out. Then how per-step time
+and messages grow with the team (a power-law fit). Figures, not assertions: the machine is
+shared.
 """
 
 from __future__ import annotations
@@ -24,9 +29,11 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from deploy.teamfile import shipped_team
+from deploy.teamfile import ROBOTS_PER_ROUTER, ROUTER, WORLD, shipped_team
 
 SIZES = (2, 4, 8, 16, 32)
+TOPOLOGIES = ("mesh", "routed")
+CHILD = re.compile(r"^miucb: (?:chaos: )?started (\S+) \(pid (\d+)\)", re.M)
 MISSION = re.compile(r"^(\S+)\s+\| .* mission over at step (\d+): [\d.]+ m travelled, (\d+) "
                      r"messages in, (\d+) out, \d+ rejected.*?, (\d+) waits timed out", re.M)
 TRAFFIC = re.compile(r"^(\S+)\s+\| .* traffic: (\d+) payload bytes in, (\d+) out; peak RSS "
@@ -34,9 +41,41 @@ TRAFFIC = re.compile(r"^(\S+)\s+\| .* traffic: (\d+) payload bytes in, (\d+) out
 STARTED = re.compile(r"^(\S+)\s+\| .* agent \S+ up .*; started in ([\d.]+) s", re.M)
 
 
-def scale_team(robots: int, steps: int, iterations: int) -> dict:
+def tcp_links(pid: int) -> int | None:
+    """How many established TCP connections process `pid` holds (its socket inodes found in
+    /proc/net/tcp and tcp6 in state 01); None once it is gone. Linux only."""
+    try:
+        inodes = {os.readlink(f"/proc/{pid}/fd/{fd}")[8:-1]
+                  for fd in os.listdir(f"/proc/{pid}/fd")
+                  if os.readlink(f"/proc/{pid}/fd/{fd}").startswith("socket:[")}
+    except OSError:
+        return None
+    n = 0
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            rows = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        n += sum(1 for r in rows if (f := r.split())[3] == "01" and f[9] in inodes)
+    return n
+
+
+def written_bytes(pid: int) -> int | None:
+    """Bytes process `pid` has written so far (/proc/PID/io wchar), None once it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/io").read_text().splitlines():
+            if line.startswith("wchar:"):
+                return int(line.split()[1])
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def scale_team(robots: int, steps: int, iterations: int, topology: str = "mesh",
+               robots_per_router: int = ROBOTS_PER_ROUTER) -> dict:
     """The shipped eight-robot 100 x 100 team file with `robots` robots (every other one a
-    scout-and-task robot), spread along the south edge, and the given length and budget."""
+    scout-and-task robot), spread along the south edge, and the given length, budget and
+    Zenoh topology (routed: a router per `robots_per_router` robots)."""
     data = yaml.safe_load(Path(shipped_team("scale-eight-100")).read_text())
     spacing = 100.0 / (robots + 1)
     data["name"] = f"scale-{robots}-100"
@@ -46,19 +85,39 @@ def scale_team(robots: int, steps: int, iterations: int) -> dict:
                       for k in range(robots)]
     data["mission"] = {**data["mission"], "steps": steps}
     data["planner"] = {**data["planner"], "iterations": iterations}
+    data["zenoh"] = {**data.get("zenoh", {}), "topology": topology,
+                     "robots_per_router": robots_per_router}
     return data
 
 
-def run_team(robots: int, steps: int, iterations: int, out: Path) -> dict:
-    """One `miucb up` of a team of `robots` processes; its figures, parsed from its output."""
-    team = out / f"scale-{robots}.yaml"
-    team.write_text(yaml.safe_dump(scale_team(robots, steps, iterations), sort_keys=False))
-    run_dir = out / f"run-{robots}"
+def run_team(robots: int, steps: int, iterations: int, out: Path, topology: str = "mesh",
+             robots_per_router: int = ROBOTS_PER_ROUTER) -> dict:
+    """One `miucb up` of a team of `robots` processes; its figures, parsed from its output and
+    sampled from /proc while it runs."""
+    team = out / f"scale-{robots}-{topology}.yaml"
+    team.write_text(yaml.safe_dump(scale_team(robots, steps, iterations, topology,
+                                              robots_per_router), sort_keys=False))
+    run_dir = out / f"run-{robots}-{topology}"
+    log_out, log_err = out / f"up-{robots}-{topology}.out", out / f"up-{robots}-{topology}.err"
+    links: dict[str, int] = {}  # service -> the most links it held at a sample
+    wrote: dict[str, int] = {}  # pid -> bytes written by then (the last sample)
+    names: dict[str, str] = {}
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "deploy.cli", "up", str(team), "--port", "0",
-                        "--out", str(run_dir)], capture_output=True, text=True)
+    with open(log_out, "w") as o, open(log_err, "w") as e:
+        p = subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", str(team), "--port", "0",
+                              "--out", str(run_dir)], stdout=o, stderr=e,
+                             stdin=subprocess.DEVNULL, text=True)
+        while p.poll() is None:
+            time.sleep(0.5)
+            running = "step 2/" in log_out.read_text(errors="replace")
+            for name, pid in CHILD.findall(log_out.read_text(errors="replace")):
+                names[pid] = name
+                if (w := written_bytes(int(pid))) is not None:
+                    wrote[pid] = w
+                if running and (n := tcp_links(int(pid))) is not None:
+                    links[name] = max(links.get(name, 0), n)
     wall = time.perf_counter() - t0
-    text = p.stdout + p.stderr
+    text = log_out.read_text(errors="replace") + log_err.read_text(errors="replace")
     events = [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines()] \
         if (run_dir / "events.jsonl").exists() else []
     done = [e["time"] for e in events if e["event"] == "step"]
@@ -67,7 +126,8 @@ def run_team(robots: int, steps: int, iterations: int, out: Path) -> dict:
     traffic = {m[0]: m for m in TRAFFIC.findall(text)}
     started = {m[0]: float(m[1]) for m in STARTED.findall(text)}
     n_steps = len(done)
-    row = {"robots": robots, "exit": p.returncode, "wall_s": wall, "steps": n_steps,
+    row = {"robots": robots, "topology": topology, "exit": p.returncode, "wall_s": wall,
+           "steps": n_steps,
            "step_s": statistics.median(per_step) if per_step else math.nan,
            "agents_reporting": len(agents),
            "timeouts": sum(int(m[4]) for m in agents.values())}
@@ -81,6 +141,16 @@ def run_team(robots: int, steps: int, iterations: int, out: Path) -> dict:
     if started:
         row["start_s_median"], row["start_s_max"] = (statistics.median(started.values()),
                                                      max(started.values()))
+    robot_links = [n for name, n in links.items() if name != WORLD and not name.startswith(ROUTER)]
+    if robot_links:
+        row["links_robot_median"], row["links_robot_max"] = (statistics.median(robot_links),
+                                                             max(robot_links))
+    row["links_world"] = links.get(WORLD, math.nan)
+    row["links_router_max"] = max((n for name, n in links.items() if name.startswith(ROUTER)),
+                                  default=math.nan)
+    row["routers"] = sum(1 for name in set(names.values()) if name.startswith(ROUTER))
+    if n_steps:
+        row["wrote_kib_per_step"] = sum(wrote.values()) / n_steps / 1024
     if p.returncode != 0:
         row["tail"] = text.splitlines()[-15:]
     return row
@@ -108,40 +178,59 @@ def _fit(xs: list[float], ys: list[float]) -> float:
     return float(np.polyfit(lx, ly, 1)[0])
 
 
-def run_scale(sizes: tuple[int, ...] = SIZES, steps: int = 30, iterations: int = 500) -> int:
-    """Print the growth table; exit status 1 if any team's mission failed."""
+def run_scale(sizes: tuple[int, ...] = SIZES, steps: int = 30, iterations: int = 500,
+              topologies: tuple[str, ...] = ("mesh",),
+              robots_per_router: int = ROBOTS_PER_ROUTER) -> int:
+    """Print the growth table (a row per size and topology); exit status 1 if any team's
+    mission failed."""
     first, warm = kernel_start()
     print(f"planner start-up in a new process (core.warm_up): {first:.2f} s with an empty "
           f"numba cache (first run on a machine), {warm:.2f} s from the cache", flush=True)
     print(f"lockstep teams on a 100 x 100 grid, {steps} steps, {iterations} rollouts per robot "
-          "per step, through `miucb up` (signed traffic, Zenoh peers on loopback)\n"
+          f"per step, through `miucb up` (signed traffic, on loopback; topology "
+          f"{' and '.join(topologies)}"
+          + (f", routed: a router per {robots_per_router} robots" if "routed" in topologies
+             else "") + ")\n"
           "s/step: median wall time per step; msgs in/step: messages every agent received, per"
           " step; KiB in/step: their payload; RSS: peak per agent process; start: an agent's "
           "start-up (process start to\n'agent up': imports, numba, Zenoh session; the kernel may "
-          "still be loading in its thread); timeouts: lockstep waits that gave up", flush=True)
-    head = (f"{'robots':>6}{'exit':>5}{'steps':>6}{'s/step':>8}{'wall s':>8}{'msgs in/step':>13}"
-            f"{'sent/step':>10}{'KiB in/step':>12}{'RSS MiB med/max':>16}{'start s med/max':>16}"
-            f"{'timeouts':>9}")
+          "still be loading in its thread); timeouts: lockstep waits that gave up;\nlinks: "
+          "established TCP links per process (a robot's median/max, the world's, a router's "
+          "max); wrote KiB/step: bytes all the mission's processes wrote", flush=True)
+    head = (f"{'robots':>6}{'topology':>9}{'exit':>5}{'steps':>6}{'s/step':>8}{'wall s':>8}"
+            f"{'msgs in/step':>13}{'sent/step':>10}{'KiB in/step':>12}{'RSS MiB med/max':>16}"
+            f"{'start s med/max':>16}{'timeouts':>9}{'links rob/world/rtr':>20}"
+            f"{'wrote KiB/step':>15}")
     print(head, flush=True)
     rows, failed = [], False
     with tempfile.TemporaryDirectory() as d:
-        for n in sizes:
-            r = run_team(n, steps, iterations, Path(d))
+        for n, topology in ((n, t) for n in sizes for t in topologies):
+            r = run_team(n, steps, iterations, Path(d), topology, robots_per_router)
             rows.append(r)
             failed |= r["exit"] != 0
             g = lambda k, r=r: r.get(k, math.nan)  # noqa: E731
-            print(f"{n:>6}{r['exit']:>5}{r['steps']:>6}{r['step_s']:>8.2f}{r['wall_s']:>8.0f}"
+            lk = (f"{g('links_robot_median'):.0f}/{g('links_robot_max'):.0f}/"
+                  f"{g('links_world'):.0f}/{g('links_router_max'):.0f}")
+            print(f"{n:>6}{topology:>9}{r['exit']:>5}{r['steps']:>6}{r['step_s']:>8.2f}"
+                  f"{r['wall_s']:>8.0f}"
                   f"{g('msgs_per_step'):>13.0f}{g('sent_per_step'):>10.0f}"
                   f"{g('kb_in_per_step'):>12.0f}{g('rss_mib_median'):>9.0f}/"
                   f"{g('rss_mib_max'):<6.0f}{g('start_s_median'):>10.2f}/"
-                  f"{g('start_s_max'):<5.2f}{r['timeouts']:>9}", flush=True)
+                  f"{g('start_s_max'):<5.2f}{r['timeouts']:>9}{lk:>20}"
+                  f"{g('wrote_kib_per_step'):>15.0f}", flush=True)
             if r["exit"] != 0:
                 print("  mission failed; its last lines:\n    " + "\n    ".join(r["tail"]))
+    for topology in topologies:
+        _growth([r for r in rows if r["topology"] == topology], topology)
+    return 1 if failed else 0
+
+
+def _growth(rows: list[dict], topology: str) -> None:
     ok = [r for r in rows if r["exit"] == 0 and r["steps"] > 1 and "msgs_per_step" in r]
     if len(ok) >= 3:
         ns = [r["robots"] for r in ok]
-        print(f"\ngrowth with the team (fit y ~ robots^k over {len(ok)} sizes): s/step k = "
+        print(f"\n{topology}: growth with the team (fit y ~ robots^k over {len(ok)} sizes): "
+              "s/step k = "
               f"{_fit(ns, [r['step_s'] for r in ok]):.2f}, messages in/step k = "
               f"{_fit(ns, [r['msgs_per_step'] for r in ok]):.2f}, KiB in/step k = "
               f"{_fit(ns, [r['kb_in_per_step'] for r in ok]):.2f}")
-    return 1 if failed else 0

@@ -1,10 +1,11 @@
 """`miucb world` and `miucb agent`: the mission's own processes, as `miucb up` starts them.
 
-Each checks the team file, logs to stderr with its name, opens its Zenoh session (peer mode,
-messages larger than the mission needs dropped, links authenticated when the team file asks)
-behind the signing bus when it has the mission key, runs the world server or the agent shell, and
-closes the session whatever happens. The command line's other tools attach as clients instead
-(`deploy/watch/client.py`).
+Each checks the team file, logs to stderr with its name, opens its Zenoh session (peer mode, or
+with `zenoh.topology: routed` client of its routers; messages larger than the mission needs
+dropped, links authenticated when the team file asks) behind the signing bus when it has the
+mission key, runs the world server or the agent shell, and closes the session whatever happens.
+`miucb router` is a routed team's third kind of process: a router-mode session and nothing else.
+The command line's other tools attach as clients instead (`deploy/watch/client.py`).
 """
 
 from __future__ import annotations
@@ -14,7 +15,9 @@ import re
 import sys
 from pathlib import Path
 
-from deploy.teamfile import load_team, world_endpoint
+from deploy.teamfile import load_team, topology, world_endpoint
+
+ROUTER_WAIT = 30.0  # s a routed world waits for its router to answer (it starts just before)
 
 
 def _zenoh_failed(who: str, endpoint: str, err: Exception) -> int:
@@ -88,10 +91,63 @@ def signed(bus, keyring, identity: str, unsigned: str):
     return SignedBus(bus, identity, keyring)
 
 
-def cmd_world(args: argparse.Namespace) -> int:
+def _mode(args: argparse.Namespace, deploy: dict) -> str:
+    """--mode, else the team file's: peer (zenoh.topology mesh) or client (routed)."""
+    return args.mode or ("client" if topology(deploy) == "routed" else "peer")
+
+
+def _waiting(who: str, where: list[str]):
+    import logging
+
+    def say(_err: Exception) -> None:
+        logging.getLogger("miucb").info("%s: waiting for a router on %s", who, ", ".join(where))
+    return say
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    """One router of a routed team: listens, links to the other routers, forwards; until
+    SIGTERM (or its launcher is gone)."""
+    import time
+
     import zenoh
 
     from miucb_world.kernel.zenoh_bus import ZenohBus, exit_on_sigterm, zenoh_config
+    from miucb_world.supervisor import die_with_supervisor
+
+    scenario, deploy, runtime = load_team(args.teamfile)
+    _logging(args.name)
+    keyring, _ = _keyring(args, runtime, scenario, "router")
+    exit_on_sigterm()
+    die_with_supervisor()
+    listen = args.listen or world_endpoint(deploy)
+    links = list(args.connect or [])
+    # no gossip: the routers link where they are told; clients never gossip anyway
+    cfg = zenoh_config(mode="router", listen=[listen], connect=links, gossip=False,
+                       lease_ms=runtime.lease_ms)
+    # a router presents the world's credentials: it is the mission's infrastructure
+    forget_auth = _secure_config(cfg, scenario, keyring, runtime, "world")
+    try:
+        bus = ZenohBus(cfg)
+    except zenoh.ZError as e:
+        forget_auth()
+        return _zenoh_failed(args.name, listen, e)
+    import logging
+
+    log = logging.getLogger("miucb.router")
+    try:
+        log.info("router up on %s%s", listen,
+                 f", linked to {', '.join(links)}" if links else "")
+        while True:
+            time.sleep(1.0)
+    finally:
+        bus.close()
+        forget_auth()
+
+
+def cmd_world(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from miucb_world.kernel.zenoh_bus import exit_on_sigterm, open_bus, zenoh_config
     from miucb_world.ledger import Ledger
     from miucb_world.server import WorldServer
     from miucb_world.supervisor import die_with_supervisor
@@ -101,15 +157,23 @@ def cmd_world(args: argparse.Namespace) -> int:
     keyring, unsigned = _keyring(args, runtime, scenario, "world")
     exit_on_sigterm()
     die_with_supervisor()
-    listen = args.listen or world_endpoint(deploy)
-    cfg = zenoh_config(mode=args.mode, listen=[listen], connect=args.connect or [],
-                       lease_ms=runtime.lease_ms)
+    mode = _mode(args, deploy)
+    if mode == "client":  # a client listens nowhere: it connects to its routers
+        connect = args.connect or [world_endpoint(deploy)]
+        listen, listens, where = None, [], ", ".join(connect)
+    else:
+        connect = args.connect or []
+        listen = where = args.listen or world_endpoint(deploy)
+        listens = [listen]
+    cfg = zenoh_config(mode=mode, listen=listens, connect=connect, lease_ms=runtime.lease_ms,
+                       gossip=mode != "client")
     forget_auth = _secure_config(cfg, scenario, keyring, runtime, "world")
     try:
-        bus = signed(ZenohBus(cfg), keyring, "world", unsigned)
+        bus = signed(open_bus(cfg, timeout=ROUTER_WAIT if mode == "client" else 0.0,
+                              waiting=_waiting("world", connect)), keyring, "world", unsigned)
     except zenoh.ZError as e:
         forget_auth()
-        return _zenoh_failed("world", listen, e)
+        return _zenoh_failed("world", where, e)
     ledger = server = None
     try:
         if args.resume and not args.ledger:
@@ -153,7 +217,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from miucb_agent.policies import POLICIES
     from miucb_agent.shell import AgentShell, WorldGone
     from miucb_world.kernel.wire import Keys
-    from miucb_world.kernel.zenoh_bus import ZenohBus, exit_on_sigterm, zenoh_config
+    from miucb_world.kernel.zenoh_bus import exit_on_sigterm, open_bus, zenoh_config
     from miucb_world.supervisor import die_with_supervisor
 
     scenario, deploy, runtime = load_team(args.teamfile, args.clock)
@@ -172,14 +236,17 @@ def cmd_agent(args: argparse.Namespace) -> int:
     exit_on_sigterm()
     die_with_supervisor()
     connect = args.connect or [world_endpoint(deploy)]
-    cfg = zenoh_config(mode=args.mode, listen=[args.listen], connect=connect,
-                       lease_ms=runtime.lease_ms)
+    mode = _mode(args, deploy)
+    cfg = zenoh_config(mode=mode, listen=[args.listen] if mode == "peer" else [],
+                       connect=connect, lease_ms=runtime.lease_ms, gossip=mode == "peer")
     forget_auth = _secure_config(cfg, scenario, keyring, runtime, identity)
-    try:
-        bus = signed(ZenohBus(cfg), keyring, identity, unsigned)  # innermost, next to Zenoh
+    try:  # a client waits for its router as long as a peer would for the world
+        bus = signed(open_bus(cfg, timeout=runtime.startup_timeout if mode == "client" else 0.0,
+                              waiting=_waiting(args.robot, connect)),
+                     keyring, identity, unsigned)  # innermost, next to Zenoh
     except zenoh.ZError as e:
         forget_auth()
-        where = args.listen if args.mode == "peer" else ", ".join(connect)
+        where = args.listen if mode == "peer" else ", ".join(connect)
         return _zenoh_failed("agent", where, e)
     try:
         team = [r.id for r in scenario.robots]  # faults on what this robot hears (outermost)
@@ -196,4 +263,4 @@ def cmd_agent(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["cmd_agent", "cmd_world", "signed"]
+__all__ = ["cmd_agent", "cmd_router", "cmd_world", "signed"]

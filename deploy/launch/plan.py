@@ -68,6 +68,21 @@ class Plan:
     insecure: bool = False  # --insecure: children run with --insecure (runtime.insecure: the
     #                         children read it from the team file themselves)
     ran: str = ""  # the scenario as JSON, kept in out_dir so that the run explains itself
+    routers: dict[str, str] | None = None  # routed: router -> its endpoint (router1: endpoint)
+    router_of: dict[str, str] | None = None  # routed: robot -> the router it is a client of
+
+    @property
+    def topology(self) -> str:
+        return "routed" if self.routers else "mesh"
+
+    def connect_for(self, name: str) -> list[str]:
+        """routed: the routers `name` (the world or a robot) connects to, its own first (the
+        world's: router1), the others after it for failover (a client keeps one link: to the
+        first that answers). Empty for mesh."""
+        if not self.routers:
+            return []
+        own = (self.router_of or {}).get(name, next(iter(self.routers)))
+        return [self.routers[own], *(e for r, e in self.routers.items() if r != own)]
 
     @property
     def results_path(self) -> Path:
@@ -102,8 +117,13 @@ def make_plan(teamfile: str | Path, seed: int = 1, port: int | None = None,
     dep = parse_deploy(sections, robots, teamfile, scenario.mission.steps, runtime.clock)
     endpoint = dep.world_endpoint if port is None else with_port(dep.world_endpoint, port)
     out = Path(out_dir) if out_dir is not None else Path("runs") / f"{scenario.name}-seed{seed}"
+    routers = None
+    if dep.routers:  # router1 where the world would listen; the others on free ports
+        routers = {r: endpoint if k == 0 else with_port(endpoint, 0)
+                   for k, r in enumerate(dep.routers)}
     return Plan(teamfile, scenario.name, robots, scenario.map.size[0], scenario.map.cell, seed,
-                endpoint, out, dep.services, ran=scenario.model_dump_json(indent=1))
+                endpoint, out, dep.services, ran=scenario.model_dump_json(indent=1),
+                routers=routers, router_of=dep.router_of)
 
 
 CommandFor = Callable[[Plan, str, bool], list[str]]
@@ -112,17 +132,28 @@ CommandFor = Callable[[Plan, str, bool], list[str]]
 def default_command(plan: Plan, name: str, rejoin: bool) -> list[str]:
     """`miucb world` / `miucb agent` via this interpreter (no PATH lookup), plus `command`.
     A restarted world resumes from its ledger; a restarted robot rejoins. The world's
-    `--events` comes after `command`, so it is always the file the launcher follows."""
+    `--events` comes after `command`, so it is always the file the launcher follows.
+    Routed: `miucb router` for each router (linked to the routers before it, so every router
+    to every other), and the world and the robots are clients of their routers."""
     base = [sys.executable, "-m", "deploy.cli"]
     extra = plan.services[name].command
     insecure = ["--insecure"] if plan.insecure else []  # the key itself never goes in argv
+    routers = plan.routers or {}
+    if name in routers:
+        before = list(routers)[:list(routers).index(name)]
+        return [*base, "router", plan.teamfile, "--name", name, "--listen", routers[name],
+                *(a for r in before for a in ("--connect", routers[r])), *insecure]
+    if routers:
+        where = ["--mode", "client", *(a for e in plan.connect_for(name) for a in ("--connect", e))]
+    else:
+        where = (["--listen", plan.endpoint] if name == WORLD else ["--connect", plan.endpoint])
     if name == WORLD:
-        return [*base, "world", plan.teamfile, "--seed", str(plan.seed), "--listen", plan.endpoint,
+        return [*base, "world", plan.teamfile, "--seed", str(plan.seed), *where,
                 "--results", str(plan.out_dir / "results.json"),
                 "--ledger", str(plan.ledger_path), *extra, "--events", str(plan.events_path),
                 *insecure, *(["--resume"] if rejoin else [])]
     return [*base, "agent", plan.teamfile, "--robot", name, "--seed", str(plan.seed),
-            "--connect", plan.endpoint, *extra, *insecure, *(["--rejoin"] if rejoin else [])]
+            *where, *extra, *insecure, *(["--rejoin"] if rejoin else [])]
 
 
 def describe_status(code: int) -> str:

@@ -5,7 +5,9 @@ reaches only the launcher, which decides what the children get), prefixes their 
 failed robots, plays each service's scripted chaos (kill, start again, pause) at the steps the
 world reports, and on the end of the mission, a signal or a timeout stops every process group it
 started: SIGTERM (and SIGCONT for a paused one), then SIGKILL for stragglers, then reaps them.
-The launcher never opens a Zenoh session, so it can never fork one: it follows the mission in
+With `zenoh.topology: routed` the routers are services too, started first and restarted on
+failure; they serve until the launcher stops them. The launcher never opens a Zenoh session, so
+it can never fork one: it follows the mission in
 the events file the world appends to (`--events DIR/events.jsonl`, miucb_world/progress.py),
 read on each turn of its loop.
 """
@@ -402,7 +404,7 @@ class Launcher:
             self._pending[name] = now + delay
             self.say(f"restarting {name} in {delay:.2g} s (restart {n} of {self.restart_limit})")
             return
-        label = WORLD if name == WORLD else f"robot {name}"
+        label = name if name == WORLD or name in (self.plan.routers or {}) else f"robot {name}"
         note = (f"{label} failed {n} times" if on_failure else
                 f"{label} exited with {describe_status(status)} (restart: no)")
         if name != WORLD:
@@ -420,7 +422,8 @@ class Launcher:
         self._pending.clear()
         for name in list(self._paused):  # nothing left to wait for
             self._resume(name, "early: the mission is over")
-        if not self._live or self._world_status != 0:
+        routers = self.plan.routers or {}  # they serve until stopped: never wait for them
+        if not [n for n in self._live if n not in routers] or self._world_status != 0:
             return True
         if now - self._ended_at >= self.linger:
             self.say(f"mission over; {', '.join(self._live)} still running after "

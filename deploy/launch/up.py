@@ -75,7 +75,9 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
         print(f"miucb: {e}", file=err)
         return 2
     launcher = Launcher(plan, out=out, timeout=timeout, **launcher_options)
-    launcher.say(f"team {plan.scenario} seed {plan.seed}: world on {plan.endpoint}, "
+    where = (f"routed: routers on {', '.join(plan.routers.values())}, the world and the robots "
+             "their clients" if plan.routers else f"world on {plan.endpoint}")
+    launcher.say(f"team {plan.scenario} seed {plan.seed}: {where}, "
                  f"output in {plan.out_dir}/, services {', '.join(plan.services)}")
     launcher.say(f"team traffic signed with the mission key {plan.key_file}" if plan.key_file
                  else "INSECURE: team traffic is neither signed nor verified")

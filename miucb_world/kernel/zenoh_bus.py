@@ -29,7 +29,8 @@ import logging
 import signal
 import socket
 import threading
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import zenoh
@@ -49,6 +50,7 @@ __all__ = [
     "ZenohBus",
     "exit_on_sigterm",
     "free_port",
+    "open_bus",
     "zenoh_config",
 ]
 
@@ -458,3 +460,27 @@ class ZenohBus:
     def __repr__(self) -> str:
         state = "closed" if self._closed else "open"
         return f"<ZenohBus {state} zid={self._session.zid()}>"
+
+
+def open_bus(
+    config: zenoh.Config,
+    *,
+    timeout: float = 0.0,
+    retry: float = 0.2,
+    waiting: Callable[[Exception], None] | None = None,
+) -> ZenohBus:
+    """``ZenohBus(config)``, tried again every `retry` seconds for up to `timeout` seconds while
+    Zenoh refuses to open it: a client session does not open while none of its routers answers
+    (a peer does, and connects in the background). `waiting(error)` is called at the first
+    refusal; the last refusal is raised (``zenoh.ZError``) once `timeout` has passed."""
+    end = time.monotonic() + max(0.0, timeout)
+    while True:
+        try:
+            return ZenohBus(config)
+        except zenoh.ZError as e:
+            if time.monotonic() + retry > end:
+                raise
+            if waiting is not None:
+                waiting(e)
+                waiting = None
+            time.sleep(retry)
