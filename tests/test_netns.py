@@ -140,3 +140,106 @@ def test_mission_survives_a_real_link_partition(tmp_path: Path):
     print("world:", *[ln for ln in logs["world"].splitlines() if "robot green" in ln], sep="\n  ")
     print(f"netns: {res['steps']} steps, {res['confirmed']}/{res['targets']} confirmed; "
           f"agents exited {codes['red']}, {codes['green']}")
+
+
+def test_routed_team_over_two_hosts_matches_simulate_and_heals_a_cut(tmp_path):
+    """A routed team over two "hosts" (network namespaces joined by one veth pair), each with
+    its own router: host A runs router A, the world and red, host B router B (linked to router
+    A over the veth) and green; every process is a client of its own host's router, so
+    everything between red and green, and between green and the world, crosses the routers'
+    one link. A first mission plays `miucb simulate`'s, bit for bit; in a second (on the same
+    routers) the veth goes down for 2 s, longer than the lease: green leaves and comes back,
+    as after a partition, and the mission completes."""
+    from deploy.simulate import simulate
+    from miucb_world.kernel.scenario import load_scenario
+
+    why = netns_unavailable()
+    if why:
+        pytest.skip(why)
+    base = tmp_path / "base.yaml"
+    base.write_text(yaml.safe_dump(BASE))
+    # paced as the mesh test above, so that the second mission outlasts the cut
+    team = write_team(tmp_path, base, mission={"steps": 30},
+                      planner={"iterations": 600, "rounds": 2},
+                      runtime={"lease_ms": 1000, "wait_timeout": 10, "min_step_seconds": 0.3},
+                      zenoh={"topology": "routed"})
+    net = f"10.201.{os.getpid() % 250 + 1}"
+    ns = {"A": f"{PREFIX}A", "B": f"{PREFIX}B"}
+    addr = {"A": f"{net}.1", "B": f"{net}.2"}
+    veth = {"A": f"{PREFIX}va", "B": f"{PREFIX}vb"}
+    router = {h: f"tcp/{addr[h]}:7447" for h in ns}
+    host = {"routerA": "A", "world": "A", "red": "A", "routerB": "B", "green": "B"}
+    procs: dict[str, subprocess.Popen] = {}
+    made: list[str] = []
+    runs: list[dict] = []
+    try:
+        for name in ns.values():
+            ip("netns", "add", name)
+            made.append(name)
+            ip("-n", name, "link", "set", "lo", "up")
+        ip("-n", ns["A"], "link", "add", veth["A"], "type", "veth", "peer", "name", veth["B"],
+           "netns", ns["B"])
+        for h in ns:
+            ip("-n", ns[h], "addr", "add", f"{addr[h]}/24", "dev", veth[h])
+            ip("-n", ns[h], "link", "set", veth[h], "up")
+
+        def start(name: str, log_name: str, *args: str) -> None:
+            log = open(tmp_path / f"{log_name}.log", "ab")  # noqa: SIM115 (closed below)
+            procs[log_name] = subprocess.Popen(
+                ["ip", "netns", "exec", ns[host[name]], sys.executable, "-m", "deploy.cli",
+                 *args], stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                cwd=Path(__file__).resolve().parent.parent)
+            log.close()
+
+        def log(name: str) -> str:
+            return (tmp_path / f"{name}.log").read_text()
+
+        start("routerA", "routerA", "router", str(team), "--name", "routerA",
+              "--listen", router["A"])
+        start("routerB", "routerB", "router", str(team), "--name", "routerB",
+              "--listen", router["B"], "--connect", router["A"])
+        for run in (1, 2):
+            results = tmp_path / f"results{run}.json"
+            start("world", f"world{run}", "world", str(team), "--seed", "1", "--connect",
+                  router["A"], "--results", str(results))
+            for robot in ("red", "green"):
+                start(robot, f"{robot}{run}", "agent", str(team), "--robot", robot, "--seed",
+                      "1", "--connect", router[host[robot]])
+            healed_at = 0
+            if run == 2:
+                wait_for(lambda: "step 3/30 done" in log("world2"), 45, "step 3")
+                ip("-n", ns["A"], "link", "set", veth["A"], "down")  # the hosts are cut apart
+                time.sleep(2.0)
+                ip("-n", ns["A"], "link", "set", veth["A"], "up")
+                healed_at = len(log("world2").splitlines())
+            names = [f"world{run}", f"red{run}", f"green{run}"]
+            codes = {n: procs[n].wait(timeout=90) for n in names}
+            runs.append({"codes": codes, "logs": {n: log(n) for n in names},
+                         "results": json.loads(results.read_text()) if results.exists() else None,
+                         "healed_at": healed_at})
+        routers_alive = all(procs[r].poll() is None for r in ("routerA", "routerB"))
+        router_logs = log("routerA") + log("routerB")
+    finally:
+        stop_all(procs.values())
+        if ns["A"] in made:
+            ip("-n", ns["A"], "link", "del", veth["A"], check=False)
+        for name in reversed(made):
+            ip("netns", "del", name, check=False)
+        assert our_namespaces() == [], "namespaces left behind"
+    assert routers_alive, router_logs
+    clean, cut = runs
+    assert all(c == 0 for c in clean["codes"].values()), clean["logs"]
+    sim = json.loads(json.dumps(simulate(load_scenario(team), 1).to_json()))
+    res = clean["results"]
+    assert res["history"] == sim["history"] and res["confirmations"] == sim["confirmations"]
+    for k in ("steps", "confirmed", "distance", "mechanism"):
+        assert res[k] == sim[k], k
+    assert cut["codes"]["world2"] == 0, cut["logs"]
+    assert cut["results"]["completed"] is True, cut["results"]
+    world = cut["logs"]["world2"]
+    assert "robot green left" in world, world  # the cut was a partition: green was gone
+    after = world.splitlines()[cut["healed_at"]:]
+    assert any("done" in line for line in after), "the mission was over before the heal"
+    assert "teammate green is back" in cut["logs"]["red2"], cut["logs"]["red2"]
+    print("routed netns, world:", *[ln for ln in world.splitlines() if "robot green" in ln],
+          sep="\n  ")
