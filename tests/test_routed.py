@@ -183,3 +183,39 @@ def test_routed_mission_equals_simulate_and_the_tools_attach_as_to_a_mesh(tmp_pa
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics.message_count > 0
     assert "Traceback" not in text
+
+
+def test_a_client_waits_for_its_router_and_its_token_goes_through_it():
+    """`open_bus`: a client session does not open while no router answers, so it is tried
+    again until one does (here, a router opened 0.5 s later in this process); a client's
+    liveliness token reaches another client through the router, and is gone when it closes."""
+    import queue
+    import threading
+
+    import zenoh
+
+    from miucb_world.kernel.zenoh_bus import ZenohBus, free_port, open_bus, zenoh_config
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    client = zenoh_config(mode="client", listen=[], connect=[ep], gossip=False)
+    with pytest.raises(zenoh.ZError):
+        open_bus(client, timeout=0.0)
+    routers: list[ZenohBus] = []
+    later = threading.Timer(0.5, lambda: routers.append(
+        ZenohBus(zenoh_config(mode="router", listen=[ep], gossip=False))))
+    later.start()
+    refused: list[Exception] = []
+    try:
+        with open_bus(client, timeout=30, waiting=refused.append) as a:
+            assert refused, "it opened before the router was up"
+            seen: queue.Queue = queue.Queue()
+            with open_bus(client, timeout=30) as b:
+                b.watch("t/**", lambda k: seen.put(("join", k)), lambda k: seen.put(("leave", k)))
+                token = a.declare_token("t/a")
+                assert seen.get(timeout=10) == ("join", "t/a")
+                token.undeclare()
+                assert seen.get(timeout=10) == ("leave", "t/a")
+    finally:
+        later.join()
+        for r in routers:
+            r.close()

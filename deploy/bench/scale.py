@@ -71,6 +71,15 @@ def written_bytes(pid: int) -> int | None:
     return None
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """CPU time (user + system) process `pid` has used so far, None once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def scale_team(robots: int, steps: int, iterations: int, topology: str = "mesh",
                robots_per_router: int = ROBOTS_PER_ROUTER) -> dict:
     """The shipped eight-robot 100 x 100 team file with `robots` robots (every other one a
@@ -101,6 +110,7 @@ def run_team(robots: int, steps: int, iterations: int, out: Path, topology: str 
     log_out, log_err = out / f"up-{robots}-{topology}.out", out / f"up-{robots}-{topology}.err"
     links: dict[str, int] = {}  # service -> the most links it held at a sample
     wrote: dict[str, int] = {}  # pid -> bytes written by then (the last sample)
+    cpu: dict[str, float] = {}  # pid -> CPU seconds used by then (the last sample)
     names: dict[str, str] = {}
     t0 = time.perf_counter()
     with open(log_out, "w") as o, open(log_err, "w") as e:
@@ -114,6 +124,8 @@ def run_team(robots: int, steps: int, iterations: int, out: Path, topology: str 
                 names[pid] = name
                 if (w := written_bytes(int(pid))) is not None:
                     wrote[pid] = w
+                if (c := cpu_seconds(int(pid))) is not None:
+                    cpu[pid] = c
                 if running and (n := tcp_links(int(pid))) is not None:
                     links[name] = max(links.get(name, 0), n)
     wall = time.perf_counter() - t0
@@ -151,6 +163,9 @@ def run_team(robots: int, steps: int, iterations: int, out: Path, topology: str 
     row["routers"] = sum(1 for name in set(names.values()) if name.startswith(ROUTER))
     if n_steps:
         row["wrote_kib_per_step"] = sum(wrote.values()) / n_steps / 1024
+        row["cpu_s"] = sum(cpu.values())
+        row["router_cpu_s"] = sum(c for pid, c in cpu.items()
+                                  if names.get(pid, "").startswith(ROUTER))
     if p.returncode != 0:
         row["tail"] = text.splitlines()[-15:]
     return row
@@ -196,11 +211,12 @@ def run_scale(sizes: tuple[int, ...] = SIZES, steps: int = 30, iterations: int =
           "start-up (process start to\n'agent up': imports, numba, Zenoh session; the kernel may "
           "still be loading in its thread); timeouts: lockstep waits that gave up;\nlinks: "
           "established TCP links per process (a robot's median/max, the world's, a router's "
-          "max); wrote KiB/step: bytes all the mission's processes wrote", flush=True)
+          "max); wrote KiB/step: bytes all the mission's processes wrote; CPU s: all the "
+          "mission's processes (the routers')", flush=True)
     head = (f"{'robots':>6}{'topology':>9}{'exit':>5}{'steps':>6}{'s/step':>8}{'wall s':>8}"
             f"{'msgs in/step':>13}{'sent/step':>10}{'KiB in/step':>12}{'RSS MiB med/max':>16}"
             f"{'start s med/max':>16}{'timeouts':>9}{'links rob/world/rtr':>20}"
-            f"{'wrote KiB/step':>15}")
+            f"{'wrote KiB/step':>15}{'CPU s (routers)':>16}")
     print(head, flush=True)
     rows, failed = [], False
     with tempfile.TemporaryDirectory() as d:
@@ -217,7 +233,8 @@ def run_scale(sizes: tuple[int, ...] = SIZES, steps: int = 30, iterations: int =
                   f"{g('kb_in_per_step'):>12.0f}{g('rss_mib_median'):>9.0f}/"
                   f"{g('rss_mib_max'):<6.0f}{g('start_s_median'):>10.2f}/"
                   f"{g('start_s_max'):<5.2f}{r['timeouts']:>9}{lk:>20}"
-                  f"{g('wrote_kib_per_step'):>15.0f}", flush=True)
+                  f"{g('wrote_kib_per_step'):>15.0f}"
+                  f"{g('cpu_s'):>9.0f} ({g('router_cpu_s'):.1f})", flush=True)
             if r["exit"] != 0:
                 print("  mission failed; its last lines:\n    " + "\n    ".join(r["tail"]))
     for topology in topologies:

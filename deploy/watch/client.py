@@ -2,8 +2,10 @@
 (`miucb monitor`, `miucb record`, `miucb fault`, the partition figure's watcher).
 
 Client mode, listening nowhere, connected to the given endpoints: such a tool never joins the
-team's mesh. Zenoh refuses to open a client session while no endpoint answers, so the session is
-retried until the mission is up. Use the bus it returns in a ``with`` block, as Zenoh's own
+team's mesh. A routed team's endpoint (in the registry, and the team file's
+`zenoh.world_endpoint`) is its first router's, so the same client attaches there. Zenoh
+refuses to open a client session while no endpoint answers, so the session is retried until
+the mission is up. Use the bus it returns in a ``with`` block, as Zenoh's own
 examples do with ``zenoh.open``: a session left open at exit hangs the process
 (docs/architecture.md, "Zenoh"). `miucb up` never calls this: the launcher opens no session.
 Where to attach (`attach_target`) is the same for every such tool too.

@@ -2,7 +2,8 @@
 
 The monitor opens a Zenoh session in *client* mode (it listens nowhere, so it never becomes part
 of the team's mesh), connects to one endpoint of the mission (by default the world server's,
-``tcp/127.0.0.1:7447``), subscribes to a key expression (by default ``miucb/**``, every mission;
+``tcp/127.0.0.1:7447``, or with ``zenoh.topology: routed`` the first router's, which listens
+there), subscribes to a key expression (by default ``miucb/**``, every mission;
 ``--mission NAME`` narrows it to ``miucb/NAME/**``) and decodes every sample with the protocol's
 own schemas (``docs/protocol.md``), choosing the model from the key's last chunks
 (``deploy/watch/samples.py`` has the table).
