@@ -158,11 +158,17 @@ def test_routed_team_over_two_hosts_matches_simulate_and_heals_a_cut(tmp_path):
         pytest.skip(why)
     base = tmp_path / "base.yaml"
     base.write_text(yaml.safe_dump(BASE))
-    # paced as the mesh test above, so that the second mission outlasts the cut
-    team = write_team(tmp_path, base, mission={"steps": 30},
-                      planner={"iterations": 600, "rounds": 2},
-                      runtime={"lease_ms": 1000, "wait_timeout": 10, "min_step_seconds": 0.3},
-                      zenoh={"topology": "routed"})
+    # the second mission paced as the mesh test above, so that it outlasts the cut; the first
+    # runs unpaced (pacing changes no result: the same team, mission and seed)
+    runtime = {"lease_ms": 1000, "wait_timeout": 10}
+    teams = {}
+    for run, pace in ((1, 0.0), (2, 0.3)):
+        (tmp_path / f"run{run}").mkdir()
+        teams[run] = write_team(tmp_path / f"run{run}", base, mission={"steps": 30},
+                                planner={"iterations": 600, "rounds": 2},
+                                runtime={**runtime, "min_step_seconds": pace},
+                                zenoh={"topology": "routed"})
+    team = teams[2]
     net = f"10.201.{os.getpid() % 250 + 1}"
     ns = {"A": f"{PREFIX}A", "B": f"{PREFIX}B"}
     addr = {"A": f"{net}.1", "B": f"{net}.2"}
@@ -200,11 +206,11 @@ def test_routed_team_over_two_hosts_matches_simulate_and_heals_a_cut(tmp_path):
               "--listen", router["B"], "--connect", router["A"])
         for run in (1, 2):
             results = tmp_path / f"results{run}.json"
-            start("world", f"world{run}", "world", str(team), "--seed", "1", "--connect",
+            start("world", f"world{run}", "world", str(teams[run]), "--seed", "1", "--connect",
                   router["A"], "--results", str(results))
             for robot in ("red", "green"):
-                start(robot, f"{robot}{run}", "agent", str(team), "--robot", robot, "--seed",
-                      "1", "--connect", router[host[robot]])
+                start(robot, f"{robot}{run}", "agent", str(teams[run]), "--robot", robot,
+                      "--seed", "1", "--connect", router[host[robot]])
             healed_at = 0
             if run == 2:
                 wait_for(lambda: "step 3/30 done" in log("world2"), 45, "step 3")
@@ -229,7 +235,7 @@ def test_routed_team_over_two_hosts_matches_simulate_and_heals_a_cut(tmp_path):
     assert routers_alive, router_logs
     clean, cut = runs
     assert all(c == 0 for c in clean["codes"].values()), clean["logs"]
-    sim = json.loads(json.dumps(simulate(load_scenario(team), 1).to_json()))
+    sim = json.loads(json.dumps(simulate(load_scenario(teams[1]), 1).to_json()))
     res = clean["results"]
     assert res["history"] == sim["history"] and res["confirmations"] == sim["confirmations"]
     for k in ("steps", "confirmed", "distance", "mechanism"):
