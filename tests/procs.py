@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import yaml
 
 from deploy.running import pid_alive
@@ -37,7 +38,8 @@ def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "deploy.cli", *args]
 
 
-TOPOLOGIES = ("mesh", "routed")  # the tests parametrized on the team's Zenoh topology
+# the tests parametrized on the team's Zenoh topology (the routed runs marked `routed`)
+TOPOLOGIES = ("mesh", pytest.param("routed", marks=pytest.mark.routed))
 
 
 class Team:

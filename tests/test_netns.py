@@ -142,6 +142,7 @@ def test_mission_survives_a_real_link_partition(tmp_path: Path):
           f"agents exited {codes['red']}, {codes['green']}")
 
 
+@pytest.mark.routed
 def test_routed_team_over_two_hosts_matches_simulate_and_heals_a_cut(tmp_path):
     """A routed team over two "hosts" (network namespaces joined by one veth pair), each with
     its own router: host A runs router A, the world and red, host B router B (linked to router

@@ -121,6 +121,7 @@ def _text(path: Path) -> str:
 
 
 @pytest.mark.processes
+@pytest.mark.routed
 def test_routed_mission_equals_simulate_and_the_tools_attach_as_to_a_mesh(tmp_path):
     """`miucb up` of a routed team, a router per robot: router1 (the world's and red's) and
     router2 (green's), linked. It plays `simulate`'s mission bit for bit; the world and each

@@ -174,6 +174,9 @@ def cmd_world(args: argparse.Namespace) -> int:
     except zenoh.ZError as e:
         forget_auth()
         return _zenoh_failed("world", where, e)
+    except BaseException:  # SIGTERM while it waits for a router
+        forget_auth()
+        raise
     ledger = server = None
     try:
         if args.resume and not args.ledger:
@@ -248,6 +251,9 @@ def cmd_agent(args: argparse.Namespace) -> int:
         forget_auth()
         where = args.listen if mode == "peer" else ", ".join(connect)
         return _zenoh_failed("agent", where, e)
+    except BaseException:  # SIGTERM while it waits for a router
+        forget_auth()
+        raise
     try:
         team = [r.id for r in scenario.robots]  # faults on what this robot hears (outermost)
         bus = FaultyBus(bus, args.robot, FaultSpec.from_section(deploy.get("faults")), args.seed,
