@@ -71,7 +71,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from deploy.bench.scale import FIXED_SIZES, SIZES, run_scale
 
         sizes = args.scale or (FIXED_SIZES if args.fixed_map else SIZES)
-        return run_scale(sizes=sizes, steps=args.steps, weak=not args.fixed_map)
+        return run_scale(sizes=sizes, steps=args.steps, topologies=args.topology,
+                         robots_per_router=args.robots_per_router, weak=not args.fixed_map)
     if args.wall and not args.quality:
         print("miucb bench: --wall goes with --quality", file=sys.stderr)
         return 2
