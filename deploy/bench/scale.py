@@ -127,9 +127,11 @@ def weak_team(robots: int, steps: int, iterations: int, topology: str = "mesh",
 
 
 def planning_seconds(team: dict, iterations: int, repeats: int = 3) -> float:
-    """Seconds one robot of `team` takes to plan `iterations` rollouts at its start (the
-    compiled planner in this process, its kernels loaded, the tree warm: median of `repeats`
-    after a first): the planning floor of a lockstep step is robots x this / 2 cores."""
+    """CPU seconds one robot of `team` takes to plan a step's `iterations` rollouts at its start
+    from an empty tree (`speed._step_seconds`: the same work each time; median of `repeats`
+    after a first that fills the caches): a lockstep step's planning floor is robots x this /
+    2 cores."""
+    from deploy.bench.speed import _step_seconds
     from miucb_agent.core import AgentCore
     from miucb_world.kernel.scenario import Scenario
     from miucb_world.world import World
@@ -138,11 +140,7 @@ def planning_seconds(team: dict, iterations: int, repeats: int = 3) -> float:
     core = AgentCore(sc, "r1", 1)
     core.observe(World(sc, 1).start("r1"))
     core.refresh()
-    times = []
-    for _ in range(repeats + 1):
-        t = time.perf_counter()
-        core.planner.iterate(iterations)
-        times.append(time.perf_counter() - t)
+    times = [_step_seconds(core, iterations) for _ in range(repeats + 1)]
     return statistics.median(times[1:])
 
 
