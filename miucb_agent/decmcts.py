@@ -123,11 +123,6 @@ class _Teammate:
         them)."""
         return [f for f, _ in self._made_list()]
 
-    @property
-    def boxes(self) -> list[tuple[int, int, int, int] | None]:
-        """Each footprint's bounding box (i0, i1, j0, j1) in cells; None: no cells."""
-        return [b for _, b in self._made_list()]
-
     def _made_list(self) -> list:
         if self._made_now is None:
             self._made_now = [self.make(self, a) for a in self.kept]
@@ -136,6 +131,13 @@ class _Teammate:
     def forget_made(self) -> None:
         self.rolled.clear()
         self.made.clear()
+
+
+def _sensor_reach(*fps: Footprints | None) -> float:
+    """How far (metres) the farthest of a robot's sensors sees: a scout's range, a camera's
+    radius."""
+    return max((f.sensor.range if f.sensor.kind == "scout" else f.sensor.radius)
+               for f in fps if f is not None)
 
 
 def duct_select(children: list[int], n: list[float], s: list[float], tl: list[int], plays: int,
@@ -395,9 +397,7 @@ class DecMCTS:
         robot's own plan could see from this root within the horizon; the difference reward
         cannot change anywhere else, so teammates' plans are folded in only there."""
         g = self.grid
-        reach = self.max_depth * self.motion.step + max(
-            (f.sensor.range if f.sensor.kind == "scout" else f.sensor.radius)
-            for f in (self.scout, self.task) if f is not None)
+        reach = self.max_depth * self.motion.step + _sensor_reach(self.scout, self.task)
         r = int(math.ceil(reach / g.cell)) + 1
         ci, cj = g.ij(g.cell_of(self.root_pose))
         ii, jj = np.meshgrid(np.arange(max(0, ci - r), min(g.nx, ci + r + 1)),
@@ -519,9 +519,7 @@ class DecMCTS:
             kept, probs = [()], [1.0]
         z = sum(probs)
         tm.kept, tm.make, tm._made_now = kept, self._made, None
-        sensors = [f.sensor.range if f.sensor.kind == "scout" else f.sensor.radius
-                   for f in (tm.scout, tm.task) if f is not None]
-        tm.span = max(len(a) for a in kept) * tm.motion.step + max(sensors, default=0.0)
+        tm.span = max(len(a) for a in kept) * tm.motion.step + _sensor_reach(tm.scout, tm.task)
         tm.probs = [p / z for p in probs]
         tm.cum = list(np.cumsum(tm.probs))
         tm.cum[-1] = 1.0
