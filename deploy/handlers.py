@@ -16,8 +16,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from deploy.simulate import format_metrics, simulate
     from miucb_world.kernel.geometry import GridMap
     from miucb_world.kernel.places import cell_place, metres
+    from miucb_world.kernel.regions import regions_for
 
-    scenario, _, _ = load_team(args.teamfile)
+    scenario, deploy, _ = load_team(args.teamfile)
     overrides = {}
     if args.objective:
         overrides["mission"] = {"objective": args.objective}
@@ -35,7 +36,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(f"step {rec.step:3d}/{total}  confirmed {len(world.confirmed)}/"
               f"{len(world.targets)}  {poses}{new}", flush=True)
 
-    res = simulate(scenario, args.seed, progress)
+    res = simulate(scenario, args.seed, progress, regions=regions_for(scenario, deploy))
     print(format_metrics(res, grid.nx, grid.cell))
     if args.json:
         res.dump(args.json)

@@ -139,6 +139,13 @@ class ZenohSpec(_Strict):
         "mesh", description="mesh: peers in a full mesh; routed: clients of routers")
     robots_per_router: StrictInt = Field(
         ROBOTS_PER_ROUTER, ge=1, description="routed: robots per router (a router per N robots)")
+    listen_radius_m: float | None = Field(
+        None, gt=0, allow_inf_nan=False, description="a robot takes in the plans and readings "
+        "of the map within this many metres of it (plus its team's sensor reach), not the "
+        "whole team's (docs/protocol.md, 'Listening radius'); unset: the whole map")
+    region_m: float | None = Field(
+        None, gt=0, allow_inf_nan=False, description="with listen_radius_m: the edge of the "
+        "square regions plans and readings are published under (default listen_radius_m)")
 
     @field_validator("world_endpoint")
     @classmethod
@@ -369,6 +376,10 @@ def check_team(path: str) -> tuple[Scenario, dict, RuntimeSpec]:
     scenario, deploy = load_team_file(path)
     parse_deploy(deploy, [r.id for r in scenario.robots], path)  # services, zenoh
     runtime = runtime_spec(deploy, path)
+    if (deploy.get("zenoh") or {}).get("listen_radius_m") is not None \
+            and runtime.clock != "lockstep":
+        raise ScenarioError(f"{path}: zenoh.listen_radius_m needs runtime.clock lockstep (a "
+                            "real-time team listens to the whole map)")
     FaultSpec.from_section(deploy.get("faults"), path, [r.id for r in scenario.robots])
     check_targets_fit(scenario, path)
     return scenario, deploy, runtime

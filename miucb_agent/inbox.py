@@ -66,6 +66,7 @@ def check_from(m: PlanMsg | ReadingMsg | ConfirmationMsg, key: str, keys: Keys,
 
 def kind_of(key: str) -> str:
     """The message kind a key carries (for rejections that happen before decoding)."""
-    topic = key.rsplit("/", 1)[-1]
-    return {"clock": "Clock", "plan": "PlanMsg", "detections": "ReadingMsg",
-            "confirmations": "ConfirmationMsg"}.get(topic, topic)
+    kinds = {"clock": "Clock", "plan": "PlanMsg", "detections": "ReadingMsg",
+             "confirmations": "ConfirmationMsg"}
+    *_, topic, last = ["", *key.split("/")]
+    return kinds.get(last) or kinds.get(topic, last)  # .../<topic>[/<region>]

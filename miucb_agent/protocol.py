@@ -284,6 +284,9 @@ def check_clock(clock: Clock, ctx: TeamContext, config: str) -> None:
         check_pose("Clock", pose, ctx.grid, f"{robot}'s pose", start=ctx.start(robot))
     if len(set(clock.acted)) != len(clock.acted) or not set(clock.acted) <= set(ctx.robots):
         raise ProtocolError("Clock", "acted must name robots of the team, each once")
+    if not set(clock.regions) <= set(ctx.robots) or any(
+            len(g) > 16 or not g.replace("_", "", 1).isdigit() for g in clock.regions.values()):
+        raise ProtocolError("Clock", "regions must map robots of the team to region names")
 
 
 def check_step_reply(reply: StepReply, ctx: TeamContext, robot: str, step: int) -> None:

@@ -22,8 +22,9 @@ import time
 
 import msgpack
 
-from miucb_world.kernel.bus import Bus
+from miucb_world.kernel.bus import Bus, Declaration
 from miucb_world.kernel.checks import Rejections, decode_strict
+from miucb_world.kernel.regions import Regions
 from miucb_world.kernel.scenario import RuntimeSpec, Scenario
 from miucb_world.kernel.sensing import HOLD, reply_to_result
 from miucb_world.kernel.wire import MAX_PAYLOAD, Keys, ProtocolError, encode, fingerprint
@@ -31,6 +32,7 @@ from miucb_world.kernel.wire import MAX_PAYLOAD, Keys, ProtocolError, encode, fi
 from .core import AgentCore, split_budget
 from .gather import Gatherer
 from .inbox import Inbox, check_from, kind_of
+from .listening import Hearing
 from .outbox import RELAY_MAX, Outbox, belief_snapshot, read_belief, read_relay
 from .protocol import BeliefMsg, ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg, TeamContext
 from .reconcile import SETTLE, Reconciler, expected_last, keep_serving
@@ -44,7 +46,7 @@ class AgentShell:
     core."""
 
     def __init__(self, scenario: Scenario, robot: str, seed: int, bus: Bus, mission: str,
-                 runtime: RuntimeSpec, rejoin: bool = False):
+                 runtime: RuntimeSpec, rejoin: bool = False, regions: Regions | None = None):
         self.scenario = scenario
         self.robot = robot
         self.core = AgentCore(scenario, robot, seed)
@@ -52,7 +54,14 @@ class AgentShell:
         self.keys = Keys(mission)
         self.runtime = runtime
         self.rejoin = rejoin
-        self.config = fingerprint(scenario, seed, runtime.clock)
+        regions = regions if runtime.clock == "lockstep" else None
+        self.config = fingerprint(scenario, seed, runtime.clock, regions)
+        # with a listening radius (docs/protocol.md, "Listening radius"): whose plans and
+        # readings this robot takes in, its subscriptions by region, and the readings heard
+        # (from the ring of regions subscribed beyond those listened to) but not yet due
+        self.hearing = None if regions is None else Hearing(regions, robot)
+        self.subs: dict[str, list[Declaration]] = {}
+        self.held: dict[tuple[str, int], tuple[ReadingMsg, bytes]] = {}
         self.team = {r.id for r in scenario.robots}
         self.teammates = sorted(self.team - {robot}, key=[r.id for r in scenario.robots].index)
         self.present = set(self.teammates)  # alive: we wait for their readings
@@ -123,15 +132,16 @@ class AgentShell:
             if kind == "oversize":
                 raise ProtocolError(kind_of(key), f"payload on {key} exceeds {MAX_PAYLOAD} "
                                     "bytes")
+            topic = self.keys.topic(key)
             if key == self.keys.clock:
                 self.world.on_clock(payload)
-            elif key.endswith("/plan"):
+            elif topic == "plan":
                 self._accept_plan(decode_strict(PlanMsg, payload), key)
-            elif key.endswith("/detections"):
+            elif topic == "detections":
                 m = decode_strict(ReadingMsg, payload)
-                self._accept_reading(m, key)
+                self._accept_reading(m, key, payload)
                 self.outbox.keep_heard(m, payload)
-            elif key.endswith("/confirmations"):
+            elif topic == "confirmations":
                 # checked and counted only: the same cells come in the sender's reading
                 # (task_hits), which is what gets fused, at the lockstep point, so runs stay
                 # reproducible
@@ -181,12 +191,15 @@ class AgentShell:
         else:
             self.plans.setdefault((m.step, m.round), {})[m.robot] = m
 
-    def _accept_reading(self, m: ReadingMsg, key: str) -> None:
+    def _accept_reading(self, m: ReadingMsg, key: str, raw: bytes) -> None:
         check_from(m, key, self.keys, self.ctx)
         self._moved_to(m.robot, m.seq)
         if m.robot in self.present and m.robot not in self.planning:
             self.planning.add(m.robot)  # a rejoined teammate that acts again will plan again
-        if self.runtime.clock == "realtime" or m.seq <= self.fused_upto:
+        if self.hearing is not None and m.seq <= self.fused_upto \
+                and (m.robot, m.seq) not in self.hearing.due:
+            self.held[(m.robot, m.seq)] = (m, raw)  # fused if its region comes within hearing
+        elif self.runtime.clock == "realtime" or m.seq <= self.fused_upto:
             with self._belief_lock:
                 fresh = self.core.on_reading(m.to_core())  # late, or real time: fuse it now
             if fresh:
@@ -220,6 +233,8 @@ class AgentShell:
     # ---- publishing -----------------------------------------------------------------------------
     def _publish(self, topic: str, payload: bytes, reliable: bool, outbox_key: tuple) -> None:
         self.outbox.put(outbox_key, payload)
+        if self.hearing is not None and topic in ("plan", "detections"):  # under our region
+            topic = f"{topic}/{self.hearing.regions.region_of(self.core.pose)}"
         self.bus.publish(self.keys.robot(self.robot, topic), payload, reliable=reliable)
         self.msgs_out += 1
         self.bytes_out += len(payload)
@@ -344,8 +359,11 @@ class AgentShell:
     # ---- the mission ----------------------------------------------------------------------------
     def run(self) -> None:
         k = self.keys
-        self.bus.subscribe(k.robots("plan"), self.inbox.on_sample)
-        self.bus.subscribe(k.robots("detections"), self.inbox.on_sample)
+        if self.hearing is None:
+            self.bus.subscribe(k.robots("plan"), self.inbox.on_sample)
+            self.bus.subscribe(k.robots("detections"), self.inbox.on_sample)
+        else:
+            self._subscribe_near(self.core.pose)
         self.bus.subscribe(k.robots("confirmations"), self.inbox.on_sample)  # checked, counted
         self.bus.subscribe(k.clock, self.inbox.on_sample)
         if not self.rejoin:  # a rejoining robot serves its outbox once it holds its own past
@@ -376,7 +394,7 @@ class AgentShell:
             pass
         self._settle()
         self.publish_state()
-        gaps = self.reconciler.never_fused(self.core.belief.seen, self.acted_upto)
+        gaps = self.reconciler.never_fused(self._seen(), self.acted_upto)
         if gaps:
             log.info("readings never fused: %s", gaps)
         rejected = self.rejected.counts()
@@ -392,6 +410,9 @@ class AgentShell:
                  use.ru_utime + use.ru_stime)
 
     def _fuse_step(self, step: int) -> None:
+        if self.hearing is not None:
+            self._fuse_heard(step)
+            return
         have = self.gatherer.gather(self.readings.setdefault(step, {}), self.present,
                                     "detections", ["reading", step], f"step-{step} readings",
                                     step + 1, finish=True)
@@ -404,10 +425,67 @@ class AgentShell:
         self._reconcile(step)
         self.core.refresh()
 
+    def _fuse_heard(self, step: int) -> None:
+        """`_fuse_step` with a listening radius: the readings of step `step` from the teammates
+        standing in a region within hearing when the step closed (the world's clock says where
+        each stood), and those made earlier in a region that has just come within hearing
+        (held here if heard before, else pulled by reconciliation); the rest is held, not
+        fused (`deploy.simulate.Listening` makes the same choice)."""
+        near, earlier = self.hearing.step(step, self.core.pose, self._where_after(step))
+        have = self.gatherer.gather(self.readings.setdefault(step, {}), self.present & near,
+                                    "detections", ["reading", step], f"step-{step} readings",
+                                    step + 1, finish=True)
+        with self._belief_lock:
+            for k in earlier:
+                if k in self.held:
+                    self.core.on_reading(self.held.pop(k)[0].to_core())
+            for r in self.teammates:
+                if r in have:
+                    if r in near:
+                        self.core.on_reading(have[r].to_core())
+                    else:
+                        self.held[(r, step)] = (have[r], encode(have[r]))
+        self.readings.pop(step, None)
+        self.fused_upto = step
+        self._reconcile(step)
+        self.core.refresh()
+        self._subscribe_near(self.core.pose)
+
+    def _where_after(self, step: int) -> dict[str, str]:
+        """The region each robot stood in when step `step` closed: from the first clock past it
+        (the world opens step + 1, or ends the mission at `step`)."""
+        deadline = time.monotonic() + self.runtime.wait_timeout
+        while True:
+            c = self.world.clock
+            if c is not None and (c.step > step or c.state == "done"):
+                return c.regions
+            if time.monotonic() > deadline:
+                log.warning("no clock past step %d after %.0f s: fusing without it", step,
+                            self.runtime.wait_timeout)
+                return {} if c is None else c.regions
+            self.pump(timeout=0.02)
+
+    def _subscribe_near(self, pose: tuple[float, float]) -> None:
+        """Subscribe to plans and readings of the regions near `pose`, and drop the rest."""
+        want = self.hearing.regions.subscribed(pose)
+        for g in [g for g in self.subs if g not in want]:
+            for d in self.subs.pop(g):
+                d.undeclare()
+        for g in sorted(want - self.subs.keys()):
+            self.subs[g] = [self.bus.subscribe(self.keys.robots(f"{t}/{g}"),
+                                               self.inbox.on_sample)
+                            for t in ("plan", "detections")]
+
     def _reconcile(self, upto: int) -> None:
         """A reconciliation pass over the readings up to step `upto` (see reconcile.py)."""
-        self.reconciler.reconcile(upto, self.core.belief.seen, self.present, self.joining,
+        self.reconciler.reconcile(upto, self._seen(), self.present, self.joining,
                                   self.acted_upto)
+
+    def _seen(self):
+        """The belief's fused keys, as reconciliation must see them (with a listening radius,
+        a reading not due counts as held)."""
+        seen = self.core.belief.seen
+        return seen if self.hearing is None else self.hearing.covered(seen)
 
     def _final(self) -> tuple[int, set[str] | None]:
         """The mission's last step, and the robots that acted in it (their readings of it
@@ -435,7 +513,7 @@ class AgentShell:
                     self._moved_to(r, final)  # the world's word: it acted in the last step
                 last = expected_last(self.teammates, final, acted, self.acted_upto)
                 exists = {(r, final) for r in acted or ()}
-                seen = self.core.belief.seen
+                seen = self._seen()
                 if self.reconciler.missing(seen, last):
                     self.reconciler.reconcile(final, seen, self.present, self.joining, last,
                                               exists)
@@ -457,6 +535,9 @@ class AgentShell:
         with self._belief_lock:
             for m, raw in msgs:
                 self._moved_to(m.robot, m.seq)
+                if self.hearing is not None and (m.robot, m.seq) not in self.hearing.due:
+                    self.held[(m.robot, m.seq)] = (m, raw)
+                    continue
                 if self.core.on_reading(m.to_core()):
                     fresh += 1
                     self.outbox.keep_heard(m, raw)
@@ -494,11 +575,13 @@ class AgentShell:
                     self._think(n)
                     self.publish_plan(rnd)
                     at = self.core.planner.root_step
+                    heard = self.planning if self.hearing is None \
+                        else self.planning & self.hearing.near
                     have = self.gatherer.gather(self.plans.setdefault((at, rnd), {}),
-                                                self.planning, "plan", ["plan", at, rnd],
+                                                heard, "plan", ["plan", at, rnd],
                                                 f"round-{rnd} plans", at + 1)
                     for r in self.teammates:
-                        if r in have:
+                        if r in have and r in heard:
                             self.core.on_plan(have[r].to_core())
                     self.plans.pop((at, rnd), None)
                 self._step(step, self.core.decide(), self.core.plan_terms())

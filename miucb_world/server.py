@@ -28,6 +28,7 @@ from pathlib import Path
 from .kernel import numerics
 from .kernel.bus import Bus
 from .kernel.checks import Rejections, decode_strict
+from .kernel.regions import Regions
 from .kernel.scenario import RuntimeSpec, Scenario
 from .kernel.sensing import HOLD, StepResult
 from .kernel.wire import (
@@ -55,7 +56,7 @@ START_GRACE = 0.5  # seconds after the last robot joined, for its subscriptions 
 class WorldServer:
     def __init__(self, scenario: Scenario, seed: int, bus: Bus, mission: str,
                  runtime: RuntimeSpec, ledger: Ledger | None = None, resume: bool = False,
-                 events: Path | None = None):
+                 events: Path | None = None, regions: Regions | None = None):
         self.scenario = scenario
         self.seed = seed
         self.world = World(scenario, seed)
@@ -64,7 +65,10 @@ class WorldServer:
         self.runtime = runtime
         self.ledger = ledger
         self.events_file = events  # --events: progress for the launcher (miucb_world/progress)
-        self.config = fingerprint(scenario, seed, runtime.clock)
+        self.regions = regions if runtime.clock == "lockstep" else None
+        self.config = fingerprint(scenario, seed, runtime.clock, self.regions)
+        self.closed_regions: dict[str, str] = {}
+        self._note_regions()  # the start poses, for the start look (step 0)
         self.lock = threading.Lock()
         self.events: queue.Queue[tuple[str, str]] = queue.Queue()
         self.robots = [r.id for r in scenario.robots]
@@ -242,12 +246,20 @@ class WorldServer:
             clock = Clock(step=self.step, state=self.state, clock=rt.clock, period=rt.period,
                           config=self.config,
                           poses={r: st.pose for r, st in self.world.robots.items()},
-                          acted=sorted(self.actions.get(self.step, {})))
+                          acted=sorted(self.actions.get(self.step, {})),
+                          regions=self.closed_regions)
             status = Status(step=self.step, steps=self.scenario.mission.steps,
                             confirmed=len(self.world.confirmed), targets=len(self.world.targets),
                             alive=sorted(self.alive), acted=sorted(self.actions.get(self.step, {})))
         self.bus.publish(self.keys.clock, encode(clock), reliable=True)
         self.bus.publish(self.keys.status, encode(status), reliable=False)
+
+    def _note_regions(self) -> None:
+        """With a listening radius: where every robot stands as the step closes, for the
+        clock (the robots decide from it whose plans and readings they take in)."""
+        if self.regions is not None:
+            self.closed_regions = self.regions.of_poses(
+                {r: st.pose for r, st in self.world.robots.items()})
 
     def _close_step(self) -> None:
         """Every live robot acted in the open step (lockstep) or its period ran out (real time):
@@ -264,6 +276,7 @@ class WorldServer:
             log.info("step %d/%d done: %d/%d targets confirmed", t, self.scenario.mission.steps,
                      len(self.world.confirmed), len(self.world.targets))
             self.tell("step")
+        self._note_regions()
         if self.world.ends_early or t >= self.scenario.mission.steps:
             self.state = "done"
         else:

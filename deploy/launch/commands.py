@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from deploy.teamfile import load_team, topology, world_endpoint
+from miucb_world.kernel.regions import regions_for
 
 ROUTER_WAIT = 30.0  # s a routed world waits for its router to answer (it starts just before)
 
@@ -185,7 +186,8 @@ def cmd_world(args: argparse.Namespace) -> int:
         ledger = Ledger(args.ledger, fresh=not args.resume) if args.ledger else None
         server = WorldServer(scenario, args.seed, bus, args.mission or scenario.name, runtime,
                              ledger, resume=args.resume,
-                             events=Path(args.events) if args.events else None)
+                             events=Path(args.events) if args.events else None,
+                             regions=regions_for(scenario, deploy))
         res = server.run()
     except (TimeoutError, ValueError) as e:
         print(f"miucb world: {e}", file=sys.stderr)
@@ -259,7 +261,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
         bus = FaultyBus(bus, args.robot, FaultSpec.from_section(deploy.get("faults")), args.seed,
                         Keys(args.mission or scenario.name), team=team)
         AgentShell(scenario, args.robot, args.seed, bus, args.mission or scenario.name,
-                   runtime, rejoin=args.rejoin).run()
+                   runtime, rejoin=args.rejoin, regions=regions_for(scenario, deploy)).run()
     except WorldGone as e:
         print(f"miucb agent {args.robot}: {e}", file=sys.stderr)
         return 1

@@ -30,6 +30,7 @@ ROBOT_TOPICS: dict[str, type[Message]] = {
     "state": StateMsg, "fault_ack": FaultAck,
 }
 CONTROL_TOPICS: dict[str, type[Message]] = {"faults": FaultCommand}
+REGION_TOPICS = ("plan", "detections")  # published under a region with a listening radius
 MODELS: tuple[type[Message], ...] = (*WORLD_TOPICS.values(), *ROBOT_TOPICS.values(),
                                      *CONTROL_TOPICS.values())
 
@@ -50,7 +51,8 @@ class KeyInfo:
 
 def classify(key: str) -> KeyInfo:
     """Choose the model from the key's last chunks (`.../world/<topic>`, `.../control/<topic>`,
-    `.../robot/<id>/<topic>`); the mission is what lies between `miucb/` and those."""
+    `.../robot/<id>/<topic>`, `.../robot/<id>/<plan|detections>/<region>`); the mission is
+    what lies between `miucb/` and those."""
     parts = key.split("/")
     if len(parts) >= 4 and parts[0] == "miucb":
         for place, topics in (("world", WORLD_TOPICS), ("control", CONTROL_TOPICS)):
@@ -59,6 +61,9 @@ def classify(key: str) -> KeyInfo:
     if len(parts) >= 5 and parts[0] == "miucb" and parts[-3] == "robot" \
             and parts[-1] in ROBOT_TOPICS:
         return KeyInfo("/".join(parts[1:-3]), parts[-1], parts[-2], ROBOT_TOPICS[parts[-1]])
+    if len(parts) >= 6 and parts[0] == "miucb" and parts[-4] == "robot" \
+            and parts[-2] in REGION_TOPICS:  # with a listening radius: .../<topic>/<region>
+        return KeyInfo("/".join(parts[1:-4]), parts[-2], parts[-3], ROBOT_TOPICS[parts[-2]])
     mission = parts[1] if len(parts) > 2 and parts[0] == "miucb" else None
     return KeyInfo(mission, None, None, None)
 

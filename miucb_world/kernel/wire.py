@@ -114,6 +114,10 @@ class Clock(Message):
     # the robots that have acted in the open step so far; at `done`, those that acted in the
     # last step (a robot reconciling at the end knows which teammates' last readings exist)
     acted: list[str] = []
+    # with a listening radius (zenoh.listen_radius_m): the region each robot stood in when the
+    # last step closed (at `done`, the last step), which decides whose plans and readings each
+    # robot takes in (docs/protocol.md, "Listening radius"); empty without one
+    regions: dict[str, str] = {}
 
 
 class Status(Message):
@@ -127,12 +131,16 @@ class Status(Message):
     acted: list[str]
 
 
-def fingerprint(scenario, seed: int, clock: str) -> str:
-    """What every process of one mission must share: the same scenario, seed and clock."""
+def fingerprint(scenario, seed: int, clock: str, regions=None) -> str:
+    """What every process of one mission must share: the same scenario, seed and clock (and
+    listening regions, when the team has a radius)."""
     import hashlib
     import json
 
-    blob = json.dumps([scenario.model_dump(mode="json"), seed, clock], sort_keys=True)
+    parts = [scenario.model_dump(mode="json"), seed, clock]
+    if regions is not None:
+        parts.append([regions.radius, regions.side])
+    blob = json.dumps(parts, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -169,6 +177,11 @@ class Keys:
     @property
     def faults(self) -> str:
         return f"{self.root}/control/faults"
+
+    def topic(self, key: str) -> str:
+        """The topic in `.../robot/<id>/<topic>[/<region>]` ("" for other keys)."""
+        rest = key[len(self.root) + 1:].split("/")
+        return rest[2] if len(rest) > 2 and rest[0] == "robot" else ""
 
     def who(self, key: str) -> str:
         """The robot id in `.../robot/<id>/...` or `.../alive/<id>`."""

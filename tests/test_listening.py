@@ -1,0 +1,169 @@
+"""A listening radius (`zenoh: {listen_radius_m: R}`, docs/protocol.md "Listening radius"):
+the region geometry against brute force, the rule that replaces "every belief equal" (over
+every cell within R of a robot its belief equals the team's) in `simulate`, and a mission of
+real processes that subscribe by region and pull what they missed, equal to `simulate`'s."""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+
+from deploy.bench.scale import weak_team
+from deploy.simulate import Listening, lockstep, simulate
+from deploy.teamfile import DeployError, check_team, parse_deploy
+from miucb_agent.core import AgentCore
+from miucb_agent.listening import Hearing
+from miucb_world.kernel.regions import Regions, regions_for
+from miucb_world.kernel.scenario import ScenarioError, parse_scenario
+
+
+def _team(radius: float | None = 8.0, steps: int = 8, iterations: int = 200) -> dict:
+    data = weak_team(8, steps, iterations)  # 8 robots on 80 m x 80 m
+    if radius is not None:
+        data["zenoh"]["listen_radius_m"] = radius
+    return data
+
+
+def test_regions_near_is_every_region_within_the_distance():
+    rg = Regions((50.0, 30.0), 7.0, 5.0, 9.0)
+    assert rg.shape == (8, 5)
+    rnd = random.Random(3)
+    for _ in range(300):
+        x, y, d = rnd.uniform(-2, 52), rnd.uniform(-2, 32), rnd.uniform(0, 20)
+        brute = set()
+        for ix in range(8):
+            for iy in range(5):  # distance from (x, y) to the rectangle, by sampling its edge
+                cx = min(max(x, ix * 7.0), (ix + 1) * 7.0)
+                cy = min(max(y, iy * 7.0), (iy + 1) * 7.0)
+                if math.hypot(cx - x, cy - y) <= d:
+                    brute.add(f"{ix}_{iy}")
+        assert rg.near((x, y), d) == brute
+    assert rg.region_of((49.9, 29.9)) == "7_4" and rg.region_of((-1.0, 0.0)) == "0_0"
+    assert rg.valid("7_4") and not rg.valid("8_0") and not rg.valid("07_4")
+    assert rg.subscribed((10.0, 10.0)) >= rg.listening((10.0, 10.0))
+
+
+def test_hearing_fuses_a_region_once_it_comes_within_hearing():
+    """A reading made in a region not listened to is not due; once the robot comes near it is
+    (with the earlier ones made there), and a teammate standing there is heard from then on."""
+    rg = Regions((100.0, 10.0), 10.0, 5.0, 8.0)
+    h = Hearing(rg, "a")
+    near, earlier = h.step(0, (5.0, 5.0), {"a": "0_0", "b": "5_0"})
+    assert near == frozenset() and earlier == [] and ("b", 0) not in h.due
+    near, earlier = h.step(1, (5.0, 5.0), {"a": "0_0", "b": "5_0"})
+    assert near == frozenset() and ("b", 1) not in h.due
+    near, earlier = h.step(2, (45.0, 5.0), {"a": "4_0", "b": "5_0"})
+    assert near == {"b"} and earlier == [("b", 0), ("b", 1)] and ("b", 2) in h.due
+    covered = h.covered({("b", 2)})
+    assert ("b", 2) in covered and ("b", 0) not in covered and ("c", 9) in covered
+
+
+def test_unset_radius_hears_the_whole_team():
+    data = _team(None)
+    assert regions_for(parse_scenario(data), data) is None
+
+
+@pytest.mark.parametrize("zenoh, expected", [
+    ({"listen_radius_m": 0}, "zenoh.listen_radius_m: Input should be greater than 0"),
+    ({"listen_radius_m": 5, "region_m": -1}, "zenoh.region_m: Input should be greater than 0"),
+])
+def test_radius_errors_name_the_field(zenoh, expected):
+    with pytest.raises(DeployError) as e:
+        parse_deploy({"zenoh": zenoh}, ["red"], "team.yaml")
+    assert expected in str(e.value), str(e.value)
+
+
+def test_a_radius_needs_the_lockstep_clock(tmp_path):
+    data = _team()
+    data["runtime"] = {"clock": "realtime", "period": 0.5}
+    (tmp_path / "t.yaml").write_text(yaml.safe_dump(data))
+    with pytest.raises(ScenarioError, match="listen_radius_m needs runtime.clock lockstep"):
+        check_team(str(tmp_path / "t.yaml"))
+
+
+def test_belief_within_the_radius_equals_the_teams(monkeypatch):
+    """At every step, over every cell within R of a robot, its belief (counts, confirmations,
+    known-empty cells) equals one that fused every reading the team made; beyond R it may
+    differ, and does (robots do not hear the whole team)."""
+    data = _team(steps=10, iterations=120)
+    scenario = parse_scenario(data)
+    regions = regions_for(scenario, data)
+    made = []
+    real = Listening.fuse
+
+    def spy(self, agents, readings):
+        made.extend(readings)
+        return real(self, agents, readings)
+
+    monkeypatch.setattr(Listening, "fuse", spy)
+    differs = 0
+    for _rec, _world, agents in lockstep(scenario, 1, regions=regions):
+        for a in agents.values():
+            team = AgentCore(scenario, a.robot, 1).belief
+            for r in made:
+                team.fuse(r)
+            d = np.hypot(*(a.grid.centres - np.asarray(a.pose)).T)
+            within = d <= regions.radius
+            assert within.any()
+            for field in ("n_pos", "n_neg", "confirmed", "empty"):
+                mine, theirs = getattr(a.belief, field), getattr(team, field)
+                assert np.array_equal(mine[within], theirs[within]), (a.robot, field)
+            differs += not np.array_equal(a.belief.n_pos, team.n_pos)
+    assert differs > 0  # the radius does leave far readings out
+
+
+def test_a_radius_changes_whom_a_robot_hears_but_not_a_mission_without_one():
+    """With R = 8 m on the 80 m map, robots hear a teammate or two, not seven; a radius
+    larger than the map hears everyone and plays the mission of no radius at all."""
+    data = _team(steps=4, iterations=100)
+    scenario = parse_scenario(data)
+    whole = simulate(scenario, 1).to_json()
+    wide = dict(data, zenoh={"listen_radius_m": 500.0})
+    assert simulate(scenario, 1, regions=regions_for(scenario, wide)).to_json()["history"] \
+        == whole["history"]
+    listening = Listening(regions_for(scenario, data), [r.id for r in scenario.robots])
+    cores = {r.id: AgentCore(scenario, r.id, 1) for r in scenario.robots}
+    from deploy.simulate import act
+    from miucb_world.kernel.sensing import HOLD
+    from miucb_world.world import World
+    readings = [cores[r].observe(res) for r, res in
+                act(World(scenario, 1), 0, dict.fromkeys(cores, HOLD)).items()]
+    listening.fuse(cores, readings)
+    heard = [len(h.near) for h in listening.hearing.values()]
+    assert max(heard) < 7 and sum(heard) > 0, heard
+
+
+def test_a_mission_of_processes_with_a_radius_equals_simulate(tmp_path):
+    """`miucb up` of eight robot processes that listen within 8 m: each subscribes to the
+    regions near it (re-declared as it moves), waits only for the teammates it hears, and
+    pulls the readings made in a region before it came within hearing; the mission is
+    `simulate`'s bit for bit, and each robot takes in fewer messages than the team sends."""
+    data = _team(steps=8, iterations=200)
+    team = tmp_path / "team.yaml"
+    team.write_text(yaml.safe_dump(data))
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, "-m", "deploy.cli", "up", str(team), "--port", "0",
+                        "--out", str(out), "--timeout", "240"], capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr
+    results = json.loads((out / "results.json").read_text())
+    scenario = parse_scenario(data)
+    sim = json.loads(json.dumps(simulate(scenario, 1, regions=regions_for(scenario, data))
+                                .to_json()))
+    assert results["history"] == sim["history"]
+    assert results["confirmations"] == sim["confirmations"]
+    assert not re.search(r"[1-9]\d* waits timed out", p.stdout)
+    ins = [int(n) for n in re.findall(r"mission over at step \d+: [\d.]+ m travelled, (\d+) "
+                                      r"messages in", p.stdout)]
+    outs = [int(n) for n in re.findall(r"messages in, (\d+) out", p.stdout)]
+    # (the launcher may stop a robot still settling once the world has ended: not every robot
+    # need have logged its last line)
+    assert len(ins) >= 4 and max(ins) < sum(outs) - max(outs), (ins, outs)
