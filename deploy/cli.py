@@ -9,6 +9,7 @@ import sys
 
 from deploy.argtypes import budgets as _budgets
 from deploy.argtypes import endpoint as _endpoint
+from deploy.argtypes import metres as _metres
 from deploy.argtypes import nonnegative_int as _seed
 from deploy.argtypes import output_file as _output_file
 from deploy.argtypes import planner_setting as _planner_setting
@@ -220,6 +221,9 @@ def _add_bench(sub: _Commands) -> None:
     b.add_argument("--robots-per-router", type=_positive_int, default=ROBOTS_PER_ROUTER,
                    metavar="N", help=f"with --scale and routed: robots per router (default "
                    f"{ROBOTS_PER_ROUTER})")
+    b.add_argument("--listen-radius", type=_metres, metavar="R",
+                   help="with --scale: every team's zenoh.listen_radius_m (default: none, "
+                   "every robot hears the whole team)")
     b.set_defaults(func=cmd_bench)
 
 

@@ -16,7 +16,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from deploy.simulate import format_metrics, simulate
     from miucb_world.kernel.geometry import GridMap
     from miucb_world.kernel.places import cell_place, metres
-    from miucb_world.kernel.regions import regions_for
 
     scenario, deploy, _ = load_team(args.teamfile)
     overrides = {}
@@ -36,7 +35,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(f"step {rec.step:3d}/{total}  confirmed {len(world.confirmed)}/"
               f"{len(world.targets)}  {poses}{new}", flush=True)
 
-    res = simulate(scenario, args.seed, progress, regions=regions_for(scenario, deploy))
+    res = simulate(scenario, args.seed, progress, zenoh=deploy.get("zenoh"))
     print(format_metrics(res, grid.nx, grid.cell))
     if args.json:
         res.dump(args.json)
@@ -73,7 +72,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         sizes = args.scale or (FIXED_SIZES if args.fixed_map else SIZES)
         return run_scale(sizes=sizes, steps=args.steps, topologies=args.topology,
-                         robots_per_router=args.robots_per_router, weak=not args.fixed_map)
+                         robots_per_router=args.robots_per_router, weak=not args.fixed_map,
+                         listen_radius=args.listen_radius)
     if args.wall and not args.quality:
         print("miucb bench: --wall goes with --quality", file=sys.stderr)
         return 2

@@ -19,7 +19,7 @@ from miucb_agent.belief import Reading
 from miucb_agent.core import AgentCore, split_budget
 from miucb_agent.listening import Hearing
 from miucb_world.kernel.geometry import GridMap, planning_map
-from miucb_world.kernel.regions import Regions
+from miucb_world.kernel.regions import Regions, regions_for
 from miucb_world.kernel.scenario import Scenario
 from miucb_world.kernel.sensing import HOLD, StepResult
 from miucb_world.results import MissionResult, StepRecord, Terms, format_metrics, step_record
@@ -154,14 +154,16 @@ def lockstep(scenario: Scenario, seed: int, drop: float = 0.0, planner: type | N
 
 def simulate(scenario: Scenario, seed: int,
              progress: Callable[[StepRecord, World], None] | None = None,
-             drop: float = 0.0, regions: Regions | None = None) -> MissionResult:
+             drop: float = 0.0, zenoh: Mapping | None = None) -> MissionResult:
     """Run one lockstep mission to the end (all steps, or every target confirmed unless
     `mission.end_when_all_confirmed` is false).
 
     `drop`: probability that a plan message is lost on its way to each teammate (seeded), to
     measure the planner's robustness to communication loss as Best et al. did. Readings are
-    never dropped: the runtime retransmits them (outbox pulls). `regions`: a listening radius
-    (see `lockstep`)."""
+    never dropped: the runtime retransmits them (outbox pulls). `zenoh`: the team file's
+    `zenoh` section; its `listen_radius_m` (and `region_m`) make the team listen as the
+    processes would (docs/protocol.md, "Listening radius"); the rest of it changes nothing."""
+    regions = regions_for(scenario, {"zenoh": zenoh})
     t0 = time.perf_counter()
     history: list[StepRecord] = []
     for rec, world, _ in lockstep(scenario, seed, drop, regions=regions):

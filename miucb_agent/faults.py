@@ -188,6 +188,8 @@ class FaultyBus:
             poses = decode_strict(Clock, payload).poses
         except ProtocolError:
             return  # the shell rejects and counts it
+        if not poses:
+            return  # a lockstep heartbeat: the poses came with the step's first clock
         with self._lock:
             self._poses = {r: (float(p[0]), float(p[1])) for r, p in poses.items()}
             self._refresh_visibility()

@@ -191,14 +191,15 @@ class AgentShell:
         else:
             self.plans.setdefault((m.step, m.round), {})[m.robot] = m
 
-    def _accept_reading(self, m: ReadingMsg, key: str, raw: bytes) -> None:
+    def _accept_reading(self, m: ReadingMsg, key: str, raw: bytes | None = None) -> None:
         check_from(m, key, self.keys, self.ctx)
         self._moved_to(m.robot, m.seq)
         if m.robot in self.present and m.robot not in self.planning:
             self.planning.add(m.robot)  # a rejoined teammate that acts again will plan again
         if self.hearing is not None and m.seq <= self.fused_upto \
                 and (m.robot, m.seq) not in self.hearing.due:
-            self.held[(m.robot, m.seq)] = (m, raw)  # fused if its region comes within hearing
+            # fused if its region comes within hearing
+            self.held[(m.robot, m.seq)] = (m, encode(m) if raw is None else raw)
         elif self.runtime.clock == "realtime" or m.seq <= self.fused_upto:
             with self._belief_lock:
                 fresh = self.core.on_reading(m.to_core())  # late, or real time: fuse it now
@@ -456,7 +457,7 @@ class AgentShell:
         (the world opens step + 1, or ends the mission at `step`)."""
         deadline = time.monotonic() + self.runtime.wait_timeout
         while True:
-            c = self.world.clock
+            c = self.world.full
             if c is not None and (c.step > step or c.state == "done"):
                 return c.regions
             if time.monotonic() > deadline:

@@ -52,6 +52,9 @@ class WorldLink:
         self.config = config  # our fingerprint of (scenario, seed, clock)
         self._reject = reject
         self.clock: Clock | None = None
+        # the clock that announced the current step and state in full (a lockstep heartbeat
+        # in between carries only the step and state)
+        self.full: Clock | None = None
         self.seen = time.monotonic()  # when the world was last heard from
         self.foreign_since: float | None = None  # first clock of another mission, before ours
 
@@ -61,6 +64,9 @@ class WorldLink:
         if clock.config != self.config and self.foreign_since is None:
             self.foreign_since = time.monotonic()
         check_clock(clock, self.ctx, self.config)
+        if clock.poses or self.full is None or (clock.step, clock.state) != (
+                self.full.step, self.full.state):
+            self.full = clock  # the last clock that came in full (poses, acted, regions)
         self.clock, self.seen = clock, time.monotonic()
 
     def on_token(self, kind: str) -> None:

@@ -50,6 +50,9 @@ log = logging.getLogger("miucb.world")
 
 
 HEARTBEAT = 0.2  # seconds between clock re-publications (late joiners and lost samples)
+# while a lockstep mission runs: every step change is announced at once, in full, so the
+# re-publications in between only say the world is there, and can be rare and small
+HEARTBEAT_RUNNING = 1.0
 START_GRACE = 0.5  # seconds after the last robot joined, for its subscriptions to propagate
 
 
@@ -68,6 +71,7 @@ class WorldServer:
         self.regions = regions if runtime.clock == "lockstep" else None
         self.config = fingerprint(scenario, seed, runtime.clock, self.regions)
         self.closed_regions: dict[str, str] = {}
+        self._announced: tuple[int, str] | None = None  # (step, state) of the last full clock
         self._note_regions()  # the start poses, for the start look (step 0)
         self.lock = threading.Lock()
         self.events: queue.Queue[tuple[str, str]] = queue.Queue()
@@ -240,14 +244,28 @@ class WorldServer:
                     self.alive.add(who)
         return bool(self.alive)
 
+    def _beat(self) -> float:
+        """Seconds between clock re-publications now (`HEARTBEAT_RUNNING` while a lockstep
+        mission runs)."""
+        running = self.state == "running" and self.runtime.clock == "lockstep"
+        return HEARTBEAT_RUNNING if running else HEARTBEAT
+
     def publish_clock(self) -> None:
+        """The clock, in full (poses, acted, regions) when it announces a step or state, while
+        waiting, at the end and in real time; the lockstep heartbeats in between carry only the
+        step and state (every agent's traffic would otherwise grow with the team and with the
+        step's length)."""
         rt = self.runtime
         with self.lock:
+            now = (self.step, self.state)
+            full = rt.clock != "lockstep" or self.state != "running" or now != self._announced
+            self._announced = now
             clock = Clock(step=self.step, state=self.state, clock=rt.clock, period=rt.period,
                           config=self.config,
-                          poses={r: st.pose for r, st in self.world.robots.items()},
-                          acted=sorted(self.actions.get(self.step, {})),
-                          regions=self.closed_regions)
+                          poses={r: st.pose for r, st in self.world.robots.items()} if full
+                          else {},
+                          acted=sorted(self.actions.get(self.step, {})) if full else [],
+                          regions=self.closed_regions if full else {})
             status = Status(step=self.step, steps=self.scenario.mission.steps,
                             confirmed=len(self.world.confirmed), targets=len(self.world.targets),
                             alive=sorted(self.alive), acted=sorted(self.actions.get(self.step, {})))
@@ -298,7 +316,7 @@ class WorldServer:
         all_present_at: float | None = None
         while True:
             now = time.monotonic()
-            if now - last_beat >= HEARTBEAT:
+            if now - last_beat >= self._beat():
                 self.publish_clock()
                 last_beat = now
             try:

@@ -127,8 +127,7 @@ def test_a_radius_changes_whom_a_robot_hears_but_not_a_mission_without_one():
     scenario = parse_scenario(data)
     whole = simulate(scenario, 1).to_json()
     wide = dict(data, zenoh={"listen_radius_m": 500.0})
-    assert simulate(scenario, 1, regions=regions_for(scenario, wide)).to_json()["history"] \
-        == whole["history"]
+    assert simulate(scenario, 1, zenoh=wide["zenoh"]).to_json()["history"] == whole["history"]
     listening = Listening(regions_for(scenario, data), [r.id for r in scenario.robots])
     cores = {r.id: AgentCore(scenario, r.id, 1) for r in scenario.robots}
     from deploy.simulate import act
@@ -156,8 +155,7 @@ def test_a_mission_of_processes_with_a_radius_equals_simulate(tmp_path):
     assert p.returncode == 0, p.stdout + p.stderr
     results = json.loads((out / "results.json").read_text())
     scenario = parse_scenario(data)
-    sim = json.loads(json.dumps(simulate(scenario, 1, regions=regions_for(scenario, data))
-                                .to_json()))
+    sim = json.loads(json.dumps(simulate(scenario, 1, zenoh=data["zenoh"]).to_json()))
     assert results["history"] == sim["history"]
     assert results["confirmations"] == sim["confirmations"]
     assert not re.search(r"[1-9]\d* waits timed out", p.stdout)

@@ -145,12 +145,15 @@ def planning_seconds(team: dict, iterations: int, repeats: int = 3) -> float:
 
 
 def run_team(robots: int, steps: int, iterations: int, out: Path, topology: str = "mesh",
-             robots_per_router: int = ROBOTS_PER_ROUTER, weak: bool = True) -> dict:
+             robots_per_router: int = ROBOTS_PER_ROUTER, weak: bool = True,
+             listen_radius: float | None = None) -> dict:
     """One `miucb up` of a team of `robots` processes; its figures, parsed from its output and
-    sampled from /proc while it runs."""
+    sampled from /proc while it runs. `listen_radius`: the team's zenoh.listen_radius_m."""
     team = out / f"scale-{robots}-{topology}.yaml"
     make = weak_team if weak else scale_team
     data = make(robots, steps, iterations, topology, robots_per_router)
+    if listen_radius is not None:
+        data["zenoh"]["listen_radius_m"] = listen_radius
     team.write_text(yaml.safe_dump(data, sort_keys=False))
     run_dir = out / f"run-{robots}-{topology}"
     log_out, log_err = out / f"up-{robots}-{topology}.out", out / f"up-{robots}-{topology}.err"
@@ -243,9 +246,11 @@ def _fit(xs: list[float], ys: list[float]) -> float:
 
 def run_scale(sizes: tuple[int, ...] = SIZES, steps: int = 30, iterations: int = 500,
               topologies: tuple[str, ...] = ("mesh",),
-              robots_per_router: int = ROBOTS_PER_ROUTER, weak: bool = True) -> int:
+              robots_per_router: int = ROBOTS_PER_ROUTER, weak: bool = True,
+              listen_radius: float | None = None) -> int:
     """Print the growth table (a row per size and topology); exit status 1 if any team's
-    mission failed."""
+    mission failed. `listen_radius`: every team's zenoh.listen_radius_m (None: the whole
+    map)."""
     first, warm = kernel_start()
     print(f"planner start-up in a new process (core.warm_up): {first:.2f} s with an empty "
           f"numba cache (first run on a machine), {warm:.2f} s from the cache", flush=True)
@@ -255,7 +260,9 @@ def run_scale(sizes: tuple[int, ...] = SIZES, steps: int = 30, iterations: int =
           f"per step, through `miucb up` (signed traffic, on loopback; topology "
           f"{' and '.join(topologies)}"
           + (f", routed: a router per {robots_per_router} robots" if "routed" in topologies
-             else "") + ")\n"
+             else "")
+          + (f"; listening radius {listen_radius:g} m" if listen_radius is not None
+             else "; no listening radius: every robot hears the whole team") + ")\n"
           "s/step: median wall time per step; floor: robots x one robot's planning time for "
           "the budget (measured here) / 2 cores; msgs in, KiB in: received per agent per "
           "step;\nRSS: peak per agent process; start: an agent's start-up (process start to "
@@ -275,7 +282,8 @@ def run_scale(sizes: tuple[int, ...] = SIZES, steps: int = 30, iterations: int =
             if n not in floors:
                 team = (weak_team if weak else scale_team)(n, steps, iterations)
                 floors[n] = n * planning_seconds(team, iterations) / 2
-            r = run_team(n, steps, iterations, Path(d), topology, robots_per_router, weak)
+            r = run_team(n, steps, iterations, Path(d), topology, robots_per_router, weak,
+                         listen_radius)
             r["floor_s"] = floors[n]
             rows.append(r)
             failed |= r["exit"] != 0
