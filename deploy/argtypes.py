@@ -125,3 +125,15 @@ def security_arguments(p: argparse.ArgumentParser, suppress: bool = False) -> No
                    "traffic is unsigned (a warning)", **d)
     p.add_argument("--insecure", action="store_true",
                    help="debugging only: neither sign nor verify, even with a key", **d)
+
+
+def tls_arguments(p: argparse.ArgumentParser, suppress: bool = False) -> None:
+    """--keys and --as: a watching tool's operator certificate for a `runtime.tls` mission."""
+    d = {"default": argparse.SUPPRESS} if suppress else {}
+    p.add_argument("--keys", metavar="DIR",
+                   help="runtime.tls: attach over TLS with an operator certificate of the "
+                   "mission's keys directory ('miucb keys new', or 'miucb up''s DIR/keys); "
+                   "or set MIUCB_TLS_CA, MIUCB_TLS_CERT and MIUCB_TLS_KEY", **d)
+    p.add_argument("--as", dest="identity", metavar="IDENTITY",
+                   help="with --keys: whose certificate (default operator:<this command's "
+                   "role>: operator:monitor, operator:record or operator:fault)", **d)

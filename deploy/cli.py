@@ -17,6 +17,7 @@ from deploy.argtypes import positive_int as _positive_int
 from deploy.argtypes import ros_domain as _ros_domain
 from deploy.argtypes import seconds as _seconds
 from deploy.argtypes import security_arguments as _security_arguments
+from deploy.argtypes import tls_arguments
 from deploy.argtypes import walls as _walls
 from deploy.handlers import (
     cmd_bench,
@@ -69,6 +70,7 @@ def _attach_arguments(p: argparse.ArgumentParser, team_help: str,
     p.add_argument("--team", metavar="FILE", help=team_help)
     p.add_argument("--mission", help=mission_help)
     p.add_argument("--run", metavar="DIR", help=_RUN_HELP)
+    tls_arguments(p)
 
 
 def _add_simulate(sub: _Commands) -> None:
@@ -269,6 +271,9 @@ def _add_up(sub: _Commands) -> None:
     u.add_argument("--insecure", action="store_true",
                    help="debugging only: no mission key, traffic neither signed nor verified "
                    "(also team file runtime: {insecure: true})")
+    u.add_argument("--keys", metavar="DIR",
+                   help="runtime.tls: the mission's keys directory ('miucb keys new -o DIR'); "
+                   "default: a new one in the output directory's keys/")
     u.set_defaults(func=cmd_up)
 
 

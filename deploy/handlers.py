@@ -60,7 +60,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from deploy.launch.up import run_up
 
     return run_up(args.teamfile, args.seed, args.port, args.out, args.timeout,
-                  key_file=args.key_file, insecure=args.insecure)
+                  key_file=args.key_file, insecure=args.insecure, keys_dir=args.keys)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -109,6 +109,27 @@ def _verifier(key_file: str | None, target, who: str):
         return False
 
 
+def _operator_tls(args: argparse.Namespace, who: str) -> bool:
+    """--keys DIR [--as IDENTITY]: the tool attaches over TLS with that certificate (its
+    paths put in this process's environment, where `open_client` finds them); False after
+    saying why the certificate cannot be used."""
+    keys = getattr(args, "keys", None)
+    if not keys:
+        return True
+    import os
+
+    from miucb_world.kernel.pki import PkiError, TlsFiles
+
+    role = {"record": "record", "fault": "fault"}.get(who, "monitor")
+    identity = getattr(args, "identity", None) or f"operator:{role}"
+    try:
+        os.environ.update(TlsFiles.of(keys, identity).env())
+    except PkiError as e:
+        print(f"miucb {who}: {e}", file=sys.stderr)
+        return False
+    return True
+
+
 def _target(args: argparse.Namespace, who: str, wait: bool = False):
     """Where `monitor`, `record` or `fault` attaches (deploy/watch/client.py); None after saying why
     there is nothing running where --run points. `wait` (monitor, record): a --run DIR whose
@@ -118,6 +139,8 @@ def _target(args: argparse.Namespace, who: str, wait: bool = False):
     from deploy.watch.client import Target, attach_target
 
     team = getattr(args, "team", None) or getattr(args, "teamfile", None)
+    if not _operator_tls(args, who):
+        return None
     try:
         return attach_target(team, args.connect, args.mission, args.run)
     except NotRunning as e:

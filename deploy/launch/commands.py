@@ -63,14 +63,52 @@ def _keyring(args: argparse.Namespace, runtime, scenario, who: str):
     return ring, ""
 
 
-def _secure_config(cfg, scenario, keyring, runtime, identity: str):
-    """Zenoh drops messages larger than the mission needs (before reassembling them), and
-    authenticates links by user/password when the team file asks for it; returns a cleanup."""
+def _tls(cfg, who: str, identity: str, mission: str, scenario, deploy) -> None:
+    """`runtime.tls`: TLS links with this process's certificate ($MIUCB_TLS_CA, _CERT, _KEY,
+    which must name `identity`) and the mission's access rules, from $MIUCB_TLS_ACCESS's
+    identities (what `miucb up` made from the keys directory) or else the team's. A missing
+    or wrong certificate: exit 2."""
+    import logging
+    import os
+
+    from deploy.teamfile import parse_deploy
+    from miucb_world.kernel import pki
+
+    try:
+        files = pki.TlsFiles.from_env()
+        if files is None:
+            raise pki.PkiError(f"runtime.tls needs this process's certificate: ${pki.ENV_CA}, "
+                               f"${pki.ENV_CERT} and ${pki.ENV_KEY} ('miucb up' sets them)")
+        named = pki.certificate_name(files.cert)
+        if named != identity:
+            raise pki.PkiError(f"{files.cert}: a certificate of {named!r}, not of {identity!r}")
+        if os.environ.get(pki.ENV_ACCESS):
+            identities = pki.read_access(os.environ[pki.ENV_ACCESS])
+        else:
+            robots = [r.id for r in scenario.robots]
+            routers = parse_deploy(deploy, tuple(robots)).routers
+            identities = pki.team_identities(robots, routers)
+        pki.apply_tls(cfg, files, pki.access_control(mission, identities, topology(deploy)))
+    except (pki.PkiError, ValueError) as e:
+        print(f"miucb {who}: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    logging.getLogger("miucb.security").info(
+        "Zenoh links TLS as %s (mission CA), access rules for %d identities", identity,
+        len(identities))
+
+
+def _secure_config(cfg, scenario, keyring, runtime, identity: str, *, who: str = "",
+                   mission: str = "", deploy: dict | None = None):
+    """Zenoh drops messages larger than the mission needs (before reassembling them),
+    authenticates links by user/password when the team file asks for it, and makes every link
+    TLS with access rules per identity with `runtime.tls` (`_tls`); returns a cleanup."""
     import json
 
     from miucb_world.kernel.keys import apply_zenoh_auth, zenoh_rx_limit
 
     cfg.insert_json5("transport/link/rx/max_message_size", json.dumps(zenoh_rx_limit(scenario)))
+    if runtime.tls:
+        _tls(cfg, who or identity, identity, mission or scenario.name, scenario, deploy or {})
     if keyring is None or not runtime.zenoh_auth:
         return lambda: None
     return apply_zenoh_auth(cfg, keyring, identity)
@@ -124,8 +162,13 @@ def cmd_router(args: argparse.Namespace) -> int:
     # no gossip: the routers link where they are told; clients never gossip anyway
     cfg = zenoh_config(mode="router", listen=[listen], connect=links, gossip=False,
                        lease_ms=runtime.lease_ms)
-    # a router presents the world's credentials: it is the mission's infrastructure
-    forget_auth = _secure_config(cfg, scenario, keyring, runtime, "world")
+    # a router presents the world's credentials: it is the mission's infrastructure; with
+    # runtime.tls its own certificate (router:<name>)
+    if runtime.tls:
+        _tls(cfg, "router", f"router:{args.name}", args.mission or scenario.name, scenario,
+             deploy)
+    forget_auth = _secure_config(cfg, scenario, keyring, runtime.model_copy(
+        update={"tls": False}), "world")
     try:
         bus = ZenohBus(cfg)
     except zenoh.ZError as e:
@@ -167,7 +210,8 @@ def cmd_world(args: argparse.Namespace) -> int:
         listens = [listen]
     cfg = zenoh_config(mode=mode, listen=listens, connect=connect, lease_ms=runtime.lease_ms,
                        gossip=mode != "client")
-    forget_auth = _secure_config(cfg, scenario, keyring, runtime, "world")
+    forget_auth = _secure_config(cfg, scenario, keyring, runtime, "world", who="world",
+                                 mission=args.mission or scenario.name, deploy=deploy)
     try:
         bus = signed(open_bus(cfg, timeout=ROUTER_WAIT if mode == "client" else 0.0,
                               waiting=_waiting("world", connect)), keyring, "world", unsigned)
@@ -242,7 +286,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
     mode = _mode(args, deploy)
     cfg = zenoh_config(mode=mode, listen=[args.listen] if mode == "peer" else [],
                        connect=connect, lease_ms=runtime.lease_ms, gossip=mode == "peer")
-    forget_auth = _secure_config(cfg, scenario, keyring, runtime, identity)
+    forget_auth = _secure_config(cfg, scenario, keyring, runtime, identity, who="agent",
+                                 mission=args.mission or scenario.name, deploy=deploy)
     try:  # a client waits for its router as long as a peer would for the world
         bus = signed(open_bus(cfg, timeout=runtime.startup_timeout if mode == "client" else 0.0,
                               waiting=_waiting(args.robot, connect)),

@@ -70,6 +70,25 @@ class Plan:
     ran: str = ""  # the scenario as JSON, kept in out_dir so that the run explains itself
     routers: dict[str, str] | None = None  # routed: router -> its endpoint (router1: endpoint)
     router_of: dict[str, str] | None = None  # routed: robot -> the router it is a client of
+    keys_dir: Path | None = None  # runtime.tls: the mission's keys and certificates; each
+    #                               child gets its own certificate's paths (`tls_env`)
+
+    def identity(self, name: str) -> str:
+        """The identity (certificate name) of a service: world, router:<r> or robot:<id>."""
+        if name == WORLD:
+            return "world"
+        return f"router:{name}" if name in (self.routers or {}) else f"robot:{name}"
+
+    def tls_env(self, name: str) -> dict[str, str]:
+        """runtime.tls: the environment that hands the service its own TLS key and
+        certificate and the mission CA (paths, never the keys), and the identities file of
+        the access rules; empty without TLS."""
+        if self.keys_dir is None:
+            return {}
+        from miucb_world.kernel.pki import ENV_ACCESS, TlsFiles
+
+        return {**TlsFiles.of(self.keys_dir, self.identity(name)).env(),
+                ENV_ACCESS: str(self.keys_dir / "access.json")}
 
     @property
     def topology(self) -> str:

@@ -151,8 +151,11 @@ class Launcher:
         argv = self.command_for(self.plan, name, rejoin)
         env = {**os.environ, "PYTHONUNBUFFERED": "1", SUPERVISOR_ENV: str(os.getpid())}
         env.pop("MIUCB_KEY", None)  # never the key itself in a child's environment
+        for k in [k for k in env if k.startswith("MIUCB_TLS_")]:
+            del env[k]  # only its own certificate, below (not the launcher's)
         if self.plan.key_file is not None:  # the key's path, in the environment, never argv
             env["MIUCB_KEY_FILE"] = str(self.plan.key_file)
+        env.update(self.plan.tls_env(name))
         env.update(self.plan.services[name].environment)
         popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                  stderr=subprocess.PIPE, env=env, start_new_session=True)

@@ -47,8 +47,37 @@ def mission_key(plan: Plan, key_file: str | Path | None, insecure: bool) -> Plan
     return replace(plan, key_file=path.resolve())
 
 
+def mission_tls(plan: Plan, keys_dir: str | Path | None = None) -> Plan:
+    """runtime.tls: the plan with its keys directory, `keys_dir` if given (`miucb keys new`'s),
+    else DIR/keys (made now); the keys a team's process needs and has not (its routers', or
+    all of them in a new directory) made, every certificate (re)issued by the directory's
+    authority (`pki.write_certificates`), and DIR/keys/access.json, the identities the
+    access rules are made from. Without runtime.tls the plan unchanged. Raises PkiError,
+    OSError."""
+    from miucb_world.kernel import pki
+
+    _, sections = load_team_file(plan.teamfile)
+    if not runtime_spec(sections, plan.teamfile).tls:
+        return plan
+    d = Path(keys_dir) if keys_dir is not None else plan.out_dir / "keys"
+    given = keys_dir is not None
+    if given and not (d / "authority.key").is_file():
+        raise pki.PkiError(f"{d}: no authority.key (make one with 'miucb keys new -o {d}')")
+    team = pki.team_identities(plan.robots, tuple(plan.routers or ()))
+    present = {pki.identity_of(p.stem): () for p in (d / "ids").glob("*.key")} \
+        if (d / "ids").is_dir() else {}
+    ops = {i: tuple(r for r in pki.ROLES if i == f"operator:{r}") for i in present
+           if i.startswith("operator:")}  # TODO(roster): an operator's roles from roster.json
+    identities = {**team, **ops}
+    pki.ensure_keys(d, identities)
+    pki.write_certificates(d, identities)
+    pki.write_access(d / "access.json", identities)
+    return replace(plan, keys_dir=d.resolve())
+
+
 def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str | None = None,
            timeout: float | None = None, *, key_file: str | None = None, insecure: bool = False,
+           keys_dir: str | None = None,
            out: IO[str] | None = None, err: IO[str] | None = None,
            **launcher_options) -> int:
     """`miucb up`: the whole command; returns the exit status. Options go to `Launcher`.
@@ -74,6 +103,13 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
     except (KeyFileError, OSError) as e:
         print(f"miucb: {e}", file=err)
         return 2
+    from miucb_world.kernel.pki import PkiError
+
+    try:
+        plan = mission_tls(plan, keys_dir)
+    except (PkiError, OSError) as e:
+        print(f"miucb: {e}", file=err)
+        return 2
     launcher = Launcher(plan, out=out, timeout=timeout, **launcher_options)
     where = (f"routed: routers on {', '.join(plan.routers.values())}, the world and the robots "
              "their clients" if plan.routers else f"world on {plan.endpoint}")
@@ -81,6 +117,9 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
                  f"output in {plan.out_dir}/, services {', '.join(plan.services)}")
     launcher.say(f"team traffic signed with the mission key {plan.key_file}" if plan.key_file
                  else "INSECURE: team traffic is neither signed nor verified")
+    if plan.keys_dir is not None:
+        launcher.say(f"Zenoh links TLS with the certificates in {plan.keys_dir} (watch with "
+                     f"--keys {plan.keys_dir} --as operator:monitor)")
     entries = announce(plan.scenario, plan.endpoint, plan.key_file, plan.out_dir,
                        list(plan.robots), plan.teamfile)
     try:
@@ -95,4 +134,4 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
     return outcome.code
 
 
-__all__ = ["mission_key", "run_up", "supervise"]
+__all__ = ["mission_key", "mission_tls", "run_up", "supervise"]

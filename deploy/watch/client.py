@@ -45,15 +45,21 @@ def open_client(endpoints: Sequence[str], *, deadline: float | None = None,
                 waiting: Callable[[Exception], None] | None = None) -> ZenohBus:
     """A client-mode ZenohBus connected to one of `endpoints`, tried every `retry` seconds
     until it opens, the `time.monotonic()` `deadline` passes (None: no deadline) or `stop` is
-    set; then Unreachable. `waiting(error)` is called once, at the first refusal. Once open,
-    the session reconnects by itself within `zenoh_bus.RECONNECT`'s period when its endpoint
-    returns."""
+    set; then Unreachable. `waiting(error)` is called once, at the first refusal. With
+    $MIUCB_TLS_CA, $MIUCB_TLS_CERT and $MIUCB_TLS_KEY (a tool's `--keys DIR --as IDENTITY`)
+    the session is TLS with that certificate (a `runtime.tls` mission's endpoints are `tls/`).
+    Once open, the session reconnects by itself within `zenoh_bus.RECONNECT`'s period when its
+    endpoint returns."""
     import zenoh
 
+    from miucb_world.kernel.pki import TlsFiles, apply_tls
     from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
 
+    tls = TlsFiles.from_env()  # runtime.tls: an operator's certificate ($MIUCB_TLS_*)
     while True:
         config = zenoh_config(mode="client", listen=[], connect=list(endpoints))
+        if tls is not None:
+            apply_tls(config, tls)
         try:
             return ZenohBus(config)
         except zenoh.ZError as e:

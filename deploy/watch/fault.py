@@ -20,7 +20,15 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from deploy.argtypes import endpoint, metres, millis, probability, seconds, security_arguments
+from deploy.argtypes import (
+    endpoint,
+    metres,
+    millis,
+    probability,
+    seconds,
+    security_arguments,
+    tls_arguments,
+)
 from deploy.teamfile import DEFAULT_ENDPOINT
 from deploy.watch.client import Unreachable, Verify, open_client
 from miucb_agent.fault_rules import ACK_TOPIC, FaultAck, FaultCommand, FaultRule
@@ -61,6 +69,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """The `miucb fault` arguments; the security options go before or after set/clear."""
     def common(q, suppress: bool) -> None:
         security_arguments(q, suppress)
+        tls_arguments(q, suppress)
         d = {"default": argparse.SUPPRESS} if suppress else {}
         q.add_argument("--mission", help="mission name (default: the team file's scenario)", **d)
         q.add_argument("--connect", metavar="ENDPOINT", action="append", type=endpoint,

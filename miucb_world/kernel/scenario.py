@@ -434,6 +434,11 @@ class RuntimeSpec(_Strict):
         False, description="also require Zenoh user/password authentication on every link, "
         "with credentials derived from the mission key: a process without the key cannot even "
         "connect (monitors then need --key-file)")
+    tls: bool = Field(
+        False, description="every Zenoh link is TLS, both ends presenting a certificate of the "
+        "mission authority (`miucb up` hands each process its own), and each identity may "
+        "publish only on its own keys (Zenoh access control); watching tools attach with an "
+        "operator certificate (docs/security.md)")
 
 
 def runtime_spec(deploy: dict, source: str = "<team file>") -> RuntimeSpec:
