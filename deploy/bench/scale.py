@@ -145,15 +145,20 @@ def planning_seconds(team: dict, iterations: int, repeats: int = 3) -> float:
 
 
 def run_team(robots: int, steps: int, iterations: int, out: Path, topology: str = "mesh",
-             robots_per_router: int = ROBOTS_PER_ROUTER, weak: bool = True) -> dict:
+             robots_per_router: int = ROBOTS_PER_ROUTER, weak: bool = True,
+             tls: bool = False) -> dict:
     """One `miucb up` of a team of `robots` processes; its figures, parsed from its output and
-    sampled from /proc while it runs."""
-    team = out / f"scale-{robots}-{topology}.yaml"
+    sampled from /proc while it runs. `tls`: with `runtime.tls` (TLS links, access rules; `up`
+    makes the keys directory in its output directory)."""
+    team = out / f"scale-{robots}-{topology}{'-tls' if tls else ''}.yaml"
     make = weak_team if weak else scale_team
     data = make(robots, steps, iterations, topology, robots_per_router)
+    if tls:
+        data["runtime"] = {**data.get("runtime", {}), "tls": True}
     team.write_text(yaml.safe_dump(data, sort_keys=False))
-    run_dir = out / f"run-{robots}-{topology}"
-    log_out, log_err = out / f"up-{robots}-{topology}.out", out / f"up-{robots}-{topology}.err"
+    tag = f"{robots}-{topology}{'-tls' if tls else ''}"
+    run_dir = out / f"run-{tag}"
+    log_out, log_err = out / f"up-{tag}.out", out / f"up-{tag}.err"
     links: dict[str, int] = {}  # service -> the most links it held at a sample
     wrote: dict[str, int] = {}  # pid -> bytes written by then (the last sample)
     cpu: dict[str, float] = {}  # pid -> CPU seconds used by then (the last sample)
