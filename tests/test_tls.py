@@ -431,10 +431,6 @@ def test_a_tls_mission_equals_simulate_and_operators_attach_with_their_certifica
         with Up(tmp_path, team) as up:
             up.wait_for(r"world INFO world up", 60)
             keys = up.out_dir / "keys"
-            pids = {n: int(p) for n, p in re.findall(r"^miucb: started (\S+) \(pid (\d+)\)",
-                                                     up.text(), re.M)}
-            envs = {n: _child_env(p) for n, p in pids.items()}
-            argvs = {n: Path(f"/proc/{p}/cmdline").read_bytes() for n, p in pids.items()}
             mon = subprocess.Popen(cli("monitor", "--json", "--team", str(team), "--keys",
                                        str(keys)), stdout=subprocess.PIPE,
                                    stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -444,6 +440,10 @@ def test_a_tls_mission_equals_simulate_and_operators_attach_with_their_certifica
                                     text=True, start_new_session=True)
             tools.append(bare)
             up.wait_for(r"step 1/20 done", 60)
+            pids = {n: int(p) for n, p in re.findall(r"^miucb: started (\S+) \(pid (\d+)\)",
+                                                     up.text(), re.M)}
+            envs = {n: _child_env(p) for n, p in pids.items()}
+            argvs = {n: Path(f"/proc/{p}/cmdline").read_bytes() for n, p in pids.items()}
             fault = subprocess.Popen(cli("fault", str(team), "clear", "--keys", str(keys)),
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                      start_new_session=True)
@@ -461,9 +461,8 @@ def test_a_tls_mission_equals_simulate_and_operators_attach_with_their_certifica
     for k in ("history", "confirmations", "steps", "confirmed", "distance", "mechanism"):
         assert results[k] == sim[k], k
     assert "Zenoh links TLS as robot:red" in text and "Traceback" not in text
+    assert set(envs) >= {"world", *ROBOTS}, envs.keys()
     for name, env in envs.items():
-        if name not in pids or not env:
-            continue
         identity = {"world": "world"}.get(name, f"router:{name}" if name.startswith("router")
                                           else f"robot:{name}")
         assert env[pki.ENV_KEY] == str(keys / "ids" / f"{pki.file_name(identity)}.key"), env
