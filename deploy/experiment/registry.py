@@ -184,6 +184,16 @@ register(Experiment(
     methods=("mi_ucb", "expectimax"), metric="fraction", runs=10,
     figures=("box", "vs_value"), x_label="plan message drop rate", requires=("drop",)))
 
+register(Experiment(
+    "sweep-radius", "scale-eight-100.yaml",
+    "listening radius (zenoh.listen_radius_m: a robot takes in only the plans and readings "
+    "of the map within R of it, plus its sensors' reach) on the eight-robot 100 m team; "
+    "'whole' hears the whole team, as every shipped team does",
+    (Configuration("whole", value=None),
+     *(Configuration(f"radius-{r}", value=r, simulate={"zenoh": {"listen_radius_m": r}})
+       for r in (5, 10, 20, 40))),
+    methods=("mi_ucb",), metric="fraction", runs=10, figures=("box",),
+    x_label="listening radius (m)", requires=("zenoh",)))
 
 def missing_simulate_keywords(exp: Experiment) -> list[str]:
     """The keywords EXP needs that simulate() does not take yet (then it cannot run)."""
