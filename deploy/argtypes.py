@@ -117,11 +117,19 @@ def output_file(text: str) -> str:
 
 
 def security_arguments(p: argparse.ArgumentParser, suppress: bool = False) -> None:
-    """--key-file and --insecure; `suppress`: on a sub-command, where the parent has them."""
+    """--keys and --insecure (and the old --key-file, refused with a pointer to `keys new`);
+    `suppress`: on a sub-command, where the parent has them."""
     d = {"default": argparse.SUPPRESS} if suppress else {}
-    p.add_argument("--key-file", metavar="FILE",
-                   help="the mission key (from 'miucb keys new'; default $MIUCB_KEY_FILE, else "
-                   "the hex in $MIUCB_KEY): sign and verify every message. Without one, "
-                   "traffic is unsigned (a warning)", **d)
+    p.add_argument("--keys", metavar="DIR",
+                   help="the mission's keys (from 'miucb keys new -o DIR'): sign with this "
+                   "process's own key in DIR/ids, verify against DIR/roster.json (default: "
+                   "$MIUCB_ID_KEY, $MIUCB_ROSTER and $MIUCB_AUTHORITY, as 'miucb up' sets "
+                   "them). Without keys, traffic is unsigned (a warning)", **d)
+    old_key_file_argument(p, d)
     p.add_argument("--insecure", action="store_true",
-                   help="debugging only: neither sign nor verify, even with a key", **d)
+                   help="debugging only: neither sign nor verify, even with keys", **d)
+
+
+def old_key_file_argument(p: argparse.ArgumentParser, d: dict | None = None) -> None:
+    """--key-file, the single mission key of before: hidden, and refused when given."""
+    p.add_argument("--key-file", metavar="FILE", help=argparse.SUPPRESS, **(d or {}))

@@ -10,6 +10,7 @@ import sys
 from deploy.argtypes import budgets as _budgets
 from deploy.argtypes import endpoint as _endpoint
 from deploy.argtypes import nonnegative_int as _seed
+from deploy.argtypes import old_key_file_argument as _old_key_file_argument
 from deploy.argtypes import output_file as _output_file
 from deploy.argtypes import planner_setting as _planner_setting
 from deploy.argtypes import port as _port
@@ -210,10 +211,16 @@ def _add_bench(sub: _Commands) -> None:
                    "wall time per step against its planning floor, messages and KiB in per "
                    "agent per step, RSS, CPU and start-up per process, and power-law fits "
                    "(tens of minutes; exit 1 if a mission failed)")
+    b.add_argument("--security", action="store_true",
+                   help="only what signing costs: sign and verify per message (us), HMAC and "
+                   "Ed25519, at a plan message's size and 1 KiB; and wall time per step of "
+                   "lockstep teams of 8 and 32 robot processes in each signature mode, same "
+                   "run (--steps: default 10 here; a few minutes)")
     b.add_argument("--fixed-map", action="store_true",
                    help="with --scale: the older table, 2 to 32 robots on one 100 x 100 grid")
-    b.add_argument("--steps", type=_positive_int, default=30, metavar="N",
-                   help="with --scale: mission length (default 30)")
+    b.add_argument("--steps", type=_positive_int, metavar="N",
+                   help="with --scale or --security: mission length (default 30, --security "
+                   "10)")
     b.add_argument("--topology", type=_topologies, default=("mesh",), metavar="T[,T]",
                    help="with --scale: zenoh.topology of every team, mesh (default), routed, "
                    "or mesh,routed for a row of each per size")
@@ -263,11 +270,13 @@ def _add_up(sub: _Commands) -> None:
                    "(default runs/<scenario>-seed<S>/)")
     u.add_argument("--timeout", type=_seconds, metavar="SECONDS",
                    help="stop everything after this long (exit 124; default: no limit)")
-    u.add_argument("--key-file", metavar="FILE",
-                   help="the mission key to use (default: a new one, written 0600 to "
-                   "DIR/mission.key and passed to every process in $MIUCB_KEY_FILE)")
+    u.add_argument("--keys", metavar="DIR",
+                   help="the mission's keys to use (from 'miucb keys new'; default: new ones "
+                   "in OUT/keys); each process gets only its own key, the roster and the "
+                   "authority's public key, by path in its environment")
+    _old_key_file_argument(u)
     u.add_argument("--insecure", action="store_true",
-                   help="debugging only: no mission key, traffic neither signed nor verified "
+                   help="debugging only: no keys, traffic neither signed nor verified "
                    "(also team file runtime: {insecure: true})")
     u.set_defaults(func=cmd_up)
 
@@ -306,9 +315,11 @@ def _add_monitor(sub: _Commands) -> None:
     mo.add_argument("--duration", type=_seconds, metavar="S",
                     help="stop after S seconds (else: once the mission is over, or Ctrl-C)")
     mo.add_argument("--follow", action="store_true", help=_FOLLOW_HELP)
-    mo.add_argument("--key-file", metavar="FILE",
-                    help="the mission key: also verify each message's signature and flag the "
-                    "ones that do not verify UNVERIFIED (they are still decoded and shown)")
+    mo.add_argument("--keys", metavar="DIR",
+                    help="the mission's keys (its roster and authority.pub are read): also "
+                    "verify each message's signature and flag the ones that do not verify "
+                    "UNVERIFIED (they are still decoded and shown)")
+    _old_key_file_argument(mo)
     mo.set_defaults(func=cmd_monitor)
 
 
@@ -330,24 +341,60 @@ def _add_ros2(sub: _Commands) -> None:
     ro.add_argument("--duration", type=_seconds, metavar="S",
                     help="stop after S seconds (else: once the mission is over, or Ctrl-C)")
     ro.add_argument("--follow", action="store_true", help=_FOLLOW_HELP)
-    ro.add_argument("--key-file", metavar="FILE",
-                    help="the mission key: publish only what the messages whose signature "
-                    "verifies draw (the others are logged on /rosout)")
+    ro.add_argument("--keys", metavar="DIR",
+                    help="the mission's keys (roster and authority.pub): publish only what the "
+                    "messages whose signature verifies draw (the others are logged on /rosout)")
+    _old_key_file_argument(ro)
     ro.set_defaults(func=cmd_ros2)
 
 
+def _operator(text: str) -> tuple[str, tuple[str, ...]]:
+    """NAME:ROLE[+ROLE...] of `keys new --operator`."""
+    from miucb_world.kernel.keys import OPERATOR_ROLES
+
+    name, sep, roles = text.partition(":")
+    parts = tuple(r for r in roles.split("+") if r)
+    if not sep or not name or not parts or not set(parts) <= set(OPERATOR_ROLES):
+        raise argparse.ArgumentTypeError(f"expected NAME:ROLE[+ROLE...] with roles from "
+                                         f"{', '.join(OPERATOR_ROLES)}, got {text!r}")
+    return name, parts
+
+
 def _add_keys(sub: _Commands) -> None:
-    """`miucb keys new`: a mission key."""
-    ke = sub.add_parser("keys", help="mission keys: 'keys new -o FILE' makes one",
-                        description="Mission keys (docs/security.md). 'new' writes 32 random "
-                        "bytes as hex to FILE, mode 0600; every process of the mission then "
-                        "takes it with --key-file FILE or MIUCB_KEY_FILE=FILE. A key is never "
-                        "printed.")
+    """`miucb keys new` and `keys revoke`: a mission's keys and its roster."""
+    ke = sub.add_parser("keys", help="mission keys: 'keys new -o DIR' makes them, 'keys "
+                        "revoke' revokes one",
+                        description="Mission keys (docs/security.md): a mission authority "
+                        "(Ed25519), a key pair per process (the world, each robot, operators) "
+                        "and the roster of their public keys, signed by the authority. No key "
+                        "is ever printed.")
     ksub = ke.add_subparsers(dest="keys_command", required=True, metavar="ACTION")
-    kn = ksub.add_parser("new", help="write a new random mission key (mode 0600)")
-    kn.add_argument("-o", "--output", required=True, metavar="FILE", help="key file to write")
-    kn.add_argument("--force", action="store_true", help="replace FILE if it exists")
+    kn = ksub.add_parser("new", help="make a mission's keys in a new directory",
+                         description="Write DIR/authority.key (0600; keep it off the mission's "
+                         "machines) and .pub, DIR/ids/<identity>.key (0600) and .pub for "
+                         "world, robot-<id> of each robot and operator-<name> of each operator, "
+                         "and DIR/roster.json, signed by the authority.")
+    kn.add_argument("-o", "--output", required=True, metavar="DIR", help="directory to make")
+    who = kn.add_mutually_exclusive_group(required=True)
+    who.add_argument("--team", metavar="FILE", help="the team file: a key for each of its robots")
+    who.add_argument("--robots", metavar="ID,ID,...", help="the robots' ids")
+    kn.add_argument("--operator", metavar="NAME:ROLE[+ROLE]", type=_operator, action="append",
+                    help="an operator identity and its roles (monitor, record, fault); "
+                    "repeatable (default: operator:monitor, operator:record, operator:fault, "
+                    "each with the role of its name)")
+    kn.add_argument("--force", action="store_true", help="replace DIR's keys if it exists")
     kn.set_defaults(func=cmd_keys)
+    kr = ksub.add_parser("revoke", help="revoke an identity: a new roster, and publish it to "
+                         "a running mission",
+                         description="Write DIR/roster.json anew, serial + 1, with IDENTITY "
+                         "marked revoked, signed by DIR/authority.key. With --run, --mission, "
+                         "--team or --connect, also publish it to that running mission: every "
+                         "process refuses the revoked key's messages from then on, and the "
+                         "world stops waiting for a revoked robot.")
+    kr.add_argument("dir", metavar="DIR", help="the mission's keys ('miucb keys new')")
+    kr.add_argument("identity", metavar="IDENTITY", help="robot:<id>, world or operator:<name>")
+    _attach_arguments(kr, "team file: its zenoh.world_endpoint and scenario name")
+    kr.set_defaults(func=cmd_keys)
 
 
 def _add_record(sub: _Commands) -> None:
@@ -378,8 +425,10 @@ def _add_record(sub: _Commands) -> None:
     rc.add_argument("--follow", action="store_true",
                     help=_FOLLOW_HELP + "; each mission in its own file: FILE, then FILE-2, "
                     "FILE-3, ... (the number before the suffix; DIR-2, ... with --ros2)")
-    rc.add_argument("--key-file", metavar="FILE",
-                    help="the mission key: record only messages whose signature verifies "
+    _old_key_file_argument(rc)
+    rc.add_argument("--keys", metavar="DIR",
+                    help="the mission's keys (roster and authority.pub): record only messages "
+                    "whose signature verifies "
                     "(the others are counted, left out, and noted without their content on "
                     "_miucb/rejected)")
     rc.set_defaults(func=cmd_record)

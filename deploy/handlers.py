@@ -43,35 +43,88 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _team_robots(args: argparse.Namespace) -> list[str]:
+    if args.team:
+        scenario, _, _ = load_team(args.team)  # a bad one exits 2
+        return [r.id for r in scenario.robots]
+    return [r.strip() for r in args.robots.split(",") if r.strip()]
+
+
 def cmd_keys(args: argparse.Namespace) -> int:
-    from miucb_world.kernel.keys import KeyFileError, write_key_file
+    from miucb_world.kernel.keys import KeyFileError
 
     try:
-        path = write_key_file(args.output, overwrite=args.force)
+        if args.keys_command == "new":
+            return _keys_new(args)
+        return _keys_revoke(args)
     except (KeyFileError, OSError) as e:
         print(f"miucb keys: {e}", file=sys.stderr)
         return 1
-    print(f"wrote a new mission key to {path} (mode 0600); give it to every process of the "
-          f"mission: --key-file {path} or MIUCB_KEY_FILE={path}")
+
+
+def _keys_new(args: argparse.Namespace) -> int:
+    from miucb_world.kernel.keys import new_keys, write_key_dir
+
+    robots = _team_robots(args)
+    operators = dict(args.operator) if args.operator else None
+    keys = new_keys(robots, operators)
+    d = write_key_dir(args.output, keys, overwrite=args.force)
+    print(f"wrote the mission's keys to {d}/: the authority (authority.key, mode 0600: keep it "
+          f"off the mission's machines), {len(keys.private)} identities' key pairs in ids/ "
+          f"({', '.join(sorted(keys.private))}) and roster.json (serial {keys.roster.serial}); "
+          f"start processes with --keys {d}, or 'miucb up --keys {d}'")
     return 0
+
+
+def _keys_revoke(args: argparse.Namespace) -> int:
+    from miucb_world.kernel.keys import read_private_key, read_roster, write_roster
+
+    d = Path(args.dir)
+    roster = read_roster(d / "roster.json", d / "authority.pub")
+    new = roster.revoke(read_private_key(d / "authority.key"), args.identity)
+    write_roster(d, new)
+    print(f"revoked {args.identity}: {d}/roster.json is now serial {new.serial}, signed by the "
+          "authority", flush=True)
+    if not (args.run or args.mission or args.team or args.connect):
+        print("not published (no --run, --mission, --team or --connect): processes started "
+              "from now on read it; a running mission takes it once published", flush=True)
+        return 0
+    target = _target(args, "keys revoke")
+    if target is None:
+        return 1
+    if not target.mission:
+        print("miucb keys revoke: give the mission's team file, --run DIR or --mission",
+              file=sys.stderr)
+        return 2
+    from deploy.watch.roster import publish_roster
+
+    return publish_roster(new, target.endpoints, target.mission,
+                          out=lambda line: print(line, flush=True),
+                          err=lambda line: print(line, file=sys.stderr, flush=True))
 
 
 def cmd_up(args: argparse.Namespace) -> int:
     from deploy.launch.up import run_up
 
+    if _old_key_file(args, "up"):
+        return 2
     return run_up(args.teamfile, args.seed, args.port, args.out, args.timeout,
-                  key_file=args.key_file, insecure=args.insecure)
+                  keys=args.keys, insecure=args.insecure)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.fixed_map and args.scale is None:
         print("miucb bench: --fixed-map goes with --scale", file=sys.stderr)
         return 2
+    if args.security:
+        from deploy.bench.security import run_security
+
+        return run_security(steps=args.steps or 10)
     if args.scale is not None:
         from deploy.bench.scale import FIXED_SIZES, SIZES, run_scale
 
         sizes = args.scale or (FIXED_SIZES if args.fixed_map else SIZES)
-        return run_scale(sizes=sizes, steps=args.steps, topologies=args.topology,
+        return run_scale(sizes=sizes, steps=args.steps or 30, topologies=args.topology,
                          robots_per_router=args.robots_per_router, weak=not args.fixed_map)
     if args.wall and not args.quality:
         print("miucb bench: --wall goes with --quality", file=sys.stderr)
@@ -94,16 +147,30 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return run_bench(quick=args.quick, seconds=args.seconds)
 
 
-def _verifier(key_file: str | None, target, who: str):
-    """The signature check for `monitor`/`record --key-file` (None without the option: a key in
-    the environment does not turn checks on); False after printing why the key is bad."""
-    if not key_file:
+def _old_key_file(args: argparse.Namespace, who: str) -> bool:
+    """The old --key-file (or $MIUCB_KEY_FILE, $MIUCB_KEY) given: said why it is refused."""
+    import os
+
+    from miucb_world.kernel.keys import old_key_error
+
+    why = old_key_error(os.environ, getattr(args, "key_file", None))
+    if why:
+        print(f"miucb {who}: {why}", file=sys.stderr)
+    return why is not None
+
+
+def _verifier(keys_dir: str | None, target, who: str):
+    """The signature check for `monitor`/`record --keys DIR` (None without the option: keys in
+    the environment do not turn checks on); False after printing why the keys are bad."""
+    if not keys_dir:
         return None
-    from miucb_world.kernel.keys import KeyFileError, read_key_file
+    from miucb_world.kernel.keys import KeyFileError, read_roster
     from miucb_world.kernel.security import monitor_verifier
 
     try:
-        return monitor_verifier(read_key_file(key_file), target.mission, target.robots)
+        d = Path(keys_dir)
+        return monitor_verifier(read_roster(d / "roster.json", d / "authority.pub"),
+                                target.mission, target.robots)
     except KeyFileError as e:
         print(f"miucb {who}: {e}", file=sys.stderr)
         return False
@@ -168,10 +235,12 @@ def _scenario(target, who: str):
 def _watching(args: argparse.Namespace, who: str):
     """(target, verify) of a watching tool (`_target`, `_verifier`), or its exit status after
     saying why it cannot attach."""
+    if _old_key_file(args, who):
+        return 2
     target = _target(args, who, wait=True)
     if target is None:
         return 1
-    verify = _verifier(args.key_file, target, who)
+    verify = _verifier(args.keys, target, who)
     if verify is False:
         return 2
     return target, verify
@@ -315,26 +384,31 @@ def cmd_fault(args: argparse.Namespace) -> int:
         print(f"miucb fault: {e}", file=sys.stderr)
         return 2
     wrap = verify = None
-    if not args.insecure:  # signed as the mission's "control" identity when a key is given
-        from miucb_world.kernel.keys import KeyFileError, Keyring, load_master_key
+    if not args.insecure:  # signed as the mission's fault-role operator when it has keys
+        from miucb_world.kernel.keys import KeyFileError, KeyPaths, load_keyring, operator_identity
         from miucb_world.kernel.security import monitor_verifier
 
-        try:  # --key-file, else --run's, else the environment's, else the running `up`'s own
-            run_key = target.key_file if args.run and not args.key_file else None
-            master = load_master_key(args.key_file or run_key)
-            if master is None and target.key_file:
-                master = load_master_key(target.key_file)
-        except KeyFileError as e:
-            print(f"miucb fault: {e}", file=sys.stderr)
+        if _old_key_file(args, "fault"):
             return 2
-        if master is not None:
-            keyring = Keyring(master, target.mission, target.robots)
-            wrap = lambda bus: signed(bus, keyring, "control", "")  # noqa: E731
-            verify = monitor_verifier(master, target.mission, target.robots)
+        keys_dir = args.keys or target.keys_dir  # --keys, else the running `up`'s own
+        if keys_dir:
+            identity = operator_identity(args.operator)
+            try:
+                ring = load_keyring(KeyPaths.in_dir(keys_dir, identity), identity,
+                                    target.mission, target.robots)
+            except KeyFileError as e:
+                print(f"miucb fault: {e}", file=sys.stderr)
+                return 2
+            if not ring.roster.has_role(identity, "fault"):
+                print(f"miucb fault: {identity} has no fault role in the roster",
+                      file=sys.stderr)
+                return 2
+            wrap = lambda bus: signed(bus, ring, identity, "")  # noqa: E731
+            verify = monitor_verifier(ring.roster, target.mission, target.robots)
         else:
-            print("miucb fault: no mission key (--key-file, --run DIR, $MIUCB_KEY_FILE or "
-                  "$MIUCB_KEY): the command goes out unsigned, and a signed mission (the "
-                  "default of 'miucb up', key in DIR/mission.key) refuses it", file=sys.stderr)
+            print("miucb fault: no keys (--keys DIR, or --run DIR of a running 'miucb up'): "
+                  "the command goes out unsigned, and a signed mission (the default of "
+                  "'miucb up', keys in DIR/keys) refuses it", file=sys.stderr)
     return send_command(cmd, target.endpoints, target.mission, wait=args.wait, wrap=wrap,
                         verify=verify, out=lambda line: print(line, flush=True),
                         err=lambda line: print(line, file=sys.stderr, flush=True),

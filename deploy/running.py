@@ -2,7 +2,7 @@
 world endpoint, its mission key file, its robots and its team file. `up` announces itself and
 withdraws at exit, so that `miucb fault TEAMFILE`, `monitor --team` and `record --team` reach
 a mission started with `--port P` (or `--port 0`) and sign with its key, without `--connect`
-or `--key-file`; and `--run DIR` reaches the `up` whose output directory is DIR, from any shell.
+or `--keys`; and `--run DIR` reaches the `up` whose output directory is DIR, from any shell.
 
 One small JSON file per mission in a private directory (mode 0700): `$MIUCB_RUN_DIR`, else
 `$XDG_RUNTIME_DIR/miucb`, else `~/.cache/miucb/running`; the same entry as `DIR/running.json` in
@@ -31,7 +31,7 @@ RAN = "scenario.json"  # the scenario a run ran, kept in its output directory by
 class Running:
     mission: str
     endpoint: str
-    key_file: str | None
+    keys_dir: str | None  # the mission's keys directory (miucb keys new), if signed
     out_dir: str
     pid: int
     robots: list[str] | None = None  # None: an entry written before robots were recorded
@@ -74,14 +74,14 @@ def _write(path: Path, data: dict) -> Path | None:
         return None
 
 
-def announce(mission: str, endpoint: str, key_file: str | Path | None,
+def announce(mission: str, endpoint: str, keys_dir: str | Path | None,
              out_dir: str | Path, robots: list[str] | None = None,
              team_file: str | Path | None = None) -> list[Path]:
     """Record this process as the launcher of `mission`, by name and in `out_dir`; the entries
     written (none if both places are unusable: then the tools fall back to the team file's
     endpoint)."""
     data = {"mission": mission, "endpoint": endpoint, "pid": os.getpid(),
-            "key_file": None if key_file is None else str(Path(key_file).resolve()),
+            "keys_dir": None if keys_dir is None else str(Path(keys_dir).resolve()),
             "out_dir": str(Path(out_dir).resolve()), "robots": robots,
             "team_file": None if team_file is None else str(Path(team_file).resolve())}
     try:
@@ -119,7 +119,7 @@ def _read(path: Path) -> Running | None:
     try:
         d = json.loads(path.read_text())
         robots, team = d.get("robots"), d.get("team_file")
-        return Running(str(d["mission"]), str(d["endpoint"]), d.get("key_file"),
+        return Running(str(d["mission"]), str(d["endpoint"]), d.get("keys_dir"),
                        str(d.get("out_dir", "")), int(d["pid"]),
                        [str(r) for r in robots] if isinstance(robots, list) else None,
                        team if isinstance(team, str) else None)

@@ -34,7 +34,7 @@ from .inbox import Inbox, check_from, kind_of
 from .outbox import RELAY_MAX, Outbox, belief_snapshot, read_belief, read_relay
 from .protocol import BeliefMsg, ConfirmationMsg, PlanMsg, ReadingMsg, StateMsg, TeamContext
 from .reconcile import SETTLE, Reconciler, expected_last, keep_serving
-from .world_link import Behind, MissionOver, WorldGone, WorldLink
+from .world_link import Behind, MissionOver, Revoked, WorldGone, WorldLink
 
 log = logging.getLogger("miucb.agent")
 
@@ -60,6 +60,7 @@ class AgentShell:
         # back by liveliness token only: present once a message of theirs verified (a token is
         # unsigned, so alone it can mark a departure but never an arrival)
         self.joining: set[str] = set()
+        self.revoked: set[str] = set()  # teammates whose keys a newer roster revoked: gone
         self.disturbed = False  # a teammate left while the mission ran (out of reach, down)
         self.inbox = Inbox()
         self.plans: dict[tuple[int, int], dict[str, PlanMsg]] = {}
@@ -111,7 +112,23 @@ class AgentShell:
             self._handle(*item)
         self.world.check_there()
 
+    def on_revoked(self, identities) -> None:
+        """A newer roster revoked `identities` (a signing bus's thread: only hands over)."""
+        for i in identities:
+            if i.startswith("robot:"):
+                self.inbox.queue.put(("revoked", self.keys.alive(i[len("robot:"):]), None))
+
     def _handle(self, kind: str, key: str, payload: bytes | None) -> None:
+        if kind == "revoked":
+            who = self.keys.who(key)
+            if who == self.robot:
+                raise Revoked(f"robot {who}'s key is revoked in the mission's roster: "
+                              "leaving the mission")
+            if who in self.teammates and who not in self.revoked:
+                log.warning("teammate %s is revoked: its messages are refused from now on", who)
+                self._liveliness("leave", who)  # gone, as a departed teammate is
+                self.revoked.add(who)
+            return
         if kind in ("join", "leave"):
             self._liveliness(kind, self.keys.who(key))
             return
@@ -156,7 +173,7 @@ class AgentShell:
         if who == "world":
             self.world.on_token(kind)
             return
-        if who not in self.teammates:
+        if who not in self.teammates or who in self.revoked:
             return
         if kind == "leave" and who in self.present:
             clock = self.world.clock

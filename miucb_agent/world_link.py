@@ -34,6 +34,10 @@ class WorldGone(Exception):
     mission."""
 
 
+class Revoked(Exception):
+    """This robot's key is revoked in the mission's newest roster: it leaves the mission."""
+
+
 class Behind(Exception):
     """The world has moved past the step this robot tried to act in."""
 

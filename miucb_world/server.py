@@ -73,6 +73,7 @@ class WorldServer:
         # later only once a verified step request of theirs came (a liveliness token is
         # unsigned: alone it can mark a departure, never an arrival)
         self.heard: set[str] = set()
+        self.revoked: set[str] = set()  # robots whose keys a newer roster revoked
         self.step = 0
         self.state = "waiting"
         self.actions: dict[int, dict[str, int]] = {}
@@ -219,6 +220,11 @@ class WorldServer:
     def on_leave(self, key: str) -> None:
         self.events.put(("leave", self.keys.who(key)))
 
+    def on_revoked(self, identities) -> None:
+        for i in identities:
+            if i.startswith("robot:"):
+                self.events.put(("revoked", i[len("robot:"):]))
+
     # ---- main thread ---------------------------------------------------------------------------
     def _await_leaving(self, seconds: float) -> bool:
         """Take in robots leaving (and coming back) for up to `seconds`; False at once when
@@ -232,7 +238,7 @@ class WorldServer:
             with self.lock:
                 if kind == "leave":
                     self.alive.discard(who)
-                elif kind == "join" and who in self.robots:  # a robot that reconnected
+                elif kind == "join" and who in self.robots and who not in self.revoked:
                     self.alive.add(who)
         return bool(self.alive)
 
@@ -275,6 +281,9 @@ class WorldServer:
         keys, rt = self.keys, self.runtime
         self.bus.serve(keys.root + "/world/step/*", self.on_step)
         self.bus.watch(keys.alive_all, self.on_join, self.on_leave)
+        watch_revoked = getattr(self.bus, "on_revoked", None)  # a signing bus: a newer roster
+        if watch_revoked is not None:
+            watch_revoked(self.on_revoked)
         numerics.warm_up()  # before the first step's sensing needs it
         self.bus.declare_token(keys.alive("world"))
         log.info("world up: mission %s, %d robots, %d targets, %s clock", keys.root,
@@ -293,7 +302,14 @@ class WorldServer:
             except queue.Empty:
                 kind, who = "", ""
             with self.lock:
-                if kind == "join" and who in self.robots:
+                if kind == "revoked" and who in self.robots and who not in self.revoked:
+                    # its key is revoked: it drops out as a departed robot does, for good
+                    self.revoked.add(who)
+                    self.alive.discard(who)
+                    self.heard.discard(who)
+                    self.expected.discard(who)
+                    log.warning("robot %s revoked: its steps are refused from now on", who)
+                elif kind == "join" and who in self.robots and who not in self.revoked:
                     self.alive.add(who)
                     log.info("robot %s joined", who)
                 elif kind == "leave" and who in self.alive:

@@ -44,7 +44,8 @@ TOPOLOGIES = ("mesh", pytest.param("routed", marks=pytest.mark.routed))
 
 class Team:
     def __init__(self, team: Path, out: Path, seed: int, robots: list[str], extra=(),
-                 env: dict[str, str] | None = None, topology: str = "mesh", routers: int = 1):
+                 env: dict[str, str] | None = None, topology: str = "mesh", routers: int = 1,
+                 keys: Path | None = None):
         self.team, self.out, self.seed, self.robots = team, out, seed, robots
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
@@ -55,8 +56,10 @@ class Team:
         self.results = out / "results.json"
         self.ledger = out / "ledger.sqlite"
         self.extra = list(extra)
-        self.env = env  # extra environment for every process (e.g. MIUCB_KEY_FILE)
+        self.env = env  # extra environment for every process
+        self.keys = keys  # a `miucb keys new` directory: each process gets its own key, as `up`
         self.procs: dict[str, subprocess.Popen] = {}
+        self.link = False  # runtime.zenoh_auth: also hand out the mission's link key
 
     def _client_of(self, k: int) -> list[str]:
         """A routed client's arguments: router k first, the others for failover."""
@@ -69,17 +72,34 @@ class Team:
             for k, ep in enumerate(self.routers):  # the routers first (the world waits for one)
                 self._spawn(f"router{k + 1}", cli(
                     "router", str(self.team), "--name", f"router{k + 1}", "--listen", ep,
-                    *(a for e in self.routers[:k] for a in ("--connect", e))))
+                    *(a for e in self.routers[:k] for a in ("--connect", e))),
+                    env=self.key_env(None))
             where = self._client_of(0)
         return self._spawn("world", cli("world", str(self.team), "--seed", str(self.seed),
                                         *where, "--results", str(self.results),
-                                        "--ledger", str(self.ledger), *self.extra))
+                                        "--ledger", str(self.ledger), *self.extra),
+                           env=self.key_env("world"))
 
     def start_agent(self, robot: str, *more: str) -> subprocess.Popen:
         where = (self._client_of(self.robots.index(robot) % len(self.routers)) if self.routers
                  else ["--connect", self.endpoint])
         return self._spawn(robot, cli("agent", str(self.team), "--robot", robot, "--seed",
-                                      str(self.seed), *where, *self.extra, *more))
+                                      str(self.seed), *where, *self.extra, *more),
+                           env=self.key_env(f"robot:{robot}"))
+
+    def key_env(self, identity: str | None) -> dict[str, str]:
+        """The environment that hands `identity` (None: a router, no private key) its keys."""
+        if self.keys is None:
+            return {}
+        from miucb_world.kernel.keys import ENV_ID_KEY, ENV_LINK_KEY, KeyPaths
+
+        env = KeyPaths.in_dir(self.keys, identity or "world").environment()
+        env.pop(ENV_LINK_KEY, None)  # only for runtime.zenoh_auth (`link=True`)
+        if identity is None:
+            env.pop(ENV_ID_KEY)
+        if self.link:
+            env[ENV_LINK_KEY] = str(Path(self.keys) / "link.key")
+        return env
 
     def _spawn(self, name: str, cmd: list[str],
                env: dict[str, str] | None = None) -> subprocess.Popen:

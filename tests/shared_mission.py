@@ -21,7 +21,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from miucb_world.kernel.keys import write_key_file
+from miucb_world.kernel.keys import new_keys, write_key_dir
 
 from .conftest import ROOT, TEAMS
 from .procs import Team, cli, stop_all, wait_for, write_team
@@ -110,8 +110,8 @@ def run_watched_mission(tmp: Path) -> WatchedMission:
     waiting clock (both see the whole mission); wait for all of them to end by themselves, and
     stop zenoh-cli with a Ctrl-C (SIGINT)."""
     team = write_team(tmp, TEAMS / "paper-two-robots.yaml", **SHORT)
-    key = write_key_file(tmp / "mission.key")
-    t = Team(team, tmp, SEED, ROBOTS, env={"MIUCB_KEY_FILE": str(key)})
+    keys = write_key_dir(tmp / "keys", new_keys(ROBOTS))
+    t = Team(team, tmp, SEED, ROBOTS, keys=keys)
     run = WatchedMission(team, t, tmp / "m.mcap", {w: tmp / w for w in WATCHERS})
     zenoh_env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(entry_points_dir(tmp)), str(ROOT), os.environ.get("PYTHONPATH", "")])}

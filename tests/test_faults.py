@@ -22,7 +22,7 @@ from miucb_agent.fault_rules import FaultCommand, FaultRule, FaultSpec
 from miucb_agent.faults import HOLD_MAX, FaultyBus
 from miucb_agent.protocol import StateMsg
 from miucb_world.kernel.bus import MemoryBus, MemoryHub
-from miucb_world.kernel.keys import write_key_file
+from miucb_world.kernel.keys import new_keys, write_key_dir
 from miucb_world.kernel.scenario import ScenarioError
 from miucb_world.kernel.wire import Clock, Keys, decode, encode
 from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
@@ -319,10 +319,11 @@ def test_fault_commands_set_clear_address_dedupe_and_invalid():
 
 
 def test_signed_commands_pass_the_signing_layer_unsigned_ones_do_not():
-    from miucb_world.kernel.keys import Keyring, new_master_key
+    from miucb_world.kernel.keys import new_keys
     from miucb_world.kernel.security import SignedBus
 
-    ring = Keyring(new_master_key(), "m", ["red", "green"])
+    keys = new_keys(["red", "green"])
+    ring = keys.keyring("m")
     hub = MemoryHub()
     fb = FaultyBus(SignedBus(MemoryBus(hub), "robot:red", ring), "red", FaultSpec(), 1, KEYS,
                    team=["red", "green"], clock=FakeClock(), threaded=False)
@@ -334,7 +335,13 @@ def test_signed_commands_pass_the_signing_layer_unsigned_ones_do_not():
     fb.run_due()
     green.publish(KEYS.robot("green", "plan"), b"1")
     assert got == [b"1"]  # the unsigned command never reached the injector
-    SignedBus(MemoryBus(hub), "control", ring).publish(
+    # a robot, or an operator without the fault role, may not send one
+    for who in ("robot:green", "operator:monitor"):
+        SignedBus(MemoryBus(hub), who, ring).publish(
+            KEYS.faults, encode(FaultCommand(op="set", id=who, rules=[FaultRule(drop=1.0)])))
+    fb.run_due()
+    assert fb.fault_counters()["commands"] == 0
+    SignedBus(MemoryBus(hub), "operator:fault", ring).publish(
         KEYS.faults, encode(FaultCommand(op="set", id="s", rules=[FaultRule(drop=1.0)])))
     fb.run_due()
     green.publish(KEYS.robot("green", "plan"), b"2")
@@ -347,19 +354,19 @@ def test_a_refused_command_is_answered_signed_with_the_reason_and_not_too_often(
     command addressed to others, and a few answers per id at most."""
     from miucb_agent.fault_rules import ACK_TOPIC, FaultAck
     from miucb_agent.faults import REFUSALS_PER_ID
-    from miucb_world.kernel.keys import Keyring, new_master_key
+    from miucb_world.kernel.keys import new_keys
     from miucb_world.kernel.security import SignedBus, monitor_verifier
 
-    master = new_master_key()
-    ring = Keyring(master, "m", ["red", "green"])
+    keys = new_keys(["red", "green"])
+    ring = keys.keyring("m")
     hub = MemoryHub()
     fb = FaultyBus(SignedBus(MemoryBus(hub), "robot:red", ring), "red", FaultSpec(), 1, KEYS,
                    team=["red", "green"], clock=FakeClock(), threaded=False)
     answers: list[tuple[FaultAck, str | None]] = []
-    verify = monitor_verifier(master, "m", ["red", "green"])
+    verify = monitor_verifier(keys.roster, "m", ["red", "green"])
     MemoryBus(hub).subscribe(KEYS.robots(ACK_TOPIC), lambda k, p, a: answers.append(
         (decode(FaultAck, p), verify(k, p, a))))
-    unsigned, control = MemoryBus(hub), SignedBus(MemoryBus(hub), "control", ring)
+    unsigned, control = MemoryBus(hub), SignedBus(MemoryBus(hub), "operator:fault", ring)
     cmd = FaultCommand(op="set", id="u1", rules=[FaultRule(drop=1.0)])
     for _ in range(REFUSALS_PER_ID + 2):  # `miucb fault` repeats a command
         unsigned.publish(KEYS.faults, encode(cmd))
@@ -412,7 +419,7 @@ def test_fault_reports_who_applied_refused_or_did_not_answer():
     out, err, code = a.report({"red", "green"}, 3.0)
     assert code == 1 and out == []
     assert err[0] == f"miucb fault: refused by green, red: {why}"
-    assert "unsigned and this mission is signed" in err[1] and "--key-file" in err[1]
+    assert "unsigned and this mission is signed" in err[1] and "--keys DIR" in err[1]
 
     a = Answers("c", verify=lambda k, p, att: "auth:forged: bad signature")
     a.take(key("red", "fault_ack"), ack("red"), None)
@@ -569,7 +576,7 @@ def test_mission_with_drops_and_delays_completes_and_confirms(tmp_path):
 
 def fault(t: Team, *argv: str, key: Path | None = None, code: int = 0
           ) -> subprocess.CompletedProcess:
-    signed = ["--key-file", str(key)] if key else []
+    signed = ["--keys", str(key)] if key else []
     # addressed to all: by the team file, which names the robots (`fault` ends once both have
     # answered); to --robots: by --mission alone (no robot list, the name is enough)
     where = ["--mission", "faults-two"] if "--robots" in argv else [str(t.team)]
@@ -583,8 +590,8 @@ def fault(t: Team, *argv: str, key: Path | None = None, code: int = 0
 def test_live_partition_then_clear_then_drop(tmp_path):
     # long enough to outlast the checks (the team is stopped after them)
     team = team_file(tmp_path, mission={"steps": 400}, planner={"iterations": 1000})
-    key = write_key_file(tmp_path / "mission.key")  # a signed mission, as `miucb up` makes
-    with Team(team, tmp_path, 1, ["red", "green"], env={"MIUCB_KEY_FILE": str(key)}) as t:
+    key = write_key_dir(tmp_path / "keys", new_keys(["red", "green"]))  # signed, as `up` makes
+    with Team(team, tmp_path, 1, ["red", "green"], keys=key) as t:
         t.start_world()
         t.start_agent("red")
         t.start_agent("green")

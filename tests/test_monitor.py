@@ -319,14 +319,14 @@ def test_monitor_reports_garbage_and_stops_on_sigint_and_sigterm(tmp_path):
 def test_record_with_the_key_keeps_only_what_verifies(tmp_path):
     from mcap.reader import make_reader
 
-    from miucb_world.kernel.keys import Keyring, new_master_key, write_key_file
+    from miucb_world.kernel.keys import new_keys, write_key_dir
     from miucb_world.kernel.security import SignedBus
 
-    master = new_master_key()
-    key_file = write_key_file(tmp_path / "m.key", master)
+    keys = new_keys(ROBOTS)
+    keys_dir = write_key_dir(tmp_path / "keys", keys)
     ep = f"tcp/127.0.0.1:{free_port()}"
     raw = ZenohBus(zenoh_config(mode="peer", listen=[ep]))  # stands in for the robots
-    signed = SignedBus(raw, "robot:red", Keyring(master, MISSION, ROBOTS))
+    signed = SignedBus(raw, "robot:red", keys.keyring(MISSION, ROBOTS, holds=["robot:red"]))
     key = f"miucb/{MISSION}/robot/red/state"
 
     def state(step: int) -> bytes:
@@ -336,7 +336,7 @@ def test_record_with_the_key_keeps_only_what_verifies(tmp_path):
 
     base, mcap = tmp_path / "record", tmp_path / "r.mcap"
     rec = spawn(cli("record", "-o", str(mcap), "--mission", MISSION, "--connect", ep,
-                    "--key-file", str(key_file), "--duration", "4"), base)
+                    "--keys", str(keys_dir), "--duration", "4"), base)
     try:
         wait_for(lambda: "recording" in text(base.with_suffix(".err")), 15, "the recorder")
         deadline = time.monotonic() + 2.5

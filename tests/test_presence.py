@@ -12,7 +12,7 @@ import signal
 import pytest
 import yaml
 
-from miucb_world.kernel.keys import write_key_file
+from miucb_world.kernel.keys import new_keys, write_key_dir
 from miucb_world.kernel.wire import Keys
 from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
 
@@ -33,8 +33,8 @@ def test_an_outsiders_token_for_a_killed_robot_stalls_nothing(tmp_path):
     team.write_text(yaml.safe_dump({**BASE, "mission": {"steps": 40, "headings": 8},
                                     "planner": {**BASE["planner"], "iterations": 300},
                                     "runtime": {"min_step_seconds": 0.2}}))
-    key = write_key_file(tmp_path / "mission.key")
-    with Team(team, tmp_path, 1, ["red", "green"], env={"MIUCB_KEY_FILE": str(key)}) as t:
+    keys = write_key_dir(tmp_path / "keys", new_keys(["red", "green"]))
+    with Team(team, tmp_path, 1, ["red", "green"], keys=keys) as t:
         t.start_world()
         t.start_agent("red")
         green = t.start_agent("green")

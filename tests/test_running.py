@@ -15,7 +15,7 @@ import time
 import pytest
 
 from deploy import running
-from miucb_world.kernel.keys import new_master_key, write_key_file
+from miucb_world.kernel.keys import new_keys, write_key_dir
 from miucb_world.kernel.zenoh_bus import free_port
 
 from .conftest import TEAMS
@@ -27,13 +27,13 @@ def test_announce_find_withdraw(tmp_path, monkeypatch):
     out = tmp_path / "out"
     out.mkdir()
     assert running.find("m") is None
-    entries = running.announce("m", "tcp/127.0.0.1:9", tmp_path / "k.key", out, ["r1", "r2"])
+    entries = running.announce("m", "tcp/127.0.0.1:9", tmp_path / "keys", out, ["r1", "r2"])
     assert (tmp_path / "run").stat().st_mode & 0o777 == 0o700
     assert entries == [tmp_path / "run" / "m.json", out / running.RUN_FILE]
     assert (out / running.RUN_FILE).stat().st_mode & 0o777 == 0o600
     for found in (running.find("m"), running.find_run(out)):  # by name, by output directory
         assert found is not None and found.endpoint == "tcp/127.0.0.1:9"
-        assert found.key_file == str((tmp_path / "k.key").resolve()) and found.pid == os.getpid()
+        assert found.keys_dir == str((tmp_path / "keys").resolve()) and found.pid == os.getpid()
         assert found.robots == ["r1", "r2"] and found.mission == "m"
     assert running.find("other") is None
     running.withdraw(entries)
@@ -50,7 +50,7 @@ def test_an_entry_whose_launcher_is_gone_is_ignored(tmp_path, monkeypatch):
     p = subprocess.Popen([sys.executable, "-c", "pass"])
     p.wait()
     (tmp_path / "m.json").write_text(
-        f'{{"mission": "m", "endpoint": "tcp/127.0.0.1:9", "pid": {p.pid}, "key_file": null}}')
+        f'{{"mission": "m", "endpoint": "tcp/127.0.0.1:9", "pid": {p.pid}, "keys_dir": null}}')
     assert not alive(p.pid) and running.find("m") is None
     (tmp_path / running.RUN_FILE).write_text((tmp_path / "m.json").read_text())
     with pytest.raises(running.NotRunning, match=f"pid {p.pid}.*no longer running"):
@@ -83,7 +83,7 @@ def test_fault_reaches_a_mission_on_another_port_and_signs_with_its_key(tmp_path
                            capture_output=True, text=True, timeout=60, env=env)
         assert p.returncode == 0, p.stderr
         assert f"127.0.0.1:{port}" in p.stdout + p.stderr  # not the team file's 7447
-        assert "no mission key" not in p.stderr  # signed with the mission's own key
+        assert "no keys" not in p.stderr  # signed with the mission's own operator key
         end = time.monotonic() + 30
         while not re.search(r"fault command set at (red|green)", out.read_text()):
             assert up.poll() is None and time.monotonic() < end, out.read_text()
@@ -110,6 +110,7 @@ def test_fault_without_the_key_is_refused_and_says_why_and_run_dir_finds_the_mis
                       planner={"iterations": 200, "rounds": 2},
                       runtime={"min_step_seconds": 0.4})  # paced: faults go in while it runs
     clean = {k: v for k, v in os.environ.items() if k not in ("MIUCB_KEY", "MIUCB_KEY_FILE")}
+    assert not any(k.startswith("MIUCB_ID") for k in clean)
     up_env = {**clean, running.RUN_DIR_ENV: str(tmp_path / "announced")}
     tool_env = {**clean, running.RUN_DIR_ENV: str(tmp_path / "elsewhere")}
     run = tmp_path / "out"
@@ -148,15 +149,15 @@ def test_fault_without_the_key_is_refused_and_says_why_and_run_dir_finds_the_mis
         p = fault("--insecure", "set", "--drop", "0.2")  # no key
         assert p.returncode == 1, (p.stdout, p.stderr)
         assert re.search(r"refused by green, red: auth:unsigned: ", p.stderr), p.stderr
-        assert "this mission is signed: give its key (--key-file FILE, or --run DIR" in p.stderr
+        assert "this mission is signed: give its keys (--keys DIR, or --run DIR" in p.stderr
         assert "applied" not in p.stdout and f"via {endpoint}" in p.stdout
 
-        other = write_key_file(tmp_path / "other.key", new_master_key())
-        p = fault("--key-file", str(other), "set", "--drop", "0.2")
+        other = write_key_dir(tmp_path / "other", new_keys(["red", "green"]))
+        p = fault("--keys", str(other), "set", "--drop", "0.2")
         assert p.returncode == 1, (p.stdout, p.stderr)
         assert "the answers of green, red do not verify with this key" in p.stderr, p.stderr
 
-        p = fault("set", "--drop", "0.2", "--duration", "1")  # DIR's key
+        p = fault("set", "--drop", "0.2", "--duration", "1")  # DIR's keys
         assert p.returncode == 0, (p.stdout, p.stderr)
         assert "applied by green, red" in p.stdout and f"via {endpoint}" in p.stdout
         assert p.stderr == ""

@@ -145,15 +145,22 @@ def planning_seconds(team: dict, iterations: int, repeats: int = 3) -> float:
 
 
 def run_team(robots: int, steps: int, iterations: int, out: Path, topology: str = "mesh",
-             robots_per_router: int = ROBOTS_PER_ROUTER, weak: bool = True) -> dict:
+             robots_per_router: int = ROBOTS_PER_ROUTER, weak: bool = True, *,
+             tag: str = "", runtime: dict | None = None, env: dict[str, str] | None = None,
+             cwd: str | None = None) -> dict:
     """One `miucb up` of a team of `robots` processes; its figures, parsed from its output and
-    sampled from /proc while it runs."""
-    team = out / f"scale-{robots}-{topology}.yaml"
+    sampled from /proc while it runs. `runtime`: team file runtime settings to add; `env`,
+    `cwd`: the launcher's environment and directory (another tree's `miucb`, say); `tag`: in
+    the names of its files."""
+    name = f"{robots}-{topology}{tag}"
+    team = out / f"scale-{name}.yaml"
     make = weak_team if weak else scale_team
     data = make(robots, steps, iterations, topology, robots_per_router)
+    if runtime:
+        data["runtime"] = {**data.get("runtime", {}), **runtime}
     team.write_text(yaml.safe_dump(data, sort_keys=False))
-    run_dir = out / f"run-{robots}-{topology}"
-    log_out, log_err = out / f"up-{robots}-{topology}.out", out / f"up-{robots}-{topology}.err"
+    run_dir = out / f"run-{name}"
+    log_out, log_err = out / f"up-{name}.out", out / f"up-{name}.err"
     links: dict[str, int] = {}  # service -> the most links it held at a sample
     wrote: dict[str, int] = {}  # pid -> bytes written by then (the last sample)
     cpu: dict[str, float] = {}  # pid -> CPU seconds used by then (the last sample)
@@ -162,7 +169,7 @@ def run_team(robots: int, steps: int, iterations: int, out: Path, topology: str 
     with open(log_out, "w") as o, open(log_err, "w") as e:
         p = subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", str(team), "--port", "0",
                               "--out", str(run_dir)], stdout=o, stderr=e,
-                             stdin=subprocess.DEVNULL, text=True)
+                             stdin=subprocess.DEVNULL, text=True, env=env, cwd=cwd)
         while p.poll() is None:
             time.sleep(0.5)
             running = "step 2/" in log_out.read_text(errors="replace")

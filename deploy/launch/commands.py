@@ -3,7 +3,7 @@
 Each checks the team file, logs to stderr with its name, opens its Zenoh session (peer mode, or
 with `zenoh.topology: routed` client of its routers; messages larger than the mission needs
 dropped, links authenticated when the team file asks) behind the signing bus when it has the
-mission key, runs the world server or the agent shell, and closes the session whatever happens.
+mission's keys, runs the world server or the agent shell, and closes the session whatever happens.
 `miucb router` is a routed team's third kind of process: a router-mode session and nothing else.
 The command line's other tools attach as clients instead (`deploy/watch/client.py`).
 """
@@ -40,26 +40,33 @@ def _logging(name: str) -> None:
                         datefmt="%H:%M:%S")
 
 
-def _keyring(args: argparse.Namespace, runtime, scenario, who: str):
-    """(the mission's Keyring from --key-file, $MIUCB_KEY_FILE or $MIUCB_KEY, or None to run
-    unsigned; why unsigned). A bad key: exit 2."""
-    from miucb_world.kernel.keys import KeyFileError, Keyring, load_master_key
+def _keyring(args: argparse.Namespace, runtime, scenario, who: str, identity: str,
+             need_private: bool = True):
+    """(the mission's Keyring holding this process's own key, from --keys DIR or $MIUCB_ID_KEY,
+    $MIUCB_ROSTER and $MIUCB_AUTHORITY, or None to run unsigned; why unsigned). Bad keys, or
+    the old single mission key: exit 2."""
+    from miucb_world.kernel.keys import KeyFileError, key_paths, load_keyring, old_key_error
 
     if getattr(args, "insecure", False) or runtime.insecure:
         return None, "insecure: team traffic is neither signed nor verified"
     try:
-        master = load_master_key(getattr(args, "key_file", None))
+        why = old_key_error({}, getattr(args, "key_file", None))
+        if why:
+            raise KeyFileError(why)
+        paths = key_paths(identity, getattr(args, "keys", None))
+        if paths is None:
+            if runtime.zenoh_auth:
+                raise KeyFileError("runtime.zenoh_auth needs the mission's keys (--keys DIR, "
+                                   "or $MIUCB_ID_KEY, $MIUCB_ROSTER and $MIUCB_AUTHORITY)")
+            return None, ("no keys (--keys DIR, or $MIUCB_ID_KEY, $MIUCB_ROSTER and "
+                          "$MIUCB_AUTHORITY): team traffic is neither signed nor verified")
+        ring = load_keyring(paths, identity, args.mission or scenario.name,
+                            [r.id for r in scenario.robots], need_private=need_private)
+        if runtime.zenoh_auth:
+            ring.zenoh_credentials(identity)  # the link key is there: say so now if not
     except KeyFileError as e:
         print(f"miucb {who}: {e}", file=sys.stderr)
         raise SystemExit(2) from None
-    if master is None:
-        if runtime.zenoh_auth:
-            print(f"miucb {who}: runtime.zenoh_auth needs the mission key (--key-file, "
-                  "$MIUCB_KEY_FILE or $MIUCB_KEY)", file=sys.stderr)
-            raise SystemExit(2)
-        return None, ("no mission key (--key-file, $MIUCB_KEY_FILE or $MIUCB_KEY): team "
-                      "traffic is neither signed nor verified")
-    ring = Keyring(master, args.mission or scenario.name, [r.id for r in scenario.robots])
     return ring, ""
 
 
@@ -116,7 +123,9 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     scenario, deploy, runtime = load_team(args.teamfile)
     _logging(args.name)
-    keyring, _ = _keyring(args, runtime, scenario, "router")
+    # a router signs nothing (it holds no private key); with runtime.zenoh_auth it presents
+    # the world's link credentials: it is the mission's infrastructure
+    keyring, _ = _keyring(args, runtime, scenario, "router", "world", need_private=False)
     exit_on_sigterm()
     die_with_supervisor()
     listen = args.listen or world_endpoint(deploy)
@@ -124,7 +133,6 @@ def cmd_router(args: argparse.Namespace) -> int:
     # no gossip: the routers link where they are told; clients never gossip anyway
     cfg = zenoh_config(mode="router", listen=[listen], connect=links, gossip=False,
                        lease_ms=runtime.lease_ms)
-    # a router presents the world's credentials: it is the mission's infrastructure
     forget_auth = _secure_config(cfg, scenario, keyring, runtime, "world")
     try:
         bus = ZenohBus(cfg)
@@ -154,7 +162,7 @@ def cmd_world(args: argparse.Namespace) -> int:
 
     scenario, deploy, runtime = load_team(args.teamfile, args.clock)
     _logging("world")
-    keyring, unsigned = _keyring(args, runtime, scenario, "world")
+    keyring, unsigned = _keyring(args, runtime, scenario, "world", "world")
     exit_on_sigterm()
     die_with_supervisor()
     mode = _mode(args, deploy)
@@ -219,6 +227,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from miucb_agent.faults import FaultyBus
     from miucb_agent.policies import POLICIES
     from miucb_agent.shell import AgentShell, WorldGone
+    from miucb_agent.world_link import Revoked
     from miucb_world.kernel.wire import Keys
     from miucb_world.kernel.zenoh_bus import exit_on_sigterm, open_bus, zenoh_config
     from miucb_world.supervisor import die_with_supervisor
@@ -234,8 +243,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
         threading.Thread(target=warm_up, args=(scenario, args.robot),
                          name="kernel-warm-up", daemon=True).start()
     _logging(args.robot)
-    keyring, unsigned = _keyring(args, runtime, scenario, "agent")
     identity = f"robot:{args.robot}"
+    keyring, unsigned = _keyring(args, runtime, scenario, "agent", identity)
     exit_on_sigterm()
     die_with_supervisor()
     connect = args.connect or [world_endpoint(deploy)]
@@ -254,13 +263,17 @@ def cmd_agent(args: argparse.Namespace) -> int:
     except BaseException:  # SIGTERM while it waits for a router
         forget_auth()
         raise
+    signing = bus if hasattr(bus, "on_revoked") else None
     try:
         team = [r.id for r in scenario.robots]  # faults on what this robot hears (outermost)
         bus = FaultyBus(bus, args.robot, FaultSpec.from_section(deploy.get("faults")), args.seed,
                         Keys(args.mission or scenario.name), team=team)
-        AgentShell(scenario, args.robot, args.seed, bus, args.mission or scenario.name,
-                   runtime, rejoin=args.rejoin).run()
-    except WorldGone as e:
+        shell = AgentShell(scenario, args.robot, args.seed, bus, args.mission or scenario.name,
+                           runtime, rejoin=args.rejoin)
+        if signing is not None:  # a newer roster: a revoked teammate is gone, or we are
+            signing.on_revoked(shell.on_revoked)
+        shell.run()
+    except (WorldGone, Revoked) as e:
         print(f"miucb agent {args.robot}: {e}", file=sys.stderr)
         return 1
     finally:

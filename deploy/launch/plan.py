@@ -22,9 +22,25 @@ from deploy.teamfile import (
     find_team_file,
     parse_deploy,
 )
+from miucb_world.kernel.keys import ENV_ID_KEY, ENV_LINK_KEY, KeyPaths, robot_identity
 from miucb_world.kernel.scenario import ScenarioError, load_team_file, runtime_spec
 from miucb_world.progress import EVENTS_FILE
 from miucb_world.world import check_targets_fit
+
+
+def child_keys(plan: Plan, name: str) -> dict[str, str]:
+    """The environment that hands child `name` its keys: the path of its own private key (the
+    world's, a robot's; a router holds none), the roster's and the authority's public key's;
+    never the authority's private key nor another process's key."""
+    if plan.keys_dir is None:
+        return {}
+    identity = "world" if name == WORLD else robot_identity(name)
+    env = KeyPaths.in_dir(plan.keys_dir, identity).environment()
+    if name != WORLD and name not in plan.robots:  # a router: signs nothing
+        env.pop(ENV_ID_KEY)
+    if not plan.link_key:
+        env.pop(ENV_LINK_KEY, None)
+    return env
 
 
 def with_port(endpoint: str, port: int) -> str:
@@ -64,7 +80,9 @@ class Plan:
     endpoint: str
     out_dir: Path
     services: dict[str, ServiceSpec]
-    key_file: Path | None = None  # the mission key, passed to every child in $MIUCB_KEY_FILE
+    keys_dir: Path | None = None  # the mission's keys (miucb keys new): each child gets its own
+    #                               key's path, the roster's and authority.pub's (environment)
+    link_key: bool = False  # runtime.zenoh_auth: the children also get DIR/link.key's path
     insecure: bool = False  # --insecure: children run with --insecure (runtime.insecure: the
     #                         children read it from the team file themselves)
     ran: str = ""  # the scenario as JSON, kept in out_dir so that the run explains itself

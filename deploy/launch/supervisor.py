@@ -28,6 +28,7 @@ from deploy.launch.plan import (
     CommandFor,
     Plan,
     chaos_schedule,
+    child_keys,
     default_command,
     describe_status,
     read_results,
@@ -35,6 +36,13 @@ from deploy.launch.plan import (
 )
 from deploy.teamfile import WORLD
 from miucb_agent.reconcile import SETTLE
+from miucb_world.kernel.keys import (
+    ENV_AUTHORITY,
+    ENV_ID_KEY,
+    ENV_LINK_KEY,
+    ENV_ROSTER,
+    OLD_ENV,
+)
 from miucb_world.progress import ProgressTail
 from miucb_world.supervisor import SUPERVISOR_ENV
 
@@ -150,9 +158,10 @@ class Launcher:
     def _start(self, name: str, rejoin: bool, why: str = "") -> None:
         argv = self.command_for(self.plan, name, rejoin)
         env = {**os.environ, "PYTHONUNBUFFERED": "1", SUPERVISOR_ENV: str(os.getpid())}
-        env.pop("MIUCB_KEY", None)  # never the key itself in a child's environment
-        if self.plan.key_file is not None:  # the key's path, in the environment, never argv
-            env["MIUCB_KEY_FILE"] = str(self.plan.key_file)
+        for k in (*OLD_ENV, ENV_ID_KEY, ENV_ROSTER, ENV_AUTHORITY, ENV_LINK_KEY):
+            env.pop(k, None)  # never the old single key, nor keys inherited from our caller
+        if self.plan.keys_dir is not None:  # its own key's path, in the environment, never argv
+            env.update(child_keys(self.plan, name))
         env.update(self.plan.services[name].environment)
         popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                  stderr=subprocess.PIPE, env=env, start_new_session=True)

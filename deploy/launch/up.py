@@ -1,4 +1,4 @@
-"""`miucb up`, the command: the plan and its mission key, the run announced where the tools find
+"""`miucb up`, the command: the plan and its mission's keys, the run announced where the tools find
 it (`deploy/running.py`), the launcher run with the terminal's signals as stop requests, the
 results table and the exit status."""
 
@@ -14,7 +14,14 @@ from typing import IO
 from deploy.launch.plan import Plan, make_plan
 from deploy.launch.supervisor import Launcher, Outcome
 from deploy.running import RAN, announce, withdraw
-from miucb_world.kernel.keys import KeyFileError, read_key_file, write_key_file
+from miucb_world.kernel.keys import (
+    KeyFileError,
+    KeyPaths,
+    load_keyring,
+    new_keys,
+    robot_identity,
+    write_key_dir,
+)
 from miucb_world.kernel.scenario import ScenarioError, load_team_file, runtime_spec
 from miucb_world.results import format_metrics
 
@@ -33,28 +40,36 @@ def supervise(launcher: Launcher) -> Outcome:
             signal.signal(s, h)
 
 
-def mission_key(plan: Plan, key_file: str | Path | None, insecure: bool) -> Plan:
-    """Secure by default: the plan with its mission key file, `key_file` if given (checked),
-    else a new random key written 0600 to DIR/mission.key (replacing an older run's). None
-    with `insecure` or the team file's `runtime.insecure`. Raises KeyFileError."""
+def mission_keys(plan: Plan, keys_dir: str | Path | None, insecure: bool) -> Plan:
+    """Secure by default: the plan with its mission's keys directory, `keys_dir` if given
+    (checked: its roster verifies and holds a key for the world and every robot), else new keys
+    written to DIR/keys (replacing an older run's). None with `insecure` or the team file's
+    `runtime.insecure`. Raises KeyFileError."""
     _, sections = load_team_file(plan.teamfile)
-    if insecure or runtime_spec(sections, plan.teamfile).insecure:
-        return replace(plan, key_file=None, insecure=insecure)
-    if key_file is not None:
-        read_key_file(key_file)  # a bad key is bad input: say so now, not in every child
-        return replace(plan, key_file=Path(key_file).resolve())
-    path = write_key_file(plan.out_dir / "mission.key", overwrite=True)
-    return replace(plan, key_file=path.resolve())
+    runtime = runtime_spec(sections, plan.teamfile)
+    if insecure or runtime.insecure:
+        return replace(plan, keys_dir=None, insecure=insecure)
+    if keys_dir is not None:
+        d = Path(keys_dir).resolve()
+        for identity in ("world", *(robot_identity(r) for r in plan.robots)):
+            # bad keys are bad input: say so now, not in every child
+            load_keyring(KeyPaths.in_dir(d, identity), identity, plan.scenario, plan.robots)
+    else:
+        d = write_key_dir(plan.out_dir / "keys", new_keys(plan.robots), overwrite=True).resolve()
+    if runtime.zenoh_auth and not (d / "link.key").exists():
+        raise KeyFileError(f"{d}: no link.key, which runtime.zenoh_auth needs")
+    return replace(plan, keys_dir=d, link_key=runtime.zenoh_auth)
 
 
 def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str | None = None,
-           timeout: float | None = None, *, key_file: str | None = None, insecure: bool = False,
+           timeout: float | None = None, *, keys: str | None = None, insecure: bool = False,
            out: IO[str] | None = None, err: IO[str] | None = None,
            **launcher_options) -> int:
     """`miucb up`: the whole command; returns the exit status. Options go to `Launcher`.
 
-    Secure by default (see `mission_key`): every child gets the mission key's path in
-    $MIUCB_KEY_FILE and signs and verifies all team traffic."""
+    Secure by default (see `mission_keys`): every child gets the path of its own private key
+    ($MIUCB_ID_KEY), of the roster and of the authority's public key, signs with its key and
+    verifies all team traffic against the roster."""
     out = out if out is not None else sys.stdout
     err = err if err is not None else sys.stderr
     try:
@@ -70,7 +85,7 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
               f"({e.strerror or e})", file=err)
         return 2
     try:
-        plan = mission_key(plan, key_file, insecure)
+        plan = mission_keys(plan, keys, insecure)
     except (KeyFileError, OSError) as e:
         print(f"miucb: {e}", file=err)
         return 2
@@ -79,9 +94,10 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
              "their clients" if plan.routers else f"world on {plan.endpoint}")
     launcher.say(f"team {plan.scenario} seed {plan.seed}: {where}, "
                  f"output in {plan.out_dir}/, services {', '.join(plan.services)}")
-    launcher.say(f"team traffic signed with the mission key {plan.key_file}" if plan.key_file
+    launcher.say(f"team traffic signed, a key per process, keys in {plan.keys_dir}"
+                 if plan.keys_dir
                  else "INSECURE: team traffic is neither signed nor verified")
-    entries = announce(plan.scenario, plan.endpoint, plan.key_file, plan.out_dir,
+    entries = announce(plan.scenario, plan.endpoint, plan.keys_dir, plan.out_dir,
                        list(plan.robots), plan.teamfile)
     try:
         outcome = supervise(launcher)
@@ -95,4 +111,4 @@ def run_up(teamfile: str, seed: int = 1, port: int | None = None, out_dir: str |
     return outcome.code
 
 
-__all__ = ["mission_key", "run_up", "supervise"]
+__all__ = ["mission_keys", "run_up", "supervise"]

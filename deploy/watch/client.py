@@ -78,7 +78,7 @@ class Target:
     endpoints: list[str]
     mission: str | None
     robots: list[str] | None
-    key_file: str | None = None  # the running `up`'s mission key, when it was found
+    keys_dir: str | None = None  # the running `up`'s keys directory, when it was found
     grid: tuple[int, float] | None = None  # the team file's map: width in cells, cell size (m)
     team_file: str | None = None  # the team file given, else the one the running `up` runs
 
@@ -87,11 +87,11 @@ def attach_target(team: str | None, connect: list[str] | None, mission: str | No
                   run: str | None = None) -> Target:
     """Where to attach: `--connect` endpoints; else the running `miucb up` whose output
     directory is `run` (`--run DIR`), or where a running `up` of the mission announced itself
-    (`deploy/running.py`: its endpoint, whatever `--port` it was given, and its key file); else
-    the team file's `zenoh.world_endpoint`, else the default. The mission from `--mission`,
-    else the team's scenario name, else the run's, else none (all missions). A bad team file
-    exits 2, as for every command; a `run` with no running `up` raises NotRunning, one of
-    another mission than the one given OtherMission."""
+    (`deploy/running.py`: its endpoint, whatever `--port` it was given, and its keys
+    directory); else the team file's `zenoh.world_endpoint`, else the default. The mission
+    from `--mission`, else the team's scenario name, else the run's, else none (all missions).
+    A bad team file exits 2, as for every command; a `run` with no running `up` raises
+    NotRunning, one of another mission than the one given OtherMission."""
     from deploy.running import OtherMission, Running, find, find_run
 
     robots = team_file = None
@@ -115,14 +115,14 @@ def attach_target(team: str | None, connect: list[str] | None, mission: str | No
         robots = robots or up.robots
     elif not endpoints and mission:
         up = find(mission)
-    key_file = None
+    keys_dir = None
     if up is not None:
-        key_file = up.key_file
+        keys_dir = up.keys_dir
         endpoints = endpoints or [up.endpoint]
         team_file = team_file or up.team_file
     if not endpoints and team_endpoint:
         endpoints = [team_endpoint]
-    return Target(endpoints or [DEFAULT_ENDPOINT], mission, robots, key_file, grid, team_file)
+    return Target(endpoints or [DEFAULT_ENDPOINT], mission, robots, keys_dir, grid, team_file)
 
 
 def mission_keyexpr(mission: str | None) -> str:

@@ -62,6 +62,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     def common(q, suppress: bool) -> None:
         security_arguments(q, suppress)
         d = {"default": argparse.SUPPRESS} if suppress else {}
+        q.add_argument("--operator", metavar="NAME", help="the operator whose key in --keys DIR "
+                       "signs the command (default fault: operator:fault)",
+                       **(d or {"default": "fault"}))
         q.add_argument("--mission", help="mission name (default: the team file's scenario)", **d)
         q.add_argument("--connect", metavar="ENDPOINT", action="append", type=endpoint,
                        help="Zenoh endpoint to connect to, repeatable (default: the team file's "
@@ -165,11 +168,13 @@ def command_json(cmd: FaultCommand) -> str:
 
 # what to do about a refusal, by the kind of error the robots gave (ProtocolError.kind)
 _HINTS = {
-    "auth:unsigned": "the command went out unsigned and this mission is signed: give its key "
-                     "(--key-file FILE, or --run DIR, the output directory of its 'miucb up')",
-    "auth:forged": "the key is not this mission's: give the running mission's key (--key-file "
-                   "FILE, or --run DIR)",
-    "auth:wrong-sender": "the mission does not take commands from this identity",
+    "auth:unsigned": "the command went out unsigned and this mission is signed: give its keys "
+                     "(--keys DIR, or --run DIR, the output directory of its 'miucb up')",
+    "auth:forged": "the keys are not this mission's: give the running mission's keys (--keys "
+                   "DIR, or --run DIR)",
+    "auth:wrong-sender": "the mission does not take commands from this identity (an operator "
+                         "with the fault role signs them)",
+    "auth:revoked": "this operator's key is revoked in the mission's roster",
     "auth:replayed": "the robots' clocks and this machine's differ by more than the replay "
                      "window (60 s)",
 }
@@ -260,8 +265,8 @@ def send_command(cmd: FaultCommand, endpoints: Sequence[str], mission: str, *,
     open it for `wait` seconds, publish `repeats` times (BLOCK) over `spread` seconds so that a
     fresh session's first publication is not lost (injectors apply one id once), then wait up
     to `ack_wait` seconds for every addressed robot's answer (`Answers`), close.
-    `wrap` wraps the session's bus for publishing (to sign as the mission's "control"
-    identity, say); `verify(key, payload, attachment)` checks the answers' signatures (they are
+    `wrap` wraps the session's bus for publishing (to sign as the mission's fault-role
+    operator, say); `verify(key, payload, attachment)` checks the answers' signatures (they are
     taken from the plain session, so an answer that does not verify is seen and said).
     Returns an exit status (0 applied by every addressed robot, 1 otherwise: unreachable,
     refused, unverified or unanswered)."""

@@ -3,21 +3,26 @@ identity's key (see :mod:`miucb_world.kernel.keys`), and every one it receives i
 it touches state.
 
 Signatures. :class:`SignedBus` wraps any :class:`~miucb_world.kernel.bus.Bus`. It signs every
-publication and query it sends, and every reply it serves, with its identity's key, over (kind,
-key expression, sender, sequence number, payload); replies also bind the query's (sender,
-sequence), so a reply cannot be replayed to another query. The signature travels in the Zenoh
-attachment of publications and queries; the Bus interface has no reply attachments, so a reply
-carries it in a small envelope in front of the payload (only `SignedBus` ever sees it).
+publication and query it sends, and every reply it serves, with its identity's own Ed25519
+private key, over a SHA-256 digest of (kind, key expression, sender, sequence number, payload);
+replies also bind the query's (sender, sequence), so a reply cannot be replayed to another
+query. Receivers verify with the sender's public key from the mission's signed roster. The
+signature travels in the Zenoh attachment of publications and queries; the Bus interface has no
+reply attachments, so a reply carries it in a small envelope in front of the payload (only
+`SignedBus` ever sees it).
 Inbound, it verifies before the application's handler runs and rejects, counts and logs
 (once per kind):
 
 * ``auth:oversize``: a payload over the size limit (checked first, before any hashing);
 * ``auth:unsigned``: no attachment, or not one of ours;
 * ``auth:wrong-sender``: the claimed sender may not write there (``robot/<id>/...`` only from
-  robot ``<id>``, ``world/...`` only from the world, ``control/...`` only from the operator;
+  robot ``<id>``, ``world/...`` only from the world, ``control/...`` only from an
+  operator with the fault role;
   ``world/step/<r>`` may be queried only by robot ``<r>``; a robot's outbox and belief only by
-  the team's robots), or is not a member of the team at all;
-* ``auth:forged``: the HMAC does not verify with the claimed sender's derived key;
+  the team's robots), or is not in the roster at all;
+* ``auth:revoked``: the claimed sender is revoked in the newest roster this process holds;
+* ``auth:forged``: the signature does not verify with the claimed sender's public key (say, a
+  message signed with red's key that claims to be green or the world);
 * ``auth:replayed``: a (sender, sequence number) already seen, older than the replay window
   behind the newest one seen from that sender, or more than the window away from this host's
   clock.
@@ -27,6 +32,11 @@ microseconds (``max(last + 1, now_us)``), so a restarted process (``--rejoin``, 
 carries on above everything it signed before. Hosts' clocks must agree to within the replay
 window (:data:`REPLAY_WINDOW_S`, 60 s).
 
+Revocation. Every SignedBus also listens on ``control/roster`` for a newer roster (serial
+higher than its own) signed by the mission's authority (``miucb keys revoke``), takes it, and
+from then on refuses the revoked identities' messages; one that does not verify is counted as
+``auth:roster``; an older or equal one is ignored.
+
 Liveliness tokens are not signed (Zenoh gives them no attachment), so a token alone never
 makes a robot present (docs/security.md).
 """
@@ -34,7 +44,6 @@ makes a robot present (docs/security.md).
 from __future__ import annotations
 
 import hashlib
-import hmac
 import logging
 import struct
 import threading
@@ -42,8 +51,11 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable
 
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
 from .bus import Bus, Declaration, LivelinessHandler, ServeHandler, SubscribeHandler
-from .keys import Keyring
+from .keys import MAX_ROSTER, KeyFileError, Keyring, Roster
 from .wire import MAX_PAYLOAD, ProtocolError
 
 log = logging.getLogger("miucb.security")
@@ -52,10 +64,11 @@ REPLAY_WINDOW_S = 60.0
 MAX_REPLY = 64 << 20  # a belief snapshot of a 4,000,000-cell map
 MAX_SENDER = 64
 
-_MAGIC = b"MIUCBSIG1"
-_REPLY_MAGIC = b"MIUCBREP1"
-_DOMAIN = b"miucb-sig/1\x00"
-_MAC = 32
+_MAGIC = b"MIUCBSIG2"
+_REPLY_MAGIC = b"MIUCBREP2"
+_DOMAIN = b"miucb-sig/2\x00"
+_SIG = 64
+ROSTER_TOPIC = "control/roster"
 _PUB, _QUERY, _REPLY = b"P", b"Q", b"R"
 
 
@@ -73,9 +86,11 @@ def next_seq() -> int:
         return _seq_last
 
 
-def _mac(key: bytes, kind: bytes, keyexpr: str, sender: str, seq: int, payload: bytes | None,
-         bound: tuple[str, int] | None = None) -> bytes:
-    h = hmac.new(key, _DOMAIN, hashlib.sha256)
+def digest(kind: bytes, keyexpr: str, sender: str, seq: int, payload: bytes | None,
+           bound: tuple[str, int] | None = None) -> bytes:
+    """What is signed: the domain and a SHA-256 digest of the message's fields (so a large
+    payload is hashed once, never copied to be signed)."""
+    h = hashlib.sha256(_DOMAIN)
     k = keyexpr.encode()
     s = sender.encode()
     body = payload or b""
@@ -86,16 +101,22 @@ def _mac(key: bytes, kind: bytes, keyexpr: str, sender: str, seq: int, payload: 
         h.update(struct.pack(">B", len(b)) + b + struct.pack(">Q", bound[1]))
     h.update(struct.pack(">Q", len(body)))
     h.update(body)
-    return h.digest()
+    return _DOMAIN + h.digest()
 
 
-def make_attachment(kind: bytes, sender: str, seq: int, mac: bytes) -> bytes:
+def sign(key: Ed25519PrivateKey, kind: bytes, keyexpr: str, sender: str, seq: int,
+         payload: bytes | None, bound: tuple[str, int] | None = None) -> bytes:
+    """The 64-byte Ed25519 signature of one message."""
+    return key.sign(digest(kind, keyexpr, sender, seq, payload, bound))
+
+
+def make_attachment(kind: bytes, sender: str, seq: int, sig: bytes) -> bytes:
     s = sender.encode()
-    return _MAGIC + kind + struct.pack(">B", len(s)) + s + struct.pack(">Q", seq) + mac
+    return _MAGIC + kind + struct.pack(">B", len(s)) + s + struct.pack(">Q", seq) + sig
 
 
 def parse_attachment(att: bytes | None) -> tuple[bytes, str, int, bytes] | None:
-    """(kind, sender, seq, mac) of one of our attachments, or None."""
+    """(kind, sender, seq, signature) of one of our attachments, or None."""
     if att is None or len(att) > 256 or not att.startswith(_MAGIC):
         return None
     i = len(_MAGIC)
@@ -104,12 +125,12 @@ def parse_attachment(att: bytes | None) -> tuple[bytes, str, int, bytes] | None:
         n = att[i + 1]
         sender = att[i + 2:i + 2 + n].decode()
         (seq,) = struct.unpack(">Q", att[i + 2 + n:i + 10 + n])
-        mac = att[i + 10 + n:]
+        sig = att[i + 10 + n:]
     except (IndexError, UnicodeDecodeError, struct.error):
         return None
-    if kind not in (_PUB, _QUERY, _REPLY) or len(mac) != _MAC or not 0 < n <= MAX_SENDER:
+    if kind not in (_PUB, _QUERY, _REPLY) or len(sig) != _SIG or not 0 < n <= MAX_SENDER:
         return None
-    return kind, sender, seq, mac
+    return kind, sender, seq, sig
 
 
 def wrap_reply(att: bytes, payload: bytes) -> bytes:
@@ -201,18 +222,22 @@ class Verifier:
         parsed = parse_attachment(att)
         if parsed is None or parsed[0] != kind:
             raise ProtocolError("auth:unsigned", f"no valid signature on {key}")
-        _, sender, seq, mac = parsed
-        secret = self.keyring.key(sender)
-        if secret is None:
+        _, sender, seq, sig = parsed
+        public = self.keyring.public_key(sender)
+        if public is None:
             raise ProtocolError("auth:wrong-sender", f"unknown sender {sender!r} on {key}")
         if kind == _QUERY:
             allowed = self.keyring.may_query(sender, key)
         else:
-            allowed = self.keyring.owner(key) == sender
+            allowed = self.keyring.may_write(sender, key)
         if not allowed:
             raise ProtocolError("auth:wrong-sender", f"{sender} may not write to {key}")
-        if not hmac.compare_digest(mac, _mac(secret, kind, key, sender, seq, payload, bound)):
-            raise ProtocolError("auth:forged", f"bad signature of {sender} on {key}")
+        if self.keyring.revoked(sender):  # before the signature: a revoked key costs no verify
+            raise ProtocolError("auth:revoked", f"{sender} is revoked (on {key})")
+        try:
+            public.verify(sig, digest(kind, key, sender, seq, payload, bound))
+        except InvalidSignature:
+            raise ProtocolError("auth:forged", f"bad signature of {sender} on {key}") from None
         if window is not None:
             why = window.accept(sender, seq, key=key)
             if why is not None:
@@ -229,12 +254,13 @@ class Verifier:
         return None
 
 
-def monitor_verifier(master: bytes, mission: str | None = None,
+def monitor_verifier(roster: Roster, mission: str | None = None,
                      robots: Iterable[str] | None = None
                      ) -> Callable[[str, bytes | None, bytes | None], str | None]:
-    """`verify(key, payload, attachment)` for `miucb monitor --key-file`: None for a genuine
-    signed publication, else why not (unsigned, forged, replayed, wrong sender). Without
-    `mission`, each key's mission is the chunk after ``miucb/``."""
+    """`verify(key, payload, attachment)` for `miucb monitor --keys DIR`: None for a genuine
+    signed publication, else why not (unsigned, forged, replayed, wrong sender, revoked).
+    Without `mission`, each key's mission is the chunk after ``miucb/``; it checks against
+    `roster` (the one it started with)."""
     verifiers: dict[str, tuple[Verifier, ReplayWindow]] = {}
 
     def verify(key: str, payload: bytes | None, att: bytes | None) -> str | None:
@@ -247,7 +273,7 @@ def monitor_verifier(master: bytes, mission: str | None = None,
         if m not in verifiers:
             if len(verifiers) > 1000:
                 return "too many missions"
-            v = Verifier(Keyring(master, m, robots))
+            v = Verifier(Keyring(roster, m, robots))
             verifiers[m] = (v, v.window())
         v, w = verifiers[m]
         return v.check_sample(key, payload, att, w)
@@ -258,7 +284,8 @@ def monitor_verifier(master: bytes, mission: str | None = None,
 class SignedBus:
     """A Bus that signs what it sends and verifies what it receives (see the module doc).
 
-    `identity` is ``"world"``, ``"control"`` or ``"robot:<id>"``; `on_reject(ProtocolError)` is
+    `identity` is ``"world"``, ``"robot:<id>"`` or ``"operator:<name>"``, whose private key
+    `keyring` must hold; `on_reject(ProtocolError)` is
     called for each rejected message (on a Zenoh thread; it must be quick and thread-safe);
     without it the bus logs each kind once itself. Rejections are also counted here
     (:meth:`rejections`)."""
@@ -266,10 +293,10 @@ class SignedBus:
     def __init__(self, inner: Bus, identity: str, keyring: Keyring, *,
                  on_reject: RejectHandler | None = None, max_payload: int = MAX_PAYLOAD,
                  max_reply: int = MAX_REPLY, window_s: float = REPLAY_WINDOW_S):
-        key = keyring.key(identity)
-        if key is None:
-            raise ValueError(f"{identity!r} is not an identity of this mission "
-                             f"({', '.join(keyring.identities)})")
+        key = keyring.private_key(identity)
+        if key is None or keyring.public_key(identity) is None:
+            raise ValueError(f"{identity!r} is not an identity of this mission whose key this "
+                             f"process holds ({', '.join(keyring.identities)})")
         self.inner = inner
         self.identity = identity
         self.keyring = keyring
@@ -280,6 +307,8 @@ class SignedBus:
         self._key = key
         self._lock = threading.Lock()
         self._rejected: dict[str, int] = {}
+        self._on_revoked: list[Callable[[frozenset[str]], None]] = []
+        self._roster_decl = inner.subscribe(keyring.root + ROSTER_TOPIC, self._on_roster)
 
     def __repr__(self) -> str:
         return f"<SignedBus {self.identity} over {self.inner!r}>"
@@ -304,8 +333,39 @@ class SignedBus:
     def _sign(self, kind: bytes, key: str, payload: bytes | None,
               bound: tuple[str, int] | None = None) -> tuple[int, bytes]:
         seq = next_seq()
-        mac = _mac(self._key, kind, key, self.identity, seq, payload, bound)
-        return seq, make_attachment(kind, self.identity, seq, mac)
+        sig = sign(self._key, kind, key, self.identity, seq, payload, bound)
+        return seq, make_attachment(kind, self.identity, seq, sig)
+
+    # -- revocation
+    def on_revoked(self, handler: Callable[[frozenset[str]], None]) -> None:
+        """`handler(identities)` is called (on the bus's thread; it must only hand over) with
+        the identities each newer roster revokes."""
+        self._on_revoked.append(handler)
+
+    def _on_roster(self, key: str, payload: bytes, _att: bytes | None) -> None:
+        if len(payload) > MAX_ROSTER:
+            self._reject(ProtocolError("auth:oversize", f"a roster of {len(payload)} bytes"))
+            return
+        ring = self.keyring
+        try:
+            new = Roster.parse(payload, ring.roster.authority, "the roster on " + key)
+        except KeyFileError as e:
+            self._reject(ProtocolError("auth:roster", str(e)))
+            return
+        if new.serial <= ring.roster.serial:
+            return  # one we hold already (re-published), or older: nothing to do
+        try:
+            revoked = ring.update(new)
+        except KeyFileError:
+            return  # a concurrent update took a newer one
+        log.warning("roster serial %d taken%s", new.serial,
+                    f": revoked {', '.join(sorted(revoked))}" if revoked else "")
+        if revoked:
+            for h in self._on_revoked:
+                try:
+                    h(revoked)
+                except Exception:  # noqa: BLE001 - a listener must never break delivery
+                    log.exception("revocation handler failed")
 
     # -- Bus
     def publish(self, key: str, payload: bytes, reliable: bool = True,
@@ -322,8 +382,11 @@ class SignedBus:
         `miucb fault` why it ignored an unsigned command); it runs on the bus's thread and
         must only hand over."""
         window = self.verifier.window()
+        roster_key = self.keyring.root + ROSTER_TOPIC
 
         def verified(key: str, payload: bytes, att: bytes | None) -> None:
+            if key == roster_key:  # signed by the authority, and taken by `_on_roster`
+                return
             try:
                 self.verifier.check(_PUB, key, payload, att, window, max_bytes=self.max_payload)
             except ProtocolError as e:
@@ -392,7 +455,7 @@ class SignedBus:
         return c
 
     def close(self) -> None:
-        self.inner.close()
+        self.inner.close()  # (the roster subscription goes with the session)
 
     @property
     def closed(self) -> bool:
@@ -406,6 +469,7 @@ class SignedBus:
 
 
 __all__ = [
-    "MAX_REPLY", "REPLAY_WINDOW_S", "ReplayWindow", "SignedBus", "Verifier", "make_attachment",
-    "monitor_verifier", "next_seq", "parse_attachment", "unwrap_reply", "wrap_reply",
+    "MAX_REPLY", "REPLAY_WINDOW_S", "ROSTER_TOPIC", "ReplayWindow", "SignedBus", "Verifier",
+    "digest", "make_attachment", "monitor_verifier", "next_seq", "parse_attachment", "sign",
+    "unwrap_reply", "wrap_reply",
 ]
