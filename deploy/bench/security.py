@@ -21,7 +21,6 @@ import hmac
 import math
 import os
 import secrets
-import statistics
 import struct
 import subprocess
 import tempfile
@@ -90,19 +89,20 @@ def _hmac_costs(key: str, sender: str, seq: int, payload: bytes) -> tuple[float,
 
 
 def _per_call_us(fn: Callable[[], object], seconds: float = 0.3) -> float:
-    """Median over 5 runs of the mean time of one call, in microseconds."""
+    """The best of 7 runs of the mean time of one call, in microseconds (the least disturbed
+    by whatever else runs on the machine, as `timeit` advises)."""
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < 0.05:  # warm up, and size the runs
         fn()
         n += 1
     reps = max(50, int(n * seconds / 0.05 / 5))
     runs = []
-    for _ in range(5):
+    for _ in range(7):
         t = time.perf_counter()
         for _ in range(reps):
             fn()
         runs.append((time.perf_counter() - t) / reps * 1e6)
-    return statistics.median(runs)
+    return min(runs)
 
 
 def message_costs() -> list[tuple[str, int, float, float]]:
@@ -152,7 +152,7 @@ def run_security(sizes: tuple[int, ...] = SIZES, steps: int = 10, iterations: in
 
     modes = MODES if modes is None else modes
     print(f"sign and verify per message (cryptography {cryptography.__version__}, this "
-          "process, one core; median of 5 runs):", flush=True)
+          "process, one core; the best of 7 runs):", flush=True)
     print(f"{'mode':>12}{'bytes':>7}{'sign us':>9}{'verify us':>11}")
     for mode, n, s, v in message_costs():
         print(f"{mode:>12}{n:>7}{s:>9.1f}{v:>11.1f}", flush=True)

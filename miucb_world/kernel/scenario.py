@@ -428,12 +428,12 @@ class RuntimeSpec(_Strict):
         "restarting) before it gives up")
     lease_ms: int = Field(2000, ge=100, description="Zenoh lease: how soon a hung peer is gone")
     insecure: bool = Field(
-        False, description="debugging only: do not sign nor verify team traffic (no mission "
-        "key); by default every message is signed with the mission key (docs/security.md)")
+        False, description="debugging only: do not sign nor verify team traffic (no keys); by "
+        "default every message is signed with its sender's own key (docs/security.md)")
     zenoh_auth: bool = Field(
         False, description="also require Zenoh user/password authentication on every link, "
-        "with credentials derived from the mission key: a process without the key cannot even "
-        "connect (monitors then need --key-file)")
+        "with credentials derived from the keys directory's link.key: a process without it "
+        "cannot even connect (nor can monitor, record and fault: they present none)")
 
 
 def runtime_spec(deploy: dict, source: str = "<team file>") -> RuntimeSpec:
