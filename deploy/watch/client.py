@@ -27,7 +27,7 @@ if TYPE_CHECKING:
 RETRY = 0.5  # seconds between two tries to open the session
 
 Verify = Callable[[str, bytes, "bytes | None"], "str | None"]
-"""verify(key, payload, attachment) with a mission key: None for a genuine signed message, else
+"""verify(key, payload, attachment) with the mission's keys: None for a genuine signed message, else
 why not (`miucb_world.kernel.security.monitor_verifier`)."""
 
 

@@ -15,7 +15,7 @@ same fusion the robots do, so the same P(target) once every reading is in), targ
 only once confirmed (a reading's ``task_hits`` or a ``ConfirmationMsg``), and on a map whose
 obstacles the robots must discover, only the obstacles they sensed. A message that does not
 check against the team file (`validate`, the checks every agent applies), that did not decode
-or, with a mission key, whose signature did not verify draws nothing and is noted on the log
+or, with the mission's keys, whose signature did not verify draws nothing and is noted on the log
 channel. Nothing here is ever published on the bus: an agent cannot see it.
 
 Channels (topic: schema: what one message holds). Every scene message holds every entity of

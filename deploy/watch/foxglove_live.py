@@ -104,7 +104,7 @@ def run_foxglove(keyexpr: str, endpoints: list[str], scenario: Scenario, *,
                  verify: Verify | None = None, follow: bool = False,
                  relocate: Callable[[], list[str] | None] | None = None) -> int:
     """Serve the mission to Foxglove clients until it is over (with `follow`: until `duration`
-    passes or a signal). `verify` as for `run_monitor`: with a mission key, a message whose
+    passes or a signal). `verify` as for `run_monitor`: with the mission's keys, a message whose
     signature does not verify draws nothing (the log channel says so). Returns the exit
     status (0; 1 if the server could not start or the session never opened)."""
     err = err or sys.stderr

@@ -6,7 +6,7 @@ SIGTERM stop them at any time.
 
 The end of a mission: the world's `Clock` says ``done`` (it repeats it a few times before it
 exits); the robots' last states still come for `AFTER_END` seconds, then the mission is over.
-With a mission key, only a clock whose signature verifies counts, so a forged ``done`` cannot
+With the mission's keys, only a clock whose signature verifies counts, so a forged ``done`` cannot
 stop a recording. The next mission (``--follow``) begins with the first clock that is not
 ``done`` after that. A session connected to an endpoint whose world went away reconnects by
 itself when a new world listens there; but a mission found through `miucb up`'s announcement

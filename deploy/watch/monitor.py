@@ -430,7 +430,7 @@ def run_monitor(keyexpr: str, endpoints: list[str], *, mode: str = "lines", full
     until `duration` passes or a signal).
 
     `mode`: "lines" (one line per message), "json" (one JSON object per line) or "table".
-    `verify(key, payload, attachment)`: with a mission key, None for a genuine signed message,
+    `verify(key, payload, attachment)`: with the mission's keys, None for a genuine signed message,
     else why not; such samples are still decoded and shown, flagged UNVERIFIED.
     `grid` (the team file's map: width in cells, cell size): lines write target cells as places.
     Returns the exit status (0; 1 if the session never opened).

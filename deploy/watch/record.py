@@ -26,7 +26,7 @@ messages, and always finishes the file (summary and index). With ``--follow`` it
 mission after mission, each in its own file: the first in FILE, the next ones in FILE with
 ``-2``, ``-3``, ... before its suffix, each finished when its mission is over.
 
-With ``--key-file``, a sample whose signature does not verify is left out, like one that does
+With ``--keys DIR``, a sample whose signature does not verify is left out, like one that does
 not decode, and noted on ``_miucb/rejected`` the same way (key, model, why, size: never its
 content), so the file says what was left out and why, as the monitor's UNVERIFIED lines do.
 
@@ -269,7 +269,7 @@ def run_record(path: str, endpoints: list[str], keyexpr: str, *, mission: str | 
                scenario: Scenario | None = None) -> int:
     """Record until the mission is over (with `follow`: each mission in its own file until
     `duration` passes or a signal), `duration` passes, or a signal; returns the exit status.
-    `verify(key, payload, attachment)` (with a mission key): None for a genuine signed
+    `verify(key, payload, attachment)` (with the mission's keys): None for a genuine signed
     message; any other is left out of the recording, counted, and noted on _miucb/rejected.
     With the mission's `scenario`, the Foxglove channels are written too."""
     err = err or sys.stderr

@@ -73,7 +73,7 @@ class Sample:
     info: KeyInfo
     msg: Message | None = None
     error: str | None = None
-    unverified: str | None = None  # with a mission key: why the signature did not verify
+    unverified: str | None = None  # with the mission's keys: why the signature did not verify
 
     @property
     def kind(self) -> str | None:

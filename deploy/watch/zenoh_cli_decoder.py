@@ -14,7 +14,7 @@ a traceback and skip the sample; decoding here never raises.
 
 Signatures (docs/security.md): a publication's signature travels in the Zenoh attachment, and
 zenoh-cli hands a decoder the payload only, so these lines cannot say whether a message was
-signed, let alone verify it (`miucb monitor --key-file` does). A signed mission's queryables
+signed, let alone verify it (`miucb monitor --keys DIR` does). A signed mission's queryables
 answer only signed queries, so `zenoh get` gets no reply from one, and no signed reply
 envelope ever reaches this decoder.
 """
