@@ -34,3 +34,20 @@ def test_the_exact_mi_row_runs_and_its_fast_evaluation_is_the_dense_one():
     assert r["max_abs_err"] < 1e-9  # the compiled kernel against the dense exact objective
     assert math.isfinite(r["step_iter_per_s"]) and r["numpy_iter_per_s"] > 0
     assert r["same_plan"]
+
+
+@pytest.mark.slow
+def test_the_security_bench_measures_both_signature_modes(capsys):
+    """`bench --security`'s per-message table (no teams: sizes=()); each mode of the per-step
+    table is one entry of MODES (a third, Ed25519 + TLS, is one more)."""
+    from deploy.bench.security import MODES, message_costs, plan_payload, run_security
+
+    assert 150 < len(plan_payload()) < 1024
+    assert [m.name for m in MODES] == ["hmac", "ed25519"] and MODES[0].commit is not None
+    rows = message_costs()
+    assert [(m, n) for m, n, _, _ in rows] == [("hmac-sha256", len(plan_payload())),
+                                               ("ed25519", len(plan_payload())),
+                                               ("hmac-sha256", 1024), ("ed25519", 1024)]
+    assert all(math.isfinite(s) and s > 0 and math.isfinite(v) and v > 0 for _, _, s, v in rows)
+    assert run_security(sizes=(), modes=[]) == 0
+    assert "ed25519" in capsys.readouterr().out

@@ -158,9 +158,10 @@ def run_security(sizes: tuple[int, ...] = SIZES, steps: int = 10, iterations: in
         print(f"{mode:>12}{n:>7}{s:>9.1f}{v:>11.1f}", flush=True)
     print(f"\nlockstep teams of {', '.join(map(str, sizes))} robot processes (bench --scale's "
           f"weak-scaling teams), {steps} steps, {iterations} rollouts per robot per step, "
-          "through `miucb up` on loopback, once per mode; s/step: median wall time per step",
+          "through `miucb up` on loopback, once per mode; s/step: median wall time per step "
+          "(CPU s: all the mission's processes, the whole run)", flush=True)
+    print(f"{'robots':>6}" + "".join(f"{m.name + ' s/step (CPU s)':>26}" for m in modes),
           flush=True)
-    print(f"{'robots':>6}" + "".join(f"{m.name + ' s/step':>18}" for m in modes), flush=True)
     failed = False
     with tempfile.TemporaryDirectory() as d:
         trees: dict[str, Path | None] = {}
@@ -183,12 +184,14 @@ def run_security(sizes: tuple[int, ...] = SIZES, steps: int = 10, iterations: in
                                  runtime=m.runtime, env=env, cwd=cwd)
                     failed |= r["exit"] != 0
                     step_s = r["step_s"]
+                    cpu = r.get("cpu_s", math.nan)
                     cells.append("failed" if r["exit"] != 0 else
-                                 f"{step_s:.3f}" if not math.isnan(step_s) else "n/a")
+                                 f"{step_s:.3f} ({cpu:.0f})" if not math.isnan(step_s)
+                                 else "n/a")
                     if r["exit"] != 0:
                         print("  " + m.name + " mission failed:\n    " +
                               "\n    ".join(r.get("tail", [])), flush=True)
-                print(f"{n:>6}" + "".join(f"{c:>18}" for c in cells), flush=True)
+                print(f"{n:>6}" + "".join(f"{c:>26}" for c in cells), flush=True)
         finally:
             for tree in trees.values():
                 if tree is not None:
