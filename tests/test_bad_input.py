@@ -89,9 +89,9 @@ def test_up_refuses_targets_that_do_not_fit_before_starting_anything(tmp_path):
 
 
 @pytest.mark.processes
-def test_keys_new_on_an_existing_file_says_force(tmp_path):
-    key = tmp_path / "k.key"
-    cmd = [sys.executable, "-m", "deploy.cli", "keys", "new", "-o", str(key)]
+def test_keys_new_on_an_existing_directory_says_force(tmp_path):
+    key = tmp_path / "keys"
+    cmd = [sys.executable, "-m", "deploy.cli", "keys", "new", "-o", str(key), "--robots", "a,b"]
     assert subprocess.run(cmd, capture_output=True, timeout=60).returncode == 0
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert p.returncode != 0 and "--force" in p.stderr, p.stderr

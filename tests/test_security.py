@@ -159,6 +159,11 @@ def test_key_paths_from_dir_or_environment_and_the_old_single_key_refused(tmp_pa
     assert key_paths("robot:red", None, env={}) is None
     with pytest.raises(KeyFileError, match="not set"):
         key_paths("robot:red", None, env={"MIUCB_ID_KEY": str(p.id_key)})
+    with pytest.raises(KeyFileError, match="MIUCB_ID_KEY not set"):
+        key_paths("world", None, env={k: v for k, v in env.items() if k != "MIUCB_ID_KEY"})
+    router = key_paths("world", None, env={k: v for k, v in env.items() if k != "MIUCB_ID_KEY"},
+                       need_private=False)  # a router holds no private key
+    assert router.roster == p.roster and router.authority == p.authority
     for old in ({"MIUCB_KEY_FILE": "/x"}, {"MIUCB_KEY": "ab" * 32}):
         with pytest.raises(KeyFileError, match="keys new") as e:
             key_paths("robot:red", None, env=old)

@@ -53,7 +53,7 @@ def _keyring(args: argparse.Namespace, runtime, scenario, who: str, identity: st
         why = old_key_error({}, getattr(args, "key_file", None))
         if why:
             raise KeyFileError(why)
-        paths = key_paths(identity, getattr(args, "keys", None))
+        paths = key_paths(identity, getattr(args, "keys", None), need_private=need_private)
         if paths is None:
             if runtime.zenoh_auth:
                 raise KeyFileError("runtime.zenoh_auth needs the mission's keys (--keys DIR, "

@@ -430,17 +430,20 @@ def old_key_error(env: Mapping[str, str], key_file: str | None = None) -> str | 
 
 
 def key_paths(identity: str, keys_dir: str | Path | None = None,
-              env: Mapping[str, str] | None = None) -> KeyPaths | None:
+              env: Mapping[str, str] | None = None, *, need_private: bool = True
+              ) -> KeyPaths | None:
     """The key files of `identity`: in `keys_dir` if given, else those named by $MIUCB_ID_KEY,
-    $MIUCB_ROSTER and $MIUCB_AUTHORITY; None if neither is given. Raises KeyFileError for half a
-    set of variables or the old single-key variables."""
+    $MIUCB_ROSTER and $MIUCB_AUTHORITY ($MIUCB_ID_KEY only if `need_private`: a router signs
+    nothing); None if neither is given. Raises KeyFileError for half a set of variables or the
+    old single-key variables."""
     env = os.environ if env is None else env
     if keys_dir:
         if not Path(keys_dir).is_dir():
             raise KeyFileError(f"--keys {keys_dir}: not a directory (make one with 'miucb keys "
                                "new -o DIR --team TEAM')")
         return KeyPaths.in_dir(keys_dir, identity)
-    names = (ENV_ID_KEY, ENV_ROSTER, ENV_AUTHORITY)
+    names = (ENV_ID_KEY, ENV_ROSTER, ENV_AUTHORITY) if need_private else (ENV_ROSTER,
+                                                                         ENV_AUTHORITY)
     have = [n for n in names if env.get(n)]
     if not have:
         why = old_key_error(env)
@@ -452,8 +455,8 @@ def key_paths(identity: str, keys_dir: str | Path | None = None,
         raise KeyFileError(f"{missing} not set (a process needs its own key, the roster and "
                            "the authority's public key)")
     link = env.get(ENV_LINK_KEY)
-    return KeyPaths(Path(env[ENV_ID_KEY]), Path(env[ENV_ROSTER]), Path(env[ENV_AUTHORITY]),
-                    Path(link) if link else None)
+    return KeyPaths(Path(env.get(ENV_ID_KEY, "")), Path(env[ENV_ROSTER]),
+                    Path(env[ENV_AUTHORITY]), Path(link) if link else None)
 
 
 # ---- one process's view: the keyring ------------------------------------------------------------
