@@ -279,14 +279,12 @@ def _add_up(sub: _Commands) -> None:
     u.add_argument("--keys", metavar="DIR",
                    help="the mission's keys to use (from 'miucb keys new'; default: new ones "
                    "in OUT/keys); each process gets only its own key, the roster and the "
-                   "authority's public key, by path in its environment")
+                   "authority's public key (and, with runtime.tls, its own certificate and the "
+                   "CA's), by path in its environment")
     _old_key_file_argument(u)
     u.add_argument("--insecure", action="store_true",
                    help="debugging only: no keys, traffic neither signed nor verified "
                    "(also team file runtime: {insecure: true})")
-    u.add_argument("--keys", metavar="DIR",
-                   help="runtime.tls: the mission's keys directory ('miucb keys new -o DIR'); "
-                   "default: a new one in the output directory's keys/")
     u.set_defaults(func=cmd_up)
 
 
@@ -327,7 +325,8 @@ def _add_monitor(sub: _Commands) -> None:
     mo.add_argument("--keys", metavar="DIR",
                     help="the mission's keys (its roster and authority.pub are read): also "
                     "verify each message's signature and flag the ones that do not verify "
-                    "UNVERIFIED (they are still decoded and shown)")
+                    "UNVERIFIED (they are still decoded and shown); on a runtime.tls mission, "
+                    "attach with its operator:monitor certificate (or --as's)")
     _old_key_file_argument(mo)
     mo.set_defaults(func=cmd_monitor)
 
@@ -352,7 +351,8 @@ def _add_ros2(sub: _Commands) -> None:
     ro.add_argument("--follow", action="store_true", help=_FOLLOW_HELP)
     ro.add_argument("--keys", metavar="DIR",
                     help="the mission's keys (roster and authority.pub): publish only what the "
-                    "messages whose signature verifies draw (the others are logged on /rosout)")
+                    "messages whose signature verifies draw (the others are logged on /rosout); "
+                    "on a runtime.tls mission, attach with its operator:monitor certificate")
     _old_key_file_argument(ro)
     ro.set_defaults(func=cmd_ros2)
 
@@ -439,7 +439,8 @@ def _add_record(sub: _Commands) -> None:
                     help="the mission's keys (roster and authority.pub): record only messages "
                     "whose signature verifies "
                     "(the others are counted, left out, and noted without their content on "
-                    "_miucb/rejected)")
+                    "_miucb/rejected); on a runtime.tls mission, attach with its "
+                    "operator:record certificate")
     rc.set_defaults(func=cmd_record)
 
 

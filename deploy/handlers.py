@@ -63,16 +63,19 @@ def cmd_keys(args: argparse.Namespace) -> int:
 
 
 def _keys_new(args: argparse.Namespace) -> int:
+    from miucb_world.kernel import pki
     from miucb_world.kernel.keys import new_keys, write_key_dir
 
     robots = _team_robots(args)
     operators = dict(args.operator) if args.operator else None
     keys = new_keys(robots, operators)
     d = write_key_dir(args.output, keys, overwrite=args.force)
+    pki.write_certificates(d)  # for runtime.tls (`up` issues them again at each start)
     print(f"wrote the mission's keys to {d}/: the authority (authority.key, mode 0600: keep it "
           f"off the mission's machines), {len(keys.private)} identities' key pairs in ids/ "
-          f"({', '.join(sorted(keys.private))}) and roster.json (serial {keys.roster.serial}); "
-          f"start processes with --keys {d}, or 'miucb up --keys {d}'")
+          f"({', '.join(sorted(keys.private))}), their TLS certificates (ca.crt, ids/*.crt) "
+          f"and roster.json (serial {keys.roster.serial}); start processes with --keys {d}, "
+          f"or 'miucb up --keys {d}'")
     return 0
 
 

@@ -432,18 +432,13 @@ class RuntimeSpec(_Strict):
         "default every message is signed with its sender's own key (docs/security.md)")
     zenoh_auth: bool = Field(
         False, description="also require Zenoh user/password authentication on every link, "
-<<<<<<< HEAD
-        "with credentials derived from the mission key: a process without the key cannot even "
-        "connect (monitors then need --key-file)")
+        "with credentials derived from the keys directory's link.key: a process without it "
+        "cannot even connect (nor can monitor, record and fault: they present none)")
     tls: bool = Field(
         False, description="every Zenoh link is TLS, both ends presenting a certificate of the "
         "mission authority (`miucb up` hands each process its own), and each identity may "
         "publish only on its own keys (Zenoh access control); watching tools attach with an "
         "operator certificate (docs/security.md)")
-=======
-        "with credentials derived from the keys directory's link.key: a process without it "
-        "cannot even connect (nor can monitor, record and fault: they present none)")
->>>>>>> keys
 
 
 def runtime_spec(deploy: dict, source: str = "<team file>") -> RuntimeSpec:
