@@ -43,7 +43,8 @@ def test_the_security_bench_measures_both_signature_modes(capsys):
     from deploy.bench.security import MODES, message_costs, plan_payload, run_security
 
     assert 150 < len(plan_payload()) < 1024
-    assert [m.name for m in MODES] == ["hmac", "ed25519"] and MODES[0].commit is not None
+    assert [m.name for m in MODES] == ["hmac", "ed25519", "ed25519+tls"] \
+        and MODES[0].commit is not None and MODES[2].runtime == {"tls": True}
     rows = message_costs()
     assert [(m, n) for m, n, _, _ in rows] == [("hmac-sha256", len(plan_payload())),
                                                ("ed25519", len(plan_payload())),
