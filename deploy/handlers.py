@@ -92,13 +92,9 @@ def _keys_revoke(args: argparse.Namespace) -> int:
         print("not published (no --run, --mission, --team or --connect): processes started "
               "from now on read it; a running mission takes it once published", flush=True)
         return 0
-    target = _target(args, "keys revoke")
+    target, code = _mission_target(args, "keys revoke")
     if target is None:
-        return 1
-    if not target.mission:
-        print("miucb keys revoke: give the mission's team file, --run DIR or --mission",
-              file=sys.stderr)
-        return 2
+        return code
     from deploy.watch.roster import publish_roster
 
     return publish_roster(new, target.endpoints, target.mission,
@@ -236,6 +232,19 @@ def _target(args: argparse.Namespace, who: str, wait: bool = False):
         if not _operator_tls(args, who, there.team_file):
             return None
         return Target([], there.mission, there.robots, team_file=there.team_file)
+
+
+def _mission_target(args: argparse.Namespace, who: str):
+    """`_target` for a command that must name one mission: (target, 0), else (None, its exit
+    status) after saying why."""
+    target = _target(args, who)
+    if target is None:
+        return None, 1
+    if not target.mission:
+        print(f"miucb {who}: give the mission's team file, --run DIR or --mission",
+              file=sys.stderr)
+        return None, 2
+    return target, 0
 
 
 def _relocate(args: argparse.Namespace, mission: str | None):
@@ -411,13 +420,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def cmd_fault(args: argparse.Namespace) -> int:
     from deploy.watch.fault import check_command, command_from_args, send_command
 
-    target = _target(args, "fault")
+    target, code = _mission_target(args, "fault")
     if target is None:
-        return 1
-    if not target.mission:
-        print("miucb fault: give the mission's team file, --run DIR or --mission",
-              file=sys.stderr)
-        return 2
+        return code
     try:
         cmd = command_from_args(args)
         check_command(cmd, target.robots)

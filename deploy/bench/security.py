@@ -160,7 +160,8 @@ def run_security(sizes: tuple[int, ...] = SIZES, steps: int = 10, iterations: in
           f"weak-scaling teams), {steps} steps, {iterations} rollouts per robot per step, "
           "through `miucb up` on loopback, once per mode; s/step: median wall time per step "
           "(CPU s: all the mission's processes, the whole run)", flush=True)
-    print(f"{'robots':>6}" + "".join(f"{m.name + ' s/step (CPU s)':>26}" for m in modes),
+    width = max([26, *(len(m.name) + 17 for m in modes)])
+    print(f"{'robots':>6}" + "".join(f"{m.name + ' s/step (CPU s)':>{width}}" for m in modes),
           flush=True)
     failed = False
     with tempfile.TemporaryDirectory() as d:
@@ -191,7 +192,7 @@ def run_security(sizes: tuple[int, ...] = SIZES, steps: int = 10, iterations: in
                     if r["exit"] != 0:
                         print("  " + m.name + " mission failed:\n    " +
                               "\n    ".join(r.get("tail", [])), flush=True)
-                print(f"{n:>6}" + "".join(f"{c:>26}" for c in cells), flush=True)
+                print(f"{n:>6}" + "".join(f"{c:>{width}}" for c in cells), flush=True)
         finally:
             for tree in trees.values():
                 if tree is not None:
