@@ -111,6 +111,15 @@ class Reconciler:
             log.info("reconciled: fused %d readings missed earlier (%d in all)",
                      self.reconciled - before, self.reconciled)
 
+    def reopen(self, keys: Collection[tuple[str, int]]) -> None:
+        """Readings that have just come due (a listening radius: their region came within
+        hearing) are looked for again, even below a teammate's watermark, which passed them
+        while they were not due."""
+        for r, q in keys:
+            if self.synced.get(r, -1) >= q:
+                self.synced[r] = q - 1
+            self.pull_tries.pop((r, q), None)
+
     def _from_sender(self, robot: str, since: int, seen: set[tuple[str, int]],
                      exists: Collection[tuple[str, int]]) -> int | None:
         """Fuse the readings teammate `robot` itself relays of its own from step `since` on (one

@@ -457,6 +457,8 @@ class AgentShell:
             for k in earlier:
                 if k in self.held:
                     self.core.on_reading(self.held.pop(k)[0].to_core())
+        self.reconciler.reopen([k for k in earlier if k not in self.core.belief.seen])
+        with self._belief_lock:
             for r in self.teammates:
                 if r in have:
                     if r in near:
@@ -539,7 +541,10 @@ class AgentShell:
                 if not self.reconciler.missing(seen, last) or time.monotonic() >= end:
                     break
                 self.pump(timeout=0.1)
-            faults, settled = self.disturbed or self.reconciler.reconciled > 0, time.monotonic()
+            # with a listening radius, teammates pull what comes due to them in the last step
+            # (a region they came to listen to) as a matter of course: stay for them too
+            faults = self.disturbed or self.reconciler.reconciled > 0 or self.hearing is not None
+            settled = time.monotonic()
             while keep_serving(time.monotonic(), end, settled, self.last_asked, faults):
                 self.pump(timeout=0.1)  # the queryables answer on Zenoh threads meanwhile
         except WorldGone:

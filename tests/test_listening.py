@@ -144,7 +144,8 @@ def test_a_mission_of_processes_with_a_radius_equals_simulate(tmp_path):
     """`miucb up` of eight robot processes that listen within 8 m: each subscribes to the
     regions near it (re-declared as it moves), waits only for the teammates it hears, and
     pulls the readings made in a region before it came within hearing; the mission is
-    `simulate`'s bit for bit, and each robot takes in fewer messages than the team sends."""
+    `simulate`'s bit for bit, every robot's final belief its simulated core's, and each robot
+    takes in fewer messages than the team sends."""
     data = _team(steps=8, iterations=200)
     team = tmp_path / "team.yaml"
     team.write_text(yaml.safe_dump(data))
@@ -159,9 +160,14 @@ def test_a_mission_of_processes_with_a_radius_equals_simulate(tmp_path):
     assert results["history"] == sim["history"]
     assert results["confirmations"] == sim["confirmations"]
     assert not re.search(r"[1-9]\d* waits timed out", p.stdout)
+    # and every robot ends with the belief its core has in simulate: the readings that came
+    # due late (their region came within hearing) were all pulled, below the watermark too
+    *_, (_rec, _world, agents) = lockstep(scenario, 1, regions=regions_for(scenario, data))
+    logged = dict(re.findall(r"^(\S+)\s+\| .* mission over at step \d+: .*; belief (\w+),",
+                             p.stdout, re.M))
+    assert logged == {r: a.belief.digest() for r, a in agents.items()}, p.stdout
+    assert "readings never fused" not in p.stdout and "still running" not in p.stdout
     ins = [int(n) for n in re.findall(r"mission over at step \d+: [\d.]+ m travelled, (\d+) "
                                       r"messages in", p.stdout)]
     outs = [int(n) for n in re.findall(r"messages in, (\d+) out", p.stdout)]
-    # (the launcher may stop a robot still settling once the world has ended: not every robot
-    # need have logged its last line)
-    assert len(ins) >= 4 and max(ins) < sum(outs) - max(outs), (ins, outs)
+    assert len(ins) == 8 and max(ins) < sum(outs) - max(outs), (ins, outs)
