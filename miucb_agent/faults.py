@@ -179,20 +179,19 @@ class FaultyBus:
         return cut(self._live(now), self.robot, other, self._poses)
 
     def _note_poses(self, payload: bytes) -> None:
-        """The world's clock carries every robot's position: while a range rule is in force,
+        """The world's full clocks carry every robot's position (kept, so that a range rule
+        that comes into force mid-step has them at once); while a range rule is in force,
         links follow them (tokens of robots gone out of range leave, back in range join)."""
-        with self._lock:
-            if not any(r.range_m for r in self._live(self.clock())):
-                return
         try:
             poses = decode_strict(Clock, payload).poses
         except ProtocolError:
             return  # the shell rejects and counts it
         if not poses:
-            return  # a lockstep heartbeat: the poses came with the step's first clock
+            return  # a lockstep heartbeat: the poses came with the step's full clock
         with self._lock:
             self._poses = {r: (float(p[0]), float(p[1])) for r, p in poses.items()}
-            self._refresh_visibility()
+            if any(r.range_m for r in self._live(self.clock())):
+                self._refresh_visibility()
 
     def partitioned_from(self, other: str) -> bool:
         with self._lock:

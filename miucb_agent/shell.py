@@ -40,6 +40,10 @@ from .world_link import Behind, MissionOver, Revoked, WorldGone, WorldLink
 
 log = logging.getLogger("miucb.agent")
 
+# reconciliation passes at most in a step, with a listening radius, for the readings that came
+# due in it (each pass takes up to a relay page, RELAY_MAX, of each teammate's)
+LATE_PASSES = 16
+
 
 class AgentShell:
     """One robot's process: its bus, its inbox and outbox, and the mission loop around its
@@ -457,7 +461,10 @@ class AgentShell:
             for k in earlier:
                 if k in self.held:
                     self.core.on_reading(self.held.pop(k)[0].to_core())
-        self.reconciler.reopen([k for k in earlier if k not in self.core.belief.seen])
+        late = [k for k in earlier if k not in self.core.belief.seen]
+        for r, q in late:  # the world's clock of step q says r stood there: r acted in q
+            self._moved_to(r, q)
+        self.reconciler.reopen(late)
         with self._belief_lock:
             for r in self.teammates:
                 if r in have:
@@ -468,6 +475,10 @@ class AgentShell:
         self.readings.pop(step, None)
         self.fused_upto = step
         self._reconcile(step)
+        for _ in range(LATE_PASSES):  # a pass fetches at most a relay page of a teammate's
+            if all(k in self.core.belief.seen for k in late):  # readings: more come due
+                break  # at once when a region it stood in long comes within hearing
+            self._reconcile(step)
         self.core.refresh()
         self._subscribe_near(self.core.pose)
 
@@ -477,7 +488,7 @@ class AgentShell:
         deadline = time.monotonic() + self.runtime.wait_timeout
         while True:
             c = self.world.full
-            if c is not None and (c.step > step or c.state == "done"):
+            if c is not None and (c.step > step or c.state == "done") and c.regions:
                 return c.regions
             if time.monotonic() > deadline:
                 log.warning("no clock past step %d after %.0f s: fusing without it", step,

@@ -53,6 +53,7 @@ HEARTBEAT = 0.2  # seconds between clock re-publications (late joiners and lost 
 # while a lockstep mission runs: every step change is announced at once, in full, so the
 # re-publications in between only say the world is there, and can be rare and small
 HEARTBEAT_RUNNING = 1.0
+FULL_EVERY = 5  # heartbeats while a lockstep mission runs: every 5th is a full clock
 START_GRACE = 0.5  # seconds after the last robot joined, for its subscriptions to propagate
 
 
@@ -72,6 +73,7 @@ class WorldServer:
         self.config = fingerprint(scenario, seed, runtime.clock, self.regions)
         self.closed_regions: dict[str, str] = {}
         self._announced: tuple[int, str] | None = None  # (step, state) of the last full clock
+        self._beats = 0  # clocks published since the last announcement
         self._note_regions()  # the start poses, for the start look (step 0)
         self.lock = threading.Lock()
         self.events: queue.Queue[tuple[str, str]] = queue.Queue()
@@ -95,6 +97,7 @@ class WorldServer:
             if ledger is None:
                 raise ValueError("resuming needs the mission's ledger")
             self._resume(ledger)
+            self._note_regions()  # where the robots stand now (the resumed open step's)
         elif ledger is not None:
             ledger.set_meta(scenario=scenario.name, seed=seed, robots=self.robots,
                             targets=len(self.world.targets), clock=runtime.clock,
@@ -264,7 +267,10 @@ class WorldServer:
         rt = self.runtime
         with self.lock:
             now = (self.step, self.state)
-            full = rt.clock != "lockstep" or self.state != "running" or now != self._announced
+            self._beats = 0 if now != self._announced else self._beats + 1
+            # and every FULL_EVERY-th heartbeat (a full clock lost to a fault is sent again)
+            full = (rt.clock != "lockstep" or self.state != "running" or now != self._announced
+                    or self._beats % FULL_EVERY == 0)
             self._announced = now
             clock = Clock(step=self.step, state=self.state, clock=rt.clock, period=rt.period,
                           config=self.config,
