@@ -12,6 +12,7 @@ from miucb_world.kernel.geometry import (
     Footprints,
     GridMap,
     MotionModel,
+    round_um,
     shared_footprints,
     shared_motion,
 )
@@ -43,6 +44,35 @@ def test_collision_anywhere_along_the_segment():
     assert g.free_at((7.7, 5.5))
     assert not m.legal((5.2, 5.5), 0)
     assert m.legal((5.2, 5.5), 4)
+
+
+def test_round_um_is_round_to_six_places_bit_for_bit():
+    rng = np.random.default_rng(3)
+    near_halves = [(m + 0.5) / 1e6 for m in rng.integers(-10**9, 10**9, 20_000).tolist()]
+    values = (rng.uniform(-2e3, 2e3, 50_000).tolist() + near_halves
+              + [math.nextafter(v, math.inf) for v in near_halves]
+              + [math.nextafter(v, -math.inf) for v in near_halves]
+              + [0.0, -0.0, 5e-7, -5e-7, 4e-7, -4e-7, 1e12, -1e12, math.inf, -math.inf])
+    for v in values:
+        got, want = round_um(v), round(v, 6)
+        assert got == want and math.copysign(1, got) == math.copysign(1, want), v
+    assert math.isnan(round_um(math.nan))
+
+
+def test_quick_collision_answers_are_the_samples_answers():
+    """`segment_free`'s bounding-box answer and `moves`' whole-square one against checking
+    every sample, near edges and obstacles, for several primitive lengths."""
+    rng = np.random.default_rng(4)
+    for g in (grid(), grid([(3, 3, 5, 4), (7, 0, 8, 6), (0, 8, 2, 10)])):
+        for step in (0.3, 1.0, 2.5):
+            m = MotionModel(g, step, 8)
+            for x, y in rng.uniform(-0.5, 10.5, (3000, 2)).tolist():
+                pose = (round(x, 6), round(y, 6))
+                want = [(k, n, g.cell_of(n)) for k in range(8)
+                        if g._samples_free(pose, n := m.apply(pose, k))]
+                assert m.moves(pose) == want
+                assert [k for k, _, _ in want] == [k for k in range(8)
+                                                   if g.segment_free(pose, m.apply(pose, k))]
 
 
 def test_line_of_sight_blocked_by_obstacle():

@@ -17,6 +17,25 @@ from .numerics import log1p
 from .scenario import MapSpec, ScoutSensor, TaskSensor
 
 Pose = tuple[float, float]
+# metres: far above the rounding of a sample's coordinate (about 1e-13 m on maps of km), far
+# below a cell; a bound only for `GridMap.segment_free`'s quick answer
+SAMPLE_SLACK = 1e-9
+
+
+def round_um(v: float, floor=math.floor) -> float:
+    """`round(v, 6)`, bit for bit, in a quarter of its time (a planner rounds two coordinates
+    per primitive it tries). With t = v * 1e6 (off from the exact product by under 2e-5 while
+    |t| < 1e11), floor(t + 0.5) is the correctly rounded integer unless t is near a half
+    (there, and for zero's sign and huge or odd values, `round` itself decides), and m / 1e6 is
+    the double nearest to m micrometres, which is what `round` returns."""
+    t = v * 1e6
+    if not -1e11 < t < 1e11:
+        return round(v, 6)
+    d = t - floor(t)
+    if 0.4999 < d < 0.5001:
+        return round(v, 6)
+    m = floor(t + 0.5)
+    return m / 1e6 if m else round(v, 6)
 
 
 class GridMap:
@@ -31,6 +50,7 @@ class GridMap:
             blocked = spec.blocked_mask()
         self.blocked = blocked
         self.blocked_flat = blocked.ravel()
+        self._index_obstacles()
         i, j = np.meshgrid(np.arange(self.nx), np.arange(self.ny))
         self.centres = np.stack([(i.ravel() + 0.5) * self.cell, (j.ravel() + 0.5) * self.cell], 1)
 
@@ -43,7 +63,18 @@ class GridMap:
         g.__dict__.update(self.__dict__)  # spec, sizes, centres: shared, never written
         g.__dict__.pop("_shared", None)  # the geometry cached on this map is not the new one's
         g.blocked, g.blocked_flat = blocked, blocked.ravel()
+        g._index_obstacles()
         return g
+
+    def _index_obstacles(self) -> None:
+        """Obstacle counts over every rectangle of cells in O(1) (a summed-area table; None
+        when the map has no obstacle), for `segment_free`'s quick answer."""
+        if not self.blocked.any():
+            self._sat = None
+            return
+        sat = np.zeros((self.ny + 1, self.nx + 1), dtype=np.int64)
+        sat[1:, 1:] = self.blocked.astype(np.int64).cumsum(0).cumsum(1)
+        self._sat = sat
 
     def cell_of(self, pose: Pose) -> int:
         """Flat index of the cell holding `pose`, or -1 outside the map."""
@@ -63,7 +94,32 @@ class GridMap:
     def segment_free(self, a: Pose, b: Pose) -> bool:
         """True if the straight segment a-b stays on the map and off obstacles. Sampled every
         quarter cell, which cannot jump over a whole cell. Plain Python: a primitive spans a
-        few cells, where numpy's call overhead would dominate."""
+        few cells, where numpy's call overhead would dominate.
+
+        First the quick answer, the same as the samples' (`box_free`: every sample lies between
+        a and b, to within rounding far below SAMPLE_SLACK); the samples decide the rest."""
+        x0, x1 = (a[0], b[0]) if a[0] <= b[0] else (b[0], a[0])
+        y0, y1 = (a[1], b[1]) if a[1] <= b[1] else (b[1], a[1])
+        if self.box_free(x0 - SAMPLE_SLACK, x1 + SAMPLE_SLACK, y0 - SAMPLE_SLACK,
+                         y1 + SAMPLE_SLACK):
+            return True
+        return self._samples_free(a, b)
+
+    def box_free(self, x0: float, x1: float, y0: float, y1: float) -> bool:
+        """True if every cell meeting the box [x0, x1] x [y0, y1] (metres) is on the map and
+        free: then so is every point of the box, as `segment_free`'s samples find it
+        (`floor(x / cell)` grows with x). An O(1) look-up in the summed-area table."""
+        inv = 1.0 / self.cell
+        i0, i1 = math.floor(x0 * inv), math.floor(x1 * inv)
+        j0, j1 = math.floor(y0 * inv), math.floor(y1 * inv)
+        if not (i0 >= 0 and i1 < self.nx and j0 >= 0 and j1 < self.ny):
+            return False
+        sat = self._sat
+        return sat is None or (sat.item(j1 + 1, i1 + 1) - sat.item(j0, i1 + 1)
+                               - sat.item(j1 + 1, i0) + sat.item(j0, i0)) == 0
+
+    def _samples_free(self, a: Pose, b: Pose) -> bool:
+        """`segment_free` by its samples."""
         length = math.hypot(b[0] - a[0], b[1] - a[1])
         k = max(2, int(math.ceil(length / (self.cell * 0.25))) + 1)
         dx, dy = (b[0] - a[0]) / (k - 1), (b[1] - a[1]) / (k - 1)
@@ -172,20 +228,27 @@ class MotionModel:
         self._d = [(step * math.cos(2 * math.pi * k / headings),
                     step * math.sin(2 * math.pi * k / headings)) for k in range(headings)]
         self._moves: dict[Pose, list[tuple[int, Pose, int]]] = {}
+        # every primitive from a pose stays within this of it (`apply` rounds to 5e-7 m): if the
+        # square of that half-side is on the map and free, so is every primitive's segment
+        self._reach = step + 2 * SAMPLE_SLACK + 1e-6
 
     def apply(self, pose: Pose, heading: int) -> Pose:
         dx, dy = self._d[heading]
-        return (round(pose[0] + dx, 6), round(pose[1] + dy, 6))
+        return (round_um(pose[0] + dx), round_um(pose[1] + dy))
 
     def moves(self, pose: Pose) -> list[tuple[int, Pose, int]]:
         """Legal (heading, next pose, next cell) from `pose`, cached per pose."""
         m = self._moves.get(pose)
         if m is None:
+            g, x, y, r = self.grid, pose[0], pose[1], self._reach
+            every = g.box_free(x - r, x + r, y - r, y + r)  # most poses: no segment to check
             m = []
-            for k in range(self.headings):
-                nxt = self.apply(pose, k)
-                if self.grid.segment_free(pose, nxt):
-                    m.append((k, nxt, self.grid.cell_of(nxt)))
+            cell, nx, ny, floor, rnd = g.cell, g.nx, g.ny, math.floor, round_um
+            for k, (dx, dy) in enumerate(self._d):  # `apply` and `cell_of`, inlined: hot
+                nxt = (rnd(x + dx), rnd(y + dy))
+                if every or g.segment_free(pose, nxt):
+                    i, j = floor(nxt[0] / cell), floor(nxt[1] / cell)
+                    m.append((k, nxt, j * nx + i if 0 <= i < nx and 0 <= j < ny else -1))
             if len(self._moves) >= self.moves_max:  # the older half goes (see the class)
                 for old in list(itertools.islice(self._moves, len(self._moves) // 2)):
                     del self._moves[old]
