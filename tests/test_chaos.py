@@ -550,6 +550,7 @@ def world_restarted(tmp_path_factory) -> SimpleNamespace:
 
 
 @pytest.mark.processes
+@pytest.mark.xdist_group("world-restarted")  # one worker runs the module fixture once
 def test_world_killed_by_chaos_resumes_from_its_ledger(world_restarted):
     code, text, err = world_restarted.code, world_restarted.text, world_restarted.err
     assert code == 0, text + err
@@ -567,6 +568,7 @@ def test_world_killed_by_chaos_resumes_from_its_ledger(world_restarted):
 
 
 @pytest.mark.processes
+@pytest.mark.xdist_group("world-restarted")  # one worker runs the module fixture once
 def test_the_events_file_follows_the_mission_across_a_world_restart(world_restarted):
     """DIR/events.jsonl, what the launcher follows: the first world's `up` and steps, the
     second's `resumed` and `up` at the step it took up, its steps, `over` with the results."""

@@ -44,6 +44,8 @@ from .procs import cli, stop_all, wait_for, write_team
 from .test_chaos import Up
 
 pytest.importorskip("rclpy")  # the ros2 extra; `.[dev]` installs it
+# on one worker, so that the module's paced mission (`bridged`, some 40 s) runs once, not per worker
+pytestmark = pytest.mark.xdist_group("ros2-mission")
 
 ROBOTS = ["red", "green"]
 DOMAIN = random.Random(os.getpid()).randrange(30, 200)

@@ -106,7 +106,7 @@ def test_fault_without_the_key_is_refused_and_says_why_and_run_dir_finds_the_mis
     --run DIR` takes DIR's endpoint and key and exits 0, applied by both. A monitor started
     before the `up` (by mission name) finds it once announced, and a recorder started before
     it with `--run DIR` waits for it; both end by themselves with the mission."""
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 60},
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 40},
                       planner={"iterations": 200, "rounds": 2},
                       runtime={"min_step_seconds": 0.4})  # paced: faults go in while it runs
     clean = {k: v for k, v in os.environ.items() if k not in ("MIUCB_KEY", "MIUCB_KEY_FILE")}
@@ -141,7 +141,7 @@ def test_fault_without_the_key_is_refused_and_says_why_and_run_dir_finds_the_mis
                                   stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                   env=up_env, start_new_session=True)
         end = time.monotonic() + 60
-        while "step 2/60 done" not in up_out.read_text(errors="replace"):
+        while "step 2/40 done" not in up_out.read_text(errors="replace"):
             assert up.poll() is None and time.monotonic() < end, up_out.read_text()
             time.sleep(0.1)
         endpoint = running.find_run(run).endpoint
