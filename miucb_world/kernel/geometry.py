@@ -274,10 +274,11 @@ class MotionModel:
     def rollout_poses(self, pose: Pose, actions: list[int] | tuple[int, ...]) -> list[Pose]:
         """Poses after each action; stops at the first illegal action (a stale plan)."""
         out = []
-        for a in actions:
-            if not self.legal(pose, a):
+        for a in actions:  # the next pose from `moves`: the numbers `apply` would compute
+            nxt = next((p for k, p, _ in self.moves(pose) if k == a), None)
+            if nxt is None:
                 break
-            pose = self.apply(pose, a)
+            pose = nxt
             out.append(pose)
         return out
 
