@@ -102,6 +102,9 @@ def scale_team(robots: int, steps: int, iterations: int, topology: str = "mesh",
     data["planner"] = {**data["planner"], "iterations": iterations}
     data["zenoh"] = {**data.get("zenoh", {}), "topology": topology,
                      "robots_per_router": robots_per_router}
+    # every process takes a second or two of CPU to start (imports, numba's cache, Zenoh):
+    # 64 of them on 2 cores took 56-59 s, past the default 60 s the world waits for robots
+    data["runtime"] = {**data.get("runtime", {}), "startup_timeout": max(60.0, 3.0 * robots)}
     return data
 
 
@@ -136,7 +139,7 @@ def planning_seconds(team: dict, iterations: int, repeats: int = 3) -> float:
     from miucb_world.kernel.scenario import Scenario
     from miucb_world.world import World
 
-    sc = Scenario.model_validate({k: v for k, v in team.items() if k != "zenoh"})
+    sc = Scenario.model_validate({k: v for k, v in team.items() if k not in ("zenoh", "runtime")})
     core = AgentCore(sc, "r1", 1)
     core.observe(World(sc, 1).start("r1"))
     core.refresh()
