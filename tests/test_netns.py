@@ -10,6 +10,7 @@ pass or fail.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -17,6 +18,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import yaml
@@ -64,17 +66,55 @@ def our_namespaces() -> list[str]:
             if line.split() and line.split()[0].startswith(PREFIX)]
 
 
-def test_mission_survives_a_real_link_partition(tmp_path: Path):
+def add_namespaces(names, made: list[str]) -> None:
+    """Each namespace of `names`, its loopback up, noted in `made` as soon as it exists (the
+    caller deletes what `made` holds, pass or fail)."""
+    for name in names:
+        ip("netns", "add", name)
+        made.append(name)
+        ip("-n", name, "link", "set", "lo", "up")
+
+
+def netns_team(tmp_path: Path, **sections) -> Path:
+    """The team file of a namespace test (BASE with `sections` over it); skips the test where
+    network namespaces cannot be made."""
     why = netns_unavailable()
     if why:
         pytest.skip(why)
     base = tmp_path / "base.yaml"
     base.write_text(yaml.safe_dump(BASE))
+    return write_team(tmp_path, base, **sections)
+
+
+@contextlib.contextmanager
+def two_hosts(tag: str, net: str):
+    """Two "hosts", A and B: a network namespace each (`PREFIX` + tag + A / B), joined by a veth
+    pair (A at net.1/24, B at net.2/24), both deleted on the way out, pass or fail (the
+    processes in them must be stopped first: end them inside the `with`)."""
+    ns = {"A": f"{PREFIX}{tag}A", "B": f"{PREFIX}{tag}B"}
+    veth = {"A": f"{PREFIX}{tag.lower()}a", "B": f"{PREFIX}{tag.lower()}b"}
+    made: list[str] = []
+    try:
+        add_namespaces(ns.values(), made)
+        ip("-n", ns["A"], "link", "add", veth["A"], "type", "veth", "peer", "name", veth["B"],
+           "netns", ns["B"])
+        addr = {"A": f"{net}.1", "B": f"{net}.2"}
+        for h in ns:
+            ip("-n", ns[h], "addr", "add", f"{addr[h]}/24", "dev", veth[h])
+            ip("-n", ns[h], "link", "set", veth[h], "up")
+        yield SimpleNamespace(ns=ns, addr=addr, veth=veth)
+    finally:
+        if ns["A"] in made:
+            ip("-n", ns["A"], "link", "del", veth["A"], check=False)
+        for name in reversed(made):
+            ip("netns", "del", name, check=False)
+
+
+def test_mission_survives_a_real_link_partition(tmp_path: Path):
     # paced (at least 9 s for the 30 steps), so the mission outlasts the 2 s cut however fast
     # the planner: unpaced, the compiled walk's world ran the 27 steps left without green
     # while it was cut off, and green, back, waited for a world that had ended
-    team = write_team(tmp_path, base, mission={"steps": 30},
-                      planner={"iterations": 600, "rounds": 2},
+    team = netns_team(tmp_path, mission={"steps": 30}, planner={"iterations": 600, "rounds": 2},
                       runtime={"lease_ms": 1000, "wait_timeout": 10, "min_step_seconds": 0.3})
     ns = {"bridge": f"{PREFIX}br", "world": f"{PREFIX}w", "red": f"{PREFIX}r",
           "green": f"{PREFIX}g"}
@@ -85,10 +125,7 @@ def test_mission_survives_a_real_link_partition(tmp_path: Path):
     procs: dict[str, subprocess.Popen] = {}
     made: list[str] = []
     try:
-        for name in ns.values():
-            ip("netns", "add", name)
-            made.append(name)
-            ip("-n", name, "link", "set", "lo", "up")
+        add_namespaces(ns.values(), made)
         br = ns["bridge"]
         ip("-n", br, "link", "add", bridge, "type", "bridge")
         ip("-n", br, "link", "set", bridge, "up")
@@ -170,69 +207,53 @@ def test_routed_team_over_two_hosts_matches_simulate_and_heals_a_cut(tmp_path):
                                 runtime={**runtime, "min_step_seconds": pace},
                                 zenoh={"topology": "routed"})
     team = teams[2]
-    net = f"10.201.{os.getpid() % 250 + 1}"
-    ns = {"A": f"{PREFIX}A", "B": f"{PREFIX}B"}
-    addr = {"A": f"{net}.1", "B": f"{net}.2"}
-    veth = {"A": f"{PREFIX}va", "B": f"{PREFIX}vb"}
-    router = {h: f"tcp/{addr[h]}:7447" for h in ns}
     host = {"routerA": "A", "world": "A", "red": "A", "routerB": "B", "green": "B"}
     procs: dict[str, subprocess.Popen] = {}
-    made: list[str] = []
     runs: list[dict] = []
-    try:
-        for name in ns.values():
-            ip("netns", "add", name)
-            made.append(name)
-            ip("-n", name, "link", "set", "lo", "up")
-        ip("-n", ns["A"], "link", "add", veth["A"], "type", "veth", "peer", "name", veth["B"],
-           "netns", ns["B"])
-        for h in ns:
-            ip("-n", ns[h], "addr", "add", f"{addr[h]}/24", "dev", veth[h])
-            ip("-n", ns[h], "link", "set", veth[h], "up")
+    with two_hosts("", f"10.201.{os.getpid() % 250 + 1}") as hosts:
+        try:
+            ns, veth = hosts.ns, hosts.veth
+            router = {h: f"tcp/{hosts.addr[h]}:7447" for h in ns}
 
-        def start(name: str, log_name: str, *args: str) -> None:
-            log = open(tmp_path / f"{log_name}.log", "ab")  # noqa: SIM115 (closed below)
-            procs[log_name] = subprocess.Popen(
-                ["ip", "netns", "exec", ns[host[name]], sys.executable, "-m", "deploy.cli",
-                 *args], stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                cwd=Path(__file__).resolve().parent.parent)
-            log.close()
+            def start(name: str, log_name: str, *args: str) -> None:
+                log = open(tmp_path / f"{log_name}.log", "ab")  # noqa: SIM115 (closed below)
+                procs[log_name] = subprocess.Popen(
+                    ["ip", "netns", "exec", ns[host[name]], sys.executable, "-m", "deploy.cli",
+                     *args], stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                    cwd=Path(__file__).resolve().parent.parent)
+                log.close()
 
-        def log(name: str) -> str:
-            return (tmp_path / f"{name}.log").read_text()
+            def log(name: str) -> str:
+                return (tmp_path / f"{name}.log").read_text()
 
-        start("routerA", "routerA", "router", str(team), "--name", "routerA",
-              "--listen", router["A"])
-        start("routerB", "routerB", "router", str(team), "--name", "routerB",
-              "--listen", router["B"], "--connect", router["A"])
-        for run in (1, 2):
-            results = tmp_path / f"results{run}.json"
-            start("world", f"world{run}", "world", str(teams[run]), "--seed", "1", "--connect",
-                  router["A"], "--results", str(results))
-            for robot in ("red", "green"):
-                start(robot, f"{robot}{run}", "agent", str(teams[run]), "--robot", robot,
-                      "--seed", "1", "--connect", router[host[robot]])
-            healed_at = 0
-            if run == 2:
-                wait_for(lambda: "step 3/30 done" in log("world2"), 45, "step 3")
-                ip("-n", ns["A"], "link", "set", veth["A"], "down")  # the hosts are cut apart
-                time.sleep(2.0)
-                ip("-n", ns["A"], "link", "set", veth["A"], "up")
-                healed_at = len(log("world2").splitlines())
-            names = [f"world{run}", f"red{run}", f"green{run}"]
-            codes = {n: procs[n].wait(timeout=90) for n in names}
-            runs.append({"codes": codes, "logs": {n: log(n) for n in names},
-                         "results": json.loads(results.read_text()) if results.exists() else None,
-                         "healed_at": healed_at})
-        routers_alive = all(procs[r].poll() is None for r in ("routerA", "routerB"))
-        router_logs = log("routerA") + log("routerB")
-    finally:
-        stop_all(procs.values())
-        if ns["A"] in made:
-            ip("-n", ns["A"], "link", "del", veth["A"], check=False)
-        for name in reversed(made):
-            ip("netns", "del", name, check=False)
-        assert our_namespaces() == [], "namespaces left behind"
+            start("routerA", "routerA", "router", str(team), "--name", "routerA",
+                  "--listen", router["A"])
+            start("routerB", "routerB", "router", str(team), "--name", "routerB",
+                  "--listen", router["B"], "--connect", router["A"])
+            for run in (1, 2):
+                results = tmp_path / f"results{run}.json"
+                start("world", f"world{run}", "world", str(teams[run]), "--seed", "1", "--connect",
+                      router["A"], "--results", str(results))
+                for robot in ("red", "green"):
+                    start(robot, f"{robot}{run}", "agent", str(teams[run]), "--robot", robot,
+                          "--seed", "1", "--connect", router[host[robot]])
+                healed_at = 0
+                if run == 2:
+                    wait_for(lambda: "step 3/30 done" in log("world2"), 45, "step 3")
+                    ip("-n", ns["A"], "link", "set", veth["A"], "down")  # the hosts are cut apart
+                    time.sleep(2.0)
+                    ip("-n", ns["A"], "link", "set", veth["A"], "up")
+                    healed_at = len(log("world2").splitlines())
+                names = [f"world{run}", f"red{run}", f"green{run}"]
+                codes = {n: procs[n].wait(timeout=90) for n in names}
+                got = json.loads(results.read_text()) if results.exists() else None
+                runs.append({"codes": codes, "logs": {n: log(n) for n in names},
+                             "results": got, "healed_at": healed_at})
+            routers_alive = all(procs[r].poll() is None for r in ("routerA", "routerB"))
+            router_logs = log("routerA") + log("routerB")
+        finally:
+            stop_all(procs.values())
+    assert our_namespaces() == [], "namespaces left behind"
     assert routers_alive, router_logs
     clean, cut = runs
     assert all(c == 0 for c in clean["codes"].values()), clean["logs"]

@@ -484,73 +484,49 @@ def test_a_tls_routed_team_over_two_hosts_equals_simulate(tmp_path):
     the world, red) and B (router2, linked to router1 over the veth, and green), every process
     started by hand with only its own certificate in the environment, endpoints on the veth's
     addresses. The mission plays `miucb simulate`'s, bit for bit."""
-    from .test_netns import BASE, PREFIX, ip, netns_unavailable, our_namespaces
+    from .test_netns import netns_team, our_namespaces, two_hosts
 
-    why = netns_unavailable()
-    if why:
-        pytest.skip(why)
-    import yaml
-
-    base = tmp_path / "base.yaml"
-    base.write_text(yaml.safe_dump(BASE))
-    team = write_team(tmp_path, base, mission={"steps": 15},
-                      planner={"iterations": 300, "rounds": 2},
+    team = netns_team(tmp_path, mission={"steps": 15}, planner={"iterations": 300, "rounds": 2},
                       runtime={"lease_ms": 1000, "tls": True},
                       zenoh={"topology": "routed", "robots_per_router": 1})
     keys = keys_dir(tmp_path / "keys", ("world", "robot:red", "robot:green", "router:router1",
                                          "router:router2"))
-    net = f"10.202.{os.getpid() % 250 + 1}"
-    ns = {"A": f"{PREFIX}TA", "B": f"{PREFIX}TB"}
-    addr = {"A": f"{net}.1", "B": f"{net}.2"}
-    veth = {"A": f"{PREFIX}ta", "B": f"{PREFIX}tb"}
-    router = {h: f"tcp/{addr[h]}:7447" for h in ns}
     host = {"router1": "A", "world": "A", "red": "A", "router2": "B", "green": "B"}
     identity = {"router1": "router:router1", "router2": "router:router2", "world": "world",
                 "red": "robot:red", "green": "robot:green"}
     procs: dict[str, subprocess.Popen] = {}
-    made: list[str] = []
     results = tmp_path / "results.json"
-    try:
-        for name in ns.values():
-            ip("netns", "add", name)
-            made.append(name)
-            ip("-n", name, "link", "set", "lo", "up")
-        ip("-n", ns["A"], "link", "add", veth["A"], "type", "veth", "peer", "name", veth["B"],
-           "netns", ns["B"])
-        for h in ns:
-            ip("-n", ns[h], "addr", "add", f"{addr[h]}/24", "dev", veth[h])
-            ip("-n", ns[h], "link", "set", veth[h], "up")
+    with two_hosts("T", f"10.202.{os.getpid() % 250 + 1}") as hosts:
+        try:
+            ns = hosts.ns
+            router = {h: f"tcp/{hosts.addr[h]}:7447" for h in ns}
 
-        def start(name: str, *args: str) -> None:
-            env = {k: v for k, v in os.environ.items() if not k.startswith("MIUCB_TLS_")}
-            env.update(pki.TlsFiles.of(keys, identity[name]).env())
-            log = open(tmp_path / f"{name}.log", "ab")  # noqa: SIM115 (closed below)
-            procs[name] = subprocess.Popen(
-                ["ip", "netns", "exec", ns[host[name]], sys.executable, "-m", "deploy.cli",
-                 *args], stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                cwd=Path(__file__).resolve().parent.parent, env=env)
-            log.close()
+            def start(name: str, *args: str) -> None:
+                env = {k: v for k, v in os.environ.items() if not k.startswith("MIUCB_TLS_")}
+                env.update(pki.TlsFiles.of(keys, identity[name]).env())
+                log = open(tmp_path / f"{name}.log", "ab")  # noqa: SIM115 (closed below)
+                procs[name] = subprocess.Popen(
+                    ["ip", "netns", "exec", ns[host[name]], sys.executable, "-m", "deploy.cli",
+                     *args], stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                    cwd=Path(__file__).resolve().parent.parent, env=env)
+                log.close()
 
-        def log(name: str) -> str:
-            return (tmp_path / f"{name}.log").read_text()
+            def log(name: str) -> str:
+                return (tmp_path / f"{name}.log").read_text()
 
-        start("router1", "router", str(team), "--name", "router1", "--listen", router["A"])
-        start("router2", "router", str(team), "--name", "router2", "--listen", router["B"],
-              "--connect", router["A"])
-        start("world", "world", str(team), "--seed", "1", "--connect", router["A"],
-              "--results", str(results))
-        for robot in ("red", "green"):
-            start(robot, "agent", str(team), "--robot", robot, "--seed", "1", "--connect",
-                  router[host[robot]])
-        codes = {n: procs[n].wait(timeout=120) for n in ("world", "red", "green")}
-        logs = {n: log(n) for n in procs}
-    finally:
-        stop_all(procs.values())
-        if ns["A"] in made:
-            ip("-n", ns["A"], "link", "del", veth["A"], check=False)
-        for name in reversed(made):
-            ip("netns", "del", name, check=False)
-        assert [n for n in our_namespaces() if n in ns.values()] == [], "namespaces left"
+            start("router1", "router", str(team), "--name", "router1", "--listen", router["A"])
+            start("router2", "router", str(team), "--name", "router2", "--listen", router["B"],
+                  "--connect", router["A"])
+            start("world", "world", str(team), "--seed", "1", "--connect", router["A"],
+                  "--results", str(results))
+            for robot in ("red", "green"):
+                start(robot, "agent", str(team), "--robot", robot, "--seed", "1", "--connect",
+                      router[host[robot]])
+            codes = {n: procs[n].wait(timeout=120) for n in ("world", "red", "green")}
+            logs = {n: log(n) for n in procs}
+        finally:
+            stop_all(procs.values())
+    assert [n for n in our_namespaces() if n in hosts.ns.values()] == [], "namespaces left"
     assert all(c == 0 for c in codes.values()), logs
     assert "Zenoh links TLS as router:router2" in logs["router2"], logs["router2"]
     sim = json.loads(json.dumps(simulate(load_scenario(team), 1).to_json()))
