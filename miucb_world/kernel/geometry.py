@@ -243,12 +243,10 @@ class MotionModel:
             g, x, y, r = self.grid, pose[0], pose[1], self._reach
             every = g.box_free(x - r, x + r, y - r, y + r)  # most poses: no segment to check
             m = []
-            cell, nx, ny, floor, rnd = g.cell, g.nx, g.ny, math.floor, round_um
-            for k, (dx, dy) in enumerate(self._d):  # `apply` and `cell_of`, inlined: hot
-                nxt = (rnd(x + dx), rnd(y + dy))
+            for k in range(self.headings):
+                nxt = self.apply(pose, k)
                 if every or g.segment_free(pose, nxt):
-                    i, j = floor(nxt[0] / cell), floor(nxt[1] / cell)
-                    m.append((k, nxt, j * nx + i if 0 <= i < nx and 0 <= j < ny else -1))
+                    m.append((k, nxt, g.cell_of(nxt)))
             if len(self._moves) >= self.moves_max:  # the older half goes (see the class)
                 for old in list(itertools.islice(self._moves, len(self._moves) // 2)):
                     del self._moves[old]
