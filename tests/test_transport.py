@@ -145,6 +145,7 @@ def test_config_is_explicit_and_loopback_by_default() -> None:
     assert get(cfg, "connect/endpoints") == []
     assert get(cfg, "scouting/multicast/enabled") is False
     assert get(cfg, "scouting/gossip/enabled") is True
+    assert get(cfg, "transport/shared_memory/enabled") is False
     strategy = get(cfg, "scouting/gossip/autoconnect_strategy")
     assert strategy["peer"]["to_peer"] == "greater-zid"
 
@@ -193,6 +194,32 @@ def test_pubsub_between_two_sessions(pair: tuple[ZenohBus, ZenohBus, int]) -> No
     }
     assert b.counters()["msgs_out"] >= 2
     assert a.counters()["msgs_in"] >= 2
+
+
+def test_big_messages_between_processes_map_no_shared_memory(
+        pair: tuple[ZenohBus, ZenohBus, int]) -> None:
+    """Messages over Zenoh's 3 KiB shared-memory threshold travel over the link: no pool of
+    shared memory is made or mapped (with Zenoh's default, 20 KB puts mapped 34 MiB here)."""
+    a, b, _ = pair
+
+    def shared() -> set[str]:  # another test's session in this process may have mapped some
+        return {m.split()[-1] for m in Path("/proc/self/maps").read_text().splitlines()
+                if "/dev/shm/" in m}
+
+    before = shared()
+    inbox: queue.Queue[bytes] = queue.Queue()
+    a.subscribe("t/big/**", lambda k, p, att: inbox.put_nowait(p))
+    warm_up(b, "t/big/warm", lambda: not inbox.empty())
+    payload = os.urandom(20_000)
+    for _ in range(20):
+        b.publish("t/big/x", payload, reliable=True)
+    got = []
+    while len(got) < 20:
+        p = inbox.get(timeout=2.0)
+        if p != b"warm":
+            got.append(p)
+    assert got == [payload] * 20
+    assert shared() <= before, shared() - before
 
 
 def test_block_publishing_loses_nothing(pair: tuple[ZenohBus, ZenohBus, int]) -> None:

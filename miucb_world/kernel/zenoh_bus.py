@@ -141,6 +141,12 @@ def zenoh_config(
         )
     if lease_ms is not None:
         put("transport/link/tx/lease", int(lease_ms))
+    # No shared memory: Zenoh's default puts every message of 3 KiB or more between processes
+    # of one machine into a 16 MiB shared pool per sender, which each receiver maps, so every
+    # process's RSS grew by up to 16 MiB per peer it heard from, and again for a restarted
+    # peer's new pool (docs/results.md, "Soak"). Robots on their own computers never share
+    # memory: on loopback the bytes now travel as between hosts.
+    put("transport/shared_memory/enabled", False)
     return cfg
 
 
