@@ -137,10 +137,13 @@ class CompiledDecMCTS(KernelScoredDecMCTS):
 
     def _fill_moves(self, p: int) -> None:
         moves = self.motion.moves(self._poses[p])
-        for j, (a, nxt, c) in enumerate(moves):
-            q = self._pid(nxt)
-            self._pm_a[p, j], self._pm_p[p, j], self._pm_c[p, j] = a, q, c
-        self._pm_n[p] = len(moves)
+        k = len(moves)
+        if k:  # a row each, at once (numpy's item assignments cost more than the moves)
+            ids = [self._pid(nxt) for _, nxt, _ in moves]
+            self._pm_a[p, :k] = [a for a, _, _ in moves]
+            self._pm_p[p, :k] = ids
+            self._pm_c[p, :k] = [c for _, _, c in moves]
+        self._pm_n[p] = k
 
     def _fill_ring(self, c: int) -> None:
         ring = self._ring(c)
@@ -364,23 +367,24 @@ class CompiledDecMCTS(KernelScoredDecMCTS):
         if self._local_values.exact or self._pc_key != self._tm_key:  # not this epoch's
             return [self._evaluate(seq, c) for c in combos]
         cache = self._eval_cache
-        need = list(dict.fromkeys(c for c in combos if (seq, c) not in cache))
-        fresh: dict[tuple, float] = {}
-        if need:
-            fresh = dict(zip(need, self._values_against(self._own_cells(seq), need),
-                             strict=True))
-        out = []
-        for c in combos:
-            key = (seq, c)
-            v = cache.get(key)
-            if v is None:
-                v = fresh.get(c)
-                if v is None:  # the cache was emptied since (it holds at most 50,000)
-                    v = self._plan_value(self._own_cells(seq), c)
-                self.evaluations += 1
-                if len(cache) > EVAL_CACHE_MAX:
-                    self._forget_evaluations()
-                cache[key] = v
+        keys = [(seq, c) for c in combos]
+        got = [cache.get(k) for k in keys]  # each key hashed once where the cache has it
+        need = list(dict.fromkeys(c for c, v in zip(combos, got, strict=True) if v is None))
+        if not need:
+            return got
+        fresh = dict(zip(need, self._values_against(self._own_cells(seq), need), strict=True))
+        out, gen = [], self._evals_gen
+        for key, v in zip(keys, got, strict=True):
+            if v is None or gen != self._evals_gen:  # a miss, a repeat of one, or emptied since
+                v = cache.get(key)
+                if v is None:
+                    v = fresh.get(key[1])
+                    if v is None:  # the cache was emptied since (it holds at most 50,000)
+                        v = self._plan_value(self._own_cells(seq), key[1])
+                    self.evaluations += 1
+                    if len(cache) > EVAL_CACHE_MAX:
+                        self._forget_evaluations()
+                    cache[key] = v
             out.append(v)
         return out
 

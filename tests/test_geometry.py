@@ -75,6 +75,22 @@ def test_quick_collision_answers_are_the_samples_answers():
                                                    if g.segment_free(pose, m.apply(pose, k))]
 
 
+def test_quick_line_of_sight_answers_are_the_samples_answers():
+    """`visible_from`'s obstacle-free-rectangle answer against sampling every ray, on maps
+    with and without obstacles and cells whose multiples are not exact in binary."""
+    rng = np.random.default_rng(7)
+    for cell in (1.0, 0.3, 1.7):
+        for obstacles in ((), ((3, 3, 5, 4), (7, 0, 8, 6), (0, 8, 2, 10))):
+            g = GridMap(MapSpec(size=(10, 10), cell=cell, obstacles=list(obstacles)))
+            quick = 0
+            for _ in range(400):
+                c = int(rng.integers(g.n))
+                targets = rng.choice(g.n, size=int(rng.integers(1, 12)), replace=False)
+                quick += g.cells_free(c, targets)
+                assert g.visible_from(c, targets).tolist() == g._rays_clear(c, targets).tolist()
+            assert quick > 0  # the quick answer was taken, also beside obstacles
+
+
 def test_line_of_sight_blocked_by_obstacle():
     g = grid([(4, 0, 5, 10)])  # a wall at x=4
     c = g.cell_of((1.5, 5.5))

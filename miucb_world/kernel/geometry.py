@@ -151,6 +151,12 @@ class GridMap:
         strictly between them (sampled every quarter cell along each ray)."""
         if len(targets) == 0:
             return np.zeros(0, dtype=bool)
+        if self.cells_free(c, targets):  # no obstacle where any ray's samples can land
+            return np.ones(len(targets), dtype=bool)
+        return self._rays_clear(c, targets)
+
+    def _rays_clear(self, c: int, targets: np.ndarray) -> np.ndarray:
+        """`visible_from` by its samples."""
         src = self.centres[c]
         dst = self.centres[targets]
         dist = np.hypot(*(dst - src).T)
@@ -164,6 +170,23 @@ class GridMap:
         # a sample that lands in the source or the target cell itself does not block
         own = (j * self.nx + i == c) | (j * self.nx + i == targets[:, None])
         return ~(hit & ~own).any(axis=1)
+
+    def cells_free(self, c: int, targets: np.ndarray) -> bool:
+        """True if the rectangle of cells spanning cell c and every cell of `targets` holds no
+        obstacle: then no ray from c's centre to a target's is blocked, as `visible_from`'s
+        samples find it (a sample between two centres lies in a cell between theirs: the
+        centres are half a cell from any cell edge, far beyond rounding). O(1) in the
+        summed-area table after a pass over `targets`."""
+        sat = self._sat
+        if sat is None:
+            return True
+        nx = self.nx
+        i, j = targets % nx, targets // nx
+        ci, cj = c % nx, c // nx
+        i0, i1 = min(ci, int(i.min())), max(ci, int(i.max()))
+        j0, j1 = min(cj, int(j.min())), max(cj, int(j.max()))
+        return (sat.item(j1 + 1, i1 + 1) - sat.item(j0, i1 + 1) - sat.item(j1 + 1, i0)
+                + sat.item(j0, i0)) == 0
 
     def cells_within(self, c: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
         """Free cells whose centres lie within `radius` metres of cell c's centre, and distances."""
@@ -183,8 +206,8 @@ class GridMap:
         r = int(math.ceil(radius / self.cell))
         i0, i1 = max(0, ci - r), min(self.nx, ci + r + 1)
         j0, j1 = max(0, cj - r), min(self.ny, cj + r + 1)
-        ii, jj = np.meshgrid(np.arange(i0, i1), np.arange(j0, j1))
-        idx = (jj * self.nx + ii).ravel()
+        # row by row, as np.meshgrid's (j, i) grid ravels, without its overhead
+        idx = (np.arange(j0, j1)[:, None] * self.nx + np.arange(i0, i1)).ravel()
         return idx, np.hypot(*(self.centres[idx] - self.centres[c]).T)
 
     def near(self, points: np.ndarray, cells: np.ndarray, reach: float) -> np.ndarray:
