@@ -83,6 +83,10 @@ class WorldServer:
         # later only once a verified step request of theirs came (a liveliness token is
         # unsigned: alone it can mark a departure, never an arrival)
         self.heard: set[str] = set()
+        # the step open when each robot left: a request of one that left, for that step or an
+        # earlier one, was sent before it went (Zenoh may deliver it after the departure) and
+        # counts for nothing, or a token forged after it would be waited for
+        self.left_at: dict[str, int] = {}
         self.revoked: set[str] = set()  # robots whose keys a newer roster revoked
         self.step = 0
         self.state = "waiting"
@@ -170,7 +174,8 @@ class WorldServer:
             self._reject(e)
             return None
         with self.lock:
-            self.heard.add(req.robot)
+            if req.step > self.left_at.get(req.robot, -1):
+                self.heard.add(req.robot)
             return self._execute(req)
 
     def _check_request(self, req: StepRequest) -> None:
@@ -291,6 +296,24 @@ class WorldServer:
             self.closed_regions = self.regions.of_poses(
                 {r: st.pose for r, st in self.world.robots.items()})
 
+    def _presence(self, kind: str, who: str) -> None:
+        """A robot's key revoked, its liveliness token come or gone. Called under the lock."""
+        if kind == "revoked" and who in self.robots and who not in self.revoked:
+            # its key is revoked: it drops out as a departed robot does, for good
+            self.revoked.add(who)
+            self.alive.discard(who)
+            self.heard.discard(who)
+            self.expected.discard(who)
+            log.warning("robot %s revoked: its steps are refused from now on", who)
+        elif kind == "join" and who in self.robots and who not in self.revoked:
+            self.alive.add(who)
+            log.info("robot %s joined", who)
+        elif kind == "leave" and who in self.alive:
+            self.alive.discard(who)
+            self.heard.discard(who)
+            self.left_at[who] = self.step
+            log.warning("robot %s left", who)
+
     def _close_step(self) -> None:
         """Every live robot acted in the open step (lockstep) or its period ran out (real time):
         record it, then open the next step or end the mission. Called under the lock."""
@@ -339,20 +362,7 @@ class WorldServer:
             except queue.Empty:
                 kind, who = "", ""
             with self.lock:
-                if kind == "revoked" and who in self.robots and who not in self.revoked:
-                    # its key is revoked: it drops out as a departed robot does, for good
-                    self.revoked.add(who)
-                    self.alive.discard(who)
-                    self.heard.discard(who)
-                    self.expected.discard(who)
-                    log.warning("robot %s revoked: its steps are refused from now on", who)
-                elif kind == "join" and who in self.robots and who not in self.revoked:
-                    self.alive.add(who)
-                    log.info("robot %s joined", who)
-                elif kind == "leave" and who in self.alive:
-                    self.alive.discard(who)
-                    self.heard.discard(who)
-                    log.warning("robot %s left", who)
+                self._presence(kind, who)
                 if self.state == "waiting":
                     if self.alive >= self.expected:
                         all_present_at = all_present_at or time.monotonic()

@@ -599,10 +599,11 @@ def test_the_events_file_follows_the_mission_across_a_world_restart(world_restar
 @pytest.mark.processes
 def test_world_resumed_after_a_robot_was_killed_for_good_goes_on_without_it(tmp_path):
     """A resumed world waits only for the robots still in the mission when it went down."""
-    # paced at 1 s a step, so that the kill at step 3 (fired within the launcher's 0.05 s poll
-    # of the world's "step 3 done") lands before step 4 opens for green however fast the
-    # planner (unpaced, the compiled walk's green had moved 4 times when it landed; paced at
-    # 0.4 s, a step whose planning outlasted the pace opened step 4 at once, and green raced it)
+    # paced at 1 s a step, so that the world's kill at step 6 comes well after green's. Green's
+    # kill is fired within the launcher's 0.05 s poll of the world's "step 3 done", which is
+    # also when step 4 opens: a fast green acts in step 4 before it lands (a loaded fresh clone:
+    # the kill 64 ms after step 3 closed, green had moved 4 times), so green moves 3 or 4 times,
+    # and had it come back after the world's resumption (steps 7-12) it would have moved 6 more
     paced = {**PACED, "runtime": {**PACED["runtime"], "min_step_seconds": 1.0}}
     team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 12}, **paced,
                       services=chaos(world={"restart": "on-failure", "chaos": [
@@ -615,7 +616,7 @@ def test_world_resumed_after_a_robot_was_killed_for_good_goes_on_without_it(tmp_
     assert "resumed without green" in text and "robots never joined" not in text, text
     results = json.loads((up.out_dir / "results.json").read_text())
     assert ran_to_the_end(results, 12)
-    assert results["distance"]["green"] <= 3 * 2.5  # it never came back
+    assert results["distance"]["green"] <= 4 * 2.5  # it never came back
 
 
 @pytest.mark.processes

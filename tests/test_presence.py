@@ -16,10 +16,9 @@ from miucb_world.kernel.keys import new_keys, write_key_dir
 from miucb_world.kernel.wire import Keys
 from miucb_world.kernel.zenoh_bus import ZenohBus, zenoh_config
 
+from .conftest import small_scenario
 from .procs import Team, wait_for
 from .test_faults import BASE
-
-pytestmark = pytest.mark.processes
 
 
 def closed(t: Team) -> int:
@@ -27,6 +26,49 @@ def closed(t: Team) -> int:
     return max((int(n) for n in re.findall(r"step (\d+)/\d+ done", t.log("world"))), default=-1)
 
 
+def test_a_request_sent_before_a_robot_left_does_not_count_it_heard_again():
+    """In process: green's request for the step open when it left, delivered after its token
+    went, and a token forged for green then: the world waits only for red. (A fresh clone's
+    suite once stalled so, 40 s a step: the late request had counted green heard again.) Its
+    request for a later step, as a restarted green sends, does count."""
+    import msgpack
+
+    from miucb_world.kernel.bus import MemoryBus
+    from miucb_world.kernel.scenario import RuntimeSpec
+    from miucb_world.server import WorldServer
+
+    sc = small_scenario(robots=[{"id": "red", "roles": ["scout", "task"], "start": [1.0, 1.0]},
+                                {"id": "green", "roles": ["task"], "start": [5.0, 5.0]}])
+    srv = WorldServer(sc, 1, MemoryBus(), "presence", RuntimeSpec())
+    keys = Keys("presence")
+
+    def request(robot: str, step: int) -> None:
+        action = -1 if step == 0 else 0
+        assert srv.on_step(keys.step(robot), msgpack.packb(
+            {"v": 1, "robot": robot, "step": step, "action": action})) is not None
+
+    with srv.lock:
+        for r in ("red", "green"):
+            srv._presence("join", r)
+        srv.state, srv.heard = "running", {"red", "green"}
+    for r in ("red", "green"):
+        request(r, 0)
+    with srv.lock:
+        srv._close_step()
+        srv._presence("leave", "green")
+    request("green", 1)  # sent before it was killed
+    with srv.lock:
+        srv._presence("join", "green")  # an outsider's token
+        assert srv.alive & srv.heard == {"red"}
+    request("red", 1)
+    with srv.lock:
+        srv._close_step()
+    request("green", 2)  # green started again, acting in the open step
+    with srv.lock:
+        assert srv.alive & srv.heard == {"red", "green"}
+
+
+@pytest.mark.processes
 def test_an_outsiders_token_for_a_killed_robot_stalls_nothing(tmp_path):
     team = tmp_path / "team.yaml"
     # paced, so that it outlives the checks (over by about step 10 of its 40)
