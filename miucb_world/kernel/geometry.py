@@ -114,9 +114,16 @@ class GridMap:
         j0, j1 = math.floor(y0 * inv), math.floor(y1 * inv)
         if not (i0 >= 0 and i1 < self.nx and j0 >= 0 and j1 < self.ny):
             return False
+        return self._obstacles_in(i0, i1, j0, j1) == 0
+
+    def _obstacles_in(self, i0: int, i1: int, j0: int, j1: int) -> int:
+        """Obstacle cells in the rectangle [i0, i1] x [j0, j1] of cells on the map, by the
+        summed-area table."""
         sat = self._sat
-        return sat is None or (sat.item(j1 + 1, i1 + 1) - sat.item(j0, i1 + 1)
-                               - sat.item(j1 + 1, i0) + sat.item(j0, i0)) == 0
+        if sat is None:
+            return 0
+        return (sat.item(j1 + 1, i1 + 1) - sat.item(j0, i1 + 1) - sat.item(j1 + 1, i0)
+                + sat.item(j0, i0))
 
     def _samples_free(self, a: Pose, b: Pose) -> bool:
         """`segment_free` by its samples."""
@@ -177,16 +184,13 @@ class GridMap:
         samples find it (a sample between two centres lies in a cell between theirs: the
         centres are half a cell from any cell edge, far beyond rounding). O(1) in the
         summed-area table after a pass over `targets`."""
-        sat = self._sat
-        if sat is None:
+        if self._sat is None:
             return True
         nx = self.nx
         i, j = targets % nx, targets // nx
         ci, cj = c % nx, c // nx
-        i0, i1 = min(ci, int(i.min())), max(ci, int(i.max()))
-        j0, j1 = min(cj, int(j.min())), max(cj, int(j.max()))
-        return (sat.item(j1 + 1, i1 + 1) - sat.item(j0, i1 + 1) - sat.item(j1 + 1, i0)
-                + sat.item(j0, i0)) == 0
+        return self._obstacles_in(min(ci, int(i.min())), max(ci, int(i.max())),
+                                  min(cj, int(j.min())), max(cj, int(j.max()))) == 0
 
     def cells_within(self, c: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
         """Free cells whose centres lie within `radius` metres of cell c's centre, and distances."""
