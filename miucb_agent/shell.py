@@ -43,6 +43,9 @@ log = logging.getLogger("miucb.agent")
 # reconciliation passes at most in a step, with a listening radius, for the readings that came
 # due in it (each pass takes up to a relay page, RELAY_MAX, of each teammate's)
 LATE_PASSES = 16
+# seconds between asks for the world's full clock while only its heartbeats come (the step's
+# announcement was missed): each ask is a query round trip
+ASK_FULL = 0.5
 
 
 class AgentShell:
@@ -97,6 +100,9 @@ class AgentShell:
         self.msgs_in = self.msgs_out = 0
         self.credited = 0  # targets the world credited to this robot (its own confirmations)
         self.bytes_in = self.bytes_out = 0  # payload bytes, for `miucb bench --scale`
+        # clock / plan / ... -> [messages, bytes] in since the mission started
+        self.by_kind: dict[str, list[int]] = {}
+        self.before_start = (0, 0)  # (messages, bytes) in before it started
         self.rate = 0.0
         self.last_plan = time.monotonic()
         self.last_asked = float("-inf")  # when a teammate last asked our outbox (Zenoh thread)
@@ -147,13 +153,17 @@ class AgentShell:
             return
         if key.startswith(self.keys.robot(self.robot, "")):
             return  # our own publication, looped back by the subscription to robot/*/...
+        topic = self.keys.topic(key)
         self.msgs_in += 1
         self.bytes_in += len(payload or b"")
+        tally = self.by_kind.setdefault("clock" if key == self.keys.clock else topic or "other",
+                                        [0, 0])
+        tally[0] += 1
+        tally[1] += len(payload or b"")
         try:
             if kind == "oversize":
                 raise ProtocolError(kind_of(key), f"payload on {key} exceeds {MAX_PAYLOAD} "
                                     "bytes")
-            topic = self.keys.topic(key)
             if key == self.keys.clock:
                 self.world.on_clock(payload)
             elif topic == "plan":
@@ -403,6 +413,9 @@ class AgentShell:
                 self.pump(timeout=0.1)
                 if self.world.clock is None and time.monotonic() > deadline:
                     raise WorldGone(f"no world after {self.runtime.startup_timeout:g} s")
+            # what came while waiting for the team (start-up) is not the mission's traffic
+            self.before_start = (self.msgs_in, self.bytes_in)
+            self.by_kind = {}
             self.world.check_over()
             if self.rejoin:
                 self._recover_belief()
@@ -430,6 +443,9 @@ class AgentShell:
         log.info("traffic: %d payload bytes in, %d out; peak RSS %.1f MiB; CPU %.1f s",
                  self.bytes_in, self.bytes_out, use.ru_maxrss / 1024,
                  use.ru_utime + use.ru_stime)
+        log.info("traffic in while the mission ran: %d messages, %d payload bytes (%s)",
+                 self.msgs_in - self.before_start[0], self.bytes_in - self.before_start[1],
+                 ", ".join(f"{k} {n} msgs {b} B" for k, (n, b) in sorted(self.by_kind.items())))
 
     def _fuse_step(self, step: int) -> None:
         if self.hearing is not None:
@@ -486,11 +502,17 @@ class AgentShell:
         """The region each robot stood in when step `step` closed: from the first clock past it
         (the world opens step + 1, or ends the mission at `step`)."""
         deadline = time.monotonic() + self.runtime.wait_timeout
+        asked = float("-inf")
         while True:
             c = self.world.full
             if c is not None and (c.step > step or c.state == "done") and c.regions:
                 return c.regions
-            if time.monotonic() > deadline:
+            k, now = self.world.clock, time.monotonic()
+            if k is not None and (k.step > step or k.state == "done") and now - asked >= ASK_FULL:
+                asked = now  # a heartbeat says the step closed: its announcement was missed
+                self.world.fetch_full()
+                continue
+            if now > deadline:
                 log.warning("no clock past step %d after %.0f s: fusing without it", step,
                             self.runtime.wait_timeout)
                 return {} if c is None else c.regions

@@ -46,6 +46,11 @@ class Behind(Exception):
         self.open_step = open_step
 
 
+def _order(clock: Clock) -> tuple[int, int]:
+    """Clocks in the order the world publishes them."""
+    return clock.step, ("waiting", "running", "done").index(clock.state)
+
+
 class WorldLink:
     """What the robot knows of the world server, and its step requests to it."""
 
@@ -72,6 +77,22 @@ class WorldLink:
                 self.full.step, self.full.state):
             self.full = clock  # the last clock that came in full (poses, acted, regions)
         self.clock, self.seen = clock, time.monotonic()
+
+    def fetch_full(self) -> None:
+        """Ask the world for its full clock: the announcement of the step now open did not
+        come (a fault cut it, or this robot started mid-step), only a heartbeat did. What comes
+        is taken as a clock that came in; an answer older than the clock held is not."""
+        raw = self.bus.query(self.keys.clock, b"", timeout=2.0)
+        if raw is None:
+            return
+        try:
+            clock = decode_strict(Clock, raw)
+            check_clock(clock, self.ctx, self.config)
+        except ProtocolError as e:
+            self._reject(e)
+            return
+        if self.clock is None or _order(clock) >= _order(self.clock):
+            self.on_clock(raw)
 
     def on_token(self, kind: str) -> None:
         """The world's liveliness token appeared ("join") or vanished."""

@@ -51,9 +51,9 @@ log = logging.getLogger("miucb.world")
 
 HEARTBEAT = 0.2  # seconds between clock re-publications (late joiners and lost samples)
 # while a lockstep mission runs: every step change is announced at once, in full, so the
-# re-publications in between only say the world is there, and can be rare and small
+# re-publications in between only say the world is there, and can be rare and small (a robot
+# that missed an announcement asks for the full clock: `on_clock_query`)
 HEARTBEAT_RUNNING = 1.0
-FULL_EVERY = 5  # heartbeats while a lockstep mission runs: every 5th is a full clock
 START_GRACE = 0.5  # seconds after the last robot joined, for its subscriptions to propagate
 
 
@@ -73,7 +73,6 @@ class WorldServer:
         self.config = fingerprint(scenario, seed, runtime.clock, self.regions)
         self.closed_regions: dict[str, str] = {}
         self._announced: tuple[int, str] | None = None  # (step, state) of the last full clock
-        self._beats = 0  # clocks published since the last announcement
         self._note_regions()  # the start poses, for the start look (step 0)
         self.lock = threading.Lock()
         self.events: queue.Queue[tuple[str, str]] = queue.Queue()
@@ -265,29 +264,42 @@ class WorldServer:
         return HEARTBEAT_RUNNING if running else HEARTBEAT
 
     def publish_clock(self) -> None:
-        """The clock, in full (poses, acted, regions) when it announces a step or state, while
-        waiting, at the end and in real time; the lockstep heartbeats in between carry only the
-        step and state (every agent's traffic would otherwise grow with the team and with the
-        step's length)."""
+        """The clock, in full (poses, acted, regions) when it announces a step or state, at the
+        end and in real time; the lockstep heartbeats in between (while the team gathers, and
+        in a step) carry only the step and state (every agent's traffic would otherwise grow
+        with the team and with the time it waits): a robot that missed the announcement asks
+        (`on_clock_query`)."""
         rt = self.runtime
         with self.lock:
             now = (self.step, self.state)
-            self._beats = 0 if now != self._announced else self._beats + 1
-            # and every FULL_EVERY-th heartbeat (a full clock lost to a fault is sent again)
-            full = (rt.clock != "lockstep" or self.state != "running" or now != self._announced
-                    or self._beats % FULL_EVERY == 0)
+            full = rt.clock != "lockstep" or self.state == "done" or now != self._announced
             self._announced = now
-            clock = Clock(step=self.step, state=self.state, clock=rt.clock, period=rt.period,
-                          config=self.config,
-                          poses={r: st.pose for r, st in self.world.robots.items()} if full
-                          else {},
-                          acted=sorted(self.actions.get(self.step, {})) if full else [],
-                          regions=self.closed_regions if full else {})
+            clock = self._clock(full)
             status = Status(step=self.step, steps=self.scenario.mission.steps,
                             confirmed=len(self.world.confirmed), targets=len(self.world.targets),
                             alive=sorted(self.alive), acted=sorted(self.actions.get(self.step, {})))
         self.bus.publish(self.keys.clock, encode(clock), reliable=True)
         self.bus.publish(self.keys.status, encode(status), reliable=False)
+
+    def _clock(self, full: bool = True) -> Clock:
+        """The clock now; `full`: with every robot's pose, who acted and the regions. Called
+        under the lock."""
+        rt = self.runtime
+        return Clock(step=self.step, state=self.state, clock=rt.clock, period=rt.period,
+                     config=self.config,
+                     poses={r: st.pose for r, st in self.world.robots.items()} if full else {},
+                     acted=sorted(self.actions.get(self.step, {})) if full else [],
+                     regions=self.closed_regions if full else {})
+
+    def on_clock_query(self, key: str, payload: bytes | None) -> bytes | None:
+        """`world/clock` asked (empty): the full clock, for a robot whose inbox lost the
+        announcement of the step now open (a fault, a restart) and heard only a heartbeat."""
+        if payload:
+            self._reject(ProtocolError("Clock", f"a query of {len(payload)} bytes (a clock "
+                                       "request is empty)"))
+            return None
+        with self.lock:
+            return encode(self._clock())
 
     def _note_regions(self) -> None:
         """With a listening radius: where every robot stands as the step closes, for the
@@ -340,6 +352,7 @@ class WorldServer:
     def run(self) -> MissionResult:
         keys, rt = self.keys, self.runtime
         self.bus.serve(keys.root + "/world/step/*", self.on_step)
+        self.bus.serve(keys.clock, self.on_clock_query)
         self.bus.watch(keys.alive_all, self.on_join, self.on_leave)
         watch_revoked = getattr(self.bus, "on_revoked", None)  # a signing bus: a newer roster
         if watch_revoked is not None:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import yaml
 
-from deploy.bench.scale import weak_team
+from deploy.bench.scale import BY_KIND, weak_team
 from deploy.simulate import Listening, lockstep, simulate
 from deploy.teamfile import DeployError, check_team, parse_deploy
 from miucb_agent.core import AgentCore
@@ -171,3 +171,14 @@ def test_a_mission_of_processes_with_a_radius_equals_simulate(tmp_path):
                                       r"messages in", p.stdout)]
     outs = [int(n) for n in re.findall(r"messages in, (\d+) out", p.stdout)]
     assert len(ins) == 8 and max(ins) < sum(outs) - max(outs), (ins, outs)
+    # what each took in while the mission ran, by kind (`miucb bench --scale` reads it): the
+    # kinds add up to the totals
+    ran = re.findall(r"traffic in while the mission ran: (\d+) messages, (\d+) payload bytes "
+                     r"\((.*)\)$", p.stdout, re.M)
+    assert len(ran) == 8 and len(BY_KIND.findall(p.stdout)) == 8
+    for msgs, size, listed in ran:
+        kinds = {k: (int(m), int(b)) for k, m, b in re.findall(r"(\w+) (\d+) msgs (\d+) B",
+                                                                listed)}
+        assert {"clock", "plan", "detections"} <= set(kinds), listed
+        assert sum(m for m, _ in kinds.values()) == int(msgs)
+        assert sum(b for _, b in kinds.values()) == int(size)

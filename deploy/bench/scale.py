@@ -44,6 +44,8 @@ MISSION = re.compile(r"^(\S+)\s+\| .* mission over at step (\d+): [\d.]+ m trave
                      r"messages in, (\d+) out, \d+ rejected.*?, (\d+) waits timed out", re.M)
 TRAFFIC = re.compile(r"^(\S+)\s+\| .* traffic: (\d+) payload bytes in, (\d+) out; peak RSS "
                      r"([\d.]+) MiB", re.M)
+BY_KIND = re.compile(r"^(\S+)\s+\| .* traffic in while the mission ran: \d+ messages, \d+ "
+                     r"payload bytes \((.*)\)$", re.M)
 STARTED = re.compile(r"^(\S+)\s+\| .* agent \S+ up .*; started in ([\d.]+) s", re.M)
 
 
@@ -212,6 +214,15 @@ def run_team(robots: int, steps: int, iterations: int, out: Path, topology: str 
             traffic)
         rss = [float(m[3]) for m in traffic.values()]
         row["rss_mib_median"], row["rss_mib_max"] = statistics.median(rss), max(rss)
+    kinds: dict[str, list[int]] = {}  # kind -> [messages, bytes] of every agent, running
+    for _, listed in BY_KIND.findall(text):
+        for kind, m, b in re.findall(r"(\w+) (\d+) msgs (\d+) B", listed):
+            kinds.setdefault(kind, [0, 0])
+            kinds[kind][0] += int(m)
+            kinds[kind][1] += int(b)
+    if n_steps and kinds:
+        per = n_steps * len(BY_KIND.findall(text))
+        row["by_kind"] = {k: (m / per, b / per) for k, (m, b) in sorted(kinds.items())}
     if started:
         row["start_s_median"], row["start_s_max"] = (statistics.median(started.values()),
                                                      max(started.values()))
@@ -310,6 +321,13 @@ def run_scale(sizes: tuple[int, ...] = SIZES, steps: int = 30, iterations: int =
                   f"{g('cpu_s'):>9.0f} ({g('router_cpu_s'):.1f})", flush=True)
             if r["exit"] != 0:
                 print("  mission failed; its last lines:\n    " + "\n    ".join(r["tail"]))
+    print("\nwhat an agent takes in, per step, by kind (messages / bytes; counted from the "
+          "mission's start: the clock's announcements carry every robot's pose and region, "
+          "confirmations come from the whole team):")
+    for r in rows:
+        if "by_kind" in r:
+            print(f"{r['robots']:>6} {r['topology']:>7}: " + ", ".join(
+                f"{k} {m:.1f} / {b:.0f}" for k, (m, b) in r["by_kind"].items()))
     for topology in topologies:
         _growth([r for r in rows if r["topology"] == topology], topology)
     return 1 if failed else 0

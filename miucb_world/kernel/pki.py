@@ -323,8 +323,8 @@ def _grants(identity: str, roles: Sequence[str], root: str,
         r = identity[len("robot:"):]
         own = f"{root}/robot/{r}/**"
         allow(("put", "delete", "declare_queryable", "reply"), own)
-        allow(("query",), f"{root}/world/step/{r}", f"{root}/robot/*/outbox",
-              f"{root}/robot/*/belief")
+        allow(("query",), f"{root}/world/step/{r}", f"{root}/world/clock",
+              f"{root}/robot/*/outbox", f"{root}/robot/*/belief")
         allow(_WATCH, f"{root}/**")
         allow(("liveliness_token",), f"{root}/alive/{r}")
     elif identity.startswith("operator:"):
