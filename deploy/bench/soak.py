@@ -241,7 +241,7 @@ def figure(path: Path, samples: list[dict], names: list[str]) -> None:
         pts = [(s["step"], s["queues"][r].get("inbox", 0) + s["queues"][r].get("outbox", 0)
                 + s["queues"][r].get("plans", 0)) for s in samples if r in s["queues"]]
         bottom.plot([p[0] for p in pts], [p[1] for p in pts], marker=".", label=r)
-    bottom.set_ylabel("queued items (inbox + outbox + plan rounds)")
+    bottom.set_ylabel("inbox + outbox (kept readings,\n4,096 a teammate at most) + plan rounds")
     bottom.set_xlabel("mission step")
     bottom.legend(ncol=8, fontsize=8)
     for at, _ in KILLS:

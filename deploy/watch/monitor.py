@@ -14,8 +14,9 @@ table of the robots. A sample that does not decode prints a line saying why (nev
 traceback). Step queries (``world/step/<robot>``), outbox queries and liveliness tokens are not
 publications and are not seen by a subscriber.
 
-The monitor may be started after the mission began (the world repeats its clock every 0.2 s and
-every robot publishes its state every step). It stops by itself once the world's clock says
+The monitor may be started after the mission began (the world repeats its clock, every 0.2 s
+while the team gathers and every 1 s while a lockstep mission runs, and every robot publishes
+its state every step). It stops by itself once the world's clock says
 the mission is done, saying so (``--follow``: it waits for the next mission instead);
 ``--duration S``, Ctrl-C or SIGTERM stop it before that (the loop, shared with `miucb record`,
 is ``deploy/watch/loop.py``). If the endpoint is not up yet, the monitor keeps trying to connect
