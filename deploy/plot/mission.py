@@ -334,13 +334,22 @@ class Figure:
         self.stars.set_offsets(xy)
         for t in self.labels:
             t.remove()
-        self.labels = [self.ax.annotate(f"{f.confirmed[c][0]}@{f.confirmed[c][1]}",
-                                        self.grid.centres[c], xytext=(6, 6),
-                                        textcoords="offset points", fontsize=7, color="yellow",
-                                        zorder=11, path_effects=self.outline) for c in conf]
+        self.labels = [self._label(c, f.confirmed[c]) for c in conf]
         last = self.frames[-1].step
         self.title.set_text(f"{self.scenario.name}, seed {self.run.seed}: step {f.step}/{last}, "
                             f"{len(f.confirmed)}/{len(self.target_cells)} targets confirmed")
+
+    def _label(self, c: int, who: tuple):
+        """"robot@step" beside a confirmed target: to its left near the map's right edge and
+        below it near the top (where it would be drawn off the map)."""
+        g = self.grid
+        (x, y), w, h = g.centres[c], g.nx * g.cell, g.ny * g.cell
+        left, low = x > 0.85 * w, y > 0.95 * h
+        return self.ax.annotate(f"{who[0]}@{who[1]}", (x, y),
+                                xytext=(-6 if left else 6, -6 if low else 6),
+                                textcoords="offset points", fontsize=7, color="yellow",
+                                ha="right" if left else "left", va="top" if low else "bottom",
+                                zorder=11, path_effects=self.outline)
 
     def save_png(self, path: str, k: int) -> None:
         self.show(k)
