@@ -232,7 +232,10 @@ def _add_bench(sub: _Commands) -> None:
                    f"{ROBOTS_PER_ROUTER})")
     b.add_argument("--listen-radius", type=_metres, metavar="R",
                    help="with --scale: every team's zenoh.listen_radius_m (default: none, "
-                   "every robot hears the whole team)")
+                   "every robot hears the whole team); with --quality: instead of the stored "
+                   "states, what listening within R costs a plan of the eight-robot 100 m team "
+                   "(a robot's plan on what it holds and on what the team knows, both scored "
+                   "on the latter)")
     b.set_defaults(func=cmd_bench)
 
 

@@ -140,7 +140,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if args.planner:
             print(f"planner settings changed on every row: {dict(args.planner)}")
         run_quality(seeds=args.seeds, budgets=args.budgets,
-                    planner=dict(args.planner), remake=args.remake_states)
+                    planner=dict(args.planner), remake=args.remake_states,
+                    listen_radius=args.listen_radius)
         return 0
     from deploy.bench.speed import run_bench
 

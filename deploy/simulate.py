@@ -129,17 +129,19 @@ def lossy_stream(seed: int) -> random.Random:
 
 
 def lockstep(scenario: Scenario, seed: int, drop: float = 0.0, planner: type | None = None,
-             regions: Regions | None = None
+             regions: Regions | None = None, listening: Listening | None = None
              ) -> Iterator[tuple[StepRecord | None, World, dict[str, AgentCore]]]:
     """The lockstep mission as a generator: yields once the start readings are fused (record
     None) and after every step, so a caller can stop anywhere and look at the world and every
     robot's core (the plan-quality bench builds its probe states this way). `simulate` runs it
     to the end. `planner`: one planner class for every robot (tests play two against each
     other); by default each robot's own. `regions`: the team file's listening radius
-    (`miucb_world.kernel.regions.regions_for`), None to hear the whole team."""
+    (`miucb_world.kernel.regions.regions_for`), None to hear the whole team; or `listening`,
+    a caller's `Listening` of those regions (its `made` then shows every reading so far)."""
     world = World(scenario, seed)
     agents = team_cores(scenario, seed, planner)
-    listening = None if regions is None else Listening(regions, list(agents))
+    if listening is None and regions is not None:
+        listening = Listening(regions, list(agents))
     fuse(agents, act(world, 0, dict.fromkeys(agents, HOLD)), None, listening)
     yield None, world, agents
     budget = split_budget(scenario.planner.iterations, scenario.planner.rounds)

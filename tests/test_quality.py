@@ -164,3 +164,34 @@ def test_equal_time_compares_the_two_paths_from_the_same_seeds():
     # anytime: the time is cumulative, so each path has done at least as many rollouts later
     assert second["compiled_rollouts"] >= first["compiled_rollouts"] >= 10
     assert second["numpy_rollouts"] >= first["numpy_rollouts"] >= 10
+
+
+def test_a_radius_probe_judges_what_a_robot_holds_on_what_the_team_knows():
+    """`bench --quality --listen-radius`: with a radius wider than the map the robot holds
+    what the team knows (its plan scores as the team view's, seed for seed); with a small one
+    on a wide map it holds fewer teammates' plans, and both views are judged on the same team
+    knowledge (one reference)."""
+    from deploy.bench.probes import heard_states
+    from miucb_world.kernel.regions import regions_for
+
+    robots = [{"id": "red", "roles": ["scout", "task"], "start": [2.5, 2.5]},
+              {"id": "green", "roles": ["task"], "start": [5.5, 2.5]},
+              {"id": "blue", "roles": ["scout", "task"], "start": [37.5, 37.5]}]
+    sc = small_scenario(map={"size": [40, 40], "cell": 1.0, "obstacles": []}, robots=robots,
+                        mission={"steps": 8}, planner={"horizon": 3, "iterations": 60})
+    wide = heard_states(sc, regions_for(sc, {"zenoh": {"listen_radius_m": 100.0}}))
+    for heard, team in wide:
+        assert {p.robot for p in heard.plans} == {p.robot for p in team.plans} == {
+            r["id"] for r in robots} - {heard.robot}
+        np.testing.assert_allclose(heard.values.info, team.values.info, atol=1e-12)
+        a = probe(sc, heard, seeds=2, budgets=(30,), judge=team)
+        b = probe(sc, team, seeds=2, budgets=(30,))
+        assert a["reference"] == b["reference"]
+        assert a["rows"][0]["mean"] == pytest.approx(b["rows"][0]["mean"], abs=1e-9)
+    near = heard_states(sc, regions_for(sc, {"zenoh": {"listen_radius_m": 1.0}}))
+    for heard, team in near:
+        assert len(heard.plans) < len(team.plans) == 2  # blue is 49 m away: not heard
+        assert (heard.robot, heard.step, heard.pose) == (team.robot, team.step, team.pose)
+        a = probe(sc, heard, seeds=2, budgets=(30,), judge=team)
+        b = probe(sc, team, seeds=2, budgets=(30,))
+        assert a["reference"] == b["reference"] > 0

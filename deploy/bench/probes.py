@@ -21,11 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.simulate import lockstep, split_budget
-from miucb_agent.core import AgentCore
+from deploy.simulate import Listening, lockstep, split_budget
+from miucb_agent.core import AgentCore, team_belief
 from miucb_agent.decmcts import PlanDistribution
 from miucb_agent.objectives import CellValues
 from miucb_world.kernel.geometry import GridMap, Pose
+from miucb_world.kernel.regions import Regions
 from miucb_world.kernel.scenario import Scenario
 
 PROBE_SEED = 1000  # a tuning seed: probe states never come from evaluation seeds
@@ -69,6 +70,34 @@ def _cue_near(agent: AgentCore, reach: float) -> bool:
 
 
 def probe_states(scenario: Scenario, seed: int = PROBE_SEED) -> list[ProbeState]:
+    return [heard for heard, _ in _moments(scenario, seed, None)]
+
+
+def heard_states(scenario: Scenario, regions: Regions, seed: int = PROBE_SEED
+                 ) -> list[tuple[ProbeState, ProbeState]]:
+    """At `probe_states`' moments of a mission whose robots listen within `regions`' radius:
+    (heard, team) for the probed robot. heard: what it holds, the readings due to it and the
+    plans of the teammates it hears; team: the same moment as the team knows it, every reading
+    made so far and every teammate's plan and position (what a heard plan is judged on)."""
+    return _moments(scenario, seed, regions)
+
+
+def _team_view(scenario: Scenario, heard: ProbeState, agents: dict[str, AgentCore],
+               made: dict, plans: list[PlanDistribution]) -> ProbeState:
+    """`heard`'s moment as the whole team knows it."""
+    m = scenario.mission
+    belief = team_belief(scenario, heard.grid)
+    for key in sorted(made):
+        belief.fuse(made[key])
+    values = CellValues.from_belief(belief, m.objective, m.delta)
+    others = [r for r in agents if r != heard.robot]
+    moved = tuple((r, agents[r].step, agents[r].pose) for r in others)
+    return ProbeState(heard.label, heard.robot, heard.step, heard.pose, values, heard.grid,
+                      tuple(p for p in plans if p.robot != heard.robot), moved)
+
+
+def _moments(scenario: Scenario, seed: int, regions: Regions | None
+             ) -> list[tuple[ProbeState, ProbeState | None]]:
     """Three states of one mission on `seed`: start, mid (the first step from 3 on where a
     task robot has a likely unconfirmed target within its planning reach; that robot is
     probed, a task-only one first), late (horizon + 2 steps before the end, or the last step
@@ -82,9 +111,11 @@ def probe_states(scenario: Scenario, seed: int = PROBE_SEED) -> list[ProbeState]
     drive = scenario.with_overrides(
         planner={"iterations": min(DRIVE_BUDGET, scenario.planner.iterations)})
 
-    def at(label: str, pick: Callable[[int, dict[str, AgentCore]], str | None]) -> ProbeState:
+    def at(label: str, pick: Callable[[int, dict[str, AgentCore]], str | None]
+           ) -> tuple[ProbeState, ProbeState | None]:
         last = None
-        for rec, _, agents in lockstep(drive, seed):
+        listening = None if regions is None else Listening(regions, ids)
+        for rec, _, agents in lockstep(drive, seed, listening=listening):
             step = 0 if rec is None else rec.step
             robot = pick(step, agents)
             last = (step, agents)
@@ -98,8 +129,12 @@ def probe_states(scenario: Scenario, seed: int = PROBE_SEED) -> list[ProbeState]
         plans = [agents[r].plan() for r in ids]
         for a in agents.values():
             for p in plans:
-                a.on_plan(p)
-        return _snapshot(label, agents[robot])
+                if listening is None or listening.hears(a.robot, p.robot):
+                    a.on_plan(p)
+        heard = _snapshot(label, agents[robot])
+        if listening is None:
+            return heard, None
+        return heard, _team_view(scenario, heard, agents, listening.made, plans)
 
     def mid(step: int, agents: dict[str, AgentCore]) -> str | None:
         if step < 3:

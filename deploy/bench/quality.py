@@ -134,16 +134,17 @@ def agreement(moves: list[int]) -> float:
 
 
 def probe(scenario: Scenario, state: ProbeState, seeds: int, budgets: tuple[int, ...],
-          cls: type = CompiledDecMCTS) -> dict:
-    traces, score = [], None
+          cls: type = CompiledDecMCTS, judge: ProbeState | None = None) -> dict:
+    """Planners on `state`, their plans scored exactly on `judge` (the same robot at the same
+    pose and step; by default `state` itself), against the reference search on `judge`."""
+    judge = judge or state
+    score = Scorer(fresh_planner(scenario, judge, 0, cls))
+    traces = []
     t0 = time.perf_counter()
     for s in range(seeds):
-        pl = fresh_planner(scenario, state, s, cls)
-        if score is None:
-            score = Scorer(pl)
-        traces.append(trace(pl, score, budgets))
+        traces.append(trace(fresh_planner(scenario, state, s, cls), score, budgets))
     plan_s = time.perf_counter() - t0
-    ref_by_move, how = reference(fresh_planner(scenario, state, 0), score)
+    ref_by_move, how = reference(fresh_planner(scenario, judge, 0), score)
     for t in traces:  # the best of every run counts towards the reference too
         for seq, v in zip(t.seqs, t.values, strict=True):
             if seq and v > ref_by_move.get(seq[0], (-math.inf,))[0]:
@@ -201,7 +202,8 @@ def summary(results: list[dict]) -> list[str]:
     """One line per probe state at the team file's own budget: value against the reference
     (mean, worst seed), first-move agreement (and whether the state is decisive), max q, and
     whether the anytime curve rises from 300 to 1k to 10k rollouts (within one standard error)."""
-    out = [f"{'row / state':<28}{'budget':>7}{'mean':>8}{'worst':>8}{'agree':>7}{'max q':>7}"
+    w = max([28] + [len(r["row"] + r["state"]) + 5 for r in results])
+    out = [f"{'row / state':<{w}}{'budget':>7}{'mean':>8}{'worst':>8}{'agree':>7}{'max q':>7}"
            f"  rises 300->1k->10k"]
     for r in results:
         rows = {x["budget"]: x for x in r["rows"]}
@@ -212,7 +214,7 @@ def summary(results: list[dict]) -> list[str]:
             rises = "yes" if (b["mean"] + b["sem"] >= a["mean"] - a["sem"]
                               and c["mean"] + c["sem"] >= b["mean"] - b["sem"]) else "no"
         agree = f"{t['agree']:.0%}" + ("*" if r["decisive"] else "")
-        out.append(f"{r['row'] + ' / ' + r['state']:<28}{t['budget']:>7}{t['mean_ratio']:>8.1%}"
+        out.append(f"{r['row'] + ' / ' + r['state']:<{w}}{t['budget']:>7}{t['mean_ratio']:>8.1%}"
                    f"{t['worst_ratio']:>8.1%}{agree:>7}{t['max_q']:>7.2f}  {rises}")
     out.append("(* a decisive state: the reference's best first move beats every other by >= 5%)")
     return out
@@ -220,10 +222,14 @@ def summary(results: list[dict]) -> list[str]:
 
 def run_quality(seeds: int = 8, budgets: tuple[int, ...] = BUDGETS,
                 rows: list[tuple[str, Scenario]] | None = None,
-                planner: dict | None = None, remake: bool = False) -> list[dict]:
+                planner: dict | None = None, remake: bool = False,
+                listen_radius: float | None = None) -> list[dict]:
     """The plan-quality section, on the stored probe states (deploy/bench/probes.py; `remake`
     makes them again with today's planner). `planner` (setting overrides) changes the
-    planner that is probed, never the states, so variants compare on the same states."""
+    planner that is probed, never the states, so variants compare on the same states.
+    `listen_radius`: instead, what a listening radius costs (`run_radius`)."""
+    if listen_radius is not None:
+        return run_radius(listen_radius, seeds, budgets)
     print(f"Stored probe states from seed {PROBE_SEED} (a tuning seed); {seeds} planner seeds "
           f"each; "
           f"values are exact expected\ndifference rewards of the sequence each planner would "
@@ -238,6 +244,41 @@ def run_quality(seeds: int = 8, budgets: tuple[int, ...] = BUDGETS,
             r["row"], r["team_budget"] = row, sc.planner.iterations
             results.append(r)
             print("\n".join(format_probe(row, r, sc.planner.iterations)), flush=True)
+    print("\n" + "\n".join(summary(results)))
+    print(f"plan quality took {time.perf_counter() - t0:.0f} s", flush=True)
+    return results
+
+
+def run_radius(radius: float, seeds: int = 8, budgets: tuple[int, ...] = BUDGETS,
+               row: str = "scale-eight-100") -> list[dict]:
+    """`miucb bench --quality --listen-radius R`: what a radius costs a plan. A mission of the
+    eight-robot 100 m team whose robots listen within R (seed PROBE_SEED) is driven to the
+    probe moments; there the probed robot plans once on what it holds (the readings due to it,
+    the plans of the teammates it hears) and once on what the whole team knows, and both plans
+    are scored exactly on the team's knowledge, against the reference search on it. Made on
+    the fly, not stored: the two views of one moment are compared in one run."""
+    from deploy.bench.probes import heard_states
+    from miucb_world.kernel.regions import regions_for
+
+    sc = dict(quality_rows())[row]
+    regions = regions_for(sc, {"zenoh": {"listen_radius_m": radius}})
+    print(f"What a {radius:g} m listening radius costs a plan: {row}, seed {PROBE_SEED} (a "
+          f"tuning seed), {seeds} planner seeds per view; values are exact expected\n"
+          "difference rewards on the team's knowledge of the moment, as % of the reference "
+          "search on it.", flush=True)
+    t0 = time.perf_counter()
+    bs = tuple(sorted(set(budgets) | {sc.planner.iterations}))
+    results = []
+    for heard, team in heard_states(sc, regions):
+        for view, state in (("team", team), (f"within {radius:g} m", heard)):
+            r = probe(sc, state, seeds, bs, judge=team)
+            r["row"], r["team_budget"] = f"{row} {view}", sc.planner.iterations
+            r["heard"] = len(heard.plans)
+            r["teammates"] = len(team.plans)
+            results.append(r)
+            print("\n".join(format_probe(r["row"], r, sc.planner.iterations)), flush=True)
+        print(f"  (the robot hears {len(heard.plans)} of its {len(team.plans)} teammates' "
+              "plans)", flush=True)
     print("\n" + "\n".join(summary(results)))
     print(f"plan quality took {time.perf_counter() - t0:.0f} s", flush=True)
     return results
