@@ -103,6 +103,35 @@ def test_mi_ucb_on_the_env_is_simulate(team):
     assert got.completed and rewards == got.confirmed
 
 
+@pytest.mark.slow
+def test_with_a_listening_radius_the_env_is_simulates_mission_too(tmp_path):
+    """A team file whose robots listen within 8 m: each robot's belief holds only the
+    readings due to it, MI-UCB's cores hear only their neighbours' plans, and the episode is
+    `simulate`'s mission with that radius (which is not the mission without it)."""
+    import yaml
+
+    from miucb_world.kernel.scenario import parse_scenario
+
+    from .test_listening import _team
+
+    data = _team(steps=5, iterations=100)
+    team = tmp_path / "team.yaml"
+    team.write_text(yaml.safe_dump(data))
+    env = MissionEnv(team)
+    policy = MiUcb(env)
+    obs, infos = env.reset(seed=1)
+    while env.agents:
+        actions = policy(obs, infos)
+        same_beliefs(env, policy)
+        obs, *_, infos = env.step(actions)
+    got = env.mission_result(terms=policy.terms).to_json()
+    scenario = parse_scenario(data)
+    assert got == simulate(scenario, 1, zenoh=data["zenoh"]).to_json()
+    assert got["history"] != simulate(scenario, 1).to_json()["history"]
+    far = [r for r in env.possible_agents if r != "r1"]
+    assert any(not env.views["r1"].belief.same_as(env.views[r].belief) for r in far)
+
+
 def test_a_random_policy_runs_to_the_end_and_its_rewards_count_the_confirmations():
     env = MissionEnv("paper-two-robots-faithful")
     for seed in (1, 2, 3):

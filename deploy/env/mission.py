@@ -17,11 +17,12 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from deploy.simulate import act, fuse
+from deploy.simulate import Listening, act, fuse
 from deploy.teamfile import check_team
 from miucb_agent.belief import Reading
 from miucb_agent.core import reading_from, team_belief
 from miucb_world.kernel.geometry import GridMap, MotionModel, Pose, planning_map
+from miucb_world.kernel.regions import Regions, regions_for
 from miucb_world.kernel.scenario import Scenario, ScenarioError
 from miucb_world.kernel.sensing import HOLD, StepResult
 from miucb_world.results import MissionResult, StepRecord, Terms, step_record
@@ -43,6 +44,10 @@ class RobotView:
         self.grid = grid
         self.learnt = self.belief.obstacles_learnt
         self.motion = MotionModel(grid, scenario.robot(robot).step, scenario.mission.headings)
+
+    @property
+    def pose(self) -> Pose:
+        return self.poses[self.robot]
 
     def observe(self, result: StepResult, action: int | None = None) -> Reading:
         obs = result.observation
@@ -72,11 +77,21 @@ class RobotView:
         return [k for k, _, _ in self.motion.moves(self.poses[self.robot])]
 
 
-def _scenario(team: str | Path | Scenario, objective: str | None) -> Scenario:
-    scenario = team if isinstance(team, Scenario) else check_team(str(team))[0]
+def _scenario(team: str | Path | Scenario, objective: str | None,
+              zenoh: Mapping | None) -> tuple[Scenario, Regions | None]:
+    """The team's scenario and its listening regions (its file's `zenoh` section, or `zenoh`
+    for a Scenario given as it is)."""
+    if isinstance(team, Scenario):
+        scenario = team
+    else:
+        scenario, deploy, _ = check_team(str(team))
+        zenoh = deploy.get("zenoh") if zenoh is None else zenoh
     if objective is not None:
         scenario = scenario.with_overrides(mission={"objective": objective})
-    return scenario
+    try:
+        return scenario, regions_for(scenario, {"zenoh": zenoh})
+    except ValueError as e:
+        raise ScenarioError(str(e)) from None
 
 
 class MissionEnv(ParallelEnv):
@@ -100,11 +115,13 @@ class MissionEnv(ParallelEnv):
 
     metadata = {"name": "miucb_mission_v0", "render_modes": []}
 
-    def __init__(self, team: str | Path | Scenario, seed: int = 1, objective: str | None = None):
+    def __init__(self, team: str | Path | Scenario, seed: int = 1, objective: str | None = None,
+                 zenoh: Mapping | None = None):
         try:
-            self.scenario = _scenario(team, objective)
+            self.scenario, self.regions = _scenario(team, objective, zenoh)
         except ScenarioError as e:
             raise ValueError(str(e)) from None
+        self.listening: Listening | None = None
         sc = self.scenario
         self.grid = planning_map(sc.map)  # what the robots know of the map at the start
         self.headings = sc.mission.headings
@@ -176,9 +193,10 @@ class MissionEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self.history, self.step_number = [], 0
         self.started = time.perf_counter()
+        self.listening = None if self.regions is None else Listening(self.regions, self.agents)
         start = dict.fromkeys(self.agents, HOLD)
         results = self.replies = act(self.world, 0, start)
-        fuse(self.views, results)
+        fuse(self.views, results, None, self.listening)
         first = step_record(self.world, 0, start).confirmed  # a given target in a start look
         return ({r: self._observation(r) for r in self.agents},
                 {r: self._info(r, results[r], [c for c, who in first if who == r])
@@ -193,7 +211,7 @@ class MissionEnv(ParallelEnv):
         self.step_number += 1
         t = self.step_number
         results = self.replies = act(self.world, t, headings)
-        fuse(self.views, results, headings)
+        fuse(self.views, results, headings, self.listening)
         rec = step_record(self.world, t, headings)
         self.history.append(rec)
         reward = float(len(rec.confirmed))

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-from deploy.simulate import fuse, lossy_stream, plan_step, split_budget, team_cores
+from deploy.simulate import Listening, fuse, lossy_stream, plan_step, split_budget, team_cores
 from miucb_world.results import Terms
 
 from .mission import MissionEnv
@@ -31,6 +31,7 @@ class MiUcb:
         self.cores: dict = {}
         self.terms: list[dict[str, Terms]] = []
         self.last: dict[str, int] | None = None
+        self.listening: Listening | None = None  # the cores' own, with a listening radius
 
     def __call__(self, observations: Mapping, infos: Mapping[str, dict]) -> dict[str, int]:
         env = self.env
@@ -41,10 +42,13 @@ class MiUcb:
             self.budget = split_budget(sc.planner.iterations, sc.planner.rounds)
             self.lossy = lossy_stream(env.mission_seed)
             self.terms = []
-            fuse(self.cores, replies)
+            self.listening = None if env.regions is None else Listening(env.regions,
+                                                                        list(self.cores))
+            fuse(self.cores, replies, None, self.listening)
         else:
-            fuse(self.cores, replies, self.last)
-        actions, terms = plan_step(self.cores, self.budget, self.drop, self.lossy)
+            fuse(self.cores, replies, self.last, self.listening)
+        actions, terms = plan_step(self.cores, self.budget, self.drop, self.lossy,
+                                   self.listening)
         self.last = actions
         self.terms.append(terms)
         return {r: env.from_world(a) for r, a in actions.items()}
