@@ -349,8 +349,11 @@ class FaultyBus:
                 if cut:
                     self._count(cut)
                     return None
-        return self.inner.query(key, payload, timeout=timeout, attachment=attachment,
-                                accept=accept)
+        reply = self.inner.query(key, payload, timeout=timeout, attachment=attachment,
+                                 accept=accept)
+        if reply is not None and who == (WORLD, "clock"):
+            self._note_poses(reply)  # the full clock a robot asked for (its announcement lost)
+        return reply
 
     # ---- liveliness ----------------------------------------------------------------------------
     def declare_token(self, key: str) -> Declaration:

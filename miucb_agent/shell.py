@@ -507,12 +507,15 @@ class AgentShell:
             c = self.world.full
             if c is not None and (c.step > step or c.state == "done") and c.regions:
                 return c.regions
-            k, now = self.world.clock, time.monotonic()
-            if k is not None and (k.step > step or k.state == "done") and now - asked >= ASK_FULL:
-                asked = now  # a heartbeat says the step closed: its announcement was missed
-                self.world.fetch_full()
-                continue
-            if now > deadline:
+            k = self.world.clock
+            if k is not None and (k.step > step or k.state == "done") \
+                    and time.monotonic() - asked >= ASK_FULL:
+                self.world.fetch_full()  # a heartbeat says the step closed: its announcement
+                asked = time.monotonic()  # was missed (the ask may wait its whole timeout)
+                c = self.world.full
+                if c is not None and (c.step > step or c.state == "done") and c.regions:
+                    return c.regions
+            if time.monotonic() > deadline:
                 log.warning("no clock past step %d after %.0f s: fusing without it", step,
                             self.runtime.wait_timeout)
                 return {} if c is None else c.regions

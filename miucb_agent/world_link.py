@@ -80,7 +80,7 @@ class WorldLink:
 
     def fetch_full(self) -> None:
         """Ask the world for its full clock: the announcement of the step now open did not
-        come (a fault cut it, or this robot started mid-step), only a heartbeat did. What comes
+        come (a fault cut it), only a heartbeat did. What comes
         is taken as a clock that came in; an answer older than the clock held is not."""
         raw = self.bus.query(self.keys.clock, b"", timeout=2.0)
         if raw is None:
@@ -93,6 +93,7 @@ class WorldLink:
             return
         if self.clock is None or _order(clock) >= _order(self.clock):
             self.on_clock(raw)
+            log.info("asked the world for its full clock: step %d, %s", clock.step, clock.state)
 
     def on_token(self, kind: str) -> None:
         """The world's liveliness token appeared ("join") or vanished."""

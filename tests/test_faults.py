@@ -179,6 +179,20 @@ def test_world_traffic_only_with_include_world():
     assert got == [] and fb.fault_counters()["dropped"] == 1
 
 
+def test_a_full_clock_asked_for_gives_the_range_rule_its_positions():
+    # red's announcement was lost: the full clock it asks world/clock for carries the poses
+    # a range rule needs (and no lockstep heartbeat repeats them)
+    hub, sender, fb, got = rig({"range_m": 10.0})
+    full = Clock(step=2, state="running", clock="lockstep",
+                 poses={"red": (0.0, 0.0), "green": (30.0, 0.0), "blue": (2.0, 0.0)})
+    sender.serve(KEYS.clock, lambda k, p: encode(full))
+    sender.publish(KEYS.robot("green", "plan"), b"g0")  # no positions yet: the link is up
+    assert decode(Clock, fb.query(KEYS.clock, b"")).poses == full.poses
+    sender.publish(KEYS.robot("green", "plan"), b"g1")  # 30 m: out of range now
+    sender.publish(KEYS.robot("blue", "plan"), b"b")
+    assert [p for k, p in got if k != KEYS.clock] == [b"g0", b"b"]
+
+
 def test_scope_robots_and_links():
     # applied at green's injector only: red hears everything
     _, sender, fb, got = rig({"drop": 1.0, "robots": ["green"]})

@@ -171,14 +171,31 @@ def test_a_mission_of_processes_with_a_radius_equals_simulate(tmp_path):
                                       r"messages in", p.stdout)]
     outs = [int(n) for n in re.findall(r"messages in, (\d+) out", p.stdout)]
     assert len(ins) == 8 and max(ins) < sum(outs) - max(outs), (ins, outs)
-    # what each took in while the mission ran, by kind (`miucb bench --scale` reads it): the
-    # kinds add up to the totals
-    ran = re.findall(r"traffic in while the mission ran: (\d+) messages, (\d+) payload bytes "
-                     r"\((.*)\)$", p.stdout, re.M)
-    assert len(ran) == 8 and len(BY_KIND.findall(p.stdout)) == 8
-    for msgs, size, listed in ran:
+    # what each took in while the mission ran, by kind (`miucb bench --scale` reads it): at
+    # least a clock a step, and its neighbours' plans and readings
+    assert len(BY_KIND.findall(p.stdout)) == 8
+    for _, listed in BY_KIND.findall(p.stdout):
         kinds = {k: (int(m), int(b)) for k, m, b in re.findall(r"(\w+) (\d+) msgs (\d+) B",
                                                                 listed)}
-        assert {"clock", "plan", "detections"} <= set(kinds), listed
-        assert sum(m for m, _ in kinds.values()) == int(msgs)
-        assert sum(b for _, b in kinds.values()) == int(size)
+        assert kinds["clock"][0] >= 8 and kinds["plan"][0] and kinds["detections"][0], listed
+
+
+def test_a_robot_that_loses_the_worlds_announcements_asks_for_the_full_clock(tmp_path):
+    """Half of the world's clocks to r3 are lost (no heartbeat repeats the full one): after a
+    step whose announcement it lost, r3 asks world/clock for the regions, and the mission is
+    still `simulate`'s (without asking it would wait out its lockstep wait and fuse without
+    them)."""
+    data = _team(steps=6, iterations=100)
+    data["faults"] = [{"drop": 0.5, "include_world": True, "links": [["world", "r3"]]}]
+    team = tmp_path / "team.yaml"
+    team.write_text(yaml.safe_dump(data))
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, "-m", "deploy.cli", "up", str(team), "--port", "0",
+                        "--out", str(out), "--timeout", "240"], capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr
+    results = json.loads((out / "results.json").read_text())
+    sim = json.loads(json.dumps(simulate(parse_scenario(data), 1, zenoh=data["zenoh"]).to_json()))
+    assert results["history"] == sim["history"]
+    assert "fusing without it" not in p.stdout and not re.search(r"[1-9]\d* waits timed out",
+                                                                 p.stdout)

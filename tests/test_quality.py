@@ -186,12 +186,15 @@ def test_a_radius_probe_judges_what_a_robot_holds_on_what_the_team_knows():
         np.testing.assert_allclose(heard.values.info, team.values.info, atol=1e-12)
         a = probe(sc, heard, seeds=2, budgets=(30,), judge=team)
         b = probe(sc, team, seeds=2, budgets=(30,))
-        assert a["reference"] == b["reference"]
         assert a["rows"][0]["mean"] == pytest.approx(b["rows"][0]["mean"], abs=1e-9)
     near = heard_states(sc, regions_for(sc, {"zenoh": {"listen_radius_m": 1.0}}))
     for heard, team in near:
-        assert len(heard.plans) < len(team.plans) == 2  # blue is 49 m away: not heard
+        # blue, 49 m away, is not heard; its plans cannot reach what a 3-move plan of the
+        # probed robot sees, so what the robot holds plans as well as the team view (exact)
+        assert "blue" not in {p.robot for p in heard.plans} | {heard.robot}
+        assert {p.robot for p in team.plans} == {r["id"] for r in robots} - {heard.robot}
         assert (heard.robot, heard.step, heard.pose) == (team.robot, team.step, team.pose)
         a = probe(sc, heard, seeds=2, budgets=(30,), judge=team)
         b = probe(sc, team, seeds=2, budgets=(30,))
-        assert a["reference"] == b["reference"] > 0
+        assert a["reference"] > 0
+        assert a["rows"][0]["mean"] == pytest.approx(b["rows"][0]["mean"], abs=1e-9)

@@ -321,9 +321,10 @@ def run_scale(sizes: tuple[int, ...] = SIZES, steps: int = 30, iterations: int =
                   f"{g('cpu_s'):>9.0f} ({g('router_cpu_s'):.1f})", flush=True)
             if r["exit"] != 0:
                 print("  mission failed; its last lines:\n    " + "\n    ".join(r["tail"]))
-    print("\nwhat an agent takes in, per step, by kind (messages / bytes; counted from the "
-          "mission's start: the clock's announcements carry every robot's pose and region, "
-          "confirmations come from the whole team):")
+    print("\nwhat an agent takes in from its subscriptions, per step, by kind (messages / "
+          "bytes, as msgs in: query replies not counted; from the mission's start): the "
+          "clock's announcements carry every robot's pose and region, confirmations come "
+          "from the whole team")
     for r in rows:
         if "by_kind" in r:
             print(f"{r['robots']:>6} {r['topology']:>7}: " + ", ".join(
