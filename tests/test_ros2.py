@@ -44,7 +44,7 @@ from .procs import cli, stop_all, wait_for, write_team
 from .test_chaos import Up
 
 pytest.importorskip("rclpy")  # the ros2 extra; `.[dev]` installs it
-# on one worker, so that the module's paced mission (`bridged`, some 40 s) runs once, not per worker
+# on one worker, so that the module's paced mission (`bridged`) runs once, not per worker
 pytestmark = pytest.mark.xdist_group("ros2-mission")
 
 ROBOTS = ["red", "green"]
@@ -59,9 +59,15 @@ def spawn(args: list[str], base: Path) -> subprocess.Popen:
                                 cwd=ROOT, start_new_session=True)
 
 
-def listener(team: Path, out: Path) -> subprocess.Popen:
-    p = spawn([sys.executable, "-m", "deploy.watch.ros2.listen", str(team), str(out), str(DOMAIN)],
-              out.with_suffix(""))
+def listener(team: Path, out: Path, join_on: Path | None = None) -> subprocess.Popen:
+    """A listener process; with `join_on`, started now but joining ROS 2 only once that file
+    exists (`joined` waits for it)."""
+    p = spawn([sys.executable, "-m", "deploy.watch.ros2.listen", str(team), str(out), str(DOMAIN),
+               *(["--join-on", str(join_on)] if join_on else [])], out.with_suffix(""))
+    return p if join_on else joined(p, out)
+
+
+def joined(p: subprocess.Popen, out: Path) -> subprocess.Popen:
     wait_for(lambda: Path(f"{out}.ready").exists() or p.poll() is not None, 60,
              "the listener's subscriptions")
     assert p.poll() is None, Path(f"{out.with_suffix('')}.err").read_text()
@@ -79,12 +85,16 @@ def heard(p: subprocess.Popen, out: Path) -> dict:
 def bridged(tmp_path_factory) -> SimpleNamespace:
     """One paced mission of paper-two-robots-faithful through `miucb up`, with `miucb ros2
     --follow` and `miucb record --ros2` attached before it starts, a listener that joins at
-    step 2 and one that joins after the mission is over (the bridge still up). Paced at 1.5 s a
-    step so that at least ten steps remain after the mid listener's subscriptions are up even when
-    its rclpy start-up is slow (a loaded CI machine left 7 once at 1 s a step from step 4)."""
+    step 2 and one that joins after the mission is over (the bridge still up). The mid listener's
+    process starts with the bridge and joins ROS 2 (context, node, subscriptions) when step 2 is
+    done (listen --join-on), so no interpreter start-up comes between (a loaded CI machine once
+    took over 4 s of steps for it, leaving 7 goals to check, not 8, at 1 s a step from step 4).
+    Paced at 0.75 s a step: the join took 1.1 s on a loaded machine (load 17), and at least ten
+    of the 14 steps left remain after it if it takes up to 3 s. The late listener's process, too,
+    starts with the bridge and joins once the bridge has seen the end."""
     tmp = tmp_path_factory.mktemp("ros2")
     team = write_team(tmp, TEAMS / "paper-two-robots-faithful.yaml",
-                      runtime={"min_step_seconds": 1.5})  # 24 s: the mid listener joins early
+                      runtime={"min_step_seconds": 0.75})  # 12 s: the mid listener joins early
     up = Up(tmp, team)
     run = str(up.out_dir)
     procs: list[subprocess.Popen] = []
@@ -94,19 +104,21 @@ def bridged(tmp_path_factory) -> SimpleNamespace:
         bag = tmp / "bag"
         recorder = spawn(cli("record", "--ros2", str(bag), "--run", run, "--team", str(team)),
                          tmp / "record")
-        procs += [bridge, recorder]
+        mid = listener(team, tmp / "mid.json", join_on=tmp / "mid.go")
+        late = listener(team, tmp / "late.json", join_on=tmp / "late.go")
+        procs += [bridge, recorder, mid, late]
         with up:
             up.wait_for(r"step 2/16 done", 120)
-            mid = listener(team, tmp / "mid.json")
-            procs.append(mid)
+            (tmp / "mid.go").write_text("go\n")
+            joined(mid, tmp / "mid.json")
             code = up.wait(timeout=180)
             text = up.text() + up.stderr.read_text()
         assert code == 0, text
         assert recorder.wait(timeout=60) == 0, (tmp / "record.err").read_text()
         wait_for(lambda: "the mission is over" in (tmp / "bridge.err").read_text(), 30,
                  "the bridge seeing the end")
-        late = listener(team, tmp / "late.json")
-        procs.append(late)
+        (tmp / "late.go").write_text("go\n")
+        joined(late, tmp / "late.json")
         latched = {BELIEF_TOPIC, MARKERS_TOPIC, *(path_topic(r) for r in ROBOTS),
                    *(plan_topic(r) for r in ROBOTS), *(goal_topic(r) for r in ROBOTS)}
         wait_for(lambda: (tmp / "late.json").exists() and latched <= set(

@@ -10,7 +10,14 @@ JSON: for each topic, the messages' count and their decoded content (grids: the 
 data and info; poses: every one's stamp and position; paths: the last one's points; markers:
 the last array's namespaces; /rosout: every line's text). Each subscription keeps up to 1,000
 messages, so none is dropped before the node takes it. A `ready` file (OUT + ".ready") is
-written once every subscription exists."""
+written once every subscription exists.
+
+    python3 -m deploy.watch.ros2.listen TEAM_FILE OUT.json DOMAIN_ID --join-on FILE
+
+With `--join-on FILE` it starts (the interpreter, rclpy and the team loaded) and joins ROS 2
+(its context, node and subscriptions) only once FILE exists: a subscriber that joins a running
+mission at a known moment, without its interpreter's start-up (a second or more on a loaded
+machine) in between."""
 
 from __future__ import annotations
 
@@ -21,7 +28,7 @@ import time
 from pathlib import Path
 
 
-def main(team: str, out: str, domain_id: int = 0) -> int:
+def main(team: str, out: str, domain_id: int = 0, join_on: str | None = None) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
@@ -33,6 +40,11 @@ def main(team: str, out: str, domain_id: int = 0) -> int:
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+    while join_on is not None and not Path(join_on).exists():
+        if stop:  # stopped before it joined: it received nothing
+            Path(out).write_text("{}")
+            return 0
+        time.sleep(0.02)
     rclpy.init(domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("miucb_listener")
     got: dict[str, dict] = {}
@@ -93,4 +105,10 @@ def main(team: str, out: str, domain_id: int = 0) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1], sys.argv[2], int(sys.argv[3]) if len(sys.argv) > 3 else 0))
+    argv = sys.argv[1:]
+    join_on = None
+    if "--join-on" in argv:
+        at = argv.index("--join-on")
+        join_on = argv[at + 1]
+        del argv[at:at + 2]
+    sys.exit(main(argv[0], argv[1], int(argv[2]) if len(argv) > 2 else 0, join_on))
