@@ -181,6 +181,7 @@ def test_monitor_foxglove_arguments_are_one_line_exit_2(argv, expected, capsys):
 # ---- record: an MCAP file of a real mission ---------------------------------------------------
 
 @pytest.mark.processes
+@pytest.mark.xdist_group("watched-mission")  # the session's fixture runs once
 def test_record_writes_every_foxglove_channel_of_a_real_mission(watched_mission):
     """The session's watched mission (tests/shared_mission.py): its recorder subscribed before
     the robots started, so it saw the whole mission; green confirms two targets, red none."""

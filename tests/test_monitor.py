@@ -134,6 +134,7 @@ def last_table(out: str) -> list[str]:
 
 
 @pytest.mark.processes
+@pytest.mark.xdist_group("watched-mission")  # the session's fixture runs once
 def test_monitor_and_record_stop_by_themselves_when_the_mission_is_over(watched_mission):
     """No --duration: both end on their own (exit 0, saying so, the recording finished) once
     the world's clock says the mission is done; the table's last word fits 120 columns, shows

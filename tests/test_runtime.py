@@ -29,6 +29,7 @@ def run_team(tmp_path, team, seed=3):
     return json.loads(t.results.read_text()), t.ledger, logs
 
 
+@pytest.mark.xdist_group("watched-mission")  # the session's fixture runs once
 def test_processes_reproduce_simulate_and_ledger_agrees(watched_mission):
     # the session's short mission of processes (tests/shared_mission.py; its watchers change
     # nothing)

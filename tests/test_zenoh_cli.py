@@ -119,6 +119,7 @@ def test_zenoh_cli_finds_the_decoder(tmp_path, monkeypatch):
 
 
 @pytest.mark.processes
+@pytest.mark.xdist_group("watched-mission")  # the session's fixture runs once
 def test_zenoh_cli_prints_a_live_missions_plans_and_detections(watched_mission):
     """`zenoh --mode client --connect ENDPOINT subscribe -k 'miucb/**' --decoder miucb` against
     a signed mission of processes (as `miucb up` makes): one JSON object per line, plans and
