@@ -25,7 +25,9 @@ def _private_run_dir(tmp_path_factory):
 @pytest.fixture(scope="session")
 def watched_mission(tmp_path_factory):
     """One short mission of processes with its watchers, for the tests that check one side of
-    it each (tests/shared_mission.py): run at the first of them, once."""
+    it each (tests/shared_mission.py): run at the first of them, once (the four are in the
+    xdist_group "watched-mission", so one worker runs them all; a session fixture runs once per
+    worker that needs it)."""
     from .shared_mission import run_watched_mission
 
     return run_watched_mission(tmp_path_factory.mktemp("watched-mission"))
