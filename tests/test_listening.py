@@ -181,12 +181,12 @@ def test_a_mission_of_processes_with_a_radius_equals_simulate(tmp_path):
 
 
 def test_a_robot_that_loses_the_worlds_announcements_asks_for_the_full_clock(tmp_path):
-    """Half of the world's clocks to r3 are lost (no heartbeat repeats the full one): after a
+    """Most of the world's clocks to r3 are lost (no heartbeat repeats the full one): after a
     step whose announcement it lost, r3 asks world/clock for the regions, and the mission is
     still `simulate`'s (without asking it would wait out its lockstep wait and fuse without
     them)."""
-    data = _team(steps=6, iterations=100)
-    data["faults"] = [{"drop": 0.5, "include_world": True, "links": [["world", "r3"]]}]
+    data = _team(steps=4, iterations=60)  # 5 announcements: some 6 in 10 lost, as a rule
+    data["faults"] = [{"drop": 0.6, "include_world": True, "links": [["world", "r3"]]}]
     team = tmp_path / "team.yaml"
     team.write_text(yaml.safe_dump(data))
     out = tmp_path / "out"
