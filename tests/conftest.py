@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -11,6 +13,28 @@ from miucb_world.kernel.scenario import Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 TEAMS = ROOT / "deploy" / "teams"
+
+
+# the compiled kernels a mission's processes load: the planner's for a scout-and-task and a
+# task-only robot, and the world's numerics
+WARM = ("from miucb_world.kernel import numerics; numerics.warm_up(); "
+        "from miucb_agent.core import warm_up; "
+        "from miucb_world.kernel.scenario import load_scenario; "
+        "sc = load_scenario('deploy/teams/paper-composition-faithful.yaml'); "
+        "[warm_up(sc, r) for r in ('r1', 'r3')]")
+
+
+def pytest_configure(config):
+    """Fill numba's cache once, before the workers start: else, on a fresh clone, the workers
+    and the first processes the tests start all compile the same kernels at once (about 25 s
+    of a core each). On a filled cache this takes a few seconds."""
+    if hasattr(config, "workerinput"):  # an xdist worker: the controller has done it
+        return
+    done = subprocess.run([sys.executable, "-c", WARM], cwd=ROOT, capture_output=True,
+                          text=True, timeout=900)
+    if done.returncode != 0:  # the tests will say what is wrong; this only saves time
+        print(f"conftest: filling numba's cache failed:\n{done.stderr[-2000:]}",
+              file=sys.stderr)
 
 
 @pytest.fixture(autouse=True, scope="session")
