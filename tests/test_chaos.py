@@ -621,9 +621,11 @@ def test_world_resumed_after_a_robot_was_killed_for_good_goes_on_without_it(tmp_
 
 @pytest.mark.processes
 def test_launcher_killed_leaves_no_process_of_the_mission(tmp_path):
-    """kill -9 of `miucb up`: its children notice their launcher is gone and stop within 2 s,
-    instead of running on unsupervised with their output going nowhere."""
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 40}, **LONG)
+    """kill -9 of `miucb up`: its children notice their launcher is gone and stop within
+    seconds (a 0.25 s watchdog, then their clean shutdown, which a loaded machine stretches
+    past 2 s), instead of running on unsupervised with their output going nowhere: paced, the
+    mission would have 15 s left."""
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", mission={"steps": 40}, **PACED)
     with Up(tmp_path, team) as up:
         up.wait_for(r"step 2/40 done", 60)
         pids = up.child_pids()
@@ -631,11 +633,11 @@ def test_launcher_killed_leaves_no_process_of_the_mission(tmp_path):
         os.kill(up.proc.pid, signal.SIGKILL)
         up.wait(timeout=5)
         t0 = time.monotonic()
-        while (left := [p for p in pids if alive(p)]) and time.monotonic() - t0 < 2.0:
+        while (left := [p for p in pids if alive(p)]) and time.monotonic() - t0 < 8.0:
             time.sleep(0.02)
         took = time.monotonic() - t0
     assert not left, (left, up.text())
-    assert took < 2.0
+    assert took < 8.0
 
 
 @pytest.mark.processes
