@@ -140,13 +140,8 @@ def test_a_radius_changes_whom_a_robot_hears_but_not_a_mission_without_one():
     assert max(heard) < 7 and sum(heard) > 0, heard
 
 
-def test_a_mission_of_processes_with_a_radius_equals_simulate(tmp_path):
-    """`miucb up` of eight robot processes that listen within 8 m: each subscribes to the
-    regions near it (re-declared as it moves), waits only for the teammates it hears, and
-    pulls the readings made in a region before it came within hearing; the mission is
-    `simulate`'s bit for bit, every robot's final belief its simulated core's, and each robot
-    takes in fewer messages than the team sends."""
-    data = _team(steps=8, iterations=200)
+def _up(tmp_path, data: dict) -> tuple[subprocess.CompletedProcess, dict]:
+    """`miucb up` of the team `data` (it must succeed): its output and results."""
     team = tmp_path / "team.yaml"
     team.write_text(yaml.safe_dump(data))
     out = tmp_path / "out"
@@ -154,7 +149,17 @@ def test_a_mission_of_processes_with_a_radius_equals_simulate(tmp_path):
                         "--out", str(out), "--timeout", "240"], capture_output=True, text=True,
                        timeout=300)
     assert p.returncode == 0, p.stdout + p.stderr
-    results = json.loads((out / "results.json").read_text())
+    return p, json.loads((out / "results.json").read_text())
+
+
+def test_a_mission_of_processes_with_a_radius_equals_simulate(tmp_path):
+    """`miucb up` of eight robot processes that listen within 8 m: each subscribes to the
+    regions near it (re-declared as it moves), waits only for the teammates it hears, and
+    pulls the readings made in a region before it came within hearing; the mission is
+    `simulate`'s bit for bit, every robot's final belief its simulated core's, and each robot
+    takes in fewer messages than the team sends."""
+    data = _team(steps=8, iterations=200)
+    p, results = _up(tmp_path, data)
     scenario = parse_scenario(data)
     sim = json.loads(json.dumps(simulate(scenario, 1, zenoh=data["zenoh"]).to_json()))
     assert results["history"] == sim["history"]
@@ -187,14 +192,7 @@ def test_a_robot_that_loses_the_worlds_announcements_asks_for_the_full_clock(tmp
     them)."""
     data = _team(steps=4, iterations=60)  # 5 announcements: some 6 in 10 lost, as a rule
     data["faults"] = [{"drop": 0.6, "include_world": True, "links": [["world", "r3"]]}]
-    team = tmp_path / "team.yaml"
-    team.write_text(yaml.safe_dump(data))
-    out = tmp_path / "out"
-    p = subprocess.run([sys.executable, "-m", "deploy.cli", "up", str(team), "--port", "0",
-                        "--out", str(out), "--timeout", "240"], capture_output=True, text=True,
-                       timeout=300)
-    assert p.returncode == 0, p.stdout + p.stderr
-    results = json.loads((out / "results.json").read_text())
+    p, results = _up(tmp_path, data)
     sim = json.loads(json.dumps(simulate(parse_scenario(data), 1, zenoh=data["zenoh"]).to_json()))
     assert results["history"] == sim["history"]
     assert "fusing without it" not in p.stdout and not re.search(r"[1-9]\d* waits timed out",
