@@ -27,7 +27,7 @@ from miucb_world.kernel.checks import Rejections, decode_strict
 from miucb_world.kernel.regions import Regions
 from miucb_world.kernel.scenario import RuntimeSpec, Scenario
 from miucb_world.kernel.sensing import HOLD, reply_to_result
-from miucb_world.kernel.wire import MAX_PAYLOAD, Keys, ProtocolError, encode, fingerprint
+from miucb_world.kernel.wire import MAX_PAYLOAD, Clock, Keys, ProtocolError, encode, fingerprint
 
 from .core import AgentCore, split_budget
 from .gather import Gatherer
@@ -102,7 +102,6 @@ class AgentShell:
         self.bytes_in = self.bytes_out = 0  # payload bytes, for `miucb bench --scale`
         # clock / plan / ... -> [messages, bytes] in since the mission started
         self.by_kind: dict[str, list[int]] = {}
-        self.before_start = (0, 0)  # (messages, bytes) in before it started
         self.rate = 0.0
         self.last_plan = time.monotonic()
         self.last_asked = float("-inf")  # when a teammate last asked our outbox (Zenoh thread)
@@ -413,9 +412,7 @@ class AgentShell:
                 self.pump(timeout=0.1)
                 if self.world.clock is None and time.monotonic() > deadline:
                     raise WorldGone(f"no world after {self.runtime.startup_timeout:g} s")
-            # what came while waiting for the team (start-up) is not the mission's traffic
-            self.before_start = (self.msgs_in, self.bytes_in)
-            self.by_kind = {}
+            self.by_kind = {}  # what came while the team gathered is not the mission's
             self.world.check_over()
             if self.rejoin:
                 self._recover_belief()
@@ -443,8 +440,9 @@ class AgentShell:
         log.info("traffic: %d payload bytes in, %d out; peak RSS %.1f MiB; CPU %.1f s",
                  self.bytes_in, self.bytes_out, use.ru_maxrss / 1024,
                  use.ru_utime + use.ru_stime)
+        kinds = self.by_kind.values()
         log.info("traffic in while the mission ran: %d messages, %d payload bytes (%s)",
-                 self.msgs_in - self.before_start[0], self.bytes_in - self.before_start[1],
+                 sum(n for n, _ in kinds), sum(b for _, b in kinds),
                  ", ".join(f"{k} {n} msgs {b} B" for k, (n, b) in sorted(self.by_kind.items())))
 
     def _fuse_step(self, step: int) -> None:
@@ -503,22 +501,21 @@ class AgentShell:
         (the world opens step + 1, or ends the mission at `step`)."""
         deadline = time.monotonic() + self.runtime.wait_timeout
         asked = float("-inf")
+
+        def past(c: Clock | None) -> bool:
+            return c is not None and (c.step > step or c.state == "done")
+
         while True:
-            c = self.world.full
-            if c is not None and (c.step > step or c.state == "done") and c.regions:
-                return c.regions
-            k = self.world.clock
-            if k is not None and (k.step > step or k.state == "done") \
-                    and time.monotonic() - asked >= ASK_FULL:
+            if past(self.world.full) and self.world.full.regions:
+                return self.world.full.regions
+            if past(self.world.clock) and time.monotonic() - asked >= ASK_FULL:
                 self.world.fetch_full()  # a heartbeat says the step closed: its announcement
                 asked = time.monotonic()  # was missed (the ask may wait its whole timeout)
-                c = self.world.full
-                if c is not None and (c.step > step or c.state == "done") and c.regions:
-                    return c.regions
+                continue  # the answer is checked at the top; the next ask waits ASK_FULL
             if time.monotonic() > deadline:
                 log.warning("no clock past step %d after %.0f s: fusing without it", step,
                             self.runtime.wait_timeout)
-                return {} if c is None else c.regions
+                return {} if self.world.full is None else self.world.full.regions
             self.pump(timeout=0.02)
 
     def _subscribe_near(self, pose: tuple[float, float]) -> None:

@@ -73,6 +73,9 @@ class WorldLink:
         if clock.config != self.config and self.foreign_since is None:
             self.foreign_since = time.monotonic()
         check_clock(clock, self.ctx, self.config)
+        self._take(clock)
+
+    def _take(self, clock: Clock) -> None:
         if clock.poses or self.full is None or (clock.step, clock.state) != (
                 self.full.step, self.full.state):
             self.full = clock  # the last clock that came in full (poses, acted, regions)
@@ -92,7 +95,7 @@ class WorldLink:
             self._reject(e)
             return
         if self.clock is None or _order(clock) >= _order(self.clock):
-            self.on_clock(raw)
+            self._take(clock)
             log.info("asked the world for its full clock: step %d, %s", clock.step, clock.state)
 
     def on_token(self, kind: str) -> None:

@@ -273,8 +273,6 @@ def run_radius(radius: float, seeds: int = 8, budgets: tuple[int, ...] = BUDGETS
         for view, state in (("team", team), (f"within {radius:g} m", heard)):
             r = probe(sc, state, seeds, bs, judge=team)
             r["row"], r["team_budget"] = f"{row} {view}", sc.planner.iterations
-            r["heard"] = len(heard.plans)
-            r["teammates"] = len(team.plans)
             results.append(r)
             print("\n".join(format_probe(r["row"], r, sc.planner.iterations)), flush=True)
         print(f"  (the robot hears {len(heard.plans)} of its {len(team.plans)} teammates' "

@@ -215,13 +215,14 @@ def run_team(robots: int, steps: int, iterations: int, out: Path, topology: str 
         rss = [float(m[3]) for m in traffic.values()]
         row["rss_mib_median"], row["rss_mib_max"] = statistics.median(rss), max(rss)
     kinds: dict[str, list[int]] = {}  # kind -> [messages, bytes] of every agent, running
-    for _, listed in BY_KIND.findall(text):
+    ran = BY_KIND.findall(text)
+    for _, listed in ran:
         for kind, m, b in re.findall(r"(\w+) (\d+) msgs (\d+) B", listed):
             kinds.setdefault(kind, [0, 0])
             kinds[kind][0] += int(m)
             kinds[kind][1] += int(b)
     if n_steps and kinds:
-        per = n_steps * len(BY_KIND.findall(text))
+        per = n_steps * len(ran)
         row["by_kind"] = {k: (m / per, b / per) for k, (m, b) in sorted(kinds.items())}
     if started:
         row["start_s_median"], row["start_s_max"] = (statistics.median(started.values()),
