@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Container
 
 from miucb_world.kernel.scenario import RuntimeSpec
 
@@ -24,6 +24,20 @@ log = logging.getLogger("miucb.agent")
 
 PULL_AFTER = 1.0  # seconds between pulls from a teammate's outbox for a missing message
 END_GRACE = 2.0  # seconds to still gather the last readings once the mission is over
+
+
+class Among:
+    """The robots in every one of some live sets: a wait's `who` that follows a teammate's
+    leaving (the shell's `present` and `planning` change while it waits) under a listening
+    radius, where only the teammates heard are waited for."""
+
+    __slots__ = ("_sets",)
+
+    def __init__(self, *sets: Container[str]):
+        self._sets = sets
+
+    def __contains__(self, robot: object) -> bool:
+        return all(robot in s for s in self._sets)
 
 
 class Gatherer:
@@ -42,7 +56,7 @@ class Gatherer:
         self._pull, self._pump = pull, pump
         self.timeouts = 0  # waits that gave up on a teammate
 
-    def gather(self, have: dict, who: set[str], topic: str, want: list, what: str,
+    def gather(self, have: dict, who: Container[str], topic: str, want: list, what: str,
                sent_by: int, finish: bool = False) -> dict:
         """Wait until every robot of `who` still there has its message in `have` (filled by
         the inbox). A teammate sends the message before it acts in step `sent_by` (a reading of

@@ -9,13 +9,15 @@ readings are due now (those made in a region it just came to listen to), and who
 waits for and uses in the next step (the same teammates). A reading is *due* once its region
 has been listened to at or after its step; a robot's belief holds exactly the due readings,
 so over every cell within the radius it equals the team's. The same decisions in
-`deploy.simulate` and the agent process keep lockstep runs equal.
+`deploy.simulate` and the agent process keep lockstep runs equal. A robot started again
+mid-mission heard none of the clocks before: `Hearing.learn` takes where everyone stood from
+the world's record (`world/where`) instead.
 """
 
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 from miucb_world.kernel.regions import Regions
 
@@ -31,7 +33,7 @@ class Hearing:
         self.listening: frozenset[str] = frozenset()
         self.near: frozenset[str] = frozenset()  # teammates in a region listened to now
         self.due: set[Key] = set()
-        self._made: dict[str, list[Key]] = defaultdict(list)  # region -> readings made there
+        self._made: dict[str, set[Key]] = defaultdict(set)  # region -> readings made there
 
     def step(self, step: int, pose: tuple[float, float], where: Mapping[str, str]
              ) -> tuple[frozenset[str], list[Key]]:
@@ -41,7 +43,7 @@ class Hearing:
         listening = self.regions.listening(pose)
         for r, g in where.items():
             if r != self.robot:
-                self._made[g].append((r, step))
+                self._made[g].add((r, step))
         entered = listening - self.listening
         earlier = sorted(k for g in entered for k in self._made.get(g, ()) if k[1] < step)
         near = frozenset(r for r, g in where.items() if r != self.robot and g in listening)
@@ -49,6 +51,21 @@ class Hearing:
         self.due.update((r, step) for r in near)
         self.listening, self.near = listening, near
         return near, earlier
+
+    def learn(self, runs: Mapping[str, Sequence[tuple[int, str]]], upto: int) -> int:
+        """Where every teammate stood when each step up to `upto` closed, as the world's
+        runs of (first step, region) (`Where`), for a robot that did not hear those clocks:
+        the readings made in a region come due when it comes within hearing, as they would
+        have had it lived through them. Returns how many readings it learnt of."""
+        n = 0
+        for r, rs in runs.items():
+            if r == self.robot:
+                continue
+            for (first, g), nxt in zip(rs, [*rs[1:], (upto + 1, "")], strict=True):
+                keys = {(r, t) for t in range(first, min(nxt[0], upto + 1))}
+                n += len(keys - self._made[g])
+                self._made[g] |= keys
+        return n
 
     def covered(self, seen: set[Key]) -> Covered:
         """`seen` as reconciliation must see it: a reading not due counts as held."""

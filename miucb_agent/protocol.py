@@ -15,7 +15,7 @@ from pydantic import Field
 from miucb_world.kernel.checks import check_cells, check_pose, check_step
 from miucb_world.kernel.geometry import GridMap
 from miucb_world.kernel.scenario import Scenario
-from miucb_world.kernel.wire import Clock, Message, Pose2, ProtocolError, StepReply
+from miucb_world.kernel.wire import Clock, Message, Pose2, ProtocolError, StepReply, Where
 
 from .belief import Reading
 from .decmcts import PlanDistribution
@@ -287,6 +287,24 @@ def check_clock(clock: Clock, ctx: TeamContext, config: str) -> None:
     if not set(clock.regions) <= set(ctx.robots) or any(
             len(g) > 16 or not g.replace("_", "", 1).isdigit() for g in clock.regions.values()):
         raise ProtocolError("Clock", "regions must map robots of the team to region names")
+
+
+def check_where(where: Where, ctx: TeamContext, config: str) -> None:
+    """The world's record of where the team stood: our mission's, robots of the team, region
+    names, each robot's runs in step order within the closed steps."""
+    if where.config != config:
+        raise ProtocolError("Where", "another mission's record (its scenario, seed or clock "
+                                     "differ from ours)")
+    if where.upto >= 0:
+        check_step("Where", where.upto, ctx.steps)
+    for robot, runs in where.runs.items():
+        if robot not in ctx.robots:
+            raise ProtocolError("Where", f"runs for {robot!r}, not in the team")
+        firsts = [t for t, _ in runs]
+        if firsts != sorted(set(firsts)) or (firsts and (firsts[0] < 0 or firsts[-1] > where.upto)):
+            raise ProtocolError("Where", f"{robot}'s runs must start at increasing closed steps")
+        if any(len(g) > 16 or not g.replace("_", "", 1).isdigit() for _, g in runs):
+            raise ProtocolError("Where", f"{robot}'s runs must name regions")
 
 
 def check_step_reply(reply: StepReply, ctx: TeamContext, robot: str, step: int) -> None:

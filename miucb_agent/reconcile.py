@@ -11,7 +11,7 @@ ask a teammate's outbox and how to fuse what comes back.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Collection, Mapping
+from collections.abc import Callable, Collection, Container, Mapping
 
 from miucb_world.kernel.checks import decode_strict
 from miucb_world.kernel.wire import Keys, ProtocolError
@@ -105,7 +105,8 @@ class Reconciler:
         for r in self.teammates:  # out of reach: what reachable teammates heard of it
             if r not in present and self.synced.get(r, -1) < upto:
                 for via in self.teammates:
-                    if (via in present or via in joining) and self._relayed(r, via, seen):
+                    if (via in present or via in joining) and \
+                            self._relayed(r, via, seen, upto):
                         break
         if self.reconciled > before:
             log.info("reconciled: fused %d readings missed earlier (%d in all)",
@@ -148,11 +149,13 @@ class Reconciler:
                 self.pull_tries[(robot, q)] = PULL_TRIES  # the sender has none
         return 1 << 62 if len(msgs) == RELAY_MAX else told
 
-    def _relayed(self, robot: str, via: str, seen: set[tuple[str, int]]) -> bool:
+    def _relayed(self, robot: str, via: str, seen: Container[tuple[str, int]], upto: int
+                 ) -> bool:
         """Fuse what teammate `via` relays of `robot`'s readings from our watermark on (or, if
         the last answer was a full RELAY_MAX, from the step after it: readings the watermark
         cannot pass, as `robot` made none in a step, must not hide the later ones); whether it
-        relayed any we lacked."""
+        relayed any we lacked. The watermark stops at `upto`, the last step there is: with a
+        listening radius `seen` holds every reading not due, of steps to come too."""
         since = max(self.synced.get(robot, -1) + 1, self.relay_next.get(robot, 0))
         raw = self._ask(via, ["relay", robot, since])
         if raw is None:
@@ -169,7 +172,7 @@ class Reconciler:
         else:
             self.relay_next.pop(robot, None)  # next time from the watermark again
         mark = self.synced.get(robot, -1)
-        while (robot, mark + 1) in seen:
+        while mark < upto and (robot, mark + 1) in seen:
             mark += 1
         self.synced[robot] = mark
         return fresh > 0

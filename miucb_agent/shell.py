@@ -30,7 +30,7 @@ from miucb_world.kernel.sensing import HOLD, reply_to_result
 from miucb_world.kernel.wire import MAX_PAYLOAD, Clock, Keys, ProtocolError, encode, fingerprint
 
 from .core import AgentCore, split_budget
-from .gather import Gatherer
+from .gather import Among, Gatherer
 from .inbox import Inbox, check_from, kind_of
 from .listening import Hearing
 from .outbox import RELAY_MAX, Outbox, belief_snapshot, read_belief, read_relay
@@ -467,8 +467,11 @@ class AgentShell:
         each stood), and those made earlier in a region that has just come within hearing
         (held here if heard before, else pulled by reconciliation); the rest is held, not
         fused (`deploy.simulate.Listening` makes the same choice)."""
-        near, earlier = self.hearing.step(step, self.core.pose, self._where_after(step))
-        have = self.gatherer.gather(self.readings.setdefault(step, {}), self.present & near,
+        where = self._where_after(step)
+        if step > self.fused_upto + 1:  # started again, or the world went on without us
+            self._learn_where(step)
+        near, earlier = self.hearing.step(step, self.core.pose, where)
+        have = self.gatherer.gather(self.readings.setdefault(step, {}), Among(self.present, near),
                                     "detections", ["reading", step], f"step-{step} readings",
                                     step + 1, finish=True)
         with self._belief_lock:
@@ -495,6 +498,18 @@ class AgentShell:
             self._reconcile(step)
         self.core.refresh()
         self._subscribe_near(self.core.pose)
+
+    def _learn_where(self, step: int) -> None:
+        """The clocks of the steps before `step` were not heard here (a robot started again,
+        or one the world went on without): where the team stood as each closed, from the
+        world's record, so that the readings made then come due when their region comes
+        within hearing, as they would have."""
+        while (where := self.world.fetch_where()) is None or where.upto < step - 1:
+            self.world.check_there()
+            self.pump(timeout=0.2)
+        n = self.hearing.learn(where.runs, step - 1)
+        log.info("learnt from the world where the team stood in steps 0 to %d: %d readings "
+                 "made then, due once their regions come within hearing", step - 1, n)
 
     def _where_after(self, step: int) -> dict[str, str]:
         """The region each robot stood in when step `step` closed: from the first clock past it
@@ -632,7 +647,7 @@ class AgentShell:
                     self.publish_plan(rnd)
                     at = self.core.planner.root_step
                     heard = self.planning if self.hearing is None \
-                        else self.planning & self.hearing.near
+                        else Among(self.planning, self.hearing.near)
                     have = self.gatherer.gather(self.plans.setdefault((at, rnd), {}),
                                                 heard, "plan", ["plan", at, rnd],
                                                 f"round-{rnd} plans", at + 1)

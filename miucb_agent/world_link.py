@@ -16,9 +16,17 @@ from collections.abc import Callable
 from miucb_world.kernel.bus import Bus
 from miucb_world.kernel.checks import decode_strict
 from miucb_world.kernel.scenario import RuntimeSpec
-from miucb_world.kernel.wire import Clock, Keys, ProtocolError, StepReply, StepRequest, encode
+from miucb_world.kernel.wire import (
+    Clock,
+    Keys,
+    ProtocolError,
+    StepReply,
+    StepRequest,
+    Where,
+    encode,
+)
 
-from .protocol import TeamContext, check_clock, check_step_reply
+from .protocol import TeamContext, check_clock, check_step_reply, check_where
 
 log = logging.getLogger("miucb.agent")
 
@@ -97,6 +105,21 @@ class WorldLink:
         if self.clock is None or _order(clock) >= _order(self.clock):
             self._take(clock)
             log.info("asked the world for its full clock: step %d, %s", clock.step, clock.state)
+
+    def fetch_where(self) -> Where | None:
+        """Ask the world where the team stood as each closed step closed (a robot started
+        again under a listening radius); None if it did not answer, or answered wrong."""
+        raw = self.bus.query(self.keys.where, b"", timeout=2.0)
+        if raw is None:
+            return None
+        try:
+            where = decode_strict(Where, raw)
+            check_where(where, self.ctx, self.config)
+        except ProtocolError as e:
+            self._reject(e)
+            return None
+        self.seen = time.monotonic()
+        return where
 
     def on_token(self, kind: str) -> None:
         """The world's liveliness token appeared ("join") or vanished."""

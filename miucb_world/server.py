@@ -34,10 +34,12 @@ from .kernel.sensing import HOLD, StepResult
 from .kernel.wire import (
     Clock,
     Keys,
+    Pose2,
     ProtocolError,
     Status,
     StepReply,
     StepRequest,
+    Where,
     encode,
     fingerprint,
 )
@@ -72,6 +74,10 @@ class WorldServer:
         self.regions = regions if runtime.clock == "lockstep" else None
         self.config = fingerprint(scenario, seed, runtime.clock, self.regions)
         self.closed_regions: dict[str, str] = {}
+        # with a radius, where every robot stood as each step closed, as runs of (first step,
+        # region): served on `world/where` to a robot started again mid-mission
+        self.where: dict[str, list[tuple[int, str]]] = {}
+        self.where_upto = -1
         self._announced: tuple[int, str] | None = None  # (step, state) of the last full clock
         self._note_regions()  # the start poses, for the start look (step 0)
         self.lock = threading.Lock()
@@ -100,7 +106,7 @@ class WorldServer:
             if ledger is None:
                 raise ValueError("resuming needs the mission's ledger")
             self._resume(ledger)
-            self._note_regions()  # where the robots stand now (the resumed open step's)
+            self._note_regions(self.step - 1)  # where they stood as the last closed step closed
         elif ledger is not None:
             ledger.set_meta(scenario=scenario.name, seed=seed, robots=self.robots,
                             targets=len(self.world.targets), clock=runtime.clock,
@@ -118,7 +124,9 @@ class WorldServer:
         self.step = int(meta.get("open_step", 0))
         for c in ledger.confirmations():  # first: what a replayed look lost depends on them
             w.confirmed[c["cell"]] = Confirmation(c["cell"], c["robot"], c["step"])
-        for row in ledger.steps():  # in step order, so each robot ends at its latest pose
+        rows = ledger.steps()
+        self._where_from(rows)
+        for row in rows:  # in step order, so each robot ends at its latest pose
             st = w.robots[row["robot"]]
             pose = (row["x"], row["y"])
             self.actions.setdefault(row["step"], {})[row["robot"]] = row["action"]
@@ -142,6 +150,18 @@ class WorldServer:
         log.info("resuming mission at step %d: %d/%d targets confirmed", self.step,
                  len(w.confirmed), len(w.targets))
         self.tell("resumed")
+
+    def _where_from(self, rows: list[dict]) -> None:
+        """The `where` runs of the closed steps, from the ledger's rows (the pose after the
+        step of every robot that acted in it)."""
+        if self.regions is None:
+            return
+        by_step: dict[int, dict[str, Pose2]] = {}
+        for row in rows:
+            by_step.setdefault(row["step"], {})[row["robot"]] = (row["x"], row["y"])
+        for t in range(self.step):
+            self.closed_regions = self.regions.of_poses(by_step.get(t, {}))
+            self._note_where(t)
 
     def mission_history(self) -> list[StepRecord]:
         """The closed steps' records (results.json's `history`). With a ledger the world keeps
@@ -301,12 +321,34 @@ class WorldServer:
         with self.lock:
             return encode(self._clock())
 
-    def _note_regions(self) -> None:
-        """With a listening radius: where every robot stands as the step closes, for the
-        clock (the robots decide from it whose plans and readings they take in)."""
+    def _note_regions(self, step: int | None = None) -> None:
+        """With a listening radius: where every robot that acted in `step` stands as it
+        closes (None: every robot, before any step closed), for the clock (the robots decide
+        from it whose plans and readings they take in; a robot that did not act made no
+        reading to wait for or pull)."""
         if self.regions is not None:
+            acted = self.actions.get(step, {}) if step is not None else self.world.robots
             self.closed_regions = self.regions.of_poses(
-                {r: st.pose for r, st in self.world.robots.items()})
+                {r: st.pose for r, st in self.world.robots.items() if r in acted})
+
+    def _note_where(self, step: int) -> None:
+        """Step `step` closed with the robots in `closed_regions`: extend the `where` runs."""
+        for r, g in self.closed_regions.items():
+            runs = self.where.setdefault(r, [])
+            if not runs or runs[-1][1] != g:
+                runs.append((step, g))
+        self.where_upto = step
+
+    def on_where_query(self, key: str, payload: bytes | None) -> bytes | None:
+        """`world/where` asked (empty): the `where` runs, for a robot started again with
+        `--rejoin` under a listening radius (it heard none of the clocks before)."""
+        if payload:
+            self._reject(ProtocolError("Where", f"a query of {len(payload)} bytes (a where "
+                                       "request is empty)"))
+            return None
+        with self.lock:
+            return encode(Where(config=self.config, upto=self.where_upto,
+                                runs={r: list(rs) for r, rs in self.where.items()}))
 
     def _presence(self, kind: str, who: str) -> None:
         """A robot's key revoked, its liveliness token come or gone. Called under the lock."""
@@ -341,7 +383,9 @@ class WorldServer:
             log.info("step %d/%d done: %d/%d targets confirmed", t, self.scenario.mission.steps,
                      len(self.world.confirmed), len(self.world.targets))
             self.tell("step")
-        self._note_regions()
+        self._note_regions(t)
+        if self.regions is not None:
+            self._note_where(t)
         if self.world.ends_early or t >= self.scenario.mission.steps:
             self.state = "done"
         else:
@@ -353,6 +397,8 @@ class WorldServer:
         keys, rt = self.keys, self.runtime
         self.bus.serve(keys.root + "/world/step/*", self.on_step)
         self.bus.serve(keys.clock, self.on_clock_query)
+        if self.regions is not None:
+            self.bus.serve(keys.where, self.on_where_query)
         self.bus.watch(keys.alive_all, self.on_join, self.on_leave)
         watch_revoked = getattr(self.bus, "on_revoked", None)  # a signing bus: a newer roster
         if watch_revoked is not None:

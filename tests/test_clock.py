@@ -78,3 +78,44 @@ def test_a_robot_that_missed_the_announcement_fetches_the_full_clock():
         srv.state = "running"
     link.fetch_full()
     assert link.clock.state == "done"
+
+
+def test_the_world_serves_where_the_team_stood_and_rebuilds_it_from_its_ledger(tmp_path):
+    """`world/where` answers the regions every clock announced, as runs; a world resumed from
+    its ledger answers the same."""
+    from miucb_world.kernel.wire import Where
+    from miucb_world.ledger import Ledger
+
+    hub = MemoryHub()
+    sc = small_scenario()
+    regions = regions_for(sc, {"zenoh": {"listen_radius_m": 4.0}})
+    ledger = Ledger(tmp_path / "ledger.db")
+    srv = WorldServer(sc, 1, MemoryBus(hub), MISSION, RuntimeSpec(), ledger=ledger,
+                      regions=regions)
+    srv.bus.serve(srv.keys.where, srv.on_where_query)
+    robots = [r.id for r in sc.robots]
+    with srv.lock:
+        for r in robots:
+            srv._presence("join", r)
+        srv.state, srv.heard = "running", set(robots)
+    announced = []
+    for t in range(5):
+        for r in robots:  # step 0 is the start look; then every robot heads east
+            assert srv.on_step(srv.keys.step(r), msgpack.packb(
+                {"v": 1, "robot": r, "step": t, "action": -1 if t == 0 else 0})) is not None
+        with srv.lock:
+            srv._close_step()
+            announced.append(srv._clock().regions)
+    got = decode_strict(Where, MemoryBus(hub).query(Keys(MISSION).where, b""))
+    assert got.upto == 4 and got.config == srv.config
+    for r in robots:
+        runs = got.runs[r]
+        at = [next(g for first, g in reversed(runs) if first <= t) for t in range(5)]
+        assert at == [a[r] for a in announced], (r, runs)
+    assert any(len(rs) > 1 for rs in got.runs.values())  # someone changed region
+    assert MemoryBus(hub).query(Keys(MISSION).where, b"x") is None  # a request is empty
+    resumed = WorldServer(sc, 1, MemoryBus(MemoryHub()), MISSION, RuntimeSpec(),
+                          ledger=Ledger(tmp_path / "ledger.db", fresh=False), resume=True,
+                          regions=regions)
+    assert resumed.where_upto == 4 and resumed.where == got.runs
+    ledger.close()

@@ -66,6 +66,50 @@ def test_hearing_fuses_a_region_once_it_comes_within_hearing():
     assert ("b", 2) in covered and ("b", 0) not in covered and ("c", 9) in covered
 
 
+def _runs(where: list[dict[str, str]]) -> dict[str, list[tuple[int, str]]]:
+    """Per-step regions as the world's `Where` runs."""
+    runs: dict[str, list[tuple[int, str]]] = {}
+    for t, w in enumerate(where):
+        for r, g in w.items():
+            rs = runs.setdefault(r, [])
+            if not rs or rs[-1][1] != g:
+                rs.append((t, g))
+    return runs
+
+
+def test_a_robot_started_again_learns_where_the_team_stood_and_hears_as_if_it_had_lived():
+    """A robot started again at step s0 under a radius heard no clock before: with the world's
+    runs of where the team stood (`Hearing.learn`), the readings made in a region it comes to
+    listen to later come due as they do for the robot that lived through the mission; without
+    them some never do (the defect before `world/where`)."""
+    data = _team(steps=24, iterations=60)
+    scenario = parse_scenario(data)
+    regions = regions_for(scenario, data)
+    where, poses = [], []
+    for _rec, world, _agents in lockstep(scenario, 1, regions=regions):
+        where.append(regions.of_poses({r: st.pose for r, st in world.robots.items()}))
+        poses.append({r: st.pose for r, st in world.robots.items()})
+    s0, late_any = 6, 0
+    for robot in where[0]:
+        lived, learnt, fresh = (Hearing(regions, robot) for _ in range(3))
+        for t in range(s0):
+            lived.step(t, poses[t][robot], where[t])
+        runs = _runs(where[:s0])
+        assert learnt.learn(runs, s0 - 1) == sum(1 for w in where[:s0] for r in w if r != robot)
+        for t in range(s0, len(where)):
+            a = lived.step(t, poses[t][robot], where[t])
+            b = learnt.step(t, poses[t][robot], where[t])
+            c = fresh.step(t, poses[t][robot], where[t])
+            if t == s0:  # all it listens to is new to it: what came before there comes due
+                assert a[0] == b[0] and set(a[1]) <= set(b[1])
+            else:
+                assert a == b, (robot, t)
+                late_any += a[1] != c[1]
+        assert {k for k in lived.due if k[1] >= s0} <= learnt.due
+        assert learnt._made == lived._made
+    assert late_any  # without learning, some robot's earlier readings never came due
+
+
 def test_unset_radius_hears_the_whole_team():
     data = _team(None)
     assert regions_for(parse_scenario(data), data) is None
@@ -197,3 +241,26 @@ def test_a_robot_that_loses_the_worlds_announcements_asks_for_the_full_clock(tmp
     assert results["history"] == sim["history"]
     assert "fusing without it" not in p.stdout and not re.search(r"[1-9]\d* waits timed out",
                                                                  p.stdout)
+
+
+def test_a_robot_started_again_under_a_radius_learns_where_the_team_stood(tmp_path):
+    """r2 is killed at step 4 and started again (`--rejoin`) at step 6 of a radius team's
+    mission (paced: 25 s of it left for r2's start-up): before it fuses its first step back
+    it asks the world where the team stood as each earlier step closed, and every reading
+    that so came due (made in a region it then listens to, or comes to) is pulled and fused
+    by the end. Its teammates neither wait for it while it is down (a wait for the teammates
+    heard follows a departure) nor stall reconciling it (the relay watermark stops at the
+    last step: before, it ran on through every step not due)."""
+    data = _team(steps=56, iterations=150)
+    data["runtime"] = {**data.get("runtime", {}), "min_step_seconds": 0.5, "lease_ms": 1000}
+    data["services"] = {"r2": {"chaos": [{"at_step": 4, "action": "kill"},
+                                         {"at_step": 6, "action": "start"}]}}
+    p, results = _up(tmp_path, data)
+    assert results["completed"], results
+    assert re.search(r"^miucb: chaos: started r2 \(pid \d+\) at step 6", p.stdout, re.M)
+    r2 = "\n".join(ln for ln in p.stdout.splitlines() if re.match(r"r2 +\| ", ln))
+    learnt = re.search(r"learnt from the world where the team stood in steps 0 to (\d+): "
+                       r"(\d+) readings", r2)
+    assert learnt and int(learnt[1]) >= 7 and int(learnt[2]) >= 7 * 7, r2
+    assert "readings never fused" not in p.stdout, p.stdout
+    assert not re.search(r"[1-9]\d* waits timed out", p.stdout), p.stdout

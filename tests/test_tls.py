@@ -105,7 +105,8 @@ def test_access_rules_follow_the_key_space_and_zenoh_takes_them():
         assert red["put"] == {f"{ROOT}/robot/red/**"}
         assert red["reply"] == red["declare_queryable"] == {f"{ROOT}/robot/red/**"}
         assert red["query"] == {f"{ROOT}/world/step/red", f"{ROOT}/world/clock",
-                                f"{ROOT}/robot/*/outbox", f"{ROOT}/robot/*/belief"}
+                                f"{ROOT}/world/where", f"{ROOT}/robot/*/outbox",
+                                f"{ROOT}/robot/*/belief"}
         assert red["liveliness_token"] == {f"{ROOT}/alive/red"}
         monitor = _grants(acl, "operator:monitor")
         assert set(monitor) == {"declare_subscriber", "declare_liveliness_subscriber",

@@ -323,7 +323,7 @@ def _grants(identity: str, roles: Sequence[str], root: str,
         r = identity[len("robot:"):]
         own = f"{root}/robot/{r}/**"
         allow(("put", "delete", "declare_queryable", "reply"), own)
-        allow(("query",), f"{root}/world/step/{r}", f"{root}/world/clock",
+        allow(("query",), f"{root}/world/step/{r}", f"{root}/world/clock", f"{root}/world/where",
               f"{root}/robot/*/outbox", f"{root}/robot/*/belief")
         allow(_WATCH, f"{root}/**")
         allow(("liveliness_token",), f"{root}/alive/{r}")

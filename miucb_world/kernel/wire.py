@@ -114,10 +114,22 @@ class Clock(Message):
     # the robots that have acted in the open step so far; at `done`, those that acted in the
     # last step (a robot reconciling at the end knows which teammates' last readings exist)
     acted: list[str] = []
-    # with a listening radius (zenoh.listen_radius_m): the region each robot stood in when the
-    # last step closed (at `done`, the last step), which decides whose plans and readings each
-    # robot takes in (docs/protocol.md, "Listening radius"); empty without one
+    # with a listening radius (zenoh.listen_radius_m): the region each robot that acted in the
+    # last step stood in when it closed (at `done`, the last step), which decides whose plans
+    # and readings each robot takes in (docs/protocol.md, "Listening radius"); empty without one
     regions: dict[str, str] = {}
+
+
+class Where(Message):
+    """World -> a rejoining robot (`world/where`, queried, with a listening radius): the region
+    each robot stood in when each closed step closed, as runs. A robot that lived through the
+    mission learnt it from the clocks; one started again needs it to know which readings made
+    before its restart come due when their region comes within hearing."""
+
+    config: str = ""
+    upto: int  # the last closed step (-1: none yet)
+    # robot -> [(first step, region)], a run each time it changed region, in step order
+    runs: dict[str, list[tuple[int, str]]] = {}
 
 
 class Status(Message):
@@ -156,6 +168,10 @@ class Keys:
     @property
     def clock(self) -> str:
         return f"{self.root}/world/clock"
+
+    @property
+    def where(self) -> str:
+        return f"{self.root}/world/where"
 
     @property
     def status(self) -> str:
