@@ -511,7 +511,7 @@ class DecMCTS:
             for seq, qx in zip(tm.plan.sequences, tm.plan.q, strict=True):
                 if skip:  # a plan from before its last moves: keep it only if it made them
                     done = self._rolled(tm, tm.plan.pose, seq[:skip])
-                    if len(done) < skip or done[-1] != tm.pose:
+                    if len(done) < skip or done[-1][0] != tm.pose:
                         continue
                 kept.append(seq[skip:])
                 probs.append(qx)
@@ -524,14 +524,16 @@ class DecMCTS:
         tm.cum = list(np.cumsum(tm.probs))
         tm.cum[-1] = 1.0
 
-    def _rolled(self, tm: _Teammate, pose: Pose, actions: tuple[int, ...]) -> list[Pose]:
+    def _rolled(self, tm: _Teammate, pose: Pose, actions: tuple[int, ...]
+                ) -> list[tuple[Pose, int]]:
+        """(pose, cell) after each of `actions` from `pose` (`MotionModel.rollout`), cached."""
         key = (pose, actions)
-        poses = tm.rolled.get(key)
-        if poses is None:
+        got = tm.rolled.get(key)
+        if got is None:
             if len(tm.rolled) >= TEAMMATE_MADE_MAX:
                 tm.rolled.clear()
-            poses = tm.rolled[key] = tm.motion.rollout_poses(pose, actions)
-        return poses
+            got = tm.rolled[key] = tm.motion.rollout(pose, actions)
+        return got
 
     def _made(self, tm: _Teammate, actions: tuple[int, ...]) -> tuple:
         """The footprint of teammate `tm` following `actions` from its pose (standing still if
@@ -540,8 +542,7 @@ class DecMCTS:
         got = tm.made.get(key)
         if got is None:
             g = self.grid
-            cells = [g.cell_of(p) for p in self._rolled(tm, tm.pose, actions)] or [
-                g.cell_of(tm.pose)]
+            cells = [c for _, c in self._rolled(tm, tm.pose, actions)] or [g.cell_of(tm.pose)]
             f = self._teammate_footprint(cells, tm)
             every = np.concatenate([f.scout_cells, f.task_cells])
             box = None

@@ -16,6 +16,10 @@ import msgpack
 
 from .wire import MAX_PAYLOAD, M, ProtocolError, decode
 
+# the msgpack types a decoded value of each scalar type may have come as (a float field
+# takes an int: msgpack packs 2.0 as a float, but a sender may write 2)
+_SCALARS = {int: {int}, float: {int, float}, str: {str}}
+
 
 def _same(raw: Any, val: Any) -> bool:
     """Whether the decoded msgpack value `raw` is `val` with no type coercion on the way."""
@@ -28,8 +32,12 @@ def _same(raw: Any, val: Any) -> bool:
     if isinstance(val, str):
         return type(raw) is str and raw == val
     if isinstance(val, list | tuple):
-        return (type(raw) is list and len(raw) == len(val)
-                and all(_same(a, b) for a, b in zip(raw, val, strict=True)))
+        if type(raw) is not list or len(raw) != len(val):
+            return False
+        kinds = set(map(type, val))  # a list of one scalar type (cells, readings): in C
+        if len(kinds) == 1 and (kind := kinds.pop()) in _SCALARS:
+            return set(map(type, raw)) <= _SCALARS[kind] and raw == list(val)
+        return all(_same(a, b) for a, b in zip(raw, val, strict=True))
     if isinstance(val, dict):
         return (type(raw) is dict and raw.keys() == val.keys()
                 and all(_same(raw[k], val[k]) for k in raw))

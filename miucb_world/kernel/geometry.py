@@ -298,13 +298,17 @@ class MotionModel:
 
     def rollout_poses(self, pose: Pose, actions: list[int] | tuple[int, ...]) -> list[Pose]:
         """Poses after each action; stops at the first illegal action (a stale plan)."""
+        return [p for p, _ in self.rollout(pose, actions)]
+
+    def rollout(self, pose: Pose, actions: list[int] | tuple[int, ...]) -> list[tuple[Pose, int]]:
+        """(pose, cell) after each action; stops at the first illegal action (a stale plan)."""
         out = []
         for a in actions:  # the next pose from `moves`: the numbers `apply` would compute
-            nxt = next((p for k, p, _ in self.moves(pose) if k == a), None)
+            nxt = next((m for m in self.moves(pose) if m[0] == a), None)
             if nxt is None:
                 break
-            pose = nxt
-            out.append(pose)
+            pose = nxt[1]
+            out.append((pose, nxt[2]))
         return out
 
 
