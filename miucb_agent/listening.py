@@ -54,14 +54,17 @@ class Hearing:
 
     def learn(self, runs: Mapping[str, Sequence[tuple[int, str]]], upto: int) -> int:
         """Where every teammate stood when each step up to `upto` closed, as the world's
-        runs of (first step, region) (`Where`), for a robot that did not hear those clocks:
-        the readings made in a region come due when it comes within hearing, as they would
-        have had it lived through them. Returns how many readings it learnt of."""
+        runs of (first step, region; "" while it did not act) (`Where`), for a robot that did
+        not hear those clocks: the readings made in a region come due when it comes within
+        hearing, as they would have had it lived through them. Returns how many readings it
+        learnt of."""
         n = 0
         for r, rs in runs.items():
             if r == self.robot:
                 continue
             for (first, g), nxt in zip(rs, [*rs[1:], (upto + 1, "")], strict=True):
+                if not g:  # it did not act: no reading
+                    continue
                 keys = {(r, t) for t in range(first, min(nxt[0], upto + 1))}
                 n += len(keys - self._made[g])
                 self._made[g] |= keys

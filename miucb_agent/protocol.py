@@ -303,8 +303,8 @@ def check_where(where: Where, ctx: TeamContext, config: str) -> None:
         firsts = [t for t, _ in runs]
         if firsts != sorted(set(firsts)) or (firsts and (firsts[0] < 0 or firsts[-1] > where.upto)):
             raise ProtocolError("Where", f"{robot}'s runs must start at increasing closed steps")
-        if any(len(g) > 16 or not g.replace("_", "", 1).isdigit() for _, g in runs):
-            raise ProtocolError("Where", f"{robot}'s runs must name regions")
+        if any(len(g) > 16 or (g and not g.replace("_", "", 1).isdigit()) for _, g in runs):
+            raise ProtocolError("Where", f"{robot}'s runs must name regions (or \"\")")
 
 
 def check_step_reply(reply: StepReply, ctx: TeamContext, robot: str, step: int) -> None:

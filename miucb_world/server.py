@@ -332,10 +332,12 @@ class WorldServer:
                 {r: st.pose for r, st in self.world.robots.items() if r in acted})
 
     def _note_where(self, step: int) -> None:
-        """Step `step` closed with the robots in `closed_regions`: extend the `where` runs."""
-        for r, g in self.closed_regions.items():
+        """Step `step` closed with the robots that acted in it in `closed_regions`: extend
+        the `where` runs (a run of region "" for a robot that did not act: no reading)."""
+        for r in self.where.keys() | self.closed_regions.keys():
+            g = self.closed_regions.get(r, "")
             runs = self.where.setdefault(r, [])
-            if not runs or runs[-1][1] != g:
+            if (runs[-1][1] if runs else "") != g:
                 runs.append((step, g))
         self.where_upto = step
 

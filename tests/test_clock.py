@@ -81,8 +81,9 @@ def test_a_robot_that_missed_the_announcement_fetches_the_full_clock():
 
 
 def test_the_world_serves_where_the_team_stood_and_rebuilds_it_from_its_ledger(tmp_path):
-    """`world/where` answers the regions every clock announced, as runs; a world resumed from
-    its ledger answers the same."""
+    """`world/where` answers the regions every clock announced, as runs (region "" for a step
+    a robot did not act in: green sits out step 3); a world resumed from its ledger answers
+    the same."""
     from miucb_world.kernel.wire import Where
     from miucb_world.ledger import Ledger
 
@@ -101,6 +102,8 @@ def test_the_world_serves_where_the_team_stood_and_rebuilds_it_from_its_ledger(t
     announced = []
     for t in range(5):
         for r in robots:  # step 0 is the start look; then every robot heads east
+            if (t, r) == (3, "green"):
+                continue
             assert srv.on_step(srv.keys.step(r), msgpack.packb(
                 {"v": 1, "robot": r, "step": t, "action": -1 if t == 0 else 0})) is not None
         with srv.lock:
@@ -111,7 +114,9 @@ def test_the_world_serves_where_the_team_stood_and_rebuilds_it_from_its_ledger(t
     for r in robots:
         runs = got.runs[r]
         at = [next(g for first, g in reversed(runs) if first <= t) for t in range(5)]
-        assert at == [a[r] for a in announced], (r, runs)
+        assert at == [a.get(r, "") for a in announced], (r, runs)
+    assert "green" not in announced[3] and ("green", 3, "") in [
+        (r, first, g) for r, rs in got.runs.items() for first, g in rs]
     assert any(len(rs) > 1 for rs in got.runs.values())  # someone changed region
     assert MemoryBus(hub).query(Keys(MISSION).where, b"x") is None  # a request is empty
     resumed = WorldServer(sc, 1, MemoryBus(MemoryHub()), MISSION, RuntimeSpec(),

@@ -108,6 +108,10 @@ def test_a_robot_started_again_learns_where_the_team_stood_and_hears_as_if_it_ha
         assert {k for k in lived.due if k[1] >= s0} <= learnt.due
         assert learnt._made == lived._made
     assert late_any  # without learning, some robot's earlier readings never came due
+    # a run of region "" is steps a teammate did not act in: no reading of them comes due
+    h = Hearing(Regions((100.0, 10.0), 10.0, 5.0, 8.0), "a")
+    assert h.learn({"a": [(0, "0_0")], "b": [(0, "5_0"), (2, ""), (4, "5_0")]}, 5) == 4
+    assert h.step(6, (45.0, 5.0), {"b": "5_0"})[1] == [("b", 0), ("b", 1), ("b", 4), ("b", 5)]
 
 
 def test_unset_radius_hears_the_whole_team():

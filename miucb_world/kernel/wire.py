@@ -128,7 +128,8 @@ class Where(Message):
 
     config: str = ""
     upto: int  # the last closed step (-1: none yet)
-    # robot -> [(first step, region)], a run each time it changed region, in step order
+    # robot -> [(first step, region)], a run each time it changed region, in step order; region
+    # "" from a step it did not act in (no reading) to the next it did
     runs: dict[str, list[tuple[int, str]]] = {}
 
 
