@@ -110,7 +110,7 @@ class _Teammate:
     cum: list[float] = field(default_factory=list)
     probs: list[float] = field(default_factory=list)
     span: float = 0.0  # metres from `pose` within which every plan's footprint lies
-    # (pose, actions) -> poses, and (pose, actions) -> (footprint, box): a plan's X mostly
+    # (pose, actions) -> [(pose, cell)], and (pose, actions) -> (footprint, box): a plan's X mostly
     # persists from round to round, so most of a new plan's sequences were rolled out before
     rolled: dict = field(default_factory=dict)
     made: dict = field(default_factory=dict)

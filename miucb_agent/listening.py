@@ -56,8 +56,10 @@ class Hearing:
         """Where every teammate stood when each step up to `upto` closed, as the world's
         runs of (first step, region; "" while it did not act) (`Where`), for a robot that did
         not hear those clocks: the readings made in a region come due when it comes within
-        hearing, as they would have had it lived through them. Returns how many readings it
-        learnt of."""
+        hearing, as they would have had it lived through them; every region it listens to
+        at its next step counts as entered (one it listened to all along may have had
+        readings made there in the steps it missed). Returns how many readings it learnt of."""
+        self.listening = frozenset()
         n = 0
         for r, rs in runs.items():
             if r == self.robot:

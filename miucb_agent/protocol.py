@@ -270,6 +270,11 @@ class BeliefMsg(Message):
                                        "mission")
 
 
+def _region(name: str) -> bool:
+    """A region's name, `<ix>_<iy>` (miucb_world/kernel/regions.py)."""
+    return len(name) <= 16 and name.replace("_", "", 1).isdigit()
+
+
 def check_clock(clock: Clock, ctx: TeamContext, config: str) -> None:
     """The world's clock: our mission (its config fingerprint), a step within the mission."""
     if clock.config != config:
@@ -284,8 +289,7 @@ def check_clock(clock: Clock, ctx: TeamContext, config: str) -> None:
         check_pose("Clock", pose, ctx.grid, f"{robot}'s pose", start=ctx.start(robot))
     if len(set(clock.acted)) != len(clock.acted) or not set(clock.acted) <= set(ctx.robots):
         raise ProtocolError("Clock", "acted must name robots of the team, each once")
-    if not set(clock.regions) <= set(ctx.robots) or any(
-            len(g) > 16 or not g.replace("_", "", 1).isdigit() for g in clock.regions.values()):
+    if not set(clock.regions) <= set(ctx.robots) or not all(map(_region, clock.regions.values())):
         raise ProtocolError("Clock", "regions must map robots of the team to region names")
 
 
@@ -295,7 +299,7 @@ def check_where(where: Where, ctx: TeamContext, config: str) -> None:
     if where.config != config:
         raise ProtocolError("Where", "another mission's record (its scenario, seed or clock "
                                      "differ from ours)")
-    if where.upto >= 0:
+    if where.upto != -1:
         check_step("Where", where.upto, ctx.steps)
     for robot, runs in where.runs.items():
         if robot not in ctx.robots:
@@ -303,7 +307,7 @@ def check_where(where: Where, ctx: TeamContext, config: str) -> None:
         firsts = [t for t, _ in runs]
         if firsts != sorted(set(firsts)) or (firsts and (firsts[0] < 0 or firsts[-1] > where.upto)):
             raise ProtocolError("Where", f"{robot}'s runs must start at increasing closed steps")
-        if any(len(g) > 16 or (g and not g.replace("_", "", 1).isdigit()) for _, g in runs):
+        if not all(_region(g) for _, g in runs if g):
             raise ProtocolError("Where", f"{robot}'s runs must name regions (or \"\")")
 
 

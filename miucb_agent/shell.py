@@ -504,8 +504,14 @@ class AgentShell:
         or one the world went on without): where the team stood as each closed, from the
         world's record, so that the readings made then come due when their region comes
         within hearing, as they would have."""
+        deadline = time.monotonic() + self.runtime.wait_timeout
         while (where := self.world.fetch_where()) is None or where.upto < step - 1:
             self.world.check_there()
+            if time.monotonic() > deadline:
+                log.warning("the world did not say where the team stood before step %d "
+                            "within %.0f s: readings made then may never come due here", step,
+                            self.runtime.wait_timeout)
+                return
             self.pump(timeout=0.2)
         n = self.hearing.learn(where.runs, step - 1)
         log.info("learnt from the world where the team stood in steps 0 to %d: %d readings "

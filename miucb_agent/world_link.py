@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from typing import Any
 
 from miucb_world.kernel.bus import Bus
 from miucb_world.kernel.checks import decode_strict
@@ -93,33 +94,32 @@ class WorldLink:
         """Ask the world for its full clock: the announcement of the step now open did not
         come (a fault cut it), only a heartbeat did. What comes
         is taken as a clock that came in; an answer older than the clock held is not."""
-        raw = self.bus.query(self.keys.clock, b"", timeout=2.0)
-        if raw is None:
-            return
-        try:
-            clock = decode_strict(Clock, raw)
-            check_clock(clock, self.ctx, self.config)
-        except ProtocolError as e:
-            self._reject(e)
-            return
-        if self.clock is None or _order(clock) >= _order(self.clock):
+        clock = self._ask(self.keys.clock, Clock, check_clock)
+        if clock is not None and (self.clock is None or _order(clock) >= _order(self.clock)):
             self._take(clock)
             log.info("asked the world for its full clock: step %d, %s", clock.step, clock.state)
 
     def fetch_where(self) -> Where | None:
         """Ask the world where the team stood as each closed step closed (a robot started
         again under a listening radius); None if it did not answer, or answered wrong."""
-        raw = self.bus.query(self.keys.where, b"", timeout=2.0)
+        where = self._ask(self.keys.where, Where, check_where)
+        if where is not None:
+            self.seen = time.monotonic()
+        return where
+
+    def _ask(self, key: str, kind: type, check: Callable) -> Any:
+        """The world's answer to an empty query on `key`, decoded as `kind` and checked;
+        None without an answer or with a bad one (rejected)."""
+        raw = self.bus.query(key, b"", timeout=2.0)
         if raw is None:
             return None
         try:
-            where = decode_strict(Where, raw)
-            check_where(where, self.ctx, self.config)
+            msg = decode_strict(kind, raw)
+            check(msg, self.ctx, self.config)
         except ProtocolError as e:
             self._reject(e)
             return None
-        self.seen = time.monotonic()
-        return where
+        return msg
 
     def on_token(self, kind: str) -> None:
         """The world's liveliness token appeared ("join") or vanished."""

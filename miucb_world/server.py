@@ -106,7 +106,8 @@ class WorldServer:
             if ledger is None:
                 raise ValueError("resuming needs the mission's ledger")
             self._resume(ledger)
-            self._note_regions(self.step - 1)  # where they stood as the last closed step closed
+            if self.step == 0:  # else `_where_from` left the last closed step's regions
+                self._note_regions()
         elif ledger is not None:
             ledger.set_meta(scenario=scenario.name, seed=seed, robots=self.robots,
                             targets=len(self.world.targets), clock=runtime.clock,

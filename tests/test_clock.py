@@ -119,8 +119,13 @@ def test_the_world_serves_where_the_team_stood_and_rebuilds_it_from_its_ledger(t
         (r, first, g) for r, rs in got.runs.items() for first, g in rs]
     assert any(len(rs) > 1 for rs in got.runs.values())  # someone changed region
     assert MemoryBus(hub).query(Keys(MISSION).where, b"x") is None  # a request is empty
+    assert srv.on_step(srv.keys.step("red"), msgpack.packb(  # red acts in the open step 5,
+        {"v": 1, "robot": "red", "step": 5, "action": 2})) is not None  # north: a new region
     resumed = WorldServer(sc, 1, MemoryBus(MemoryHub()), MISSION, RuntimeSpec(),
                           ledger=Ledger(tmp_path / "ledger.db", fresh=False), resume=True,
                           regions=regions)
     assert resumed.where_upto == 4 and resumed.where == got.runs
+    # its clock names where they stood as step 4 closed (not red's pose after step 5)
+    assert resumed._clock().regions == announced[-1]
+    assert resumed.regions.region_of(resumed.world.robots["red"].pose) != announced[-1]["red"]
     ledger.close()

@@ -108,6 +108,21 @@ def test_a_robot_started_again_learns_where_the_team_stood_and_hears_as_if_it_ha
         assert {k for k in lived.due if k[1] >= s0} <= learnt.due
         assert learnt._made == lived._made
     assert late_any  # without learning, some robot's earlier readings never came due
+    # a robot the world went on without (behind, holding where it stood) for steps a..b-1:
+    # the teammates' readings of those steps made where it listens come due at step b
+    a, b, missed = 4, 9, 0
+    for robot in where[0]:
+        behind = Hearing(regions, robot)
+        for t in range(a):
+            behind.step(t, poses[t][robot], where[t])
+        behind.learn(_runs(where[:b]), b - 1)
+        pose = poses[a - 1][robot]
+        behind.step(b, pose, where[b])
+        gone = {(r, t) for t in range(a, b) for r, g in where[t].items()
+                if r != robot and g in regions.listening(pose)}
+        assert gone <= behind.due, (robot, gone - behind.due)
+        missed += len(gone)
+    assert missed
     # a run of region "" is steps a teammate did not act in: no reading of them comes due
     h = Hearing(Regions((100.0, 10.0), 10.0, 5.0, 8.0), "a")
     assert h.learn({"a": [(0, "0_0")], "b": [(0, "5_0"), (2, ""), (4, "5_0")]}, 5) == 4

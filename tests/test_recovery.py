@@ -29,7 +29,10 @@ def log_time(line: str) -> float:
 
 
 def test_killed_agent_is_noticed_and_rejoins_with_the_team_belief(tmp_path):
-    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml", **LONG)
+    # 0.6 s a step: the 20 steps after the kill leave a restarted red 12 s to start and
+    # rejoin with steps to go (at 0.3 s, under a loaded suite, the mission once ended first)
+    team = write_team(tmp_path, TEAMS / "paper-two-robots.yaml",
+                      **{**LONG, "runtime": {**LONG["runtime"], "min_step_seconds": 0.6}})
     with Team(team, tmp_path, 2, ["red", "green"]) as t:
         t.start_world()
         red = t.start_agent("red")
