@@ -103,6 +103,7 @@ class AgentShell:
         # clock / plan / ... -> [messages, bytes] in since the mission started
         self.by_kind: dict[str, list[int]] = {}
         self.rate = 0.0
+        self.planning_cpu = 0.0  # CPU seconds in the planner (`_think`), for the scale bench
         self.last_plan = time.monotonic()
         self.last_asked = float("-inf")  # when a teammate last asked our outbox (Zenoh thread)
 
@@ -437,6 +438,8 @@ class AgentShell:
                  f" ({kinds})" if kinds else "", self.gatherer.timeouts,
                  self.core.belief.digest(), int(self.core.belief.confirmed.sum()))
         use = resource.getrusage(resource.RUSAGE_SELF)
+        log.info("planning: %.2f s of CPU in the planner, %d rollouts", self.planning_cpu,
+                 self.core.planner.iterations)
         log.info("traffic: %d payload bytes in, %d out; peak RSS %.1f MiB; CPU %.1f s",
                  self.bytes_in, self.bytes_out, use.ru_maxrss / 1024,
                  use.ru_utime + use.ru_stime)
@@ -626,9 +629,10 @@ class AgentShell:
             self.pump(timeout=0.05)
 
     def _think(self, n: int) -> None:
-        t0, n0 = time.perf_counter(), self.core.planner.iterations
+        t0, n0, c0 = time.perf_counter(), self.core.planner.iterations, time.thread_time()
         self.core.think(n)
         dt = time.perf_counter() - t0
+        self.planning_cpu += time.thread_time() - c0
         if dt > 0:
             self.rate = 0.8 * self.rate + 0.2 * (self.core.planner.iterations - n0) / dt
 

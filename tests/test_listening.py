@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import yaml
 
-from deploy.bench.scale import BY_KIND, weak_team
+from deploy.bench.scale import BY_KIND, PLANNING, weak_team
 from deploy.simulate import Listening, lockstep, simulate
 from deploy.teamfile import DeployError, check_team, parse_deploy
 from miucb_agent.core import AgentCore
@@ -246,6 +246,9 @@ def test_a_mission_of_processes_with_a_radius_equals_simulate(tmp_path):
         kinds = {k: (int(m), int(b)) for k, m, b in re.findall(r"(\w+) (\d+) msgs (\d+) B",
                                                                 listed)}
         assert kinds["clock"][0] >= 8 and kinds["plan"][0] and kinds["detections"][0], listed
+    # and the CPU each spent in its planner (the bench's "plan" column sums it)
+    planning = dict(PLANNING.findall(p.stdout))
+    assert sorted(planning) == sorted(agents) and all(float(c) > 0 for c in planning.values())
 
 
 def test_a_robot_that_loses_the_worlds_announcements_asks_for_the_full_clock(tmp_path):

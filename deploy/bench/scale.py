@@ -8,7 +8,9 @@ same budget per step, through the real launcher (`miucb up`, signed traffic, on 
 with each topology asked for (`zenoh.topology`: `mesh`, Zenoh peers in a full
 mesh, or `routed`, clients of a router per `robots_per_router` robots). Per team size: wall
 time per step (from the world's progress events) beside its planning floor (robots x one
-robot's planning time for the budget, measured in the same run, / 2 cores), messages and
+robot's planning time for the budget at its start, measured in the same run, / 2 cores) and
+the team's own planning (the CPU the agents spent in their planners in the mission, per step,
+/ 2 cores: mid-mission plans weigh teammates' plans the start's do not), messages and
 payload bytes received per agent per step (every agent's own count), the TCP links each
 process holds (sampled from /proc while the mission runs: robots' median and max, the
 world's, the routers' max), the bytes all the mission's processes wrote per step
@@ -46,6 +48,7 @@ TRAFFIC = re.compile(r"^(\S+)\s+\| .* traffic: (\d+) payload bytes in, (\d+) out
                      r"([\d.]+) MiB", re.M)
 BY_KIND = re.compile(r"^(\S+)\s+\| .* traffic in while the mission ran: \d+ messages, \d+ "
                      r"payload bytes \((.*)\)$", re.M)
+PLANNING = re.compile(r"^(\S+)\s+\| .* planning: ([\d.]+) s of CPU in the planner", re.M)
 STARTED = re.compile(r"^(\S+)\s+\| .* agent \S+ up .*; started in ([\d.]+) s", re.M)
 
 
@@ -224,6 +227,9 @@ def run_team(robots: int, steps: int, iterations: int, out: Path, topology: str 
     if n_steps and kinds:
         per = n_steps * len(ran)
         row["by_kind"] = {k: (m / per, b / per) for k, (m, b) in sorted(kinds.items())}
+    planning = {m[0]: float(m[1]) for m in PLANNING.findall(text)}
+    if n_steps and planning:  # the team's own planning, as the two cores would share it
+        row["plan_floor_s"] = sum(planning.values()) / n_steps / 2
     if started:
         row["start_s_median"], row["start_s_max"] = (statistics.median(started.values()),
                                                      max(started.values()))
@@ -287,14 +293,17 @@ def run_scale(sizes: tuple[int, ...] = SIZES, steps: int = 30, iterations: int =
           + (f"; listening radius {listen_radius:g} m" if listen_radius is not None
              else "; no listening radius: every robot hears the whole team") + ")\n"
           "s/step: median wall time per step; floor: robots x one robot's planning time for "
-          "the budget (measured here) / 2 cores; msgs in, KiB in: received per agent per "
-          "step;\nRSS: peak per agent process; start: an agent's start-up (process start to "
-          "'agent up': imports, numba, Zenoh session; the kernel may still be loading in its "
-          "thread);\ntimeouts: lockstep waits that gave up; links: established TCP links per "
-          "process (a robot's median/max, the world's, a router's max); CPU s: all the "
-          "mission's processes (the routers'); wrote: bytes they all wrote", flush=True)
+          "the budget (measured here, at its start) / 2 cores; plan: the CPU the agents spent "
+          "in their planners in the mission, per step / 2 cores; msgs in, KiB in: received "
+          "per agent per step;\nRSS: peak per agent process; start: an agent's start-up "
+          "(process start to 'agent up': imports, numba, Zenoh session; the kernel may "
+          "still be loading in its thread);\ntimeouts: lockstep waits that gave up; links: "
+          "established TCP links per process (a robot's median/max, the world's, a router's "
+          "max); CPU s: all the mission's processes (the routers'); wrote: bytes they all "
+          "wrote", flush=True)
     head = (f"{'robots':>6}{'map m':>6}{'topology':>9}{'exit':>5}{'steps':>6}{'s/step':>8}"
-            f"{'floor':>7}{'wall s':>8}{'msgs in':>9}{'KiB in':>8}{'RSS MiB med/max':>16}"
+            f"{'floor':>7}{'plan':>6}{'wall s':>8}{'msgs in':>9}{'KiB in':>8}"
+            f"{'RSS MiB med/max':>16}"
             f"{'start s med/max':>16}{'timeouts':>9}{'links rob/world/rtr':>20}"
             f"{'wrote KiB/step':>15}{'CPU s (routers)':>16}")
     print(head, flush=True)
@@ -314,7 +323,8 @@ def run_scale(sizes: tuple[int, ...] = SIZES, steps: int = 30, iterations: int =
             lk = (f"{g('links_robot_median'):.0f}/{g('links_robot_max'):.0f}/"
                   f"{g('links_world'):.0f}/{g('links_router_max'):.0f}")
             print(f"{n:>6}{r['map_m']:>6.0f}{topology:>9}{r['exit']:>5}{r['steps']:>6}"
-                  f"{r['step_s']:>8.2f}{r['floor_s']:>7.2f}{r['wall_s']:>8.0f}"
+                  f"{r['step_s']:>8.2f}{r['floor_s']:>7.2f}{g('plan_floor_s'):>6.2f}"
+                  f"{r['wall_s']:>8.0f}"
                   f"{g('msgs_per_agent'):>9.0f}{g('kb_in_per_agent'):>8.1f}"
                   f"{g('rss_mib_median'):>9.0f}/{g('rss_mib_max'):<6.0f}"
                   f"{g('start_s_median'):>10.2f}/{g('start_s_max'):<5.2f}{r['timeouts']:>9}"
@@ -348,4 +358,6 @@ def _growth(rows: list[dict], topology: str) -> None:
     for r in ok:
         if r["robots"] == 32:
             print(f"{topology}: at 32 robots a step takes {r['step_s'] / r['floor_s']:.1f}x "
-                  "its planning floor")
+                  "its planning floor, "
+                  f"{r['step_s'] / r.get('plan_floor_s', math.nan):.1f}x the team's own "
+                  "planning CPU / 2 cores")
