@@ -228,3 +228,50 @@ def test_a_settled_robot_stays_while_asked_and_a_while_after_faults():
     assert not keep_serving(1.5 + QUIET, 5.0, 0.0, 1.5, saw_faults=True)
     # never past the deadline, however recent the request
     assert not keep_serving(5.0, 5.0, 0.0, 4.99, saw_faults=True)
+
+
+def test_under_a_radius_a_pass_through_a_teammate_in_reach_ends():
+    """With a listening radius reconciliation sees `Covered`: every reading not due counts as
+    held, steps to come included. A pass asking r2 for the readings of r3 (out of reach) stops
+    its watermark at the last step; it ran on for ever before."""
+    import threading
+
+    from miucb_agent.listening import Covered
+
+    team = Team()
+    for r in ROBOTS:
+        team.act(r, range(STEPS + 1))
+    team.reachable = {"r2", "r4"}
+    team.hear("r2", "r3", range(STEPS + 1))
+    rec, seen = robot(team)
+    due = {("r3", q) for q in range(10, 20)}  # r3 stood within hearing in steps 10-19 only
+    view = Covered(seen, due)
+    last = {"r2": STEPS, "r3": STEPS, "r4": STEPS}
+    run = threading.Thread(target=rec.reconcile, args=(STEPS, view, {"r2", "r4"}, set(), last),
+                           daemon=True)
+    run.start()
+    run.join(timeout=20)
+    assert not run.is_alive(), "the relay watermark ran past the last step"
+    assert due <= seen and rec.synced["r3"] == STEPS
+
+
+def test_a_wait_for_the_teammates_heard_ends_when_one_of_them_leaves():
+    """Under a radius a lockstep wait is for the teammates present *and* heard
+    (`gather.Among`, live views of both): r3 leaving while the wait runs ends it at once,
+    not after the lockstep wait's 20 s (a set intersected before the wait did not follow)."""
+    from types import SimpleNamespace
+
+    from miucb_agent.gather import Among, Gatherer
+    from miucb_world.kernel.scenario import RuntimeSpec
+
+    present, near = {"r2", "r3"}, frozenset({"r2", "r3"})
+    have = {"r2": "plan of r2"}
+
+    def pump(_timeout: float) -> None:
+        present.discard("r3")  # its liveliness token vanished while we waited
+
+    world = SimpleNamespace(check_over=lambda: None)
+    g = Gatherer(["r2", "r3", "r4"], {}, world, RuntimeSpec(), lambda *a: None, pump)
+    got = g.gather(have, Among(present, near), "plan", ["plan", 3, 0], "round-0 plans", 3)
+    assert got == {"r2": "plan of r2"} and g.timeouts == 0  # not given up on: it left
+    assert "r2" in Among(present, near) and "r4" not in Among(present, near)
