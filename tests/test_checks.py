@@ -12,24 +12,19 @@ from miucb_agent.protocol import ReadingMsg
 from miucb_world.kernel.checks import _same, decode_strict
 from miucb_world.kernel.wire import ProtocolError
 
+# the rule as a table: the msgpack types a decoded value may have for each declared type
+_TAKES = {bool: {bool}, int: {int}, float: {int, float}, str: {str}, type(None): {type(None)}}
+
 
 def _element_wise(raw, val) -> bool:
-    """The rule, one element at a time (what `_same` did before its list fast path)."""
-    if isinstance(val, bool):
-        return type(raw) is bool and raw == val
-    if isinstance(val, int):
-        return type(raw) is int and raw == val
-    if isinstance(val, float):
-        return type(raw) in (int, float) and raw == val
-    if isinstance(val, str):
-        return type(raw) is str and raw == val
+    """The rule, one element at a time, written as a table (the reference `_same` is held to)."""
     if isinstance(val, list | tuple):
-        return (type(raw) is list and len(raw) == len(val)
-                and all(_element_wise(a, b) for a, b in zip(raw, val, strict=True)))
+        return (isinstance(raw, list) and len(raw) == len(val)
+                and all(map(_element_wise, raw, val)))
     if isinstance(val, dict):
-        return (type(raw) is dict and raw.keys() == val.keys()
+        return (isinstance(raw, dict) and raw.keys() == val.keys()
                 and all(_element_wise(raw[k], val[k]) for k in raw))
-    return raw is None and val is None
+    return type(raw) in _TAKES.get(type(val), ()) and raw == val
 
 
 def test_same_agrees_with_the_element_wise_rule():
