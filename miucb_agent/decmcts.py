@@ -973,8 +973,7 @@ class DecMCTS:
         if v is None:
             own = self._own_cache.get(seq)
             if own is None:
-                poses = self.motion.rollout_poses(self.root_pose, seq)
-                own = self._own_plan([self.grid.cell_of(x) for x in poses])
+                own = self._own_plan([c for _, c in self.motion.rollout(self.root_pose, seq)])
                 self._own_cache[seq] = own
             v = self._plan_value(own, combo)
             self.evaluations += 1
@@ -1098,7 +1097,7 @@ class DecMCTS:
         if not self.X or self._local_values is None:
             return None
         seq = self.X[max(range(len(self.X)), key=lambda i: (self.q[i], -i))]
-        cells = [self.grid.cell_of(p) for p in self.motion.rollout_poses(self.root_pose, seq)]
+        cells = [c for _, c in self.motion.rollout(self.root_pose, seq)]
         if not cells:
             return None
         return plan_terms(self._local_values, *self._mean_miss(), self._own(cells))

@@ -391,8 +391,7 @@ class CompiledDecMCTS(KernelScoredDecMCTS):
     def _own_cells(self, seq: tuple[int, ...]) -> list[int]:
         own = self._own_cache.get(seq)
         if own is None:
-            poses = self.motion.rollout_poses(self.root_pose, seq)
-            own = self._own_cache[seq] = [self.grid.cell_of(x) for x in poses]
+            own = self._own_cache[seq] = [c for _, c in self.motion.rollout(self.root_pose, seq)]
         return own
 
     def _values_against(self, own: list[int], combos: list[tuple]) -> list[float]:
